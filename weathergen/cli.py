@@ -1,0 +1,227 @@
+"""Command line: ``weathergen synth | verify | inspect | preview``."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+import numpy as np
+
+from weathergen.datasets import DATASETS, DatasetError, default_splits
+from weathergen.sampling import PROTOCOLS, SamplingConfig
+from weathergen.shards import COMPRESSIONS, ShardError, open_shards, read_manifest, verify
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError as e:
+        raise click.BadParameter(f"expected WIDTHxHEIGHT such as 1024x512, got {text!r}") from e
+    if w < 16 or h < 16:
+        raise click.BadParameter("size must be at least 16x16")
+    return w, h
+
+
+@click.group()
+@click.version_option(package_name="weathergen-enhance")
+def main() -> None:
+    """Physics-based bad-weather synthesis for driving datasets."""
+
+
+@main.command()
+@click.option("--dataset", type=click.Choice(DATASETS), default="demo", show_default=True)
+@click.option("--root", type=click.Path(file_okay=False), help="dataset root folder")
+@click.option(
+    "--split",
+    "splits",
+    multiple=True,
+    help="split name (train/test) or a split/label file; repeatable; default: all",
+)
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="output folder")
+@click.option("--workers", default=1, show_default=True, help="worker processes")
+@click.option("--limit", type=int, help="at most this many frames per split")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--size", default="1024x512", show_default=True, help="output WIDTHxHEIGHT")
+@click.option("--shard-size", default=64, show_default=True, help="clean frames per shard")
+@click.option(
+    "--protocol",
+    type=click.Choice(PROTOCOLS),
+    default="paper",
+    show_default=True,
+    help="paper = 2 rain x 1 drop layer x 2 haze; or all/haze/rain/drops",
+)
+@click.option("--variants", default=4, show_default=True, help="variants (non-paper protocols)")
+@click.option("--compression", type=click.Choice(COMPRESSIONS), default="zstd", show_default=True)
+@click.option(
+    "--on-error",
+    type=click.Choice(["raise", "skip"]),
+    default="raise",
+    show_default=True,
+    help="skip = record bad frames in the manifest and go on",
+)
+@click.option(
+    "--depth",
+    "depth_mode",
+    type=click.Choice(["lidar", "stereo", "lidar+stereo"]),
+    default=None,
+    help="KITTI depth source (default lidar)",
+)
+@click.option("--demo-frames", type=int, help="frames per demo split")
+@click.option("--no-refine", is_flag=True, help="skip the guided-filter haze refinement")
+@click.option("--quiet", is_flag=True, help="no progress bar")
+def synth(
+    dataset,
+    root,
+    splits,
+    out,
+    workers,
+    limit,
+    seed,
+    size,
+    shard_size,
+    protocol,
+    variants,
+    compression,
+    on_error,
+    depth_mode,
+    demo_frames,
+    no_refine,
+    quiet,
+):
+    """Synthesise paired clean/degraded HDF5 shards."""
+    from weathergen.pipeline import SynthConfig, run
+
+    options = {}
+    if depth_mode is not None:
+        if dataset != "kitti":
+            raise click.UsageError("--depth applies to --dataset kitti only")
+        options["depth"] = depth_mode
+    if demo_frames is not None:
+        options["n_frames"] = demo_frames
+    if splits == ("all",) or not splits:
+        splits = default_splits(dataset)
+    cfg = SynthConfig(
+        dataset=dataset,
+        root=root,
+        splits=tuple(splits),
+        size=_size(size),
+        seed=seed,
+        shard_size=shard_size,
+        limit=limit,
+        compression=compression,
+        on_error=on_error,
+        refine_haze=not no_refine,
+        dataset_options=options,
+        sampling=SamplingConfig(protocol=protocol, n_variants=variants),
+    )
+    try:
+        summary = run(cfg, out, workers=workers, progress=not quiet)
+    except (DatasetError, ShardError, ValueError) as e:
+        click.echo(f"error: {e}", err=True)
+        sys.exit(2)
+    gb = summary["bytes"] / 1e9
+    click.echo(
+        f"wrote {summary['shards']} shards to {out}: {summary['clean']} clean, "
+        f"{summary['degraded']} degraded images, {gb:.2f} GB; {summary['skipped']} skipped; "
+        f"{summary['resumed_frames']} frames resumed; {summary['seconds']:.1f} s "
+        f"({summary['frames_per_s']:.2f} frames/s)"
+    )
+
+
+@main.command(name="verify")
+@click.argument("directory", type=click.Path(exists=True, file_okay=False))
+@click.option("--no-checksums", is_flag=True, help="schema only (faster)")
+def verify_cmd(directory, no_checksums):
+    """Check a shard folder's manifest, checksums and schema (exit 1 on any problem)."""
+    problems = verify(directory, checksums=not no_checksums)
+    for p in problems:
+        click.echo(f"problem: {p}", err=True)
+    if problems:
+        sys.exit(1)
+    doc = read_manifest(directory)
+    click.echo(f"ok: {len(doc['shards'])} shards, {doc['totals']['degraded']} degraded images")
+
+
+def summarise(directory: str) -> dict:
+    """Counts per split and the range of every numeric parameter."""
+    doc = read_manifest(directory)
+    out = {"dataset": doc.get("dataset"), "splits": {}, "skipped": len(doc.get("skipped", []))}
+    for split in sorted({e["split"] for e in doc["shards"]}):
+        s = open_shards(directory, split)
+        p = s.params()
+        ranges = {}
+        for name in p.dtype.names:
+            col = p[name]
+            if col.dtype.kind not in "fiu" or name in ("seed", "rain_seed", "drops_seed"):
+                continue
+            col = col[np.isfinite(col)] if col.dtype.kind == "f" else col
+            if col.size:
+                ranges[name] = [float(col.min()), float(col.mean()), float(col.max())]
+        presets = {
+            k.decode() or "none": int(v)
+            for k, v in zip(*np.unique(p["rain_preset"], return_counts=True), strict=True)
+        }
+        out["splits"][split] = {
+            "clean": s.n_clean,
+            "degraded": len(s),
+            "shards": len(s.files),
+            "rain_presets": presets,
+            "ranges": ranges,
+        }
+        s.close()
+    return out
+
+
+@main.command()
+@click.argument("directory", type=click.Path(exists=True, file_okay=False))
+@click.option("--format", "fmt", type=click.Choice(["md", "json"]), default="md", show_default=True)
+def inspect(directory, fmt):
+    """Counts per split and parameter ranges (min / mean / max)."""
+    try:
+        info = summarise(directory)
+    except ShardError as e:
+        click.echo(f"error: {e}", err=True)
+        sys.exit(2)
+    if fmt == "json":
+        click.echo(json.dumps(info, indent=1))
+        return
+    click.echo(f"# {directory} ({info['dataset']}), {info['skipped']} skipped frames\n")
+    for split, s in info["splits"].items():
+        click.echo(
+            f"## {split}: {s['clean']} clean, {s['degraded']} degraded, "
+            f"{s['shards']} shards; rain presets {s['rain_presets']}\n"
+        )
+        click.echo("| parameter | min | mean | max |\n|---|---|---|---|")
+        for name, (lo, mean, hi) in s["ranges"].items():
+            click.echo(f"| {name} | {lo:.5g} | {mean:.5g} | {hi:.5g} |")
+        click.echo("")
+
+
+@main.command()
+@click.argument("directory", type=click.Path(exists=True, file_okay=False))
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="PNG to write")
+@click.option("--split", default=None)
+@click.option("--frames", default=2, show_default=True, help="how many clean frames")
+@click.option("--start", default=0, show_default=True, help="first clean frame")
+@click.option("--tile-width", default=384, show_default=True)
+def preview(directory, out, split, frames, start, tile_width):
+    """Contact sheet: clean, its degraded variants and depth, parameters under each."""
+    from weathergen.imageio import write_png
+    from weathergen.preview import contact_sheet
+
+    try:
+        shards = open_shards(directory, split)
+    except ShardError as e:
+        click.echo(f"error: {e}", err=True)
+        sys.exit(2)
+    rows = list(range(start, min(shards.n_clean, start + frames)))
+    sheet = contact_sheet(shards, rows, tile_width)
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    write_png(out, sheet)
+    click.echo(f"wrote {out} ({sheet.shape[1]}x{sheet.shape[0]}, {len(rows)} frames)")
+
+
+if __name__ == "__main__":
+    main()

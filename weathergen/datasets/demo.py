@@ -1,0 +1,181 @@
+"""Built-in procedural road scenes with exact metric depth and TuSimple-format lane labels.
+
+A pinhole camera ``height_m`` above a flat road looks down the road. Every surface is analytic,
+so depth is exact: the road plane z = f_y h / (v - c_y), building facades as vertical planes
+parallel to the road, vehicles as fronto-parallel boxes, and the sky at infinity. Lane boundaries
+are painted 3.7 m apart with a gentle curvature x(z) = x_k + c z^2 and labelled the TuSimple way
+(x per h_sample row, -2 = no point) at the output scale. Nothing is downloaded: the whole
+pipeline, tests and examples run on these scenes.
+"""
+
+from __future__ import annotations
+
+import zlib
+
+import cv2
+import numpy as np
+
+from weathergen.camera import Camera
+from weathergen.datasets.base import DatasetError, Frame
+
+LANE_WIDTH_M = 3.7
+DEFAULT_FRAMES = {"train": 200, "test": 50}
+TUSIMPLE_ROWS = np.arange(160, 720, 10)  # TuSimple h_samples at 720 rows
+MAX_LANES = 6
+
+
+def demo_camera(width: int, height: int, height_m: float = 1.5, horizon: float = 0.42) -> Camera:
+    """The demo camera: square pixels, 70 degree horizontal field of view."""
+    f = 0.5 * width / np.tan(np.radians(35.0))
+    return Camera(
+        fx=f,
+        fy=f,
+        cx=width / 2 - 0.5,
+        cy=horizon * height,
+        width=width,
+        height=height,
+        height_m=height_m,
+    )
+
+
+def _noise(rng: np.random.Generator, shape: tuple[int, int], scale: int) -> np.ndarray:
+    """Smooth value noise in [-1, 1] with features about ``scale`` pixels across."""
+    h, w = shape
+    small = rng.uniform(-1, 1, (max(2, h // scale + 2), max(2, w // scale + 2))).astype(np.float32)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)[:h, :w]
+
+
+def render_scene(
+    camera: Camera, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Render one scene: (RGB uint8, z-depth float32 m with +inf sky, lanes, h_samples)."""
+    h, w = camera.height, camera.width
+    xn, yn = camera.rays()
+    xn = np.broadcast_to(xn, (h, w))
+    yn = np.broadcast_to(yn, (h, w))
+    hc = camera.height_m
+    depth = np.full((h, w), np.inf, np.float32)
+    img = np.zeros((h, w, 3), np.float32)
+
+    # Sky: gradient plus soft clouds.
+    sky_top = np.array(rng.uniform([0.35, 0.5, 0.75], [0.55, 0.65, 0.95]), np.float32)
+    sky_bot = np.array(rng.uniform([0.75, 0.8, 0.85], [0.9, 0.9, 0.95]), np.float32)
+    g = np.clip((np.arange(h, dtype=np.float32) / max(camera.cy, 1.0))[:, None, None], 0, 1)
+    img[:] = sky_top * (1 - g) + sky_bot * g
+    img += 0.06 * _noise(rng, (h, w), max(8, w // 10))[..., None]
+
+    def paint(mask: np.ndarray, z: np.ndarray, colour: np.ndarray) -> None:
+        nearer = mask & (z < depth)
+        depth[nearer] = z[nearer]
+        img[nearer] = colour[nearer] if colour.ndim == 3 else colour
+
+    # Road plane.
+    with np.errstate(divide="ignore"):
+        z_road = np.where(yn > 1e-4, hc / np.maximum(yn, 1e-6), np.inf).astype(np.float32)
+    road = np.isfinite(z_road) & (z_road < 400)
+    grey = rng.uniform(0.28, 0.42)
+    tex = 0.05 * _noise(rng, (h, w), 3) + 0.03 * _noise(rng, (h, w), 40)
+    road_col = np.repeat((grey + tex)[..., None], 3, axis=2)
+    curve = rng.uniform(-6e-4, 6e-4)
+    offset = rng.uniform(-0.6, 0.6)
+    n_lanes = int(rng.integers(2, 4))
+    left = -LANE_WIDTH_M * (n_lanes // 2) - LANE_WIDTH_M / 2 + offset
+    bounds = left + LANE_WIDTH_M * np.arange(n_lanes + 1)
+    z_fin = np.where(road, z_road, 1e6).astype(np.float32)
+    lane_x = xn * z_fin - curve * z_fin**2
+    shoulder = (lane_x < bounds[0] - 1.0) | (lane_x > bounds[-1] + 1.0)
+    road_col[shoulder] = np.array([0.33, 0.36, 0.25]) + 0.08 * tex[shoulder][:, None] * 4
+    for k, xb in enumerate(bounds):
+        solid = k in (0, n_lanes)
+        dashed = solid | ((z_fin % 12.0) < 4.0)
+        mark = road & dashed & (np.abs(lane_x - xb) < 0.08)
+        road_col[mark] = (0.92, 0.9, 0.8) if solid or rng.random() < 2 else (0.9, 0.8, 0.3)
+    paint(road, z_road, road_col.astype(np.float32))
+
+    # Building facades on both sides: vertical planes x = +-X, segments along z.
+    for side in (-1.0, 1.0):
+        x_plane = side * (abs(bounds[0 if side < 0 else -1]) + rng.uniform(3.0, 9.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z_wall = np.where(xn * side > 1e-4, x_plane / xn, np.inf).astype(np.float32)
+        starts, ends, tops, cols = [], [], [], []
+        z0 = rng.uniform(2.0, 10.0)
+        while z0 < 160:
+            length = rng.uniform(8.0, 30.0)
+            starts.append(z0)
+            ends.append(z0 + length)
+            tops.append(hc - rng.uniform(4.0, 22.0))
+            cols.append(rng.uniform([0.35, 0.3, 0.25], [0.85, 0.75, 0.7]))
+            z0 += length + rng.uniform(0.0, 12.0)
+        starts, ends, tops = np.array(starts), np.array(ends), np.array(tops)
+        cols = np.array(cols, np.float32)
+        zw = np.where(np.isfinite(z_wall), z_wall, 1e9)
+        k = np.clip(np.searchsorted(starts, zw, side="right") - 1, 0, len(starts) - 1)
+        y_at = yn * zw
+        seg = (zw >= starts[k]) & (zw < ends[k]) & (y_at >= tops[k]) & (y_at <= hc)
+        win = ((zw % 3.0) < 1.6) & ((y_at - tops[k]) % 3.2 > 1.2) & (y_at < hc - 1.0)
+        col = cols[k]
+        col[win] = col[win] * 0.35 + np.float32(0.1)
+        col *= (0.85 + 0.15 * _noise(rng, (h, w), 6))[..., None]
+        paint(seg, z_wall, col)
+
+    # Vehicles: fronto-parallel boxes in the lanes.
+    for _ in range(int(rng.integers(1, 6))):
+        lane = int(rng.integers(0, n_lanes))
+        zc = float(rng.uniform(6.0, 70.0))
+        xc = bounds[lane] + LANE_WIDTH_M / 2 + curve * zc**2 + rng.uniform(-0.3, 0.3)
+        wid, hei = rng.uniform(1.6, 2.5), rng.uniform(1.3, 3.2)
+        x_at, y_at = xn * zc, yn * zc
+        box = (np.abs(x_at - xc) < wid / 2) & (y_at > hc - hei) & (y_at < hc - 0.15)
+        body = np.array(rng.uniform(0.05, 0.9, 3), np.float32)
+        col = np.broadcast_to(body, (h, w, 3)).copy()
+        glass = (y_at < hc - hei * 0.55) & (y_at > hc - hei * 0.9) & (np.abs(x_at - xc) < wid * 0.4)
+        col[glass] = (0.12, 0.14, 0.17)
+        light = (np.abs(np.abs(x_at - xc) - wid * 0.38) < 0.1) & (np.abs(y_at - (hc - 0.8)) < 0.08)
+        col[light] = (0.85, 0.1, 0.08)
+        paint(box, np.full((h, w), zc, np.float32), col)
+
+    img += rng.normal(0, 0.012, img.shape).astype(np.float32)
+    image = np.clip(img * 255 + 0.5, 0, 255).astype(np.uint8)
+
+    rows = np.round(TUSIMPLE_ROWS * (h / 720.0)).astype(np.int32)
+    lanes = np.full((MAX_LANES, rows.size), -2, np.int32)
+    zr = hc / np.maximum((rows - camera.cy) / camera.fy, 1e-6)
+    ok_row = (rows > camera.cy + 2) & (zr < 120)
+    for k, xb in enumerate(bounds[:MAX_LANES]):
+        u = camera.cx + camera.fx * (xb + curve * zr**2) / zr
+        ok = ok_row & (u >= 0) & (u < w)
+        lanes[k, ok] = np.round(u[ok]).astype(np.int32)
+    return image, depth, lanes, rows
+
+
+class DemoDataset:
+    """Procedural scenes for split ``train`` or ``test`` (``n_frames`` each, deterministic)."""
+
+    name = "demo"
+
+    def __init__(self, split: str = "train", size: tuple[int, int] = (1024, 512), n_frames=None):
+        if split not in DEFAULT_FRAMES:
+            raise DatasetError(f"demo split {split!r}", "demo splits are 'train' and 'test'")
+        self.split = split
+        self.size = (int(size[0]), int(size[1]))
+        self.n = int(n_frames) if n_frames is not None else DEFAULT_FRAMES[split]
+        self.camera = demo_camera(*self.size)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def sources(self) -> list[str]:
+        return [f"demo/{self.split}/{i:06d}" for i in range(self.n)]
+
+    def load(self, index: int) -> Frame:
+        seed = zlib.crc32(f"demo/{self.split}".encode()) * 1_000_003 + index
+        image, depth, lanes, rows = render_scene(self.camera, np.random.default_rng(seed))
+        return Frame(
+            image=image,
+            depth=depth,
+            camera=self.camera,
+            source=self.sources()[index],
+            split=self.split,
+            lanes=lanes,
+            h_samples=rows,
+        )

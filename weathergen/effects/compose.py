@@ -1,0 +1,91 @@
+"""The physical order of the effects and the per-frame work they share.
+
+Light from the scene is attenuated and scattered by haze and by the rain's own extinction on its
+way to the camera (one transmission exp(-(beta + beta_rain) l), same atmospheric light), rain
+streaks in the air are composited over that, and the drops on the glass in front of the lens
+refract the result. The paper's protocol renders 2 rain draws x 1 drop layer x 2 haze draws.
+
+:class:`FrameRenderer` holds what the variants of one frame share (float image, ray distance,
+the guided filter's guide statistics, the traced drop layers) so each is computed once.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from weathergen.camera import Camera
+from weathergen.effects.drops import DropLayer, apply_drops, sample_geometry, trace_drops
+from weathergen.effects.haze import GuidedFilter, haze, rain_extinction
+from weathergen.effects.rain import drop_radiance, rain_layer
+from weathergen.effects.util import expand3, mix, to_float, to_uint8
+from weathergen.sampling import VariantParams
+
+
+class FrameRenderer:
+    """Render variants of one clean frame (uint8 RGB) with dense z-depth ``depth_m`` (metres).
+
+    ``refine_haze`` enables the edge-aware (guided filter) transmission.
+    """
+
+    def __init__(
+        self, clean: np.ndarray, depth_m: np.ndarray, camera: Camera, refine_haze: bool = True
+    ):
+        if clean.shape[:2] != (camera.height, camera.width):
+            raise ValueError(f"image {clean.shape[:2]} does not match camera {camera.size[::-1]}")
+        self.clean = clean
+        self.camera = camera
+        self.image = to_float(clean)
+        self.distance = camera.ray_distance(depth_m)
+        self.guide = GuidedFilter(clean) if refine_haze else None
+        self._layers: dict[int, DropLayer] = {}
+
+    def drop_layer(self, p) -> DropLayer:
+        """The traced drop layer for drop parameters ``p`` (cached by seed)."""
+        if p.seed not in self._layers:
+            rng = np.random.default_rng(p.seed)
+            geom = sample_geometry(
+                self.camera,
+                rng,
+                p.n_drops,
+                p.glass_distance_m,
+                p.radius_mm,
+                p.contact_angle_deg,
+                p.tilt_deg,
+            )
+            self._layers[p.seed] = trace_drops(
+                self.camera, geom, p.glass_distance_m, p.background_m, p.tilt_deg
+            )
+        return self._layers[p.seed]
+
+    def render(self, vp: VariantParams) -> tuple[np.ndarray, dict]:
+        """Render one variant; returns uint8 RGB and statistics (``n_streaks``)."""
+        img = self.image
+        beta_rain = rain_extinction(vp.rain.rate_mm_h) if vp.rain is not None else 0.0
+        airlight = vp.haze.airlight if vp.haze is not None else None
+        beta = (vp.haze.beta if vp.haze is not None else 0.0) + beta_rain
+        if beta > 0:
+            if airlight is None:
+                airlight = img[: max(1, img.shape[0] // 10)].reshape(-1, 3).mean(axis=0)
+            img = haze(img, self.distance, beta, airlight, refine=self.guide)
+        stats = {"n_streaks": 0}
+        if vp.rain is not None:
+            alpha, s = rain_layer(
+                self.camera,
+                self.distance,
+                vp.rain.rate_mm_h,
+                vp.rain.angle_deg,
+                np.random.default_rng(vp.rain.seed),
+                exposure_s=vp.rain.exposure_s,
+            )
+            stats["n_streaks"] = s["n_visible_streaks"] if "n_visible_streaks" in s else 0
+            img = mix(img, drop_radiance(img, airlight), expand3(alpha))
+        if vp.drops is not None and vp.drops.n_drops > 0:
+            img = apply_drops(img, self.drop_layer(vp.drops))
+        return to_uint8(img), stats
+
+
+def render_variant(
+    clean: np.ndarray, depth_m: np.ndarray, camera: Camera, vp: VariantParams
+) -> np.ndarray:
+    """Render a single variant from its parameters (uint8 RGB)."""
+    return FrameRenderer(clean, depth_m, camera).render(vp)[0]

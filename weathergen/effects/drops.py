@@ -1,0 +1,286 @@
+"""Raindrops on a glass plane in front of the lens (Roser & Geiger 2009; Halimeh & Roser 2009).
+
+Each drop is a spherical cap on the outer face of a glass plane at distance M (metres) in front
+of the camera, tilted by psi about the camera's x axis (0 = a lens cover, 30-45 degrees = a
+windscreen). A cap with footprint radius r_g and contact angle tau belongs to a sphere of radius
+R = r_g / sin(tau) whose centre lies R cos(tau) behind the glass. Every pixel ray that meets a
+footprint is traced: it refracts into the water at the glass (Snell, n = 1.0 -> 1.333; a thin
+parallel glass sheet does not change the direction), leaves through the sphere (1.333 -> 1.0,
+total internal reflection past the critical angle), travels to a fronto-parallel background
+plane at distance B and is re-projected with the intrinsics. The drop therefore shows an
+inverted, minified view of the scene. Fresnel transmittance at both interfaces attenuates it,
+rays lost to total internal reflection and the steep meniscus at the contact line make the dark
+rim, and the whole layer is defocused by the thin-lens circle of confusion at distance M.
+
+Tracing is done once per drop layer (:func:`trace_drops`) and applied to any number of images
+with one ``cv2.remap`` and one blur each (:func:`apply_drops`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from weathergen.camera import Camera
+from weathergen.effects.util import expand3, keeps_dtype
+
+N_WATER = 1.333
+
+
+@dataclass
+class DropGeometry:
+    """Drops on the glass: centres (x, y) in metres in the glass plane's frame (x right, y down
+    along the glass), footprint radius (m) and contact angle (radians) per drop."""
+
+    x: np.ndarray
+    y: np.ndarray
+    radius_m: np.ndarray
+    contact_angle_rad: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.x.size)
+
+
+@dataclass
+class DropLayer:
+    """A traced drop layer: where each pixel looks (map_x, map_y), how much light the drop
+    passes (``shade``, 0-1) and which pixels are covered (``mask``), all H x W float32, the
+    defocus blur sigma in pixels, and what compositing reuses for every image: the flat indices
+    of covered pixels and 1 - defocused mask as an H x W x 3 image (``keep3``)."""
+
+    map_x: np.ndarray
+    map_y: np.ndarray
+    shade: np.ndarray
+    mask: np.ndarray
+    blur_sigma_px: float
+    covered: np.ndarray
+    keep3: np.ndarray
+
+
+def _plane(glass_distance_m: float, tilt_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Glass plane normal n (toward the scene), in-plane axes e_x, e_y; passes through (0,0,M)."""
+    psi = np.radians(tilt_deg)
+    n = np.array([0.0, -np.sin(psi), np.cos(psi)])
+    e_x = np.array([1.0, 0.0, 0.0])
+    e_y = np.cross(n, e_x)
+    return n, e_x, e_y
+
+
+def sample_geometry(
+    camera: Camera,
+    rng: np.random.Generator,
+    n_drops: int,
+    glass_distance_m: float,
+    radius_mm: tuple[float, float] = (1.5, 4.0),
+    contact_angle_deg: tuple[float, float] = (30.0, 45.0),
+    tilt_deg: float = 0.0,
+) -> DropGeometry:
+    """Place ``n_drops`` drops uniformly over the part of the glass the camera sees."""
+    n, e_x, e_y = _plane(glass_distance_m, tilt_deg)
+    corners = np.array(
+        [
+            [-0.5, -0.5],
+            [camera.width - 0.5, -0.5],
+            [-0.5, camera.height - 0.5],
+            [camera.width - 0.5, camera.height - 0.5],
+        ]
+    )
+    d = np.stack(
+        [
+            (corners[:, 0] - camera.cx) / camera.fx,
+            (corners[:, 1] - camera.cy) / camera.fy,
+            np.ones(4),
+        ],
+        axis=1,
+    )
+    p = d * (glass_distance_m * n[2] / (d @ n))[:, None]
+    gx, gy = p @ e_x, (p - np.array([0, 0, glass_distance_m])) @ e_y
+    x = rng.uniform(gx.min(), gx.max(), n_drops)
+    y = rng.uniform(gy.min(), gy.max(), n_drops)
+    r = rng.uniform(radius_mm[0], radius_mm[1], n_drops) * 1e-3
+    tau = np.radians(rng.uniform(contact_angle_deg[0], contact_angle_deg[1], n_drops))
+    return DropGeometry(x=x, y=y, radius_m=r, contact_angle_rad=tau)
+
+
+def _refract(d: np.ndarray, normal: np.ndarray, eta: float) -> tuple[np.ndarray, np.ndarray]:
+    """Snell refraction of unit rays ``d`` (N x 3) at unit normals pointing along the ray.
+
+    Returns the refracted directions and a mask of total internal reflection.
+    """
+    cos_i = np.sum(d * normal, axis=1, keepdims=True)
+    k = 1.0 - eta * eta * (1.0 - cos_i * cos_i)
+    tir = k[:, 0] < 0
+    t = eta * d + (np.sqrt(np.maximum(k, 0.0)) - eta * cos_i) * normal
+    return t, tir
+
+
+def _fresnel_t(cos_i: np.ndarray, n1: float, n2: float) -> np.ndarray:
+    """Unpolarised Fresnel power transmittance for incidence cosines ``cos_i``."""
+    cos_i = np.clip(cos_i, 0.0, 1.0)
+    sin_t2 = (n1 / n2) ** 2 * (1.0 - cos_i * cos_i)
+    cos_t = np.sqrt(np.maximum(1.0 - sin_t2, 0.0))
+    rs = ((n1 * cos_i - n2 * cos_t) / (n1 * cos_i + n2 * cos_t + 1e-12)) ** 2
+    rp = ((n1 * cos_t - n2 * cos_i) / (n1 * cos_t + n2 * cos_i + 1e-12)) ** 2
+    return np.where(sin_t2 >= 1.0, 0.0, 1.0 - 0.5 * (rs + rp))
+
+
+def trace_drops(
+    camera: Camera,
+    geometry: DropGeometry,
+    glass_distance_m: float,
+    background_m: float,
+    tilt_deg: float = 0.0,
+    rim_width: float = 0.12,
+    rim_darkening: float = 0.5,
+) -> DropLayer:
+    """Ray-trace every pixel covered by a drop; see the module docstring for the optics.
+
+    ``rim_width`` is the meniscus band as a fraction of the footprint radius and
+    ``rim_darkening`` the fraction of light it loses at the contact line.
+    """
+    h, w = camera.height, camera.width
+    n, e_x, e_y = _plane(glass_distance_m, tilt_deg)
+    origin = np.array([0.0, 0.0, glass_distance_m])
+    centres = origin + geometry.x[:, None] * e_x + geometry.y[:, None] * e_y
+    # Bounding box of each footprint in the image (project points on its rim).
+    ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    rim = centres[:, None, :] + geometry.radius_m[:, None, None] * (
+        np.cos(ang)[None, :, None] * e_x + np.sin(ang)[None, :, None] * e_y
+    )
+    ru = camera.fx * rim[..., 0] / rim[..., 2] + camera.cx
+    rv = camera.fy * rim[..., 1] / rim[..., 2] + camera.cy
+    u0 = np.clip(np.floor(ru.min(1)).astype(int) - 1, 0, w)
+    u1 = np.clip(np.ceil(ru.max(1)).astype(int) + 2, 0, w)
+    v0 = np.clip(np.floor(rv.min(1)).astype(int) - 1, 0, h)
+    v1 = np.clip(np.ceil(rv.max(1)).astype(int) + 2, 0, h)
+    bw, bh = np.maximum(u1 - u0, 0), np.maximum(v1 - v0, 0)
+    area = bw * bh
+    drop = np.repeat(np.arange(len(geometry)), area)
+    local = np.arange(drop.size) - np.repeat(np.cumsum(area) - area, area)
+    pu = (u0[drop] + local % np.maximum(bw[drop], 1)).astype(np.float64)
+    pv = (v0[drop] + local // np.maximum(bw[drop], 1)).astype(np.float64)
+
+    d = np.stack([(pu - camera.cx) / camera.fx, (pv - camera.cy) / camera.fy, np.ones_like(pu)], 1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    p = d * ((origin @ n) / (d @ n))[:, None]
+    rel = p - centres[drop]
+    rho = np.linalg.norm(rel, axis=1) / geometry.radius_m[drop]
+    inside = rho < 1.0
+    drop, pu, pv, d, p, rho = (
+        drop[inside],
+        pu[inside],
+        pv[inside],
+        d[inside],
+        p[inside],
+        rho[inside],
+    )
+    # Where footprints overlap, the drop listed last covers the pixel.
+    flat = pv.astype(np.int64) * w + pu.astype(np.int64)
+    order = np.lexsort((drop, flat))
+    last = np.ones(order.size, bool)
+    last[:-1] = flat[order][1:] != flat[order][:-1]
+    sel = order[last]
+    drop, pu, pv, d, p, rho, flat = drop[sel], pu[sel], pv[sel], d[sel], p[sel], rho[sel], flat[sel]
+
+    tau = geometry.contact_angle_rad[drop]
+    radius = geometry.radius_m[drop] / np.sin(tau)
+    sphere_c = centres[drop] - (radius * np.cos(tau))[:, None] * n
+    nn = np.broadcast_to(n, d.shape)
+    d_w, _ = _refract(d, nn, 1.0 / N_WATER)
+    t_in = _fresnel_t(d @ n, 1.0, N_WATER)
+    oc = p - sphere_c
+    b = np.sum(d_w * oc, axis=1)
+    c = np.sum(oc * oc, axis=1) - radius * radius
+    s = -b + np.sqrt(np.maximum(b * b - c, 0.0))
+    q = p + s[:, None] * d_w
+    m = (q - sphere_c) / radius[:, None]
+    cos_out = np.sum(d_w * m, axis=1)
+    d_a, tir = _refract(d_w, m, N_WATER)
+    t_out = _fresnel_t(cos_out, N_WATER, 1.0)
+    reach = (background_m - q[:, 2]) / np.where(d_a[:, 2] > 1e-6, d_a[:, 2], np.nan)
+    hit = q + reach[:, None] * d_a
+    lost = tir | ~np.isfinite(reach) | (reach <= 0)
+    hz = np.where(lost, 1.0, hit[:, 2])
+    mx = np.where(lost, pu, camera.fx * hit[:, 0] / hz + camera.cx)
+    my = np.where(lost, pv, camera.fy * hit[:, 1] / hz + camera.cy)
+    meniscus = np.clip((rho - (1.0 - rim_width)) / rim_width, 0.0, 1.0)
+    shade = t_in * t_out * (1.0 - rim_darkening * meniscus**2)
+    shade = np.where(lost, 0.0, shade)
+
+    map_x = np.tile(np.arange(w, dtype=np.float32), (h, 1))
+    map_y = np.tile(np.arange(h, dtype=np.float32)[:, None], (1, w))
+    map_x.reshape(-1)[flat] = mx
+    map_y.reshape(-1)[flat] = my
+    shade_img = np.ones(h * w, np.float32)
+    shade_img[flat] = shade
+    mask = np.zeros(h * w, np.float32)
+    mask[flat] = 1.0
+    sigma = float(camera.circle_of_confusion_px(glass_distance_m)) / 4.0
+    mask = mask.reshape(h, w)
+    keep3 = expand3(1.0 - _defocus(mask, sigma))
+    return DropLayer(map_x, map_y, shade_img.reshape(h, w), mask, sigma, flat, keep3)
+
+
+def _defocus(x: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian defocus; large blurs are computed at half resolution (same result to ~1 %)."""
+    if sigma < 0.3:
+        return x
+    if sigma < 3.0:
+        return cv2.GaussianBlur(x, (0, 0), sigma)
+    h, w = x.shape[:2]
+    small = cv2.resize(x, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (0, 0), sigma / 2.0)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+@keeps_dtype
+def apply_drops(image: np.ndarray, layer: DropLayer) -> np.ndarray:
+    """Composite a traced drop layer over ``image`` (H x W x 3, uint8 or float [0, 1]).
+
+    out = I (1 - blur(m)) + blur(m * shade * I(refracted)): the glass layer is out of focus,
+    the scene behind it is not. Only covered and blurred-over pixels are touched.
+    """
+    if layer.covered.size == 0:
+        return image
+    h, w = layer.mask.shape
+    n = layer.covered.size
+    rows = -(-n // 1024)
+    mx = np.zeros(rows * 1024, np.float32)
+    my = np.zeros(rows * 1024, np.float32)
+    mx[:n] = layer.map_x.reshape(-1)[layer.covered]
+    my[:n] = layer.map_y.reshape(-1)[layer.covered]
+    seen = cv2.remap(
+        image,
+        mx.reshape(rows, 1024),
+        my.reshape(rows, 1024),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REFLECT,
+    ).reshape(-1, 3)[:n]
+    content = np.zeros((h * w, 3), np.float32)
+    content[layer.covered] = seen * layer.shade.reshape(-1, 1)[layer.covered]
+    c_b = _defocus(content.reshape(h, w, 3), layer.blur_sigma_px)
+    return cv2.add(cv2.multiply(image, layer.keep3), c_b)
+
+
+def lens_drops(
+    image: np.ndarray,
+    camera: Camera,
+    rng: np.random.Generator,
+    n_drops: int = 60,
+    glass_distance_m: float = 0.25,
+    background_m: float = 6.0,
+    radius_mm: tuple[float, float] = (1.5, 4.0),
+    contact_angle_deg: tuple[float, float] = (30.0, 45.0),
+    tilt_deg: float = 0.0,
+) -> np.ndarray:
+    """Place ``n_drops`` drops on glass ``glass_distance_m`` metres from the lens and render them.
+
+    Footprint radii in mm, contact angles in degrees, background plane at ``background_m``.
+    """
+    geometry = sample_geometry(
+        camera, rng, n_drops, glass_distance_m, radius_mm, contact_angle_deg, tilt_deg
+    )
+    layer = trace_drops(camera, geometry, glass_distance_m, background_m, tilt_deg)
+    return apply_drops(image, layer)

@@ -1,0 +1,236 @@
+"""Rain streaks (Garg & Nayar 2004-2007; Halder et al. ICCV 2019), rendered from a drop population.
+
+Drops follow the Marshall-Palmer size distribution N(D) = 8000 exp(-Lambda D) per m^3 per mm,
+Lambda = 4.1 R^-0.21 per mm for a rain rate R in mm/h, and fall at the Atlas et al. (1973)
+terminal speed v(D) = 9.65 - 10.3 exp(-0.6 D) m/s (D in mm). They are placed uniformly in the
+camera frustum and projected with the intrinsics. During the exposure T a drop at depth z moves
+f v T / z pixels (its streak) and its image is f D / z pixels wide; wind tilts the fall direction
+by the sampled angle. Photometry follows Garg & Nayar: a drop refracts a wide field of view and so
+is brighter than the background it covers, but it stays over one pixel for only a fraction of the
+exposure. The time-integrated coverage of a streak equals the area of the drop's image,
+pi/4 (f D / z)^2 px^2, spread along its path; the layer opacity is 1 - exp(-coverage).
+Drops behind a scene surface are hidden (per streak sample, from the depth map), and each streak is
+blurred by its width and by the thin-lens circle of confusion.
+
+Only drops whose image is at least ``min_width_px`` wide are drawn as streaks: the many smaller and
+farther ones are individually invisible and act together as the rain's extinction veil,
+beta_rain = 0.312 R^0.67 per km (Weber 2015), applied like haze (see :func:`haze.rain_extinction`).
+
+Rendering is vectorised: drops are sampled along their streaks, splatted bilinearly with one
+``np.bincount`` per blur class and each class is blurred once with a separable Gaussian.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from weathergen.camera import Camera
+from weathergen.effects.haze import haze, rain_extinction
+from weathergen.effects.util import expand3, keeps_dtype, mix
+
+MP_N0 = 8000.0  # Marshall-Palmer intercept, per m^3 per mm
+D_MAX_MM = 6.0  # drops larger than ~6 mm break up
+_BLUR_EDGES = np.array([0.0, 0.45, 0.8, 1.3, 2.0, 3.2, 5.0, 8.0, np.inf])
+
+
+def mp_lambda(rate_mm_h: float) -> float:
+    """Marshall-Palmer slope Lambda (1/mm) for rain rate R (mm/h): 4.1 R^-0.21."""
+    return 4.1 * float(rate_mm_h) ** -0.21
+
+
+def terminal_speed(diameter_mm: np.ndarray) -> np.ndarray:
+    """Atlas et al. (1973) terminal fall speed (m/s) of drops of diameter D (mm)."""
+    d = np.asarray(diameter_mm, dtype=np.float64)
+    return np.maximum(9.65 - 10.3 * np.exp(-0.6 * d), 0.05)
+
+
+def number_density(rate_mm_h: float, d_min_mm: float = 0.0, d_max_mm: float = D_MAX_MM) -> float:
+    """Drops per m^3 with diameter in [d_min, d_max] mm under Marshall-Palmer at R mm/h."""
+    lam = mp_lambda(rate_mm_h)
+    return MP_N0 / lam * (np.exp(-lam * d_min_mm) - np.exp(-lam * d_max_mm))
+
+
+@dataclass
+class Drops:
+    """A drop population in the camera frame: mid-exposure pixel (u, v), depth z (m), D (mm)."""
+
+    u: np.ndarray
+    v: np.ndarray
+    z: np.ndarray
+    d_mm: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.z.size)
+
+
+def sample_drops(
+    camera: Camera,
+    rate_mm_h: float,
+    rng: np.random.Generator,
+    z_min_m: float = 0.4,
+    z_max_m: float = 40.0,
+    min_width_px: float = 0.25,
+    margin: float = 0.1,
+) -> Drops:
+    """Draw the drops that image at least ``min_width_px`` wide in the camera frustum.
+
+    Diameters are drawn in 0.1 mm bins; bin b is visible out to z = f D / min_width_px, and its
+    expected count is N(D) dD times the frustum volume (1/3)(z2^3 - z1^3)(W/fx)(H/fy) enlarged by
+    ``margin`` on each side so streaks entering the frame are drawn. Counts are Poisson; depth is
+    drawn with density proportional to z^2 (uniform in volume), pixel position uniformly.
+    """
+    if rate_mm_h <= 0:
+        empty = np.zeros(0)
+        return Drops(empty, empty, empty, empty)
+    lam = mp_lambda(rate_mm_h)
+    f = np.sqrt(camera.fx * camera.fy)
+    edges = np.arange(0.1, D_MAX_MM + 1e-9, 0.1)
+    d_lo, d_hi = edges[:-1], edges[1:]
+    d_mid = 0.5 * (d_lo + d_hi)
+    per_m3 = MP_N0 / lam * (np.exp(-lam * d_lo) - np.exp(-lam * d_hi))
+    z2 = np.minimum(z_max_m, f * d_mid * 1e-3 / min_width_px)
+    z1 = np.minimum(z_min_m, z2)
+    span_u, span_v = 1 + 2 * margin, 1 + 2 * margin
+    solid = (camera.width / camera.fx) * (camera.height / camera.fy) * span_u * span_v
+    volume = (z2**3 - z1**3) / 3.0 * solid
+    counts = rng.poisson(per_m3 * volume)
+    n = int(counts.sum())
+    bin_of = np.repeat(np.arange(d_mid.size), counts)
+    d_mm = d_lo[bin_of] + rng.random(n) * 0.1
+    a, b = z1[bin_of] ** 3, z2[bin_of] ** 3
+    z = np.cbrt(a + rng.random(n) * (b - a))
+    u = (rng.random(n) * span_u - margin) * camera.width - 0.5
+    v = (rng.random(n) * span_v - margin) * camera.height - 0.5
+    return Drops(u=u, v=v, z=z, d_mm=d_mm)
+
+
+def streak_image_angle_deg(camera: Camera, angle_deg: float) -> float:
+    """Image-plane angle of streaks (degrees from the image's vertical, clockwise positive).
+
+    ``angle_deg`` is the physical fall direction from vertical in the camera's x-y plane
+    (wind pushes drops toward +x for positive angles); with fx != fy the image angle differs.
+    """
+    t = np.tan(np.radians(angle_deg))
+    return float(np.degrees(np.arctan2(camera.fx * t, camera.fy)))
+
+
+def rain_layer(
+    camera: Camera,
+    distance_m: np.ndarray,
+    rate_mm_h: float,
+    angle_deg: float,
+    rng: np.random.Generator,
+    exposure_s: float | None = None,
+    min_width_px: float = 0.25,
+    z_min_m: float = 0.4,
+    z_max_m: float = 40.0,
+    max_samples_per_streak: int = 160,
+) -> tuple[np.ndarray, dict]:
+    """Render the opacity of the rain streak layer (H x W float32 in [0, 1)).
+
+    ``distance_m`` is the scene's ray distance (metres, +inf = sky) used for occlusion;
+    ``angle_deg`` the fall direction from vertical; ``exposure_s`` defaults to the camera's.
+    Returns the opacity and statistics (number of drops drawn, visible samples).
+    """
+    h, w = camera.height, camera.width
+    if distance_m.shape != (h, w):
+        raise ValueError(f"distance map {distance_m.shape} does not match camera {h} x {w}")
+    exposure = camera.exposure_s if exposure_s is None else exposure_s
+    drops = sample_drops(camera, rate_mm_h, rng, z_min_m, z_max_m, min_width_px)
+    stats = {"n_streaks": len(drops)}
+    if len(drops) == 0:
+        return np.zeros((h, w), np.float32), stats
+
+    tan = np.tan(np.radians(angle_deg))
+    speed = terminal_speed(drops.d_mm)
+    du = camera.fx * speed * tan * exposure / drops.z
+    dv = camera.fy * speed * exposure / drops.z
+    width = np.sqrt(camera.fx * camera.fy) * drops.d_mm * 1e-3 / drops.z
+    # Occlusion per drop at its mid-exposure pixel: hidden where the scene is nearer than the drop.
+    ui = np.rint(drops.u).astype(np.int64)
+    vi = np.rint(drops.v).astype(np.int64)
+    reach = 0.5 * (np.abs(du) + np.abs(dv)) + width + 1
+    on_frame = (ui + reach >= 0) & (ui - reach < w) & (vi + reach >= 0) & (vi - reach < h)
+    uc, vc = np.clip(ui, 0, w - 1), np.clip(vi, 0, h - 1)
+    ray = np.sqrt(1 + ((uc - camera.cx) / camera.fx) ** 2 + ((vc - camera.cy) / camera.fy) ** 2)
+    keep = on_frame & (distance_m[vc, uc] > drops.z * ray)
+    stats["n_visible_streaks"] = int(keep.sum())
+    du, dv, width, z = du[keep], dv[keep], width[keep], drops.z[keep]
+    u0, v0 = drops.u[keep], drops.v[keep]
+
+    length = np.hypot(du, dv)
+    n_s = np.clip(np.ceil(length).astype(np.int64) + 1, 1, max_samples_per_streak)
+    coc = camera.circle_of_confusion_px(z)
+    sigma = np.sqrt(width * width / 12.0 + coc * coc / 16.0)
+    blur_class = np.searchsorted(_BLUR_EDGES, sigma, side="right") - 1
+    mass = (np.pi / 4 * width * width / n_s).astype(np.float32)
+
+    idx = np.repeat(np.arange(z.size), n_s)
+    start = np.cumsum(n_s) - n_s
+    step = (1.0 / np.maximum(n_s - 1, 1)).astype(np.float32)
+    frac = (np.arange(idx.size) - start[idx]).astype(np.float32) * step[idx]
+    frac -= np.where(n_s > 1, np.float32(0.5), np.float32(0.0))[idx]
+    x = u0.astype(np.float32)[idx] + frac * du.astype(np.float32)[idx]
+    y = v0.astype(np.float32)[idx] + frac * dv.astype(np.float32)[idx]
+    xi = np.rint(x).astype(np.int64)
+    yi = np.rint(y).astype(np.int64)
+    inside = (xi >= 0) & (yi >= 0) & (xi < w) & (yi < h)
+    stats["visible_samples"] = int(inside.sum())
+    used = np.flatnonzero(np.bincount(blur_class, minlength=_BLUR_EDGES.size - 1))
+    compact = np.zeros(_BLUR_EDGES.size - 1, np.int64)
+    compact[used] = np.arange(used.size)
+    flat = (compact[blur_class] * (h * w))[idx][inside] + yi[inside] * w + xi[inside]
+    acc = np.bincount(flat, mass[idx][inside], minlength=used.size * h * w)
+    acc = acc.reshape(used.size, h, w).astype(np.float32)
+    coverage = np.zeros((h, w), np.float32)
+    for k, c in enumerate(used):
+        s = float(np.sqrt(max(_BLUR_EDGES[c], 0.3) * min(_BLUR_EDGES[c + 1], 12.0)))
+        coverage += cv2.GaussianBlur(acc[k], (0, 0), sigmaX=s, sigmaY=s)
+    return (1.0 - np.exp(-coverage)).astype(np.float32), stats
+
+
+def drop_radiance(image: np.ndarray, sky_radiance: float | np.ndarray | None = None) -> np.ndarray:
+    """Radiance of a drop at every pixel (float32 H x W x 3, same scale as ``image``).
+
+    A drop refracts a ~165 degree field of view, so its radiance is ~0.94 of the mean radiance of
+    a wide environment (Garg & Nayar 2007): half the local scene seen at very low resolution, half
+    the sky (the atmospheric light, or the mean of the image's top rows). It never falls below
+    the radiance of the background it covers, so drops are brighter than what they cover.
+    """
+    h, w = image.shape[:2]
+    small = cv2.resize(image, (max(1, w // 32), max(1, h // 32)), interpolation=cv2.INTER_AREA)
+    if sky_radiance is None:
+        sky_radiance = image[: max(1, h // 10)].reshape(-1, 3).mean(axis=0)
+    env = small * np.float32(0.47) + np.asarray(sky_radiance, np.float32) * np.float32(0.47)
+    env = cv2.resize(env, (w, h), interpolation=cv2.INTER_LINEAR)
+    return np.maximum(env, image)
+
+
+@keeps_dtype
+def rain_streaks(
+    image: np.ndarray,
+    distance_m: np.ndarray,
+    camera: Camera,
+    rate_mm_h: float,
+    angle_deg: float,
+    rng: np.random.Generator,
+    airlight: float | np.ndarray | None = None,
+    exposure_s: float | None = None,
+    min_width_px: float = 0.25,
+) -> np.ndarray:
+    """Rain at ``rate_mm_h`` (mm/h) falling at ``angle_deg`` from vertical, over ``image``.
+
+    ``image`` H x W x 3 RGB (uint8, or float in [0, 1]); ``distance_m`` the ray distance map in
+    metres. With ``airlight`` given the rain's extinction veil is applied first (toward that
+    atmospheric light); :func:`weathergen.effects.compose.render` folds the veil into the haze
+    instead. Blend: I' = I + alpha (E_drop - I) with alpha the streak layer opacity.
+    """
+    if airlight is not None:
+        image = haze(image, distance_m, rain_extinction(rate_mm_h), airlight)
+    alpha, _ = rain_layer(
+        camera, distance_m, rate_mm_h, angle_deg, rng, exposure_s, min_width_px=min_width_px
+    )
+    return mix(image, drop_radiance(image, airlight), expand3(alpha))

@@ -1,0 +1,52 @@
+"""Small helpers shared by the effects: dtype round trips."""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+
+
+def to_float(image: np.ndarray) -> np.ndarray:
+    """uint8 -> float32 in [0, 1]; float input is returned as float32 unchanged in scale."""
+    if image.dtype == np.uint8:
+        return image.astype(np.float32) * np.float32(1.0 / 255.0)
+    return np.asarray(image, dtype=np.float32)
+
+
+def to_uint8(image: np.ndarray) -> np.ndarray:
+    """float in [0, 1] -> uint8 with rounding and clipping."""
+    return np.clip(image * np.float32(255.0) + np.float32(0.5), 0, 255).astype(np.uint8)
+
+
+def keeps_dtype(fn: Callable[..., np.ndarray]) -> Callable[..., np.ndarray]:
+    """Run an effect on float32 [0, 1]; give uint8 back when it was called with uint8."""
+
+    @functools.wraps(fn)
+    def wrapper(image: np.ndarray, *args, **kwargs) -> np.ndarray:
+        if image.dtype == np.uint8:
+            return to_uint8(fn(to_float(image), *args, **kwargs))
+        return fn(np.asarray(image, dtype=np.float32), *args, **kwargs)
+
+    return wrapper
+
+
+def expand3(plane: np.ndarray) -> np.ndarray:
+    """H x W -> H x W x 3 float32 copy (much faster to combine with RGB than broadcasting)."""
+    p = np.asarray(plane, dtype=np.float32)
+    return cv2.merge([p, p, p])
+
+
+def cv_scalar(value: float | np.ndarray) -> tuple[float, float, float, float]:
+    """A scalar or RGB triple as an OpenCV Scalar (per-channel constant, no broadcasting cost)."""
+    v = np.broadcast_to(np.asarray(value, dtype=np.float64), (3,))
+    return (float(v[0]), float(v[1]), float(v[2]), 0.0)
+
+
+def mix(image: np.ndarray, target: np.ndarray | tuple, alpha3: np.ndarray) -> np.ndarray:
+    """image + alpha3 * (target - image) on float32 RGB; ``target`` an image or a cv_scalar."""
+    if isinstance(target, tuple):
+        return cv2.add(cv2.multiply(cv2.subtract(image, target), 1.0 - alpha3), target)
+    return cv2.add(image, cv2.multiply(cv2.subtract(target, image), alpha3))

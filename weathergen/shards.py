@@ -1,0 +1,456 @@
+"""The shard format: HDF5 files of paired clean/degraded images, their writer and their reader.
+
+One shard holds a run of consecutive frames of one split. Datasets (one image per chunk):
+
+    clean        uint8   N_clean x H x W x 3   RGB
+    degraded     uint8   N x H x W x 3         RGB
+    clean_index  int64   N                     row of ``clean`` each degraded image pairs with
+    depth        float32 N_clean x H x W       dense z-depth (m) the haze used, +inf = far
+    depth_gt     float32 N_clean x H x W       sparse LiDAR depth (m), 0 = no point   (KITTI)
+    lanes        int32   N_clean x 6 x R       lane x at each h_sample row, -2 = none  (TuSimple)
+    h_samples    int32   N_clean x R           rows of the lane points, -2 = padding   (TuSimple)
+    intrinsics   float64 N_clean x 4           fx, fy, cx, cy at the output size
+    frame_index  int64   N_clean               index of the frame in its split list
+    frame_seed   uint64  N_clean               seed every variant's parameters came from
+    params       struct  N                     one row per degraded image (sampling.PARAMS_DTYPE)
+    source       str     N_clean               path of the clean image within the dataset root
+
+Attributes: split, dataset, size (W, H), camera (JSON), config (JSON), version, skipped (JSON).
+A ``manifest.json`` beside the shards lists them with counts and SHA-256 checksums; it is written
+last, atomically. Nothing here imports torch: :func:`open_shards` is the reader ``enhance`` uses.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import hdf5plugin
+import numpy as np
+
+from weathergen.sampling import PARAMS_DTYPE
+
+MANIFEST = "manifest.json"
+FORMAT_VERSION = 1
+REQUIRED = ("clean", "degraded", "clean_index", "depth", "params", "source", "intrinsics")
+REQUIRED_ATTRS = ("split", "dataset", "size", "camera", "config", "version")
+COMPRESSIONS = ("zstd", "lz4", "gzip", "none")
+
+
+class ShardError(RuntimeError):
+    """A shard or manifest that is missing, corrupt or does not follow the schema."""
+
+
+def compression_options(name: str) -> dict:
+    """h5py ``create_dataset`` keywords for a lossless compression by name.
+
+    Chosen by measurement (benchmarks/bench_shards.py): Zstd level 1 (hdf5plugin) compresses
+    natural images ~1.25x at ~300 MB/s, LZ4 ~1.08x at ~750 MB/s, gzip-1 ~1.35x at only ~45 MB/s.
+    """
+    if name == "zstd":
+        return dict(hdf5plugin.Zstd(clevel=1))
+    if name == "lz4":
+        return dict(hdf5plugin.LZ4())
+    if name == "gzip":
+        return {"compression": "gzip", "compression_opts": 1}
+    if name == "none":
+        return {}
+    raise ValueError(f"unknown compression {name!r}; choose from {COMPRESSIONS}")
+
+
+def sha256_file(path: str | os.PathLike, block: int = 1 << 22) -> str:
+    """Hex SHA-256 of a file."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(block):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write text to ``path`` through a temporary file, fsync, then rename."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class ShardWriter:
+    """Write one shard under a temporary name; :meth:`close` renames it into place.
+
+    Rows are appended frame by frame so memory stays flat; an exception (or a kill) leaves only
+    the temporary file, which the next run deletes.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        size: tuple[int, int],
+        attrs: dict,
+        lanes_shape: tuple[int, int] | None = None,
+        with_depth_gt: bool = False,
+        compression: str = "zstd",
+    ):
+        self.path = Path(path)
+        self.tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
+        w, h = size
+        self.f = h5py.File(self.tmp, "w", libver="earliest", track_order=False)
+        comp = compression_options(compression)
+        img = dict(shape=(0, h, w, 3), maxshape=(None, h, w, 3), chunks=(1, h, w, 3), dtype="u1")
+        plane = dict(shape=(0, h, w), maxshape=(None, h, w), chunks=(1, h, w), dtype="<f4")
+        f = self.f
+        f.create_dataset("clean", **img, **comp, track_times=False)
+        f.create_dataset("degraded", **img, **comp, track_times=False)
+        f.create_dataset("depth", **plane, **comp, track_times=False)
+        if with_depth_gt:
+            f.create_dataset("depth_gt", **plane, **comp, track_times=False)
+        if lanes_shape is not None:
+            n_l, n_r = lanes_shape
+            f.create_dataset(
+                "lanes",
+                shape=(0, n_l, n_r),
+                maxshape=(None, n_l, n_r),
+                dtype="<i4",
+                chunks=(64, n_l, n_r),
+                track_times=False,
+            )
+            f.create_dataset(
+                "h_samples",
+                shape=(0, n_r),
+                maxshape=(None, n_r),
+                dtype="<i4",
+                chunks=(64, n_r),
+                track_times=False,
+            )
+        small = dict(maxshape=(None,), chunks=(256,), track_times=False)
+        f.create_dataset("clean_index", shape=(0,), dtype="<i8", **small)
+        f.create_dataset("params", shape=(0,), dtype=PARAMS_DTYPE, **small)
+        f.create_dataset("frame_index", shape=(0,), dtype="<i8", **small)
+        f.create_dataset("frame_seed", shape=(0,), dtype="<u8", **small)
+        f.create_dataset("source", shape=(0,), dtype=h5py.string_dtype(), **small)
+        f.create_dataset(
+            "intrinsics",
+            shape=(0, 4),
+            maxshape=(None, 4),
+            dtype="<f8",
+            chunks=(256, 4),
+            track_times=False,
+        )
+        for k, v in attrs.items():
+            f.attrs[k] = v
+        self.n_clean = 0
+        self.n_degraded = 0
+
+    @staticmethod
+    def _append(ds: h5py.Dataset, value) -> None:
+        n = ds.shape[0]
+        value = np.asarray(value)
+        count = value.shape[0]
+        ds.resize(n + count, axis=0)
+        ds[n : n + count] = value
+
+    def add_frame(
+        self,
+        clean: np.ndarray,
+        depth: np.ndarray,
+        intrinsics: tuple[float, float, float, float],
+        source: str,
+        frame_index: int,
+        frame_seed: int,
+        degraded: list[np.ndarray],
+        params: np.ndarray,
+        depth_gt: np.ndarray | None = None,
+        lanes: np.ndarray | None = None,
+        h_samples: np.ndarray | None = None,
+    ) -> None:
+        """Append one clean frame and its degraded variants (params: one row per variant)."""
+        f = self.f
+        ci = self.n_clean
+        self._append(f["clean"], clean[None])
+        self._append(f["depth"], depth[None].astype(np.float32))
+        self._append(f["intrinsics"], np.asarray(intrinsics, np.float64)[None])
+        self._append(f["source"], np.array([source], dtype=object))
+        self._append(f["frame_index"], [frame_index])
+        self._append(f["frame_seed"], np.array([frame_seed], np.uint64))
+        if "depth_gt" in f:
+            self._append(f["depth_gt"], depth_gt[None].astype(np.float32))
+        if "lanes" in f:
+            self._append(f["lanes"], lanes[None].astype(np.int32))
+            self._append(f["h_samples"], h_samples[None].astype(np.int32))
+        rows = np.asarray(params, PARAMS_DTYPE).copy()
+        rows["clean_index"] = ci
+        self._append(f["degraded"], np.stack(degraded))
+        self._append(f["clean_index"], np.full(len(degraded), ci, np.int64))
+        self._append(f["params"], rows)
+        self.n_clean += 1
+        self.n_degraded += len(degraded)
+
+    def close(self, skipped: list[dict] | None = None) -> None:
+        """Finish the file and atomically move it to its final name."""
+        self.f.attrs["skipped"] = json.dumps(skipped or [])
+        self.f.close()
+        with open(self.tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(self.tmp, self.path)
+
+    def abort(self) -> None:
+        """Drop the temporary file."""
+        try:
+            self.f.close()
+        finally:
+            self.tmp.unlink(missing_ok=True)
+
+
+@dataclass(frozen=True)
+class ShardInfo:
+    """One manifest entry."""
+
+    file: str
+    split: str
+    n_clean: int
+    n_degraded: int
+    sha256: str
+    bytes: int
+
+
+def shard_info(path: Path) -> tuple[ShardInfo, list[dict]]:
+    """Counts, checksum and skipped frames of a finished shard file."""
+    with h5py.File(path, "r") as f:
+        info = ShardInfo(
+            file=path.name,
+            split=str(f.attrs["split"]),
+            n_clean=int(f["clean"].shape[0]),
+            n_degraded=int(f["degraded"].shape[0]),
+            sha256=sha256_file(path),
+            bytes=path.stat().st_size,
+        )
+        skipped = json.loads(f.attrs.get("skipped", "[]"))
+    return info, skipped
+
+
+def write_manifest(directory: str | os.PathLike, shards: list[ShardInfo], meta: dict) -> Path:
+    """Write ``manifest.json`` atomically (the last step of a run)."""
+    directory = Path(directory)
+    doc = dict(meta)
+    doc["format_version"] = FORMAT_VERSION
+    doc["shards"] = [s.__dict__ for s in shards]
+    doc["totals"] = {
+        "shards": len(shards),
+        "clean": sum(s.n_clean for s in shards),
+        "degraded": sum(s.n_degraded for s in shards),
+    }
+    path = directory / MANIFEST
+    atomic_write_text(path, json.dumps(doc, indent=1, sort_keys=True) + "\n")
+    return path
+
+
+def read_manifest(directory: str | os.PathLike) -> dict:
+    """Parse ``manifest.json``; raise ShardError naming the file when missing or malformed."""
+    path = Path(directory) / MANIFEST
+    if not path.is_file():
+        raise ShardError(f"{path}: no manifest (the synthesis did not finish, or wrong folder)")
+    try:
+        doc = json.loads(path.read_text())
+        doc["shards"]
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ShardError(f"{path}: malformed manifest ({e})") from e
+    return doc
+
+
+def check_schema(path: Path) -> list[str]:
+    """Schema problems of one shard file (empty list = fine)."""
+    problems = []
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        return [f"{path}: not a readable HDF5 file ({e})"]
+    with f:
+        for name in REQUIRED:
+            if name not in f:
+                problems.append(f"{path}: missing dataset '{name}'")
+        for name in REQUIRED_ATTRS:
+            if name not in f.attrs:
+                problems.append(f"{path}: missing attribute '{name}'")
+        if problems:
+            return problems
+        n_c, n_d = f["clean"].shape[0], f["degraded"].shape[0]
+        w, h = (int(x) for x in f.attrs["size"])
+        if f["clean"].dtype != np.uint8 or f["clean"].shape[1:] != (h, w, 3):
+            problems.append(f"{path}: 'clean' is {f['clean'].dtype} {f['clean'].shape}")
+        if f["degraded"].dtype != np.uint8 or f["degraded"].shape[1:] != (h, w, 3):
+            problems.append(f"{path}: 'degraded' is {f['degraded'].dtype} {f['degraded'].shape}")
+        for name, n in (
+            ("depth", n_c),
+            ("source", n_c),
+            ("intrinsics", n_c),
+            ("clean_index", n_d),
+            ("params", n_d),
+        ):
+            if f[name].shape[0] != n:
+                problems.append(f"{path}: '{name}' has {f[name].shape[0]} rows, expected {n}")
+        for name in ("depth_gt", "lanes", "h_samples"):
+            if name in f and f[name].shape[0] != n_c:
+                problems.append(f"{path}: '{name}' has {f[name].shape[0]} rows, expected {n_c}")
+        if f["params"].dtype.names is None or set(PARAMS_DTYPE.names) - set(
+            f["params"].dtype.names
+        ):
+            problems.append(f"{path}: 'params' lacks fields of the parameter table")
+        ci = f["clean_index"][:]
+        if ci.size and (ci.min() < 0 or ci.max() >= n_c):
+            problems.append(f"{path}: 'clean_index' points outside 'clean'")
+    return problems
+
+
+def verify(directory: str | os.PathLike, checksums: bool = True) -> list[str]:
+    """Every problem with a shard folder: manifest, files, checksums, schema. Empty = valid."""
+    directory = Path(directory)
+    try:
+        doc = read_manifest(directory)
+    except ShardError as e:
+        return [str(e)]
+    problems = []
+    for entry in doc["shards"]:
+        path = directory / entry["file"]
+        if not path.is_file():
+            problems.append(f"{path}: listed in the manifest but missing")
+            continue
+        if checksums and sha256_file(path) != entry["sha256"]:
+            problems.append(f"{path}: checksum mismatch (file changed or corrupt)")
+            continue
+        schema = check_schema(path)
+        problems += schema
+        if not schema:
+            with h5py.File(path, "r") as f:
+                if f["clean"].shape[0] != entry["n_clean"]:
+                    problems.append(
+                        f"{path}: {f['clean'].shape[0]} clean images, manifest says "
+                        f"{entry['n_clean']}"
+                    )
+    return problems
+
+
+class ShardSet:
+    """Read-only view of the degraded/clean pairs of a shard folder (optionally one split).
+
+    Indexing is over degraded images. File handles open lazily per process, so the object can
+    be handed to DataLoader workers (each opens its own).
+    """
+
+    def __init__(self, directory: str | os.PathLike, split: str | None = None):
+        self.directory = Path(directory)
+        self.manifest = read_manifest(self.directory)
+        entries = [e for e in self.manifest["shards"] if split is None or e["split"] == split]
+        if not entries:
+            have = sorted({e["split"] for e in self.manifest["shards"]})
+            raise ShardError(f"{self.directory}: no shards for split {split!r} (have {have})")
+        self.split = split
+        self.entries = entries
+        self.files = [self.directory / e["file"] for e in entries]
+        counts = np.array([e["n_degraded"] for e in entries], np.int64)
+        self._offsets = np.concatenate([[0], np.cumsum(counts)])
+        clean_counts = np.array([e["n_clean"] for e in entries], np.int64)
+        self._clean_offsets = np.concatenate([[0], np.cumsum(clean_counts)])
+        self._handles: dict[int, h5py.File] = {}
+        self._pid = None
+
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    @property
+    def n_clean(self) -> int:
+        return int(self._clean_offsets[-1])
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_handles"], state["_pid"] = {}, None
+        return state
+
+    def _file(self, k: int) -> h5py.File:
+        if self._pid != os.getpid():
+            self._handles, self._pid = {}, os.getpid()
+        if k not in self._handles:
+            self._handles[k] = h5py.File(self.files[k], "r")
+        return self._handles[k]
+
+    def locate(self, index: int) -> tuple[int, int]:
+        """(shard number, row in that shard) of degraded image ``index``."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} samples")
+        k = int(np.searchsorted(self._offsets, index, side="right") - 1)
+        return k, int(index - self._offsets[k])
+
+    def attrs(self, k: int = 0) -> dict:
+        """Attributes of shard ``k`` (JSON ones decoded)."""
+        f = self._file(k)
+        out = {}
+        for key, v in f.attrs.items():
+            if key in ("camera", "config", "skipped"):
+                v = json.loads(v)
+            out[key] = v.tolist() if isinstance(v, np.ndarray) else v
+        return out
+
+    def camera(self, index: int):
+        """The output-size :class:`~weathergen.camera.Camera` of sample ``index``."""
+        from dataclasses import replace
+
+        from weathergen.camera import Camera
+
+        k, row = self.locate(index)
+        f = self._file(k)
+        fx, fy, cx, cy = (float(x) for x in f["intrinsics"][int(f["clean_index"][row])])
+        return replace(Camera(**json.loads(f.attrs["camera"])), fx=fx, fy=fy, cx=cx, cy=cy)
+
+    def pair(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """(degraded, clean) uint8 RGB images of sample ``index``."""
+        k, row = self.locate(index)
+        f = self._file(k)
+        return f["degraded"][row], f["clean"][int(f["clean_index"][row])]
+
+    def sample(self, index: int) -> dict:
+        """Everything about sample ``index``: images, depth, labels, parameters and source."""
+        k, row = self.locate(index)
+        f = self._file(k)
+        ci = int(f["clean_index"][row])
+        out = {
+            "degraded": f["degraded"][row],
+            "clean": f["clean"][ci],
+            "depth": f["depth"][ci],
+            "params": f["params"][row],
+            "source": f["source"][ci].decode()
+            if isinstance(f["source"][ci], bytes)
+            else str(f["source"][ci]),
+            "intrinsics": f["intrinsics"][ci],
+            "clean_id": int(self._clean_offsets[k] + ci),
+        }
+        for name in ("depth_gt", "lanes", "h_samples"):
+            if name in f:
+                out[name] = f[name][ci]
+        return out
+
+    __getitem__ = sample
+
+    def params(self) -> np.ndarray:
+        """The parameter rows of every sample, concatenated."""
+        return np.concatenate([self._file(k)["params"][:] for k in range(len(self.files))])
+
+    def __iter__(self) -> Iterator[dict]:
+        for i in range(len(self)):
+            yield self.sample(i)
+
+    def close(self) -> None:
+        for f in self._handles.values():
+            f.close()
+        self._handles = {}
+
+
+def open_shards(directory: str | os.PathLike, split: str | None = None) -> ShardSet:
+    """Open the shards of a folder written by ``weathergen synth`` (optionally one split)."""
+    return ShardSet(directory, split)
