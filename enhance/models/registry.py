@@ -1,0 +1,47 @@
+"""A small timm-like model registry.
+
+``@register("name")`` records a model factory (a class or a function returning an ``nn.Module``);
+``build("name", **kw)`` calls it with the keyword arguments; ``list_models()`` lists the names.
+The registry dict below is the only module-level mutable state in ``enhance.models``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TypeVar
+
+from torch import nn
+
+F = TypeVar("F", bound=Callable[..., nn.Module])
+
+_REGISTRY: dict[str, Callable[..., nn.Module]] = {}
+
+
+def register(name: str) -> Callable[[F], F]:
+    """Decorator registering ``fn`` (class or factory function) under ``name``."""
+
+    def deco(fn: F) -> F:
+        if name in _REGISTRY and _REGISTRY[name] is not fn:
+            raise ValueError(f"model {name!r} is already registered")
+        _REGISTRY[name] = fn
+        return fn
+
+    return deco
+
+
+def build(name: str, **kwargs) -> nn.Module:
+    """Instantiate the model registered as ``name`` with ``kwargs``."""
+    try:
+        factory = _REGISTRY[name]
+    except KeyError:
+        raise KeyError(f"unknown model {name!r}; known: {', '.join(list_models())}") from None
+    return factory(**kwargs)
+
+
+def list_models() -> list[str]:
+    """Sorted names of the registered models."""
+    return sorted(_REGISTRY)
+
+
+def is_model(name: str) -> bool:
+    return name in _REGISTRY

@@ -1,0 +1,164 @@
+"""Enhancement models: registry, exact parameter counts, layer counts, forward/backward."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from enhance.models import build, list_models
+from enhance.models.deraindrop import DeRaindropDiscriminator
+from enhance.models.ours import HBlock, harmonic_links, harmonic_width
+
+ALL = ["deraindrop", "ours33", "ours71", "prenet", "rescan"]
+
+
+def n_params(m: nn.Module) -> int:
+    return sum(p.numel() for p in m.parameters())
+
+
+def test_registry_lists_and_builds():
+    assert list_models() == ALL
+    with pytest.raises(KeyError):
+        build("no-such-model")
+
+
+@pytest.mark.parametrize(
+    "name, expected", [("prenet", 168_963), ("rescan", 149_823), ("deraindrop", 6_244_362)]
+)
+def test_baseline_parameter_counts_exact(name, expected):
+    assert n_params(build(name)) == expected
+
+
+@pytest.mark.parametrize("name, paper", [("ours71", 0.28e6), ("ours33", 0.11e6)])
+def test_ours_parameters_within_10_percent_of_table4(name, paper):
+    p = n_params(build(name))
+    assert abs(p / paper - 1) < 0.10, p
+
+
+def count_layers(model: nn.Module) -> int:
+    """HarDNet's layer count: non-depthwise convolutions (groups == 1) of one recursive stage.
+
+    The stage's weights are shared by the 3 recursive stages, so the modules are one stage.  Each
+    harmonic layer (1x1 conv + depthwise 3x3) counts once, through its 1x1 conv; BN and ReLU do not
+    count.
+    """
+    return sum(1 for m in model.modules() if isinstance(m, nn.Conv2d) and m.groups == 1)
+
+
+@pytest.mark.parametrize("name, layers", [("ours71", 71), ("ours33", 33)])
+def test_ours_layer_counts(name, layers):
+    m = build(name)
+    assert count_layers(m) == layers
+    # the split of the count: Conv1 + block layers + 1x1 fuse convs + 3x3 mid convs + output conv
+    blocks = m.stage.blocks
+    nb = len(blocks)
+    assert 1 + sum(len(b.layers) for b in blocks) + nb + (nb - 1) + 1 == layers
+
+
+def test_harmonic_rule():
+    assert harmonic_links(8) == [7, 6, 4, 0]
+    assert harmonic_links(6) == [5, 4]
+    assert harmonic_links(5) == [4]
+    assert [harmonic_width(i, 14) for i in range(1, 9)] == [14, 22, 14, 36, 14, 22, 14, 58]
+    assert harmonic_width(16, 16) == 104 and harmonic_width(16, 20) == 132
+    assert harmonic_width(4, 40) == 102 and harmonic_width(2, 40) == 64
+    b = HBlock(32, 8, 14)
+    assert b.widths == [32, 14, 22, 14, 36, 14, 22, 14, 58] and b.out_channels == 58
+    assert HBlock(32, 8, 14, last_width=32).out_channels == 32
+    assert HBlock(32, 8, 14, block_output="odd_last").out_channels == 14 * 4 + 58
+    assert HBlock(32, 8, 14, transition=True).out_channels == 32
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_forward_backward_shapes(name):
+    torch.manual_seed(0)
+    m = build(name)
+    x = torch.rand(1, 3, 32, 64)
+    y = m(x)
+    assert y.shape == x.shape
+    # all stage outputs in the loss: DeRaindrop's side outputs frame1/frame2 only reach the image
+    # through their own losses
+    sum(o.square().mean() for o in m(x, return_all=True)).backward()
+    grads = [p.grad for p in m.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    out = m.forward_features(x)
+    assert out.image.shape == x.shape and out.features.shape[-2:] == x.shape[-2:]
+    assert out.stage_outputs[-1] is out.image
+
+
+@pytest.mark.parametrize(
+    "name, n_out", [("ours71", 3), ("ours33", 3), ("prenet", 6), ("rescan", 4), ("deraindrop", 3)]
+)
+def test_return_all(name, n_out):
+    m = build(name).eval()
+    x = torch.rand(1, 3, 16, 32)
+    with torch.no_grad():
+        outs = m(x, return_all=True)
+        assert len(outs) == n_out
+        torch.testing.assert_close(outs[-1], m(x))
+
+
+def test_ours_stages_and_features():
+    m = build("ours33").eval()
+    x = torch.rand(2, 3, 16, 24)
+    with torch.no_grad():
+        out = m.forward_features(x)
+        assert len(out.stage_outputs) == 3 and out.features.shape == (2, 32, 16, 24)
+        one = m(x, stages=1)
+        torch.testing.assert_close(one, out.stage_outputs[0])
+    assert n_params(build("ours33", stages=5)) == n_params(m)  # shared weights
+
+
+def test_ours_table1_variant_concat_64():
+    m = build("ours71", last_width=32)
+    assert all(b.out_channels == 32 for b in m.stage.blocks)
+    assert all(f[0].in_channels == 64 for f in m.stage.fuse)
+    assert count_layers(m) == 71
+
+
+def test_rescan_output_is_input_minus_rain():
+    m = build("rescan").eval()
+    x = torch.rand(1, 3, 16, 16)
+    with torch.no_grad():
+        out = m.forward_features(x)
+    assert len(out.rain_layers) == 4
+    for img, rain in zip(out.stage_outputs, out.rain_layers, strict=True):
+        torch.testing.assert_close(img, x - rain)
+
+
+def test_deraindrop_outputs():
+    m = build("deraindrop").eval()
+    x = torch.rand(1, 3, 32, 48)
+    with torch.no_grad():
+        out = m.forward_features(x)
+    assert len(out.attention_maps) == 4 and out.attention_maps[0].shape == (1, 1, 32, 48)
+    assert out.frame1.shape == (1, 3, 8, 12) and out.frame2.shape == (1, 3, 16, 24)
+    assert out.features.shape == (1, 32, 32, 48)
+    with pytest.raises(ValueError):
+        m(torch.rand(1, 3, 30, 48))
+
+
+def test_deraindrop_discriminator_runs():
+    d = DeRaindropDiscriminator()
+    mask, prob = d(torch.rand(2, 3, 48, 64))
+    assert mask.shape == (2, 1, 48, 64) and prob.shape == (2, 1)
+    assert ((prob > 0) & (prob < 1)).all()
+
+
+def test_official_state_dict_keys():
+    assert {"conv0.0.weight", "res_conv5.2.bias", "conv_o.0.weight", "conv.0.weight"} <= set(
+        build("prenet").state_dict()
+    )
+    assert {
+        "rnns.0.conv_xz.weight",
+        "rnns.4.se.fc.2.weight",
+        "dec.1.fc.0.bias",
+        "dec.3.weight",
+    } <= set(build("rescan").state_dict())
+    assert {
+        "det_conv_mask.0.weight",
+        "deconv2.0.weight",
+        "outframe2.0.bias",
+        "output.0.weight",
+    } <= set(build("deraindrop").state_dict())
