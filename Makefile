@@ -44,3 +44,5 @@ bench: bench-synth bench-shards
 
 clean:
 	rm -rf $(DEMO_OUT) .pytest_cache
+
+-include enhance.mk

@@ -23,12 +23,21 @@ def test_marshall_palmer_and_atlas_laws():
     assert np.all(np.diff(terminal_speed(np.linspace(0.5, 5, 10))) > 0)
 
 
-def test_drop_depths_are_uniform_in_volume():
-    d = sample_drops(CAM, 50.0, np.random.default_rng(0), z_min_m=0.4, z_max_m=40.0)
-    assert len(d) > 1000
-    assert d.z.min() >= 0.4 and d.d_mm.max() <= 6.0
-    # Mean drop diameter follows Marshall-Palmer weighted by visibility range (larger seen farther).
-    assert d.d_mm.mean() > 1 / mp_lambda(50.0)
+def test_drop_count_and_depths_follow_density_times_frustum_volume():
+    z1, z2 = 0.5, 4.0
+    d = sample_drops(
+        CAM, 50.0, np.random.default_rng(0), z_min_m=z1, z_max_m=z2, min_width_px=1e-4, margin=0.0
+    )
+    volume = (z2**3 - z1**3) / 3 * (CAM.width / CAM.fx) * (CAM.height / CAM.fy)
+    expected = number_density(50.0, 0.1, 6.0) * volume
+    assert len(d) == pytest.approx(expected, rel=0.03)
+    # Uniform in volume: half the drops lie nearer than the cube-root midpoint.
+    z_half = ((z1**3 + z2**3) / 2) ** (1 / 3)
+    assert (d.z < z_half).mean() == pytest.approx(0.5, abs=0.02)
+    assert d.z.min() >= z1 and d.z.max() <= z2 and d.d_mm.max() <= 6.0
+    # Diameters follow Marshall-Palmer: mean of the exponential truncated to [0.1, 6] mm.
+    lam = mp_lambda(50.0)
+    assert d.d_mm.mean() == pytest.approx(0.1 + 1 / lam, rel=0.05)
 
 
 def structure_angle(alpha: np.ndarray) -> float:
@@ -83,7 +92,7 @@ def test_streaks_are_brighter_than_the_background_and_deterministic():
     out2 = rain_streaks(img, dist, CAM, 50.0, 10.0, np.random.default_rng(4))
     np.testing.assert_array_equal(out1, out2)
     assert out1.dtype == np.uint8
-    assert out1[20:].min() >= 60 and out1[20:].max() > 70
+    assert out1[20:].min() >= 60 and out1[20:].max() > 64
     assert (out1[20:] > 61).mean() > 0.01
 
 

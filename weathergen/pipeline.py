@@ -53,10 +53,14 @@ class SynthConfig:
 
 @dataclass(frozen=True)
 class ShardTask:
+    """Frames [start, stop) of one split. ``split`` is the split's name (a split file's stem),
+    ``source`` what the dataset adapter was opened with (a name or a split-file path)."""
+
     split: str
     index: int
     start: int
     stop: int
+    source: str = ""
 
     @property
     def name(self) -> str:
@@ -76,12 +80,17 @@ def _dataset(cfg: SynthConfig, split: str):
 def plan(cfg: SynthConfig) -> list[ShardTask]:
     """The shard tasks of a run (parses split lists; touches no image)."""
     tasks = []
+    names = {}
     for split in cfg.resolved_splits():
-        n = len(_dataset(cfg, split))
-        if cfg.limit is not None:
-            n = min(n, cfg.limit)
+        ds = _dataset(cfg, split)
+        if ds.split in names:
+            raise ValueError(
+                f"splits {names[ds.split]!r} and {split!r} share the name {ds.split!r}"
+            )
+        names[ds.split] = split
+        n = len(ds) if cfg.limit is None else min(len(ds), cfg.limit)
         for k, start in enumerate(range(0, n, cfg.shard_size)):
-            tasks.append(ShardTask(split, k, start, min(n, start + cfg.shard_size)))
+            tasks.append(ShardTask(ds.split, k, start, min(n, start + cfg.shard_size), split))
     return tasks
 
 
@@ -99,7 +108,7 @@ def render_frame(frame, cfg: SynthConfig, seed: int) -> tuple[list[np.ndarray], 
 
 def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None) -> dict:
     """Render and write one shard; returns its manifest entry and skipped frames."""
-    ds = _dataset(cfg, task.split)
+    ds = _dataset(cfg, task.source or task.split)
     attrs = {
         "split": task.split,
         "dataset": cfg.dataset,

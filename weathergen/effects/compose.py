@@ -20,11 +20,32 @@ from weathergen.effects.rain import drop_radiance, rain_layer
 from weathergen.effects.util import expand3, mix, to_float, to_uint8
 from weathergen.sampling import VariantParams
 
+REFERENCE_BETA = 0.015  # 1/m, the middle of the default extinction range
+
+
+def refined_distance(clean: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
+    """Ray distance (m) whose transmission is edge-aware, computed once for every haze draw.
+
+    Foggy Cityscapes refines t = exp(-beta l) with a guided filter guided by the clean image
+    (window 41, eps 1e-3). Here that refinement is done once per frame, on the transmission at a
+    reference beta, and mapped back to a distance: l' = -ln(GF(exp(-beta_ref l))) / beta_ref.
+    Every draw then uses t = exp(-beta l') exactly, which equals the refined reference
+    transmission raised to beta / beta_ref. Where the refined transmission vanishes (sky) l' is
+    +inf.
+    """
+    t_ref = np.exp(np.float32(-REFERENCE_BETA) * distance_m)
+    t_ref = GuidedFilter(clean, radius=20, eps=1e-3)(t_ref)
+    with np.errstate(divide="ignore"):
+        out = -np.log(np.clip(t_ref, 0.0, 1.0)) / np.float32(REFERENCE_BETA)
+    out[t_ref < 1e-6] = np.inf
+    return out.astype(np.float32)
+
 
 class FrameRenderer:
     """Render variants of one clean frame (uint8 RGB) with dense z-depth ``depth_m`` (metres).
 
-    ``refine_haze`` enables the edge-aware (guided filter) transmission.
+    ``refine_haze`` enables the edge-aware (guided filter) transmission, see
+    :func:`refined_distance`.
     """
 
     def __init__(
@@ -36,7 +57,9 @@ class FrameRenderer:
         self.camera = camera
         self.image = to_float(clean)
         self.distance = camera.ray_distance(depth_m)
-        self.guide = GuidedFilter(clean) if refine_haze else None
+        self.haze_distance = (
+            refined_distance(clean, self.distance) if refine_haze else self.distance
+        )
         self._layers: dict[int, DropLayer] = {}
 
     def drop_layer(self, p) -> DropLayer:
@@ -66,7 +89,7 @@ class FrameRenderer:
         if beta > 0:
             if airlight is None:
                 airlight = img[: max(1, img.shape[0] // 10)].reshape(-1, 3).mean(axis=0)
-            img = haze(img, self.distance, beta, airlight, refine=self.guide)
+            img = haze(img, self.haze_distance, beta, airlight)
         stats = {"n_streaks": 0}
         if vp.rain is not None:
             alpha, s = rain_layer(

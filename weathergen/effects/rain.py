@@ -33,7 +33,7 @@ from weathergen.effects.util import expand3, keeps_dtype, mix
 
 MP_N0 = 8000.0  # Marshall-Palmer intercept, per m^3 per mm
 D_MAX_MM = 6.0  # drops larger than ~6 mm break up
-_BLUR_EDGES = np.array([0.0, 0.45, 0.8, 1.3, 2.0, 3.2, 5.0, 8.0, np.inf])
+_BLUR_EDGES = np.array([0.0, 0.7, 1.4, 2.8, 5.6, np.inf])
 
 
 def mp_lambda(rate_mm_h: float) -> float:
@@ -72,7 +72,7 @@ def sample_drops(
     rng: np.random.Generator,
     z_min_m: float = 0.4,
     z_max_m: float = 40.0,
-    min_width_px: float = 0.25,
+    min_width_px: float = 0.35,
     margin: float = 0.1,
 ) -> Drops:
     """Draw the drops that image at least ``min_width_px`` wide in the camera frustum.
@@ -124,7 +124,7 @@ def rain_layer(
     angle_deg: float,
     rng: np.random.Generator,
     exposure_s: float | None = None,
-    min_width_px: float = 0.25,
+    min_width_px: float = 0.35,
     z_min_m: float = 0.4,
     z_max_m: float = 40.0,
     max_samples_per_streak: int = 160,
@@ -187,9 +187,20 @@ def rain_layer(
     acc = acc.reshape(used.size, h, w).astype(np.float32)
     coverage = np.zeros((h, w), np.float32)
     for k, c in enumerate(used):
-        s = float(np.sqrt(max(_BLUR_EDGES[c], 0.3) * min(_BLUR_EDGES[c + 1], 12.0)))
-        coverage += cv2.GaussianBlur(acc[k], (0, 0), sigmaX=s, sigmaY=s)
+        coverage += _blur(
+            acc[k], float(np.sqrt(max(_BLUR_EDGES[c], 0.35) * min(_BLUR_EDGES[c + 1], 11.2)))
+        )
     return (1.0 - np.exp(-coverage)).astype(np.float32), stats
+
+
+def _blur(x: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur; wide ones at half resolution (mass-preserving up to the resampling)."""
+    if sigma < 2.5:
+        return cv2.GaussianBlur(x, (0, 0), sigma)
+    h, w = x.shape
+    small = cv2.resize(x, (w // 2, h // 2), interpolation=cv2.INTER_AREA) * 4.0
+    small = cv2.GaussianBlur(small, (0, 0), sigma / 2)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR) * 0.25
 
 
 def drop_radiance(image: np.ndarray, sky_radiance: float | np.ndarray | None = None) -> np.ndarray:
@@ -219,7 +230,7 @@ def rain_streaks(
     rng: np.random.Generator,
     airlight: float | np.ndarray | None = None,
     exposure_s: float | None = None,
-    min_width_px: float = 0.25,
+    min_width_px: float = 0.35,
 ) -> np.ndarray:
     """Rain at ``rate_mm_h`` (mm/h) falling at ``angle_deg`` from vertical, over ``image``.
 

@@ -1,0 +1,84 @@
+import json
+
+import pytest
+from click.testing import CliRunner
+
+from tests.conftest import shared_data
+from weathergen.cli import main
+
+SMALL = ["--size", "128x64", "--shard-size", "2", "--demo-frames", "2", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "shards"
+    r = CliRunner().invoke(main, ["synth", "--dataset", "demo", "--out", str(out), *SMALL])
+    assert r.exit_code == 0, r.output
+    assert "wrote 2 shards" in r.output and "16 degraded images" in r.output
+    return out
+
+
+def test_verify_inspect_preview(shards, tmp_path):
+    runner = CliRunner()
+    r = runner.invoke(main, ["verify", str(shards)])
+    assert r.exit_code == 0 and r.output.startswith("ok: 2 shards")
+    r = runner.invoke(main, ["inspect", str(shards), "--format", "json"])
+    info = json.loads(r.output)
+    assert info["splits"]["train"]["clean"] == 2 and info["splits"]["test"]["degraded"] == 8
+    lo, _, hi = info["splits"]["train"]["ranges"]["rain_rate_mm_h"]
+    assert 5 <= lo and hi <= 100
+    r = runner.invoke(main, ["inspect", str(shards)])
+    assert "| beta |" in r.output
+    sheet = tmp_path / "sheet.png"
+    r = runner.invoke(main, ["preview", str(shards), "--out", str(sheet), "--split", "test"])
+    assert r.exit_code == 0 and sheet.stat().st_size > 1000
+
+
+def test_verify_fails_on_a_damaged_folder(shards, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(shards, bad)
+    (bad / "train-00000.h5").write_bytes(b"not hdf5")
+    r = CliRunner().invoke(main, ["verify", str(bad)])
+    assert r.exit_code == 1 and "train-00000.h5: checksum mismatch" in r.output
+
+
+def test_bad_size_and_missing_root_give_clear_errors(tmp_path):
+    r = CliRunner().invoke(main, ["synth", "--out", str(tmp_path), "--size", "big"])
+    assert r.exit_code == 2 and "WIDTHxHEIGHT" in r.output
+    r = CliRunner().invoke(main, ["synth", "--dataset", "kitti", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "a dataset root folder is required" in r.output
+
+
+KITTI = shared_data() / "kitti_raw"
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(not KITTI.is_dir(), reason="KITTI sample data absent")
+def test_kitti_missing_frame_is_named_or_skipped(tmp_path):
+    split = tmp_path / "mine.txt"
+    split.write_text(
+        "2011_09_26/2011_09_26_drive_unknownA_sync 0 l\n"
+        "2011_09_26/2011_09_26_drive_unknownA_sync 999 l\n"
+    )
+    args = [
+        "synth",
+        "--dataset",
+        "kitti",
+        "--root",
+        str(KITTI),
+        "--split",
+        str(split),
+        "--size",
+        "256x128",
+        "--quiet",
+    ]
+    r = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "a")])
+    assert r.exit_code == 2 and "0000000999.png" in r.output
+    r = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "b"), "--on-error", "skip"])
+    assert r.exit_code == 0, r.output
+    man = json.loads((tmp_path / "b" / "manifest.json").read_text())
+    assert man["totals"]["clean"] == 1 and len(man["skipped"]) == 1
+    assert "0000000999" in man["skipped"][0]["file"]
+    assert [s["file"] for s in man["shards"]] == ["mine-00000.h5"]

@@ -1,0 +1,212 @@
+"""KITTI raw adapter for the depth task (Monodepth2's ``eigen_zhou`` split).
+
+Layout: ``<root>/<date>/calib_cam_to_cam.txt``, ``calib_velo_to_cam.txt`` and
+``<root>/<date>/<drive>/image_0{2,3}/data/<frame:010d>.png``,
+``.../velodyne_points/data/<frame:010d>.bin``. A split line reads
+``2011_09_26/2011_09_26_drive_0022_sync 473 r``: ``l`` = image_02 (camera 2), ``r`` = image_03
+(camera 3).
+
+Splits: ``train`` is eigen_zhou's ``train_files.txt`` (39,810 frames) and ``test`` its
+``val_files.txt`` (4,424 frames): the paper's 4,424 KITTI test frames are eigen_zhou's
+validation list, not Eigen's 697-frame test split. The split folder is, in order: the
+``split_dir`` option, the environment variable ``WEATHERGEN_KITTI_SPLITS``, or
+``<root>/splits``; it may hold the files directly or in an ``eigen_zhou`` subfolder. Any
+other split value is a path to a split file (the frames' split name is then its stem).
+
+Depth (metres, z in the rectified camera of the image): ``depth="lidar"`` projects the
+velodyne scan and densifies it (far above the top beam); ``"stereo"`` uses semi-global
+matching against the other colour camera; ``"lidar+stereo"`` lets stereo fill what the LiDAR
+does not cover, and falls back to stereo alone when a frame has no velodyne scan.
+``Frame.depth_gt`` is the sparse LiDAR map at the output size (all 0 without a scan).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from weathergen.camera import Camera
+from weathergen.datasets.base import DatasetError, Frame
+from weathergen.depth.lidar import (
+    densify,
+    load_velodyne,
+    project_to_depth,
+    projection_matrix,
+    read_calib_file,
+)
+from weathergen.depth.stereo import densify_stereo, fuse_depth, stereo_depth
+from weathergen.imageio import read_rgb, resize_rgb
+
+SPLITS_ENV = "WEATHERGEN_KITTI_SPLITS"
+SPLIT_FILES = {"train": "train_files.txt", "test": "val_files.txt"}
+DEPTH_MODES = ("lidar", "stereo", "lidar+stereo")
+MAX_DEPTH_M = 120.0
+
+
+class KittiItem(NamedTuple):
+    """One split line: drive folder relative to the root, frame number, camera (2 or 3)."""
+
+    folder: str
+    frame: int
+    cam: int
+
+    @property
+    def date(self) -> str:
+        return self.folder.split("/")[0]
+
+    def image(self, cam: int | None = None) -> str:
+        """Relative path of this frame's image for camera ``cam`` (default: its own)."""
+        return f"{self.folder}/image_0{cam or self.cam}/data/{self.frame:010d}.png"
+
+    def velodyne(self) -> str:
+        """Relative path of this frame's velodyne scan."""
+        return f"{self.folder}/velodyne_points/data/{self.frame:010d}.bin"
+
+
+def parse_split_file(path: str | os.PathLike) -> list[KittiItem]:
+    """Parse a Monodepth2 split file; a malformed line raises DatasetError (file, line)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(str(path), "split file not found")
+    items = []
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        parts = line.split()
+        ok = len(parts) == 3 and "/" in parts[0] and parts[1].isdigit() and parts[2] in ("l", "r")
+        if not ok:
+            raise DatasetError(
+                str(path), f"line {lineno}: expected '<date>/<drive> <frame> <l|r>', got {line!r}"
+            )
+        items.append(KittiItem(parts[0].strip("/"), int(parts[1]), 2 if parts[2] == "l" else 3))
+    return items
+
+
+def resolve_split(root: Path, split: str, split_dir: str | os.PathLike | None) -> Path:
+    """The split file for ``split`` ('train', 'test' or a path to a split file)."""
+    if split not in SPLIT_FILES:
+        if not Path(split).is_file():
+            raise DatasetError(
+                str(split), "split file not found (split is 'train', 'test' or a split file path)"
+            )
+        return Path(split)
+    base = split_dir or os.environ.get(SPLITS_ENV) or root / "splits"
+    base = Path(base)
+    name = SPLIT_FILES[split]
+    for candidate in (base / name, base / "eigen_zhou" / name):
+        if candidate.is_file():
+            return candidate
+    raise DatasetError(
+        str(base / "eigen_zhou" / name),
+        f"split file for {split!r} not found; pass split_dir= or set {SPLITS_ENV}",
+    )
+
+
+class KittiDataset:
+    """KITTI raw frames of one split, resized to ``size`` = (W, H), with metric depth."""
+
+    name = "kitti"
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        split: str = "train",
+        size: tuple[int, int] = (1024, 512),
+        depth: str = "lidar",
+        split_dir: str | os.PathLike | None = None,
+    ):
+        if depth not in DEPTH_MODES:
+            raise ValueError(f"depth must be one of {', '.join(DEPTH_MODES)}, got {depth!r}")
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise DatasetError(str(self.root), "KITTI root folder not found")
+        self.split_file = resolve_split(self.root, split, split_dir)
+        self.split = split if split in SPLIT_FILES else self.split_file.stem
+        self.size = (int(size[0]), int(size[1]))
+        self.depth = depth
+        self.items = parse_split_file(self.split_file)
+        self._calib: dict[tuple[str, str], dict[str, np.ndarray]] = {}
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def sources(self) -> list[str]:
+        """Image paths relative to the root, one per item."""
+        return [item.image() for item in self.items]
+
+    def _calib_file(self, date: str, name: str) -> dict[str, np.ndarray]:
+        key = (date, name)
+        if key not in self._calib:
+            self._calib[key] = read_calib_file(self.root / date / name)
+        return self._calib[key]
+
+    def camera(self, item: KittiItem, width: int, height: int) -> Camera:
+        """The P_rect camera of ``item``'s side at the original ``width x height``."""
+        p = self._calib_file(item.date, "calib_cam_to_cam.txt")[f"P_rect_0{item.cam}"]
+        return Camera(
+            fx=float(p[0, 0]),
+            fy=float(p[1, 1]),
+            cx=float(p[0, 2]),
+            cy=float(p[1, 2]),
+            width=int(width),
+            height=int(height),
+        )
+
+    def lidar_depth(self, item: KittiItem, image_size: tuple[int, int]) -> np.ndarray:
+        """Sparse LiDAR z-depth (metres, 0 = none) of ``item`` at the output size."""
+        cam_calib = self._calib_file(item.date, "calib_cam_to_cam.txt")
+        velo_calib = self._calib_file(item.date, "calib_velo_to_cam.txt")
+        points = load_velodyne(self.root / item.velodyne())
+        proj = projection_matrix(cam_calib, velo_calib, item.cam)
+        return project_to_depth(points, proj, image_size, self.size)
+
+    def stereo_depth(self, item: KittiItem, image: np.ndarray) -> np.ndarray:
+        """Dense stereo z-depth (metres, +inf far) of ``item`` at the output size."""
+        other = 3 if item.cam == 2 else 2
+        pair = read_rgb(self.root / item.image(other))
+        if pair.shape != image.shape:
+            raise DatasetError(
+                str(self.root / item.image(other)),
+                f"size {pair.shape[1]} x {pair.shape[0]} differs from "
+                f"{item.image()} ({image.shape[1]} x {image.shape[0]})",
+            )
+        cam_calib = self._calib_file(item.date, "calib_cam_to_cam.txt")
+        fx = float(cam_calib["P_rect_02"][0, 0])
+        baseline = abs(cam_calib["P_rect_02"][0, 3] - cam_calib["P_rect_03"][0, 3]) / fx
+        left, right = (image, pair) if item.cam == 2 else (pair, image)
+        reference = "left" if item.cam == 2 else "right"
+        z = stereo_depth(left, right, fx, baseline_m=baseline, reference=reference)
+        z = cv2.resize(z, self.size, interpolation=cv2.INTER_NEAREST)
+        return densify_stereo(z, max_depth_m=MAX_DEPTH_M)
+
+    def load(self, index: int) -> Frame:
+        """Read, resize and compute depth for item ``index``; DatasetError names a bad file."""
+        item = self.items[index]
+        image = read_rgb(self.root / item.image())
+        h0, w0 = image.shape[:2]
+        camera = self.camera(item, w0, h0).resized(*self.size)
+        has_scan = (self.root / item.velodyne()).is_file()
+        if self.depth == "lidar" or has_scan:
+            sparse = self.lidar_depth(item, (w0, h0))
+        else:
+            sparse = np.zeros(self.size[::-1], dtype=np.float32)
+        if self.depth == "lidar":
+            dense = densify(sparse, max_depth_m=MAX_DEPTH_M)
+        else:
+            stereo = self.stereo_depth(item, image)
+            if self.depth == "lidar+stereo" and has_scan:
+                dense = fuse_depth(densify(sparse, max_depth_m=MAX_DEPTH_M), stereo, MAX_DEPTH_M)
+            else:
+                dense = stereo
+        return Frame(
+            image=resize_rgb(image, self.size),
+            depth=dense,
+            camera=camera,
+            source=item.image(),
+            split=self.split,
+            depth_gt=sparse,
+        )
