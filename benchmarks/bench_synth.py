@@ -103,7 +103,8 @@ def main() -> None:
         rows.setdefault(name, []).append(ms)
 
     chain, alb_version = albumentations_chain()
-    for i, f in enumerate(frames):
+
+    def bench_frame(i: int, f) -> None:
         vps = sample_variants(cfg, frame_seed(0, "bench", i))
         light, heavy = vps[0], vps[2]
         dist = f.camera.ray_distance(f.depth)
@@ -163,6 +164,9 @@ def main() -> None:
                 f"albumentations {alb_version} RandomRain+RandomFog+Spatter",
                 timeit(lambda: chain(image=f.image)["image"], args.repeat),
             )
+
+    for i, f in enumerate(frames):
+        bench_frame(i, f)
 
     # End to end including the HDF5 write (Zstd-1), per degraded image.
     with tempfile.TemporaryDirectory() as tmp:
