@@ -180,20 +180,7 @@ def main() -> None:
         for i, f in enumerate(frames):
             seed = frame_seed(0, "bench", i)
             images, prow = render_frame(f, SynthConfig(dataset="demo"), seed)
-            c = f.camera
-            writer.add_frame(
-                f.image,
-                f.depth,
-                (c.fx, c.fy, c.cx, c.cy),
-                f.source,
-                i,
-                seed,
-                images,
-                prow,
-                depth_gt=f.depth_gt,
-                lanes=f.lanes,
-                h_samples=f.h_samples,
-            )
+            writer.add(f, i, seed, images, prow)
         writer.close()
         e2e = 1e3 * (time.perf_counter() - t) / (4 * len(frames))
         mb = (Path(tmp) / "bench.h5").stat().st_size / 1e6

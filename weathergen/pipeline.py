@@ -145,20 +145,7 @@ def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None)
                     with_depth_gt=frame.depth_gt is not None,
                     compression=cfg.compression,
                 )
-            c = frame.camera
-            writer.add_frame(
-                frame.image,
-                frame.depth,
-                (c.fx, c.fy, c.cx, c.cy),
-                frame.source,
-                i,
-                seed,
-                images,
-                rows,
-                depth_gt=frame.depth_gt,
-                lanes=frame.lanes,
-                h_samples=frame.h_samples,
-            )
+            writer.add(frame, i, seed, images, rows)
             if progress is not None:
                 progress(1)
     except BaseException:

@@ -193,6 +193,23 @@ class ShardWriter:
         self.n_clean += 1
         self.n_degraded += len(degraded)
 
+    def add(self, frame, frame_index: int, frame_seed: int, degraded, params) -> None:
+        """:meth:`add_frame` for a dataset :class:`~weathergen.datasets.base.Frame`."""
+        c = frame.camera
+        self.add_frame(
+            frame.image,
+            frame.depth,
+            (c.fx, c.fy, c.cx, c.cy),
+            frame.source,
+            frame_index,
+            frame_seed,
+            degraded,
+            params,
+            depth_gt=frame.depth_gt,
+            lanes=frame.lanes,
+            h_samples=frame.h_samples,
+        )
+
     def close(self, skipped: list[dict] | None = None) -> None:
         """Finish the file and atomically move it to its final name."""
         self.f.attrs["skipped"] = json.dumps(skipped or [])
