@@ -60,11 +60,12 @@ class FrameRenderer:
         self.haze_distance = (
             refined_distance(clean, self.distance) if refine_haze else self.distance
         )
-        self._layers: dict[int, DropLayer] = {}
+        self._layers: dict = {}
+        self._rain: dict = {}
 
     def drop_layer(self, p) -> DropLayer:
-        """The traced drop layer for drop parameters ``p`` (cached by seed)."""
-        if p.seed not in self._layers:
+        """The traced drop layer for drop parameters ``p`` (cached)."""
+        if p not in self._layers:
             rng = np.random.default_rng(p.seed)
             geom = sample_geometry(
                 self.camera,
@@ -75,10 +76,28 @@ class FrameRenderer:
                 p.contact_angle_deg,
                 p.tilt_deg,
             )
-            self._layers[p.seed] = trace_drops(
+            self._layers[p] = trace_drops(
                 self.camera, geom, p.glass_distance_m, p.background_m, p.tilt_deg
             )
-        return self._layers[p.seed]
+        return self._layers[p]
+
+    def rain(self, p) -> tuple[np.ndarray, int]:
+        """Streak opacity (H x W x 3) and visible streak count for rain parameters ``p``.
+
+        The layer depends on the camera, the depth and the rain draw only, not on the haze, so
+        the paper protocol's two haze draws share it (cached).
+        """
+        if p not in self._rain:
+            alpha, s = rain_layer(
+                self.camera,
+                self.distance,
+                p.rate_mm_h,
+                p.angle_deg,
+                np.random.default_rng(p.seed),
+                exposure_s=p.exposure_s,
+            )
+            self._rain[p] = (expand3(alpha), s.get("n_visible_streaks", 0))
+        return self._rain[p]
 
     def render(self, vp: VariantParams) -> tuple[np.ndarray, dict]:
         """Render one variant; returns uint8 RGB and statistics (``n_streaks``)."""
@@ -92,16 +111,8 @@ class FrameRenderer:
             img = haze(img, self.haze_distance, beta, airlight)
         stats = {"n_streaks": 0}
         if vp.rain is not None:
-            alpha, s = rain_layer(
-                self.camera,
-                self.distance,
-                vp.rain.rate_mm_h,
-                vp.rain.angle_deg,
-                np.random.default_rng(vp.rain.seed),
-                exposure_s=vp.rain.exposure_s,
-            )
-            stats["n_streaks"] = s["n_visible_streaks"] if "n_visible_streaks" in s else 0
-            img = mix(img, drop_radiance(img, airlight), expand3(alpha))
+            alpha3, stats["n_streaks"] = self.rain(vp.rain)
+            img = mix(img, drop_radiance(img, airlight), alpha3)
         if vp.drops is not None and vp.drops.n_drops > 0:
             img = apply_drops(img, self.drop_layer(vp.drops))
         return to_uint8(img), stats

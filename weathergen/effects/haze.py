@@ -14,7 +14,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from weathergen.effects.util import cv_scalar, expand3, mix, to_float, to_uint8
+from weathergen.effects.util import cv_scalar, expand3, to_float, to_uint8, toward
 
 MOR_CONTRAST = 0.05  # the 5 % contrast threshold of the meteorological optical range
 
@@ -110,7 +110,7 @@ def haze(
     if refine is not None:
         t = np.clip(refine(t), 0.0, 1.0)
     if j.dtype == np.float32:
-        return mix(j, cv_scalar(airlight), expand3(1.0 - t))
+        return toward(j, cv_scalar(airlight), expand3(t))
     a = np.asarray(airlight, dtype=j.dtype)
     t3 = t.astype(j.dtype)[..., None]
     return j * t3 + a * (1 - t3)

@@ -17,8 +17,9 @@ def to_float(image: np.ndarray) -> np.ndarray:
 
 
 def to_uint8(image: np.ndarray) -> np.ndarray:
-    """float in [0, 1] -> uint8 with rounding and clipping."""
-    return np.clip(image * np.float32(255.0) + np.float32(0.5), 0, 255).astype(np.uint8)
+    """float in [0, 1] -> uint8, rounded to nearest and saturated (one OpenCV pass)."""
+    img = np.asarray(image, dtype=np.float32)
+    return cv2.convertScaleAbs(np.maximum(img, 0.0, out=img.copy()), alpha=255.0)
 
 
 def keeps_dtype(fn: Callable[..., np.ndarray]) -> Callable[..., np.ndarray]:
@@ -47,6 +48,9 @@ def cv_scalar(value: float | np.ndarray) -> tuple[float, float, float, float]:
 
 def mix(image: np.ndarray, target: np.ndarray | tuple, alpha3: np.ndarray) -> np.ndarray:
     """image + alpha3 * (target - image) on float32 RGB; ``target`` an image or a cv_scalar."""
-    if isinstance(target, tuple):
-        return cv2.add(cv2.multiply(cv2.subtract(image, target), 1.0 - alpha3), target)
     return cv2.add(image, cv2.multiply(cv2.subtract(target, image), alpha3))
+
+
+def toward(image: np.ndarray, target: tuple, keep3: np.ndarray) -> np.ndarray:
+    """(image - target) * keep3 + target: keep a fraction ``keep3`` of the image, rest -> target."""
+    return cv2.add(cv2.multiply(cv2.subtract(image, target), keep3), target)
