@@ -82,3 +82,87 @@ def test_kitti_missing_frame_is_named_or_skipped(tmp_path):
     assert man["totals"]["clean"] == 1 and len(man["skipped"]) == 1
     assert "0000000999" in man["skipped"][0]["file"]
     assert [s["file"] for s in man["shards"]] == ["mine-00000.h5"]
+
+
+TUSIMPLE = shared_data() / "tusimple"
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(not TUSIMPLE.is_dir(), reason="TuSimple sample data absent")
+def test_tusimple_sample_synthesises_with_rescaled_lanes(tmp_path):
+    import numpy as np
+
+    from weathergen.shards import open_shards, verify
+
+    labels = TUSIMPLE / "label_data_sample.json"
+    r = CliRunner().invoke(
+        main,
+        [
+            "synth",
+            "--dataset",
+            "tusimple",
+            "--root",
+            str(TUSIMPLE),
+            "--split",
+            str(labels),
+            "--size",
+            "256x144",
+            "--limit",
+            "3",
+            "--out",
+            str(tmp_path),
+            "--quiet",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    assert verify(tmp_path) == []
+    s = open_shards(tmp_path)
+    first = json.loads(labels.read_text().splitlines()[0])
+    sample = s.sample(0)
+    assert sample["source"] == first["raw_file"]
+    gt = np.array(first["lanes"][0])
+    got = sample["lanes"][0][: gt.size]
+    valid = gt >= 0
+    np.testing.assert_allclose(got[valid], gt[valid] * 256 / 1280, atol=1)
+    assert np.all(got[~valid] == -2)
+    np.testing.assert_allclose(
+        sample["h_samples"][: len(first["h_samples"])],
+        np.array(first["h_samples"]) * 144 / 720,
+        atol=1,
+    )
+    assert np.isfinite(sample["depth"][-1]).all()  # the road in front is at a finite distance
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(not KITTI.is_dir(), reason="KITTI sample data absent")
+def test_kitti_stereo_drive_synthesises(tmp_path):
+    import numpy as np
+
+    from weathergen.shards import open_shards
+
+    split = tmp_path / "stereo.txt"
+    split.write_text("2011_09_26/2011_09_26_drive_unknownB_sync 0 l\n")
+    r = CliRunner().invoke(
+        main,
+        [
+            "synth",
+            "--dataset",
+            "kitti",
+            "--root",
+            str(KITTI),
+            "--split",
+            str(split),
+            "--depth",
+            "stereo",
+            "--size",
+            "256x128",
+            "--out",
+            str(tmp_path / "o"),
+            "--quiet",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    s = open_shards(tmp_path / "o")
+    depth = s.sample(0)["depth"]
+    finite = depth[np.isfinite(depth)]
+    assert len(s) == 4 and finite.size > 0.3 * depth.size and 2 < np.median(finite) < 80
