@@ -50,9 +50,7 @@ def render_scene(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Render one scene: (RGB uint8, z-depth float32 m with +inf sky, lanes, h_samples)."""
     h, w = camera.height, camera.width
-    xn, yn = camera.rays()
-    xn = np.broadcast_to(xn, (h, w))
-    yn = np.broadcast_to(yn, (h, w))
+    xn, yn = (r.astype(np.float32) for r in camera.rays())  # 1 x W and H x 1
     hc = camera.height_m
     depth = np.full((h, w), np.inf, np.float32)
     img = np.zeros((h, w, 3), np.float32)
@@ -71,8 +69,9 @@ def render_scene(
 
     # Road plane.
     with np.errstate(divide="ignore"):
-        z_road = np.where(yn > 1e-4, hc / np.maximum(yn, 1e-6), np.inf).astype(np.float32)
-    road = np.isfinite(z_road) & (z_road < 400)
+        z_col = np.where(yn > 1e-4, hc / np.maximum(yn, 1e-6), np.inf).astype(np.float32)
+    z_road = np.broadcast_to(z_col, (h, w))
+    road = np.broadcast_to(np.isfinite(z_col) & (z_col < 400), (h, w))
     grey = rng.uniform(0.28, 0.42)
     tex = 0.05 * _noise(rng, (h, w), 3) + 0.03 * _noise(rng, (h, w), 40)
     road_col = np.repeat((grey + tex)[..., None], 3, axis=2)
@@ -81,13 +80,14 @@ def render_scene(
     n_lanes = int(rng.integers(2, 4))
     left = -LANE_WIDTH_M * (n_lanes // 2) - LANE_WIDTH_M / 2 + offset
     bounds = left + LANE_WIDTH_M * np.arange(n_lanes + 1)
-    z_fin = np.where(road, z_road, 1e6).astype(np.float32)
-    lane_x = xn * z_fin - curve * z_fin**2
+    z_fin = np.where(np.isfinite(z_col) & (z_col < 400), z_col, np.float32(1e6))
+    lane_x = xn * z_fin - np.float32(curve) * z_fin**2
+    dash = np.broadcast_to(np.fmod(z_fin, np.float32(12.0)) < 4.0, (h, w))
     shoulder = (lane_x < bounds[0] - 1.0) | (lane_x > bounds[-1] + 1.0)
     road_col[shoulder] = np.array([0.33, 0.36, 0.25]) + 0.08 * tex[shoulder][:, None] * 4
     for k, xb in enumerate(bounds):
         solid = k in (0, n_lanes)
-        dashed = solid | ((z_fin % 12.0) < 4.0)
+        dashed = True if solid else dash
         mark = road & dashed & (np.abs(lane_x - xb) < 0.08)
         road_col[mark] = (0.92, 0.9, 0.8) if solid or rng.random() < 2 else (0.9, 0.8, 0.3)
     paint(road, z_road, road_col.astype(np.float32))
@@ -96,7 +96,8 @@ def render_scene(
     for side in (-1.0, 1.0):
         x_plane = side * (abs(bounds[0 if side < 0 else -1]) + rng.uniform(3.0, 9.0))
         with np.errstate(divide="ignore", invalid="ignore"):
-            z_wall = np.where(xn * side > 1e-4, x_plane / xn, np.inf).astype(np.float32)
+            z_row = np.where(xn * side > 1e-4, np.float32(x_plane) / xn, np.inf)
+        z_row = z_row.astype(np.float32)  # 1 x W: a wall parallel to the road
         starts, ends, tops, cols = [], [], [], []
         z0 = rng.uniform(2.0, 10.0)
         while z0 < 160:
@@ -108,15 +109,20 @@ def render_scene(
             z0 += length + rng.uniform(0.0, 12.0)
         starts, ends, tops = np.array(starts), np.array(ends), np.array(tops)
         cols = np.array(cols, np.float32)
-        zw = np.where(np.isfinite(z_wall), z_wall, 1e9)
+        zw = np.where(np.isfinite(z_row), z_row, np.float32(1e9))
         k = np.clip(np.searchsorted(starts, zw, side="right") - 1, 0, len(starts) - 1)
+        top = tops[k].astype(np.float32)
         y_at = yn * zw
-        seg = (zw >= starts[k]) & (zw < ends[k]) & (y_at >= tops[k]) & (y_at <= hc)
-        win = ((zw % 3.0) < 1.6) & ((y_at - tops[k]) % 3.2 > 1.2) & (y_at < hc - 1.0)
-        col = cols[k]
+        seg = (zw >= starts[k]) & (zw < ends[k]) & (y_at >= top) & (y_at <= hc)
+        above = y_at - top
+        win = ((zw - 3.0 * np.floor(zw / 3.0)) < 1.6) & (
+            (above - 3.2 * np.floor(above / 3.2)) > 1.2
+        )
+        win &= y_at < hc - 1.0
+        col = np.broadcast_to(cols[k], (h, w, 3)).copy()
         col[win] = col[win] * 0.35 + np.float32(0.1)
         col *= (0.85 + 0.15 * _noise(rng, (h, w), 6))[..., None]
-        paint(seg, z_wall, col)
+        paint(seg, np.broadcast_to(z_row, (h, w)), col)
 
     # Vehicles: fronto-parallel boxes in the lanes.
     for _ in range(int(rng.integers(1, 6))):
@@ -124,17 +130,26 @@ def render_scene(
         zc = float(rng.uniform(6.0, 70.0))
         xc = bounds[lane] + LANE_WIDTH_M / 2 + curve * zc**2 + rng.uniform(-0.3, 0.3)
         wid, hei = rng.uniform(1.6, 2.5), rng.uniform(1.3, 3.2)
-        x_at, y_at = xn * zc, yn * zc
-        box = (np.abs(x_at - xc) < wid / 2) & (y_at > hc - hei) & (y_at < hc - 0.15)
         body = np.array(rng.uniform(0.05, 0.9, 3), np.float32)
-        col = np.broadcast_to(body, (h, w, 3)).copy()
+        u0 = int(np.clip(np.floor(camera.cx + camera.fx * (xc - wid / 2) / zc), 0, w))
+        u1 = int(np.clip(np.ceil(camera.cx + camera.fx * (xc + wid / 2) / zc) + 1, 0, w))
+        v0 = int(np.clip(np.floor(camera.cy + camera.fy * (hc - hei) / zc), 0, h))
+        v1 = int(np.clip(np.ceil(camera.cy + camera.fy * hc / zc) + 1, 0, h))
+        if u1 <= u0 or v1 <= v0:
+            continue
+        x_at, y_at = xn[:, u0:u1] * zc, yn[v0:v1] * zc
+        box = (np.abs(x_at - xc) < wid / 2) & (y_at > hc - hei) & (y_at < hc - 0.15)
+        col = np.broadcast_to(body, box.shape + (3,)).copy()
         glass = (y_at < hc - hei * 0.55) & (y_at > hc - hei * 0.9) & (np.abs(x_at - xc) < wid * 0.4)
         col[glass] = (0.12, 0.14, 0.17)
         light = (np.abs(np.abs(x_at - xc) - wid * 0.38) < 0.1) & (np.abs(y_at - (hc - 0.8)) < 0.08)
         col[light] = (0.85, 0.1, 0.08)
-        paint(box, np.full((h, w), zc, np.float32), col)
+        win_depth = depth[v0:v1, u0:u1]
+        nearer = box & (zc < win_depth)
+        win_depth[nearer] = zc
+        img[v0:v1, u0:u1][nearer] = col[nearer]
 
-    img += rng.normal(0, 0.012, img.shape).astype(np.float32)
+    img += np.float32(0.012) * rng.standard_normal(img.shape, dtype=np.float32)
     image = np.clip(img * 255 + 0.5, 0, 255).astype(np.uint8)
 
     rows = np.round(TUSIMPLE_ROWS * (h / 720.0)).astype(np.int32)
