@@ -1,4 +1,4 @@
-"""Command line: ``weathergen synth | verify | inspect | preview``."""
+"""Command line: ``weathergen synth | merge | verify | inspect | preview``."""
 
 from __future__ import annotations
 
@@ -11,7 +11,15 @@ import numpy as np
 
 from weathergen.datasets import DATASETS, DatasetError, default_splits
 from weathergen.sampling import PROTOCOLS, SamplingConfig
-from weathergen.shards import COMPRESSIONS, ShardError, open_shards, read_manifest, verify
+from weathergen.shards import (
+    COMPRESSIONS,
+    MERGE_MODES,
+    ShardError,
+    merge,
+    open_shards,
+    read_manifest,
+    verify,
+)
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -40,7 +48,38 @@ def main() -> None:
     help="split name (train/test) or a split/label file; repeatable; default: all",
 )
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="output folder")
-@click.option("--workers", default=1, show_default=True, help="worker processes")
+@click.option(
+    "--workers",
+    default=1,
+    show_default=True,
+    help="worker processes (this machine's pool, or the LocalCluster of --scheduler local)",
+)
+@click.option(
+    "--scheduler",
+    default=None,
+    metavar="tcp://HOST:PORT|local",
+    help="run the shard tasks on a Dask cluster (pip install .[dask]); "
+    "'local' starts a LocalCluster of --workers processes",
+)
+@click.option(
+    "--retries",
+    default=2,
+    show_default=True,
+    help="with --scheduler: resubmit a shard task that raised this many times",
+)
+@click.option(
+    "--num-shards",
+    default=1,
+    show_default=True,
+    help="split the run into this many array-job parts (planned shard k goes to part "
+    "k % N); each writes manifest-part-I-of-N.json, join them with `weathergen merge`",
+)
+@click.option(
+    "--shard-index",
+    default=0,
+    show_default=True,
+    help="which part this job runs, 0..N-1 (e.g. $SLURM_ARRAY_TASK_ID)",
+)
 @click.option("--limit", type=int, help="at most this many frames per split")
 @click.option("--seed", default=0, show_default=True)
 @click.option("--size", default="1024x512", show_default=True, help="output WIDTHxHEIGHT")
@@ -77,6 +116,10 @@ def synth(
     splits,
     out,
     workers,
+    scheduler,
+    retries,
+    num_shards,
+    shard_index,
     limit,
     seed,
     size,
@@ -91,7 +134,14 @@ def synth(
     quiet,
 ):
     """Synthesise paired clean/degraded HDF5 shards."""
+    from weathergen.distributed import DistributedError
     from weathergen.pipeline import SynthConfig, run
+
+    if num_shards < 1 or not 0 <= shard_index < num_shards:
+        raise click.UsageError(
+            f"--shard-index must be in 0..{num_shards - 1} and --num-shards at least 1 "
+            f"(got --num-shards {num_shards} --shard-index {shard_index})"
+        )
 
     options = {}
     if depth_mode is not None:
@@ -117,16 +167,61 @@ def synth(
         sampling=SamplingConfig(protocol=protocol, n_variants=variants),
     )
     try:
-        summary = run(cfg, out, workers=workers, progress=not quiet)
-    except (DatasetError, ShardError, ValueError) as e:
+        summary = run(
+            cfg,
+            out,
+            workers=workers,
+            progress=not quiet,
+            scheduler=scheduler,
+            num_shards=num_shards,
+            shard_index=shard_index,
+            retries=retries,
+        )
+    except (DatasetError, ShardError, DistributedError, ValueError) as e:
         click.echo(f"error: {e}", err=True)
         sys.exit(2)
     gb = summary["bytes"] / 1e9
+    part = ""
+    if num_shards > 1:
+        part = (
+            f"part {shard_index} of {num_shards} ({summary['planned_shards']} shards planned "
+            f"in all, manifest {Path(summary['manifest']).name}): "
+        )
     click.echo(
-        f"wrote {summary['shards']} shards to {out}: {summary['clean']} clean, "
+        f"{part}wrote {summary['shards']} shards to {out}: {summary['clean']} clean, "
         f"{summary['degraded']} degraded images, {gb:.2f} GB; {summary['skipped']} skipped; "
         f"{summary['resumed_frames']} frames resumed; {summary['seconds']:.1f} s "
         f"({summary['frames_per_s']:.2f} frames/s)"
+    )
+
+
+@main.command(name="merge")
+@click.argument("directories", nargs=-1, required=True, type=click.Path(file_okay=False))
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False),
+    help="folder of the merged run (default: the only DIRECTORY given)",
+)
+@click.option(
+    "--mode",
+    type=click.Choice(MERGE_MODES),
+    default="copy",
+    show_default=True,
+    help="how shard files from other folders get into --out "
+    "(link = hard link, a copy across file systems)",
+)
+@click.option("--no-checksums", is_flag=True, help="check sizes only, not SHA-256 (faster)")
+def merge_cmd(directories, out, mode, no_checksums):
+    """Join the parts of a --num-shards run into one folder with one manifest.json."""
+    try:
+        path = merge(list(directories), out, mode=mode, checksums=not no_checksums)
+    except (ShardError, ValueError) as e:
+        click.echo(f"error: {e}", err=True)
+        sys.exit(2)
+    doc = read_manifest(path.parent)
+    click.echo(
+        f"merged {len(doc['shards'])} shards into {path.parent}: {doc['totals']['clean']} clean, "
+        f"{doc['totals']['degraded']} degraded images"
     )
 
 

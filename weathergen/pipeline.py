@@ -4,6 +4,13 @@ A run is split into shard tasks (consecutive frames of one split). Every frame's
 on the run seed, the split and the frame's index, and every shard is written by one worker under
 a temporary name and renamed when complete, so the output is byte-identical whatever the number
 of workers, the order they finish in, or how often the run was interrupted and restarted.
+
+Three ways to execute the tasks, same bytes from each: in this process (``workers=1``), a local
+multiprocessing pool (``workers=N``), or a Dask cluster (``scheduler="tcp://HOST:PORT"`` or
+``"local"``, see :mod:`weathergen.distributed`). A run can also be cut into ``num_shards``
+independent parts (array jobs): part ``I`` takes the planned shards ``k`` with
+``k % num_shards == I`` (round-robin over the plan, so every part gets a mix of splits) and
+writes a part manifest instead of ``manifest.json``; ``weathergen merge`` joins the parts.
 """
 
 from __future__ import annotations
@@ -12,6 +19,8 @@ import json
 import multiprocessing as mp
 import os
 import time
+from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -21,7 +30,16 @@ from weathergen import __version__
 from weathergen.datasets import DatasetError, build, default_splits
 from weathergen.effects.compose import FrameRenderer
 from weathergen.sampling import SamplingConfig, frame_seed, sample_variants, to_row
-from weathergen.shards import ShardError, ShardInfo, ShardWriter, shard_info, write_manifest
+from weathergen.shards import (
+    MANIFEST,
+    ShardError,
+    ShardInfo,
+    ShardWriter,
+    part_manifest_name,
+    shard_info,
+    write_manifest,
+    write_part_manifest,
+)
 
 
 @dataclass(frozen=True)
@@ -67,14 +85,22 @@ class ShardTask:
         return f"{self.split}-{self.index:05d}.h5"
 
 
-_DATASETS: dict = {}
+# Opened dataset adapters, most recently used last. Bounded: a long-lived process (a Dask
+# worker, a notebook) that synthesises many configurations would otherwise keep every adapter
+# (and whatever split lists or calibration it holds) for ever.
+_DATASETS: OrderedDict = OrderedDict()
+_DATASETS_MAX = 4
 
 
 def _dataset(cfg: SynthConfig, split: str):
     key = (cfg.to_json(), split)
-    if key not in _DATASETS:
-        _DATASETS[key] = build(cfg.dataset, cfg.root, split, cfg.size, **cfg.dataset_options)
-    return _DATASETS[key]
+    ds = _DATASETS.pop(key, None)
+    if ds is None:
+        ds = build(cfg.dataset, cfg.root, split, cfg.size, **cfg.dataset_options)
+    _DATASETS[key] = ds
+    while len(_DATASETS) > _DATASETS_MAX:
+        _DATASETS.popitem(last=False)
+    return ds
 
 
 def plan(cfg: SynthConfig) -> list[ShardTask]:
@@ -92,6 +118,19 @@ def plan(cfg: SynthConfig) -> list[ShardTask]:
         for k, start in enumerate(range(0, n, cfg.shard_size)):
             tasks.append(ShardTask(ds.split, k, start, min(n, start + cfg.shard_size), split))
     return tasks
+
+
+def select(tasks: list[ShardTask], num_shards: int = 1, shard_index: int = 0) -> list[ShardTask]:
+    """The tasks of part ``shard_index`` of ``num_shards``: planned shard ``k`` (its position in
+    :func:`plan`) belongs to part ``k % num_shards`` (round-robin)."""
+    if num_shards < 1:
+        raise ValueError(f"--num-shards must be at least 1, got {num_shards}")
+    if not 0 <= shard_index < num_shards:
+        raise ValueError(
+            f"--shard-index must be in 0..{num_shards - 1} for --num-shards {num_shards}, "
+            f"got {shard_index}"
+        )
+    return [t for k, t in enumerate(tasks) if k % num_shards == shard_index]
 
 
 def render_frame(frame, cfg: SynthConfig, seed: int) -> tuple[list[np.ndarray], np.ndarray]:
@@ -200,75 +239,143 @@ def _run_task(args) -> dict:
     return synth_shard(task, cfg, out_dir, progress=_count)
 
 
-def run(cfg: SynthConfig, out_dir: str | os.PathLike, workers: int = 1, progress: bool = True):
+def _remove_temps(out: Path, names: list[str]) -> int:
+    """Delete the temporary files (``.NAME.tmp-PID``) that writers of ``names`` left behind.
+
+    Only this run's names: array-job parts sharing a folder must not delete each other's files
+    in progress.
+    """
+    wanted = set(names)
+    n = 0
+    for path in out.iterdir():  # one listing, not one per shard (network file systems)
+        name = path.name
+        cut = name.rfind(".tmp-")
+        if name.startswith(".") and cut > 0 and name[1:cut] in wanted:
+            path.unlink(missing_ok=True)
+            n += 1
+    return n
+
+
+def _execute(todo, cfg, out, workers, scheduler, retries, bar, on_result):
+    """Run ``todo`` with the chosen backend, calling ``on_result`` for each finished task."""
+    if not todo:
+        return
+    if scheduler is not None:
+        from weathergen.distributed import run_tasks
+
+        def done(r):
+            bar.update(r["task"].stop - r["task"].start)
+            on_result(r)
+
+        run_tasks(todo, cfg, out, scheduler, workers=workers, retries=retries, on_result=done)
+        return
+    if workers <= 1 or len(todo) <= 1:
+        for t in todo:
+            on_result(synth_shard(t, cfg, out, progress=bar.update))
+        return
+    ctx = mp.get_context("spawn")
+    counter = ctx.Value("q", 0)
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(counter,)) as pool:
+        pending = pool.imap_unordered(_run_task, [(t, cfg, out) for t in todo])
+        seen = 0
+        it = iter(pending)
+        while True:
+            try:
+                on_result(it.next(timeout=0.25))
+            except mp.TimeoutError:
+                pass
+            except StopIteration:
+                break
+            with counter.get_lock():
+                now = counter.value
+            bar.update(now - seen)
+            seen = now
+
+
+def run(
+    cfg: SynthConfig,
+    out_dir: str | os.PathLike,
+    workers: int = 1,
+    progress: bool = True,
+    scheduler: str | None = None,
+    num_shards: int = 1,
+    shard_index: int = 0,
+    retries: int = 2,
+    on_shard: Callable[[dict], None] | None = None,
+):
     """Synthesise every shard of ``cfg`` into ``out_dir``, resuming finished ones.
 
-    Returns a summary dict (counts, seconds, frames per second, skipped frames).
+    ``scheduler``: None = this machine (``workers`` processes); ``"local"`` = a Dask
+    LocalCluster of ``workers`` processes; ``"tcp://HOST:PORT"`` = an existing Dask cluster
+    (``retries``: how often a task that raised is resubmitted). ``num_shards`` /
+    ``shard_index``: run only one part (see :func:`select`) and write its part manifest instead
+    of ``manifest.json``. ``on_shard(result)`` is called in this process after each shard this
+    call synthesised.
+
+    Returns a summary dict (counts, seconds, frames per second, skipped frames, manifest path).
     """
     from tqdm import tqdm
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    for stale in out.glob(".*.tmp-*"):
-        stale.unlink()
     t0 = time.perf_counter()
     tasks = plan(cfg)
-    done: dict[str, tuple[ShardInfo, list[dict]]] = {}
+    mine = select(tasks, num_shards, shard_index)
+    partial = num_shards > 1
+    manifest_name = part_manifest_name(shard_index, num_shards) if partial else MANIFEST
+    out.mkdir(parents=True, exist_ok=True)
+    _remove_temps(out, [t.name for t in mine] + [manifest_name])
+    outcome: dict[str, tuple[ShardInfo | None, list[dict]]] = {}
     todo = []
-    for t in tasks:
+    for t in mine:
         prev = _existing(out / t.name, cfg)
         if prev is None:
             todo.append(t)
         else:
-            done[t.name] = prev
-    total = sum(t.stop - t.start for t in tasks)
-    resumed = sum(t.stop - t.start for t in tasks if t.name in done)
+            outcome[t.name] = prev
+    total = sum(t.stop - t.start for t in mine)
+    resumed = sum(t.stop - t.start for t in mine if t.name in outcome)
     bar = tqdm(
         total=total,
         initial=resumed,
         unit="frame",
         disable=not progress,
-        desc=f"synth {cfg.dataset}",
+        desc=f"synth {cfg.dataset}" + (f" part {shard_index}/{num_shards}" if partial else ""),
     )
-    results = []
-    if workers <= 1 or len(todo) <= 1:
-        for t in todo:
-            results.append(synth_shard(t, cfg, out, progress=bar.update))
-    else:
-        ctx = mp.get_context("spawn")
-        counter = ctx.Value("q", 0)
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(counter,)) as pool:
-            pending = pool.imap_unordered(_run_task, [(t, cfg, out) for t in todo])
-            seen = 0
-            it = iter(pending)
-            while True:
-                try:
-                    results.append(it.next(timeout=0.25))
-                except mp.TimeoutError:
-                    pass
-                except StopIteration:
-                    break
-                with counter.get_lock():
-                    now = counter.value
-                bar.update(now - seen)
-                seen = now
-    bar.close()
-    for r in results:
-        if r["info"] is not None:
-            done[r["task"].name] = (r["info"], r["skipped"])
-    skipped = [s for r in results if r["info"] is None for s in r["skipped"]]
-    infos = []
-    for t in tasks:
-        if t.name in done:
-            infos.append(done[t.name][0])
-            skipped += done[t.name][1]
+
+    def record(r: dict) -> None:
+        outcome[r["task"].name] = (r["info"], r["skipped"])
+        if on_shard is not None:
+            on_shard(r)
+
+    try:
+        _execute(todo, cfg, out, workers, scheduler, retries, bar, record)
+    finally:
+        bar.close()
+    # Everything in plan order, whatever order the shards finished in.
+    infos = [outcome[t.name][0] for t in mine if outcome[t.name][0] is not None]
+    skipped = [s for t in mine for s in outcome[t.name][1]]
     meta = {
         "dataset": cfg.dataset,
         "version": __version__,
         "config": json.loads(cfg.to_json()),
         "skipped": skipped,
     }
-    write_manifest(out, infos, meta)
+    if partial:
+        manifest = write_part_manifest(
+            out,
+            shard_index,
+            num_shards,
+            planned=[(t.name, t.split, t.start, t.stop) for t in tasks],
+            tasks=[t.name for t in mine],
+            shards=infos,
+            skipped_by_task={t.name: outcome[t.name][1] for t in mine if outcome[t.name][1]},
+            meta=meta,
+        )
+    else:
+        manifest = write_manifest(out, infos, meta)
+    # Workers that died mid-shard (a killed Dask worker, an OOM kill) leave temporary files; the
+    # manifest never lists them, and now that every shard of this run is final they can go.
+    _remove_temps(out, [t.name for t in mine])
     seconds = time.perf_counter() - t0
     made = total - resumed
     return {
@@ -280,4 +387,7 @@ def run(cfg: SynthConfig, out_dir: str | os.PathLike, workers: int = 1, progress
         "seconds": seconds,
         "frames_per_s": made / seconds if seconds > 0 else 0.0,
         "bytes": sum(i.bytes for i in infos),
+        "manifest": str(manifest),
+        "part": (shard_index, num_shards),
+        "planned_shards": len(tasks),
     }

@@ -18,6 +18,11 @@ One shard holds a run of consecutive frames of one split. Datasets (one image pe
 Attributes: split, dataset, size (W, H), camera (JSON), config (JSON), version, skipped (JSON).
 A ``manifest.json`` beside the shards lists them with counts and SHA-256 checksums; it is written
 last, atomically. Nothing here imports torch: :func:`open_shards` is the reader ``enhance`` uses.
+
+A run split into array-job parts (``--num-shards N --shard-index I``) writes, per part, its
+shards and ``manifest-part-I-of-N.json`` (the whole run's plan, the part's tasks and shards);
+:func:`merge` checks that the parts belong together and cover the plan exactly once, gathers
+the shard files into one folder and writes the ``manifest.json`` a single run would have written.
 """
 
 from __future__ import annotations
@@ -25,6 +30,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
+import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +43,8 @@ import numpy as np
 from weathergen.sampling import PARAMS_DTYPE
 
 MANIFEST = "manifest.json"
+PART_GLOB = "manifest-part-*-of-*.json"
+_PART_RE = re.compile(r"manifest-part-(\d+)-of-(\d+)\.json")
 FORMAT_VERSION = 1
 REQUIRED = ("clean", "degraded", "clean_index", "depth", "params", "source", "intrinsics")
 REQUIRED_ATTRS = ("split", "dataset", "size", "camera", "config", "version")
@@ -147,6 +156,12 @@ class ShardWriter:
         )
         for k, v in attrs.items():
             f.attrs[k] = v
+        # One handle per dataset for the writer's whole life, each flushed right after its
+        # append: HDF5 allocates a chunk's file space when the chunk leaves the cache, so the
+        # layout (and the bytes) must not depend on when Python happens to drop a transient
+        # handle (a sampling profiler such as a Dask worker's holds frames, and their locals,
+        # for a while).
+        self._ds = {name: f[name] for name in f}
         self.n_clean = 0
         self.n_degraded = 0
 
@@ -157,6 +172,7 @@ class ShardWriter:
         count = value.shape[0]
         ds.resize(n + count, axis=0)
         ds[n : n + count] = value
+        ds.id.flush()
 
     def add_frame(
         self,
@@ -173,7 +189,7 @@ class ShardWriter:
         h_samples: np.ndarray | None = None,
     ) -> None:
         """Append one clean frame and its degraded variants (params: one row per variant)."""
-        f = self.f
+        f = self._ds
         ci = self.n_clean
         self._append(f["clean"], clean[None])
         self._append(f["depth"], depth[None].astype(np.float32))
@@ -274,6 +290,11 @@ def read_manifest(directory: str | os.PathLike) -> dict:
     """Parse ``manifest.json``; raise ShardError naming the file when missing or malformed."""
     path = Path(directory) / MANIFEST
     if not path.is_file():
+        if path.parent.is_dir() and any(path.parent.glob(PART_GLOB)):
+            raise ShardError(
+                f"{path}: no manifest, but part manifests of an array job are here; join them "
+                f"with `weathergen merge {path.parent}`"
+            )
         raise ShardError(f"{path}: no manifest (the synthesis did not finish, or wrong folder)")
     try:
         doc = json.loads(path.read_text())
@@ -281,6 +302,227 @@ def read_manifest(directory: str | os.PathLike) -> dict:
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise ShardError(f"{path}: malformed manifest ({e})") from e
     return doc
+
+
+def part_manifest_name(index: int, count: int) -> str:
+    """File name of the manifest of part ``index`` of ``count``."""
+    return f"manifest-part-{index}-of-{count}.json"
+
+
+def write_part_manifest(
+    directory: str | os.PathLike,
+    index: int,
+    count: int,
+    planned: list[tuple[str, str, int, int]],
+    tasks: list[str],
+    shards: list[ShardInfo],
+    skipped_by_task: dict[str, list[dict]],
+    meta: dict,
+) -> Path:
+    """Write part ``index`` of ``count``'s manifest atomically (the last step of a part's run).
+
+    ``planned``: (file, split, start, stop) of every shard of the whole run, in plan order;
+    ``tasks``: the files this part was responsible for; ``shards``: those it wrote (a task whose
+    frames were all skipped writes none); ``skipped_by_task``: skipped frames per task.
+    """
+    directory = Path(directory)
+    doc = dict(meta)
+    doc["format_version"] = FORMAT_VERSION
+    doc["part"] = {"index": index, "count": count, "rule": "planned shard k -> part k % count"}
+    doc["planned"] = [list(p) for p in planned]
+    doc["tasks"] = list(tasks)
+    doc["shards"] = [s.__dict__ for s in shards]
+    doc["skipped_by_task"] = skipped_by_task
+    doc["totals"] = {
+        "shards": len(shards),
+        "clean": sum(s.n_clean for s in shards),
+        "degraded": sum(s.n_degraded for s in shards),
+    }
+    path = directory / part_manifest_name(index, count)
+    atomic_write_text(path, json.dumps(doc, indent=1, sort_keys=True) + "\n")
+    return path
+
+
+def find_parts(directories: list[str | os.PathLike]) -> list[tuple[Path, dict]]:
+    """Every part manifest in ``directories``: (path, parsed document), sorted by part index."""
+    found = []
+    seen = set()
+    for d in directories:
+        d = Path(d)
+        if not d.is_dir():
+            raise ShardError(f"{d}: not a folder")
+        if d.resolve() in seen:
+            continue
+        seen.add(d.resolve())
+        for path in sorted(d.glob(PART_GLOB)):
+            m = _PART_RE.fullmatch(path.name)
+            if m is None:
+                continue
+            try:
+                doc = json.loads(path.read_text())
+                part = doc["part"]
+                ok = (int(part["index"]), int(part["count"])) == (int(m[1]), int(m[2]))
+                doc["planned"], doc["tasks"], doc["shards"], doc["config"]
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+                raise ShardError(f"{path}: malformed part manifest ({e})") from e
+            if not ok:
+                raise ShardError(f"{path}: names part {m[1]} of {m[2]} but says {part}")
+            found.append((path, doc))
+    found.sort(key=lambda pd: pd[1]["part"]["index"])  # stable: folders in the order given
+    return found
+
+
+def _config_difference(a: dict, b: dict) -> str:
+    keys = sorted(set(a) | set(b), key=str)
+    diff = [f"{k}: {a.get(k)!r} vs {b.get(k)!r}" for k in keys if a.get(k) != b.get(k)]
+    return "; ".join(diff)
+
+
+def _transfer(src: Path, dst: Path, mode: str) -> None:
+    """Put ``src`` at ``dst`` (copy, hard link falling back to copy, or move), atomically."""
+    tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
+    tmp.unlink(missing_ok=True)
+    if mode == "move":
+        shutil.move(src, tmp)
+    elif mode == "link":
+        try:
+            os.link(src, tmp)
+        except OSError:
+            shutil.copyfile(src, tmp)
+    elif mode == "copy":
+        shutil.copyfile(src, tmp)
+    else:
+        raise ValueError(f"unknown merge mode {mode!r}; choose copy, link or move")
+    os.replace(tmp, dst)
+
+
+MERGE_MODES = ("copy", "link", "move")
+
+
+def merge(
+    directories: list[str | os.PathLike],
+    out: str | os.PathLike | None = None,
+    mode: str = "copy",
+    checksums: bool = True,
+) -> Path:
+    """Join the parts of an array job into one shard folder with one ``manifest.json``.
+
+    ``directories`` hold the part manifests (all parts may share one folder); ``out`` defaults
+    to the only directory given. Checks, naming the files involved: every part of ``1..N`` is
+    there exactly once, all parts share one configuration, version and plan, every planned
+    shard belongs to exactly one part, every listed shard file exists with its size (and, with
+    ``checksums``, its SHA-256). Shard files from other folders are copied, hard-linked or
+    moved (``mode``) into ``out``; the manifest is written last. The result equals the folder a
+    single run would have written: same shard bytes, same ``manifest.json``.
+    """
+    if mode not in MERGE_MODES:
+        raise ValueError(f"unknown merge mode {mode!r}; choose from {MERGE_MODES}")
+    dirs = [Path(d) for d in directories]
+    if not dirs:
+        raise ShardError("merge: no folders given")
+    if out is None:
+        if len({d.resolve() for d in dirs}) > 1:
+            raise ShardError("merge: several folders given; say where to merge them with --out")
+        out = dirs[0]
+    out = Path(out)
+    parts = find_parts(dirs)
+    if not parts:
+        raise ShardError(f"no part manifests ({PART_GLOB}) in {', '.join(map(str, dirs))}")
+
+    first_path, first = parts[0]
+    count = first["part"]["count"]
+    for path, doc in parts[1:]:
+        if doc["part"]["count"] != count:
+            raise ShardError(
+                f"{path} is a part of {doc['part']['count']} but {first_path} of {count}: "
+                "parts of different --num-shards runs"
+            )
+        for key in ("config", "dataset", "version"):
+            if doc.get(key) != first.get(key):
+                what = (
+                    _config_difference(doc["config"], first["config"])
+                    if key == "config"
+                    else f"{doc.get(key)!r} vs {first.get(key)!r}"
+                )
+                raise ShardError(
+                    f"{path} and {first_path} come from different runs: {key} differs ({what})"
+                )
+        if doc["planned"] != first["planned"]:
+            raise ShardError(
+                f"{path} and {first_path} planned different shards (same configuration but "
+                "different input lists?)"
+            )
+    by_index: dict[int, tuple[Path, dict]] = {}
+    for path, doc in parts:
+        k = doc["part"]["index"]
+        if k in by_index:
+            raise ShardError(f"part {k} of {count} twice: {by_index[k][0]} and {path}")
+        by_index[k] = (path, doc)
+    missing = [k for k in range(count) if k not in by_index]
+    if missing:
+        names = ", ".join(part_manifest_name(k, count) for k in missing)
+        raise ShardError(
+            f"missing part(s) {missing} of {count}: no {names} in {', '.join(map(str, dirs))}"
+        )
+
+    planned = [p[0] for p in first["planned"]]
+    owner: dict[str, Path] = {}
+    for path, doc in parts:
+        for name in doc["tasks"]:
+            if name in owner:
+                raise ShardError(f"shard {name} belongs to two parts: {owner[name]} and {path}")
+            owner[name] = path
+    unknown = sorted(set(owner) - set(planned))
+    if unknown:
+        raise ShardError(f"{owner[unknown[0]]}: lists {unknown[0]}, which is not in the plan")
+    absent = [n for n in planned if n not in owner]
+    if absent:
+        more = f" (and {len(absent) - 1} more)" if len(absent) > 1 else ""
+        raise ShardError(f"planned shard {absent[0]}{more} is in no part")
+
+    entries: dict[str, tuple[dict, Path]] = {}
+    skipped_by_task: dict[str, list[dict]] = {}
+    for path, doc in parts:
+        tasks = set(doc["tasks"])
+        for e in doc["shards"]:
+            name = e["file"]
+            if name not in tasks:
+                raise ShardError(f"{path}: lists shard {name} that is not one of its tasks")
+            if name in entries:
+                raise ShardError(f"shard {name} listed twice: {entries[name][1]} and {path}")
+            src = path.parent / name
+            if not src.is_file() and (out / name).is_file():
+                src = out / name  # moved there by an earlier, interrupted merge
+            if not src.is_file():
+                raise ShardError(f"{src}: listed in {path} but missing")
+            if src.stat().st_size != e["bytes"]:
+                raise ShardError(f"{src}: {src.stat().st_size} bytes, {path} says {e['bytes']}")
+            if checksums and sha256_file(src) != e["sha256"]:
+                raise ShardError(f"{src}: checksum differs from {path} (file changed or corrupt)")
+            entries[name] = (e, src)
+        skipped_by_task.update(doc.get("skipped_by_task", {}))
+
+    out.mkdir(parents=True, exist_ok=True)
+    for name in planned:
+        if name not in entries:
+            continue
+        e, src = entries[name]
+        dst = out / name
+        if dst.exists() and (
+            dst.resolve() == src.resolve()
+            or dst.stat().st_size == e["bytes"]
+            and sha256_file(dst) == e["sha256"]
+        ):
+            continue  # already in place (the same folder, or an earlier merge got this far)
+        _transfer(src, dst, mode)
+    shards = [ShardInfo(**entries[n][0]) for n in planned if n in entries]
+    meta = {
+        "dataset": first["dataset"],
+        "version": first["version"],
+        "config": first["config"],
+        "skipped": [s for n in planned for s in skipped_by_task.get(n, [])],
+    }
+    return write_manifest(out, shards, meta)
 
 
 def check_schema(path: Path) -> list[str]:
