@@ -152,7 +152,7 @@ def render_scene(
     img += np.float32(0.012) * rng.standard_normal(img.shape, dtype=np.float32)
     image = np.clip(img * 255 + 0.5, 0, 255).astype(np.uint8)
 
-    rows = np.round(TUSIMPLE_ROWS * (h / 720.0)).astype(np.int32)
+    rows = np.minimum(np.round(TUSIMPLE_ROWS * (h / 720.0)), h - 1).astype(np.int32)
     lanes = np.full((MAX_LANES, rows.size), -2, np.int32)
     zr = hc / np.maximum((rows - camera.cy) / camera.fy, 1e-6)
     ok_row = (rows > camera.cy + 2) & (zr < 120)
