@@ -1,0 +1,193 @@
+"""Torch datasets over weathergen shards (the torch-free reader in ``weathergen.shards``).
+
+Training samples are random crops with random horizontal / vertical flips; evaluation samples are
+the full frames.  Images become float32 CHW tensors in [0, 1].
+
+Reproducibility: the augmentation of a sample is a function of (seed, epoch, index) only, and the
+order of an epoch is a permutation drawn from (seed, epoch) only (:class:`EpochSampler`), so a run
+resumed from step k sees exactly the batches an uninterrupted run would, whatever the number of
+DataLoader workers.  The sampler yields ``(epoch, index)`` keys; :class:`PairDataset` accepts such
+keys (or a plain index, then epoch 0).  Every DataLoader worker opens its own HDF5 handles (the
+reader opens them lazily per process).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from weathergen.shards import ShardSet, open_shards
+
+
+def to_tensor(img: np.ndarray) -> torch.Tensor:
+    """uint8 H x W x 3 -> float32 3 x H x W in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float().div_(255.0)
+
+
+def to_uint8(t: torch.Tensor) -> np.ndarray:
+    """float 3 x H x W in [0, 1] -> uint8 H x W x 3 (clamped, rounded)."""
+    a = t.detach().float().clamp(0, 1).mul(255.0).round().to(torch.uint8).cpu().numpy()
+    return np.ascontiguousarray(a.transpose(1, 2, 0))
+
+
+def _crop_size(crop: int | tuple[int, int] | None) -> tuple[int, int] | None:
+    if crop is None or crop == 0:
+        return None
+    if isinstance(crop, int):
+        return crop, crop
+    h, w = crop
+    return int(h), int(w)
+
+
+class PairDataset(Dataset):
+    """(degraded, clean) float tensor pairs of one split of a shard folder.
+
+    crop: None = the full frame; an int or (h, w) = random crops of that size (training).
+    flip: random horizontal and vertical flips (each with p = 0.5; training).
+    seed: base seed of the augmentation; sample ``(epoch, i)`` always gets the same crop/flips.
+    limit: use only the first ``limit`` samples.
+    """
+
+    def __init__(
+        self,
+        directory: str | os.PathLike,
+        split: str | None = "train",
+        crop: int | tuple[int, int] | None = None,
+        flip: bool = False,
+        seed: int = 0,
+        limit: int | None = None,
+    ):
+        self.shards: ShardSet = open_shards(directory, split)
+        self.split = split
+        self.crop = _crop_size(crop)
+        self.flip = flip
+        self.seed = int(seed)
+        self.n = len(self.shards) if limit is None else min(int(limit), len(self.shards))
+        if self.n == 0:
+            raise ValueError(f"{directory}: split {split!r} holds no samples")
+
+    def __len__(self) -> int:
+        return self.n
+
+    @property
+    def dataset_name(self) -> str:
+        return str(self.shards.entries and self.shards.attrs(0).get("dataset", "?"))
+
+    def frame_size(self) -> tuple[int, int]:
+        """(W, H) of the frames."""
+        w, h = self.shards.attrs(0)["size"]
+        return int(w), int(h)
+
+    def augment(self, epoch: int, index: int, deg: np.ndarray, clean: np.ndarray):
+        rng = np.random.default_rng([self.seed, epoch, index])
+        if self.crop is not None:
+            ch, cw = self.crop
+            h, w = deg.shape[:2]
+            if ch > h or cw > w:
+                raise ValueError(f"crop {ch}x{cw} larger than the {h}x{w} frames")
+            y = int(rng.integers(0, h - ch + 1))
+            x = int(rng.integers(0, w - cw + 1))
+            deg, clean = deg[y : y + ch, x : x + cw], clean[y : y + ch, x : x + cw]
+        if self.flip:
+            if rng.random() < 0.5:
+                deg, clean = deg[:, ::-1], clean[:, ::-1]
+            if rng.random() < 0.5:
+                deg, clean = deg[::-1], clean[::-1]
+        return deg, clean
+
+    def __getitem__(self, key) -> tuple[torch.Tensor, torch.Tensor]:
+        epoch, index = key if isinstance(key, tuple) else (0, key)
+        index = int(index)
+        if not 0 <= index < self.n:
+            raise IndexError(index)
+        deg, clean = self.shards.pair(index)
+        if self.crop is not None or self.flip:
+            deg, clean = self.augment(int(epoch), index, deg, clean)
+        return to_tensor(deg), to_tensor(clean)
+
+
+def epoch_order(n: int, seed: int, epoch: int, shuffle: bool = True) -> np.ndarray:
+    """The sample order of ``epoch``: a permutation drawn from (seed, epoch) only."""
+    if not shuffle:
+        return np.arange(n)
+    return np.random.default_rng([int(seed), int(epoch), 0x5EED]).permutation(n)
+
+
+class EpochSampler(Sampler):
+    """Yields ``(epoch, index)`` keys of one epoch, skipping its first ``start`` samples.
+
+    The order is :func:`epoch_order`; ``start`` (a multiple of the batch size) lets a resumed run
+    pick up mid-epoch exactly where the interrupted one stopped.
+    """
+
+    def __init__(self, n: int, seed: int, epoch: int, start: int = 0, shuffle: bool = True):
+        self.n, self.seed, self.epoch, self.start, self.shuffle = n, seed, epoch, start, shuffle
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        order = epoch_order(self.n, self.seed, self.epoch, self.shuffle)
+        for i in order[self.start :]:
+            yield self.epoch, int(i)
+
+    def __len__(self) -> int:
+        return max(0, self.n - self.start)
+
+
+def _worker_init(worker_id: int) -> None:
+    # one thread per worker: the main process owns the cores for the network
+    torch.set_num_threads(1)
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except ImportError:  # pragma: no cover
+        pass
+
+
+def train_loader(
+    dataset: PairDataset,
+    batch_size: int,
+    epoch: int,
+    seed: int,
+    start_batch: int = 0,
+    workers: int = 0,
+    pin_memory: bool = False,
+) -> DataLoader:
+    """DataLoader over one epoch of ``dataset`` in the (seed, epoch) order, from ``start_batch``.
+
+    Drops the last incomplete batch (BatchNorm and exact resume both want full batches) unless
+    the split is smaller than one batch.
+    """
+    drop_last = len(dataset) >= batch_size
+    sampler = EpochSampler(len(dataset), seed, epoch, start=start_batch * batch_size)
+    gen = torch.Generator()
+    gen.manual_seed(int(seed) * 1_000_003 + int(epoch))
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        drop_last=drop_last,
+        num_workers=workers,
+        worker_init_fn=_worker_init if workers > 0 else None,
+        generator=gen,
+        pin_memory=pin_memory,
+        persistent_workers=False,
+    )
+
+
+def batches_per_epoch(n: int, batch_size: int) -> int:
+    return n // batch_size if n >= batch_size else 1
+
+
+def eval_loader(dataset: PairDataset, workers: int = 0) -> DataLoader:
+    """Full frames, one at a time, in index order."""
+    return DataLoader(
+        dataset,
+        batch_size=1,
+        shuffle=False,
+        num_workers=workers,
+        worker_init_fn=_worker_init if workers > 0 else None,
+    )

@@ -1,0 +1,245 @@
+"""``enhance eval``: PSNR / SSIM of a checkpoint on the test split at full frame size.
+
+For each shard folder (one dataset) every test pair is enhanced at its full size (padded by
+reflection to a multiple of 4 when needed, then cropped back), the output is clamped to [0, 1]
+and rounded to 8 bits, and PSNR / SSIM (``enhance.metrics``: Gaussian 11, sigma 1.5, RGB, data
+range 255) are averaged over the images.  The identity baseline ("bad weather input": the
+degraded image itself) is scored the same way.  Results go to ``eval.json`` and ``eval.md``;
+``--save-images N`` writes N side-by-side PNGs (degraded | enhanced | clean).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from enhance.data import PairDataset, eval_loader, to_uint8
+from enhance.metrics import MeanMeter, psnr, ssim
+
+IDENTITY = "bad weather input"
+
+
+def pad_to_multiple(x: torch.Tensor, multiple: int = 4) -> tuple[torch.Tensor, tuple[int, int]]:
+    h, w = x.shape[-2:]
+    ph, pw = (-h) % multiple, (-w) % multiple
+    if ph or pw:
+        x = F.pad(x, (0, pw, 0, ph), mode="reflect")
+    return x, (h, w)
+
+
+@torch.no_grad()
+def enhance_images(
+    model: nn.Module,
+    x: torch.Tensor,
+    device: torch.device,
+    amp_dtype: torch.dtype | None = None,
+    channels_last: bool = False,
+) -> torch.Tensor:
+    """Run ``model`` on N x 3 x H x W in [0, 1]; float32 output on the CPU, clamped to [0, 1]."""
+    xp, (h, w) = pad_to_multiple(x.to(device))
+    if channels_last:
+        xp = xp.contiguous(memory_format=torch.channels_last)
+    with torch.autocast(
+        device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None
+    ):
+        y = model(xp)
+    return y[..., :h, :w].float().clamp(0, 1).cpu()
+
+
+def _label(img: np.ndarray, text: str) -> np.ndarray:
+    import cv2
+
+    out = img.copy()
+    scale = max(0.4, img.shape[1] / 900)
+    cv2.putText(
+        out, text, (6, int(22 * scale)), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA
+    )
+    cv2.putText(
+        out,
+        text,
+        (6, int(22 * scale)),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        scale,
+        (255, 255, 255),
+        1,
+        cv2.LINE_AA,
+    )
+    return out
+
+
+def save_side_by_side(path: Path, degraded, enhanced, clean, scores: tuple[float, float]) -> None:
+    """degraded | enhanced | clean as one PNG (uint8 RGB inputs)."""
+    import cv2
+
+    gap = np.full((degraded.shape[0], 4, 3), 255, np.uint8)
+    tiles = [
+        _label(degraded, "degraded"),
+        gap,
+        _label(enhanced, f"enhanced {scores[0]:.2f} dB / {scores[1]:.4f}"),
+        gap,
+        _label(clean, "clean"),
+    ]
+    sheet = np.concatenate(tiles, 1)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
+    cv2.imwrite(str(tmp), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+    os.replace(tmp, path)
+
+
+def evaluate_model(
+    model: nn.Module,
+    shards: str | os.PathLike,
+    split: str = "test",
+    device: str | torch.device = "cpu",
+    amp_dtype: torch.dtype | None = None,
+    channels_last: bool = False,
+    limit: int | None = None,
+    save_images: int = 0,
+    image_dir: str | os.PathLike | None = None,
+    name: str = "model",
+    progress: bool = True,
+    workers: int = 0,
+) -> dict:
+    """PSNR / SSIM of ``model`` and of the identity on one shard folder's ``split``."""
+    from tqdm import tqdm
+
+    device = torch.device(device)
+    data = PairDataset(shards, split, limit=limit or None)
+    was_training = model.training
+    model.eval()
+    meters = {k: MeanMeter() for k in ("psnr", "ssim", "id_psnr", "id_ssim")}
+    per_image = []
+    if save_images and image_dir is not None:
+        Path(image_dir).mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    t_model = 0.0
+    for i, (deg, clean) in enumerate(
+        tqdm(eval_loader(data, workers), desc=f"eval {name}", disable=not progress, leave=False)
+    ):
+        t1 = time.perf_counter()
+        out = enhance_images(model, deg, device, amp_dtype, channels_last)
+        t_model += time.perf_counter() - t1
+        o8 = torch.from_numpy(to_uint8(out[0])).permute(2, 0, 1)[None]
+        c8 = torch.from_numpy(to_uint8(clean[0])).permute(2, 0, 1)[None]
+        d8 = torch.from_numpy(to_uint8(deg[0])).permute(2, 0, 1)[None]
+        p, s = float(psnr(o8, c8)[0]), float(ssim(o8, c8)[0])
+        ip, is_ = float(psnr(d8, c8)[0]), float(ssim(d8, c8)[0])
+        for k, v in zip(meters, (p, s, ip, is_), strict=True):
+            meters[k].add(v)
+        per_image.append(
+            {"index": i, "psnr": p, "ssim": s, "identity_psnr": ip, "identity_ssim": is_}
+        )
+        if i < save_images and image_dir is not None:
+            save_side_by_side(
+                Path(image_dir) / f"{split}-{i:05d}.png",
+                d8[0].permute(1, 2, 0).numpy(),
+                o8[0].permute(1, 2, 0).numpy(),
+                c8[0].permute(1, 2, 0).numpy(),
+                (p, s),
+            )
+    model.train(was_training)
+    w, h = data.frame_size()
+    return {
+        "shards": str(shards),
+        "dataset": data.dataset_name,
+        "split": split,
+        "images": len(data),
+        "size": [w, h],
+        "model": {"name": name, "psnr": meters["psnr"].mean, "ssim": meters["ssim"].mean},
+        "identity": {
+            "name": IDENTITY,
+            "psnr": meters["id_psnr"].mean,
+            "ssim": meters["id_ssim"].mean,
+        },
+        "seconds": time.perf_counter() - t0,
+        "model_ms_per_image": 1000 * t_model / max(len(data), 1),
+        "per_image": per_image,
+    }
+
+
+def format_markdown(results: list[dict], title: str | None = None) -> str:
+    lines = []
+    if title:
+        lines += [f"# {title}", ""]
+    lines += [
+        "| dataset | split | images | size | method | PSNR (dB) | SSIM |",
+        "|---|---|---:|---|---|---:|---:|",
+    ]
+    for r in results:
+        size = f"{r['size'][0]}x{r['size'][1]}"
+        for key in ("identity", "model"):
+            m = r[key]
+            lines.append(
+                f"| {r['dataset']} | {r['split']} | {r['images']} | {size} | {m['name']} | "
+                f"{m['psnr']:.2f} | {m['ssim']:.4f} |"
+            )
+    lines += [
+        "",
+        "PSNR / SSIM on 8-bit RGB at the full frame size; SSIM: Gaussian window 11, sigma 1.5, "
+        "data range 255 (pytorch_msssim).",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def evaluate_checkpoint(
+    shards: list[str] | str,
+    checkpoint: str | os.PathLike,
+    out: str | os.PathLike | None = None,
+    split: str = "test",
+    device: str = "auto",
+    amp: str = "none",
+    limit: int | None = None,
+    save_images: int = 0,
+    progress: bool = True,
+) -> dict:
+    """Evaluate a checkpoint on one or more shard folders; write eval.json / eval.md to ``out``."""
+    from enhance.train import autocast_dtype, model_from_checkpoint, resolve_device
+
+    if isinstance(shards, (str, os.PathLike)):
+        shards = [shards]
+    dev = resolve_device(device)
+    amp_dtype = autocast_dtype(amp, dev)
+    model, ckpt = model_from_checkpoint(checkpoint, dev)
+    channels_last = True  # NCHW depthwise convs (ours) are ~10x slower on CPU
+    model = model.to(memory_format=torch.channels_last)
+    out_dir = Path(out) if out else Path(checkpoint).resolve().parent / f"eval-{split}"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    name = ckpt["model_name"]
+    results = []
+    for k, s in enumerate(shards):
+        img_dir = out_dir / (f"images-{k}" if len(shards) > 1 else "images")
+        results.append(
+            evaluate_model(
+                model,
+                s,
+                split=split,
+                device=dev,
+                amp_dtype=amp_dtype,
+                channels_last=channels_last,
+                limit=limit,
+                save_images=save_images,
+                image_dir=img_dir if save_images else None,
+                name=name,
+                progress=progress,
+            )
+        )
+    doc = {
+        "checkpoint": str(checkpoint),
+        "model": name,
+        "step": int(ckpt["step"]),
+        "amp": amp,
+        "device": str(dev),
+        "results": results,
+    }
+    (out_dir / "eval.json").write_text(json.dumps(doc, indent=1) + "\n")
+    (out_dir / "eval.md").write_text(
+        format_markdown(results, f"{name} ({Path(checkpoint).name}, step {doc['step']})")
+    )
+    doc["out"] = str(out_dir)
+    return doc

@@ -1,0 +1,88 @@
+"""CLI smoke: enhance train / eval / cost / export, and python -m enhance."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from click.testing import CliRunner
+
+from enhance.cli import main
+
+TINY = ["--model-arg", "stages=1", "--model-arg", "n_layers=[4,2]", "--model-arg", "growth=[8,16]"]
+
+
+@pytest.fixture(scope="module")
+def demo_shards(tmp_path_factory):
+    """4 + 4 procedural demo frames at 128 x 64 (16 train / 16 test pairs)."""
+    from weathergen.pipeline import SynthConfig, run
+
+    out = tmp_path_factory.mktemp("shards")
+    cfg = SynthConfig(dataset="demo", size=(128, 64), shard_size=4, dataset_options={"n_frames": 4})
+    run(cfg, out, progress=False)
+    return out
+
+
+def test_train_eval_export(demo_shards, tmp_path):
+    r = CliRunner()
+    run = tmp_path / "run"
+    args = ["train", str(demo_shards), "--model", "ours33", *TINY, "--out", str(run)]
+    args += ["--crop", "48", "--batch-size", "4", "--max-steps", "3", "--lr", "1e-3", "--quiet"]
+    res = r.invoke(main, args)
+    assert res.exit_code == 0, res.output
+    assert "trained ours33: 3 steps" in res.output
+    res = r.invoke(main, args)  # same folder again without --resume
+    assert res.exit_code == 2 and "--resume" in res.output
+    res = r.invoke(main, [*args[:-3], "--max-steps", "4", "--quiet", "--resume"])
+    assert res.exit_code == 0 and "4 steps" in res.output, res.output
+
+    ev = tmp_path / "eval"
+    res = r.invoke(
+        main,
+        ["eval", str(demo_shards), "--checkpoint", str(run / "best.pt"), "--out", str(ev)]
+        + ["--limit", "3", "--save-images", "2", "--quiet"],
+    )
+    assert res.exit_code == 0, res.output
+    assert "bad weather input" in res.output
+    doc = json.loads((ev / "eval.json").read_text())
+    assert doc["results"][0]["images"] == 3 and doc["model"] == "ours33"
+    assert (ev / "eval.md").is_file() and len(list((ev / "images").glob("*.png"))) == 2
+
+    res = r.invoke(
+        main,
+        ["export", "--checkpoint", str(run / "last.pt"), "--format", "torchscript"]
+        + ["--out", str(tmp_path / "m.ts"), "--size", "64x32"],
+    )
+    assert res.exit_code == 0 and "OK" in res.output, res.output
+
+
+def test_nan_exit_code(demo_shards, tmp_path):
+    res = CliRunner().invoke(
+        main,
+        ["train", str(demo_shards), "--model", "ours33", *TINY, "--out", str(tmp_path / "r")]
+        + ["--crop", "32", "--batch-size", "4", "--max-steps", "6", "--lr", "1e30", "--quiet"],
+    )
+    assert res.exit_code == 3, res.output
+    assert "error: training loss became" in res.output
+
+
+def test_cost():
+    r = CliRunner()
+    res = r.invoke(main, ["cost", "--model", "prenet", "--format", "json"])
+    assert res.exit_code == 0, res.output
+    rows = json.loads(res.output)
+    assert rows[0]["params"] == 168_963 and round(rows[0]["gmacs"], 2) == 531.51
+    res = r.invoke(main, ["cost", "--all"])
+    assert res.exit_code == 0 and "| ours71 |" in res.output and "| deraindrop |" in res.output
+    res = r.invoke(main, ["cost", "--model", "nope"])
+    assert res.exit_code != 0
+
+
+def test_python_m_enhance():
+    out = subprocess.run(
+        [sys.executable, "-m", "enhance", "--help"], capture_output=True, text=True, check=True
+    )
+    for cmd in ("train", "eval", "cost", "export"):
+        assert cmd in out.stdout

@@ -1,0 +1,148 @@
+"""Training: the loss goes down, resume is exact, NaN stops, checkpoints load weights-only."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from enhance import train as train_mod
+from enhance.data import EpochSampler, PairDataset, epoch_order
+from enhance.losses import charbonnier, get_loss, loss_deraindrop
+from enhance.models import build
+from enhance.train import NonFiniteLoss, TrainConfig, load_checkpoint, lr_at, train
+
+# a small ours33 (one recursive stage, two short HBlocks) keeps CPU steps ~0.1 s
+TINY = {"stages": 1, "n_layers": [4, 2], "growth": [8, 16]}
+
+
+@pytest.fixture(scope="module")
+def demo_shards(tmp_path_factory):
+    """4 + 4 procedural demo frames at 128 x 64 (16 train / 16 test pairs)."""
+    from weathergen.pipeline import SynthConfig, run
+
+    out = tmp_path_factory.mktemp("shards")
+    cfg = SynthConfig(dataset="demo", size=(128, 64), shard_size=4, dataset_options={"n_frames": 4})
+    run(cfg, out, progress=False)
+    return out
+
+
+def _cfg(shards, out, **kw) -> TrainConfig:
+    base = dict(
+        shards=str(shards),
+        model="ours33",
+        model_kwargs=TINY,
+        out=str(out),
+        crop=48,
+        batch_size=4,
+        channels_last=True,
+        lr=2e-3,
+        epochs=50,
+        workers=0,
+        progress=False,
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_dataset_crops_flips_deterministic(demo_shards):
+    ds = PairDataset(demo_shards, "train", crop=48, flip=True, seed=3)
+    a, b = ds[(2, 5)], ds[(2, 5)]
+    assert a[0].shape == (3, 48, 48) and a[0].dtype == torch.float32
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    assert 0 <= float(a[0].min()) and float(a[0].max()) <= 1
+    full = PairDataset(demo_shards, "test")
+    assert full[0][0].shape == (3, 64, 128)
+    order = [k for _, k in EpochSampler(len(ds), 3, 1, start=4)]
+    assert order == list(epoch_order(len(ds), 3, 1)[4:])
+    assert sorted(epoch_order(16, 3, 1)) == list(range(16))
+    assert list(epoch_order(16, 3, 1)) != list(epoch_order(16, 3, 2))
+
+
+def test_lr_schedule_paper_defaults():
+    cfg = TrainConfig(shards="x")
+    assert (cfg.lr, cfg.batch_size, cfg.epochs, cfg.milestones) == (1e-4, 8, 100, (30, 50, 80))
+    assert lr_at(cfg, 0) == pytest.approx(1e-4) and lr_at(cfg, 29) == pytest.approx(1e-4)
+    assert lr_at(cfg, 30) == pytest.approx(2e-5)
+    assert lr_at(cfg, 50) == pytest.approx(4e-6)
+    assert lr_at(cfg, 99) == pytest.approx(8e-7)
+
+
+def test_charbonnier_formula():
+    x, y = torch.zeros(1, 3, 4, 4), torch.full((1, 3, 4, 4), 0.1)
+    assert float(charbonnier(x, y)) == pytest.approx(np.sqrt(0.01 + 5e-3**2), rel=1e-6)
+    assert float(charbonnier(x, x)) == pytest.approx(5e-3, rel=1e-6)
+
+
+def test_model_losses_run_and_backprop():
+    torch.manual_seed(0)
+    x = torch.rand(2, 3, 16, 16)
+    y = torch.rand(2, 3, 16, 16)
+    small = {
+        "prenet": {"iterations": 2},
+        "rescan": {"stages": 2},
+        "deraindrop": {"iterations": 1},
+    }
+    for name, loss in (("prenet", "neg_ssim"), ("rescan", "rescan_mse"), ("deraindrop", None)):
+        m = build(name, **small[name])
+        out = m.forward_features(x)
+        fn = loss_deraindrop if loss is None else get_loss(loss)
+        value, parts = fn(out, x, y)
+        value.backward()
+        assert torch.isfinite(value) and parts
+        assert any(p.grad is not None for p in m.parameters())
+
+
+def test_training_lowers_loss_and_writes_run(demo_shards, tmp_path):
+    summary = train(_cfg(demo_shards, tmp_path / "run", max_steps=16, val_samples=2))
+    rows = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))
+    losses = [float(r["loss"]) for r in rows]
+    assert len(losses) == 16 and summary["steps"] == 16
+    assert np.mean(losses[-4:]) < 0.7 * np.mean(losses[:4])
+    run = tmp_path / "run"
+    for name in ("config.json", "log.json", "loss.png", "last.pt", "best.pt"):
+        assert (run / name).is_file(), name
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["resolved_loss"] == "charbonnier" and cfg["batches_per_epoch"] == 4
+    log = json.loads((run / "log.json").read_text())
+    assert len(log["epochs"]) == 4 and log["stopped"] == "max_steps"
+    assert all(np.isfinite(e["val_psnr"]) and 0 < e["val_ssim"] <= 1 for e in log["epochs"])
+    ck = torch.load(run / "last.pt", weights_only=True)  # tensors and primitives only
+    assert ck["step"] == 16 and ck["epoch"] == 4 and json.loads(ck["config"])["model"] == "ours33"
+    assert not list(run.glob(".*tmp*"))  # atomic writes leave no temporaries
+
+
+def test_resume_equals_uninterrupted(demo_shards, tmp_path):
+    full = _cfg(demo_shards, tmp_path / "full", max_steps=5)
+    train(full)
+    part = _cfg(demo_shards, tmp_path / "part", max_steps=2)
+    train(part)  # "killed" at step 2, mid epoch 0 (4 batches per epoch)
+    with pytest.raises(FileExistsError):
+        train(part)
+    resumed = _cfg(demo_shards, tmp_path / "part", max_steps=5, workers=2)
+    summary = train(resumed, resume=True)
+    assert summary["steps"] == 5
+    a = load_checkpoint(tmp_path / "full" / "last.pt")
+    b = load_checkpoint(tmp_path / "part" / "last.pt")
+    assert a["model"].keys() == b["model"].keys()
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    sa, sb = a["optimizer"]["state"], b["optimizer"]["state"]
+    for k in sa:
+        assert torch.equal(sa[k]["exp_avg"], sb[k]["exp_avg"])
+    la = [r["loss"] for r in csv.DictReader(open(tmp_path / "full" / "log.csv"))]
+    lb = [r["loss"] for r in csv.DictReader(open(tmp_path / "part" / "log.csv"))]
+    assert la == lb and len(la) == 5
+
+
+def test_nan_loss_stops_with_message(demo_shards, tmp_path, monkeypatch):
+    def nan_loss(out, deg, clean):
+        return out.image.float().mean() * float("nan"), {}
+
+    monkeypatch.setattr(train_mod, "get_loss", lambda name: nan_loss)
+    with pytest.raises(NonFiniteLoss, match=r"loss became nan at step 1 .*--lr"):
+        train(_cfg(demo_shards, tmp_path / "nan", max_steps=3))
+    assert not (tmp_path / "nan" / "last.pt").exists()
