@@ -1,0 +1,150 @@
+"""FIE (fixed random projection) and the task-driven objective: gradients, freezing, training."""
+
+from __future__ import annotations
+
+import io
+
+import pytest
+import torch
+
+from enhance.fie import FIE, FeatureIdentityLoss
+from enhance.models import build
+from enhance.taskdriven import (
+    TaskDrivenObjective,
+    charbonnier,
+    evaluate_task,
+    feature_channels,
+    fit_task_driven,
+)
+from enhance.tasks import TaskShardDataset, build_task, collate
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One intra-op thread: on a shared 2-core machine two OpenMP threads run these small
+    convolutions ~10x slower (spin-waiting); restored afterwards."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    from weathergen.pipeline import SynthConfig, run
+
+    d = tmp_path_factory.mktemp("demo_shards_fie")
+    cfg = SynthConfig(
+        dataset="demo", size=(64, 32), shard_size=4, limit=4, dataset_options={"n_frames": 4}
+    )
+    run(cfg, d, progress=False)
+    return d
+
+
+def test_fie_projection_fixed_across_steps_and_checkpoints():
+    torch.manual_seed(0)
+    fie = FIE(32, seed=5)
+    x = torch.randn(2, 32, 16, 32)
+    z = fie(x)
+    assert z.shape == (2, 128)
+    torch.testing.assert_close(z.norm(dim=1), torch.ones(2))
+    (d,) = fie.projections()
+    assert d == 8 * 2 * 4  # 3 stride-2 convs: 16 x 32 -> 2 x 4, 8 channels
+    p0 = fie.projections()[d].clone()
+    assert all(not n.startswith("proj_") for n, _ in fie.named_parameters())
+    opt = torch.optim.Adam(fie.parameters(), lr=1e-2)
+    target = torch.randn(2, 128)
+    for _ in range(3):
+        loss = ((fie(x) - target) ** 2).sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert torch.equal(fie.projections()[d], p0)  # not learned
+    assert fie.convs[0].weight.grad is not None  # the CNN is
+    # a second input size gets its own (lazily created) projection
+    fie(torch.randn(1, 32, 32, 64))
+    assert sorted(fie.projections()) == [d, 8 * 4 * 8]
+    # saved in the state dict and identical after reloading into a fresh module
+    buf = io.BytesIO()
+    torch.save(fie.state_dict(), buf)
+    buf.seek(0)
+    sd = torch.load(buf, weights_only=True)
+    assert f"proj_{d}" in sd
+    fresh = FIE(32, seed=123)  # even a different seed: the checkpoint's matrices win
+    fresh.load_state_dict(sd)
+    assert torch.equal(fresh.projections()[d], p0)
+    torch.testing.assert_close(fresh(x), fie(x))
+    # seeded: the same matrix in a new module without any checkpoint
+    assert torch.equal(FIE(32, seed=5).make_projection(d), p0)
+    assert not torch.equal(FIE(32, seed=6).make_projection(d), p0)
+
+
+def test_feature_identity_loss_two_branches():
+    fi = FeatureIdentityLoss(32, 16)
+    f_en = torch.randn(2, 32, 16, 32, requires_grad=True)
+    f_ht = torch.randn(2, 16, 8, 8, requires_grad=True)
+    loss = fi(f_en, f_ht)
+    assert 0 <= float(loss.detach()) <= 4
+    loss.backward()
+    assert f_en.grad is not None and f_ht.grad is not None
+    assert fi.fie_en.convs[0].weight.grad is not None and fi.fie_ht.convs[0].weight.grad is not None
+    a, b = fi.embed(f_en, f_en[:, :16])
+    assert a.shape == b.shape == (2, 128)
+
+
+def test_gradients_reach_enhancer_and_fie_not_task(shards):
+    torch.manual_seed(0)
+    enh = build("ours33", stages=1)
+    assert feature_channels(enh) == 32
+    task = build_task("lane", hidden=32)
+    obj = TaskDrivenObjective(enh, task)
+    assert obj.alpha == 0.01 and obj.beta > 0  # the paper's lane alpha
+    assert TaskDrivenObjective(enh, build_task("lane", hidden=32), use_fie=False).fie is None
+    obj.train()
+    assert enh.training and not task.network.training  # frozen net stays in eval mode
+    ds = TaskShardDataset(shards, task, "train", limit=2)
+    batch = collate([ds[0], ds[1]])
+    terms = obj(batch)
+    assert set(terms) >= {"total", "recovery", "task", "fi"}
+    expected = terms["recovery"] + obj.alpha * terms["task"] + obj.beta * terms["fi"]
+    torch.testing.assert_close(terms["total"], expected)
+    torch.testing.assert_close(
+        terms["recovery"], charbonnier(enh(batch["degraded"]), batch["clean"])
+    )
+    terms["total"].backward()
+    assert all(p.grad is not None for p in enh.parameters())
+    assert all(p.grad is not None for p in obj.fie.parameters())
+    assert all(p.grad is None for p in task.network.parameters())
+    ids = {id(p) for p in obj.trainable_parameters()}
+    assert ids == {id(p) for p in enh.parameters()} | {id(p) for p in obj.fie.parameters()}
+    assert not ids & {id(p) for p in task.network.parameters()}
+    # the task-loss gradient alone reaches the enhancer through the frozen task net
+    enh.zero_grad()
+    obj(batch)["task"].backward()
+    assert enh.stage.conv1[0].weight.grad.abs().sum() > 0
+
+
+def test_task_driven_steps_change_the_task_metric(shards):
+    torch.manual_seed(0)
+    task = build_task("depth")
+    enh = build("ours33", stages=1)
+    test = TaskShardDataset(shards, task, "test", limit=2)
+    before = evaluate_task(task, test, enhancer=enh)
+    task_state = {k: v.clone() for k, v in task.state_dict().items()}
+    obj = TaskDrivenObjective(enh, task, beta=0.01)
+    assert obj.alpha == 0.05
+    train = TaskShardDataset(shards, task, "train", limit=4)
+    batches = [collate([train[0], train[1]]), collate([train[2], train[3]])] * 2
+    fie_proj = None
+    log = fit_task_driven(obj, batches, lr=1e-3, steps=3)
+    fie_proj = {k: v.clone() for k, v in obj.fie.state_dict().items() if "proj_" in k}
+    fit_task_driven(obj, batches[:1], lr=1e-3)
+    assert len(log) == 3 and all(torch.isfinite(torch.tensor(r["total"])) for r in log)
+    after = evaluate_task(task, test, enhancer=enh)
+    assert after["rmse"] != pytest.approx(before["rmse"], rel=1e-6)
+    assert after["abs_rel"] != pytest.approx(before["abs_rel"], rel=1e-6)
+    for k, v in task.state_dict().items():  # the frozen task net did not move
+        assert torch.equal(v, task_state[k]), k
+    for k, v in obj.fie.state_dict().items():
+        if "proj_" in k:
+            assert torch.equal(v, fie_proj[k])
