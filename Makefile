@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 SCALE ?= smoke
 
-.PHONY: venv demo test lint bench bench-synth bench-shards clean
+.PHONY: venv demo test lint bench bench-synth bench-shards bench-memory bench-io bench-dask bench-ddp clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -40,7 +40,26 @@ bench-synth: $(STAMP)
 bench-shards: $(STAMP)
 	$(BIN)/python benchmarks/bench_shards.py
 
-bench: bench-synth bench-shards
+bench-memory: $(STAMP)
+	$(BIN)/python benchmarks/bench_memory.py --frames $(or $(MEMORY_FRAMES),1000)
+
+bench-io: $(STAMP)
+	$(BIN)/python benchmarks/bench_io.py
+
+bench-dask: $(STAMP)
+	$(BIN)/python benchmarks/bench_dask.py
+
+bench-ddp: $(STAMP)
+	$(BIN)/python benchmarks/bench_ddp.py
+
+## Every benchmark (synth, shards, memory, train, ddp, io, dask) through benchmarks/run_all.py,
+## which writes benchmarks/RESULTS.md: ~15-20 min on a 2-core CPU. QUICK=1: the short variant of
+## each (~3 min); MEMORY_FRAMES=N: fewer frames for the memory run; BENCH_ARGS="--device cuda"
+## for GPU training figures, BENCH_ARGS="--only ddp,dask" for a subset.
+bench: $(STAMP)
+	$(BIN)/pip install --quiet "albumentations==2.0.8"
+	$(BIN)/python benchmarks/run_all.py $(if $(QUICK),--quick) \
+		$(if $(MEMORY_FRAMES),--memory-frames $(MEMORY_FRAMES)) $(BENCH_ARGS)
 
 clean:
 	rm -rf $(DEMO_OUT) .pytest_cache

@@ -5,9 +5,20 @@
 RESULTS ?= results
 
 .PHONY: reproduce-table2 reproduce-table4 figure1 bench-train enhance-test
+.PHONY: reproduce-table3 reproduce-table5 tasks-test
 
 reproduce-table2: $(STAMP)
 	SCALE=$(SCALE) $(BIN)/python -m enhance.reproduce table2 --scale $(SCALE) --out $(RESULTS)
+
+# Tables 3 and 5 (enhance/reproduce_tasks.py): task metrics and the ablation. SCALE=smoke: demo data,
+# Table 2's demo runs when present (else short plain runs), lane + depth task nets pre-trained on the
+# clean frames, task-driven fine-tuning, <30 min on a 2-core CPU; stages are cached under
+# $(RESULTS)/work-tasks-$(SCALE), so table5 after table3 only adds what it needs.
+reproduce-table3: $(STAMP)
+	SCALE=$(SCALE) $(BIN)/python -m enhance.reproduce_tasks table3 --scale $(SCALE) --out $(RESULTS)
+
+reproduce-table5: $(STAMP)
+	SCALE=$(SCALE) $(BIN)/python -m enhance.reproduce_tasks table5 --scale $(SCALE) --out $(RESULTS)
 
 reproduce-table4: $(STAMP)
 	$(BIN)/python -m enhance.reproduce table4 --out $(RESULTS)
@@ -15,8 +26,12 @@ reproduce-table4: $(STAMP)
 figure1: $(STAMP)
 	$(BIN)/python -m enhance.reproduce figure1 --out $(RESULTS)
 
+# BENCH_TRAIN_ARGS: e.g. "--crop 128 --train-precisions fp32 --steps 1" (what `make bench` runs)
 bench-train: $(STAMP)
-	$(BIN)/python benchmarks/bench_train.py
+	$(BIN)/python benchmarks/bench_train.py $(BENCH_TRAIN_ARGS)
 
 enhance-test: $(STAMP)
 	$(BIN)/python -m pytest -q tests/test_train.py tests/test_metrics.py tests/test_export.py tests/test_enhance_cli.py
+
+tasks-test: $(STAMP)
+	$(BIN)/python -m pytest -q tests/test_tasks.py tests/test_fie.py tests/test_lane_metric.py tests/test_taskdriven_train.py

@@ -136,6 +136,11 @@ class EpochSampler(Sampler):
         return max(0, self.n - self.start)
 
 
+# Workers start from a clean forkserver process, not a fork of the trainer: a fork taken while
+# OpenCV's, OpenMP's or HDF5's threads hold a lock deadlocks the child (seen in the test suite).
+LOADER_CONTEXT = "forkserver"
+
+
 def _worker_init(worker_id: int) -> None:
     # one thread per worker: the main process owns the cores for the network
     torch.set_num_threads(1)
@@ -172,6 +177,7 @@ def train_loader(
         drop_last=drop_last,
         num_workers=workers,
         worker_init_fn=_worker_init if workers > 0 else None,
+        multiprocessing_context=LOADER_CONTEXT if workers > 0 else None,
         generator=gen,
         pin_memory=pin_memory,
         persistent_workers=False,
@@ -190,4 +196,5 @@ def eval_loader(dataset: PairDataset, workers: int = 0) -> DataLoader:
         shuffle=False,
         num_workers=workers,
         worker_init_fn=_worker_init if workers > 0 else None,
+        multiprocessing_context=LOADER_CONTEXT if workers > 0 else None,
     )

@@ -12,6 +12,7 @@ Run folder (``--out``)::
     log.json      the same steps with the loss parts, plus one summary per epoch
     loss.png      the loss curve
     last.pt       the latest state (every --save-every steps, every epoch end, at the stop)
+    last.prev.pt  the state last.pt held before the latest save (the fallback of --resume)
     best.pt       the best finished epoch (highest validation PSNR with --val-samples, else the
                   lowest mean training loss; the final state when no epoch finished)
 
@@ -48,10 +49,13 @@ the r-th contiguous slice of the very batch a single process would use at step k
 (seed, epoch) order, same per-sample crops and flips: :class:`DistributedEpochSampler`).  The
 gradients are averaged over the ranks, so a W-process step is the single-process step up to float
 rounding.  BatchNorm sees the global batch too (``TrainConfig.sync_bn``, on by default):
-``nn.SyncBatchNorm`` on CUDA, :class:`GlobalBatchNorm` (the same statistics gathered over gloo)
-on CPU, where ``nn.SyncBatchNorm`` does not run; with ``sync_bn=False`` every rank normalises by
-its own slice, as plain DDP does.  Only rank 0 logs, shows the progress bar, validates and writes
-checkpoints; the logged loss is the mean over the ranks.  The checkpoint holds only
+``nn.SyncBatchNorm`` on CUDA, :class:`GlobalBatchNorm` (the same statistics, summed over the
+ranks with gloo) on CPU, where ``nn.SyncBatchNorm`` does not run.  That costs one small
+all-reduce per BatchNorm layer in the forward and one in the backward pass, each a point where
+every rank waits for the slowest (benchmarks/bench_ddp.py measures it); with ``sync_bn=False``
+every rank normalises by its own slice of B / W samples, as plain DDP does: faster, but no
+longer the single-process computation.  Only rank 0 logs, shows the progress bar, validates
+and writes checkpoints; the logged loss is the mean over the ranks.  The checkpoint holds only
 world-size independent state (the unwrapped model, the optimizer, the global step / epoch /
 batch, rank 0's RNG), so ``--resume`` works with any number of processes, including 1.
 """
@@ -78,7 +82,14 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Sampler
 
-from enhance.data import PairDataset, _worker_init, batches_per_epoch, epoch_order, train_loader
+from enhance.data import (
+    LOADER_CONTEXT,
+    PairDataset,
+    _worker_init,
+    batches_per_epoch,
+    epoch_order,
+    train_loader,
+)
 from enhance.losses import get_loss, resolve_loss
 from enhance.models import build
 
@@ -621,24 +632,25 @@ def distributed_loader(
         drop_last=False,
         num_workers=workers,
         worker_init_fn=_worker_init if workers > 0 else None,
+        multiprocessing_context=LOADER_CONTEXT if workers > 0 else None,
         generator=gen,
         pin_memory=pin_memory,
         persistent_workers=False,
     )
 
 
-class _AllGather(torch.autograd.Function):
-    """Differentiable all_gather: (world, *x.shape); the gradient of rank r's part is the sum
-    of every rank's gradient of it."""
+class _AllReduceSum(torch.autograd.Function):
+    """Differentiable all_reduce (sum): every rank's output is the sum, so the gradient of
+    rank r's input is the sum of every rank's gradient of the output."""
 
     @staticmethod
-    def forward(ctx, x, group, world, rank):
+    def forward(ctx, x, group):
         import torch.distributed as dist
 
-        ctx.group, ctx.rank = group, rank
-        out = [torch.empty_like(x) for _ in range(world)]
-        dist.all_gather(out, x.contiguous(), group=group)
-        return torch.stack(out)
+        ctx.group = group
+        out = x.clone()
+        dist.all_reduce(out, group=group)
+        return out
 
     @staticmethod
     def backward(ctx, grad):
@@ -646,15 +658,16 @@ class _AllGather(torch.autograd.Function):
 
         grad = grad.contiguous().clone()
         dist.all_reduce(grad, group=ctx.group)
-        return grad[ctx.rank], None, None, None
+        return grad, None
 
 
 class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
     """BatchNorm whose training statistics are those of the global batch of all ranks.
 
     What ``nn.SyncBatchNorm`` computes, for the CPU (gloo) backend, where ``nn.SyncBatchNorm``
-    refuses to run: each rank's (count, mean, biased variance) per channel are all-gathered and
-    combined exactly (Chan et al.), so the normalisation, the running statistics and the
+    refuses to run: each rank's per-channel count, mean and biased variance (``torch.var_mean``)
+    are summed over the ranks in one all-reduce, as n, n * mean and n * (var + mean^2) in float64
+    (no cancellation worth speaking of), so the normalisation, the running statistics and the
     gradients equal those of one process holding the whole batch, up to float rounding.  Same
     parameters and buffers as ``nn.BatchNorm*d`` (checkpoints load into the plain model).
     Outside training, or in a single process, it is ``F.batch_norm``.
@@ -675,12 +688,12 @@ class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
         dims = [0, *range(2, x.dim())]
         xf = x.float()
         var, mean = torch.var_mean(xf, dim=dims, unbiased=False)
-        count = torch.full_like(mean, x.numel() // x.shape[1])
-        stats = _AllGather.apply(torch.stack([count, mean, var]), self.group, self.world, self.rank)
-        n, m, v = stats[:, 0], stats[:, 1], stats[:, 2]  # world x C each
-        total = n.sum(0)
-        g_mean = (n * m).sum(0) / total
-        g_var = (n * (v + (m - g_mean) ** 2)).sum(0) / total
+        mean, var = mean.double(), var.double()
+        n = torch.full_like(mean, x.numel() // x.shape[1])
+        sums = _AllReduceSum.apply(torch.stack([n, n * mean, n * (var + mean * mean)]), self.group)
+        total = sums[0]
+        g_mean = sums[1] / total
+        g_var = (sums[2] / total - g_mean * g_mean).clamp_min(0)
         if self.track_running_stats:
             with torch.no_grad():
                 self.num_batches_tracked.add_(1)
@@ -692,8 +705,8 @@ class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
                 unbiased = g_var * total / (total - 1).clamp_min(1)
                 self.running_mean.mul_(1 - f).add_(g_mean.detach(), alpha=f)
                 self.running_var.mul_(1 - f).add_(unbiased.detach(), alpha=f)
-        scale = torch.rsqrt(g_var + self.eps)
-        shift = -g_mean * scale
+        scale = torch.rsqrt(g_var + self.eps).float()
+        shift = -g_mean.float() * scale
         if self.affine:
             scale = scale * self.weight
             shift = shift * self.weight + self.bias

@@ -1,0 +1,270 @@
+"""DDP training on 2 CPU processes (gloo, loopback) and checkpoints that survive a kill.
+
+* torchrun / ``enhance train --nproc 2`` at global batch 4 (2 per rank) give the single-process
+  losses within float tolerance (BatchNorm over the global batch: ``GlobalBatchNorm``, the gloo
+  counterpart of nn.SyncBatchNorm), and a run resumes across world sizes 2 -> 1 -> 2.
+* A run killed in the middle of a checkpoint write, a truncated or bit-flipped last.pt, and a
+  last.pt lost between the two renames all resume from the previous good checkpoint.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from enhance.models import build
+from enhance.train import (
+    DistributedEpochSampler,
+    TrainConfig,
+    free_port,
+    load_checkpoint,
+    load_resume_checkpoint,
+    previous_path,
+    train,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = {"stages": 1, "n_layers": [4, 2], "growth": [8, 16]}
+TINY_ARGS = ["--model-arg", "stages=1", "--model-arg", "n_layers=[4,2]"]
+TINY_ARGS += ["--model-arg", "growth=[8,16]"]
+# Float tolerance of a DDP step against the single-process one: the gradients are the same
+# sums in another order (measured: loss within 3e-6 relative over 6 steps at lr 1e-4; merely
+# permuting the samples inside a single-process batch moves it by as much).
+LOSS_RTOL = 1e-4
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    """4 + 4 demo frames at 64 x 32 in shards of 4 (16 train pairs: 4 batches of 4)."""
+    from weathergen.pipeline import SynthConfig, run
+
+    out = tmp_path_factory.mktemp("ddp_shards")
+    cfg = SynthConfig(
+        dataset="demo", size=(64, 32), shard_size=4, limit=4, dataset_options={"n_frames": 4}
+    )
+    run(cfg, out, progress=False)
+    return out
+
+
+def _cfg(shards, out, **kw) -> TrainConfig:
+    # the CLI's defaults (lr 1e-4, flips, channels_last, seed 0) with the tiny net
+    base = dict(
+        shards=str(shards),
+        model="ours33",
+        model_kwargs=TINY,
+        out=str(out),
+        crop=32,
+        batch_size=4,
+        workers=0,
+        progress=False,
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _losses(run: Path) -> list[float]:
+    return [float(r["loss"]) for r in csv.DictReader(open(run / "log.csv"))]
+
+
+def _env() -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO))
+    env.pop("WORLD_SIZE", None)
+    return env
+
+
+def _run(cmd: list[str]) -> subprocess.CompletedProcess:
+    res = subprocess.run(cmd, capture_output=True, text=True, env=_env(), cwd=REPO, timeout=300)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    return res
+
+
+def _train_args(shards, out) -> list[str]:
+    return ["train", str(shards), "--model", "ours33", *TINY_ARGS, "--out", str(out)]
+
+
+def test_sampler_slices_the_single_process_batches():
+    from enhance.data import epoch_order
+
+    n, b, world = 18, 4, 2
+    order = list(epoch_order(n, 7, 3))
+    ranks = [list(DistributedEpochSampler(n, 7, 3, b, r, world, start_batch=1)) for r in range(2)]
+    for k in range(n // b - 1):
+        glued = ranks[0][2 * k : 2 * k + 2] + ranks[1][2 * k : 2 * k + 2]
+        assert [i for _, i in glued] == order[(k + 1) * b : (k + 2) * b]
+    assert len(ranks[0]) == len(DistributedEpochSampler(n, 7, 3, b, 0, world, start_batch=1))
+    with pytest.raises(ValueError, match="multiple"):
+        DistributedEpochSampler(n, 7, 3, 5, 0, world)
+    with pytest.raises(ValueError, match="fewer than one global batch"):
+        DistributedEpochSampler(3, 7, 3, 4, 0, world)
+
+
+def test_ddp_two_processes_match_single_and_resume_across_world_sizes(shards, tmp_path):
+    single = tmp_path / "single"
+    train(_cfg(shards, single, max_steps=4))
+    ref = _losses(single)
+
+    # 1. torchrun, 2 ranks on loopback: steps 1-2
+    ddp = tmp_path / "ddp"
+    port = free_port()
+    launcher = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1"]
+    launcher += ["--nproc-per-node", "2", "--master-addr", "127.0.0.1"]
+    launcher += ["--master-port", str(port), "-m", "enhance"]
+    args = _train_args(shards, ddp) + ["--crop", "32", "--batch-size", "4", "--quiet"]
+    res = _run(launcher + args + ["--max-steps", "2", "--threads", "1"])
+    assert res.stdout.count("trained ours33: 2 steps") == 1  # rank 0 reports, rank 1 does not
+    conf = json.loads((ddp / "config.json").read_text())
+    assert (conf["world_size"], conf["per_rank_batch"], conf["backend"]) == (2, 2, "gloo")
+    got = _losses(ddp)
+    assert len(got) == 2  # one log, rank 0's
+    assert got == pytest.approx(ref[:2], rel=LOSS_RTOL)
+    ck = load_checkpoint(ddp / "last.pt")
+    assert ck["world_size"] == 2 and ck["step"] == 2 and ck["batch_in_epoch"] == 2
+    assert not any(k.startswith(("module.", "net.")) for k in ck["model"])  # the plain model
+
+    # 2. the 2-rank checkpoint resumed in 1 process: step 3
+    s = train(_cfg(shards, ddp, max_steps=3), resume=True)
+    assert s["steps"] == 3 and s["world_size"] == 1
+    assert json.loads((ddp / "config.json").read_text())["world_size"] == 1
+
+    # 3. and again in 2 processes, through `enhance train --nproc 2`: step 4
+    res = _run(
+        [sys.executable, "-m", "enhance", *args, "--max-steps", "4", "--resume"] + ["--nproc", "2"]
+    )
+    assert "trained ours33: 4 steps" in res.stdout
+    got = _losses(ddp)
+    assert len(got) == 4
+    assert got == pytest.approx(ref, rel=LOSS_RTOL)
+    print(
+        f"DDP vs single-process loss, max relative difference: "
+        f"{max(abs(a - b) / abs(b) for a, b in zip(got, ref, strict=True)):.2e}"
+    )
+
+    # the parameters: the runs' difference is small next to what 4 steps moved them
+    torch.manual_seed(0)
+    init = build("ours33", **TINY).state_dict()
+    a = load_checkpoint(single / "last.pt")["model"]
+    b = load_checkpoint(ddp / "last.pt")["model"]
+    moved = sum(float((a[k].float() - init[k].float()).norm() ** 2) for k in a) ** 0.5
+    diff = sum(float((a[k].float() - b[k].float()).norm() ** 2) for k in a) ** 0.5
+    print(f"DDP vs single-process parameters: |diff| / |update| = {diff / moved:.2e}")
+    assert diff < 1e-2 * moved, (diff, moved)
+
+
+KILL_SCRIPT = """
+import io, json, os, sys
+import torch
+torch.set_num_threads(1)
+from enhance.train import TrainConfig, train
+real, calls = torch.save, [0]
+def dying_save(obj, f, *a, **k):
+    calls[0] += 1
+    if calls[0] == int(sys.argv[2]):
+        buf = io.BytesIO()
+        real(obj, buf)
+        f.write(buf.getvalue()[: len(buf.getvalue()) // 2])
+        f.flush()
+        os._exit(137)  # killed in the middle of the write
+    return real(obj, f, *a, **k)
+torch.save = dying_save
+train(TrainConfig(**json.loads(sys.argv[1])))
+"""
+
+
+def test_killed_during_checkpoint_write_resumes_from_previous(shards, tmp_path):
+    ref = tmp_path / "ref"
+    train(_cfg(shards, ref, max_steps=4))
+    run = tmp_path / "run"
+    cfg = _cfg(shards, run, max_steps=4, save_every=1)
+    doc = json.loads(cfg.to_json())
+    # saves: step 1, step 2, then killed while writing step 3's
+    res = subprocess.run(
+        [sys.executable, "-c", KILL_SCRIPT, json.dumps(doc), "3"],
+        env=_env(),
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 137, res.stderr[-2000:]
+    temps = list(run.glob(".last.pt.tmp-*"))
+    assert temps and temps[0].stat().st_size > 0  # the half-written file is left behind
+    assert load_checkpoint(run / "last.pt")["step"] == 2
+    s = train(_cfg(shards, run, max_steps=4), resume=True)
+    assert s["steps"] == 4 and s["resumed_from"].endswith("last.pt")
+    assert not list(run.glob(".*tmp*"))
+    assert _losses(run) == _losses(ref)
+    a, b = load_checkpoint(ref / "last.pt"), load_checkpoint(run / "last.pt")
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+
+
+@pytest.fixture(scope="module")
+def two_saves(shards, tmp_path_factory):
+    """A run of 6 steps: last.pt at step 6, last.prev.pt at step 4 (the epoch end)."""
+    run = tmp_path_factory.mktemp("two_saves") / "run"
+    train(_cfg(shards, run, max_steps=6))
+    assert load_checkpoint(run / "last.pt")["step"] == 6
+    assert load_checkpoint(previous_path(run / "last.pt"))["step"] == 4
+    ref = tmp_path_factory.mktemp("ref8") / "run"
+    train(_cfg(shards, ref, max_steps=8))
+    return run, ref
+
+
+@pytest.mark.parametrize("damage", ["truncate", "bitflip", "missing"])
+def test_bad_last_checkpoint_falls_back_to_previous(shards, two_saves, tmp_path, damage):
+    src, ref = two_saves
+    run = tmp_path / "run"
+    shutil.copytree(src, run)
+    last = run / "last.pt"
+    data = bytearray(last.read_bytes())
+    if damage == "truncate":  # a torn write on a file system that does not honour fsync
+        last.write_bytes(bytes(data[: len(data) // 3]))
+    elif damage == "bitflip":  # silent corruption inside a tensor: only the checksum sees it
+        ck = torch.load(last, weights_only=True)
+        w = next(v for v in ck["model"].values() if v.dim() == 1 and v.numel() >= 8)
+        at = bytes(data).find(w.view(torch.uint8).numpy().tobytes()[:32])
+        assert at > 0
+        data[at + 5] ^= 0x10
+        last.write_bytes(bytes(data))
+        with pytest.raises(ValueError, match="checksum"):
+            load_checkpoint(last)
+    else:  # killed between "last -> last.prev" and "tmp -> last"
+        last.unlink()
+    with pytest.warns(RuntimeWarning, match="previous checkpoint"):
+        ck, path = load_resume_checkpoint(run)
+    assert path.name == "last.prev.pt" and ck["step"] == 4
+    with pytest.warns(RuntimeWarning):
+        s = train(_cfg(shards, run, max_steps=8), resume=True)
+    assert s["steps"] == 8 and s["resumed_from"].endswith("last.prev.pt")
+    assert (run / "last.pt.corrupt").exists() == (damage != "missing")
+    assert _losses(run) == _losses(ref)  # steps 5-8 redone exactly as the uninterrupted run did
+    assert load_checkpoint(run / "last.pt")["step"] == 8
+
+
+def test_no_good_checkpoint_is_an_error(shards, two_saves, tmp_path):
+    src, _ = two_saves
+    run = tmp_path / "run"
+    shutil.copytree(src, run)
+    for p in (run / "last.pt", run / "last.prev.pt"):
+        p.write_bytes(b"not a checkpoint")
+    with pytest.raises(FileNotFoundError, match="no good checkpoint"):
+        load_resume_checkpoint(run)
+    (run / "last.pt").unlink()
+    with pytest.raises(FileExistsError):  # a previous copy alone still marks a run
+        train(_cfg(shards, run, max_steps=2))

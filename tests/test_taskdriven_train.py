@@ -1,0 +1,189 @@
+"""``enhance train --task``: the task-driven harness (checkpoints, FIE state, resume, frozen task
+net) and the task commands attached to the main CLI."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+from enhance.cli import main
+from enhance.fie import FIE
+from enhance.taskdriven import FIE_KEY, TASK_CONFIG_KEY, TaskDrivenObjective, load_enhancer
+from enhance.tasks import build_task, load_task, save_task
+
+TINY = ["--model-arg", "stages=1", "--model-arg", "n_layers=[4,2]", "--model-arg", "growth=[8,16]"]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    from weathergen.pipeline import SynthConfig, run
+
+    d = tmp_path_factory.mktemp("demo_shards_td")
+    cfg = SynthConfig(
+        dataset="demo", size=(64, 32), shard_size=4, limit=4, dataset_options={"n_frames": 4}
+    )
+    run(cfg, d, progress=False)
+    return d
+
+
+@pytest.fixture(scope="module")
+def depth_ckpt(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("task") / "depth.pt"
+    save_task(build_task("depth"), path)
+    return path
+
+
+def _train(shards, depth_ckpt, out, steps, *extra):
+    args = ["train", str(shards), "--model", "ours33", *TINY, "--out", str(out)]
+    args += ["--task", "depth", "--task-checkpoint", str(depth_ckpt), "--batch-size", "2"]
+    args += ["--max-steps", str(steps), "--lr", "1e-3", "--quiet", *extra]
+    return CliRunner().invoke(main, args)
+
+
+def _sha(path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_train_task_depth_checkpoint_eval_resume(shards, depth_ckpt, tmp_path, monkeypatch):
+    import enhance.tasks.base as tbase
+
+    loaded = []
+    real_load = tbase.load_task
+
+    def spy(*a, **k):
+        task = real_load(*a, **k)
+        loaded.append(task)
+        return task
+
+    monkeypatch.setattr(tbase, "load_task", spy)
+    before = {k: v.clone() for k, v in load_task(depth_ckpt, "depth").state_dict().items()}
+    sha = _sha(depth_ckpt)
+
+    run = tmp_path / "run"
+    res = _train(shards, depth_ckpt, run, 2)
+    assert res.exit_code == 0, res.output
+    assert "trained ours33: 2 steps" in res.output and "L_HT(depth)" in res.output
+    for name in ("last.pt", "best.pt", "config.json", "log.csv", "log.json", "loss.png"):
+        assert (run / name).is_file(), name
+    conf = json.loads((run / "config.json").read_text())
+    assert conf["task"]["task"] == "depth" and conf["task"]["resolved_alpha"] == 0.05
+
+    # the frozen task network did not move (weights and BatchNorm buffers), nor its file
+    (task,) = loaded
+    assert all(not p.requires_grad for p in task.network.parameters())
+    for k, v in task.state_dict().items():
+        assert torch.equal(v.cpu(), before[k]), k
+    assert _sha(depth_ckpt) == sha
+
+    # weights-only checkpoint, readable by load_enhancer and enhance eval
+    ck = torch.load(run / "last.pt", map_location="cpu", weights_only=True)
+    assert ck["step"] == 2 and json.loads(ck[TASK_CONFIG_KEY])["task"] == "depth"
+    enh, name = load_enhancer(run / "last.pt")
+    assert name == "ours33"
+    for k, v in enh.state_dict().items():
+        assert torch.equal(v, ck["model"][k]), k
+    ev = CliRunner().invoke(
+        main,
+        ["eval", str(shards), "--checkpoint", str(run / "best.pt"), "--out", str(tmp_path / "ev")]
+        + ["--limit", "2", "--quiet"],
+    )
+    assert ev.exit_code == 0, ev.output
+    assert "bad weather input" in ev.output
+
+    # the FIE state: the fixed projections in the checkpoint are the seeded matrices a fresh
+    # FIE draws in memory, and a fresh objective loading the state holds exactly them
+    fie_sd = ck[FIE_KEY]
+    proj = {k: v for k, v in fie_sd.items() if ".proj_" in k}
+    assert sorted(k.split(".")[0] for k in proj) == ["fie_en", "fie_ht"]
+    for k, v in proj.items():
+        branch, buf = k.split(".")
+        d = int(buf[len("proj_") :])
+        seed = 0 if branch == "fie_en" else 1
+        assert torch.equal(v, FIE(1, seed=seed).make_projection(d)), k
+    obj = TaskDrivenObjective(enh, load_task(depth_ckpt, "depth"))
+    obj.fie.load_state_dict(fie_sd)
+    for k, v in obj.fie.state_dict().items():
+        assert torch.equal(v, fie_sd[k]), k
+
+    # resume continues from step 2 and matches an uninterrupted 3-step run exactly
+    res = _train(shards, depth_ckpt, run, 3, "--resume")
+    assert res.exit_code == 0, res.output
+    assert "3 steps" in res.output
+    ck3 = torch.load(run / "last.pt", map_location="cpu", weights_only=True)
+    assert ck3["step"] == 3
+    for k, v in proj.items():
+        assert torch.equal(ck3[FIE_KEY][k], v), k  # fixed across steps and checkpoints
+    straight = tmp_path / "straight"
+    res = _train(shards, depth_ckpt, straight, 3)
+    assert res.exit_code == 0, res.output
+    ref = torch.load(straight / "last.pt", map_location="cpu", weights_only=True)
+    for key in ("model", FIE_KEY):
+        for k, v in ref[key].items():
+            assert torch.equal(ck3[key][k], v), (key, k)
+    # resuming without --task picks the stored task options up
+    res = CliRunner().invoke(
+        main,
+        ["train", str(shards), "--model", "ours33", *TINY, "--out", str(run)]
+        + ["--batch-size", "2", "--max-steps", "4", "--quiet", "--resume"],
+    )
+    assert res.exit_code == 0 and "4 steps" in res.output and "L_HT(depth)" in res.output, (
+        res.output
+    )
+
+
+def test_lane_no_fie_and_usage_errors(shards, tmp_path):
+    torch.manual_seed(0)
+    lane = tmp_path / "lane.pt"
+    save_task(build_task("lane", hidden=32), lane)
+    run = tmp_path / "lane_run"
+    args = ["train", str(shards), "--model", "ours33", *TINY, "--out", str(run), "--quiet"]
+    args += ["--task", "lane", "--task-checkpoint", str(lane), "--no-fie", "--batch-size", "2"]
+    res = CliRunner().invoke(main, [*args, "--max-steps", "1", "--alpha", "0.5"])
+    assert res.exit_code == 0, res.output
+    assert "no FIE" in res.output and "0.5 L_HT(lane)" in res.output
+    ck = torch.load(run / "last.pt", map_location="cpu", weights_only=True)
+    assert FIE_KEY not in ck and json.loads(ck[TASK_CONFIG_KEY])["use_fie"] is False
+    load_enhancer(run / "last.pt")
+    # --task needs a task checkpoint; the task options need --task; crops are refused
+    res = CliRunner().invoke(main, ["train", str(shards), "--task", "depth", "--out", "x"])
+    assert res.exit_code == 2 and "--task-checkpoint" in res.output
+    res = CliRunner().invoke(main, ["train", str(shards), "--no-fie", "--out", "x"])
+    assert res.exit_code == 2 and "need --task" in res.output
+    res = CliRunner().invoke(
+        main, [*args[:-2], "--out", str(tmp_path / "c"), "--crop", "32", "--max-steps", "1"]
+    )
+    assert res.exit_code == 2 and "full frames" in res.output
+
+
+def test_task_commands_on_main_cli(tmp_path):
+    ys = list(range(10, 60, 10))
+    gt = [
+        {"raw_file": "a.jpg", "lanes": [[100] * 5, [300] * 5], "h_samples": ys},
+        {"raw_file": "b.jpg", "lanes": [[100] * 5, [300] * 5], "h_samples": ys},
+    ]
+    pred = [
+        {"raw_file": "a.jpg", "lanes": [[100] * 5, [300] * 5], "run_time": 10},
+        {"raw_file": "b.jpg", "lanes": [[100] * 5], "run_time": 10},
+    ]
+    (tmp_path / "gt.json").write_text("".join(json.dumps(r) + "\n" for r in gt))
+    (tmp_path / "pred.json").write_text("".join(json.dumps(r) + "\n" for r in pred))
+    res = CliRunner().invoke(
+        main, ["lane-eval", str(tmp_path / "pred.json"), str(tmp_path / "gt.json")]
+    )
+    assert res.exit_code == 0, res.output
+    assert res.output.split() == ["Accuracy", "0.750000", "FP", "0.000000", "FN", "0.250000"]
+    for cmd in ("pretrain-task", "eval-task", "lane-eval"):
+        assert cmd in main.commands
