@@ -19,6 +19,13 @@ the young enhancer leaves [0, 1]); evaluation clamps to [0, 1] as saved images w
 
 Checkpoint the enhancer and ``objective.fie`` (its state dict holds the fixed projections);
 ``objective.state_dict()`` also contains the frozen task net under ``task_net.``.
+
+``train_task_driven(cfg, TaskOptions(...))`` (``enhance train SHARDS --task T --task-checkpoint
+T.pt [--alpha A] [--beta B] [--no-fie] [--init CKPT]``) is the training harness of
+``enhance.train`` (run folder, config.json, log.csv / log.json / loss.png, rotated SHA-256
+checkpoints read with ``weights_only=True``, exact resume, NaN stop, tqdm) around this
+objective; its checkpoints are ``enhance.train``'s (``enhance eval`` and :func:`load_enhancer`
+read them) plus ``fie`` (the FIE state dict) and ``task_config`` (the TaskOptions JSON).
 """
 
 from __future__ import annotations
@@ -452,6 +459,7 @@ def train_task_driven(cfg, opts: TaskOptions, resume: bool = False) -> dict:
     from tqdm import tqdm
 
     from enhance import train as T
+    from enhance.data import batches_per_epoch
     from enhance.losses import get_loss, resolve_loss
     from enhance.models import build
     from enhance.tasks.base import TaskShardDataset, load_task
@@ -518,7 +526,7 @@ def train_task_driven(cfg, opts: TaskOptions, resume: bool = False) -> dict:
     opt = torch.optim.Adam(objective.trainable_parameters(), lr=cfg.lr)
     scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
     data = TaskShardDataset(cfg.shards, task, cfg.train_split, flip=cfg.flip, seed=cfg.seed, **ctx)
-    n_batches = T.batches_per_epoch(len(data), cfg.batch_size)
+    n_batches = batches_per_epoch(len(data), cfg.batch_size)
     val = None
     if cfg.val_samples > 0:
         val = TaskShardDataset(cfg.shards, task, cfg.val_split, limit=cfg.val_samples, **ctx)
