@@ -256,6 +256,15 @@ def main() -> None:
     ap.add_argument("--only", help="comma list of benchmarks to run (default: all)")
     ap.add_argument("--skip", default="", help="comma list of benchmarks to leave out")
     ap.add_argument("--memory-frames", type=int, help="frames of the memory benchmark")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads of bench_train's processes (0 = torch's default, all cores): one "
+        "thread gives per-core figures and, on a small or shared machine, is the faster "
+        "setting (with 2 threads on a busy 2-core VM, ops waiting for both threads ran up to "
+        "25x slower)",
+    )
     ap.add_argument("--timeout", type=float, default=1800, help="seconds per benchmark")
     ap.add_argument("--out", default=str(HERE / "RESULTS.md"))
     args = ap.parse_args()
@@ -284,6 +293,8 @@ def main() -> None:
             cmd += ["--json", str(jsons[name])]
         if name in DEVICE_AWARE:
             cmd += ["--device", device]
+        if name == "train":
+            cmd += ["--threads", str(args.threads)]
         if name == "io":
             for src in ("train", "ddp"):
                 if jsons[src].is_file():
@@ -324,8 +335,10 @@ def main() -> None:
         "",
         "| | |",
         "|---|---|",
-        f"| CPU | {cpu_model()}, {os.cpu_count()} logical cores ({aff} usable), "
-        f"torch {threads} threads |",
+        f"| CPU | {cpu_model()}, {os.cpu_count()} logical cores ({aff} usable) |",
+        f"| torch threads | bench_train: {args.threads or threads} per process; bench_ddp: 1 "
+        f"and {aff} for the single process, {max(1, aff // 2)} per rank for DDP x2; synthesis "
+        "and reads: 1 per process |",
         f"| memory | {mem_gib()} |",
         f"| load average (1/5/15 min) | {load0} before, {loadavg()} after: a shared machine; "
         "read the ratios within a table, not absolute figures |",
