@@ -170,10 +170,10 @@ def main() -> None:
     print(
         "\n(start-up: process start, imports, process group and shard opening, left out of the "
         "rate. Final losses: with global BatchNorm a DDP step is the single-process step up to "
-        "float summation order, which Adam's first steps amplify in a BatchNorm net: compare "
-        "with the spread between the 1-thread and the multi-thread single-process runs, which "
-        "differ by summation order only; per-rank BatchNorm normalises by each rank's slice "
-        "and is a different computation)"
+        "float summation order, and a freshly initialised deep BatchNorm net amplifies that: "
+        "feeding one process the same ours71 batch in another sample order moves its first "
+        "loss by ~4e-4 relative, about what DDP does here; tests/test_ddp.py checks 2e-6 on a "
+        "small net. Per-rank BatchNorm normalises by each rank's slice: another computation)"
     )
     if args.json:
         Path(args.json).write_text(json.dumps({"device": dev, "runs": runs}, indent=1))

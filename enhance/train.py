@@ -639,38 +639,80 @@ def distributed_loader(
     )
 
 
-class _AllReduceSum(torch.autograd.Function):
-    """Differentiable all_reduce (sum): every rank's output is the sum, so the gradient of
-    rank r's input is the sum of every rank's gradient of the output."""
+def _sum_over_ranks(t: torch.Tensor, group) -> torch.Tensor:
+    import torch.distributed as dist
+
+    dist.all_reduce(t, group=group)
+    return t
+
+
+class _GlobalBatchNormFn(torch.autograd.Function):
+    """Training-mode BatchNorm over the global batch, on the fused CPU kernels.
+
+    Forward: each rank's per-channel count, mean and biased variance (the fused
+    ``batch_norm_update_stats`` kernel) are summed in one all-reduce as n, n * mean and
+    n * (var + mean^2), in float64 (no cancellation worth speaking of); the output is the fused
+    ``batch_norm`` kernel with those global statistics.  Backward, as nn.SyncBatchNorm's: the
+    fused kernel gives dy * w / sigma and the local sums of dy and dy * x_hat, one all-reduce
+    makes them global, and grad_input gets the global-mean terms; the weight and bias gradients
+    stay local (DDP averages them).
+    """
 
     @staticmethod
-    def forward(ctx, x, group):
-        import torch.distributed as dist
-
-        ctx.group = group
-        out = x.clone()
-        dist.all_reduce(out, group=group)
-        return out
+    def forward(ctx, x, weight, bias, eps, group, running):
+        # mean and biased variance; torch.var_mean over N, H, W is ~20x slower on CPU
+        mean, var = torch.batch_norm_update_stats(x, None, None, 0.0)
+        mean, var = mean.double(), var.double()
+        n = torch.full_like(mean, x.numel() // x.shape[1])
+        sums = _sum_over_ranks(torch.stack([n, n * mean, n * (var + mean * mean)]), group)
+        total = sums[0]
+        g_mean = sums[1] / total
+        g_var = (sums[2] / total - g_mean * g_mean).clamp_min(0)
+        if running is not None:  # (running_mean, running_var, momentum factor)
+            rm, rv, f = running
+            rm.mul_(1 - f).add_(g_mean.to(rm.dtype), alpha=f)
+            rv.mul_(1 - f).add_((g_var * total / (total - 1).clamp_min(1)).to(rv.dtype), alpha=f)
+        mean32, var32 = g_mean.to(x.dtype), g_var.to(x.dtype)
+        y = torch.batch_norm(x, weight, bias, mean32, var32, False, 0.0, eps, False)
+        ctx.save_for_backward(x, weight, mean32, var32)
+        ctx.eps, ctx.group, ctx.total = eps, group, total
+        return y
 
     @staticmethod
-    def backward(ctx, grad):
-        import torch.distributed as dist
-
-        grad = grad.contiguous().clone()
-        dist.all_reduce(grad, group=ctx.group)
-        return grad, None
+    def backward(ctx, dy):
+        x, weight, mean, var = ctx.saved_tensors
+        w = weight if weight is not None else torch.ones_like(mean)
+        # eval-mode backward with the global statistics: dy * w * invstd, sum dy * x_hat, sum dy
+        gi, gw, gb = torch.ops.aten.native_batch_norm_backward(
+            dy, x, w, mean, var, None, None, False, ctx.eps, [True, True, True]
+        )
+        sums = _sum_over_ranks(torch.stack([gb, gw]).double(), ctx.group) / ctx.total
+        invstd = torch.rsqrt(var.double() + ctx.eps)
+        wi = w.double() * invstd
+        a = -wi * invstd * sums[1]  # d/dx of the variance term, per channel
+        c = -wi * sums[0] - a * mean.double()  # the mean terms
+        shape = [1, -1] + [1] * (x.dim() - 2)
+        gi.addcmul_(x, a.to(gi.dtype).view(shape)).add_(c.to(gi.dtype).view(shape))
+        return (
+            gi,
+            gw if weight is not None and ctx.needs_input_grad[1] else None,
+            gb if ctx.needs_input_grad[2] else None,
+            None,
+            None,
+            None,
+        )
 
 
 class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
     """BatchNorm whose training statistics are those of the global batch of all ranks.
 
     What ``nn.SyncBatchNorm`` computes, for the CPU (gloo) backend, where ``nn.SyncBatchNorm``
-    refuses to run: each rank's per-channel count, mean and biased variance (``torch.var_mean``)
-    are summed over the ranks in one all-reduce, as n, n * mean and n * (var + mean^2) in float64
-    (no cancellation worth speaking of), so the normalisation, the running statistics and the
-    gradients equal those of one process holding the whole batch, up to float rounding.  Same
-    parameters and buffers as ``nn.BatchNorm*d`` (checkpoints load into the plain model).
-    Outside training, or in a single process, it is ``F.batch_norm``.
+    refuses to run (its fused kernels exist for GPUs only): :class:`_GlobalBatchNormFn`, one
+    all-reduce of per-channel sums in the forward and one in the backward pass, so the
+    normalisation, the running statistics and the gradients equal those of one process holding
+    the whole batch, up to float rounding.  Same parameters and buffers as ``nn.BatchNorm*d``
+    (checkpoints load into the plain model).  Outside training, or in a single process, it is
+    the plain BatchNorm.
     """
 
     group = None
@@ -685,33 +727,16 @@ class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
         if not self.training or self.world <= 1:
             return super().forward(x)
         self._check_input_dim(x)
-        dims = [0, *range(2, x.dim())]
-        xf = x.float()
-        var, mean = torch.var_mean(xf, dim=dims, unbiased=False)
-        mean, var = mean.double(), var.double()
-        n = torch.full_like(mean, x.numel() // x.shape[1])
-        sums = _AllReduceSum.apply(torch.stack([n, n * mean, n * (var + mean * mean)]), self.group)
-        total = sums[0]
-        g_mean = sums[1] / total
-        g_var = (sums[2] / total - g_mean * g_mean).clamp_min(0)
+        running = None
         if self.track_running_stats:
-            with torch.no_grad():
-                self.num_batches_tracked.add_(1)
-                f = (
-                    1.0 / float(self.num_batches_tracked)
-                    if self.momentum is None
-                    else self.momentum
-                )
-                unbiased = g_var * total / (total - 1).clamp_min(1)
-                self.running_mean.mul_(1 - f).add_(g_mean.detach(), alpha=f)
-                self.running_var.mul_(1 - f).add_(unbiased.detach(), alpha=f)
-        scale = torch.rsqrt(g_var + self.eps).float()
-        shift = -g_mean.float() * scale
-        if self.affine:
-            scale = scale * self.weight
-            shift = shift * self.weight + self.bias
-        shape = [1, -1] + [1] * (x.dim() - 2)
-        return (xf * scale.view(shape) + shift.view(shape)).to(x.dtype)
+            self.num_batches_tracked.add_(1)
+            f = 1.0 / float(self.num_batches_tracked) if self.momentum is None else self.momentum
+            running = (self.running_mean, self.running_var, f)
+        weight = self.weight if self.affine else None
+        bias = self.bias if self.affine else None
+        with torch.autocast(x.device.type, enabled=False):
+            y = _GlobalBatchNormFn.apply(x.float(), weight, bias, self.eps, self.group, running)
+        return y.to(x.dtype)
 
 
 def convert_sync_batchnorm(module: nn.Module, ctx: DistContext, device) -> nn.Module:

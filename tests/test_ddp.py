@@ -155,15 +155,21 @@ def test_ddp_two_processes_match_single_and_resume_across_world_sizes(shards, tm
         f"{max(abs(a - b) / abs(b) for a, b in zip(got, ref, strict=True)):.2e}"
     )
 
-    # the parameters: the runs' difference is small next to what 4 steps moved them
+    # the parameters: the runs' difference is small next to what 4 steps moved them.  Adam's
+    # first steps move a weight by ~lr whatever its gradient, so weights whose gradient is at the
+    # rounding level go either way: one process fed each batch in another sample order already
+    # ends 6e-3 of the update away (measured); DDP here, 1e-2.
     torch.manual_seed(0)
-    init = build("ours33", **TINY).state_dict()
+    init = dict(build("ours33", **TINY).named_parameters())  # the weights, not the BN buffers
     a = load_checkpoint(single / "last.pt")["model"]
     b = load_checkpoint(ddp / "last.pt")["model"]
-    moved = sum(float((a[k].float() - init[k].float()).norm() ** 2) for k in a) ** 0.5
-    diff = sum(float((a[k].float() - b[k].float()).norm() ** 2) for k in a) ** 0.5
+    moved = sum(float((a[k] - init[k].detach()).norm() ** 2) for k in init) ** 0.5
+    diff = sum(float((a[k] - b[k]).norm() ** 2) for k in init) ** 0.5
+    for k in a:  # and the BatchNorm running statistics (over the global batch under DDP)
+        if k not in init and a[k].is_floating_point():
+            assert torch.allclose(a[k], b[k], rtol=1e-3, atol=1e-5), k
     print(f"DDP vs single-process parameters: |diff| / |update| = {diff / moved:.2e}")
-    assert diff < 1e-2 * moved, (diff, moved)
+    assert diff < 5e-2 * moved, (diff, moved)
 
 
 KILL_SCRIPT = """
