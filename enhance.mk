@@ -1,10 +1,11 @@
 # enhance: Table 2 / Table 4 / Figure 1 reproduction and the training benchmark.
 # Included from the root Makefile (BIN, STAMP and SCALE come from there).
 # `make reproduce-table2` (SCALE=smoke by default: short, demo data + ../shared/data samples, <20 min
-# on a 2-core CPU); `SCALE=full KITTI_ROOT=... TUSIMPLE_ROOT=... make reproduce-table2` for the paper's run.
+# on a 2-core CPU; SCALE=cpu: the same data larger, every model trained twice (seeds 0 and 1), <2 h);
+# `SCALE=full KITTI_ROOT=... TUSIMPLE_ROOT=... make reproduce-table2` for the paper's run.
 RESULTS ?= results
 
-.PHONY: reproduce-table2 reproduce-table4 figure1 bench-train enhance-test
+.PHONY: reproduce-table2 reproduce-table4 figure1 bench-train bench-infer enhance-test
 .PHONY: reproduce-table3 reproduce-table5 tasks-test
 
 reproduce-table2: $(STAMP)
@@ -29,6 +30,13 @@ figure1: $(STAMP)
 # BENCH_TRAIN_ARGS: e.g. "--crop 128 --train-precisions fp32 --steps 1" (what `make bench` runs)
 bench-train: $(STAMP)
 	$(BIN)/python benchmarks/bench_train.py $(BENCH_TRAIN_ARGS)
+
+# Inference latency / peak memory (eager and fused deploy form) at 1024x512 and training throughput
+# of every model beside this machine's measured GEMM rate, with the enhancer issue's targets
+# checked; writes benchmarks/bench_infer.md. BENCH_INFER_ARGS: e.g. "--threads 2 --tile 512".
+bench-infer: $(STAMP)
+	$(BIN)/python benchmarks/bench_infer.py --md benchmarks/bench_infer.md \
+		--json benchmarks/bench_infer.json $(BENCH_INFER_ARGS)
 
 enhance-test: $(STAMP)
 	$(BIN)/python -m pytest -q tests/test_train.py tests/test_metrics.py tests/test_export.py tests/test_enhance_cli.py

@@ -21,16 +21,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import time
 
+from common import device_name, fmt, has_cuda, rss_mb
+
 MODELS = ("ours71", "ours33", "prenet", "rescan", "deraindrop")
-
-
-def _rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
 def child(args) -> dict:
@@ -74,7 +71,7 @@ def child(args) -> dict:
 
         step()
         sync()
-        base = _rss_mb()
+        base = rss_mb()
         if cuda:
             torch.cuda.reset_peak_memory_stats()
         t = time.perf_counter()
@@ -88,7 +85,7 @@ def child(args) -> dict:
         w, h = args.size
         x = torch.rand(1, 3, h, w, device=dev).contiguous(memory_format=torch.channels_last)
         out["gmacs"] = count_cost(model, (w, h))["macs"] / 1e9
-        base = _rss_mb()
+        base = rss_mb()
         if cuda:
             torch.cuda.reset_peak_memory_stats()
         with torch.no_grad(), torch.autocast(**ac):
@@ -102,7 +99,7 @@ def child(args) -> dict:
     if cuda:
         out["peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
     else:
-        out["peak_mb"] = _rss_mb() - base
+        out["peak_mb"] = rss_mb() - base
     out["params"] = sum(p.numel() for p in model.parameters())
     return out
 
@@ -118,10 +115,6 @@ def run_child(ns, **kw) -> dict:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
-def fmt(v, spec):
-    return "-" if v is None else format(v, spec)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -135,7 +128,7 @@ def main() -> None:
     ap.add_argument("--size", default="1024x512", help="inference WIDTHxHEIGHT")
     ap.add_argument("--train-precisions", default="bf16,fp32")
     ap.add_argument("--infer-precisions", default="bf16", help="bf16 and/or fp32")
-    ap.add_argument("--device", default="cuda" if _has_cuda() else "cpu")
+    ap.add_argument("--device", default="cuda" if has_cuda() else "cpu")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--json", default=None, help="also write the results here")
     ns = ap.parse_args()
@@ -143,8 +136,6 @@ def main() -> None:
     if ns.child:
         print(json.dumps(child(ns)))
         return
-
-    import platform
 
     import torch
 
@@ -168,20 +159,7 @@ def main() -> None:
             rows[m][f"infer_{p}"] = r
             print(f"  {m} infer {p}: {r}", file=sys.stderr, flush=True)
 
-    cpu = platform.processor()
-    try:
-        cpu = next(
-            ln.split(":", 1)[1].strip()
-            for ln in open("/proc/cpuinfo")
-            if ln.startswith("model name")
-        )
-    except (OSError, StopIteration):
-        pass
-    dev = (
-        torch.cuda.get_device_name(0)
-        if ns.device.startswith("cuda")
-        else f"{cpu}, {os.cpu_count()} cores"
-    )
+    dev = device_name(ns.device)
     print(f"\n## bench_train on {ns.device} ({dev}), torch {torch.__version__}\n")
     print(
         f"Training: {ns.batch} x {ns.crop} x {ns.crop} crops, each model's own loss, Adam; "
@@ -227,15 +205,6 @@ def main() -> None:
     if ns.json:
         with open(ns.json, "w") as f:
             json.dump({"device": dev, "rows": rows}, f, indent=1)
-
-
-def _has_cuda() -> bool:
-    try:
-        import torch
-
-        return torch.cuda.is_available()
-    except ImportError:  # pragma: no cover
-        return False
 
 
 if __name__ == "__main__":

@@ -7,6 +7,10 @@ import sys
 
 import click
 
+from enhance.threads import passive_wait_policy, set_threads
+
+passive_wait_policy()  # before torch is imported
+
 
 def _size(text: str) -> tuple[int, int]:
     try:
@@ -63,6 +67,12 @@ def _task_options(kw: dict, resume: bool, out: str):
     )
 
 
+THREADS = click.option(
+    "--threads",
+    type=click.IntRange(min=1),
+    default=None,
+    help="torch CPU threads (default: the idle cores, see enhance/threads.py)",
+)
 DEVICES = click.Choice(["auto", "cpu", "cuda"] + [f"cuda:{i}" for i in range(8)])
 AMP = click.Choice(["none", "bf16", "fp16"])
 
@@ -106,7 +116,7 @@ def main() -> None:
 @click.option("--save-every", default=0, show_default=True, help="also save last.pt every N steps")
 @click.option("--val-samples", default=0, show_default=True, help="test pairs scored per epoch")
 @click.option("--grad-clip", type=float, default=None, help="clip the gradient norm")
-@click.option("--threads", type=int, default=None, help="torch CPU threads")
+@THREADS
 @click.option("--resume", is_flag=True, help="continue the run in --out from its last.pt")
 @click.option("--quiet", is_flag=True, help="no progress bar")
 @click.option(
@@ -145,7 +155,6 @@ def train(shards, model, model_args, out, milestones, no_flip, threads, resume, 
     """Train a model on the train split of a shard folder (the paper's recipe by default).
 
     With --task: task-driven training against a frozen task network (enhance.taskdriven)."""
-    import torch
 
     task_opts = _task_options(kw, resume, out or f"runs/{model}")
 
@@ -155,8 +164,8 @@ def train(shards, model, model_args, out, milestones, no_flip, threads, resume, 
 
     if model not in list_models():
         raise click.BadParameter(f"unknown model {model!r}; known: {', '.join(list_models())}")
-    if threads:
-        torch.set_num_threads(threads)
+    if nproc == 1:
+        set_threads(threads)
     try:
         ms = tuple(int(x) for x in milestones.split(",") if x.strip())
     except ValueError as e:
@@ -210,10 +219,13 @@ def train(shards, model, model_args, out, milestones, no_flip, threads, resume, 
 @click.option("--amp", type=AMP, default="none", show_default=True)
 @click.option("--limit", type=int, default=None, help="score only the first N pairs")
 @click.option("--save-images", default=0, show_default=True, help="side-by-side PNGs to write")
+@THREADS
 @click.option("--quiet", is_flag=True)
-def eval_cmd(shards, checkpoint, out, split, device, amp, limit, save_images, quiet):
+def eval_cmd(shards, checkpoint, out, split, device, amp, limit, save_images, threads, quiet):
     """PSNR / SSIM of a checkpoint and of the bad-weather input on the test split."""
     from enhance.evaluate import evaluate_checkpoint, format_markdown
+
+    set_threads(threads)
 
     try:
         doc = evaluate_checkpoint(
@@ -271,28 +283,65 @@ def cost(models, all_models, size, fmt):
     "--exporter", type=click.Choice(["dynamo", "legacy"]), default="dynamo", show_default=True
 )
 def export(checkpoint, fmt, out, size, no_check, static, exporter):
-    """Export a checkpoint to ONNX or TorchScript and compare its outputs with PyTorch."""
+    """Export a checkpoint to ONNX or TorchScript and compare its outputs with PyTorch.
+
+    The file is run on random inputs and compared with PyTorch float32 (contiguous and
+    channels_last) and a float64 copy of the model; on a failed check it is kept as
+    NAME.mismatch.EXT instead of the requested name and the exit status is 1."""
     from enhance.export import export_checkpoint
 
     res = export_checkpoint(
         checkpoint, fmt, out, _size(size), not no_check, dynamic=not static, exporter=exporter
     )
-    msg = f"wrote {res['path']} ({res['model']}, {fmt})"
-    if "max_abs_diff" in res:
-        verdict = "OK" if res["ok"] else "MISMATCH"
-        runtime = "onnxruntime" if fmt == "onnx" else "torch.jit"
-        msg += (
-            f"; {runtime} vs PyTorch max |diff| {res['max_abs_diff']:.2e} "
-            f"(tolerance {res['atol']:.0e}): {verdict}"
-        )
-    click.echo(msg)
-    if not res.get("ok", True):
-        sys.exit(1)
+    if "verdict" not in res:
+        click.echo(f"wrote {res['path']} ({res['model']}, {fmt}; not checked)")
+        return
+    runtime = "onnxruntime" if fmt == "onnx" else "torch.jit"
+    numbers = (
+        f"{runtime} vs PyTorch max |diff| {res['max_abs_diff']:.2e}, vs float64 "
+        f"{res['runtime_vs_fp64']:.2e}; PyTorch float32 vs float64 {res['torch_vs_fp64']:.2e} "
+        f"(tolerance {res['atol']:.0e}): {res['verdict']}"
+    )
+    lo, hi = res["fp64_output_range"]
+    fp32 = (
+        f"PyTorch's own float32 rounding moves this model's output by {res['torch_vs_fp64']:.2e}"
+        f" (contiguous vs channels_last {res['torch_channels_last_vs_contiguous']:.2e}; float64"
+        f" output range [{lo:.3g}, {hi:.3g}] for inputs in [0, 1]), so no float32 runtime can"
+        f" match it to {res['atol']:.0e}; {runtime} is about as close to the float64 output"
+        " as PyTorch"
+    )
+    if res["ok"]:
+        click.echo(f"wrote {res['path']} ({res['model']}, {fmt}); {numbers}")
+        if res["verdict"] != "OK":
+            click.echo(f"note: {fp32}.")
+        return
+    click.echo(f"{res['model']}, {fmt}: {numbers}", err=True)
+    if res["verdict"] == "ILL-CONDITIONED":
+        click.echo(f"the model is ill-conditioned in float32: {fp32}.", err=True)
+    from pathlib import Path
+
+    stale = (
+        " (the file already there is left as it was)"
+        if Path(res["requested_path"]).exists()
+        else ""
+    )
+    click.echo(
+        f"not written to {res['requested_path']}{stale}; the file is kept as {res['path']} "
+        "(--no-check writes it without the check)",
+        err=True,
+    )
+    sys.exit(1)
 
 
 @main.command()
 @click.argument("what", type=click.Choice(["table2", "table4", "figure1"]))
-@click.option("--scale", type=click.Choice(["smoke", "full"]), default="smoke", show_default=True)
+@click.option(
+    "--scale",
+    type=click.Choice(["smoke", "cpu", "full"]),
+    default="smoke",
+    show_default=True,
+    help="smoke: <20 min on 2 CPU cores; cpu: <2 h, two seeds; full: the paper's protocol",
+)
 @click.option("--out", default="results", show_default=True)
 @click.option("--work", default=None, help="folder for shards and runs (default OUT/work-SCALE)")
 @click.option("--device", type=DEVICES, default="auto", show_default=True)
@@ -300,12 +349,54 @@ def reproduce(what, scale, out, work, device):
     """Reproduce Table 2 (train + eval), Table 4 (cost) or Figure 1 (from table2.json)."""
     from enhance import reproduce as rep
 
+    set_threads(None)
+
     if what == "table2":
         rep.table2(scale=scale, out=out, work=work, device=device)
     elif what == "table4":
         rep.table4(out=out)
     else:
         rep.figure1(out=out)
+
+
+@main.command(name="apply")
+@click.argument("source", metavar="INPUT", type=click.Path(exists=True))
+@click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="output folder")
+@click.option("--tile", type=click.IntRange(min=0), default=0, help="tile px; 0 = whole frame")
+@click.option("--tile-overlap", type=click.IntRange(min=0), default=32, show_default=True)
+@click.option("--backend", type=click.Choice(["auto", "torch", "onnxruntime"]), default="auto")
+@click.option("--device", type=DEVICES, default="auto", show_default=True)
+@click.option("--amp", type=AMP, default="none", show_default=True, help="torch autocast")
+@click.option("--recursive", is_flag=True, help="folder INPUT: also its sub-folders")
+@click.option("--video-out", is_flag=True, help="video INPUT: OUT/<stem>.mkv, not PNG frames")
+@click.option("--bit-depth", type=click.Choice(["8", "16"]), default="8", show_default=True)
+@click.option("--overwrite", is_flag=True, help="redo existing outputs (default: keep them)")
+@click.option("--on-error", type=click.Choice(["error", "skip"]), default="error")
+@THREADS
+@click.option("--quiet", is_flag=True, help="no progress bar")
+def apply_cmd(source, checkpoint, out, tile, tile_overlap, backend, device, amp, threads, **kw):
+    """Enhance real frames (image folder, image or video) at their original size.
+
+    Writes lossless PNGs OUT/<relative name>.png (a video: OUT/<stem>/000000.png ..., or with
+    --video-out OUT/<stem>.mkv, FFV1 at the source fps).  Existing outputs are kept, so a rerun
+    resumes.  --tile N: N x N tiles with a --tile-overlap halo (cropped).  --backend auto:
+    onnxruntime for a .onnx file, else torch.  --on-error skip: unreadable inputs are listed in
+    OUT/skipped.json and the run goes on.  See enhance/apply.py."""
+
+    from enhance.apply import ApplyOptions, apply, format_summary
+    from enhance.infer import load_runner
+
+    threads = set_threads(threads)
+    bits, quiet = int(kw.pop("bit_depth")), kw.pop("quiet")
+    opts = ApplyOptions(tile=tile, overlap=tile_overlap, bit_depth=bits, progress=not quiet, **kw)
+    try:
+        runner, _ = load_runner(checkpoint, backend, device, amp, threads)
+        summary = apply(runner, source, out, opts, warn=lambda m: click.echo(m, err=True))
+    except (ValueError, OSError, MemoryError) as e:
+        click.echo(f"error: {e}", err=True)
+        sys.exit(2)
+    click.echo(format_summary(summary))
 
 
 # the task side's commands: enhance pretrain-task | eval-task | lane-eval

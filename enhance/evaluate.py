@@ -199,6 +199,7 @@ def evaluate_checkpoint(
     progress: bool = True,
 ) -> dict:
     """Evaluate a checkpoint on one or more shard folders; write eval.json / eval.md to ``out``."""
+    from enhance.fuse import deploy
     from enhance.train import autocast_dtype, model_from_checkpoint, resolve_device
 
     if isinstance(shards, (str, os.PathLike)):
@@ -207,7 +208,8 @@ def evaluate_checkpoint(
     amp_dtype = autocast_dtype(amp, dev)
     model, ckpt = model_from_checkpoint(checkpoint, dev)
     channels_last = True  # NCHW depthwise convs (ours) are ~10x slower on CPU
-    model = model.to(memory_format=torch.channels_last)
+    # BatchNorm folded, activations fused: the eval-mode model to ~1e-6, 2-3x faster on the CPU
+    model = deploy(model.to(memory_format=torch.channels_last))
     out_dir = Path(out) if out else Path(checkpoint).resolve().parent / f"eval-{split}"
     out_dir.mkdir(parents=True, exist_ok=True)
     name = ckpt["model_name"]

@@ -5,15 +5,52 @@ shape, the final stage's estimate, not clamped); the model is in eval mode (Batc
 running statistics).  ONNX: opset 18 via ``torch.onnx.export`` (the TorchDynamo exporter), batch,
 height and width dynamic (H, W multiples of 4, for deraindrop); ``--static`` fixes the shape
 (several times faster to export), ``--exporter legacy`` uses the deprecated TorchScript-based
-exporter (opset 17).  After writing, the file is run on a
-random input (and, for ONNX, on a second size to exercise the dynamic axes) with onnxruntime's
-CPU provider / ``torch.jit.load`` and compared with the PyTorch output: the check passes when the
-largest absolute difference is below ``ATOL`` = 1e-4 (fp32; images in [0, 1], i.e. 0.026 of an
-8-bit level; typical differences are ~1e-6).
+exporter (opset 17).
+
+The check.  The file is written under a temporary name and run on seeded random inputs in [0, 1]
+(for ONNX also on a second size, to exercise the dynamic axes) with onnxruntime's CPU provider /
+``torch.jit.load``.  Its output is compared with three runs of the model given to the check:
+PyTorch float32 in the contiguous layout (``max_abs_diff``, the runtime vs PyTorch) and in
+channels_last, and a float64 copy of the model, the ground truth (the exact function up to
+float64 rounding).  Numbers (largest absolute differences over all inputs and pixels):
+``runtime_vs_fp64``; ``torch_vs_fp64``, PyTorch's own float32 error (the larger of its two
+layouts), i.e. how much float32 rounding alone moves this model's output;
+``torch_channels_last_vs_contiguous``.  An output of the wrong shape or a non-finite one is an
+infinite difference, so a file of another model, or one that is never run, cannot pass.
+
+Verdicts.  "OK": all three <= ``ATOL`` = 1e-4.  Otherwise the runtime is judged against the
+model's own float32 sensitivity: it is faithful when ``runtime_vs_fp64`` <= max(ATOL,
+``ILL_FACTOR`` (4) x ``torch_vs_fp64``), i.e. no further from the exact output than a few times
+PyTorch's own float32 run is; then "OK-FP32-LIMITED" (passes) while ``torch_vs_fp64`` <=
+``FP32_LIMIT`` = 1e-3 (a quarter of an 8-bit level), "ILL-CONDITIONED" (fails: the model's
+float32 output is off by more than that in any float32 runtime, PyTorch included) beyond it.  An
+unfaithful runtime is "MISMATCH" (fails).  A file that passes is renamed to the requested name;
+one that fails is kept as ``<stem>.mismatch<suffix>`` beside it (the requested name is not
+written; a file already there is left untouched); ``--no-check`` writes it unchecked.
+
+Why 1e-4 holds, and when it cannot.  A float32 operation rounds by up to 2^-24 ~ 6e-8 of its
+result and the network passes each rounding on multiplied by its gain from there to the output.
+Images are in [0, 1], so 1e-4 is 0.026 of an 8-bit level; a well-conditioned network (the
+baselines, untrained nets, the tests' trained 2-stage tiny ours33) ends up ~1e-6 from float64 in
+any float32 runtime, and onnxruntime, PyTorch contiguous and channels_last (different kernels
+and summation orders) agree to 1e-7 - 1e-5.  Trained ours33 / ours71 checkpoints are worse
+conditioned, by construction: in eval mode a conv-BN-ReLU whose running statistics match its
+activations multiplies relative perturbations by ~sqrt(pi / (pi - 1)) = 1.21 (the next
+BatchNorm removes the ReLU output's per-channel mean, a third of its energy, and rescales the
+rest, perturbations included, back to unit variance; measured 1.19 on a random 40-layer chain),
+ours33's longest path is 58 such layers per stage, and the three recursive stages compound it.
+Untrained BatchNorms (running mean 0, var 1) do not normalise, the activations shrink instead,
+and the error with them.  Measured at 256 x 128 on ours33 trained 30 steps on the demo shards
+(float64 input-to-output gain; PyTorch float32 vs float64; onnxruntime vs float64):
+``residual=False``, lr 1e-3: gain 1.6e6 (~100 per stage), 0.55, 0.41 (ILL-CONDITIONED; PyTorch
+contiguous vs channels_last 0.31); ``residual=True`` (default), lr 1e-4: gain 290, 1.3e-4,
+9.2e-5 (OK-FP32-LIMITED; onnxruntime vs PyTorch 1.5e-4).  BatchNorm running variances were not
+near zero (smallest 1.2e-2 and 2.1e-3), so ``eps`` plays no part.
 """
 
 from __future__ import annotations
 
+import copy
 import os
 import warnings
 from pathlib import Path
@@ -24,6 +61,8 @@ from torch import nn
 
 FORMATS = ("onnx", "torchscript")
 ATOL = 1e-4
+ILL_FACTOR = 4.0  # a runtime this many times PyTorch's own float32 error from float64 is faithful
+FP32_LIMIT = 1e-3  # PyTorch's own float32 error above this (1/4 of an 8-bit level): unusable
 OPSET = 18
 
 
@@ -109,31 +148,99 @@ def export_torchscript(model: nn.Module, path: Path, size: tuple[int, int]) -> N
     os.replace(tmp, path)
 
 
+def _max_abs(got: np.ndarray, ref: np.ndarray) -> float:
+    """max |got - ref|; a shape mismatch or a non-finite value is an infinite difference."""
+    got, ref = np.asarray(got, dtype=np.float64), np.asarray(ref, dtype=np.float64)
+    if got.shape != ref.shape:
+        return float("inf")
+    d = np.abs(got - ref)
+    return float(d.max()) if d.size and np.isfinite(d).all() else float("inf")
+
+
+def compare(model: nn.Module, run, inputs: list[torch.Tensor]) -> dict:
+    """Compare ``run(x)`` (the exported file, a numpy array or tensor) with the model on each
+    input: PyTorch float32 contiguous and channels_last, and a float64 copy (the reference).
+    Returns the largest differences, the reference's output range and the verdict (see the
+    module docstring); ``model`` is not modified."""
+    m32 = copy.deepcopy(model).float().cpu().eval()
+    m_cl = copy.deepcopy(m32).to(memory_format=torch.channels_last)
+    m64 = copy.deepcopy(m32).double()
+    res = {
+        "max_abs_diff": 0.0,  # runtime vs PyTorch float32 (contiguous)
+        "runtime_vs_fp64": 0.0,
+        "torch_vs_fp64": 0.0,  # PyTorch float32 (contiguous or channels_last) vs float64
+        "torch_channels_last_vs_contiguous": 0.0,
+    }
+    lo, hi = float("inf"), -float("inf")
+    for x in inputs:
+        x = x.float().contiguous()
+        with torch.no_grad():
+            ref = m64(x.double()).numpy()
+            pt = m32(x).numpy()
+            pt_cl = m_cl(x.contiguous(memory_format=torch.channels_last)).contiguous().numpy()
+        got = run(x)
+        got = got.detach().numpy() if isinstance(got, torch.Tensor) else np.asarray(got)
+        for key, val in (
+            ("max_abs_diff", _max_abs(got, pt)),
+            ("runtime_vs_fp64", _max_abs(got, ref)),
+            ("torch_vs_fp64", max(_max_abs(pt, ref), _max_abs(pt_cl, ref))),
+            ("torch_channels_last_vs_contiguous", _max_abs(pt_cl, pt)),
+        ):
+            res[key] = max(res[key], val)
+        lo, hi = min(lo, float(ref.min())), max(hi, float(ref.max()))
+    res["fp64_output_range"] = [lo, hi]
+    res["atol"] = ATOL
+    res["verdict"] = verdict(res)
+    res["ok"] = res["verdict"] in ("OK", "OK-FP32-LIMITED")
+    return res
+
+
+def verdict(res: dict) -> str:
+    """The check's verdict from :func:`compare`'s numbers (see the module docstring).
+
+    'OK': runtime, PyTorch contiguous / channels_last and float64 all within ATOL.
+    'OK-FP32-LIMITED': PyTorch's own float32 error ``e`` = torch_vs_fp64 exceeds ATOL but not
+    FP32_LIMIT, and the runtime is within max(ATOL, ILL_FACTOR * e) of float64.
+    'ILL-CONDITIONED': as the previous, with ``e`` > FP32_LIMIT (fails).
+    'MISMATCH': the runtime is further from float64 than that (fails)."""
+    noise, err = res["torch_vs_fp64"], res["runtime_vs_fp64"]
+    if max(res["max_abs_diff"], err, noise) <= ATOL:
+        return "OK"
+    if not (np.isfinite(noise) and err <= max(ATOL, ILL_FACTOR * noise)):
+        return "MISMATCH"
+    return "OK-FP32-LIMITED" if noise <= FP32_LIMIT else "ILL-CONDITIONED"
+
+
 def check_onnx(
     model: nn.Module, path: Path, size: tuple[int, int], seed: int = 0, dynamic: bool = True
-) -> float:
-    """Largest |onnxruntime - PyTorch| on random inputs at ``size`` (and half of it if dynamic)."""
+) -> dict:
+    """Run the ONNX file at ``path`` with onnxruntime (CPU) on seeded random inputs at ``size``
+    (and half of it if dynamic) and :func:`compare` it with ``model``."""
     import onnxruntime as ort
 
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     g = torch.Generator().manual_seed(seed)
-    worst = 0.0
-    for w, h in _sizes(size)[: 2 if dynamic else 1]:
-        x = torch.rand(1, 3, h, w, generator=g)
-        with torch.no_grad():
-            ref = model(x).numpy()
-        got = sess.run(["enhanced"], {"degraded": x.numpy()})[0]
-        worst = max(worst, float(np.abs(got - ref).max()))
-    return worst
+    inputs = [torch.rand(1, 3, h, w, generator=g) for w, h in _sizes(size)[: 2 if dynamic else 1]]
+    return compare(model, lambda x: sess.run(["enhanced"], {"degraded": x.numpy()})[0], inputs)
 
 
-def check_torchscript(model: nn.Module, path: Path, size: tuple[int, int], seed: int = 0) -> float:
+def check_torchscript(model: nn.Module, path: Path, size: tuple[int, int], seed: int = 0) -> dict:
+    """Run the TorchScript file at ``path`` on a seeded random input and :func:`compare` it."""
     loaded = torch.jit.load(str(path))
     g = torch.Generator().manual_seed(seed)
     w, h = size
-    x = torch.rand(1, 3, h, w, generator=g)
-    with torch.no_grad():
-        return float((loaded(x) - model(x)).abs().max())
+
+    def run(x):
+        with torch.no_grad():
+            return loaded(x)
+
+    return compare(model, run, [torch.rand(1, 3, h, w, generator=g)])
+
+
+def mismatch_path(path: str | os.PathLike) -> Path:
+    """Where a file that failed the check is kept: ``<stem>.mismatch<suffix>`` beside it."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}.mismatch{path.suffix}")
 
 
 def export_model(
@@ -145,24 +252,35 @@ def export_model(
     dynamic: bool = True,
     exporter: str = "dynamo",
 ) -> dict:
-    """Export ``model`` (eval mode, CPU, fp32) to ``out``; return the path and the check result."""
+    """Export ``model`` (eval mode, CPU, fp32) to ``out`` and check it (module docstring).
+
+    Returns ``path`` (where the file is), ``requested_path``, and with ``check`` the
+    :func:`compare` numbers, ``verdict`` and ``ok``.  A file failing the check is not written to
+    ``out`` but kept at :func:`mismatch_path` (``path`` says so)."""
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
     model = model.float().cpu().eval()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    if fmt == "onnx":
-        export_onnx(model, out, size, dynamic=dynamic, exporter=exporter)
-    else:
-        export_torchscript(model, out, size)
-    res = {"path": str(out), "format": fmt, "size": list(size), "atol": ATOL}
-    if check:
+    target = out.with_name(f".{out.name}.unchecked-{os.getpid()}") if check else out
+    try:
         if fmt == "onnx":
-            diff = check_onnx(model, out, size, dynamic=dynamic)
+            export_onnx(model, target, size, dynamic=dynamic, exporter=exporter)
         else:
-            diff = check_torchscript(model, out, size)
-        res["max_abs_diff"] = diff
-        res["ok"] = diff <= ATOL
+            export_torchscript(model, target, size)
+        res = {"path": str(out), "requested_path": str(out), "format": fmt, "size": list(size)}
+        res["atol"] = ATOL
+        if check:
+            if fmt == "onnx":
+                res.update(check_onnx(model, target, size, dynamic=dynamic))
+            else:
+                res.update(check_torchscript(model, target, size))
+            final = out if res["ok"] else mismatch_path(out)
+            os.replace(target, final)
+            res["path"] = str(final)
+    finally:
+        if check and target.exists():
+            target.unlink()
     return res
 
 

@@ -15,9 +15,13 @@ Scales:
   (KITTI: the 20 frames of ``2011_09_26_drive_unknownA_sync``, left camera, 16 train / 4 test,
   through split files written here because that drive is in no eigen_zhou list; TuSimple: the 6
   labelled frames of ``label_data_sample.json``, 4 train / 2 test).  192 x 96 frames, 64 x 64
-  crops, batch 4, bf16 autocast + channels_last, lr 5e-4, each run capped by 400 steps and by
-  its share of a 16-minute budget; evaluation on the first 4 test pairs with bf16 autocast.
-  Its numbers show that the pipeline works; they are not comparable with the paper.
+  crops, batch 4, bf16 autocast + channels_last, lr 5e-4 (ours: the paper's 1e-4), each run capped
+  by 400 steps and by its share of a 16-minute budget (in proportion to its step cost,
+  ``STEP_COST``, so all train for about the same steps); evaluation on the first 4 test pairs in
+  float32.  Its numbers show that the pipeline works; they are not comparable with the paper.
+* ``cpu``: as smoke at 256 x 128 with 24 demo frames, 96 x 96 crops, every test pair, and every
+  model trained twice (seeds 0 and 1) within a 105-minute budget, so the ranking's stability can
+  be read off; under 2 hours on a 2-core CPU.
 
 Table 4 needs no training: parameters and MACs (``enhance.cost``, the thop 0.0.31 convention) at
 1024 x 512 beside the paper's figures.  Figure 1 plots SSIM against MACs with bubble area
@@ -66,6 +70,15 @@ TABLE2: dict[str, dict[str, tuple[float, float]]] = {
     },
 }
 SMOKE_BUDGET_S = 16 * 60  # the whole smoke run, leaving margin under 20 minutes
+CPU_BUDGET_S = 105 * 60  # SCALE=cpu: both seeds, leaving margin under 2 hours
+SCALES = ("smoke", "cpu", "full")
+# the paper's Adam lr for its own nets (the short scales use 5e-4 for the baselines)
+OURS_RECIPE = {"ours33": {"lr": 1e-4}, "ours71": {"lr": 1e-4}}
+# time per training step relative to the baselines' (measured at 192 x 96, 4 x 64^2 crops, bf16,
+# 1 CPU thread: RESCAN / PReNet / DeRaindrop 0.28-0.36 s, ours33 0.66 s, ours71 1.6 s); a
+# budgeted run gives each model a time share in this proportion, so every model trains for about
+# the same number of steps (the paper trains every model for the same epochs), not the same time
+STEP_COST = {"ours33": 2.0, "ours71": 5.0}
 EVAL_GUESS_S = 20.0  # first guess of one evaluation's time (then the measured mean)
 
 
@@ -137,6 +150,9 @@ class Scale:
     eval_limit: int | None
     eval_amp: str
     per_run_seconds: float | None
+    seeds: tuple[int, ...] = (0,)  # training seeds; each trains every model on every dataset
+    per_model: dict | None = None  # model -> TrainConfig keywords over ``train``
+    budget_s: float | None = None  # wall-clock budget of the whole run, shared between the runs
 
 
 def shared_data() -> Path:
@@ -218,29 +234,34 @@ def _write_sample_splits(work: Path) -> list[DatasetPlan]:
 
 def plan(scale: str, work: Path) -> tuple[Scale, list[DatasetPlan], list[str]]:
     notes = []
-    if scale == "smoke":
+    if scale in ("smoke", "cpu"):
+        smoke = scale == "smoke"
         sc = Scale(
-            "smoke",
-            (192, 96),
+            scale,
+            (192, 96) if smoke else (256, 128),
             dict(
-                epochs=1000,
-                max_steps=400,
+                epochs=1000 if smoke else 10000,
+                max_steps=400 if smoke else 4000,
                 batch_size=4,
-                crop=64,
+                crop=64 if smoke else 96,
                 lr=5e-4,
                 amp="bf16",
                 channels_last=True,
             ),
-            eval_limit=4,
-            eval_amp="bf16",
+            eval_limit=4 if smoke else None,
+            eval_amp="none",  # float32: bf16 rounding is amplified by the deep BN chains
             per_run_seconds=None,
+            seeds=(0,) if smoke else (0, 1),
+            budget_s=SMOKE_BUDGET_S if smoke else CPU_BUDGET_S,
+            per_model=dict(OURS_RECIPE),
         )
+        n = 12 if smoke else 24
         plans = [
             DatasetPlan(
                 "demo",
                 "demo (procedural)",
-                dict(dataset="demo", dataset_options={"n_frames": 12}),
-                "12 train / 12 test procedural frames (weathergen's built-in demo scenes)",
+                dict(dataset="demo", dataset_options={"n_frames": n}),
+                f"{n} train / {n} test procedural frames (weathergen's built-in demo scenes)",
             )
         ]
         plans += _write_sample_splits(work)
@@ -286,13 +307,13 @@ def synthesise(p: DatasetPlan, sc: Scale, work: Path) -> Path:
 
     out = work / "shards" / p.key
     kw = dict(p.synth)
-    kw.setdefault("shard_size", 8 if sc.name == "smoke" else 64)
+    kw.setdefault("shard_size", 8 if sc.name in ("smoke", "cpu") else 64)
     cfg = SynthConfig(size=sc.size, seed=0, **kw)
     t0 = time.perf_counter()
     s = run(
         cfg,
         out,
-        workers=1 if sc.name == "smoke" else max(1, (os.cpu_count() or 2) - 1),
+        workers=1 if sc.name in ("smoke", "cpu") else max(1, (os.cpu_count() or 2) - 1),
         progress=False,
     )
     print(
@@ -309,9 +330,12 @@ def table2(
     work: str | os.PathLike | None = None,
     device: str = "auto",
     models: tuple[str, ...] = MODELS,
-    budget_s: float = SMOKE_BUDGET_S,
+    budget_s: float | None = None,
 ) -> dict:
-    """Run the Table 2 pipeline; write table2.md/.csv/.json and figure1.png into ``out``."""
+    """Run the Table 2 pipeline; write table2.md/.csv/.json and figure1.png into ``out``.
+
+    budget_s: wall-clock budget shared between the runs (default: the scale's; smoke 16 min, cpu
+    105 min, full none)."""
     from enhance.evaluate import evaluate_checkpoint
     from enhance.train import TrainConfig, train
 
@@ -324,72 +348,76 @@ def table2(
     for n in notes:
         print(f"[table2] {n}", flush=True)
     shards = {p.key: synthesise(p, sc, work) for p in plans}
-    n_runs = len(plans) * len(models)
+    budget_s = sc.budget_s if budget_s is None else budget_s
+    jobs = [(seed, p, name) for seed in sc.seeds for p in plans for name in models]
     results = []
-    for di, p in enumerate(plans):
-        for mi, name in enumerate(models):
-            run_dir = work / "runs" / p.key / name
-            if run_dir.exists():
-                shutil.rmtree(run_dir)
-            tkw = dict(sc.train)
-            if sc.name == "smoke":
-                # share what is left of the budget between the remaining runs (eval included)
-                left = budget_s - (time.perf_counter() - t_start)
-                remaining = n_runs - (di * len(models) + mi)
-                evals = [r["eval_seconds"] for r in results]
-                per_eval = sum(evals) / len(evals) if evals else EVAL_GUESS_S
-                tkw["max_time"] = max(10.0, (left - remaining * per_eval) / remaining)
-            cfg = TrainConfig(
-                shards=str(shards[p.key]),
-                model=name,
-                out=str(run_dir),
-                device=device,
-                progress=False,
-                **tkw,
-            )
-            t0 = time.perf_counter()
-            summary = train(cfg)
-            t_train = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            ev = evaluate_checkpoint(
-                shards[p.key],
-                run_dir / "last.pt",
-                out=run_dir / "eval",
-                device=device,
-                amp=sc.eval_amp,
-                limit=sc.eval_limit,
-                save_images=1,
-                progress=False,
-            )["results"][0]
-            t_eval = time.perf_counter() - t0
-            if sc.name == "smoke":
-                (run_dir / "best.pt").unlink(missing_ok=True)  # = last.pt here; saves disk
-            row = {
-                "dataset": p.key,
-                "dataset_label": p.label,
-                "model": name,
-                "psnr": ev["model"]["psnr"],
-                "ssim": ev["model"]["ssim"],
-                "identity_psnr": ev["identity"]["psnr"],
-                "identity_ssim": ev["identity"]["ssim"],
-                "eval_images": ev["images"],
-                "train_steps": summary["steps"],
-                "train_samples": summary["steps"] * cfg.batch_size,
-                "first_loss": summary["first_loss"],
-                "final_loss": summary["recent_mean_loss"],
-                "loss": summary["loss"],
-                "train_seconds": round(t_train, 1),
-                "eval_seconds": round(t_eval, 1),
-                "paper_psnr": TABLE2.get(p.key, {}).get(name, (None, None))[0],
-                "paper_ssim": TABLE2.get(p.key, {}).get(name, (None, None))[1],
-            }
-            results.append(row)
-            print(
-                f"[table2] {p.key:9s} {name:10s} {row['psnr']:6.2f} dB {row['ssim']:.4f} "
-                f"(input {row['identity_psnr']:.2f} / {row['identity_ssim']:.4f}); "
-                f"{summary['steps']} steps {t_train:.0f} s, eval {t_eval:.0f} s",
-                flush=True,
-            )
+    for ji, (seed, p, name) in enumerate(jobs):
+        run_dir = work / "runs" / (f"seed{seed}" if len(sc.seeds) > 1 else "") / p.key / name
+        if run_dir.exists():
+            shutil.rmtree(run_dir)
+        tkw = {**sc.train, **(sc.per_model or {}).get(name, {})}
+        if budget_s is not None:
+            # share what is left of the budget between the remaining runs (eval included)
+            left = budget_s - (time.perf_counter() - t_start)
+            remaining = len(jobs) - ji
+            evals = [r["eval_seconds"] for r in results]
+            per_eval = sum(evals) / len(evals) if evals else EVAL_GUESS_S
+            weight = sum(STEP_COST.get(m, 1.0) for _, _, m in jobs[ji:])
+            share = STEP_COST.get(name, 1.0) / weight
+            tkw["max_time"] = max(10.0, (left - remaining * per_eval) * share)
+        cfg = TrainConfig(
+            shards=str(shards[p.key]),
+            model=name,
+            out=str(run_dir),
+            device=device,
+            progress=False,
+            seed=seed,
+            **tkw,
+        )
+        t0 = time.perf_counter()
+        summary = train(cfg)
+        t_train = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        ev = evaluate_checkpoint(
+            shards[p.key],
+            run_dir / "last.pt",
+            out=run_dir / "eval",
+            device=device,
+            amp=sc.eval_amp,
+            limit=sc.eval_limit,
+            save_images=1,
+            progress=False,
+        )["results"][0]
+        t_eval = time.perf_counter() - t0
+        if sc.name in ("smoke", "cpu"):
+            (run_dir / "best.pt").unlink(missing_ok=True)  # = last.pt here; saves disk
+        row = {
+            "seed": seed,
+            "dataset": p.key,
+            "dataset_label": p.label,
+            "model": name,
+            "psnr": ev["model"]["psnr"],
+            "ssim": ev["model"]["ssim"],
+            "identity_psnr": ev["identity"]["psnr"],
+            "identity_ssim": ev["identity"]["ssim"],
+            "eval_images": ev["images"],
+            "train_steps": summary["steps"],
+            "train_samples": summary["steps"] * cfg.batch_size,
+            "first_loss": summary["first_loss"],
+            "final_loss": summary["recent_mean_loss"],
+            "loss": summary["loss"],
+            "train_seconds": round(t_train, 1),
+            "eval_seconds": round(t_eval, 1),
+            "paper_psnr": TABLE2.get(p.key, {}).get(name, (None, None))[0],
+            "paper_ssim": TABLE2.get(p.key, {}).get(name, (None, None))[1],
+        }
+        results.append(row)
+        print(
+            f"[table2] seed {seed} {p.key:9s} {name:10s} {row['psnr']:6.2f} dB {row['ssim']:.4f} "
+            f"(input {row['identity_psnr']:.2f} / {row['identity_ssim']:.4f}); "
+            f"{summary['steps']} steps {t_train:.0f} s, eval {t_eval:.0f} s",
+            flush=True,
+        )
     wall = time.perf_counter() - t_start
     sizes = {}
     for p in plans:
@@ -403,6 +431,9 @@ def table2(
         "scale": sc.name,
         "size": list(sc.size),
         "train": sc.train,
+        "per_model": sc.per_model or {},
+        "seeds": list(sc.seeds),
+        "budget_s": budget_s,
         "eval_limit": sc.eval_limit,
         "eval_amp": sc.eval_amp,
         "datasets": [
@@ -421,6 +452,7 @@ def table2(
         w.writerow(
             [
                 "scale",
+                "seed",
                 "dataset",
                 "source",
                 "model",
@@ -436,6 +468,7 @@ def table2(
                 w.writerow(
                     [
                         sc.name,
+                        r["seed"],
                         r["dataset"],
                         "ours",
                         "bad weather input",
@@ -449,6 +482,7 @@ def table2(
             w.writerow(
                 [
                     sc.name,
+                    r["seed"],
                     r["dataset"],
                     "ours",
                     r["model"],
@@ -461,7 +495,7 @@ def table2(
             )
         for key, d in TABLE2.items():
             for m, (ps, ss) in d.items():
-                w.writerow(["paper", key, "paper", m, ps, ss, "", "", ""])
+                w.writerow(["paper", "", key, "paper", m, ps, ss, "", "", ""])
     md = format_table2(doc)
     (out / "table2.md").write_text(md)
     print(md, end="")
@@ -481,11 +515,20 @@ def format_table2(doc: dict) -> str:
     if doc["scale"] == "smoke":
         lines += [
             "> **Smoke run: these numbers are NOT comparable with the paper.** Each model trained "
-            "for well under a minute on a 2-core CPU (tens of steps of 4 crops of 64 x 64; see "
+            "for one to three minutes on a 2-core CPU (about 100 steps of 4 crops of 64 x 64; see "
             "the second table) on tiny data at "
             f"{doc['size'][0]} x {doc['size'][1]}; they only show that synthesis, training and "
             "evaluation run end to end. The paper trains 100 epochs on 39,810 / 3,626 frames at "
             "1024 x 512.",
+            "",
+        ]
+    elif doc["scale"] == "cpu":
+        lines += [
+            "> **CPU run: NOT comparable with the paper.** Every model trains for its share of a "
+            f"{(doc.get('budget_s') or 0) / 60:.0f}-minute budget on a 2-core CPU on small data "
+            f"at {doc['size'][0]} x {doc['size'][1]}, twice (seeds "
+            f"{', '.join(str(x) for x in doc.get('seeds', [0]))}), so the ranking can be checked "
+            "for stability; the paper trains 100 epochs on 39,810 / 3,626 frames at 1024 x 512.",
             "",
         ]
     w, h = doc["size"]
@@ -496,6 +539,10 @@ def format_table2(doc: dict) -> str:
         + f", {doc['eval_amp'] if doc['eval_amp'] != 'none' else 'fp32'} inference.",
         "- Training: "
         + ", ".join(f"{k}={v}" for k, v in tr.items())
+        + "".join(
+            f"; {m}: " + ", ".join(f"{k}={v}" for k, v in kw.items())
+            for m, kw in doc.get("per_model", {}).items()
+        )
         + "; each model's own loss (Charbonnier for ours, -SSIM PReNet, stage MSE RESCAN, "
         "attention + multi-scale DeRaindrop without its VGG / GAN terms).",
         f"- Hardware: {hw['cpu']}, {hw['cpu_count']} cores, {hw['torch_threads']} torch threads, "
@@ -513,20 +560,23 @@ def format_table2(doc: dict) -> str:
         "| dataset | source | bad weather input | " + " | ".join(LABELS[m] for m in models) + " |",
         "|---|---|" + "---:|" * (len(models) + 1),
     ]
-    by = {(r["dataset"], r["model"]): r for r in res}
+    seeds = doc.get("seeds", [0])
+    by = {(r.get("seed", 0), r["dataset"], r["model"]): r for r in res}
     seen = []
     for d in doc["datasets"]:
         key = d["key"]
         seen.append(key)
-        rows = [by[(key, m)] for m in models if (key, m) in by]
-        ident = f"{rows[0]['identity_psnr']:.2f}/{rows[0]['identity_ssim']:.4f}" if rows else "-"
-        cells = [
-            f"{by[(key, m)]['psnr']:.2f}/{by[(key, m)]['ssim']:.4f}" if (key, m) in by else "-"
-            for m in models
-        ]
-        lines.append(
-            f"| {d['label']} | ours ({doc['scale']}) | {ident} | " + " | ".join(cells) + " |"
-        )
+        for seed in seeds:
+            rows = [by[(seed, key, m)] for m in models if (seed, key, m) in by]
+            ident = (
+                f"{rows[0]['identity_psnr']:.2f}/{rows[0]['identity_ssim']:.4f}" if rows else "-"
+            )
+            cells = [
+                f"{r['psnr']:.2f}/{r['ssim']:.4f}" if (r := by.get((seed, key, m))) else "-"
+                for m in models
+            ]
+            src = f"ours ({doc['scale']}" + (f", seed {seed})" if len(seeds) > 1 else ")")
+            lines.append(f"| {d['label']} | {src} | {ident} | " + " | ".join(cells) + " |")
         if key in TABLE2:
             paper = [f"{TABLE2[key][m][0]:.2f}/{TABLE2[key][m][1]:.4f}" for m in models]
             label = {"kitti": "KITTI", "tusimple": "TuSimple"}[key]
@@ -541,16 +591,71 @@ def format_table2(doc: dict) -> str:
         "PSNR (dB) / SSIM on 8-bit RGB (SSIM: Gaussian 11, sigma 1.5, data range 255). "
         "'bad weather input' scores the degraded image itself.",
         "",
-        "| dataset | model | train steps | train s | first -> last loss | eval images | eval s |",
-        "|---|---|---:|---:|---|---:|---:|",
+        *standings(doc, models),
+        "",
+        "| seed | dataset | model | train steps | train s | first -> last loss | eval images | "
+        "eval s |",
+        "|---:|---|---|---:|---:|---|---:|---:|",
     ]
     for r in res:
         lines.append(
-            f"| {r['dataset']} | {r['model']} | {r['train_steps']} | {r['train_seconds']:.0f} | "
+            f"| {r.get('seed', 0)} | {r['dataset']} | {r['model']} | {r['train_steps']} | "
+            f"{r['train_seconds']:.0f} | "
             f"{r['first_loss']:.4f} -> {r['final_loss']:.4f} ({r['loss']}) | {r['eval_images']} | "
             f"{r['eval_seconds']:.0f} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def ranking(res: list[dict], seed: int, dataset: str, models: list[str]) -> list[str]:
+    """Models of one (seed, dataset) by PSNR, best first (SSIM breaks ties)."""
+    rows = [r for r in res if r.get("seed", 0) == seed and r["dataset"] == dataset]
+    rows = [r for r in rows if r["model"] in models]
+    return [r["model"] for r in sorted(rows, key=lambda r: (-r["psnr"], -r["ssim"]))]
+
+
+def standings(doc: dict, models: list[str]) -> list[str]:
+    """Markdown lines: where ours stands against the input and the baselines, per dataset and
+    seed, and whether the ranking agrees across seeds."""
+    res, seeds = doc["results"], doc.get("seeds", [0])
+    lines = ["Standings (PSNR; SSIM in brackets):", ""]
+    for d in doc["datasets"]:
+        key = d["key"]
+        orders = []
+        for seed in seeds:
+            rows = {r["model"]: r for r in res if r.get("seed", 0) == seed and r["dataset"] == key}
+            if not rows:
+                continue
+            order = ranking(res, seed, key, models)
+            orders.append(order)
+            ident = next(iter(rows.values()))
+            bits = []
+            for ours in (m for m in ("ours71", "ours33") if m in rows):
+                o = rows[ours]
+                vs = [
+                    f"{o['psnr'] - rows[b]['psnr']:+.2f} dB ({o['ssim'] - rows[b]['ssim']:+.4f}) "
+                    f"vs {LABELS[b]}"
+                    for b in ("prenet", "rescan", "deraindrop")
+                    if b in rows
+                ]
+                gain = (
+                    f"{o['psnr'] - ident['identity_psnr']:+.2f} dB "
+                    f"({o['ssim'] - ident['identity_ssim']:+.4f}) vs the input"
+                )
+                bits.append(f"{LABELS[ours]} {gain}, " + ", ".join(vs))
+            tag = f"seed {seed}: " if len(seeds) > 1 else ""
+            lines.append(
+                f"- {d['label']}, {tag}ranking {' > '.join(LABELS[m] for m in order)}; "
+                + "; ".join(bits)
+                + "."
+            )
+        if len(orders) > 1:
+            same = all(o == orders[0] for o in orders)
+            lines.append(
+                f"- {d['label']}: the ranking of the {len(orders[0])} models is "
+                + ("the same for every seed." if same else "NOT the same across seeds.")
+            )
+    return lines
 
 
 # ----------------------------------------------------------------------------------- Figure 1
@@ -626,11 +731,14 @@ def main(argv: list[str] | None = None) -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("what", choices=["table2", "table4", "figure1"])
-    ap.add_argument("--scale", default=os.environ.get("SCALE", "smoke"), choices=["smoke", "full"])
+    ap.add_argument("--scale", default=os.environ.get("SCALE", "smoke"), choices=list(SCALES))
     ap.add_argument("--out", default="results")
     ap.add_argument("--work", default=None)
     ap.add_argument("--device", default="auto")
     a = ap.parse_args(argv)
+    from enhance.threads import set_threads
+
+    set_threads(None)  # the idle cores (enhance/threads.py)
     if a.what == "table2":
         table2(a.scale, a.out, a.work, a.device)
     elif a.what == "table4":

@@ -29,6 +29,7 @@ import torch
 
 from enhance.tasks import base as tbase
 from enhance.tasks import lane as tlane
+from enhance.threads import set_threads
 
 TASKS = ("depth", "lane", "detection")
 
@@ -149,8 +150,7 @@ def pretrain_task_cmd(
     """Train a reference task network on the CLEAN images of SHARDS."""
     from enhance.taskdriven import evaluate_task, pretrain_task
 
-    if threads:
-        torch.set_num_threads(threads)
+    set_threads(threads)
     torch.manual_seed(seed)
     task = tbase.build_task(task_name, **_kwargs(task_kwargs))
     ctx = _context(task_name, boxes, boxes_image_size)
@@ -250,8 +250,7 @@ def eval_task_cmd(
     """Task metrics on the test split for bad-weather / clean input and for each enhancer."""
     from enhance.taskdriven import evaluate_task, load_enhancer
 
-    if threads:
-        torch.set_num_threads(threads)
+    set_threads(threads)
     task = tbase.load_task(task_checkpoint, task_name, **_kwargs(task_kwargs))
     data = Path(data)
     if (data / "manifest.json").is_file():

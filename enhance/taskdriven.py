@@ -174,7 +174,7 @@ def load_enhancer(path: str | os.PathLike, device="cpu") -> tuple[nn.Module, str
     Accepted: the training harness's format ({"model_name", "model_kwargs" (JSON), "model":
     state dict}) or {"model": registry name, "state_dict": ..., optional "model_kwargs"}.
     """
-    from enhance.models import build
+    from enhance.models import build, stored_kwargs
 
     ck = read_checkpoint(path)
     if not isinstance(ck, dict):
@@ -187,7 +187,7 @@ def load_enhancer(path: str | os.PathLike, device="cpu") -> tuple[nn.Module, str
         raise ValueError(
             f"{path}: expected {{'model_name', 'model'}} or {{'model', 'state_dict'}} entries"
         )
-    kw = json.loads(kw) if isinstance(kw, str) else dict(kw or {})
+    kw = stored_kwargs(name, json.loads(kw) if isinstance(kw, str) else dict(kw or {}))
     model = build(name, **kw)
     model.load_state_dict(sd)
     return model.to(device).eval(), name
@@ -461,7 +461,7 @@ def train_task_driven(cfg, opts: TaskOptions, resume: bool = False) -> dict:
     from enhance import train as T
     from enhance.data import batches_per_epoch
     from enhance.losses import get_loss, resolve_loss
-    from enhance.models import build
+    from enhance.models import build, pin_kwargs, stored_kwargs
     from enhance.tasks.base import TaskShardDataset, load_task
 
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
@@ -506,6 +506,8 @@ def train_task_driven(cfg, opts: TaskOptions, resume: bool = False) -> dict:
     task = load_task(opts.task_checkpoint, opts.task, **opts.task_kwargs)
     ctx = task_context(opts)
     torch.manual_seed(cfg.seed)
+    fill = stored_kwargs if ckpt is not None else pin_kwargs
+    cfg = dataclasses.replace(cfg, model_kwargs=fill(cfg.model, cfg.model_kwargs))
     model = build(cfg.model, **cfg.model_kwargs)
     if opts.init and ckpt is None:
         _init_weights(model, opts.init, cfg.model)

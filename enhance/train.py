@@ -91,7 +91,7 @@ from enhance.data import (
     train_loader,
 )
 from enhance.losses import get_loss, resolve_loss
-from enhance.models import build
+from enhance.models import build, pin_kwargs, stored_kwargs
 
 CKPT_FORMAT = "enhance-checkpoint-1"
 AMP_MODES = ("none", "bf16", "fp16")
@@ -329,7 +329,8 @@ def model_from_checkpoint(
 ) -> tuple[nn.Module, dict]:
     """(model in eval mode on ``device``, checkpoint dict)."""
     ckpt = load_checkpoint(path)
-    model = build(ckpt["model_name"], **json.loads(ckpt["model_kwargs"]))
+    name = ckpt["model_name"]
+    model = build(name, **stored_kwargs(name, json.loads(ckpt["model_kwargs"])))
     model.load_state_dict(ckpt["model"])
     return model.to(device).eval(), ckpt
 
@@ -819,11 +820,14 @@ def _train(cfg: TrainConfig, resume: bool, ctx: DistContext, device: torch.devic
         for name in RESUME_OVERRIDES:
             setattr(stored, name, getattr(cfg, name))
         stored.out = cfg.out
+        stored.model_kwargs = stored_kwargs(stored.model, stored.model_kwargs)
         cfg = stored
     elif last_path.exists() or previous_path(last_path).exists():
         raise FileExistsError(
             f"{run_dir} already holds a run (last.pt); pass --resume or choose another --out"
         )
+    else:
+        cfg = dataclasses.replace(cfg, model_kwargs=pin_kwargs(cfg.model, cfg.model_kwargs))
     if ctx.distributed and cfg.batch_size % ctx.world:
         raise ValueError(
             f"--batch-size {cfg.batch_size} is the global batch and must be a multiple of the "

@@ -41,25 +41,7 @@ TINY_ARGS += ["--model-arg", "growth=[8,16]"]
 LOSS_RTOL = 1e-4
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory):
-    """4 + 4 demo frames at 64 x 32 in shards of 4 (16 train pairs: 4 batches of 4)."""
-    from weathergen.pipeline import SynthConfig, run
-
-    out = tmp_path_factory.mktemp("ddp_shards")
-    cfg = SynthConfig(
-        dataset="demo", size=(64, 32), shard_size=4, limit=4, dataset_options={"n_frames": 4}
-    )
-    run(cfg, out, progress=False)
-    return out
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _cfg(shards, out, **kw) -> TrainConfig:

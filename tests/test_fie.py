@@ -18,27 +18,7 @@ from enhance.taskdriven import (
 )
 from enhance.tasks import TaskShardDataset, build_task, collate
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One intra-op thread: on a shared 2-core machine two OpenMP threads run these small
-    convolutions ~10x slower (spin-waiting); restored afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory):
-    from weathergen.pipeline import SynthConfig, run
-
-    d = tmp_path_factory.mktemp("demo_shards_fie")
-    cfg = SynthConfig(
-        dataset="demo", size=(64, 32), shard_size=4, limit=4, dataset_options={"n_frames": 4}
-    )
-    run(cfg, d, progress=False)
-    return d
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_fie_projection_fixed_across_steps_and_checkpoints():
@@ -118,7 +98,12 @@ def test_gradients_reach_enhancer_and_fie_not_task(shards):
     ids = {id(p) for p in obj.trainable_parameters()}
     assert ids == {id(p) for p in enh.parameters()} | {id(p) for p in obj.fie.parameters()}
     assert not ids & {id(p) for p in task.network.parameters()}
-    # the task-loss gradient alone reaches the enhancer through the frozen task net
+    # the task-loss gradient alone reaches the enhancer through the frozen task net: its zero-
+    # initialised output conv at once, the layers behind it once that conv is non-zero
+    enh.zero_grad()
+    obj(batch)["task"].backward()
+    assert enh.stage.head.weight.grad.abs().sum() > 0
+    torch.nn.init.normal_(enh.stage.head.weight, std=0.05)
     enh.zero_grad()
     obj(batch)["task"].backward()
     assert enh.stage.conv1[0].weight.grad.abs().sum() > 0

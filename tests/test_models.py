@@ -162,3 +162,20 @@ def test_official_state_dict_keys():
         "outframe2.0.bias",
         "output.0.weight",
     } <= set(build("deraindrop").state_dict())
+
+
+def test_ours_checkpoints_pin_their_output_form():
+    """New checkpoints store the keywords that define ours' function, so a later change of
+    defaults cannot change what they load as; one saved before that (no ``dw_relu``) loads with
+    the defaults it was trained with."""
+    from enhance.models import pin_kwargs, stored_kwargs
+
+    pinned = pin_kwargs("ours33", {"stages": 2})
+    assert pinned == {"stages": 2, "residual": "previous", "head_scale": 0.1, "dw_relu": False}
+    assert stored_kwargs("ours33", pinned) == pinned
+    legacy = stored_kwargs("ours71", {"residual": True})
+    assert legacy == {"residual": "input", "head_scale": 1.0, "dw_relu": True}
+    assert stored_kwargs("ours71", {}) == {"residual": "none", "head_scale": 1.0, "dw_relu": True}
+    assert pin_kwargs("prenet", {"iterations": 2}) == {"iterations": 2}
+    net = build("ours33", **legacy, n_layers=[4, 2], growth=[8, 16])
+    assert net.residual == "input" and net.stage.head_scale == 1.0

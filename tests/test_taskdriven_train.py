@@ -18,24 +18,7 @@ from enhance.tasks import build_task, load_task, save_task
 TINY = ["--model-arg", "stages=1", "--model-arg", "n_layers=[4,2]", "--model-arg", "growth=[8,16]"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory):
-    from weathergen.pipeline import SynthConfig, run
-
-    d = tmp_path_factory.mktemp("demo_shards_td")
-    cfg = SynthConfig(
-        dataset="demo", size=(64, 32), shard_size=4, limit=4, dataset_options={"n_frames": 4}
-    )
-    run(cfg, d, progress=False)
-    return d
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -34,27 +34,7 @@ from enhance.tasks.detection import (
     nms,
 )
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One intra-op thread: on a shared 2-core machine two OpenMP threads run these small
-    convolutions ~10x slower (spin-waiting); restored afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory):
-    from weathergen.pipeline import SynthConfig, run
-
-    d = tmp_path_factory.mktemp("demo_shards")
-    cfg = SynthConfig(
-        dataset="demo", size=(64, 32), shard_size=4, limit=4, dataset_options={"n_frames": 4}
-    )
-    run(cfg, d, progress=False)
-    return d
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_registry():

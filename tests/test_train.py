@@ -18,6 +18,8 @@ from enhance.train import NonFiniteLoss, TrainConfig, load_checkpoint, lr_at, tr
 # a small ours33 (one recursive stage, two short HBlocks) keeps CPU steps ~0.1 s
 TINY = {"stages": 1, "n_layers": [4, 2], "growth": [8, 16]}
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 
 @pytest.fixture(scope="module")
 def demo_shards(tmp_path_factory):
@@ -146,3 +148,27 @@ def test_nan_loss_stops_with_message(demo_shards, tmp_path, monkeypatch):
     with pytest.raises(NonFiniteLoss, match=r"loss became nan at step 1 .*--lr"):
         train(_cfg(demo_shards, tmp_path / "nan", max_steps=3))
     assert not (tmp_path / "nan" / "last.pt").exists()
+
+
+def _scores(shards, run_dir) -> tuple[dict, dict]:
+    from enhance.evaluate import evaluate_checkpoint
+
+    doc = evaluate_checkpoint(shards, run_dir / "last.pt", progress=False, limit=8)
+    res = doc["results"][0]
+    return res["model"], res["identity"]
+
+
+def test_trained_ours_enhances_its_input(demo_shards, tmp_path):
+    """The default ours net (a correction per stage from a zero-initialised head) starts as the
+    identity, so a short run at the paper's lr (1e-4) must end at or above the bad-weather input
+    on the held-out test frames (PSNR and SSIM), BatchNorm in eval mode with moved statistics.
+    Table 1 read strictly (Conv11 emits the image from PyTorch's default init) scores far below
+    the input after the same steps: the fault the default fixes, and proof this can fail."""
+    kw = dict(model_kwargs={**TINY, "stages": 2}, lr=1e-4, max_steps=24, crop=32)
+    train(_cfg(demo_shards, tmp_path / "ours", **kw))
+    model, identity = _scores(demo_shards, tmp_path / "ours")
+    assert model["psnr"] > identity["psnr"] and model["ssim"] >= identity["ssim"], (model, identity)
+    kw["model_kwargs"] = {**kw["model_kwargs"], "residual": False}
+    train(_cfg(demo_shards, tmp_path / "strict", **kw))
+    strict, _ = _scores(demo_shards, tmp_path / "strict")
+    assert strict["psnr"] < identity["psnr"] - 3, (strict, identity)

@@ -26,8 +26,17 @@ Maps no later layer reads are freed during the forward (HarDNet's low-memory poi
 Chosen reading (the defaults): the one closest to Table 4 that keeps 71 / 33 layers.
 
 * Each harmonic layer is HarDNet's depthwise-separable CombConv: 1x1 conv (cin -> w) + BN + ReLU,
-  then a depthwise 3x3 conv + BN + ReLU.  (HarDNet's depthwise layer has no ReLU; the paper puts
-  BN + ReLU after every conv.  ReLU changes neither parameters nor MACs.)
+  then a depthwise 3x3 conv + BN, without a ReLU as in HarDNet (``dw_relu=True`` adds one: the
+  paper puts BN + ReLU after every conv; a ReLU changes neither parameters nor MACs).  Why not
+  the paper's ReLU there: every ReLU followed by a BatchNorm multiplies the relative size of a
+  perturbation by about sqrt(pi / (pi - 1)) = 1.21 (the BN removes the ReLU output's mean, Yang
+  et al. 2019, "A mean field theory of batch normalization"), and a 16-layer HBlock chains 32 of
+  them with two ReLUs per layer, so ours71's output reacted to its early layers, and to float32
+  rounding, ~1e6-1e7 times more strongly than to its input: Adam's steps of ~lr per weight then
+  move the output erratically.  Measured (ours71, 512 x 256 demo shards, 8 x 64^2 crops, Adam
+  1e-4, bf16, 60 steps; PSNR / SSIM on 4 held-out frames, input 14.51 / 0.834): with the
+  depthwise ReLU 14.99 / 0.836 and a float32-vs-float64 output difference of 2.9e-2; without it
+  17.97 / 0.847 and 5.2e-3.
 * The block output is the last layer alone at its harmonic width (58, 104, 132, 132, 102 for
   ours71; 58, 104, 64 for ours33), so Conv2/4/... read 32 + that width, not the 64 of Table 1.
 
@@ -60,14 +69,46 @@ alternatives are keyword arguments: ``last_width=32`` (Table 1's 64-ch concat), 
 ``block_output="odd_last"``, ``layer="conv3x3"``.
 
 Table 4 counts one stage (the three stages cost 3x); ``paper_cost_kwargs`` tells ``enhance.cost``.
+
+Output parametrisation (``residual``, ``head_scale``; no layer is added, so parameters and MACs
+are unchanged).
+
+* ``residual="previous"`` (the default; ``True`` also means it): every stage predicts a correction
+  to its own input estimate, x^t = x^{t-1} + s Conv11(h) with s = ``head_scale`` = 0.1, and
+  Conv11's weight and bias start at zero, so the untrained network is exactly the identity
+  (x^3 = the bad image) and training starts from the input's score.
+* ``residual="input"``: PReNet's form, x^t = bad + s Conv11(h) (also zero-initialised).
+* ``residual="none"`` (``False``): Table 1 read strictly, x^t = Conv11(h) with PyTorch's default
+  init (``head_scale`` is not applied).
+
+Why the default is not the strict reading.  Every Conv11 input channel is a BatchNorm + ReLU map
+(unit scale by construction), so at PyTorch's default init Conv11 emits noise of std ~0.5 on
+images in [0, 1] (measured: every stage's output std 0.50-0.53 at crop 64), i.e. a Charbonnier
+loss of ~0.48 against the identity's ~0.15.  Adam moves each weight by about ``lr`` = 1e-4 per
+step and Conv11's weights are ~0.03, so removing that noise takes hundreds of steps, while the
+recursion feeds it to the next stage; the loss stayed at 0.44-0.51 for 150 steps.  With the
+correction form and a zero head the first step already starts at the identity's loss.
+
+Why ``head_scale`` = 0.1.  For the same reason the other way round: Adam moves each of Conv11's
+32 x 9 weights per output channel by ~``lr`` per step whatever the gradient's size, so one step
+can move the output by up to lr x 288 x |h| ~ 0.03 (8 of 255 levels) in a structured pattern,
+three times over through the recursion.  Scaling the correction by 0.1 (the same as a 10x smaller
+lr for Conv11 alone, like LayerScale's small residual gain) keeps each step near one level.
+Measured on 512 x 256 demo shards (ours33, 64 x 64 crops, batch 8, Adam 1e-4, bf16), PSNR / SSIM on
+4 held-out full frames after 120 steps, input 14.51 / 0.834: "previous" 18.25 / 0.828 with
+s = 0.1 against 17.10 / 0.64 (another frame set, same trend) with s = 1, whose outputs showed
+colour casts and speckle; "input" 16.62 / 0.810 with s = 0.1 at lr 3e-4.  The recursion and
+the 6-channel stage input of Table 1 are kept.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from functools import partial
 from types import MappingProxyType
 
 import torch
+import torch.utils.checkpoint
 from torch import Tensor, nn
 
 from .common import EnhanceOutput
@@ -92,21 +133,84 @@ def harmonic_width(layer: int, growth: int, grmul: float = 1.6) -> int:
     return int(int(w + 1) / 2) * 2
 
 
-def conv_bn_relu(cin: int, cout: int, kernel: int = 3, groups: int = 1) -> nn.Sequential:
-    return nn.Sequential(
+def apply_to_parts(module: nn.Module, parts: list[Tensor]) -> Tensor:
+    """``module(torch.cat(parts, 1))``; a module marked ``takes_parts`` (``enhance.fuse``'s
+    concat-free inference layers) gets the list itself."""
+    if getattr(module, "takes_parts", False):
+        return module(parts)
+    return module(parts[0] if len(parts) == 1 else torch.cat(parts, 1))
+
+
+def checkpoint_segment(fn, x: Tensor, bns: list[nn.BatchNorm2d]) -> Tensor:
+    """``fn(x)`` under activation checkpointing (non-reentrant): its activations are freed and
+    recomputed in backward.  The recomputation runs ``bns`` with momentum 0 and restores their
+    ``num_batches_tracked``, so BatchNorm running statistics are updated once per step, exactly
+    as without checkpointing (momentum 0 leaves them bit-identical: r (1 - 0) + 0 s = r)."""
+    calls = [0]
+
+    def run(inp: Tensor) -> Tensor:
+        calls[0] += 1
+        if calls[0] == 1:
+            return fn(inp)
+        saved = [(bn, bn.momentum, bn.num_batches_tracked.clone()) for bn in bns]
+        for bn in bns:
+            bn.momentum = 0.0
+        try:
+            return fn(inp)
+        finally:
+            for bn, momentum, tracked in saved:
+                bn.momentum = momentum
+                bn.num_batches_tracked.copy_(tracked)
+
+    return torch.utils.checkpoint.checkpoint(run, x, use_reentrant=False)
+
+
+class _DenseGrad(torch.autograd.Function):
+    """Identity whose backward hands on a dense gradient in the input's memory format."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        ctx.channels_last = x.is_contiguous(memory_format=torch.channels_last)
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        fmt = torch.channels_last if ctx.channels_last else torch.contiguous_format
+        return grad.contiguous(memory_format=fmt)
+
+
+class BatchNorm2dDenseGrad(nn.BatchNorm2d):
+    """BatchNorm2d whose output gradient is made dense before its backward.  Without a ReLU after
+    it, the gradient reaching a BatchNorm is a channel slice of a concat's gradient (strided in
+    channels_last), which sends ``native_batch_norm_backward`` down a ~4x slower path (measured:
+    6.4 ms against 1.4 ms per call, ours33 training 2.27 against 1.84 s/step).  Same numbers;
+    in eval mode, or without autograd, it is plain BatchNorm2d."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = super().forward(x)
+        return _DenseGrad.apply(y) if self.training and y.requires_grad else y
+
+
+def conv_bn_relu(
+    cin: int, cout: int, kernel: int = 3, groups: int = 1, relu: bool = True
+) -> nn.Sequential:
+    """Bias-free conv, BatchNorm, ReLU (``relu=False``: no ReLU)."""
+    layers = [
         nn.Conv2d(cin, cout, kernel, padding=kernel // 2, groups=groups, bias=False),
-        nn.BatchNorm2d(cout),
-        nn.ReLU(inplace=True),
-    )
+        nn.BatchNorm2d(cout) if relu else BatchNorm2dDenseGrad(cout),
+    ]
+    return nn.Sequential(*layers, nn.ReLU(inplace=True)) if relu else nn.Sequential(*layers)
 
 
 class HarmonicLayer(nn.Sequential):
-    """One HBlock layer: 'dwsep' = 1x1 conv-BN-ReLU + depthwise 3x3 conv-BN-ReLU;
+    """One HBlock layer: 'dwsep' = 1x1 conv-BN-ReLU + depthwise 3x3 conv-BN[-ReLU] (``dw_relu``);
     'conv3x3' = a single 3x3 conv-BN-ReLU."""
 
-    def __init__(self, cin: int, cout: int, layer: str = "dwsep"):
+    def __init__(self, cin: int, cout: int, layer: str = "dwsep", dw_relu: bool = False):
         if layer == "dwsep":
-            super().__init__(conv_bn_relu(cin, cout, 1), conv_bn_relu(cout, cout, 3, groups=cout))
+            super().__init__(
+                conv_bn_relu(cin, cout, 1), conv_bn_relu(cout, cout, 3, groups=cout, relu=dw_relu)
+            )
         elif layer == "conv3x3":
             super().__init__(conv_bn_relu(cin, cout, 3))
         else:
@@ -132,6 +236,7 @@ class HBlock(nn.Module):
         block_output: str = "last",
         last_width: int | None = None,
         transition: bool = False,
+        dw_relu: bool = False,
     ):
         super().__init__()
         if block_output not in ("last", "odd_last"):
@@ -142,7 +247,7 @@ class HBlock(nn.Module):
             widths[-1] = last_width
         self.widths = widths
         self.layers = nn.ModuleList(
-            HarmonicLayer(sum(widths[j] for j in self.links[i]), widths[i], layer)
+            HarmonicLayer(sum(widths[j] for j in self.links[i]), widths[i], layer, dw_relu)
             for i in range(1, n_layers + 1)
         )
         if block_output == "last":
@@ -163,8 +268,7 @@ class HBlock(nn.Module):
         n = len(self.layers)
         feats: list[Tensor | None] = [x] + [None] * n
         for i, layer in enumerate(self.layers, start=1):
-            ins = [feats[j] for j in self.links[i]]
-            feats[i] = layer(ins[0] if len(ins) == 1 else torch.cat(ins, 1))
+            feats[i] = apply_to_parts(layer, [feats[j] for j in self.links[i]])
             for j in self.links[i]:
                 if self._last_use[j] == i and j not in self.keep:
                     feats[j] = None
@@ -175,9 +279,21 @@ class HBlock(nn.Module):
         )
         return out if self.transition is None else self.transition(out)
 
+    def concat_sites(self) -> Iterator[tuple[nn.Module, str, list[int], nn.Module | None]]:
+        """(parent, name, part channels, receiver) for each layer reading a channel concat:
+        ``parent.<name>`` is the conv-BN-ReLU that reads it, ``receiver`` gets the parts (None:
+        ``parent.<name>`` itself)."""
+        for i, layer in enumerate(self.layers, start=1):
+            yield layer, "0", [self.widths[j] for j in self.links[i]], layer
+
 
 class EnhanceStage(nn.Module):
-    """One recursive stage of Table 1: 6 ch -> 3 ch; returns (output, f_en_last)."""
+    """One recursive stage of Table 1: 6 ch -> 3 ch; returns (output, f_en_last).
+
+    zero_head: start Conv11 (the 3-ch output conv) at zero weight and bias.
+    head_scale: multiply Conv11's output by this (see the module docstring).
+    grad_checkpoint: in training, keep only each block's input and recompute the block (HBlock,
+        its fuse conv and the following 3x3) during backward (``checkpoint_segment``)."""
 
     def __init__(
         self,
@@ -186,12 +302,15 @@ class EnhanceStage(nn.Module):
         channels: int = 32,
         in_channels: int = 6,
         out_channels: int = 3,
+        zero_head: bool = False,
+        head_scale: float = 1.0,
+        grad_checkpoint: bool = False,
         **block_kw,
     ):
         super().__init__()
         if len(n_layers) != len(growth):
             raise ValueError("n_layers and growth must have the same length")
-        c = channels
+        c = self.channels = channels
         self.conv1 = conv_bn_relu(in_channels, c, 3)
         self.blocks = nn.ModuleList(
             HBlock(c, n, k, **block_kw) for n, k in zip(n_layers, growth, strict=True)
@@ -199,14 +318,37 @@ class EnhanceStage(nn.Module):
         self.fuse = nn.ModuleList(conv_bn_relu(c + b.out_channels, c, 1) for b in self.blocks)
         self.mids = nn.ModuleList(conv_bn_relu(c, c, 3) for _ in range(len(self.blocks) - 1))
         self.head = nn.Conv2d(c, out_channels, 3, padding=1)
+        if zero_head:
+            nn.init.zeros_(self.head.weight)
+            nn.init.zeros_(self.head.bias)
+        self.grad_checkpoint = grad_checkpoint
+        self.head_scale = head_scale
+        self._block_bns = [
+            [m for part in parts for m in part.modules() if isinstance(m, nn.BatchNorm2d)]
+            for parts in zip(
+                self.blocks, self.fuse, [*self.mids, nn.Identity()][: len(self.blocks)], strict=True
+            )
+        ]
+
+    def _block_step(self, i: int, h: Tensor) -> Tensor:
+        h = h + apply_to_parts(self.fuse[i], [h, self.blocks[i](h)])
+        return self.mids[i](h) if i < len(self.mids) else h
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         h = self.conv1(x)
+        for i in range(len(self.blocks)):
+            if self.grad_checkpoint and torch.is_grad_enabled() and self.training:
+                h = checkpoint_segment(partial(self._block_step, i), h, self._block_bns[i])
+            else:
+                h = self._block_step(i, h)
+        y = self.head(h)
+        return (y if self.head_scale == 1.0 else y * self.head_scale), h
+
+    def concat_sites(self) -> Iterator[tuple[nn.Module, str, list[int], nn.Module | None]]:
+        """See ``HBlock.concat_sites``; here also each block's 1x1 fuse conv (reads [h, block])."""
         for i, block in enumerate(self.blocks):
-            h = h + self.fuse[i](torch.cat((h, block(h)), 1))
-            if i < len(self.mids):
-                h = self.mids[i](h)
-        return self.head(h), h
+            yield from block.concat_sites()
+            yield self.fuse, str(i), [self.channels, block.out_channels], None
 
 
 class OursNet(nn.Module):
@@ -214,8 +356,13 @@ class OursNet(nn.Module):
 
     ``forward_features(x)`` returns ``EnhanceOutput(image, stage_outputs, features)``, ``features``
     being f_en_last of the final stage.  ``stages`` overrides the number of recursive stages (the
-    weights are shared, so any count works; Table 4's cost uses 1).  ``residual=True`` adds the bad
-    image to each stage output (PReNet does; Table 1 does not, so it is off by default).
+    weights are shared, so any count works; Table 4's cost uses 1).  ``residual="previous"``
+    (default, = True): each stage outputs its input estimate plus ``head_scale`` x a correction
+    from a zero-initialised Conv11, so the untrained net is the identity; "input": the
+    correction is added to the bad image (PReNet's form); "none" (= False): Table 1's strict
+    reading (Conv11 emits the image).  See the module docstring for why.
+    ``grad_checkpoint=True`` trades ~1/3 more compute per training step for keeping only block
+    inputs (``EnhanceStage``); outputs, gradients and BatchNorm statistics are unchanged.
     """
 
     paper_cost_kwargs = MappingProxyType({"stages": 1})  # read-only
@@ -231,11 +378,17 @@ class OursNet(nn.Module):
         block_output: str = "last",
         last_width: int | None = None,
         transition: bool = False,
-        residual: bool = False,
+        residual: bool | str = True,
+        head_scale: float = 0.1,
+        grad_checkpoint: bool = False,
+        dw_relu: bool = False,
     ):
         super().__init__()
         self.stages = stages
-        self.residual = residual
+        modes = {True: "previous", False: "none", **{m: m for m in ("input", "previous", "none")}}
+        if residual not in modes:
+            raise ValueError(f"residual must be one of input, previous, none; got {residual!r}")
+        self.residual = modes[residual]
         self.stage = EnhanceStage(
             n_layers,
             growth,
@@ -245,6 +398,10 @@ class OursNet(nn.Module):
             block_output=block_output,
             last_width=last_width,
             transition=transition,
+            dw_relu=dw_relu,
+            zero_head=self.residual != "none",
+            head_scale=head_scale if self.residual != "none" else 1.0,
+            grad_checkpoint=grad_checkpoint,
         )
 
     def forward_features(self, bad: Tensor, stages: int | None = None) -> EnhanceOutput:
@@ -252,18 +409,49 @@ class OursNet(nn.Module):
         outs: list[Tensor] = []
         feat = bad
         for _ in range(self.stages if stages is None else stages):
-            x, feat = self.stage(torch.cat((bad, x), 1))
-            if self.residual:
-                x = x + bad
+            y, feat = self.stage(torch.cat((bad, x), 1))
+            x = {"input": bad, "previous": x, "none": 0}[self.residual] + y
             outs.append(x)
         return EnhanceOutput(outs[-1], outs, feat)
+
+    def concat_sites(self) -> Iterator[tuple[nn.Module, str, list[int], nn.Module | None]]:
+        """Where the network reads a channel concat (see ``HBlock.concat_sites``)."""
+        return self.stage.concat_sites()
 
     def forward(self, x: Tensor, return_all: bool = False, stages: int | None = None):
         out = self.forward_features(x, stages=stages)
         return out.stage_outputs if return_all else out.image
 
 
+# the keywords that set the network's function whose defaults changed: every new checkpoint stores
+# them (``pin_kwargs``); one without them was trained with the old defaults (``stored_kwargs``)
+FORM_DEFAULTS = MappingProxyType({"residual": "previous", "head_scale": 0.1, "dw_relu": False})
+LEGACY_FORM = MappingProxyType({"residual": "none", "head_scale": 1.0, "dw_relu": True})
+
+
+def pin_kwargs(kw: dict) -> dict:
+    """``kw`` with the current output-form defaults written out."""
+    return {**FORM_DEFAULTS, **kw}
+
+
+def stored_kwargs(kw: dict) -> dict:
+    """Keywords of a stored checkpoint; before the form was pinned, ``residual=True`` meant
+    adding the bad image (today's "input") and the other defaults were ``LEGACY_FORM``'s."""
+    if "dw_relu" in kw:
+        return kw
+    if kw.get("residual") is True:
+        kw["residual"] = "input"
+    return {**LEGACY_FORM, **kw}
+
+
+def _with_form_keywords(factory):
+    factory.pin_kwargs = pin_kwargs
+    factory.stored_kwargs = stored_kwargs
+    return factory
+
+
 @register("ours71")
+@_with_form_keywords
 def ours71(**kw) -> OursNet:
     """71-layer version: 5 HBlocks (8, 16, 16, 16, 4 layers; k = 14, 16, 20, 20, 40)."""
     kw.setdefault("n_layers", (8, 16, 16, 16, 4))
@@ -272,6 +460,7 @@ def ours71(**kw) -> OursNet:
 
 
 @register("ours33")
+@_with_form_keywords
 def ours33(**kw) -> OursNet:
     """33-layer version: 3 HBlocks (8, 16, 2 layers; k = 14, 16, 40)."""
     kw.setdefault("n_layers", (8, 16, 2))

@@ -45,3 +45,18 @@ def list_models() -> list[str]:
 
 def is_model(name: str) -> bool:
     return name in _REGISTRY
+
+
+def pin_kwargs(name: str, kwargs: dict) -> dict:
+    """``kwargs`` plus the model's defaults that define its function (what a new checkpoint
+    stores, so a later change of defaults cannot change what it loads as); models without such
+    defaults return ``kwargs`` unchanged."""
+    pin = getattr(_REGISTRY.get(name), "pin_kwargs", None)
+    return pin(dict(kwargs)) if pin else dict(kwargs)
+
+
+def stored_kwargs(name: str, kwargs: dict) -> dict:
+    """The constructor keywords of a stored checkpoint's ``model_kwargs`` (a checkpoint written
+    before ``pin_kwargs`` gets the defaults it was trained with)."""
+    restore = getattr(_REGISTRY.get(name), "stored_kwargs", None)
+    return restore(dict(kwargs)) if restore else dict(kwargs)

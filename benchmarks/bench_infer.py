@@ -1,0 +1,335 @@
+"""Inference and training speed and memory of the five enhancers, beside this machine's GEMM rate.
+
+One run measures, in this order and on the same machine: the bf16 and fp32 GEMM rates (a
+4096^3 ``torch.matmul``), then for every model inference at 1024 x 512 (batch 1; the eager
+eval-mode model and its ``enhance.fuse.deploy`` form: BatchNorm folded, activations fused, no
+channel concats; optionally tiled), then a training step at ``--crop`` x ``--crop`` x
+``--batch`` (each model's own loss, Adam; ours with and without activation checkpointing).
+Achieved GFLOP/s = 2 x MACs / seconds, MACs of the whole forward (every recursive stage, thop
+convention) and 3 x that for a training step (forward + two backward GEMMs).  The targets of the
+enhancer issue are checked in the same run and printed as a table.
+
+Every measurement runs in its own subprocess so its peak memory is its own: on CPU the rise of
+the process's maximum resident set size over the measured work (activations and workspace; the
+weights and the interpreter are in the baseline); on CUDA ``torch.cuda.max_memory_allocated``.
+channels_last throughout; one warm-up, then the mean of ``--steps`` timed runs.  Threads: 1 by
+default (``--threads``): on a shared 2-core machine two spin-waiting OpenMP threads can be many
+times slower than one.
+
+    .venv/bin/python benchmarks/bench_infer.py                     # ~6-10 min on a 2-core CPU
+    .venv/bin/python benchmarks/bench_infer.py --models ours71,prenet --no-train
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+from common import device_name, fmt, has_cuda, rss_mb
+
+MODELS = ("ours71", "ours33", "prenet", "rescan", "deraindrop")
+OURS = ("ours71", "ours33")
+
+
+def _sync(dev) -> None:
+    import torch
+
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def _gemm(ns) -> dict:
+    import torch
+
+    dev = torch.device(ns.device)
+    n = 4096 if dev.type == "cuda" else 2048
+    out = {}
+    for name, dt in (("bf16", torch.bfloat16), ("fp32", torch.float32)):
+        a = torch.randn(n, n, device=dev, dtype=dt)
+        b = torch.randn(n, n, device=dev, dtype=dt)
+        torch.matmul(a, b)
+        _sync(dev)
+        reps = 3
+        t = time.perf_counter()
+        for _ in range(reps):
+            torch.matmul(a, b)
+        _sync(dev)
+        out[f"gemm_{name}_gflops"] = 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
+    out["gemm_n"] = n
+    return out
+
+
+def _timed(fn, steps: int, dev) -> float:
+    """Seconds per call of ``fn`` over ``steps`` calls after one warm-up (which counts towards
+    the memory peak: CUDA's peak counter is reset first)."""
+    import torch
+
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    fn()
+    _sync(dev)
+    t = time.perf_counter()
+    for _ in range(steps):
+        fn()
+    _sync(dev)
+    return (time.perf_counter() - t) / steps
+
+
+def _peak(dev, base: float) -> float:
+    import torch
+
+    if dev.type == "cuda":
+        return torch.cuda.max_memory_allocated() / 2**20
+    return rss_mb() - base
+
+
+def child(ns) -> dict:
+    import torch
+
+    from enhance.cost import count_cost
+    from enhance.models import build
+
+    torch.set_num_threads(ns.threads)
+    if ns.mode == "gemm":
+        return _gemm(ns)
+    dev = torch.device(ns.device)
+    torch.manual_seed(0)
+    kw = {"grad_checkpoint": True} if ns.grad_checkpoint else {}
+    model = build(ns.model, **kw).to(dev, memory_format=torch.channels_last)
+    if ns.model in OURS:  # the untrained ours nets are the identity (zero head): make it work
+        torch.nn.init.normal_(model.stage.head.weight, std=0.01)
+    amp = dict(device_type=dev.type, dtype=torch.bfloat16, enabled=ns.precision == "bf16")
+    out = {"model": ns.model, "mode": ns.mode, "precision": ns.precision}
+    if ns.mode == "train":
+        from enhance.losses import get_loss, resolve_loss
+
+        c = ns.crop
+        out["gmacs"] = count_cost(model, (c, c), paper_convention=False)["macs"] * ns.batch / 1e9
+        model.train()
+        opt = torch.optim.Adam(model.parameters(), 1e-4)
+        loss_fn = get_loss(resolve_loss("auto", ns.model))
+        x = torch.rand(ns.batch, 3, c, c, device=dev).contiguous(memory_format=torch.channels_last)
+        y = torch.rand_like(x)
+
+        def step():
+            with torch.autocast(**amp):
+                o = model.forward_features(x)
+            loss, _ = loss_fn(o, x, y)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+
+        base = rss_mb()
+        dt = _timed(step, ns.steps, dev)  # the warm-up's optimizer state is part of the peak
+        out.update(step_s=dt, samples_per_s=ns.batch / dt, gflops=3 * 2 * out["gmacs"] / dt)
+    else:
+        from enhance.fuse import deploy
+        from enhance.infer import TorchRunner, enhance_image
+
+        w, h = ns.size
+        out["gmacs"] = count_cost(model, (w, h), paper_convention=False)["macs"] / 1e9
+        model.eval()
+        net = deploy(model) if ns.form == "deploy" else model
+        runner = TorchRunner(
+            model, dev, "bf16" if ns.precision == "bf16" else "none", ns.form == "deploy"
+        )
+        out["form"] = ns.form
+        out["tile"] = ns.tile
+        x = torch.rand(1, 3, h, w, device=dev).contiguous(memory_format=torch.channels_last)
+        img = x[0].permute(1, 2, 0).cpu().numpy()
+
+        def fwd():
+            if ns.tile:  # the runner inside fuses the model itself
+                return enhance_image(runner, img, tile=ns.tile, overlap=ns.overlap)
+            with torch.no_grad(), torch.autocast(**amp):
+                return net(x)
+
+        base = rss_mb()
+        dt = _timed(fwd, ns.steps, dev)
+        out.update(latency_s=dt, gflops=2 * out["gmacs"] / dt)
+        if ns.form == "deploy" and not ns.tile:
+            with torch.no_grad(), torch.autocast(**amp):
+                ref = model(x).float()
+                got = net(x).float()
+            out["max_abs_diff_vs_eager"] = float((got - ref).abs().max())
+    out["peak_mb"] = _peak(dev, base)
+    return out
+
+
+def run_child(ns, **kw) -> dict:
+    cmd = [sys.executable, os.path.abspath(__file__), "--child"]
+    for k, v in kw.items():
+        if v is True:
+            cmd.append(f"--{k.replace('_', '-')}")
+        elif v is not False and v is not None:
+            cmd += [f"--{k.replace('_', '-')}", str(v)]
+    cmd += ["--device", ns.device, "--threads", str(ns.threads)]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        lines = res.stderr.strip().splitlines()
+        return {"error": lines[-1] if lines else f"exit {res.returncode}"}
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _ratio(a, b):
+    return a / b if a is not None and b else None
+
+
+def targets(rows: dict, gemm: dict) -> list[tuple[str, str, float | None, str]]:
+    """(measure, target, value, verdict) for the enhancer issue's targets."""
+
+    def get(m, key, field):
+        return rows.get(m, {}).get(key, {}).get(field)
+
+    best = "infer_deploy"
+    bf16 = gemm.get("gemm_bf16_gflops")
+    t71 = get("ours71", best, "latency_s")
+    t33 = get("ours33", best, "latency_s")
+    tpre_e, tpre_d = get("prenet", "infer_eager", "latency_s"), get("prenet", best, "latency_s")
+    tpre = min(v for v in (tpre_e, tpre_d) if v is not None) if (tpre_e or tpre_d) else None
+    m71, mpre = get("ours71", best, "peak_mb"), get("prenet", "infer_eager", "peak_mb")
+    g71 = get("ours71", "train_ckpt", "gflops") or get("ours71", "train", "gflops")
+    tm71 = get("ours71", "train_ckpt", "peak_mb")
+    tmpre = get("prenet", "train", "peak_mb")
+    out = [
+        ("ours71 latency / PReNet's (best form of each)", "<= 1", _ratio(t71, tpre)),
+        ("ours71 peak memory / PReNet's", "<= 0.5", _ratio(m71, mpre)),
+        ("ours33 latency / PReNet's", "<= 0.5", _ratio(t33, tpre)),
+        ("ours71 training GFLOP/s / bf16 GEMM GFLOP/s", ">= 0.25", _ratio(g71, bf16)),
+        ("ours71 training peak (checkpointed) / PReNet's", "<= 1", _ratio(tm71, tmpre)),
+    ]
+    res = []
+    for name, tgt, v in out:
+        op, lim = tgt.split()
+        ok = None if v is None else (v <= float(lim) if op == "<=" else v >= float(lim))
+        res.append((name, tgt, v, "-" if ok is None else ("met" if ok else "NOT met")))
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--mode", default="infer", help=argparse.SUPPRESS)
+    ap.add_argument("--model", default="ours71", help=argparse.SUPPRESS)
+    ap.add_argument("--form", default="eager", help=argparse.SUPPRESS)
+    ap.add_argument("--grad-checkpoint", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--models", default=",".join(MODELS))
+    ap.add_argument("--precision", default="bf16", help="bf16 (autocast) or fp32")
+    ap.add_argument("--size", default="1024x512", help="inference WIDTHxHEIGHT")
+    ap.add_argument("--tile", type=int, default=0, help="also time tiled deploy inference")
+    ap.add_argument("--overlap", type=int, default=64, help="tile halo (px)")
+    ap.add_argument("--crop", type=int, default=96, help="training crop (square)")
+    ap.add_argument("--batch", type=int, default=4, help="training batch")
+    ap.add_argument("--steps", type=int, default=2, help="timed runs after the warm-up")
+    ap.add_argument("--no-train", action="store_true", help="inference only")
+    ap.add_argument("--device", default="cuda" if has_cuda() else "cpu")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", default=None, help="also write the results here")
+    ap.add_argument("--md", default=None, help="also write the Markdown here")
+    ns = ap.parse_args()
+    ns.size = tuple(int(v) for v in str(ns.size).lower().split("x"))
+    if ns.child:
+        print(json.dumps(child(ns)))
+        return
+
+    import torch
+
+    t0 = time.perf_counter()
+    models = ns.models.split(",")
+    size = f"{ns.size[0]}x{ns.size[1]}"
+    gemm = run_child(ns, mode="gemm")
+    print(f"  gemm: {gemm}", file=sys.stderr, flush=True)
+    rows: dict[str, dict] = {m: {} for m in models}
+    common = dict(precision=ns.precision, steps=ns.steps)
+    for m in models:
+        plans = [("infer_eager", dict(mode="infer", form="eager", size=size))]
+        plans.append(("infer_deploy", dict(mode="infer", form="deploy", size=size)))
+        if ns.tile:
+            plans.append(
+                (
+                    "infer_tiled",
+                    dict(mode="infer", form="deploy", size=size, tile=ns.tile, overlap=ns.overlap),
+                )
+            )
+        if not ns.no_train:
+            plans.append(("train", dict(mode="train", crop=ns.crop, batch=ns.batch)))
+            if m in OURS:
+                plans.append(
+                    (
+                        "train_ckpt",
+                        dict(mode="train", crop=ns.crop, batch=ns.batch, grad_checkpoint=True),
+                    )
+                )
+        for key, kw in plans:
+            r = run_child(ns, model=m, **common, **kw)
+            rows[m][key] = r
+            print(f"  {m} {key}: {r}", file=sys.stderr, flush=True)
+
+    dev = device_name(ns.device)
+    lines = [
+        f"## bench_infer on {ns.device} ({dev}), torch {torch.__version__}, {ns.threads} thread(s)",
+        "",
+        f"GEMM ({gemm.get('gemm_n')}^3 matmul): bf16 {fmt(gemm.get('gemm_bf16_gflops'), '.0f')} "
+        f"GFLOP/s, fp32 {fmt(gemm.get('gemm_fp32_gflops'), '.0f')} GFLOP/s. Inference: 1 x 3 x "
+        f"{ns.size[1]} x {ns.size[0]}, {ns.precision}; training: {ns.batch} x {ns.crop} x "
+        f"{ns.crop}, {ns.precision}, each model's own loss. channels_last; GFLOP/s = 2 x MACs of "
+        "the whole forward (all stages) / s (x3 for a training step); peak = max-RSS rise "
+        f"(CPU). {ns.steps} timed runs after 1 warm-up.",
+        "",
+    ]
+    cols = [
+        ("infer_eager", "latency_s", "eager s", ".2f"),
+        ("infer_deploy", "latency_s", "deploy s", ".2f"),
+        ("infer_eager", "peak_mb", "eager peak MB", ".0f"),
+        ("infer_deploy", "peak_mb", "deploy peak MB", ".0f"),
+        ("infer_deploy", "gflops", "deploy GFLOP/s", ".1f"),
+        ("infer_deploy", "max_abs_diff_vs_eager", "deploy vs eager max diff", ".1e"),
+    ]
+    if ns.tile:
+        cols += [
+            ("infer_tiled", "latency_s", f"tiled {ns.tile} s", ".2f"),
+            ("infer_tiled", "peak_mb", f"tiled {ns.tile} peak MB", ".0f"),
+        ]
+    if not ns.no_train:
+        cols += [
+            ("train", "samples_per_s", "train samples/s", ".2f"),
+            ("train", "peak_mb", "train peak MB", ".0f"),
+            ("train", "gflops", "train GFLOP/s", ".1f"),
+            ("train_ckpt", "samples_per_s", "ckpt train samples/s", ".2f"),
+            ("train_ckpt", "peak_mb", "ckpt train peak MB", ".0f"),
+        ]
+    cols.append(("infer_eager", "gmacs", "GMACs (forward)", ".1f"))
+    lines.append("| model | " + " | ".join(c[2] for c in cols) + " |")
+    lines.append("|---|" + "---:|" * len(cols))
+    for m in models:
+        vals = [fmt(rows[m].get(k, {}).get(f), s) for k, f, _, s in cols]
+        lines.append(f"| {m} | " + " | ".join(vals) + " |")
+    lines += [
+        "",
+        "| target (enhancer issue) | required | measured | verdict |",
+        "|---|---|---:|---|",
+    ]
+    for name, tgt, v, verdict in targets(rows, gemm):
+        lines.append(f"| {name} | {tgt} | {fmt(v, '.2f')} | {verdict} |")
+    errors = [
+        f"- {m} {k}: {r['error']}" for m in models for k, r in rows[m].items() if "error" in r
+    ]
+    if errors:
+        lines += ["", "Errors:", *errors]
+    lines += ["", f"(total {time.perf_counter() - t0:.0f} s)"]
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if ns.md:
+        with open(ns.md, "w") as f:
+            f.write(text)
+    if ns.json:
+        with open(ns.json, "w") as f:
+            json.dump({"device": dev, "gemm": gemm, "rows": rows, "args": vars(ns)}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

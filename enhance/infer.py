@@ -1,0 +1,256 @@
+"""Inference helpers for real frames: padding, tiling, and torch / onnxruntime runners.
+
+Conventions: an image is float32 H x W x 3 RGB in [0, 1] (``enhance_image``); a network input is
+float32 N x 3 x H x W in [0, 1] with H, W multiples of ``MULTIPLE`` = 4 (deraindrop downsamples
+twice by 2; the other models accept any size, 4 is used for all).  Sizes are in pixels.
+
+Padding: bottom / right by reflection (edge replication where the frame is too small to
+reflect), cropped back after the network, so the output has the input's size.
+
+Tiling (``tile > 0``): the padded frame is cut into ``tile`` x ``tile`` cores (the last row /
+column of cores may be smaller); each core is run with a halo of ``overlap`` pixels on every side
+(clipped at the frame border) and only the core is kept (the halo is cropped, not blended).  Core
+and halo sizes are rounded up to multiples of 4, so every window starts on the 4-pixel grid of
+the whole frame and strided models see the same sampling phase as on the whole frame.  In eval
+mode (BatchNorm uses its running statistics, a per-pixel affine map) a window's output equals the
+whole-frame output wherever the window holds the whole receptive field, i.e. the result is the
+whole-frame one except for the truncation of receptive fields wider than the halo, at tile
+borders; with ``overlap`` >= the receptive-field radius the two agree to float rounding.  Peak
+memory is that of one window of (tile + 2 overlap)^2 pixels, plus the frame itself on the CPU.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+MULTIPLE = 4
+DEFAULT_OVERLAP = 32
+
+# N x 3 x h x w float32 CPU tensor in [0, 1] -> same shape, float32 CPU, not clamped
+Runner = Callable[[torch.Tensor], torch.Tensor]
+
+
+def round_up(n: int, multiple: int) -> int:
+    """Smallest multiple of ``multiple`` that is >= ``n``."""
+    return -(-n // multiple) * multiple
+
+
+def pad_to_multiple(x: torch.Tensor, multiple: int = MULTIPLE) -> tuple[torch.Tensor, int, int]:
+    """Pad N x C x H x W at the bottom / right to multiples of ``multiple``; also return H, W.
+
+    Reflection, or edge replication when a side is too short to reflect (H or W <= the pad)."""
+    h, w = x.shape[-2:]
+    ph, pw = round_up(h, multiple) - h, round_up(w, multiple) - w
+    if ph or pw:
+        mode = "reflect" if ph < h and pw < w else "replicate"
+        x = F.pad(x, (0, pw, 0, ph), mode=mode)
+    return x, h, w
+
+
+def tile_windows(length: int, tile: int, overlap: int) -> list[tuple[int, int, int, int]]:
+    """(core start, core end, window start, window end) along one axis of ``length`` pixels.
+
+    ``tile`` <= 0 or >= ``length``: one window covering everything.  The cores partition
+    [0, length); each window is its core widened by ``overlap`` on both sides, clipped."""
+    if tile <= 0 or tile >= length:
+        return [(0, length, 0, length)]
+    out = []
+    for c0 in range(0, length, tile):
+        c1 = min(c0 + tile, length)
+        out.append((c0, c1, max(0, c0 - overlap), min(length, c1 + overlap)))
+    return out
+
+
+def run_tiled(
+    runner: Runner,
+    x: torch.Tensor,
+    tile: int = 0,
+    overlap: int = DEFAULT_OVERLAP,
+    multiple: int = MULTIPLE,
+) -> torch.Tensor:
+    """``runner`` on N x 3 x H x W (CPU float32, any H, W), whole or in tiles; same-shape output,
+    float32 on the CPU, not clamped.  ``tile`` / ``overlap`` in pixels (rounded up to
+    multiples of ``multiple``); ``tile`` = 0: the whole frame in one call."""
+    if tile < 0 or overlap < 0:
+        raise ValueError(f"tile and overlap must be >= 0, got {tile}, {overlap}")
+    xp, h, w = pad_to_multiple(x, multiple)
+    hp, wp = xp.shape[-2:]
+    rows = tile_windows(hp, round_up(tile, multiple), round_up(overlap, multiple))
+    cols = tile_windows(wp, round_up(tile, multiple), round_up(overlap, multiple))
+    if len(rows) == 1 and len(cols) == 1:
+        return runner(xp)[..., :h, :w]
+    out = torch.empty_like(xp)
+    for r0, r1, wr0, wr1 in rows:
+        for c0, c1, wc0, wc1 in cols:
+            y = runner(xp[..., wr0:wr1, wc0:wc1].contiguous())
+            out[..., r0:r1, c0:c1] = y[..., r0 - wr0 : r1 - wr0, c0 - wc0 : c1 - wc0]
+    return out[..., :h, :w]
+
+
+class TorchRunner:
+    """A PyTorch model as a :data:`Runner`: moves each batch to ``device`` (channels_last), runs it
+    under ``torch.autocast`` for ``amp`` in none | bf16 | fp16, returns float32 on the CPU.
+    ``fuse``: run ``enhance.fuse.deploy(model)`` (BatchNorm folded, activations fused; equal to the
+    eval-mode model to ~1e-6 in float32, 2-3x faster on the CPU)."""
+
+    def __init__(
+        self,
+        model: nn.Module,
+        device: str | torch.device = "cpu",
+        amp: str = "none",
+        fuse: bool = True,
+    ):
+        from enhance.fuse import deploy
+        from enhance.train import autocast_dtype
+
+        self.device = torch.device(device)
+        model = model.to(self.device, memory_format=torch.channels_last).eval()
+        self.model = deploy(model) if fuse else model
+        self.amp_dtype = autocast_dtype(amp, self.device)
+
+    @torch.no_grad()
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        with torch.autocast(
+            self.device.type,
+            dtype=self.amp_dtype or torch.float32,
+            enabled=self.amp_dtype is not None,
+        ):
+            x = x.to(self.device, non_blocking=True).contiguous(memory_format=torch.channels_last)
+            y = self.model(x)
+        return y.float().cpu()
+
+
+class OnnxRunner:
+    """An ONNX file as a :data:`Runner` (onnxruntime; the graph's first input and output, as
+    ``enhance export`` writes them: ``degraded`` -> ``enhanced``).
+
+    device: 'cpu', 'cuda' / 'cuda:K' (CUDAExecutionProvider, an error if onnxruntime lacks it) or
+    'auto' (CUDA when onnxruntime offers it).  threads: intra-op threads (None = onnxruntime's)."""
+
+    def __init__(self, path: str | os.PathLike, device: str = "cpu", threads: int | None = None):
+        try:
+            import onnxruntime as ort
+        except ImportError as e:
+            raise ValueError(
+                "--backend onnxruntime needs onnxruntime: pip install onnxruntime"
+            ) from e
+        available = ort.get_available_providers()
+        providers: list = ["CPUExecutionProvider"]
+        if device.startswith("cuda") or device == "auto":
+            if "CUDAExecutionProvider" in available:
+                index = int(device.split(":")[1]) if ":" in device else 0
+                providers.insert(0, ("CUDAExecutionProvider", {"device_id": index}))
+            elif device != "auto":
+                raise ValueError(
+                    f"--device {device}: onnxruntime has no CUDAExecutionProvider "
+                    f"(available: {', '.join(available)}); install onnxruntime-gpu or use cpu"
+                )
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = threads
+        try:
+            self.session = ort.InferenceSession(str(path), opts, providers=providers)
+        except Exception as e:  # onnxruntime raises its own exception types
+            raise ValueError(f"{path}: not a loadable ONNX model ({type(e).__name__}: {e})") from e
+        self.input = self.session.get_inputs()[0].name
+        self.output = self.session.get_outputs()[0].name
+        self.providers = self.session.get_providers()
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        feed = {self.input: np.ascontiguousarray(x.numpy(), dtype=np.float32)}
+        return torch.from_numpy(self.session.run([self.output], feed)[0])
+
+
+def enhance_image(
+    model: nn.Module | Runner,
+    image: np.ndarray,
+    tile: int = 0,
+    overlap: int = DEFAULT_OVERLAP,
+    amp: str = "none",
+    device: str | torch.device = "cpu",
+) -> np.ndarray:
+    """Enhance one float32 H x W x 3 RGB image in [0, 1]; float32 H x W x 3 in [0, 1] (clamped).
+
+    ``model``: an ``nn.Module`` (run on ``device`` under ``amp``) or a :data:`Runner` (then
+    ``amp`` / ``device`` are the runner's business and ignored).  ``tile`` / ``overlap``: see the
+    module docstring (pixels; ``tile`` = 0 is one forward pass of the whole padded frame)."""
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"expected an H x W x 3 image, got shape {image.shape}")
+    runner = TorchRunner(model, device, amp) if isinstance(model, nn.Module) else model
+    x = torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32).transpose(2, 0, 1))
+    y = run_tiled(runner, x[None], tile=tile, overlap=overlap)
+    return np.ascontiguousarray(y[0].clamp(0, 1).numpy().transpose(1, 2, 0))
+
+
+def load_runner(
+    checkpoint: str | os.PathLike,
+    backend: str = "auto",
+    device: str = "auto",
+    amp: str = "none",
+    threads: int | None = None,
+    export_size: tuple[int, int] = (64, 64),
+) -> tuple[Runner, dict]:
+    """(runner, description) for an enhance checkpoint (.pt) or an exported ``.onnx`` file.
+
+    backend: 'torch', 'onnxruntime' or 'auto' (onnxruntime for .onnx, else torch).  A checkpoint
+    run with onnxruntime is first exported (legacy exporter, dynamic H / W, WIDTH x HEIGHT
+    ``export_size`` example) to a temporary file.  Raises ValueError / OSError with a message
+    naming the file for a missing, unreadable or incompatible checkpoint."""
+    path = Path(checkpoint)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint file")
+    is_onnx = path.suffix.lower() == ".onnx"
+    if backend == "auto":
+        backend = "onnxruntime" if is_onnx else "torch"
+    if backend not in ("torch", "onnxruntime"):
+        raise ValueError(f"--backend must be torch or onnxruntime, got {backend!r}")
+    if is_onnx and backend == "torch":
+        raise ValueError(f"{path}: an ONNX file runs with --backend onnxruntime, not torch")
+    if backend == "onnxruntime" and amp != "none":
+        raise ValueError("--amp applies to --backend torch only (the ONNX graph is float32)")
+    info = {"checkpoint": str(path), "backend": backend, "model": path.name}
+    if is_onnx:
+        runner = OnnxRunner(path, device, threads)
+        info["device"] = runner.providers[0]
+        return runner, info
+
+    import zipfile
+
+    from enhance.train import model_from_checkpoint, resolve_device
+
+    if not zipfile.is_zipfile(path):  # torch.save's format; torch.load's own message is long
+        raise ValueError(
+            f"{path}: not an enhance checkpoint (not a PyTorch archive); expected a .pt from "
+            "enhance train or an .onnx from enhance export"
+        )
+    dev = resolve_device(device) if backend == "torch" else torch.device("cpu")
+    try:
+        model, ckpt = model_from_checkpoint(path, dev)
+    except (RuntimeError, TypeError, KeyError) as e:  # wrong keys / kwargs for the model
+        raise ValueError(
+            f"{path}: cannot build the model it names ({type(e).__name__}: {e})"
+        ) from e
+    info["model"] = ckpt["model_name"]
+    if backend == "torch":
+        info["device"] = str(dev)
+        return TorchRunner(model, dev, amp), info
+
+    import tempfile
+
+    from enhance.export import export_model
+
+    with tempfile.TemporaryDirectory(prefix="enhance-apply-") as tmp:
+        onnx_path = Path(tmp) / f"{path.stem}.onnx"
+        export_model(
+            model, onnx_path, "onnx", size=export_size, check=False, dynamic=True, exporter="legacy"
+        )
+        runner = OnnxRunner(onnx_path, device, threads)  # the session holds the graph in memory
+    info["device"] = runner.providers[0]
+    return runner, info
