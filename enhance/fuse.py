@@ -43,8 +43,19 @@ def folded_conv_params(conv: nn.Conv2d, bn: nn.BatchNorm2d | None) -> tuple[Tens
     return w.to(conv.weight.dtype), b.to(conv.weight.dtype)
 
 
+def _has_pointwise_op() -> bool:
+    try:
+        return hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+    except (AttributeError, RuntimeError):  # a build without the oneDNN ops
+        return False
+
+
+_POINTWISE = _has_pointwise_op()
+
+
 def _onednn_ok(x: Tensor) -> bool:
-    return x.device.type == "cpu" and torch.backends.mkldnn.is_available()
+    """oneDNN's fused convolution applies: a CPU tensor and a build that has it."""
+    return _POINTWISE and x.device.type == "cpu" and torch.backends.mkldnn.is_available()
 
 
 class FusedConv2d(nn.Module):
