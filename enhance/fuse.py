@@ -54,8 +54,20 @@ _POINTWISE = _has_pointwise_op()
 
 
 def _onednn_ok(x: Tensor) -> bool:
-    """oneDNN's fused convolution applies: a CPU tensor and a build that has it."""
-    return _POINTWISE and x.device.type == "cpu" and torch.backends.mkldnn.is_available()
+    """oneDNN's fused convolution applies: a float32 / bfloat16 CPU tensor, a build that has it."""
+    return (
+        _POINTWISE
+        and x.device.type == "cpu"
+        and x.dtype in (torch.float32, torch.bfloat16)
+        and torch.backends.mkldnn.is_available()
+    )
+
+
+def _cpu_autocast(x: Tensor) -> Tensor:
+    """``x`` in CPU autocast's dtype where it is on (the fused ops are not autocast themselves)."""
+    if x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+        return x.to(torch.get_autocast_dtype("cpu"))
+    return x
 
 
 class FusedConv2d(nn.Module):
@@ -83,23 +95,11 @@ class FusedConv2d(nn.Module):
         return self._cast[key]
 
     def forward(self, x: Tensor) -> Tensor:
-        dev = x.device.type
-        if torch.is_autocast_enabled(dev) and dev == "cpu":
-            x = x.to(torch.get_autocast_dtype(dev))
+        x = _cpu_autocast(x)
         w, b = self._params(x.dtype)
-        if _onednn_ok(x) and x.dtype in (torch.float32, torch.bfloat16):
-            attr = "" if self.act == "none" else self.act
+        if _onednn_ok(x):
             return torch.ops.mkldnn._convolution_pointwise(
-                x,
-                w,
-                b,
-                self.padding,
-                self.stride,
-                self.dilation,
-                self.groups,
-                attr or "none",
-                [],
-                "",
+                x, w, b, self.padding, self.stride, self.dilation, self.groups, self.act, [], ""
             )
         y = F.conv2d(x, w, b, self.stride, self.padding, self.dilation, self.groups)
         return _EAGER[self.act](y)
@@ -134,82 +134,52 @@ class ConcatConv2d(nn.Module):
         self.split = len(part_channels) > 1 and 2 * (len(part_channels) - 1) * cout < 2 * sum(
             part_channels
         )
-        self.parts = nn.ParameterList(
-            nn.Parameter(w.contiguous(), requires_grad=False)
-            for w in torch.split(self.full.weight.detach(), part_channels, 1)
-        )
+        self.part_channels = list(part_channels)
 
     def forward(self, xs: list[Tensor]) -> Tensor:
-        x0 = xs[0]
-        if not (self.split and _onednn_ok(x0)):
+        xs = [_cpu_autocast(x) for x in xs]
+        if not (self.split and _onednn_ok(xs[0])):
             return self.full(xs[0] if len(xs) == 1 else torch.cat(xs, 1))
-        dev = x0.device.type
-        dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else x0.dtype
-        if dtype not in (torch.float32, torch.bfloat16):
-            return self.full(torch.cat(xs, 1))
-        xs = [x.to(dtype) for x in xs]
-        _, b = self.full._params(dtype)
+        w, b = self.full._params(xs[0].dtype)
+        parts = [p.contiguous() for p in torch.split(w, self.part_channels, 1)]
         conv = torch.ops.mkldnn._convolution_pointwise
         zero, one = [0, 0], [1, 1]
-        t = conv(xs[0], self.parts[0].to(dtype), b, zero, one, one, 1, "none", [], "")
+        t = conv(xs[0], parts[0], b, zero, one, one, 1, "none", [], "")
         last = len(xs) - 1
         for k in range(1, len(xs)):
             act = self.full.act if k == last and self.full.act != "none" else None
-            t = conv.binary(
-                xs[k],
-                t,
-                self.parts[k].to(dtype),
-                None,
-                zero,
-                one,
-                one,
-                1,
-                "add",
-                None,
-                act,
-                [],
-                None,
-            )
+            t = conv.binary(xs[k], t, parts[k], None, zero, one, one, 1, "add", None, act, [], None)
         return t
 
 
-def _fuse_sequential(seq: nn.Sequential) -> int:
-    mods = list(seq.children())
-    names = list(seq._modules)
-    fused, i = 0, 0
+def _match(mods: list[nn.Module], i: int) -> tuple[nn.BatchNorm2d | None, str, int] | None:
+    """At ``mods[i]``: a zero-padded Conv2d, then an optional BatchNorm2d with running statistics,
+    then an optional activation.  (bn, activation name, index after the run), or None."""
+    if not (isinstance(mods[i], nn.Conv2d) and mods[i].padding_mode == "zeros"):
+        return None
+    j, bn, act = i + 1, None, "none"
+    if j < len(mods) and isinstance(mods[j], nn.BatchNorm2d) and mods[j].track_running_stats:
+        bn, j = mods[j], j + 1
+    if j < len(mods) and type(mods[j]) in ACTIVATIONS:
+        act, j = ACTIVATIONS[type(mods[j])], j + 1
+    return bn, act, j
+
+
+def _fuse_sequential(seq: nn.Sequential) -> None:
+    """Replace every conv [-> BN] [-> activation] run of ``seq`` by one FusedConv2d (in place)."""
+    mods, names = list(seq.children()), list(seq._modules)
+    i = 0
     while i < len(mods):
-        m = mods[i]
-        if isinstance(m, nn.Conv2d) and m.padding_mode == "zeros":
-            j, bn, act = i + 1, None, "none"
-            if (
-                j < len(mods)
-                and isinstance(mods[j], nn.BatchNorm2d)
-                and mods[j].track_running_stats
-            ):
-                bn, j = mods[j], j + 1
-            if j < len(mods) and type(mods[j]) in ACTIVATIONS:
-                act, j = ACTIVATIONS[type(mods[j])], j + 1
-            if bn is not None or act != "none":
-                seq._modules[names[i]] = FusedConv2d(m, bn, act)
-                for k in range(i + 1, j):
-                    seq._modules[names[k]] = nn.Identity()
-                fused += 1
-            i = j
-        else:
+        run = _match(mods, i)
+        if run is None:
             i += 1
-    return fused
-
-
-def _conv_bn_act(seq: nn.Module) -> tuple[nn.Conv2d | None, nn.BatchNorm2d | None, str]:
-    """Unpack a ``Sequential(Conv2d, [BatchNorm2d], [activation])``; (None, None, '') otherwise."""
-    mods = list(seq.children()) if isinstance(seq, nn.Sequential) else []
-    if not mods or not isinstance(mods[0], nn.Conv2d):
-        return None, None, ""
-    bn = mods[1] if len(mods) > 1 and isinstance(mods[1], nn.BatchNorm2d) else None
-    rest = mods[1 + (bn is not None) :]
-    if len(rest) > 1 or (rest and type(rest[0]) not in ACTIVATIONS):
-        return None, None, ""
-    return mods[0], bn, ACTIVATIONS[type(rest[0])] if rest else "none"
+            continue
+        bn, act, j = run
+        if bn is not None or act != "none":
+            seq._modules[names[i]] = FusedConv2d(mods[i], bn, act)
+            for k in range(i + 1, j):
+                seq._modules[names[k]] = nn.Identity()
+        i = j
 
 
 def deploy(model: nn.Module) -> nn.Module:
@@ -218,8 +188,13 @@ def deploy(model: nn.Module) -> nn.Module:
     out = copy.deepcopy(model).eval()
     sites = getattr(out, "concat_sites", None)
     for parent, name, parts, receiver in list(sites()) if sites else []:
-        conv, bn, act = _conv_bn_act(parent._modules[name])
-        if conv is None or conv.kernel_size != (1, 1) or conv.groups != 1:
+        seq = parent._modules[name]
+        mods = list(seq.children()) if isinstance(seq, nn.Sequential) else []
+        run = _match(mods, 0) if mods else None
+        if run is None or run[2] != len(mods):  # not exactly conv [-> BN] [-> activation]
+            continue
+        conv, (bn, act, _) = mods[0], run
+        if conv.kernel_size != (1, 1) or conv.groups != 1:
             continue
         parent._modules[name] = ConcatConv2d(conv, bn, act, parts)
         if receiver is not None:
