@@ -103,6 +103,7 @@ the 6-channel stage input of Table 1 are kept.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Iterator, Sequence
 from functools import partial
 from types import MappingProxyType
@@ -323,12 +324,10 @@ class EnhanceStage(nn.Module):
             nn.init.zeros_(self.head.bias)
         self.grad_checkpoint = grad_checkpoint
         self.head_scale = head_scale
-        self._block_bns = [
-            [m for part in parts for m in part.modules() if isinstance(m, nn.BatchNorm2d)]
-            for parts in zip(
-                self.blocks, self.fuse, [*self.mids, nn.Identity()][: len(self.blocks)], strict=True
-            )
-        ]
+
+    def _block_parts(self, i: int) -> list[nn.Module]:
+        """Block ``i``'s modules: the HBlock, its fuse conv and the 3x3 after it (if any)."""
+        return [self.blocks[i], self.fuse[i], *self.mids[i : i + 1]]
 
     def _block_step(self, i: int, h: Tensor) -> Tensor:
         h = h + apply_to_parts(self.fuse[i], [h, self.blocks[i](h)])
@@ -338,7 +337,13 @@ class EnhanceStage(nn.Module):
         h = self.conv1(x)
         for i in range(len(self.blocks)):
             if self.grad_checkpoint and torch.is_grad_enabled() and self.training:
-                h = checkpoint_segment(partial(self._block_step, i), h, self._block_bns[i])
+                bns = [
+                    m
+                    for part in self._block_parts(i)
+                    for m in part.modules()
+                    if isinstance(m, nn.BatchNorm2d)
+                ]
+                h = checkpoint_segment(partial(self._block_step, i), h, bns)
             else:
                 h = self._block_step(i, h)
         y = self.head(h)
@@ -378,7 +383,7 @@ class OursNet(nn.Module):
         block_output: str = "last",
         last_width: int | None = None,
         transition: bool = False,
-        residual: bool | str = True,
+        residual: bool | str = "previous",
         head_scale: float = 0.1,
         grad_checkpoint: bool = False,
         dw_relu: bool = False,
@@ -424,8 +429,14 @@ class OursNet(nn.Module):
 
 
 # the keywords that set the network's function whose defaults changed: every new checkpoint stores
-# them (``pin_kwargs``); one without them was trained with the old defaults (``stored_kwargs``)
-FORM_DEFAULTS = MappingProxyType({"residual": "previous", "head_scale": 0.1, "dw_relu": False})
+# them (``pin_kwargs``, OursNet's own defaults); one without them was trained with the old
+# defaults (``stored_kwargs``)
+FORM_DEFAULTS = MappingProxyType(
+    {
+        k: inspect.signature(OursNet).parameters[k].default
+        for k in ("residual", "head_scale", "dw_relu")
+    }
+)
 LEGACY_FORM = MappingProxyType({"residual": "none", "head_scale": 1.0, "dw_relu": True})
 
 
