@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from enhance.infer import DEFAULT_OVERLAP, Runner, enhance_image
+from enhance.train import atomic_bytes, atomic_text
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv")
@@ -147,22 +148,11 @@ def write_png(path: str | os.PathLike, bgr: np.ndarray) -> None:
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_name(path)
-    try:
-        with open(tmp, "wb") as f:
-            f.write(buf.tobytes())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    atomic_bytes(path, buf.tobytes())
 
 
 def write_json(path: Path, obj) -> None:
-    tmp = _tmp_name(path)
-    try:
-        tmp.write_text(json.dumps(obj, indent=1) + "\n")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    atomic_text(path, json.dumps(obj, indent=1) + "\n")
 
 
 # -- what to read ------------------------------------------------------------------------------

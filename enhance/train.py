@@ -210,13 +210,24 @@ def atomic_torch_save(obj, path: Path) -> None:
     _fsync_dir(path.parent)
 
 
-def atomic_text(path: Path, text: str) -> None:
+def atomic_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to a fsynced temporary file beside ``path``, then rename it over ``path``;
+    on any failure the temporary file is removed and ``path`` is untouched."""
+    path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+
+
+def atomic_text(path: Path, text: str) -> None:
+    atomic_bytes(path, text.encode())
 
 
 def previous_path(path: str | os.PathLike) -> Path:
