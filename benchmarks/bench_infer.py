@@ -24,11 +24,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 
+import common
 from common import device_name, fmt, has_cuda, rss_mb
 
 MODELS = ("ours71", "ours33", "prenet", "rescan", "deraindrop")
@@ -134,16 +133,15 @@ def child(ns) -> dict:
         out["gmacs"] = count_cost(model, (w, h), paper_convention=False)["macs"] / 1e9
         model.eval()
         net = deploy(model) if ns.form == "deploy" else model
-        runner = TorchRunner(
-            model, dev, "bf16" if ns.precision == "bf16" else "none", ns.form == "deploy"
-        )
+        amp_mode = "bf16" if ns.precision == "bf16" else "none"
+        runner = TorchRunner(net, dev, amp_mode, fuse=False) if ns.tile else None  # net is fused
         out["form"] = ns.form
         out["tile"] = ns.tile
         x = torch.rand(1, 3, h, w, device=dev).contiguous(memory_format=torch.channels_last)
         img = x[0].permute(1, 2, 0).cpu().numpy()
 
         def fwd():
-            if ns.tile:  # the runner inside fuses the model itself
+            if runner is not None:
                 return enhance_image(runner, img, tile=ns.tile, overlap=ns.overlap)
             with torch.no_grad(), torch.autocast(**amp):
                 return net(x)
@@ -161,18 +159,7 @@ def child(ns) -> dict:
 
 
 def run_child(ns, **kw) -> dict:
-    cmd = [sys.executable, os.path.abspath(__file__), "--child"]
-    for k, v in kw.items():
-        if v is True:
-            cmd.append(f"--{k.replace('_', '-')}")
-        elif v is not False and v is not None:
-            cmd += [f"--{k.replace('_', '-')}", str(v)]
-    cmd += ["--device", ns.device, "--threads", str(ns.threads)]
-    res = subprocess.run(cmd, capture_output=True, text=True)
-    if res.returncode != 0:
-        lines = res.stderr.strip().splitlines()
-        return {"error": lines[-1] if lines else f"exit {res.returncode}"}
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    return common.run_child(__file__, ns, **kw)
 
 
 def _ratio(a, b):

@@ -20,11 +20,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 
+import common
 from common import device_name, fmt, has_cuda, rss_mb
 
 MODELS = ("ours71", "ours33", "prenet", "rescan", "deraindrop")
@@ -105,14 +104,7 @@ def child(args) -> dict:
 
 
 def run_child(ns, **kw) -> dict:
-    cmd = [sys.executable, os.path.abspath(__file__), "--child"]
-    for k, v in kw.items():
-        cmd += [f"--{k.replace('_', '-')}", str(v)]
-    cmd += ["--device", ns.device, "--threads", str(ns.threads or 0)]
-    res = subprocess.run(cmd, capture_output=True, text=True)
-    if res.returncode != 0:
-        return {"error": res.stderr.strip().splitlines()[-1] if res.stderr else "failed"}
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    return common.run_child(__file__, ns, **kw)
 
 
 def main() -> None:

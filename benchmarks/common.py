@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import resource
+import subprocess
+import sys
 
 
 def rss_mb() -> float:
@@ -42,3 +45,21 @@ def has_cuda() -> bool:
 def fmt(v, spec: str) -> str:
     """format(v, spec), '-' for a missing value."""
     return "-" if v is None else format(v, spec)
+
+
+def run_child(script: str, ns, **kw) -> dict:
+    """Run ``script --child`` with ``kw`` as options (True: a bare flag; False / None: left out)
+    plus the parent's --device / --threads, in its own process (so peak memory is its own); the
+    JSON dict it prints last, or {"error": its last stderr line}."""
+    cmd = [sys.executable, os.path.abspath(script), "--child"]
+    for k, v in kw.items():
+        if v is True:
+            cmd.append(f"--{k.replace('_', '-')}")
+        elif v is not False and v is not None:
+            cmd += [f"--{k.replace('_', '-')}", str(v)]
+    cmd += ["--device", ns.device, "--threads", str(ns.threads or 0)]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        lines = res.stderr.strip().splitlines()
+        return {"error": lines[-1] if lines else f"exit {res.returncode}"}
+    return json.loads(res.stdout.strip().splitlines()[-1])
