@@ -36,7 +36,7 @@ import os
 import platform
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -72,6 +72,7 @@ TABLE2: dict[str, dict[str, tuple[float, float]]] = {
 SMOKE_BUDGET_S = 16 * 60  # the whole smoke run, leaving margin under 20 minutes
 CPU_BUDGET_S = 105 * 60  # SCALE=cpu: both seeds, leaving margin under 2 hours
 SCALES = ("smoke", "cpu", "full")
+CPU_SCALES = ("smoke", "cpu")  # sized for a 2-core CPU: one synthesis worker, small shards
 # the paper's Adam lr for its own nets (the short scales use 5e-4 for the baselines)
 OURS_RECIPE = {"ours33": {"lr": 1e-4}, "ours71": {"lr": 1e-4}}
 # time per training step relative to the baselines' (measured at 192 x 96, 4 x 64^2 crops, bf16,
@@ -151,7 +152,7 @@ class Scale:
     eval_amp: str
     per_run_seconds: float | None
     seeds: tuple[int, ...] = (0,)  # training seeds; each trains every model on every dataset
-    per_model: dict | None = None  # model -> TrainConfig keywords over ``train``
+    per_model: dict = field(default_factory=dict)  # model -> TrainConfig keywords over ``train``
     budget_s: float | None = None  # wall-clock budget of the whole run, shared between the runs
 
 
@@ -234,7 +235,7 @@ def _write_sample_splits(work: Path) -> list[DatasetPlan]:
 
 def plan(scale: str, work: Path) -> tuple[Scale, list[DatasetPlan], list[str]]:
     notes = []
-    if scale in ("smoke", "cpu"):
+    if scale in CPU_SCALES:
         smoke = scale == "smoke"
         sc = Scale(
             scale,
@@ -307,13 +308,13 @@ def synthesise(p: DatasetPlan, sc: Scale, work: Path) -> Path:
 
     out = work / "shards" / p.key
     kw = dict(p.synth)
-    kw.setdefault("shard_size", 8 if sc.name in ("smoke", "cpu") else 64)
+    kw.setdefault("shard_size", 8 if sc.name in CPU_SCALES else 64)
     cfg = SynthConfig(size=sc.size, seed=0, **kw)
     t0 = time.perf_counter()
     s = run(
         cfg,
         out,
-        workers=1 if sc.name in ("smoke", "cpu") else max(1, (os.cpu_count() or 2) - 1),
+        workers=1 if sc.name in CPU_SCALES else max(1, (os.cpu_count() or 2) - 1),
         progress=False,
     )
     print(
@@ -355,7 +356,7 @@ def table2(
         run_dir = work / "runs" / (f"seed{seed}" if len(sc.seeds) > 1 else "") / p.key / name
         if run_dir.exists():
             shutil.rmtree(run_dir)
-        tkw = {**sc.train, **(sc.per_model or {}).get(name, {})}
+        tkw = {**sc.train, **sc.per_model.get(name, {})}
         if budget_s is not None:
             # share what is left of the budget between the remaining runs (eval included)
             left = budget_s - (time.perf_counter() - t_start)
@@ -389,7 +390,7 @@ def table2(
             progress=False,
         )["results"][0]
         t_eval = time.perf_counter() - t0
-        if sc.name in ("smoke", "cpu"):
+        if sc.name in CPU_SCALES:
             (run_dir / "best.pt").unlink(missing_ok=True)  # = last.pt here; saves disk
         row = {
             "seed": seed,
@@ -431,7 +432,7 @@ def table2(
         "scale": sc.name,
         "size": list(sc.size),
         "train": sc.train,
-        "per_model": sc.per_model or {},
+        "per_model": sc.per_model,
         "seeds": list(sc.seeds),
         "budget_s": budget_s,
         "eval_limit": sc.eval_limit,
