@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 SCALE ?= smoke
 
-.PHONY: venv demo test lint bench bench-synth bench-shards bench-memory bench-io bench-dask bench-ddp clean
+.PHONY: venv demo test test-fast lint bench bench-synth bench-shards bench-memory bench-io bench-dask bench-ddp clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,12 +26,23 @@ demo: $(STAMP)
 	$(BIN)/weathergen preview $(DEMO_OUT)/shards --split test --frames 3 --out $(DEMO_OUT)/preview.png
 	@echo "demo: shards in $(DEMO_OUT)/shards, summary $(DEMO_OUT)/inspect.md, sheet $(DEMO_OUT)/preview.png"
 
+# The suite in TEST_WORKERS processes (pytest-xdist), one torch thread each (tests/conftest.py).
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS)
 
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m "not slow"
+
+## Style and types (run by .ci/run after the tests): ruff on the whole tree, mypy on weathergen.
 lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/ruff check .
+	$(BIN)/mypy weathergen
+
+.PHONY: typecheck
+typecheck: $(STAMP)
+	$(BIN)/mypy weathergen
 
 bench-synth: $(STAMP)
 	$(BIN)/pip install --quiet "albumentations==2.0.8"

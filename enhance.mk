@@ -1,31 +1,34 @@
-# enhance: Table 2 / Table 4 / Figure 1 reproduction and the training benchmark.
+# enhance: the paper's tables (the `paper` application: paper/cli.py) and the benchmarks.
 # Included from the root Makefile (BIN, STAMP and SCALE come from there).
 # `make reproduce-table2` (SCALE=smoke by default: short, demo data + ../shared/data samples, <20 min
 # on a 2-core CPU; SCALE=cpu: the same data larger, every model trained twice (seeds 0 and 1), <2 h);
 # `SCALE=full KITTI_ROOT=... TUSIMPLE_ROOT=... make reproduce-table2` for the paper's run.
+# Each target is `python -m paper TABLE ...` (= `enhance reproduce TABLE ...`); the tables are
+# written to $(RESULTS) as TABLE.md, TABLE.json, TABLE.csv and PNG figures.
 RESULTS ?= results
+REPRODUCE := $(BIN)/python -m paper
 
 .PHONY: reproduce-table2 reproduce-table4 figure1 bench-train bench-infer enhance-test
 .PHONY: reproduce-table3 reproduce-table5 tasks-test
 
 reproduce-table2: $(STAMP)
-	SCALE=$(SCALE) $(BIN)/python -m enhance.reproduce table2 --scale $(SCALE) --out $(RESULTS)
+	$(REPRODUCE) table2 --scale $(SCALE) --out $(RESULTS)
 
-# Tables 3 and 5 (enhance/reproduce_tasks.py): task metrics and the ablation. SCALE=smoke: demo data,
+# Tables 3 and 5 (paper/tasks.py): task metrics and the ablation. SCALE=smoke: demo data,
 # Table 2's demo runs when present (else short plain runs), lane + depth task nets pre-trained on the
 # clean frames, task-driven fine-tuning, <30 min on a 2-core CPU; stages are cached under
 # $(RESULTS)/work-tasks-$(SCALE), so table5 after table3 only adds what it needs.
 reproduce-table3: $(STAMP)
-	SCALE=$(SCALE) $(BIN)/python -m enhance.reproduce_tasks table3 --scale $(SCALE) --out $(RESULTS)
+	$(REPRODUCE) table3 --scale $(SCALE) --out $(RESULTS)
 
 reproduce-table5: $(STAMP)
-	SCALE=$(SCALE) $(BIN)/python -m enhance.reproduce_tasks table5 --scale $(SCALE) --out $(RESULTS)
+	$(REPRODUCE) table5 --scale $(SCALE) --out $(RESULTS)
 
 reproduce-table4: $(STAMP)
-	$(BIN)/python -m enhance.reproduce table4 --out $(RESULTS)
+	$(REPRODUCE) table4 --out $(RESULTS)
 
 figure1: $(STAMP)
-	$(BIN)/python -m enhance.reproduce figure1 --out $(RESULTS)
+	$(REPRODUCE) figure1 --out $(RESULTS)
 
 # BENCH_TRAIN_ARGS: e.g. "--crop 128 --train-precisions fp32 --steps 1" (what `make bench` runs)
 bench-train: $(STAMP)

@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from enhance.infer import DEFAULT_OVERLAP, Runner, enhance_image
-from enhance.train import atomic_bytes, atomic_text
+from weathergen.atomicio import atomic_write_bytes, atomic_write_text
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv")
@@ -148,11 +148,11 @@ def write_png(path: str | os.PathLike, bgr: np.ndarray) -> None:
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_bytes(path, buf.tobytes())
+    atomic_write_bytes(path, buf.tobytes())
 
 
 def write_json(path: Path, obj) -> None:
-    atomic_text(path, json.dumps(obj, indent=1) + "\n")
+    atomic_write_text(path, json.dumps(obj, indent=1) + "\n")
 
 
 # -- what to read ------------------------------------------------------------------------------

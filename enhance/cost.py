@@ -150,6 +150,7 @@ def table4_rows(
         c = count_cost(model, size)
         paper = TABLE4.get(name)
         row = {"model": name, "params": c["params"], "gmacs": c["macs"] / 1e9}
+        row["gflops"] = 2 * row["gmacs"]
         if paper:
             row["paper_gmacs"] = paper["gmacs"]
             row["paper_mparams"] = paper["mparams"]
@@ -158,19 +159,33 @@ def table4_rows(
     return rows
 
 
-def format_table4(rows: list[dict[str, Any]] | None = None) -> str:
-    """Markdown table: model, params, our GMACs, paper G, ratio (ours / paper)."""
+def format_table4(
+    rows: list[dict[str, Any]] | None = None, size: tuple[int, int] = (1024, 512)
+) -> str:
+    """Markdown of :func:`table4_rows` (counted at ``size``): params, GMACs, GFLOPs beside the
+    paper's Table 4 and the ratio ours / paper (``enhance cost`` and the paper's table4)."""
     if rows is None:
-        rows = table4_rows()
+        rows = table4_rows(size=size)
+    note = (
+        ""
+        if tuple(size) == (1024, 512)
+        else " Table 4 is at 1024 x 512: ratios only compare there."
+    )
     lines = [
-        "| model | params | paper params (M) | our GMACs | paper G | ratio |",
-        "|---|---:|---:|---:|---:|---:|",
+        f"Cost at 1 x 3 x {size[1]} x {size[0]} (thop 0.0.31 convention: conv MACs + bias, "
+        "2 per BatchNorm element; ours71/ours33 per single recursive stage, PReNet with its 6 "
+        "iterations, RESCAN its 4 stages). Table 4's 'FLOPs (G)' are these MACs; "
+        "GFLOPs = 2 x GMACs." + note,
+        "",
+        "| model | params | Table 4 params (M) | GMACs | Table 4 G | ratio | GFLOPs |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         pp = f"{r['paper_mparams']:.2f}" if "paper_mparams" in r else "-"
         pg = f"{r['paper_gmacs']:.2f}" if "paper_gmacs" in r else "-"
         ratio = f"{r['ratio']:.3f}" if "ratio" in r else "-"
         lines.append(
-            f"| {r['model']} | {r['params']:,} | {pp} | {r['gmacs']:.2f} | {pg} | {ratio} |"
+            f"| {r['model']} | {r['params']:,} | {pp} | {r['gmacs']:.2f} | {pg} | {ratio} | "
+            f"{r['gflops']:.2f} |"
         )
-    return "\n".join(lines)
+    return "\n".join(lines) + "\n"

@@ -118,22 +118,56 @@ def epoch_order(n: int, seed: int, epoch: int, shuffle: bool = True) -> np.ndarr
 
 
 class EpochSampler(Sampler):
-    """Yields ``(epoch, index)`` keys of one epoch, skipping its first ``start`` samples.
+    """Rank ``rank``'s ``(epoch, index)`` keys of one epoch, from global batch ``start_batch``.
 
-    The order is :func:`epoch_order`; ``start`` (a multiple of the batch size) lets a resumed run
-    pick up mid-epoch exactly where the interrupted one stopped.
+    Global batch k is ``epoch_order(...)[k*B:(k+1)*B]`` (B = ``batch_size``, the global batch):
+    exactly the batch a single process takes at step k, so a resumed run picks up mid-epoch where
+    the interrupted one stopped.  With ``world`` > 1 rank r takes the r-th contiguous slice of
+    B / world samples of every full global batch (the last incomplete one is dropped, as the
+    single-process loader does when the split holds at least one batch).
     """
 
-    def __init__(self, n: int, seed: int, epoch: int, start: int = 0, shuffle: bool = True):
-        self.n, self.seed, self.epoch, self.start, self.shuffle = n, seed, epoch, start, shuffle
+    def __init__(
+        self,
+        n: int,
+        seed: int,
+        epoch: int,
+        batch_size: int = 1,
+        start_batch: int = 0,
+        rank: int = 0,
+        world: int = 1,
+        shuffle: bool = True,
+    ):
+        if batch_size % world:
+            raise ValueError(
+                f"--batch-size {batch_size} (the global batch) must be a multiple of the "
+                f"{world} processes"
+            )
+        if world > 1 and n < batch_size:
+            raise ValueError(
+                f"the split holds {n} samples, fewer than one global batch of {batch_size}; "
+                "lower --batch-size"
+            )
+        self.n, self.seed, self.epoch, self.shuffle = n, seed, epoch, shuffle
+        self.batch_size, self.rank, self.world = batch_size, rank, world
+        self.local = batch_size // world
+        self.start_batch = start_batch
 
     def __iter__(self) -> Iterator[tuple[int, int]]:
         order = epoch_order(self.n, self.seed, self.epoch, self.shuffle)
-        for i in order[self.start :]:
-            yield self.epoch, int(i)
+        if self.world == 1:
+            for i in order[self.start_batch * self.batch_size :]:
+                yield self.epoch, int(i)
+            return
+        for b in range(self.start_batch, self.n // self.batch_size):
+            lo = b * self.batch_size + self.rank * self.local
+            for i in order[lo : lo + self.local]:
+                yield self.epoch, int(i)
 
     def __len__(self) -> int:
-        return max(0, self.n - self.start)
+        if self.world == 1:
+            return max(0, self.n - self.start_batch * self.batch_size)
+        return max(0, self.n // self.batch_size - self.start_batch) * self.local
 
 
 # Workers start from a clean forkserver process, not a fork of the trainer: a fork taken while
@@ -153,33 +187,38 @@ def _worker_init(worker_id: int) -> None:
 
 
 def train_loader(
-    dataset: PairDataset,
+    dataset: Dataset,
     batch_size: int,
     epoch: int,
     seed: int,
     start_batch: int = 0,
     workers: int = 0,
     pin_memory: bool = False,
+    rank: int = 0,
+    world: int = 1,
+    collate_fn=None,
 ) -> DataLoader:
-    """DataLoader over one epoch of ``dataset`` in the (seed, epoch) order, from ``start_batch``.
+    """DataLoader over one epoch of ``dataset`` in the (seed, epoch) order, from global batch
+    ``start_batch``; under DDP rank ``rank``'s batches of ``batch_size / world``
+    (:class:`EpochSampler`).  ``dataset`` takes ``(epoch, index)`` keys.
 
     Drops the last incomplete batch (BatchNorm and exact resume both want full batches) unless
     the split is smaller than one batch.
     """
-    drop_last = len(dataset) >= batch_size
-    sampler = EpochSampler(len(dataset), seed, epoch, start=start_batch * batch_size)
+    sampler = EpochSampler(len(dataset), seed, epoch, batch_size, start_batch, rank, world)
     gen = torch.Generator()
     gen.manual_seed(int(seed) * 1_000_003 + int(epoch))
     return DataLoader(
         dataset,
-        batch_size=batch_size,
+        batch_size=sampler.local,
         sampler=sampler,
-        drop_last=drop_last,
+        drop_last=world == 1 and len(dataset) >= batch_size,
         num_workers=workers,
         worker_init_fn=_worker_init if workers > 0 else None,
         multiprocessing_context=LOADER_CONTEXT if workers > 0 else None,
         generator=gen,
         pin_memory=pin_memory,
+        collate_fn=collate_fn,
         persistent_workers=False,
     )
 

@@ -22,6 +22,7 @@ from torch.nn import functional as F
 
 from enhance.data import PairDataset, eval_loader, to_uint8
 from enhance.metrics import MeanMeter, psnr, ssim
+from weathergen.imageio import write_png
 
 IDENTITY = "bad weather input"
 
@@ -76,7 +77,6 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
 
 def save_side_by_side(path: Path, degraded, enhanced, clean, scores: tuple[float, float]) -> None:
     """degraded | enhanced | clean as one PNG (uint8 RGB inputs)."""
-    import cv2
 
     gap = np.full((degraded.shape[0], 4, 3), 255, np.uint8)
     tiles = [
@@ -87,9 +87,7 @@ def save_side_by_side(path: Path, degraded, enhanced, clean, scores: tuple[float
         _label(clean, "clean"),
     ]
     sheet = np.concatenate(tiles, 1)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
-    cv2.imwrite(str(tmp), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
-    os.replace(tmp, path)
+    write_png(path, sheet)
 
 
 def evaluate_model(
@@ -199,8 +197,9 @@ def evaluate_checkpoint(
     progress: bool = True,
 ) -> dict:
     """Evaluate a checkpoint on one or more shard folders; write eval.json / eval.md to ``out``."""
+    from enhance.engine.checkpoint import model_from_checkpoint
+    from enhance.engine.runtime import autocast_dtype, resolve_device
     from enhance.fuse import deploy
-    from enhance.train import autocast_dtype, model_from_checkpoint, resolve_device
 
     if isinstance(shards, (str, os.PathLike)):
         shards = [shards]

@@ -59,6 +59,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from weathergen.atomicio import atomic_open
+
 FORMATS = ("onnx", "torchscript")
 ATOL = 1e-4
 ILL_FACTOR = 4.0  # a runtime this many times PyTorch's own float32 error from float64 is faithful
@@ -143,9 +145,8 @@ def export_torchscript(model: nn.Module, path: Path, size: tuple[int, int]) -> N
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         traced = torch.jit.trace(ImageOnly(model).eval(), x, check_trace=False)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    traced.save(str(tmp))
-    os.replace(tmp, path)
+    with atomic_open(path) as f:
+        torch.jit.save(traced, f)
 
 
 def _max_abs(got: np.ndarray, ref: np.ndarray) -> float:
@@ -293,7 +294,7 @@ def export_checkpoint(
     dynamic: bool = True,
     exporter: str = "dynamo",
 ) -> dict:
-    from enhance.train import model_from_checkpoint
+    from enhance.engine.checkpoint import model_from_checkpoint
 
     model, ckpt = model_from_checkpoint(checkpoint, "cpu")
     if out is None:

@@ -50,15 +50,26 @@ def _has_pointwise_op() -> bool:
         return False
 
 
+def _has_onednn_bf16() -> bool:
+    """oneDNN's bf16 convolution runs on this CPU (it needs AVX512-BW/VL/DQ or AVX-NE-CONVERT:
+    on an AVX2-only CPU it raises, and the fused modules fall back to eager ops)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
 _POINTWISE = _has_pointwise_op()
+_ONEDNN_BF16 = _has_onednn_bf16()
 
 
 def _onednn_ok(x: Tensor) -> bool:
-    """oneDNN's fused convolution applies: a float32 / bfloat16 CPU tensor, a build that has it."""
+    """oneDNN's fused convolution applies: a CPU tensor in float32 (or bfloat16 where the CPU
+    supports oneDNN's bf16 path), a build that has the op."""
     return (
         _POINTWISE
         and x.device.type == "cpu"
-        and x.dtype in (torch.float32, torch.bfloat16)
+        and (x.dtype == torch.float32 or (x.dtype == torch.bfloat16 and _ONEDNN_BF16))
         and torch.backends.mkldnn.is_available()
     )
 

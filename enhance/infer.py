@@ -107,8 +107,8 @@ class TorchRunner:
         amp: str = "none",
         fuse: bool = True,
     ):
+        from enhance.engine.runtime import autocast_dtype
         from enhance.fuse import deploy
-        from enhance.train import autocast_dtype
 
         self.device = torch.device(device)
         model = model.to(self.device, memory_format=torch.channels_last).eval()
@@ -223,7 +223,8 @@ def load_runner(
 
     import zipfile
 
-    from enhance.train import model_from_checkpoint, resolve_device
+    from enhance.engine.checkpoint import model_from_checkpoint
+    from enhance.engine.runtime import resolve_device
 
     if not zipfile.is_zipfile(path):  # torch.save's format; torch.load's own message is long
         raise ValueError(

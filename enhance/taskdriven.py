@@ -34,30 +34,22 @@ import dataclasses
 import json
 import math
 import os
-import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
 from torch import Tensor, nn
 
+from enhance.engine.checkpoint import load_resume_checkpoint, model_from_checkpoint, read_enhancer
+from enhance.engine.loop import Objective, Validation, checkpoint_kind, fit, prepare_run
+from enhance.engine.runtime import Runtime
 from enhance.fie import FeatureIdentityLoss
-from enhance.tasks.base import Task, batch_to, collate, freeze, read_checkpoint
+from enhance.losses import get_loss
+from enhance.tasks.base import Task, batch_to, collate, freeze
+from enhance.train import psnr_validation
 
-CHARBONNIER_EPS = 5e-3
 DEFAULT_BETA = 0.01
-
-
-def charbonnier(pred: Tensor, target: Tensor, eps: float = CHARBONNIER_EPS) -> Tensor:
-    """mean(sqrt((pred - target)^2 + eps^2)) in float32."""
-    d = pred.float() - target.float()
-    return torch.sqrt(d * d + eps * eps).mean()
-
-
-def _default_recovery(out, degraded: Tensor, clean: Tensor):
-    loss = charbonnier(out.image, clean)
-    return loss, {"charbonnier": float(loss.detach())}
 
 
 def feature_channels(enhancer: nn.Module, size: int = 32) -> int:
@@ -76,7 +68,7 @@ def feature_channels(enhancer: nn.Module, size: int = 32) -> int:
     return int(f.shape[1])
 
 
-class TaskDrivenObjective(nn.Module):
+class TaskDrivenObjective(Objective):
     """L_R + alpha L_HT + beta L_FI for one batch.  ``forward(batch)`` -> dict of loss tensors
     ``total``, ``recovery``, ``task``, ``fi`` (zero without FIE) plus float ``parts``.
 
@@ -103,7 +95,10 @@ class TaskDrivenObjective(nn.Module):
         self.alpha = float(task.default_alpha if alpha is None else alpha)
         self.beta = float(beta)
         self.use_fie = bool(use_fie)
-        self.recovery_loss = recovery_loss or _default_recovery
+        self.recovery_loss = recovery_loss or get_loss("charbonnier")
+        self.loss_name = getattr(recovery_loss, "__name__", "charbonnier")
+        self.task_config: str | None = None  # TaskOptions JSON, stored in checkpoints
+        self.info: dict = {}  # config.json / summary entries (Objective.describe)
         self.fie = None
         if self.use_fie:
             c_en = en_channels or feature_channels(enhancer)
@@ -119,6 +114,39 @@ class TaskDrivenObjective(nn.Module):
         if self.fie is not None:
             params += list(self.fie.parameters())
         return params
+
+    kind = "task-driven"
+    nonfinite_hint = "Try a lower --lr, --alpha or --beta, --amp none, or --grad-clip."
+
+    def training_loss(self, batch: dict, runtime: Runtime) -> tuple[Tensor, dict[str, float]]:
+        with runtime.autocast():
+            terms = self(batch)
+        return terms["total"], terms["parts"]
+
+    def batch_to(self, batch: dict, runtime: Runtime) -> dict:
+        batch = batch_to(batch, runtime.device)
+        for k in ("degraded", "clean"):
+            batch[k] = runtime.to_device(batch[k])
+        return batch
+
+    def batch_len(self, batch: dict) -> int:
+        return int(batch["degraded"].shape[0])
+
+    def extra_state(self) -> dict:
+        extra = {TASK_CONFIG_KEY: self.task_config} if self.task_config is not None else {}
+        if self.fie is not None:
+            extra[FIE_KEY] = self.fie.state_dict()
+        return extra
+
+    def load_extra_state(self, ckpt: dict) -> None:
+        if self.fie is not None:
+            self.fie.load_state_dict(ckpt[FIE_KEY])
+
+    def postfix(self, parts: dict[str, float]) -> dict[str, str]:
+        return {"task": f"{parts['task']:.3f}", "fi": f"{parts['fi']:.3f}"}
+
+    def describe(self) -> dict:
+        return self.info
 
     def forward(self, batch: dict) -> dict:
         degraded, clean = batch["degraded"], batch["clean"]
@@ -139,58 +167,17 @@ class TaskDrivenObjective(nn.Module):
         return {"total": total, "recovery": rec, "task": l_ht, "fi": l_fi, "parts": parts}
 
 
-def fit_task_driven(
-    objective: TaskDrivenObjective,
-    batches: Iterable[dict],
-    lr: float = 1e-4,
-    steps: int | None = None,
-    device: str | torch.device = "cpu",
-    optimizer: torch.optim.Optimizer | None = None,
-) -> list[dict]:
-    """A plain Adam loop over ``batches`` (the harness has its own; this one serves tests and
-    smoke runs).  Returns the per-step loss parts."""
-    objective.to(device).train()
-    opt = optimizer or torch.optim.Adam(objective.trainable_parameters(), lr=lr)
-    log = []
-    for step, batch in enumerate(batches):
-        if steps is not None and step >= steps:
-            break
-        terms = objective(batch_to(batch, device))
-        opt.zero_grad(set_to_none=True)
-        terms["total"].backward()
-        opt.step()
-        log.append({"step": step, "total": float(terms["total"].detach()), **terms["parts"]})
-    return log
-
-
 # --------------------------------------------------------------------------------------------
 # enhancer checkpoints
 # --------------------------------------------------------------------------------------------
 
 
 def load_enhancer(path: str | os.PathLike, device="cpu") -> tuple[nn.Module, str]:
-    """(enhancer in eval mode, its registry name) from a weights-only checkpoint.
-
-    Accepted: the training harness's format ({"model_name", "model_kwargs" (JSON), "model":
-    state dict}) or {"model": registry name, "state_dict": ..., optional "model_kwargs"}.
-    """
-    from enhance.models import build, stored_kwargs
-
-    ck = read_checkpoint(path)
-    if not isinstance(ck, dict):
-        raise ValueError(f"{path}: not an enhancer checkpoint")
-    if isinstance(ck.get("model_name"), str) and isinstance(ck.get("model"), dict):
-        name, sd, kw = ck["model_name"], ck["model"], ck.get("model_kwargs", {})
-    elif isinstance(ck.get("model"), str) and isinstance(ck.get("state_dict"), dict):
-        name, sd, kw = ck["model"], ck["state_dict"], ck.get("model_kwargs", {})
-    else:
-        raise ValueError(
-            f"{path}: expected {{'model_name', 'model'}} or {{'model', 'state_dict'}} entries"
-        )
-    kw = stored_kwargs(name, json.loads(kw) if isinstance(kw, str) else dict(kw or {}))
-    model = build(name, **kw)
-    model.load_state_dict(sd)
-    return model.to(device).eval(), name
+    """(enhancer in eval mode, its registry name) from a weights-only checkpoint
+    (``enhance.engine.checkpoint.read_enhancer``: a training checkpoint or
+    ``{"model": name, "state_dict": ...}``)."""
+    model, ckpt = model_from_checkpoint(path, device)
+    return model, ckpt.get("model_name") or ckpt["model"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -198,7 +185,9 @@ def load_enhancer(path: str | os.PathLike, device="cpu") -> tuple[nn.Module, str
 # --------------------------------------------------------------------------------------------
 
 
-def _pad_to(x: Tensor, m: int) -> tuple[Tensor, tuple[int, int]]:
+def pad_to(x: Tensor, m: int) -> tuple[Tensor, tuple[int, int]]:
+    """Pad N x C x H x W at the bottom / right to multiples of ``m`` by edge replication;
+    (padded, original (H, W))."""
     h, w = x.shape[-2:]
     ph, pw = (-h) % m, (-w) % m
     if ph or pw:
@@ -237,7 +226,7 @@ def evaluate_task(
         batch = batch_to(batch, device)
         x = batch[input]
         if enhancer is not None:
-            xp, (h, w) = _pad_to(x, pad_multiple)
+            xp, (h, w) = pad_to(x, pad_multiple)
             x = enhancer(xp)[..., :h, :w].clamp(0, 1)
         p = task.predict(task(x), batch)
         lab = batch_to(task.labels_only(batch), "cpu")
@@ -372,145 +361,52 @@ def task_context(opts: TaskOptions) -> dict:
 
 def is_task_driven_run(run_dir: str | os.PathLike) -> bool:
     """Whether ``run_dir``'s last checkpoint comes from :func:`train_task_driven`."""
-    from enhance.train import load_resume_checkpoint
-
     try:
         ckpt, _ = load_resume_checkpoint(run_dir)
     except (FileNotFoundError, ValueError):
         return False
-    return TASK_CONFIG_KEY in ckpt
+    return checkpoint_kind(ckpt) == TaskDrivenObjective.kind
 
 
-class _EpochItems(torch.utils.data.Dataset):
-    """A :class:`TaskShardDataset` addressed by ``(epoch, index)`` keys (``EpochSampler``): the
-    flip of an item is drawn from (seed, epoch, index), in any DataLoader worker."""
-
-    def __init__(self, base):
-        self.base = base
-
-    def __len__(self) -> int:
-        return len(self.base)
-
-    def __getitem__(self, key):
-        epoch, index = key
-        self.base.epoch = int(epoch)
-        return self.base[int(index)]
-
-
-def task_train_loader(
-    dataset,
-    batch_size: int,
-    epoch: int,
-    seed: int,
-    start_batch: int = 0,
-    workers: int = 0,
-    pin_memory: bool = False,
-):
-    """``enhance.data.train_loader`` for task batches: the same (seed, epoch) order and
-    mid-epoch start, items collated with :func:`enhance.tasks.collate`."""
-    from torch.utils.data import DataLoader
-
-    from enhance.data import EpochSampler, _worker_init
-
-    sampler = EpochSampler(len(dataset), seed, epoch, start=start_batch * batch_size)
-    gen = torch.Generator()
-    gen.manual_seed(int(seed) * 1_000_003 + int(epoch))
-    return DataLoader(
-        _EpochItems(dataset),
-        batch_size=batch_size,
-        sampler=sampler,
-        drop_last=len(dataset) >= batch_size,
-        num_workers=workers,
-        worker_init_fn=_worker_init if workers > 0 else None,
-        generator=gen,
-        pin_memory=pin_memory,
-        collate_fn=collate,
-        persistent_workers=False,
-    )
-
-
-def _init_weights(model: nn.Module, path: str, name: str) -> None:
-    ck = read_checkpoint(path)
-    if isinstance(ck.get("model_name"), str) and isinstance(ck.get("model"), dict):
-        src, sd = ck["model_name"], ck["model"]
-    elif isinstance(ck.get("model"), str) and isinstance(ck.get("state_dict"), dict):
-        src, sd = ck["model"], ck["state_dict"]
-    else:
-        raise ValueError(f"{path}: not an enhancer checkpoint")
-    if src != name:
-        raise ValueError(f"--init {path} holds a {src!r} model, not {name!r}")
-    model.load_state_dict(sd)
-
-
-def train_task_driven(cfg, opts: TaskOptions, resume: bool = False) -> dict:
+def train_task_driven(cfg, opts: TaskOptions | None, resume: bool = False) -> dict:
     """Task-driven training: ``cfg`` (an ``enhance.train.TrainConfig``) with the loss
     L_R (the model's recovery loss, ``cfg.loss``) + alpha L_HT + beta L_FI against the frozen
-    task network of ``opts``.  The run folder, logs, loss curve, checkpoints (rotated
-    ``last.pt`` / ``best.pt``, SHA-256, ``weights_only``), exact resume, NaN stop and progress
-    bar are ``enhance.train``'s; the checkpoints are that harness's (``enhance eval`` and
-    :func:`load_enhancer` read them) plus ``fie`` (the FIE state dict, fixed projections
-    included) and ``task_config``.  Full frames only (the lane and box labels live on the
-    frame); flips are horizontal with the labels flipped.  One process (no DDP).
+    task network of ``opts`` (on ``resume``: the run's own, stored in its checkpoint).  Run by
+    ``enhance.engine.fit``: the run folder, logs, loss curve, rotated SHA-256 checkpoints, exact
+    resume, NaN stop, interrupt, progress bar and DDP are the plain training's; the checkpoints
+    additionally hold ``fie`` (the FIE state dict, fixed projections included) and
+    ``task_config``.  Full frames only (the lane and box labels live on the frame); flips are
+    horizontal with the labels flipped.
 
     ``best.pt``: the best finished epoch by the task's main metric on the first
     ``cfg.val_samples`` test frames (enhanced, then the task), else by the lowest mean total
-    loss.  Returns the summary of ``enhance.train.train`` plus the task fields.
+    loss.  Returns the engine's summary plus the task fields.
     """
-    from tqdm import tqdm
-
-    from enhance import train as T
-    from enhance.data import batches_per_epoch
-    from enhance.losses import get_loss, resolve_loss
-    from enhance.models import build, pin_kwargs, stored_kwargs
+    from enhance.losses import resolve_loss
+    from enhance.models import build
     from enhance.tasks.base import TaskShardDataset, load_task
 
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
-        raise ValueError("task-driven training runs in one process (no DDP / --nproc)")
-    run_dir = Path(cfg.out)
-    last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
-    ckpt = resumed_from = None
-    if resume:
-        ckpt, resumed_from = T.load_resume_checkpoint(run_dir)
-        if TASK_CONFIG_KEY not in ckpt:
-            raise ValueError(f"{run_dir}: not a task-driven run (resume it without --task)")
-        stored = T.TrainConfig.from_json(ckpt["config"])
-        for name in T.RESUME_OVERRIDES:
-            setattr(stored, name, getattr(cfg, name))
-        stored.out = cfg.out
-        cfg = stored
-        opts = TaskOptions.from_json(ckpt[TASK_CONFIG_KEY])
-    elif last_path.exists() or T.previous_path(last_path).exists():
-        raise FileExistsError(
-            f"{run_dir} already holds a run (last.pt); pass --resume or choose another --out"
-        )
+    start = prepare_run(cfg, resume, TaskDrivenObjective.kind)
+    cfg = start.cfg
+    if start.checkpoint is not None:
+        opts = TaskOptions.from_json(start.checkpoint[TASK_CONFIG_KEY])
+    if opts is None:
+        raise ValueError("task-driven training needs TaskOptions (--task, --task-checkpoint)")
     if cfg.crop:
         raise ValueError(
             "task-driven training uses full frames (--crop 0): the task labels (lanes at the "
             "h_samples rows, boxes, depth) are defined on the whole frame"
         )
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if resume:
-        T.remove_stale_temps(run_dir)
-        if resumed_from != last_path and last_path.exists():
-            os.replace(last_path, run_dir / "last.pt.corrupt")
-
-    device = T.resolve_device(cfg.device)
-    amp_dtype = T.autocast_dtype(cfg.amp, device)
-    channels_last = cfg.channels_last if cfg.channels_last is not None else True
-    mem = torch.channels_last if channels_last else torch.contiguous_format
-    workers = cfg.workers if cfg.workers >= 0 else (4 if device.type == "cuda" else 0)
-    loss_name = resolve_loss(cfg.loss, cfg.model)
-    if device.type == "cuda":
-        torch.backends.cudnn.benchmark = True
-
     task = load_task(opts.task_checkpoint, opts.task, **opts.task_kwargs)
     ctx = task_context(opts)
     torch.manual_seed(cfg.seed)
-    fill = stored_kwargs if ckpt is not None else pin_kwargs
-    cfg = dataclasses.replace(cfg, model_kwargs=fill(cfg.model, cfg.model_kwargs))
     model = build(cfg.model, **cfg.model_kwargs)
-    if opts.init and ckpt is None:
-        _init_weights(model, opts.init, cfg.model)
+    if opts.init and start.checkpoint is None:
+        name, _, sd, _ = read_enhancer(opts.init)
+        if name != cfg.model:
+            raise ValueError(f"--init {opts.init} holds a {name!r} model, not {cfg.model!r}")
+        model.load_state_dict(sd)
+    loss_name = resolve_loss(cfg.loss, cfg.model)
     objective = TaskDrivenObjective(
         model,
         task,
@@ -519,233 +415,51 @@ def train_task_driven(cfg, opts: TaskOptions, resume: bool = False) -> dict:
         use_fie=opts.use_fie,
         recovery_loss=get_loss(loss_name),
     )
-    objective.to(device=device, memory_format=mem)
-    if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        if objective.fie is not None:
-            objective.fie.load_state_dict(ckpt[FIE_KEY])
-            objective.fie.to(device)
-    opt = torch.optim.Adam(objective.trainable_parameters(), lr=cfg.lr)
-    scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
+    objective.task_config = opts.to_json()
+    objective.loss_name = f"{loss_name} + {objective.alpha:g} L_HT({opts.task})" + (
+        f" + {objective.beta:g} L_FI" if objective.fie is not None else ", no FIE"
+    )
     data = TaskShardDataset(cfg.shards, task, cfg.train_split, flip=cfg.flip, seed=cfg.seed, **ctx)
-    n_batches = batches_per_epoch(len(data), cfg.batch_size)
-    val = None
+    validate = None
     if cfg.val_samples > 0:
         val = TaskShardDataset(cfg.shards, task, cfg.val_split, limit=cfg.val_samples, **ctx)
-    metric_name = task.main_metric
-    higher_better = bool(task.metric_directions.get(metric_name, False)) if val else False
+        metric = task.main_metric
+        psnr = psnr_validation(cfg)
 
-    pos = {
-        "step": 0,
-        "epoch": 0,
-        "batch_in_epoch": 0,
-        "epoch_loss_sum": 0.0,
-        "epoch_loss_n": 0,
-        "best_metric": float("nan"),
-        "best_epoch": -1,
-        "elapsed_s": 0.0,
-    }
-    if ckpt is not None:
-        opt.load_state_dict(ckpt["optimizer"])
-        scaler.load_state_dict(ckpt["scaler"])
-        T._set_rng_state(ckpt["rng"])
-        for k in pos:
-            pos[k] = ckpt[k]
+        def run_validation(net: nn.Module, rt: Runtime) -> dict:
+            res = evaluate_task(task, val, enhancer=net, device=rt.device)
+            row = {f"val_{k}": v for k, v in res.items() if k != "seconds"}
+            row.update(psnr.fn(net, rt))
+            return row
+
+        higher = bool(task.metric_directions.get(metric, False))
+        validate = Validation(run_validation, f"val_{metric}", higher_better=higher)
     task_doc = json.loads(opts.to_json())
     task_doc.update(
         resolved_alpha=objective.alpha,
         task_feature_channels=task.feature_channels,
         task_parameters=sum(p.numel() for p in task.network.parameters()),
         fie_parameters=(sum(p.numel() for p in objective.fie.parameters()) if objective.fie else 0),
-        main_metric=metric_name,
+        main_metric=task.main_metric,
     )
-    resolved = json.loads(cfg.to_json())
-    resolved.update(
-        task=task_doc,
-        resolved_device=str(device),
-        resolved_loss=f"{loss_name} + alpha L_HT + beta L_FI",
-        resolved_channels_last=channels_last,
-        resolved_workers=workers,
-        train_samples=len(data),
-        batches_per_epoch=n_batches,
-        parameters=sum(p.numel() for p in model.parameters()),
-        torch=torch.__version__,
-        threads=torch.get_num_threads(),
-        world_size=1,
-    )
-    if resumed_from is not None:
-        resolved["resumed_from"] = resumed_from.name
-    T.atomic_text(run_dir / "config.json", json.dumps(resolved, indent=1, sort_keys=True) + "\n")
-    log = T.Logger(run_dir, upto_step=pos["step"] if ckpt is not None else None)
-    total = cfg.epochs * n_batches
-    if cfg.max_steps is not None:
-        total = min(total, cfg.max_steps)
-    title = f"{cfg.model} + {opts.task} task on {Path(cfg.shards).name}"
-
-    def state() -> dict:
-        extra = {TASK_CONFIG_KEY: opts.to_json(), "world_size": 1}
-        if objective.fie is not None:
-            extra[FIE_KEY] = objective.fie.state_dict()
-        return T._checkpoint(model, opt, scaler, cfg, pos, extra)
-
-    def save_last() -> None:
-        T.save_checkpoint(state(), last_path)
-
-    def better(metric: float) -> bool:
-        best = pos["best_metric"]
-        if math.isnan(best):
-            return True
-        return metric > best if higher_better else metric < best
-
-    bar = tqdm(
-        total=total,
-        initial=pos["step"],
-        unit="step",
-        desc=f"train {cfg.model} + {opts.task}",
-        disable=not cfg.progress,
-        dynamic_ncols=True,
-        file=sys.stderr,
-    )
-    t_start = time.perf_counter()
-    last_plot = t_start
-    elapsed0 = pos["elapsed_s"]
-    stop_reason = "epochs"
-    objective.train()
-    try:
-        while pos["epoch"] < cfg.epochs and pos["step"] < total:
-            epoch = pos["epoch"]
-            lr = T.lr_at(cfg, epoch)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            loader = task_train_loader(
-                data,
-                cfg.batch_size,
-                epoch,
-                cfg.seed,
-                start_batch=pos["batch_in_epoch"],
-                workers=workers,
-                pin_memory=device.type == "cuda",
-            )
-            t_last = time.perf_counter()
-            stopped = False
-            for batch in loader:
-                batch = batch_to(batch, device)
-                for k in ("degraded", "clean"):
-                    batch[k] = batch[k].contiguous(memory_format=mem)
-                with torch.autocast(
-                    device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None
-                ):
-                    terms = objective(batch)
-                loss, parts = terms["total"], terms["parts"]
-                value = float(loss.detach())
-                if not math.isfinite(value):
-                    where = (
-                        f"{last_path} (step {pos['step']})"
-                        if last_path.is_file()
-                        else "none was written"
-                    )
-                    raise T.NonFiniteLoss(
-                        f"training loss became {value} at step {pos['step'] + 1} "
-                        f"(epoch {epoch}, lr {lr:g}; parts {parts}); stopped without saving "
-                        f"this state. Last checkpoint: {where}. Try a lower --lr, --alpha or "
-                        f"--beta, --amp none, or --grad-clip."
-                    )
-                opt.zero_grad(set_to_none=True)
-                scaler.scale(loss).backward()
-                if cfg.grad_clip:
-                    scaler.unscale_(opt)
-                    nn.utils.clip_grad_norm_(objective.trainable_parameters(), cfg.grad_clip)
-                scaler.step(opt)
-                scaler.update()
-                now = time.perf_counter()
-                n_img = batch["degraded"].shape[0]
-                sps = n_img / max(now - t_last, 1e-9)
-                t_last = now
-                pos["step"] += 1
-                pos["batch_in_epoch"] += 1
-                pos["epoch_loss_sum"] += value
-                pos["epoch_loss_n"] += 1
-                pos["elapsed_s"] = elapsed0 + now - t_start
-                log.step(
-                    {
-                        "step": pos["step"],
-                        "epoch": epoch,
-                        "batch": pos["batch_in_epoch"],
-                        "loss": value,
-                        "lr": lr,
-                        "samples_per_s": round(sps, 3),
-                        "elapsed_s": round(pos["elapsed_s"], 3),
-                        **{f"part_{k}": v for k, v in parts.items()},
-                    }
-                )
-                bar.update(1)
-                bar.set_postfix(
-                    loss=f"{value:.4f}", task=f"{parts['task']:.3f}", fi=f"{parts['fi']:.3f}"
-                )
-                if cfg.save_every and pos["step"] % cfg.save_every == 0:
-                    save_last()
-                if pos["step"] >= total:
-                    stopped, stop_reason = True, "max_steps"
-                    break
-                if cfg.max_time is not None and now - t_start >= cfg.max_time:
-                    stopped, stop_reason = True, "max_time"
-                    break
-            if pos["batch_in_epoch"] >= n_batches or not stopped:
-                mean = pos["epoch_loss_sum"] / max(pos["epoch_loss_n"], 1)
-                row = {"epoch": epoch, "last_step": pos["step"], "mean_loss": mean, "lr": lr}
-                metric = mean
-                if val is not None:
-                    res = evaluate_task(task, val, enhancer=model, device=device)
-                    row.update({f"val_{k}": v for k, v in res.items() if k != "seconds"})
-                    row.update(T.validate(model, cfg, device, amp_dtype, channels_last))
-                    objective.train()
-                    metric = float(res[metric_name])
-                row["elapsed_s"] = round(pos["elapsed_s"], 3)
-                log.epoch(row)
-                pos.update(epoch=epoch + 1, batch_in_epoch=0, epoch_loss_sum=0.0, epoch_loss_n=0)
-                improved = better(metric)
-                if improved:
-                    pos["best_metric"], pos["best_epoch"] = float(metric), epoch
-                save_last()
-                if improved:
-                    T.atomic_torch_save(state(), best_path)
-                if time.perf_counter() - last_plot >= T.PLOT_EVERY_S:
-                    log.dump({"config": resolved})
-                    log.plot(run_dir / "loss.png", title)
-                    last_plot = time.perf_counter()
-            if stopped:
-                break
-    except KeyboardInterrupt:
-        save_last()
-        log.dump({"config": resolved, "stopped": "interrupted"})
-        bar.close()
-        log.close()
-        raise
-    bar.close()
-    save_last()
-    if not best_path.is_file():
-        T.atomic_torch_save(state(), best_path)
-    log.dump({"config": resolved, "stopped": stop_reason})
-    log.plot(run_dir / "loss.png", title)
-    log.close()
-    recent = [r["loss"] for r in log.steps[-10:]]
-    return {
-        "run_dir": str(run_dir),
-        "steps": pos["step"],
-        "epochs_done": pos["epoch"],
-        "stopped": stop_reason,
-        "final_loss": recent[-1] if recent else float("nan"),
-        "first_loss": log.steps[0]["loss"] if log.steps else float("nan"),
-        "recent_mean_loss": sum(recent) / len(recent) if recent else float("nan"),
-        "seconds": time.perf_counter() - t_start,
-        "loss": f"{loss_name} + {objective.alpha:g} L_HT({opts.task})"
-        + (f" + {objective.beta:g} L_FI" if objective.fie is not None else ", no FIE"),
-        "device": str(device),
-        "rank": 0,
-        "world_size": 1,
-        "resumed_from": str(resumed_from) if resumed_from is not None else None,
-        "task": opts.task,
-        "alpha": objective.alpha,
-        "beta": objective.beta,
-        "use_fie": objective.fie is not None,
+    objective.info = {
+        "config": {"task": task_doc},
+        "title": f"{cfg.model} + {opts.task} task on {Path(cfg.shards).name}",
+        "desc": f"train {cfg.model} + {opts.task}",
+        "summary": {
+            "task": opts.task,
+            "alpha": objective.alpha,
+            "beta": objective.beta,
+            "use_fie": objective.fie is not None,
+        },
     }
+    return fit(start, objective, data, collate_fn=collate, validate=validate)
+
+
+def launch_task_driven(
+    cfg, opts: TaskOptions | None, resume: bool = False, nproc: int = 1, threads: int | None = None
+) -> dict:
+    """:func:`train_task_driven` as a DDP run of ``nproc`` local processes."""
+    from enhance.engine.launch import launch
+
+    return launch(train_task_driven, (cfg, opts, resume), nproc=nproc, threads=threads)

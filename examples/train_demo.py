@@ -6,7 +6,7 @@ The same with the command line:
 
     weathergen synth --dataset demo --out OUT/shards --demo-frames 8 --size 256x128 --shard-size 8
     enhance train OUT/shards --model ours33 --crop 64 --batch-size 4 --max-steps 30 --lr 1e-3 \
-        --amp bf16 --out OUT/run
+        --amp auto --out OUT/run
     enhance eval OUT/shards --checkpoint OUT/run/last.pt --save-images 2
     enhance export --checkpoint OUT/run/last.pt --format onnx
 """
@@ -39,7 +39,7 @@ def main(out: str = "demo_out/enhance") -> None:
         batch_size=4,
         max_steps=30,
         lr=1e-3,
-        amp="bf16",  # bf16 autocast + channels_last: the fast path on CPU too
+        amp="auto",  # bf16 where the hardware has it (CUDA, AVX512-BF16 / AMX CPUs), else fp32
     )
     resume = (run_dir / "last.pt").is_file()
     summary = train(cfg, resume=resume)

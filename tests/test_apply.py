@@ -13,9 +13,9 @@ from torch.nn import functional as F
 
 from enhance.apply import ApplyOptions, apply, list_images
 from enhance.cli import main
+from enhance.engine.checkpoint import CKPT_FORMAT, atomic_torch_save
 from enhance.infer import enhance_image, tile_windows
 from enhance.models import build, pin_kwargs
-from enhance.train import CKPT_FORMAT, atomic_torch_save
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -241,18 +241,18 @@ def test_bad_checkpoint_and_bad_input(tmp_path):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"definitely not a checkpoint")
     res, text = _run(img, "--checkpoint", bad, "--out", tmp_path / "out")
-    assert res.exit_code == 2 and "error:" in text and "bad.pt" in text, text
+    assert res.exit_code == 1 and "error:" in text and "bad.pt" in text, text
     res, text = _run(img, "--checkpoint", tmp_path / "missing.pt", "--out", tmp_path / "out")
     assert res.exit_code == 2 and "missing.pt" in text, text
     ck = tmp_path / "id.pt"
     _checkpoint(ck, identity=True)
     res, text = _run(tmp_path, "--checkpoint", ck, "--out", tmp_path)
-    assert res.exit_code == 2 and "input folder" in text, text
+    assert res.exit_code == 1 and "input folder" in text, text
     res, text = _run(ck, "--checkpoint", ck, "--out", tmp_path / "out")
-    assert res.exit_code == 2 and "not an image" in text, text
+    assert res.exit_code == 1 and "not an image" in text, text
     (tmp_path / "broken.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42 not really a video")
     res, text = _run(tmp_path / "broken.mp4", "--checkpoint", ck, "--out", tmp_path / "out")
-    assert res.exit_code == 2 and "error:" in text and "broken.mp4" in text, text
+    assert res.exit_code == 1 and "error:" in text and "broken.mp4" in text, text
 
 
 def test_onnxruntime_backend_matches_torch(tmp_path):

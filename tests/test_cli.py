@@ -47,8 +47,34 @@ def test_verify_fails_on_a_damaged_folder(shards, tmp_path):
 def test_bad_size_and_missing_root_give_clear_errors(tmp_path):
     r = CliRunner().invoke(main, ["synth", "--out", str(tmp_path), "--size", "big"])
     assert r.exit_code == 2 and "WIDTHxHEIGHT" in r.output
+    r = CliRunner().invoke(main, ["synth", "--out", str(tmp_path), "--size", "8x8"])
+    assert r.exit_code == 2 and "at least 16 px" in r.output
     r = CliRunner().invoke(main, ["synth", "--dataset", "kitti", "--out", str(tmp_path)])
     assert r.exit_code == 2 and "a dataset root folder is required" in r.output
+
+
+def test_runtime_failures_exit_1_with_one_error_line(shards, tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for args in (
+        ["inspect", str(empty)],
+        ["preview", str(empty), "--out", str(tmp_path / "p.png")],
+    ):
+        r = CliRunner().invoke(main, args)
+        assert r.exit_code == 1, r.output
+        assert r.stderr.splitlines() == [r.stderr.strip()] and "Traceback" not in r.output
+        assert r.stderr.startswith("error: ") and "manifest" in r.stderr
+    r = CliRunner().invoke(
+        main, ["preview", str(shards), "--out", str(tmp_path / "p.png")] + ["--split", "nope"]
+    )
+    assert r.exit_code == 1
+    assert (
+        r.stderr.strip() == f"error: {shards}: no shards for split 'nope' (have ['test', 'train'])"
+    )
+    r = CliRunner().invoke(main, ["merge", str(empty)])
+    assert r.exit_code == 1 and r.stderr.startswith("error: no part manifests")
+    r = CliRunner().invoke(main, ["merge", str(empty), str(shards)])  # where to? a usage error
+    assert r.exit_code == 2 and "--out" in r.output
 
 
 KITTI = shared_data() / "kitti_raw"
@@ -75,7 +101,8 @@ def test_kitti_missing_frame_is_named_or_skipped(tmp_path):
         "--quiet",
     ]
     r = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "a")])
-    assert r.exit_code == 2 and "0000000999.png" in r.output
+    assert r.exit_code == 1 and "0000000999.png" in r.output  # a runtime failure
+    assert r.stderr.startswith("error: ") and "Traceback" not in r.output
     r = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "b"), "--on-error", "skip"])
     assert r.exit_code == 0, r.output
     man = json.loads((tmp_path / "b" / "manifest.json").read_text())

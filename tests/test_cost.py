@@ -115,8 +115,10 @@ def test_format_table4():
     assert [r["model"] for r in rows] == list(TABLE4)
     md = format_table4(rows)
     lines = md.splitlines()
-    assert lines[0].startswith("| model | params") and len(lines) == 2 + len(TABLE4)
+    assert lines[2].startswith("| model | params") and len(lines) == 4 + len(TABLE4)
     assert "| prenet | 168,963 |" in md
+    prenet = next(r for r in rows if r["model"] == "prenet")
+    assert prenet["gflops"] == 2 * prenet["gmacs"]
 
 
 @pytest.mark.parametrize("name", TABLE4)

@@ -20,21 +20,13 @@ from pathlib import Path
 import pytest
 import torch
 
+from enhance.data import EpochSampler
+from enhance.engine import free_port, load_checkpoint, load_resume_checkpoint, previous_path
 from enhance.models import build
-from enhance.train import (
-    DistributedEpochSampler,
-    TrainConfig,
-    free_port,
-    load_checkpoint,
-    load_resume_checkpoint,
-    previous_path,
-    train,
-)
+from enhance.train import train
+from tests.conftest import TINY, TINY_ARGS, tiny_config
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = {"stages": 1, "n_layers": [4, 2], "growth": [8, 16]}
-TINY_ARGS = ["--model-arg", "stages=1", "--model-arg", "n_layers=[4,2]"]
-TINY_ARGS += ["--model-arg", "growth=[8,16]"]
 # Float tolerance of a DDP step against the single-process one: the gradients are the same
 # sums in another order (measured: loss within 3e-6 relative over 6 steps at lr 1e-4; merely
 # permuting the samples inside a single-process batch moves it by as much).
@@ -42,22 +34,6 @@ LOSS_RTOL = 1e-4
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-
-
-def _cfg(shards, out, **kw) -> TrainConfig:
-    # the CLI's defaults (lr 1e-4, flips, channels_last, seed 0) with the tiny net
-    base = dict(
-        shards=str(shards),
-        model="ours33",
-        model_kwargs=TINY,
-        out=str(out),
-        crop=32,
-        batch_size=4,
-        workers=0,
-        progress=False,
-    )
-    base.update(kw)
-    return TrainConfig(**base)
 
 
 def _losses(run: Path) -> list[float]:
@@ -85,20 +61,21 @@ def test_sampler_slices_the_single_process_batches():
 
     n, b, world = 18, 4, 2
     order = list(epoch_order(n, 7, 3))
-    ranks = [list(DistributedEpochSampler(n, 7, 3, b, r, world, start_batch=1)) for r in range(2)]
+    ranks = [list(EpochSampler(n, 7, 3, b, start_batch=1, rank=r, world=world)) for r in range(2)]
     for k in range(n // b - 1):
         glued = ranks[0][2 * k : 2 * k + 2] + ranks[1][2 * k : 2 * k + 2]
         assert [i for _, i in glued] == order[(k + 1) * b : (k + 2) * b]
-    assert len(ranks[0]) == len(DistributedEpochSampler(n, 7, 3, b, 0, world, start_batch=1))
+    assert len(ranks[0]) == len(EpochSampler(n, 7, 3, b, start_batch=1, rank=0, world=world))
     with pytest.raises(ValueError, match="multiple"):
-        DistributedEpochSampler(n, 7, 3, 5, 0, world)
+        EpochSampler(n, 7, 3, 5, rank=0, world=world)
     with pytest.raises(ValueError, match="fewer than one global batch"):
-        DistributedEpochSampler(3, 7, 3, 4, 0, world)
+        EpochSampler(3, 7, 3, 4, rank=0, world=world)
 
 
+@pytest.mark.slow
 def test_ddp_two_processes_match_single_and_resume_across_world_sizes(shards, tmp_path):
     single = tmp_path / "single"
-    train(_cfg(shards, single, max_steps=4))
+    train(tiny_config(shards, single, max_steps=4))
     ref = _losses(single)
 
     # 1. torchrun, 2 ranks on loopback: steps 1-2
@@ -120,7 +97,7 @@ def test_ddp_two_processes_match_single_and_resume_across_world_sizes(shards, tm
     assert not any(k.startswith(("module.", "net.")) for k in ck["model"])  # the plain model
 
     # 2. the 2-rank checkpoint resumed in 1 process: step 3
-    s = train(_cfg(shards, ddp, max_steps=3), resume=True)
+    s = train(tiny_config(shards, ddp, max_steps=3), resume=True)
     assert s["steps"] == 3 and s["world_size"] == 1
     assert json.loads((ddp / "config.json").read_text())["world_size"] == 1
 
@@ -174,11 +151,12 @@ train(TrainConfig(**json.loads(sys.argv[1])))
 """
 
 
+@pytest.mark.slow
 def test_killed_during_checkpoint_write_resumes_from_previous(shards, tmp_path):
     ref = tmp_path / "ref"
-    train(_cfg(shards, ref, max_steps=4))
+    train(tiny_config(shards, ref, max_steps=4))
     run = tmp_path / "run"
-    cfg = _cfg(shards, run, max_steps=4, save_every=1)
+    cfg = tiny_config(shards, run, max_steps=4, save_every=1)
     doc = json.loads(cfg.to_json())
     # saves: step 1, step 2, then killed while writing step 3's
     res = subprocess.run(
@@ -193,7 +171,7 @@ def test_killed_during_checkpoint_write_resumes_from_previous(shards, tmp_path):
     temps = list(run.glob(".last.pt.tmp-*"))
     assert temps and temps[0].stat().st_size > 0  # the half-written file is left behind
     assert load_checkpoint(run / "last.pt")["step"] == 2
-    s = train(_cfg(shards, run, max_steps=4), resume=True)
+    s = train(tiny_config(shards, run, max_steps=4), resume=True)
     assert s["steps"] == 4 and s["resumed_from"].endswith("last.pt")
     assert not list(run.glob(".*tmp*"))
     assert _losses(run) == _losses(ref)
@@ -206,11 +184,11 @@ def test_killed_during_checkpoint_write_resumes_from_previous(shards, tmp_path):
 def two_saves(shards, tmp_path_factory):
     """A run of 6 steps: last.pt at step 6, last.prev.pt at step 4 (the epoch end)."""
     run = tmp_path_factory.mktemp("two_saves") / "run"
-    train(_cfg(shards, run, max_steps=6))
+    train(tiny_config(shards, run, max_steps=6))
     assert load_checkpoint(run / "last.pt")["step"] == 6
     assert load_checkpoint(previous_path(run / "last.pt"))["step"] == 4
     ref = tmp_path_factory.mktemp("ref8") / "run"
-    train(_cfg(shards, ref, max_steps=8))
+    train(tiny_config(shards, ref, max_steps=8))
     return run, ref
 
 
@@ -238,7 +216,7 @@ def test_bad_last_checkpoint_falls_back_to_previous(shards, two_saves, tmp_path,
         ck, path = load_resume_checkpoint(run)
     assert path.name == "last.prev.pt" and ck["step"] == 4
     with pytest.warns(RuntimeWarning):
-        s = train(_cfg(shards, run, max_steps=8), resume=True)
+        s = train(tiny_config(shards, run, max_steps=8), resume=True)
     assert s["steps"] == 8 and s["resumed_from"].endswith("last.prev.pt")
     assert (run / "last.pt.corrupt").exists() == (damage != "missing")
     assert _losses(run) == _losses(ref)  # steps 5-8 redone exactly as the uninterrupted run did
@@ -255,4 +233,4 @@ def test_no_good_checkpoint_is_an_error(shards, two_saves, tmp_path):
         load_resume_checkpoint(run)
     (run / "last.pt").unlink()
     with pytest.raises(FileExistsError):  # a previous copy alone still marks a run
-        train(_cfg(shards, run, max_steps=2))
+        train(tiny_config(shards, run, max_steps=2))

@@ -192,7 +192,7 @@ def test_densify_stereo_sky_and_holes():
 def test_fuse_depth():
     lid = np.array([[np.inf, np.inf, 5.0]], np.float32)
     st = np.array([[30.0, np.inf, 7.0]], np.float32)
-    out = stereo.fuse_depth(lid, st)
+    out = lidar.fuse_depth(lid, st)
     assert out.tolist() == [[30.0, np.inf, 5.0]]
 
 

@@ -248,7 +248,7 @@ def test_unreachable_scheduler_is_a_clear_error(tmp_path):
         r = CliRunner().invoke(
             main, ["synth", *SMALL, "--out", str(tmp_path), "--scheduler", "tcp://127.0.0.1:9"]
         )
-    assert r.exit_code == 2 and "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in r.output
+    assert r.exit_code == 1 and "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in r.output
 
 
 # --- array jobs and merge -------------------------------------------------------------------
@@ -360,9 +360,9 @@ def test_merge_names_what_is_wrong(tmp_path):
     assert not (tmp_path / "m").exists()  # nothing written by any failed merge
     (tmp_path / "empty").mkdir()
     r = CliRunner().invoke(main, ["merge", str(tmp_path / "empty")])
-    assert r.exit_code == 2 and "no part manifests" in r.output
+    assert r.exit_code == 1 and "no part manifests" in r.output
     r = CliRunner().invoke(main, ["merge", str(tmp_path / "nowhere")])
-    assert r.exit_code == 2 and "nowhere: not a folder" in r.output
+    assert r.exit_code == 1 and "nowhere: not a folder" in r.output
 
 
 def test_merge_modes_link_and_move(ref, tmp_path):

@@ -6,23 +6,10 @@ import json
 import subprocess
 import sys
 
-import pytest
 from click.testing import CliRunner
 
 from enhance.cli import main
-
-TINY = ["--model-arg", "stages=1", "--model-arg", "n_layers=[4,2]", "--model-arg", "growth=[8,16]"]
-
-
-@pytest.fixture(scope="module")
-def demo_shards(tmp_path_factory):
-    """4 + 4 procedural demo frames at 128 x 64 (16 train / 16 test pairs)."""
-    from weathergen.pipeline import SynthConfig, run
-
-    out = tmp_path_factory.mktemp("shards")
-    cfg = SynthConfig(dataset="demo", size=(128, 64), shard_size=4, dataset_options={"n_frames": 4})
-    run(cfg, out, progress=False)
-    return out
+from tests.conftest import TINY_ARGS as TINY
 
 
 def test_train_eval_export(demo_shards, tmp_path):
@@ -33,22 +20,32 @@ def test_train_eval_export(demo_shards, tmp_path):
     res = r.invoke(main, args)
     assert res.exit_code == 0, res.output
     assert "trained ours33: 3 steps" in res.output
-    res = r.invoke(main, args)  # same folder again without --resume
-    assert res.exit_code == 2 and "--resume" in res.output
+    res = r.invoke(main, args)  # same folder again without --resume: a runtime failure
+    assert res.exit_code == 1 and res.stderr.startswith("error: ") and "--resume" in res.output
+    assert "Traceback" not in res.output
     res = r.invoke(main, [*args[:-3], "--max-steps", "4", "--quiet", "--resume"])
     assert res.exit_code == 0 and "4 steps" in res.output, res.output
 
-    ev = tmp_path / "eval"
+    ev = run / "eval-test"  # the default: beside the checkpoint
     res = r.invoke(
         main,
-        ["eval", str(demo_shards), "--checkpoint", str(run / "best.pt"), "--out", str(ev)]
+        ["eval", str(demo_shards), "--checkpoint", str(run / "best.pt")]
         + ["--limit", "3", "--save-images", "2", "--quiet"],
     )
     assert res.exit_code == 0, res.output
     assert "bad weather input" in res.output
+    assert f"wrote eval.json and eval.md to {ev.resolve()}" in res.output
     doc = json.loads((ev / "eval.json").read_text())
     assert doc["results"][0]["images"] == 3 and doc["model"] == "ours33"
     assert (ev / "eval.md").is_file() and len(list((ev / "images").glob("*.png"))) == 2
+    other = tmp_path / "eval"
+    res = r.invoke(
+        main,
+        ["eval", str(demo_shards), "--checkpoint", str(run / "best.pt"), "--out", str(other)]
+        + ["--limit", "1", "--split", "train", "--quiet"],
+    )
+    assert res.exit_code == 0 and f"to {other}" in res.output, res.output
+    assert json.loads((other / "eval.json").read_text())["results"][0]["split"] == "train"
 
     res = r.invoke(
         main,
@@ -64,8 +61,8 @@ def test_nan_exit_code(demo_shards, tmp_path):
         ["train", str(demo_shards), "--model", "ours33", *TINY, "--out", str(tmp_path / "r")]
         + ["--crop", "32", "--batch-size", "4", "--max-steps", "6", "--lr", "1e30", "--quiet"],
     )
-    assert res.exit_code == 3, res.output
-    assert "error: training loss became" in res.output
+    assert res.exit_code == 1, res.output  # NonFiniteLoss is a runtime failure
+    assert "error: training loss became" in res.stderr and "Traceback" not in res.output
 
 
 def test_cost():
@@ -77,7 +74,9 @@ def test_cost():
     res = r.invoke(main, ["cost", "--all"])
     assert res.exit_code == 0 and "| ours71 |" in res.output and "| deraindrop |" in res.output
     res = r.invoke(main, ["cost", "--model", "nope"])
-    assert res.exit_code != 0
+    assert res.exit_code == 2 and "'nope' is not one of" in res.output
+    res = r.invoke(main, ["cost", "--model", "prenet", "--size", "64by32"])
+    assert res.exit_code == 2 and "WIDTHxHEIGHT" in res.output
 
 
 def test_python_m_enhance():

@@ -12,10 +12,10 @@ import torch
 from torch import nn
 
 import enhance.export as ex
+from enhance.engine.checkpoint import CKPT_FORMAT, atomic_torch_save
 from enhance.export import ATOL, check_onnx, compare, export_checkpoint, export_model
 from enhance.fuse import deploy
 from enhance.models import build, pin_kwargs
-from enhance.train import CKPT_FORMAT, atomic_torch_save
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -34,6 +34,7 @@ def _checkpoint(path, name="ours33", kwargs=TINY):
     return model.eval()
 
 
+@pytest.mark.slow
 def test_onnx_round_trip_dynamo(tmp_path):
     """The default (torch.export-based) exporter; a fixed shape keeps the export ~5 s on CPU
     (dynamic axes with it take ~20 s and were checked by hand on all five models)."""
@@ -136,6 +137,7 @@ def test_trained_model_is_far_from_bn_defaults(trained):
     assert (cl.double() - ref).abs().max() <= ATOL and (cl - pt).abs().max() <= ATOL
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("exporter,dynamic", [("dynamo", False), ("legacy", True)])
 def test_trained_checkpoint_onnx_matches(trained, tmp_path, exporter, dynamic):
     """The issue: trained checkpoints mismatched under onnxruntime (untrained ones cannot show

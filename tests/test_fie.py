@@ -3,19 +3,16 @@
 from __future__ import annotations
 
 import io
+import math
 
 import pytest
 import torch
 
+from enhance.engine import Hook, TrainConfig, fit
 from enhance.fie import FIE, FeatureIdentityLoss
+from enhance.losses import charbonnier
 from enhance.models import build
-from enhance.taskdriven import (
-    TaskDrivenObjective,
-    charbonnier,
-    evaluate_task,
-    feature_channels,
-    fit_task_driven,
-)
+from enhance.taskdriven import TaskDrivenObjective, evaluate_task, feature_channels
 from enhance.tasks import TaskShardDataset, build_task, collate
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -109,7 +106,7 @@ def test_gradients_reach_enhancer_and_fie_not_task(shards):
     assert enh.stage.conv1[0].weight.grad.abs().sum() > 0
 
 
-def test_task_driven_steps_change_the_task_metric(shards):
+def test_task_driven_steps_change_the_task_metric(shards, tmp_path):
     torch.manual_seed(0)
     task = build_task("depth")
     enh = build("ours33", stages=1)
@@ -119,12 +116,28 @@ def test_task_driven_steps_change_the_task_metric(shards):
     obj = TaskDrivenObjective(enh, task, beta=0.01)
     assert obj.alpha == 0.05
     train = TaskShardDataset(shards, task, "train", limit=4)
-    batches = [collate([train[0], train[1]]), collate([train[2], train[3]])] * 2
-    fie_proj = None
-    log = fit_task_driven(obj, batches, lr=1e-3, steps=3)
-    fie_proj = {k: v.clone() for k, v in obj.fie.state_dict().items() if "proj_" in k}
-    fit_task_driven(obj, batches[:1], lr=1e-3)
-    assert len(log) == 3 and all(torch.isfinite(torch.tensor(r["total"])) for r in log)
+    cfg = TrainConfig(
+        str(shards),
+        model="ours33",
+        model_kwargs={"stages": 1},
+        out=str(tmp_path / "run"),
+        batch_size=2,
+        max_steps=3,
+        lr=1e-3,
+        progress=False,
+    )
+    fie_proj = {}
+
+    class FirstProjections(Hook):  # the FIE's projections are drawn at its first forward
+        def after_step(self, run, record):
+            if record["step"] == 1:
+                fie = run.objective.fie
+                fie_proj.update({k: v.clone() for k, v in fie.state_dict().items() if "proj_" in k})
+
+    # the engine's loop, as `enhance train --task`
+    summary = fit(cfg, obj, train, collate_fn=collate, hooks=[FirstProjections()])
+    assert fie_proj
+    assert summary["steps"] == 3 and math.isfinite(summary["final_loss"])
     after = evaluate_task(task, test, enhancer=enh)
     assert after["rmse"] != pytest.approx(before["rmse"], rel=1e-6)
     assert after["abs_rel"] != pytest.approx(before["abs_rel"], rel=1e-6)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from enhance.task_cli import task_commands
+from enhance.cli.task import task_commands
 from enhance.tasks.lane import assign_slots, bench, bench_one_submit, get_angle, lane_metrics
 
 # 10 rows; lanes are vertical (angle 0, threshold exactly 20 px) unless said otherwise

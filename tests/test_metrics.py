@@ -15,17 +15,6 @@ from enhance.evaluate import evaluate_model, format_markdown
 from enhance.metrics import PSNR_CAP, psnr, psnr_ssim, ssim
 
 
-@pytest.fixture(scope="module")
-def demo_shards(tmp_path_factory):
-    """4 + 4 procedural demo frames at 128 x 64 (16 train / 16 test pairs)."""
-    from weathergen.pipeline import SynthConfig, run
-
-    out = tmp_path_factory.mktemp("shards")
-    cfg = SynthConfig(dataset="demo", size=(128, 64), shard_size=4, dataset_options={"n_frames": 4})
-    run(cfg, out, progress=False)
-    return out
-
-
 def _pairs(seed: int = 7, h: int = 48, w: int = 64):
     rng = np.random.default_rng(seed)
     base = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)

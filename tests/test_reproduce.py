@@ -1,9 +1,22 @@
-"""Table 2's report: per-seed rows, standings against the input and the baselines, and whether
-the ranking is stable across seeds (pure formatting on a hand-made result document)."""
+"""The paper's reproduction (``paper``): Table 2's report (per-seed rows, standings against the
+input and the baselines, whether the ranking is stable across seeds: pure formatting on a
+hand-made result document), the scales, the runner's cached jobs and budget, the one table
+writer, and the ``reproduce`` click group (table4 end to end: no training)."""
 
 from __future__ import annotations
 
-from enhance.reproduce import MODELS, format_table2, plan, ranking, standings
+import json
+import math
+
+import pytest
+from click.testing import CliRunner
+
+from paper.cli import reproduce
+from paper.data import datasets
+from paper.runner import Budget, Context, cached, stamp
+from paper.scales import get_scale
+from paper.table2 import MODELS, csv_rows, format_table2, ranking, standings
+from paper.tables import Table, write_table
 
 
 def _doc(scores: dict[int, dict[str, tuple[float, float]]]) -> dict:
@@ -81,8 +94,99 @@ def test_standings_flag_a_ranking_that_changes_with_the_seed():
 
 
 def test_scales_plan(tmp_path):
-    smoke, _, _ = plan("smoke", tmp_path)
-    cpu, plans, _ = plan("cpu", tmp_path)
+    smoke, cpu = get_scale("smoke"), get_scale("cpu")
+    plans, _ = datasets(cpu, tmp_path)
     assert smoke.seeds == (0,) and cpu.seeds == (0, 1)
     assert smoke.budget_s <= 20 * 60 and cpu.budget_s <= 2 * 3600
     assert plans[0].key == "demo"
+    assert smoke.tasks is not None and cpu.tasks is None  # Tables 3 / 5: smoke and full only
+    assert get_scale("full").tasks.td_init_from_plain is False
+    with pytest.raises(ValueError):
+        get_scale("huge")
+
+
+def test_csv_rows_input_row_then_models_then_paper():
+    rows = csv_rows(_doc({0: SEED0}))
+    assert rows[0][4] == "bad weather input" and rows[0][5] == "15.0000"
+    assert [r[4] for r in rows[1:6]] == list(MODELS)
+    assert rows[-1][:2] == ["paper", ""]
+
+
+def test_budget_share():
+    b = Budget(None)
+    assert math.isinf(b.left()) and b.share(1, 2, lo=10, hi=600) == 600
+    b = Budget(100.0, t0=b.t0)
+    assert 0 < b.share(1, 4, reserve=20) <= 20  # (100 - 20 - elapsed) / 4
+    assert b.share(1, 1, reserve=1e9, lo=10) == 10
+
+
+def test_cached_job_reused_only_with_the_same_stamp(tmp_path):
+    ctx = Context("t", get_scale("smoke"), tmp_path, tmp_path, "cpu", Budget(None))
+    calls = []
+
+    def run():
+        calls.append(1)
+        (tmp_path / "job").mkdir(exist_ok=True)
+        (tmp_path / "job" / "out.txt").write_text("x")
+        return {"value": len(calls)}
+
+    rec, key = tmp_path / "job" / "record.json", stamp({"a": 1})
+    needs = (tmp_path / "job" / "out.txt",)
+    assert ctx.job(rec, key, run, needs=needs, clear=tmp_path / "job") == (
+        {"stamp": key, "value": 1},
+        False,
+    )
+    assert ctx.job(rec, key, run, needs=needs)[1] is True and len(calls) == 1
+    assert cached(rec, stamp({"a": 2})) is None
+    ctx.job(rec, stamp({"a": 2}), run, clear=tmp_path / "job")  # another stamp: runs again
+    assert len(calls) == 2 and json.loads(rec.read_text())["value"] == 2
+    ctx.job(rec, None, run)  # no stamp: always runs
+    assert len(calls) == 3
+
+
+def test_writer_keeps_the_table_when_a_figure_fails(tmp_path, capsys):
+    def broken():
+        raise RuntimeError("no plot")
+
+    t = Table("tableX", {"a": 1}, "# X\n", ["a"], [[1]], {"x.png": broken})
+    paths = write_table(t, tmp_path, log=print)
+    assert [p.name for p in paths] == ["tableX.json", "tableX.csv", "tableX.md"]
+    assert json.loads((tmp_path / "tableX.json").read_text()) == {"a": 1}
+    assert (tmp_path / "tableX.csv").read_bytes() == b"a\r\n1\r\n"  # as csv.writer
+    assert "x.png failed" in capsys.readouterr().out
+
+
+def test_cli_lists_the_five_subcommands():
+    res = CliRunner().invoke(reproduce, ["--help"])
+    assert res.exit_code == 0, res.output
+    for cmd in ("table2", "table3", "table4", "table5", "figure1"):
+        assert cmd in res.output
+
+
+def test_cli_table4_writes_markdown_json_csv(tmp_path):
+    res = CliRunner().invoke(reproduce, ["table4", "--out", str(tmp_path), "--threads", "1"])
+    assert res.exit_code == 0, res.output
+    md = (tmp_path / "table4.md").read_text()
+    assert md.startswith("# Table 4: model cost") and "| ours71 |" in md
+    rows = json.loads((tmp_path / "table4.json").read_text())
+    assert [r["model"] for r in rows] == ["rescan", "deraindrop", "prenet", "ours33", "ours71"]
+    assert all(r["gflops"] == 2 * r["gmacs"] for r in rows)
+    assert (tmp_path / "table4.csv").read_text().startswith("model,params,")
+
+
+def test_cli_errors_and_usage(tmp_path):
+    r = CliRunner()
+    res = r.invoke(reproduce, ["figure1", "--out", str(tmp_path)])  # no table2.json yet
+    assert res.exit_code == 1 and "table2.json not found" in res.output
+    assert r.invoke(reproduce, ["table3", "--scale", "cpu"]).exit_code == 2  # smoke | full
+    assert r.invoke(reproduce, ["table2", "--scale", "huge"]).exit_code == 2
+    res = r.invoke(reproduce, ["table3", "--help"], env={"SCALE": "full"})
+    assert res.exit_code == 0 and "--device" in res.output
+
+
+def test_cli_figure1_from_table2_json(tmp_path):
+    doc = _doc({0: SEED0})
+    (tmp_path / "table2.json").write_text(json.dumps(doc))
+    res = CliRunner().invoke(reproduce, ["figure1", "--out", str(tmp_path), "--threads", "1"])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "figure1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

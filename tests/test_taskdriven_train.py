@@ -14,9 +14,7 @@ from enhance.cli import main
 from enhance.fie import FIE
 from enhance.taskdriven import FIE_KEY, TASK_CONFIG_KEY, TaskDrivenObjective, load_enhancer
 from enhance.tasks import build_task, load_task, save_task
-
-TINY = ["--model-arg", "stages=1", "--model-arg", "n_layers=[4,2]", "--model-arg", "growth=[8,16]"]
-
+from tests.conftest import TINY_ARGS as TINY
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from enhance.task_cli import task_commands
+from enhance.cli.task import task_commands
 from enhance.tasks import (
     BoxFolderDataset,
     BoxLabelIndex,

@@ -11,43 +11,19 @@ import torch
 
 from enhance import train as train_mod
 from enhance.data import EpochSampler, PairDataset, epoch_order
+from enhance.engine import NonFiniteLoss, load_checkpoint, lr_at
 from enhance.losses import charbonnier, get_loss, loss_deraindrop
 from enhance.models import build
-from enhance.train import NonFiniteLoss, TrainConfig, load_checkpoint, lr_at, train
-
-# a small ours33 (one recursive stage, two short HBlocks) keeps CPU steps ~0.1 s
-TINY = {"stages": 1, "n_layers": [4, 2], "growth": [8, 16]}
+from enhance.train import TrainConfig, train
+from tests.conftest import TINY, tiny_config
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-@pytest.fixture(scope="module")
-def demo_shards(tmp_path_factory):
-    """4 + 4 procedural demo frames at 128 x 64 (16 train / 16 test pairs)."""
-    from weathergen.pipeline import SynthConfig, run
-
-    out = tmp_path_factory.mktemp("shards")
-    cfg = SynthConfig(dataset="demo", size=(128, 64), shard_size=4, dataset_options={"n_frames": 4})
-    run(cfg, out, progress=False)
-    return out
-
-
 def _cfg(shards, out, **kw) -> TrainConfig:
-    base = dict(
-        shards=str(shards),
-        model="ours33",
-        model_kwargs=TINY,
-        out=str(out),
-        crop=48,
-        batch_size=4,
-        channels_last=True,
-        lr=2e-3,
-        epochs=50,
-        workers=0,
-        progress=False,
+    return tiny_config(
+        shards, out, **{"crop": 48, "channels_last": True, "lr": 2e-3, "epochs": 50, **kw}
     )
-    base.update(kw)
-    return TrainConfig(**base)
 
 
 def test_dataset_crops_flips_deterministic(demo_shards):
@@ -58,7 +34,7 @@ def test_dataset_crops_flips_deterministic(demo_shards):
     assert 0 <= float(a[0].min()) and float(a[0].max()) <= 1
     full = PairDataset(demo_shards, "test")
     assert full[0][0].shape == (3, 64, 128)
-    order = [k for _, k in EpochSampler(len(ds), 3, 1, start=4)]
+    order = [k for _, k in EpochSampler(len(ds), 3, 1, batch_size=2, start_batch=2)]
     assert order == list(epoch_order(len(ds), 3, 1)[4:])
     assert sorted(epoch_order(16, 3, 1)) == list(range(16))
     assert list(epoch_order(16, 3, 1)) != list(epoch_order(16, 3, 2))

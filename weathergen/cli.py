@@ -9,49 +9,53 @@ from pathlib import Path
 import click
 import numpy as np
 
-from weathergen.datasets import DATASETS, DatasetError, default_splits
+from weathergen.clitypes import CLIGroup, Size
+from weathergen.datasets import DATASETS, default_splits
 from weathergen.sampling import PROTOCOLS, SamplingConfig
 from weathergen.shards import (
     COMPRESSIONS,
     MERGE_MODES,
-    ShardError,
     merge,
     open_shards,
     read_manifest,
     verify,
 )
 
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError as e:
-        raise click.BadParameter(f"expected WIDTHxHEIGHT such as 1024x512, got {text!r}") from e
-    if w < 16 or h < 16:
-        raise click.BadParameter("size must be at least 16x16")
-    return w, h
+FRAME_SIZE = Size(minimum=16)  # the synthesised frames
 
 
-@click.group()
+@click.group(cls=CLIGroup)
 @click.version_option(package_name="weathergen-enhance")
 def main() -> None:
-    """Physics-based bad-weather synthesis for driving datasets."""
+    """Physics-based bad-weather synthesis for driving datasets.
+
+    Exit status: 0 = done, 1 = the run failed (one `error:` line naming the file or problem;
+    verify: problems found), 2 = usage error (bad option or argument)."""
 
 
 @main.command()
-@click.option("--dataset", type=click.Choice(DATASETS), default="demo", show_default=True)
-@click.option("--root", type=click.Path(file_okay=False), help="dataset root folder")
+@click.option(
+    "--dataset",
+    type=click.Choice(DATASETS),
+    default="demo",
+    help="input dataset (demo: procedural scenes, nothing to download)",
+)
+@click.option(
+    "--root",
+    type=click.Path(file_okay=False),
+    help="dataset root folder (required for kitti, tusimple and folder)",
+)
 @click.option(
     "--split",
     "splits",
     multiple=True,
-    help="split name (train/test) or a split/label file; repeatable; default: all",
+    help="split name (train/test) or a split/label file; repeatable (default: all of the "
+    "dataset's splits; folder datasets have the one split 'all')",
 )
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="output folder")
 @click.option(
     "--workers",
     default=1,
-    show_default=True,
     help="worker processes (this machine's pool, or the LocalCluster of --scheduler local)",
 )
 @click.option(
@@ -64,40 +68,44 @@ def main() -> None:
 @click.option(
     "--retries",
     default=2,
-    show_default=True,
     help="with --scheduler: resubmit a shard task that raised this many times",
 )
 @click.option(
     "--num-shards",
     default=1,
-    show_default=True,
     help="split the run into this many array-job parts (planned shard k goes to part "
     "k % N); each writes manifest-part-I-of-N.json, join them with `weathergen merge`",
 )
 @click.option(
     "--shard-index",
     default=0,
-    show_default=True,
     help="which part this job runs, 0..N-1 (e.g. $SLURM_ARRAY_TASK_ID)",
 )
-@click.option("--limit", type=int, help="at most this many frames per split")
-@click.option("--seed", default=0, show_default=True)
-@click.option("--size", default="1024x512", show_default=True, help="output WIDTHxHEIGHT")
-@click.option("--shard-size", default=64, show_default=True, help="clean frames per shard")
+@click.option(
+    "--limit", type=click.IntRange(min=1), help="at most this many frames per split (default: all)"
+)
+@click.option("--seed", default=0, help="base seed: each frame's seed is (seed, split, index)")
+@click.option("--size", type=FRAME_SIZE, default="1024x512", help="output WIDTHxHEIGHT")
+@click.option("--shard-size", type=click.IntRange(min=1), default=64, help="clean frames per shard")
 @click.option(
     "--protocol",
     type=click.Choice(PROTOCOLS),
     default="paper",
-    show_default=True,
     help="paper = 2 rain x 1 drop layer x 2 haze; or all/haze/rain/drops",
 )
-@click.option("--variants", default=4, show_default=True, help="variants (non-paper protocols)")
-@click.option("--compression", type=click.Choice(COMPRESSIONS), default="zstd", show_default=True)
+@click.option(
+    "--variants", default=4, help="degraded variants per clean frame (non-paper protocols)"
+)
+@click.option(
+    "--compression",
+    type=click.Choice(COMPRESSIONS),
+    default="zstd",
+    help="HDF5 filter of the image datasets",
+)
 @click.option(
     "--on-error",
     type=click.Choice(["raise", "skip"]),
     default="raise",
-    show_default=True,
     help="skip = record bad frames in the manifest and go on",
 )
 @click.option(
@@ -107,7 +115,11 @@ def main() -> None:
     default=None,
     help="KITTI depth source (default lidar)",
 )
-@click.option("--demo-frames", type=int, help="frames per demo split")
+@click.option(
+    "--demo-frames",
+    type=click.IntRange(min=1),
+    help="frames per demo split (default: the demo dataset's own count)",
+)
 @click.option("--no-refine", is_flag=True, help="skip the guided-filter haze refinement")
 @click.option("--quiet", is_flag=True, help="no progress bar")
 def synth(
@@ -134,7 +146,6 @@ def synth(
     quiet,
 ):
     """Synthesise paired clean/degraded HDF5 shards."""
-    from weathergen.distributed import DistributedError
     from weathergen.pipeline import SynthConfig, run
 
     if num_shards < 1 or not 0 <= shard_index < num_shards:
@@ -143,6 +154,10 @@ def synth(
             f"(got --num-shards {num_shards} --shard-index {shard_index})"
         )
 
+    if dataset != "demo" and root is None:
+        raise click.UsageError(
+            f"--dataset {dataset} needs --root: a dataset root folder is required"
+        )
     options = {}
     if depth_mode is not None:
         if dataset != "kitti":
@@ -156,7 +171,7 @@ def synth(
         dataset=dataset,
         root=root,
         splits=tuple(splits),
-        size=_size(size),
+        size=size,
         seed=seed,
         shard_size=shard_size,
         limit=limit,
@@ -166,20 +181,16 @@ def synth(
         dataset_options=options,
         sampling=SamplingConfig(protocol=protocol, n_variants=variants),
     )
-    try:
-        summary = run(
-            cfg,
-            out,
-            workers=workers,
-            progress=not quiet,
-            scheduler=scheduler,
-            num_shards=num_shards,
-            shard_index=shard_index,
-            retries=retries,
-        )
-    except (DatasetError, ShardError, DistributedError, ValueError) as e:
-        click.echo(f"error: {e}", err=True)
-        sys.exit(2)
+    summary = run(  # library errors: exit 1 with their message (weathergen.clitypes)
+        cfg,
+        out,
+        workers=workers,
+        progress=not quiet,
+        scheduler=scheduler,
+        num_shards=num_shards,
+        shard_index=shard_index,
+        retries=retries,
+    )
     gb = summary["bytes"] / 1e9
     part = ""
     if num_shards > 1:
@@ -206,18 +217,15 @@ def synth(
     "--mode",
     type=click.Choice(MERGE_MODES),
     default="copy",
-    show_default=True,
     help="how shard files from other folders get into --out "
     "(link = hard link, a copy across file systems)",
 )
 @click.option("--no-checksums", is_flag=True, help="check sizes only, not SHA-256 (faster)")
 def merge_cmd(directories, out, mode, no_checksums):
     """Join the parts of a --num-shards run into one folder with one manifest.json."""
-    try:
-        path = merge(list(directories), out, mode=mode, checksums=not no_checksums)
-    except (ShardError, ValueError) as e:
-        click.echo(f"error: {e}", err=True)
-        sys.exit(2)
+    if len(directories) > 1 and out is None:
+        raise click.UsageError("merge: several folders given; say where to merge them with --out")
+    path = merge(list(directories), out, mode=mode, checksums=not no_checksums)
     doc = read_manifest(path.parent)
     click.echo(
         f"merged {len(doc['shards'])} shards into {path.parent}: {doc['totals']['clean']} clean, "
@@ -242,12 +250,13 @@ def verify_cmd(directory, no_checksums):
 def summarise(directory: str) -> dict:
     """Counts per split and the range of every numeric parameter."""
     doc = read_manifest(directory)
-    out = {"dataset": doc.get("dataset"), "splits": {}, "skipped": len(doc.get("skipped", []))}
+    splits: dict[str, dict] = {}
+    out = {"dataset": doc.get("dataset"), "splits": splits, "skipped": len(doc.get("skipped", []))}
     for split in sorted({e["split"] for e in doc["shards"]}):
         s = open_shards(directory, split)
         p = s.params()
         ranges = {}
-        for name in p.dtype.names:
+        for name in p.dtype.names or ():
             col = p[name]
             if col.dtype.kind not in "fiu" or name in ("seed", "rain_seed", "drops_seed"):
                 continue
@@ -258,7 +267,7 @@ def summarise(directory: str) -> dict:
             k.decode() or "none": int(v)
             for k, v in zip(*np.unique(p["rain_preset"], return_counts=True), strict=True)
         }
-        out["splits"][split] = {
+        splits[split] = {
             "clean": s.n_clean,
             "degraded": len(s),
             "shards": len(s.files),
@@ -271,14 +280,16 @@ def summarise(directory: str) -> dict:
 
 @main.command()
 @click.argument("directory", type=click.Path(exists=True, file_okay=False))
-@click.option("--format", "fmt", type=click.Choice(["md", "json"]), default="md", show_default=True)
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(["md", "json"]),
+    default="md",
+    help="Markdown tables or one JSON document",
+)
 def inspect(directory, fmt):
     """Counts per split and parameter ranges (min / mean / max)."""
-    try:
-        info = summarise(directory)
-    except ShardError as e:
-        click.echo(f"error: {e}", err=True)
-        sys.exit(2)
+    info = summarise(directory)
     if fmt == "json":
         click.echo(json.dumps(info, indent=1))
         return
@@ -297,20 +308,18 @@ def inspect(directory, fmt):
 @main.command()
 @click.argument("directory", type=click.Path(exists=True, file_okay=False))
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="PNG to write")
-@click.option("--split", default=None)
-@click.option("--frames", default=2, show_default=True, help="how many clean frames")
-@click.option("--start", default=0, show_default=True, help="first clean frame")
-@click.option("--tile-width", default=384, show_default=True)
+@click.option("--split", default=None, help="split to show (default: all splits, in order)")
+@click.option("--frames", type=click.IntRange(min=1), default=2, help="how many clean frames")
+@click.option("--start", type=click.IntRange(min=0), default=0, help="first clean frame")
+@click.option(
+    "--tile-width", type=click.IntRange(min=16), default=384, help="width of each tile in px"
+)
 def preview(directory, out, split, frames, start, tile_width):
     """Contact sheet: clean, its degraded variants and depth, parameters under each."""
     from weathergen.imageio import write_png
     from weathergen.preview import contact_sheet
 
-    try:
-        shards = open_shards(directory, split)
-    except ShardError as e:
-        click.echo(f"error: {e}", err=True)
-        sys.exit(2)
+    shards = open_shards(directory, split)
     rows = list(range(start, min(shards.n_clean, start + frames)))
     sheet = contact_sheet(shards, rows, tile_width)
     Path(out).parent.mkdir(parents=True, exist_ok=True)

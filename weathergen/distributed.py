@@ -83,7 +83,12 @@ def connect(scheduler: str, workers: int = 1) -> Iterator:
             # The nannies live in this process and export their workers' variables into our
             # os.environ before each spawn; put it back afterwards.
             saved = dict(os.environ)
-            stack.callback(lambda: (os.environ.clear(), os.environ.update(saved)))
+
+            def restore_environ() -> None:
+                os.environ.clear()
+                os.environ.update(saved)
+
+            stack.callback(restore_environ)
             with dask.config.set(LOCAL_CLUSTER_CONFIG):
                 cluster = stack.enter_context(
                     distributed.LocalCluster(
@@ -103,24 +108,24 @@ def connect(scheduler: str, workers: int = 1) -> Iterator:
         yield client
 
 
-def shard_task(task, cfg, out_dir: str) -> dict:
-    """What a worker runs: one whole shard (see :func:`weathergen.pipeline.synth_shard`).
+def shard_task(work: Callable, task, cfg, out_dir: str) -> dict:
+    """What a worker runs: ``work(task, cfg, out_dir)``, one whole shard (the pipeline passes
+    :func:`weathergen.pipeline.synth_shard`, pickled by reference).
 
     A :class:`DatasetError` comes back as a value (it names a bad input file: retrying cannot
     help, and the exception class does not survive pickling).
     """
     import cv2
 
-    from weathergen.pipeline import synth_shard
-
     cv2.setNumThreads(1)
     try:
-        return synth_shard(task, cfg, Path(out_dir))
+        return work(task, cfg, Path(out_dir))
     except DatasetError as e:
         return {"task": task, "dataset_error": (e.path, e.problem)}
 
 
 def run_tasks(
+    work: Callable,
     tasks: list,
     cfg,
     out_dir: str | Path,
@@ -129,7 +134,8 @@ def run_tasks(
     retries: int = 2,
     on_result: Callable[[dict], None] | None = None,
 ) -> list[dict]:
-    """Run shard ``tasks`` on the Dask cluster ``scheduler``; results in completion order.
+    """Run ``work(task, cfg, out_dir)`` for each shard of ``tasks`` on the Dask cluster
+    ``scheduler``; results in completion order.
 
     The first failure cancels the tasks not yet started and is raised (finished shards stay on
     disk for a rerun to resume).
@@ -144,6 +150,7 @@ def run_tasks(
         futures = [
             client.submit(
                 shard_task,
+                work,
                 t,
                 cfg,
                 out,

@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from weathergen.atomicio import atomic_write_bytes
 from weathergen.datasets.base import DatasetError
 
 
@@ -50,6 +51,4 @@ def write_png(path: str | os.PathLike, image_rgb: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR))
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(buf.tobytes())
-    os.replace(tmp, path)
+    atomic_write_bytes(path, buf.tobytes())

@@ -23,6 +23,7 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -40,6 +41,9 @@ from weathergen.shards import (
     write_manifest,
     write_part_manifest,
 )
+
+if TYPE_CHECKING:
+    from multiprocessing.sharedctypes import Synchronized
 
 
 @dataclass(frozen=True)
@@ -106,7 +110,7 @@ def _dataset(cfg: SynthConfig, split: str):
 def plan(cfg: SynthConfig) -> list[ShardTask]:
     """The shard tasks of a run (parses split lists; touches no image)."""
     tasks = []
-    names = {}
+    names: dict[str, str] = {}
     for split in cfg.resolved_splits():
         ds = _dataset(cfg, split)
         if ds.split in names:
@@ -218,7 +222,7 @@ def _existing(path: Path, cfg: SynthConfig) -> tuple[ShardInfo, list[dict]] | No
     return shard_info(path)
 
 
-_COUNTER = None
+_COUNTER: Synchronized[int] | None = None  # the pool's frame counter, in each worker
 
 
 def _init_worker(counter) -> None:
@@ -230,6 +234,7 @@ def _init_worker(counter) -> None:
 
 
 def _count(n: int) -> None:
+    assert _COUNTER is not None, "_count runs in pool workers, after _init_worker"
     with _COUNTER.get_lock():
         _COUNTER.value += n
 
@@ -267,7 +272,9 @@ def _execute(todo, cfg, out, workers, scheduler, retries, bar, on_result):
             bar.update(r["task"].stop - r["task"].start)
             on_result(r)
 
-        run_tasks(todo, cfg, out, scheduler, workers=workers, retries=retries, on_result=done)
+        run_tasks(
+            synth_shard, todo, cfg, out, scheduler, workers=workers, retries=retries, on_result=done
+        )
         return
     if workers <= 1 or len(todo) <= 1:
         for t in todo:
@@ -352,7 +359,7 @@ def run(
     finally:
         bar.close()
     # Everything in plan order, whatever order the shards finished in.
-    infos = [outcome[t.name][0] for t in mine if outcome[t.name][0] is not None]
+    infos = [info for t in mine if (info := outcome[t.name][0]) is not None]
     skipped = [s for t in mine for s in outcome[t.name][1]]
     meta = {
         "dataset": cfg.dataset,

@@ -52,20 +52,11 @@ def _caption(img: np.ndarray, lines: list[str], width: int) -> np.ndarray:
 
 def contact_sheet(shards: ShardSet, clean_rows: list[int], tile_width: int = 384) -> np.ndarray:
     """One row per clean frame: clean, each degraded variant, depth; captions underneath."""
-    params = shards.params()
-    ids = (
-        np.concatenate(
-            [
-                np.full(shards.entries[k]["n_degraded"], shards._clean_offsets[k])
-                for k in range(len(shards.entries))
-            ]
-        )
-        + params["clean_index"]
-    )
+    groups = shards.clean_groups()
     rows = []
     for cid in clean_rows:
-        members = np.flatnonzero(ids == cid)
-        if members.size == 0:
+        members = groups.get(cid, [])
+        if not members:
             continue
         first = shards.sample(int(members[0]))
         tiles = [(first["clean"], [f"clean: {first['source'][-48:]}"])]

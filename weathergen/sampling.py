@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import zlib
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -114,7 +115,8 @@ class SamplingConfig:
     @classmethod
     def from_json(cls, text: str) -> SamplingConfig:
         d = json.loads(text)
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**fields)
 
 
 def frame_seed(seed: int, split: str, index: int) -> int:
@@ -134,8 +136,8 @@ def _haze(rng: np.random.Generator, cfg: SamplingConfig) -> HazeParams:
     beta = float(rng.uniform(*cfg.beta_per_m))
     a = float(rng.uniform(*cfg.airlight))
     tint = float(rng.uniform(-cfg.airlight_tint, cfg.airlight_tint))
-    rgb = tuple(float(np.clip(a + tint * s, 0.0, 1.0)) for s in (-0.5, 0.0, 0.5))
-    return HazeParams(beta=beta, airlight=rgb)
+    r, g, b = (float(np.clip(a + tint * s, 0.0, 1.0)) for s in (-0.5, 0.0, 0.5))
+    return HazeParams(beta=beta, airlight=(r, g, b))
 
 
 def _rain(rng: np.random.Generator, cfg: SamplingConfig, preset: str, seed: int) -> RainParams:
@@ -155,8 +157,8 @@ def _drops(rng: np.random.Generator, cfg: SamplingConfig, seed: int) -> DropPara
         glass_distance_m=float(rng.uniform(*cfg.glass_distance_m)),
         background_m=float(rng.uniform(*cfg.background_m)),
         tilt_deg=float(cfg.tilt_deg),
-        radius_mm=tuple(float(x) for x in cfg.drop_radius_mm),
-        contact_angle_deg=tuple(float(x) for x in cfg.contact_angle_deg),
+        radius_mm=(float(cfg.drop_radius_mm[0]), float(cfg.drop_radius_mm[1])),
+        contact_angle_deg=(float(cfg.contact_angle_deg[0]), float(cfg.contact_angle_deg[1])),
         seed=seed,
     )
 
@@ -169,9 +171,9 @@ def sample_variants(cfg: SamplingConfig, seed: int) -> list[VariantParams]:
     if cfg.protocol == "paper":
         hazes = [_haze(rng, cfg) for _ in range(2)]
         rains = [_rain(rng, cfg, p, s) for p, s in zip(("light", "heavy"), seeds[:2], strict=True)]
-        drops = _drops(rng, cfg, seeds[2])
+        shared_drops = _drops(rng, cfg, seeds[2])
         return [
-            VariantParams(2 * r + h, seed, h, r, hazes[h], rains[r], drops)
+            VariantParams(2 * r + h, seed, h, r, hazes[h], rains[r], shared_drops)
             for r in range(2)
             for h in range(2)
         ]

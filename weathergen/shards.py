@@ -27,12 +27,11 @@ the shard files into one folder and writes the ``manifest.json`` a single run wo
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
 import shutil
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,6 +39,7 @@ import h5py
 import hdf5plugin
 import numpy as np
 
+from weathergen.atomicio import atomic_write_text, sha256_file, temp_path
 from weathergen.sampling import PARAMS_DTYPE
 
 MANIFEST = "manifest.json"
@@ -72,26 +72,6 @@ def compression_options(name: str) -> dict:
     raise ValueError(f"unknown compression {name!r}; choose from {COMPRESSIONS}")
 
 
-def sha256_file(path: str | os.PathLike, block: int = 1 << 22) -> str:
-    """Hex SHA-256 of a file."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(block):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write text to ``path`` through a temporary file, fsync, then rename."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 class ShardWriter:
     """Write one shard under a temporary name; :meth:`close` renames it into place.
 
@@ -109,7 +89,7 @@ class ShardWriter:
         compression: str = "zstd",
     ):
         self.path = Path(path)
-        self.tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
+        self.tmp = temp_path(self.path)
         w, h = size
         self.f = h5py.File(self.tmp, "w", libver="earliest", track_order=False)
         comp = compression_options(compression)
@@ -198,8 +178,12 @@ class ShardWriter:
         self._append(f["frame_index"], [frame_index])
         self._append(f["frame_seed"], np.array([frame_seed], np.uint64))
         if "depth_gt" in f:
+            if depth_gt is None:
+                raise ValueError(f"{self.path}: this shard stores depth_gt; the frame has none")
             self._append(f["depth_gt"], depth_gt[None].astype(np.float32))
         if "lanes" in f:
+            if lanes is None or h_samples is None:
+                raise ValueError(f"{self.path}: this shard stores lanes; the frame has none")
             self._append(f["lanes"], lanes[None].astype(np.int32))
             self._append(f["h_samples"], h_samples[None].astype(np.int32))
         rows = np.asarray(params, PARAMS_DTYPE).copy()
@@ -343,7 +327,7 @@ def write_part_manifest(
     return path
 
 
-def find_parts(directories: list[str | os.PathLike]) -> list[tuple[Path, dict]]:
+def find_parts(directories: Sequence[str | os.PathLike]) -> list[tuple[Path, dict]]:
     """Every part manifest in ``directories``: (path, parsed document), sorted by part index."""
     found = []
     seen = set()
@@ -380,7 +364,7 @@ def _config_difference(a: dict, b: dict) -> str:
 
 def _transfer(src: Path, dst: Path, mode: str) -> None:
     """Put ``src`` at ``dst`` (copy, hard link falling back to copy, or move), atomically."""
-    tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
+    tmp = temp_path(dst)
     tmp.unlink(missing_ok=True)
     if mode == "move":
         shutil.move(src, tmp)
@@ -559,7 +543,7 @@ def check_schema(path: Path) -> list[str]:
         for name in ("depth_gt", "lanes", "h_samples"):
             if name in f and f[name].shape[0] != n_c:
                 problems.append(f"{path}: '{name}' has {f[name].shape[0]} rows, expected {n_c}")
-        if f["params"].dtype.names is None or set(PARAMS_DTYPE.names) - set(
+        if f["params"].dtype.names is None or set(PARAMS_DTYPE.names or ()) - set(
             f["params"].dtype.names
         ):
             problems.append(f"{path}: 'params' lacks fields of the parameter table")
@@ -619,7 +603,7 @@ class ShardSet:
         clean_counts = np.array([e["n_clean"] for e in entries], np.int64)
         self._clean_offsets = np.concatenate([[0], np.cumsum(clean_counts)])
         self._handles: dict[int, h5py.File] = {}
-        self._pid = None
+        self._pid: int | None = None
 
     def __len__(self) -> int:
         return int(self._offsets[-1])
@@ -667,6 +651,34 @@ class ShardSet:
         f = self._file(k)
         fx, fy, cx, cy = (float(x) for x in f["intrinsics"][int(f["clean_index"][row])])
         return replace(Camera(**json.loads(f.attrs["camera"])), fx=fx, fy=fy, cx=cx, cy=cy)
+
+    def clean_id(self, index: int) -> int:
+        """Number (0 .. n_clean - 1, over this view's shards) of the clean frame behind degraded
+        sample ``index``."""
+        k, row = self.locate(index)
+        return int(self._clean_offsets[k]) + int(self._file(k)["clean_index"][row])
+
+    def clean_ids(self) -> np.ndarray:
+        """``clean_id`` of every degraded sample, in index order (int64, read in one pass)."""
+        parts = [
+            self._clean_offsets[k] + self._file(k)["clean_index"][:].astype(np.int64)
+            for k in range(len(self.files))
+        ]
+        return np.concatenate(parts).astype(np.int64)
+
+    def clean_groups(self) -> dict[int, list[int]]:
+        """clean id -> the degraded sample indices made from that frame (ascending)."""
+        groups: dict[int, list[int]] = {}
+        for index, cid in enumerate(self.clean_ids().tolist()):
+            groups.setdefault(int(cid), []).append(index)
+        return groups
+
+    def source(self, index: int) -> str:
+        """The ``source`` string (dataset path / id) of sample ``index``, without its images."""
+        k, row = self.locate(index)
+        f = self._file(k)
+        src = f["source"][int(f["clean_index"][row])]
+        return src.decode() if isinstance(src, bytes) else str(src)
 
     def pair(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """(degraded, clean) uint8 RGB images of sample ``index``."""

@@ -41,6 +41,9 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import Dataset
 
+from enhance.data import to_tensor
+from weathergen.atomicio import atomic_open
+
 TASK_FORMAT = "enhance-task-1"
 
 # --------------------------------------------------------------------------------------------
@@ -337,9 +340,8 @@ def register_task(name: str):
 
 
 def build_task(name: str, **kwargs) -> Task:
-    """Build the task registered as ``name`` (depth, lane, detection) with ``kwargs``."""
-    from enhance.tasks import depth, detection, lane  # noqa: F401  (register the tasks)
-
+    """Build the task registered as ``name`` (depth, lane, detection) with ``kwargs``.  The
+    built-in tasks register when ``enhance.tasks`` (this module's package) is imported."""
     try:
         factory = _TASKS[name]
     except KeyError:
@@ -348,8 +350,7 @@ def build_task(name: str, **kwargs) -> Task:
 
 
 def list_tasks() -> list[str]:
-    from enhance.tasks import depth, detection, lane  # noqa: F401
-
+    """The registered task names (the built-in ones register with the package)."""
     return sorted(_TASKS)
 
 
@@ -382,9 +383,8 @@ def save_task(task: Task, path: str | os.PathLike, extra: dict | None = None) ->
     }
     if extra:
         obj.update(extra)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_open(path) as f:
+        torch.save(obj, f)
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict:
@@ -432,11 +432,6 @@ def load_task(
 # --------------------------------------------------------------------------------------------
 
 
-def to_tensor(img: np.ndarray) -> Tensor:
-    """uint8 H x W x 3 -> float32 3 x H x W in [0, 1]."""
-    return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float().div_(255.0)
-
-
 class TaskShardDataset(Dataset):
     """Full frames of one split of a shard folder with the task's labels.
 
@@ -466,12 +461,8 @@ class TaskShardDataset(Dataset):
         self.context = context
         self.epoch = 0
         if clean_only:
-            first: dict[int, int] = {}
-            for i in range(len(self.shards)):
-                k, row = self.shards.locate(i)
-                ci = int(self.shards._file(k)["clean_index"][row])
-                first.setdefault(int(self.shards._clean_offsets[k]) + ci, i)
-            self.indices = [first[c] for c in sorted(first)]
+            groups = self.shards.clean_groups()
+            self.indices = [groups[c][0] for c in sorted(groups)]
         else:
             self.indices = list(range(len(self.shards)))
         has_labels = getattr(task, "has_labels", None)
@@ -489,22 +480,22 @@ class TaskShardDataset(Dataset):
 
     def source(self, index: int) -> str:
         """The ``source`` of shard sample ``index`` (without reading its images)."""
-        k, row = self.shards.locate(index)
-        f = self.shards._file(k)
-        src = f["source"][int(f["clean_index"][row])]
-        return src.decode() if isinstance(src, bytes) else str(src)
+        return self.shards.source(index)
 
     def frame_size(self) -> tuple[int, int]:
         w, h = self.shards.attrs(0)["size"]
         return int(w), int(h)
 
-    def __getitem__(self, i: int) -> dict:
+    def __getitem__(self, key: int | tuple[int, int]) -> dict:
+        """Item ``i`` (or ``(epoch, i)``, the training loader's keys: the flip of an item is
+        drawn from (seed, epoch, index), else from (seed, ``self.epoch``, index))."""
+        epoch, i = key if isinstance(key, tuple) else (self.epoch, key)
         index = self.indices[int(i)]
         s = self.shards.sample(index)
         labels = self.task.sample_labels(s, **self.context)
         item = {"degraded": to_tensor(s["degraded"]), "clean": to_tensor(s["clean"]), **labels}
         if self.flip:
-            rng = np.random.default_rng([self.seed, self.epoch, index])
+            rng = np.random.default_rng([self.seed, int(epoch), index])
             if rng.random() < 0.5:
                 w = item["clean"].shape[-1]
                 item["degraded"] = item["degraded"].flip(-1)

@@ -289,9 +289,8 @@ class BoxFolderDataset(Dataset):
         return len(self.items)
 
     def __getitem__(self, i: int) -> dict:
+        from enhance.data import to_tensor
         from weathergen.imageio import read_rgb, resize_rgb
-
-        from .base import to_tensor
 
         img_path, xml = self.items[int(i)]
         img = read_rgb(img_path)

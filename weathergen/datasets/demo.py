@@ -98,28 +98,31 @@ def render_scene(
         with np.errstate(divide="ignore", invalid="ignore"):
             z_row = np.where(xn * side > 1e-4, np.float32(x_plane) / xn, np.inf)
         z_row = z_row.astype(np.float32)  # 1 x W: a wall parallel to the road
-        starts, ends, tops, cols = [], [], [], []
+        seg_start: list[float] = []
+        seg_end: list[float] = []
+        seg_top: list[float] = []
+        seg_col: list[np.ndarray] = []
         z0 = rng.uniform(2.0, 10.0)
         while z0 < 160:
             length = rng.uniform(8.0, 30.0)
-            starts.append(z0)
-            ends.append(z0 + length)
-            tops.append(hc - rng.uniform(4.0, 22.0))
-            cols.append(rng.uniform([0.35, 0.3, 0.25], [0.85, 0.75, 0.7]))
+            seg_start.append(z0)
+            seg_end.append(z0 + length)
+            seg_top.append(hc - rng.uniform(4.0, 22.0))
+            seg_col.append(rng.uniform([0.35, 0.3, 0.25], [0.85, 0.75, 0.7]))
             z0 += length + rng.uniform(0.0, 12.0)
-        starts, ends, tops = np.array(starts), np.array(ends), np.array(tops)
-        cols = np.array(cols, np.float32)
+        starts, ends, tops = np.array(seg_start), np.array(seg_end), np.array(seg_top)
+        cols = np.array(seg_col, np.float32)
         zw = np.where(np.isfinite(z_row), z_row, np.float32(1e9))
-        k = np.clip(np.searchsorted(starts, zw, side="right") - 1, 0, len(starts) - 1)
-        top = tops[k].astype(np.float32)
+        which = np.clip(np.searchsorted(starts, zw, side="right") - 1, 0, len(starts) - 1)
+        top = tops[which].astype(np.float32)
         y_at = yn * zw
-        seg = (zw >= starts[k]) & (zw < ends[k]) & (y_at >= top) & (y_at <= hc)
+        seg = (zw >= starts[which]) & (zw < ends[which]) & (y_at >= top) & (y_at <= hc)
         above = y_at - top
         win = ((zw - 3.0 * np.floor(zw / 3.0)) < 1.6) & (
             (above - 3.2 * np.floor(above / 3.2)) > 1.2
         )
         win &= y_at < hc - 1.0
-        col = np.broadcast_to(cols[k], (h, w, 3)).copy()
+        col = np.broadcast_to(cols[which], (h, w, 3)).copy()
         col[win] = col[win] * 0.35 + np.float32(0.1)
         col *= (0.85 + 0.15 * _noise(rng, (h, w), 6))[..., None]
         paint(seg, np.broadcast_to(z_row, (h, w)), col)

@@ -33,12 +33,13 @@ from weathergen.camera import Camera
 from weathergen.datasets.base import DatasetError, Frame
 from weathergen.depth.lidar import (
     densify,
+    fuse_depth,
     load_velodyne,
     project_to_depth,
     projection_matrix,
     read_calib_file,
 )
-from weathergen.depth.stereo import densify_stereo, fuse_depth, stereo_depth
+from weathergen.depth.stereo import densify_stereo, stereo_depth
 from weathergen.imageio import read_rgb, resize_rgb
 
 SPLITS_ENV = "WEATHERGEN_KITTI_SPLITS"

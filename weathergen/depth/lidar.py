@@ -282,7 +282,23 @@ def densify(
         top = top_return_rows(sparse)
         dense[r0:] = _fill(sparse[r0:], top - r0, max_depth_m, extra_passes)
     if stereo is not None:
-        from weathergen.depth.stereo import fuse_depth  # stereo imports this module
-
         dense = fuse_depth(dense, stereo, max_depth_m=max_depth_m)
     return dense
+
+
+def fuse_depth(
+    lidar_dense: np.ndarray, stereo_dense: np.ndarray, max_depth_m: float = 120.0
+) -> np.ndarray:
+    """LiDAR depth where it is finite, stereo depth where LiDAR has no coverage (metres).
+
+    Pixels that are far (+inf) in ``lidar_dense`` (above the top beam) take the stereo depth
+    where it is finite, positive and within ``max_depth_m``; sky without a valid disparity
+    stays +inf.
+    """
+    out = np.array(lidar_dense, dtype=np.float32)
+    stereo = np.asarray(stereo_dense, dtype=np.float32)
+    if stereo.shape != out.shape:
+        raise ValueError(f"stereo depth is {stereo.shape}, LiDAR depth is {out.shape}")
+    fill = ~np.isfinite(out) & np.isfinite(stereo) & (stereo > 0) & (stereo <= max_depth_m)
+    out[fill] = stereo[fill]
+    return out

@@ -45,7 +45,7 @@ def stereo_disparity(
     pad = num_disparities
     a = cv2.copyMakeBorder(a, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
     b = cv2.copyMakeBorder(b, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
-    matcher = cv2.StereoSGBM_create(
+    matcher = cv2.StereoSGBM.create(
         minDisparity=0,
         numDisparities=num_disparities,
         blockSize=block_size,
@@ -57,7 +57,7 @@ def stereo_disparity(
         speckleRange=2,
         mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
     )
-    disp = matcher.compute(a, b)[:, pad:].astype(np.float32) / 16.0
+    disp: np.ndarray = matcher.compute(a, b)[:, pad:].astype(np.float32) / 16.0
     if min_texture > 0:
         gx = cv2.Sobel(a[:, pad:], cv2.CV_32F, 1, 0, ksize=3)
         texture = cv2.blur(np.abs(gx), (9, 9))
@@ -122,22 +122,4 @@ def densify_stereo(
     holes = invalid & ~sky
     if holes.any():
         out = fill_nearest(out, ~(depth > 0), holes)
-    return out
-
-
-def fuse_depth(
-    lidar_dense: np.ndarray, stereo_dense: np.ndarray, max_depth_m: float = 120.0
-) -> np.ndarray:
-    """LiDAR depth where it is finite, stereo depth where LiDAR has no coverage (metres).
-
-    Pixels that are far (+inf) in ``lidar_dense`` (above the top beam) take the stereo depth
-    where it is finite, positive and within ``max_depth_m``; sky without a valid disparity
-    stays +inf.
-    """
-    out = np.array(lidar_dense, dtype=np.float32)
-    stereo = np.asarray(stereo_dense, dtype=np.float32)
-    if stereo.shape != out.shape:
-        raise ValueError(f"stereo depth is {stereo.shape}, LiDAR depth is {out.shape}")
-    fill = ~np.isfinite(out) & np.isfinite(stereo) & (stereo > 0) & (stereo <= max_depth_m)
-    out[fill] = stereo[fill]
     return out

@@ -215,7 +215,7 @@ def trace_drops(
     map_y.reshape(-1)[flat] = my
     shade_img = np.ones(h * w, np.float32)
     shade_img[flat] = shade
-    mask = np.zeros(h * w, np.float32)
+    mask: np.ndarray = np.zeros(h * w, np.float32)
     mask[flat] = 1.0
     sigma = float(camera.circle_of_confusion_px(glass_distance_m)) / 4.0
     mask = mask.reshape(h, w)

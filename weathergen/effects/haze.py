@@ -92,7 +92,7 @@ def haze(
     image: np.ndarray,
     distance_m: np.ndarray,
     beta: float,
-    airlight: float | np.ndarray,
+    airlight: float | tuple[float, float, float] | np.ndarray,
     refine: GuidedFilter | None = None,
 ) -> np.ndarray:
     """Apply I = J t + A (1 - t), t = exp(-beta * l).

@@ -198,12 +198,14 @@ def _blur(x: np.ndarray, sigma: float) -> np.ndarray:
     if sigma < 2.5:
         return cv2.GaussianBlur(x, (0, 0), sigma)
     h, w = x.shape
-    small = cv2.resize(x, (w // 2, h // 2), interpolation=cv2.INTER_AREA) * 4.0
+    small: np.ndarray = cv2.resize(x, (w // 2, h // 2), interpolation=cv2.INTER_AREA) * 4.0
     small = cv2.GaussianBlur(small, (0, 0), sigma / 2)
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR) * 0.25
 
 
-def drop_radiance(image: np.ndarray, sky_radiance: float | np.ndarray | None = None) -> np.ndarray:
+def drop_radiance(
+    image: np.ndarray, sky_radiance: float | tuple[float, float, float] | np.ndarray | None = None
+) -> np.ndarray:
     """Radiance of a drop at every pixel (float32 H x W x 3, same scale as ``image``).
 
     A drop refracts a ~165 degree field of view, so its radiance is ~0.94 of the mean radiance of
@@ -228,7 +230,7 @@ def rain_streaks(
     rate_mm_h: float,
     angle_deg: float,
     rng: np.random.Generator,
-    airlight: float | np.ndarray | None = None,
+    airlight: float | tuple[float, float, float] | np.ndarray | None = None,
     exposure_s: float | None = None,
     min_width_px: float = 0.35,
 ) -> np.ndarray:

@@ -40,7 +40,9 @@ def expand3(plane: np.ndarray) -> np.ndarray:
     return cv2.merge([p, p, p])
 
 
-def cv_scalar(value: float | np.ndarray) -> tuple[float, float, float, float]:
+def cv_scalar(
+    value: float | tuple[float, float, float] | np.ndarray,
+) -> tuple[float, float, float, float]:
     """A scalar or RGB triple as an OpenCV Scalar (per-channel constant, no broadcasting cost)."""
     v = np.broadcast_to(np.asarray(value, dtype=np.float64), (3,))
     return (float(v[0]), float(v[1]), float(v[2]), 0.0)
@@ -48,9 +50,11 @@ def cv_scalar(value: float | np.ndarray) -> tuple[float, float, float, float]:
 
 def mix(image: np.ndarray, target: np.ndarray | tuple, alpha3: np.ndarray) -> np.ndarray:
     """image + alpha3 * (target - image) on float32 RGB; ``target`` an image or a cv_scalar."""
-    return cv2.add(image, cv2.multiply(cv2.subtract(target, image), alpha3))
+    # OpenCV's stubs type src1 as a Mat only; it also takes a Scalar tuple (cv_scalar).
+    return cv2.add(image, cv2.multiply(cv2.subtract(target, image), alpha3))  # type: ignore[arg-type]
 
 
 def toward(image: np.ndarray, target: tuple, keep3: np.ndarray) -> np.ndarray:
     """(image - target) * keep3 + target: keep a fraction ``keep3`` of the image, rest -> target."""
-    return cv2.add(cv2.multiply(cv2.subtract(image, target), keep3), target)
+    # OpenCV's stubs type src2 as a Mat only; it also takes a Scalar tuple (cv_scalar).
+    return cv2.add(cv2.multiply(cv2.subtract(image, target), keep3), target)  # type: ignore[call-overload]

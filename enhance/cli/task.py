@@ -1,54 +1,56 @@
 """Click commands of the task side: ``pretrain-task``, ``eval-task``, ``lane-eval``.
 
-They are defined on the group ``task_commands``; attach them to the main CLI with
-``for c in task_commands.commands.values(): main.add_command(c)`` (or ``main.add_command(
-task_commands)`` for a ``task`` sub-group).
+They are defined on the group ``task_commands``; ``enhance.cli`` attaches each of them to the
+main CLI (``enhance pretrain-task`` ...).
 
-* ``pretrain-task SHARDS --task depth|lane|detection --out RUN``: trains the task network on the
-  clean frames of the train split (each clean frame once per epoch, random flips); detection needs
-  ``--boxes`` (KITTI label_2 folder, VOC XML folder or COCO JSON).  Writes ``RUN/task.pt`` (task
-  checkpoint, ``torch.load(weights_only=True)``), ``RUN/log.json`` and, when a test split exists,
-  ``RUN/metrics.json`` / ``.md`` (clean test frames).
+* ``pretrain-task SHARDS --task T [--out RUN]``: trains the task network on the clean frames of
+  the train split (each clean frame once per epoch, random flips); detection needs ``--boxes``
+  (KITTI label_2 folder, VOC XML folder or COCO JSON).  Writes ``RUN/task.pt`` (task checkpoint,
+  ``torch.load(weights_only=True)``), ``RUN/log.json`` and, when the ``--eval-split`` exists,
+  ``RUN/metrics.json`` / ``.md`` (clean frames).  ``RUN`` defaults to ``runs/task-<T>``.
 * ``eval-task SHARDS|FOLDER --task T --task-checkpoint T.pt [--input degraded|clean]...
-  [--enhancer CKPT]...``: task metrics on the test split, one row per input / enhancer, to JSON and
-  Markdown.  ``--task-checkpoint`` takes a task checkpoint or a plain state dict of the
-  architecture (``--task-kwargs`` JSON builds it).  A FOLDER of real images with VOC XML (RID) is
-  an evaluation-only detection set (degraded input only).
+  [--enhancer CKPT]...``: task metrics on one split, one row per input plus one per enhancer
+  (on the degraded input), to JSON and Markdown; by default beside the first enhancer
+  checkpoint, else beside the task checkpoint.  ``--task-checkpoint`` takes a task checkpoint
+  or a plain state dict of the architecture (``--task-kwargs`` JSON builds it).  A FOLDER of
+  real images with VOC XML (RID) is an evaluation-only detection set (degraded input only).
 * ``lane-eval PRED.json GT.json``: TuSimple's official benchmark on its JSON-lines files.
+
+The task choices are the registry's (``enhance.tasks.list_tasks``).
 """
 
 from __future__ import annotations
 
 import json
 import math
-import sys
 from pathlib import Path
 
 import click
-import torch
 
-from enhance.tasks import base as tbase
-from enhance.tasks import lane as tlane
+from enhance.cli.common import (
+    SIZE,
+    TASK,
+    THREADS,
+    check_split,
+    device_option,
+    json_object,
+    resolve_device,
+)
 from enhance.threads import set_threads
+from weathergen.clitypes import RUNTIME_ERRORS, CLIGroup, RuntimeFailure
 
-TASKS = ("depth", "lane", "detection")
+TASK_HELP = "task network (from the enhance.tasks registry)"
+TASK_KWARGS_HELP = "JSON object of keyword arguments of the task (e.g. '{\"hidden\": 32}')"
+BOXES_HELP = (
+    "detection box labels: KITTI label_2 folder, Pascal VOC XML folder or COCO JSON "
+    "(required for --task detection)"
+)
+BOXES_SIZE_HELP = "WxH the KITTI label_2 boxes refer to (default: KITTI's 1242x375)"
 
 
-@click.group(name="task")
+@click.group(name="task", cls=CLIGroup)
 def task_commands() -> None:
     """Task networks: pre-training, evaluation, TuSimple lane benchmark."""
-
-
-def _kwargs(text: str | None) -> dict:
-    if not text:
-        return {}
-    try:
-        kw = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise click.BadParameter(f"not JSON: {e}", param_hint="--task-kwargs") from e
-    if not isinstance(kw, dict):
-        raise click.BadParameter("must be a JSON object", param_hint="--task-kwargs")
-    return kw
 
 
 def _context(task: str, boxes: str | None, boxes_size) -> dict:
@@ -110,23 +112,39 @@ def _protocol_notes(task) -> list[str]:
 
 @task_commands.command("pretrain-task")
 @click.argument("shards", type=click.Path(exists=True, file_okay=False))
-@click.option("--task", "task_name", type=click.Choice(TASKS), required=True)
-@click.option("--out", type=click.Path(file_okay=False), required=True, help="run folder")
-@click.option("--steps", type=int, default=300, show_default=True)
-@click.option("--batch-size", type=int, default=4, show_default=True)
-@click.option("--lr", type=float, default=1e-3, show_default=True)
-@click.option("--task-kwargs", default=None, help="JSON keyword arguments of the task")
-@click.option("--boxes", type=click.Path(exists=True), default=None, help="detection labels")
-@click.option("--boxes-image-size", type=int, nargs=2, default=None, help="W H of KITTI labels")
-@click.option("--split", default="train", show_default=True)
-@click.option("--eval-split", default="test", show_default=True)
-@click.option("--limit", type=int, default=None, help="use only the first N clean frames")
-@click.option("--eval-limit", type=int, default=None)
-@click.option("--flip/--no-flip", default=True, show_default=True)
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--device", default="cpu", show_default=True)
-@click.option("--threads", type=int, default=None, help="torch CPU threads")
-@click.option("--quiet", is_flag=True)
+@click.option("--task", "task_name", type=TASK, required=True, help=TASK_HELP)
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="run folder for task.pt, log.json, metrics.json (default: runs/task-<task>)",
+)
+@click.option("--steps", type=click.IntRange(min=1), default=300, help="optimiser steps")
+@click.option("--batch-size", type=click.IntRange(min=1), default=4, help="clean frames per step")
+@click.option("--lr", type=float, default=1e-3, help="Adam learning rate (cosine decay to 0)")
+@click.option("--task-kwargs", default=None, help=TASK_KWARGS_HELP)
+@click.option("--boxes", type=click.Path(exists=True), default=None, help=BOXES_HELP)
+@click.option("--boxes-image-size", type=SIZE, default=None, help=BOXES_SIZE_HELP)
+@click.option("--split", default="train", help="split of SHARDS to train on (folder shards: all)")
+@click.option(
+    "--eval-split",
+    default="test",
+    help="split scored on its clean frames after training (skipped when absent)",
+)
+@click.option(
+    "--limit", type=click.IntRange(min=1), default=None, help="use only the first N clean frames"
+)
+@click.option(
+    "--eval-limit",
+    type=click.IntRange(min=1),
+    default=None,
+    help="score only the first N frames of --eval-split",
+)
+@click.option("--flip/--no-flip", default=True, help="random horizontal flips (labels flipped)")
+@click.option("--seed", type=int, default=0, help="seed of the data order, flips and init")
+@device_option()
+@THREADS
+@click.option("--quiet", is_flag=True, help="no per-step log lines")
 def pretrain_task_cmd(
     shards,
     task_name,
@@ -148,16 +166,22 @@ def pretrain_task_cmd(
     quiet,
 ):
     """Train a reference task network on the CLEAN images of SHARDS."""
-    from enhance.taskdriven import evaluate_task, pretrain_task
+    import torch
 
+    from enhance.taskdriven import evaluate_task, pretrain_task
+    from enhance.tasks import base as tbase
+
+    kwargs = json_object(task_kwargs, "--task-kwargs")
+    ctx = _context(task_name, boxes, boxes_image_size)
+    check_split(shards, split)
+    device = resolve_device(device)
     set_threads(threads)
     torch.manual_seed(seed)
-    task = tbase.build_task(task_name, **_kwargs(task_kwargs))
-    ctx = _context(task_name, boxes, boxes_image_size)
+    task = tbase.build_task(task_name, **kwargs)
     ds = tbase.TaskShardDataset(
         shards, task, split, limit=limit, flip=flip, seed=seed, clean_only=True, **ctx
     )
-    run = Path(out)
+    run = Path(out) if out else Path("runs") / f"task-{task_name}"
     run.mkdir(parents=True, exist_ok=True)
 
     def show(row):
@@ -186,7 +210,7 @@ def pretrain_task_cmd(
         test = tbase.TaskShardDataset(
             shards, task, eval_split, limit=eval_limit, clean_only=True, **ctx
         )
-    except Exception as e:  # noqa: BLE001 - no test split: skip the evaluation
+    except RUNTIME_ERRORS as e:  # no such split, or no labels there: skip the evaluation
         click.echo(f"no evaluation on {eval_split!r}: {e}", err=True)
         test = None
     if test is not None:
@@ -205,30 +229,74 @@ def pretrain_task_cmd(
     click.echo(f"wrote {run / 'task.pt'}", err=True)
 
 
+def default_eval_task_out(
+    task_name: str, split: str, task_checkpoint: str, enhancers: tuple[str, ...], data: Path
+) -> Path:
+    """``eval-task``'s JSON path without ``--out``: beside the first enhancer checkpoint (the
+    run it evaluates), else beside the task checkpoint; ``eval-<task>-<split>.json`` (a real
+    image folder: ``eval-<task>-<folder name>.json``).  Never the working directory."""
+    where = Path(enhancers[0] if enhancers else task_checkpoint).resolve().parent
+    tag = split if (data / "manifest.json").is_file() else data.resolve().name
+    return where / f"eval-{task_name}-{tag}.json"
+
+
 @task_commands.command("eval-task")
 @click.argument("data", type=click.Path(exists=True, file_okay=False))
-@click.option("--task", "task_name", type=click.Choice(TASKS), required=True)
-@click.option("--task-checkpoint", type=click.Path(exists=True, dir_okay=False), required=True)
-@click.option("--task-kwargs", default=None, help="JSON kwargs (plain state dicts)")
+@click.option("--task", "task_name", type=TASK, required=True, help=TASK_HELP)
 @click.option(
-    "--enhancer", "enhancers", multiple=True, type=click.Path(exists=True, dir_okay=False)
+    "--task-checkpoint",
+    type=click.Path(exists=True, dir_okay=False),
+    required=True,
+    help="task checkpoint (pretrain-task's task.pt) or a plain state dict of the architecture",
 )
-@click.option("--input", "inputs", multiple=True, type=click.Choice(["degraded", "clean"]))
-@click.option("--split", default="test", show_default=True)
-@click.option("--limit", type=int, default=None)
-@click.option("--batch-size", type=int, default=1, show_default=True)
-@click.option("--boxes", type=click.Path(exists=True), default=None)
-@click.option("--boxes-image-size", type=int, nargs=2, default=None)
-@click.option("--size", type=int, nargs=2, default=None, help="W H to resize folder images")
-@click.option("--out", type=click.Path(dir_okay=False), default=None, help="JSON path (+ .md)")
+@click.option(
+    "--task-kwargs",
+    default=None,
+    help=TASK_KWARGS_HELP + "; builds the architecture of a plain state dict",
+)
+@click.option(
+    "--enhancer",
+    "enhancers",
+    multiple=True,
+    type=click.Path(exists=True, dir_okay=False),
+    help="enhancer checkpoint run before the task on the degraded input; repeatable, one row each",
+)
+@click.option(
+    "--input",
+    "inputs",
+    multiple=True,
+    type=click.Choice(["degraded", "clean"]),
+    help="unenhanced rows to score; repeatable (default: degraded and clean for shards, "
+    "degraded for a real-image folder)",
+)
+@click.option("--split", default="test", help="split of the shard folder (folder shards: all)")
+@click.option(
+    "--limit", type=click.IntRange(min=1), default=None, help="score only the first N samples"
+)
+@click.option("--batch-size", type=click.IntRange(min=1), default=1, help="images per forward")
+@click.option("--boxes", type=click.Path(exists=True), default=None, help=BOXES_HELP)
+@click.option("--boxes-image-size", type=SIZE, default=None, help=BOXES_SIZE_HELP)
+@click.option(
+    "--size",
+    type=SIZE,
+    default=None,
+    help="WxH to resize the images of a real-image FOLDER to (default: their own size)",
+)
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="JSON path, the Markdown table goes beside it as .md (default: "
+    "eval-<task>-<split>.json beside the first --enhancer, else beside --task-checkpoint)",
+)
 @click.option(
     "--lane-json",
     type=click.Path(file_okay=False),
     default=None,
-    help="also write TuSimple-format gt.json / pred_<input>.json here",
+    help="lane task: also write TuSimple-format gt.json / pred_<row>.json into this folder",
 )
-@click.option("--device", default="cpu", show_default=True)
-@click.option("--threads", type=int, default=None)
+@device_option()
+@THREADS
 def eval_task_cmd(
     data,
     task_name,
@@ -247,30 +315,42 @@ def eval_task_cmd(
     device,
     threads,
 ):
-    """Task metrics on the test split for bad-weather / clean input and for each enhancer."""
-    from enhance.taskdriven import evaluate_task, load_enhancer
+    """Task metrics on one split: one row per --input (default: the bad-weather and the clean
+    images) plus one per --enhancer (the enhanced bad-weather images).
 
-    set_threads(threads)
-    task = tbase.load_task(task_checkpoint, task_name, **_kwargs(task_kwargs))
+    Writes JSON + Markdown to --out, by default beside the checkpoint it evaluates (never the
+    working directory): DIR/eval-<task>-<split>.json, DIR = the first --enhancer's folder, else
+    the --task-checkpoint's folder."""
+    from enhance.taskdriven import evaluate_task, load_enhancer
+    from enhance.tasks import base as tbase
+
+    kwargs = json_object(task_kwargs, "--task-kwargs")
     data = Path(data)
-    if (data / "manifest.json").is_file():
-        ds = tbase.TaskShardDataset(
-            data, task, split, limit=limit, **_context(task_name, boxes, boxes_image_size)
-        )
-        kind = f"shards ({split} split)"
-        if not inputs and not enhancers:
-            inputs = ("degraded", "clean")
+    shards = (data / "manifest.json").is_file()
+    if shards:
+        ctx = _context(task_name, boxes, boxes_image_size)
+        check_split(data, split)
+        inputs = inputs or ("degraded", "clean")
     elif task_name == "detection":
+        if "clean" in inputs:
+            raise click.UsageError(f"{data}: a real-image folder has no clean images")
+        inputs = inputs or ("degraded",)
+    else:
+        raise RuntimeFailure(
+            f"{data}: no manifest.json (not a shard folder; a real-image folder is for "
+            "--task detection only)"
+        )
+    device = resolve_device(device)
+    set_threads(threads)
+    task = tbase.load_task(task_checkpoint, task_name, **kwargs)
+    if shards:
+        ds = tbase.TaskShardDataset(data, task, split, limit=limit, **ctx)
+        kind = f"shards ({split} split)"
+    else:
         from enhance.tasks.boxes import BoxFolderDataset
 
         ds = BoxFolderDataset(data, task.class_map, size, limit)
         kind = "real bad-weather folder (VOC boxes, no clean pair)"
-        if "clean" in inputs:
-            raise click.UsageError(f"{data}: a real-image folder has no clean images")
-        if not inputs and not enhancers:
-            inputs = ("degraded",)
-    else:
-        raise click.UsageError(f"{data}: no manifest.json (not a shard folder)")
     rows, raw = {}, {}
     keep = bool(lane_json) and task_name == "lane"
     for name in inputs:
@@ -282,6 +362,10 @@ def eval_task_cmd(
     for path in enhancers:
         model, mname = load_enhancer(path, device)
         label = f"{mname} ({Path(path).name})"
+        if label in rows:  # two runs' best.pt: name the run folder too, so both rows stay
+            label = f"{mname} ({Path(path).parent.name}/{Path(path).name})"
+        if label in rows:
+            label = f"{label} #{len(rows)}"
         res = evaluate_task(task, ds, model, "degraded", batch_size, device, keep_predictions=keep)
         if keep:
             raw[label] = (res.pop("_predictions"), res.pop("_labels"))
@@ -297,11 +381,15 @@ def eval_task_cmd(
         "rows": rows,
         "main_metric": task.main_metric,
     }
-    out = Path(out) if out else Path(f"eval-{task_name}.json")
+    out = (
+        Path(out)
+        if out
+        else default_eval_task_out(task_name, split, task_checkpoint, enhancers, data)
+    )
     _write(
         out, doc, metrics_markdown(f"{task_name} on {data} ({kind})", rows, _protocol_notes(task))
     )
-    if lane_json and task_name == "lane":
+    if keep:
         write_lane_files(Path(lane_json), raw)
     click.echo(json.dumps(doc["rows"]))
     click.echo(f"wrote {out} and {out.with_suffix('.md')}", err=True)
@@ -309,6 +397,8 @@ def eval_task_cmd(
 
 def write_lane_files(folder: Path, raw: dict) -> None:
     """TuSimple-format ``gt.json`` and one ``pred_<input>.json`` per row (raw_file = index)."""
+    from enhance.tasks import lane as tlane
+
     folder.mkdir(parents=True, exist_ok=True)
     gt_written = False
     for name, (preds, labels) in raw.items():
@@ -332,21 +422,28 @@ def write_lane_files(folder: Path, raw: dict) -> None:
 @task_commands.command("lane-eval")
 @click.argument("pred", type=click.Path(exists=True, dir_okay=False))
 @click.argument("gt", type=click.Path(exists=True, dir_okay=False))
-@click.option("--pixel-thresh", type=float, default=tlane.PIXEL_THRESH, show_default=True)
+@click.option(
+    "--pixel-thresh",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    show_default="20, TuSimple's (enhance.tasks.lane.PIXEL_THRESH)",
+    help="lane point match threshold in px at 1280 px wide",
+)
 @click.option(
     "--image-width",
-    type=int,
+    type=click.IntRange(min=1),
     default=None,
-    help="scale the threshold by WIDTH / 1280 (lanes at a resized width)",
+    help="scale the threshold by WIDTH / 1280 (lanes at a resized width; default: 1280)",
 )
 @click.option("--json", "as_json", is_flag=True, help="print the official JSON list")
 def lane_eval_cmd(pred, gt, pixel_thresh, image_width, as_json):
     """TuSimple lane benchmark (official evaluate/lane.py) on PRED.json against GT.json."""
+    from enhance.tasks import lane as tlane
+
+    if pixel_thresh is None:
+        pixel_thresh = tlane.PIXEL_THRESH
     thresh = pixel_thresh * (image_width / tlane.REFERENCE_WIDTH if image_width else 1.0)
-    try:
-        res = tlane.bench_one_submit(pred, gt, thresh)
-    except (ValueError, KeyError) as e:
-        raise click.ClickException(str(e)) from e
+    res = tlane.bench_one_submit(pred, gt, thresh)  # ValueError / KeyError: exit 1
     if as_json:
         click.echo(
             json.dumps(
@@ -362,9 +459,5 @@ def lane_eval_cmd(pred, gt, pixel_thresh, image_width, as_json):
             click.echo(f"{k} {res[k]:.6f}")
 
 
-def main() -> None:  # pragma: no cover - python -m enhance.task_cli
+def main() -> None:  # pragma: no cover - the task commands alone, as `enhance-task`
     task_commands(prog_name="enhance-task")
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -1,0 +1,57 @@
+"""The training engine: one loop for every objective, and what it stands on.
+
+Layers (each imports only those above it)::
+
+    config      TrainConfig, the learning-rate schedule, NonFiniteLoss
+    runtime     device, autocast dtype, memory format, loader workers
+    checkpoint  writing / verifying / reading checkpoints; the one enhancer-weights reader
+    logging     log.csv, log.json, loss.png
+    ddp         process group, global BatchNorm, agreeing across ranks
+    loop        fit(cfg, objective, data, validate=..., hooks=...), Objective, Hook, Validation
+    launch      N local DDP processes
+
+``enhance.train`` (plain recovery training) and ``enhance.taskdriven`` (task-driven training) are
+two objectives run by :func:`fit`.
+"""
+
+from enhance.engine.checkpoint import (
+    CKPT_FORMAT,
+    atomic_torch_save,
+    load_checkpoint,
+    load_resume_checkpoint,
+    model_from_checkpoint,
+    previous_path,
+    read_enhancer,
+    save_checkpoint,
+)
+from enhance.engine.config import AMP_MODES, NonFiniteLoss, TrainConfig, lr_at
+from enhance.engine.launch import free_port, launch
+from enhance.engine.loop import Hook, Objective, RunStart, RunState, Validation, fit, prepare_run
+from enhance.engine.runtime import Runtime, autocast_dtype, resolve_device
+
+__all__ = [
+    "AMP_MODES",
+    "CKPT_FORMAT",
+    "Hook",
+    "NonFiniteLoss",
+    "Objective",
+    "RunStart",
+    "RunState",
+    "Runtime",
+    "TrainConfig",
+    "Validation",
+    "atomic_torch_save",
+    "autocast_dtype",
+    "fit",
+    "free_port",
+    "launch",
+    "load_checkpoint",
+    "load_resume_checkpoint",
+    "lr_at",
+    "model_from_checkpoint",
+    "prepare_run",
+    "previous_path",
+    "read_enhancer",
+    "resolve_device",
+    "save_checkpoint",
+]

@@ -1,0 +1,213 @@
+"""Checkpoints: what they hold, how they are written (atomically, the previous one kept) and read
+(``weights_only=True``, SHA-256 verified), and the one reader of enhancer weights.
+
+Checkpoint faults: ``last.pt`` is never overwritten in place.  A save writes a temporary file,
+fsyncs it, moves the current ``last.pt`` to ``last.prev.pt`` and the new file to ``last.pt``, then
+fsyncs the folder.  Every checkpoint carries a SHA-256 of its contents (``sha256``, over the
+tensors' bytes and the primitives), checked on load.  Resuming takes ``last.pt`` if it loads and
+verifies, else ``last.prev.pt`` (with a warning).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import warnings
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from enhance.models import build, stored_kwargs
+from weathergen.atomicio import atomic_open
+
+CKPT_FORMAT = "enhance-checkpoint-1"
+
+
+def atomic_torch_save(obj, path: str | os.PathLike) -> None:
+    """torch.save ``obj`` to ``path`` atomically (``weathergen.atomicio.atomic_open``)."""
+    with atomic_open(path) as f:
+        torch.save(obj, f)
+
+
+def previous_path(path: str | os.PathLike) -> Path:
+    """Where :func:`save_checkpoint` keeps the previous checkpoint: last.pt -> last.prev.pt."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}.prev{path.suffix}")
+
+
+def save_checkpoint(obj: dict, path: str | os.PathLike, keep_previous: bool = True) -> None:
+    """Write a checkpoint so that a kill at any moment leaves a good one to resume from.
+
+    Temporary file + fsync, then the current ``path`` becomes :func:`previous_path` and the new
+    file ``path`` (two renames), then the folder is fsynced.  Killed while writing: ``path`` is
+    untouched; killed between the renames: ``path`` is missing and the previous one is in place.
+    """
+    with atomic_open(path, previous_path(path) if keep_previous else None) as f:
+        torch.save(obj, f)
+
+
+def _hash_into(h, obj) -> None:
+    if isinstance(obj, torch.Tensor):
+        t = obj.detach().cpu().contiguous()
+        h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    elif isinstance(obj, dict):
+        h.update(b"D%d" % len(obj))
+        for k in sorted(obj, key=repr):
+            h.update(repr(k).encode())
+            _hash_into(h, obj[k])
+    elif isinstance(obj, list | tuple):
+        h.update(b"L%d" % len(obj))
+        for v in obj:
+            _hash_into(h, v)
+    else:
+        h.update(f"{type(obj).__name__}:{obj!r}".encode())
+
+
+def checkpoint_digest(ckpt: dict) -> str:
+    """SHA-256 over a checkpoint's contents (tensor bytes, dtypes, shapes, keys, primitives),
+    its own ``sha256`` entry left out."""
+    h = hashlib.sha256()
+    _hash_into(h, {k: v for k, v in ckpt.items() if k != "sha256"})
+    return h.hexdigest()
+
+
+REQUIRED_KEYS = ("model", "optimizer", "scaler", "rng", "config", "step", "epoch")
+
+
+def load_checkpoint(path: str | os.PathLike, map_location="cpu", verify: bool = True) -> dict:
+    """Read a checkpoint with ``weights_only=True``; check its format and (``verify``) its
+    SHA-256 when it carries one.  Raises ValueError on anything that does not check out."""
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # a truncated zip, a broken pickle, ...
+        raise ValueError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
+        raise ValueError(f"{path}: not an enhance checkpoint")
+    if verify and "sha256" in ckpt and checkpoint_digest(ckpt) != ckpt["sha256"]:
+        raise ValueError(f"{path}: checksum mismatch (the file is corrupt)")
+    return ckpt
+
+
+def load_resume_checkpoint(run_dir: str | os.PathLike) -> tuple[dict, Path]:
+    """(checkpoint, its path) to resume ``run_dir`` from: ``last.pt`` if it loads, verifies and
+    holds a training state, else ``last.prev.pt`` (with a warning)."""
+    run_dir = Path(run_dir)
+    last = run_dir / "last.pt"
+    problems = []
+    for path in (last, previous_path(last)):
+        if not path.is_file():
+            problems.append(f"{path.name}: missing")
+            continue
+        try:
+            ckpt = load_checkpoint(path)
+            missing = [k for k in REQUIRED_KEYS if k not in ckpt]
+            if missing:
+                raise ValueError(f"{path}: incomplete checkpoint (no {', '.join(missing)})")
+        except ValueError as e:
+            problems.append(str(e))
+            continue
+        if path != last:
+            warnings.warn(
+                f"--resume: {'; '.join(problems)}; resuming from the previous checkpoint "
+                f"{path} (step {ckpt['step']})",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        return ckpt, path
+    raise FileNotFoundError(f"--resume: no good checkpoint in {run_dir} ({'; '.join(problems)})")
+
+
+def remove_stale_temps(run_dir: str | os.PathLike) -> list[Path]:
+    """Delete the temporary files a killed run left behind (``.NAME.tmp-PID``)."""
+    gone = []
+    for p in Path(run_dir).glob(".*.tmp-*"):
+        with contextlib.suppress(OSError):
+            p.unlink()
+            gone.append(p)
+    return gone
+
+
+def read_enhancer(path: str | os.PathLike) -> tuple[str, dict, dict, dict]:
+    """(registry name, model keywords, state dict, the whole checkpoint) of an enhancer file.
+
+    Accepted: a training checkpoint of this package (``format`` = CKPT_FORMAT; its SHA-256 is
+    verified) or a bare ``{"model": registry name, "state_dict": ..., "model_kwargs": ...}``.
+    Model keywords a checkpoint does not record get the values it was trained with
+    (``enhance.models.stored_kwargs``).  Raises ValueError naming ``path`` otherwise.
+    """
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # a truncated zip, a broken pickle, a pickled object, ...
+        raise ValueError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e})") from e
+    if isinstance(ckpt, dict) and ckpt.get("format") == CKPT_FORMAT:
+        ckpt = load_checkpoint(path)
+        name, sd, kw = ckpt["model_name"], ckpt["model"], ckpt.get("model_kwargs", "{}")
+    elif (
+        isinstance(ckpt, dict)
+        and isinstance(ckpt.get("model"), str)
+        and isinstance(ckpt.get("state_dict"), dict)
+    ):
+        name, sd, kw = ckpt["model"], ckpt["state_dict"], ckpt.get("model_kwargs", {})
+    else:
+        raise ValueError(
+            f"{path}: not an enhancer checkpoint (expected an enhance training checkpoint or "
+            "{'model': name, 'state_dict': ...})"
+        )
+    kw = json.loads(kw) if isinstance(kw, str) else dict(kw or {})
+    return name, stored_kwargs(name, kw), sd, ckpt
+
+
+def model_from_checkpoint(
+    path: str | os.PathLike, device: str | torch.device = "cpu"
+) -> tuple[nn.Module, dict]:
+    """(model in eval mode on ``device``, checkpoint dict) of an enhancer file
+    (:func:`read_enhancer`)."""
+    name, kwargs, sd, ckpt = read_enhancer(path)
+    model = build(name, **kwargs)
+    model.load_state_dict(sd)
+    return model.to(device).eval(), ckpt
+
+
+def rng_state() -> dict:
+    # world-size independent: the CPU generator and the current CUDA device's one (rank 0's)
+    state = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    cuda = state.get("cuda")
+    if cuda is not None and torch.cuda.is_available():
+        if isinstance(cuda, list | tuple):  # older checkpoints: every device's state
+            cuda = cuda[min(torch.cuda.current_device(), len(cuda) - 1)] if cuda else None
+        if cuda is not None:
+            torch.cuda.set_rng_state(cuda)
+
+
+def training_state(model, opt, scaler, cfg, pos: dict, extra: dict | None = None) -> dict:
+    """A checkpoint dict: model / optimizer / scaler state, RNG, configuration, position, extra
+    entries, and the SHA-256 of all of it."""
+    ckpt = {
+        "format": CKPT_FORMAT,
+        "model_name": cfg.model,
+        "model_kwargs": json.dumps(cfg.model_kwargs, sort_keys=True),
+        "config": cfg.to_json(),
+        "model": model.state_dict(),
+        "optimizer": opt.state_dict(),
+        "scaler": scaler.state_dict(),
+        "rng": rng_state(),
+        **pos,
+        **(extra or {}),
+    }
+    ckpt["sha256"] = checkpoint_digest(ckpt)
+    return ckpt

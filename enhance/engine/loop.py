@@ -1,0 +1,544 @@
+"""The training loop: ``fit(cfg, objective, data, validate=..., hooks=...)``.
+
+One loop serves every kind of training (plain recovery, task-driven): what differs is the
+:class:`Objective` (what a batch's loss is, which parameters train, what else a checkpoint holds)
+and the data.  Written once here: the run folder (config.json, logs, loss curve, rotated
+SHA-256 checkpoints), exact resume, DDP, the learning-rate schedule, gradient clipping, the NaN
+stop, ``max_steps`` / ``max_time`` (agreed across ranks), the progress bar, validation and
+``best.pt``, and the interrupt.
+
+Interrupt (Ctrl-C / SIGINT): the step in flight finishes, ``last.pt`` is written with the state
+after that step (weights, optimizer, BatchNorm statistics and position all of the same step, so
+``--resume`` continues exactly), then ``KeyboardInterrupt`` is raised.  A second Ctrl-C stops at
+once without saving (the latest saved checkpoint stays).  Under DDP every rank stops at the same
+step (the flag is all-reduced with the step's other stop conditions).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+import enhance.engine.ddp as ddp
+from enhance.data import batches_per_epoch, train_loader
+from enhance.engine.checkpoint import (
+    atomic_torch_save,
+    load_resume_checkpoint,
+    previous_path,
+    remove_stale_temps,
+    save_checkpoint,
+    set_rng_state,
+    training_state,
+)
+from enhance.engine.config import RESUME_OVERRIDES, NonFiniteLoss, TrainConfig, lr_at
+from enhance.engine.logging import PLOT_EVERY_S, Logger, NullLogger
+from enhance.engine.runtime import Runtime
+from enhance.models import pin_kwargs, stored_kwargs
+from weathergen.atomicio import atomic_write_text
+
+OBJECTIVE_KEY = "objective"  # checkpoint entry: the Objective.kind that wrote it
+
+
+class Objective(nn.Module):
+    """What one training step minimises.  Subclasses set ``kind`` and ``enhancer`` (the network
+    checkpoints store under ``model``) and implement :meth:`training_loss`."""
+
+    kind = "recovery"
+    loss_name = "?"
+    nonfinite_hint = "Try a lower --lr, --amp none, or --grad-clip."
+    enhancer: nn.Module
+
+    def training_loss(self, batch, runtime: Runtime) -> tuple[Tensor, dict[str, float]]:
+        """(scalar loss to minimise, float parts to log) of a batch already on the device."""
+        raise NotImplementedError
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return list(self.enhancer.parameters())
+
+    def batch_to(self, batch, runtime: Runtime):
+        """The loader's batch on the run's device and memory format."""
+        return type(batch)(runtime.to_device(x) for x in batch)
+
+    def batch_len(self, batch) -> int:
+        return int(batch[0].shape[0])
+
+    def extra_state(self) -> dict:
+        """Entries checkpoints hold besides the enhancer (tensors and primitives only)."""
+        return {}
+
+    def load_extra_state(self, ckpt: dict) -> None:
+        """Restore what :meth:`extra_state` saved (before the objective moves to the device)."""
+
+    def describe(self) -> dict:
+        """Entries for config.json and the summary."""
+        return {}
+
+    def postfix(self, parts: dict[str, float]) -> dict[str, str]:
+        """Progress-bar fields besides the loss."""
+        return {}
+
+
+class _Step(nn.Module):
+    """``forward`` = the objective's training loss: what DDP wraps (DDP hooks ``forward``)."""
+
+    def __init__(self, objective: Objective):
+        super().__init__()
+        self.objective = objective
+
+    def forward(self, batch, runtime: Runtime):
+        return self.objective.training_loss(batch, runtime)
+
+
+@dataclass
+class Validation:
+    """Epoch-end validation: ``fn(enhancer, runtime)`` -> a row of metrics; ``metric`` (a key of
+    that row) picks ``best.pt`` in the direction ``higher_better``."""
+
+    fn: Callable[[nn.Module, Runtime], dict]
+    metric: str
+    higher_better: bool = True
+
+
+class Hook:
+    """Called by :func:`fit` on rank 0 and every other rank; override what you need.  Set
+    ``run.stop = True`` to end the run after the current step (saved, like max_steps)."""
+
+    def after_step(self, run: RunState, record: dict) -> None:
+        """After each optimizer step; ``record`` is the logged row."""
+
+    def after_epoch(self, run: RunState, row: dict) -> None:
+        """After each finished epoch (and its validation, before the save)."""
+
+    def after_run(self, run: RunState, summary: dict) -> None:
+        """At the end of a run that was not interrupted."""
+
+
+@dataclass
+class RunStart:
+    """A run about to start: its (for a resume: stored) configuration and checkpoint."""
+
+    cfg: TrainConfig
+    checkpoint: dict | None = None
+    resumed_from: Path | None = None
+
+
+@dataclass
+class RunState:
+    """The live state :class:`Hook` methods see."""
+
+    cfg: TrainConfig
+    objective: Objective
+    pos: dict
+    rank: int
+    world: int
+    stop: bool = False
+
+
+def checkpoint_kind(ckpt: dict) -> str:
+    """The :attr:`Objective.kind` that wrote ``ckpt`` (checkpoints before the field was
+    recorded: task-driven when they hold ``task_config``)."""
+    return str(ckpt.get(OBJECTIVE_KEY) or ("task-driven" if "task_config" in ckpt else "recovery"))
+
+
+def prepare_run(cfg: TrainConfig, resume: bool = False, kind: str = "recovery") -> RunStart:
+    """The configuration a run starts from.  A fresh run pins the model keywords
+    (``enhance.models.pin_kwargs``) and refuses a folder that already holds a run; a resume
+    loads the folder's good checkpoint (``load_resume_checkpoint``), checks it was written by
+    the same ``kind`` of training, and takes its stored configuration with the fields of
+    ``RESUME_OVERRIDES`` from ``cfg``."""
+    run_dir = Path(cfg.out)
+    last = run_dir / "last.pt"
+    if not resume:
+        if last.exists() or previous_path(last).exists():
+            raise FileExistsError(
+                f"{run_dir} already holds a run (last.pt); pass --resume or choose another --out"
+            )
+        return RunStart(
+            dataclasses.replace(cfg, model_kwargs=pin_kwargs(cfg.model, cfg.model_kwargs))
+        )
+    ckpt, path = load_resume_checkpoint(run_dir)
+    found = checkpoint_kind(ckpt)
+    if found != kind:
+        how = "with --task" if found == "task-driven" else "without --task"
+        raise ValueError(f"{run_dir}: a {found} run, not {kind} (resume it {how})")
+    stored = TrainConfig.from_json(ckpt["config"])
+    for name in RESUME_OVERRIDES:
+        setattr(stored, name, getattr(cfg, name))
+    stored.out = cfg.out
+    stored.model_kwargs = stored_kwargs(stored.model, stored.model_kwargs)
+    return RunStart(stored, ckpt, path)
+
+
+class _Interrupt:
+    """SIGINT while installed: the first sets ``requested`` (the loop stops after the step in
+    flight), the second raises KeyboardInterrupt at once.  A no-op outside the main thread."""
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print(
+            "\ninterrupt: finishing this step and saving last.pt (Ctrl-C again to stop now)",
+            file=sys.stderr,
+        )
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[_Interrupt]:
+        if threading.current_thread() is not threading.main_thread():
+            yield self
+            return
+        self._previous = signal.signal(signal.SIGINT, self._handler)
+        try:
+            yield self
+        finally:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+def _any_rank(ctx: ddp.DistContext, flags: Sequence[bool], device) -> list[bool]:
+    """Each flag OR-ed over the ranks (one small all-reduce; the flags themselves when alone)."""
+    if not ctx.distributed:
+        return list(flags)
+    import torch.distributed as dist
+
+    t = torch.tensor([float(f) for f in flags], device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return [bool(v) for v in t.tolist()]
+
+
+def fit(
+    cfg: TrainConfig | RunStart,
+    objective: Objective,
+    data: torch.utils.data.Dataset,
+    *,
+    collate_fn: Callable | None = None,
+    validate: Validation | None = None,
+    hooks: Sequence[Hook] = (),
+) -> dict:
+    """Train ``objective`` on ``data`` (a Dataset taking ``(epoch, index)`` keys, batched by
+    ``collate_fn``) as ``cfg`` says; returns a summary dict.  ``cfg`` is a
+    :class:`TrainConfig` (a fresh run) or what :func:`prepare_run` returned (fresh or resumed;
+    build the objective from its ``cfg``).  Raises NonFiniteLoss on a NaN / infinite loss.
+
+    Under a distributed launcher (``WORLD_SIZE`` > 1, or an initialised process group) this is
+    one rank of a DDP run (see ``enhance.train``); the summary's ``rank`` says which.
+    """
+    start = cfg if isinstance(cfg, RunStart) else prepare_run(cfg, False, objective.kind)
+    ctx, device = ddp.setup_distributed(start.cfg.device)
+    try:
+        return _fit(start, objective, data, collate_fn, validate, hooks, ctx, device)
+    finally:
+        ddp.teardown(ctx)
+
+
+def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, device) -> dict:
+    cfg, ckpt, resumed_from = start.cfg, start.checkpoint, start.resumed_from
+    run_dir = Path(cfg.out)
+    last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
+    main_rank = ctx.is_main
+    if ctx.distributed and cfg.batch_size % ctx.world:
+        raise ValueError(
+            f"--batch-size {cfg.batch_size} is the global batch and must be a multiple of the "
+            f"{ctx.world} processes"
+        )
+    if ctx.distributed and len(data) < cfg.batch_size:
+        raise ValueError(
+            f"the {cfg.train_split} split holds {len(data)} samples, fewer than one global "
+            f"batch of {cfg.batch_size}; lower --batch-size"
+        )
+    if main_rank:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if resumed_from is not None:
+            remove_stale_temps(run_dir)
+            if resumed_from != last_path and last_path.exists():
+                # keep the bad file for inspection, out of the way of the next save's rotation
+                os.replace(last_path, run_dir / "last.pt.corrupt")
+
+    rt = Runtime.resolve(cfg, device)
+    net = objective.enhancer  # the plain network: what checkpoints and validation use
+    if ckpt is not None:
+        net.load_state_dict(ckpt["model"])
+        objective.load_extra_state(ckpt)
+    objective.to(device=device, memory_format=rt.memory_format)
+    step_module: nn.Module = _Step(objective)
+    if ctx.distributed:
+        import inspect
+
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        if cfg.sync_bn:
+            objective.enhancer = net = ddp.convert_sync_batchnorm(net, ctx, device)
+        # with synced statistics the buffers agree on every rank: no per-forward broadcast
+        sync_kw = (
+            "forward_sync_buffers"
+            if "forward_sync_buffers" in inspect.signature(DDP.__init__).parameters
+            else "broadcast_buffers"
+        )
+        step_module = DDP(
+            step_module,
+            device_ids=[device.index] if device.type == "cuda" else None,
+            **{sync_kw: not cfg.sync_bn},
+        )
+    params = objective.trainable_parameters()
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    scaler = torch.amp.GradScaler(device.type, enabled=rt.amp_dtype == torch.float16)
+    n_batches = batches_per_epoch(len(data), cfg.batch_size)
+
+    pos = {
+        "step": 0,
+        "epoch": 0,
+        "batch_in_epoch": 0,
+        "epoch_loss_sum": 0.0,
+        "epoch_loss_n": 0,
+        "best_metric": float("nan"),
+        "best_epoch": -1,
+        "elapsed_s": 0.0,
+    }
+    if ckpt is not None:
+        opt.load_state_dict(ckpt["optimizer"])
+        scaler.load_state_dict(ckpt["scaler"])
+        set_rng_state(ckpt["rng"])
+        for k in pos:
+            pos[k] = ckpt[k]
+    described = objective.describe()
+    resolved = json.loads(cfg.to_json())
+    resolved.update(described.get("config", {}))
+    resolved.update(
+        objective=objective.kind,
+        resolved_device=str(device),
+        resolved_loss=objective.loss_name,
+        resolved_channels_last=rt.channels_last,
+        resolved_workers=rt.workers,
+        train_samples=len(data),
+        batches_per_epoch=n_batches,
+        parameters=sum(p.numel() for p in net.parameters()),
+        torch=torch.__version__,
+        threads=torch.get_num_threads(),
+        world_size=ctx.world,
+        backend=ctx.backend,
+        per_rank_batch=cfg.batch_size // ctx.world,
+    )
+    if resumed_from is not None:
+        resolved["resumed_from"] = resumed_from.name
+    if main_rank:
+        text = json.dumps(resolved, indent=1, sort_keys=True) + "\n"
+        atomic_write_text(run_dir / "config.json", text)
+        log: Logger = Logger(run_dir, upto_step=pos["step"] if ckpt is not None else None)
+    else:
+        log = NullLogger()
+    total = cfg.epochs * n_batches
+    if cfg.max_steps is not None:
+        total = min(total, cfg.max_steps)
+    higher_better = validate.higher_better if validate is not None else False
+    title = described.get("title", f"{cfg.model} on {Path(cfg.shards).name}")
+    run = RunState(cfg, objective, pos, ctx.rank, ctx.world)
+
+    def state() -> dict:
+        extra = {OBJECTIVE_KEY: objective.kind, "world_size": ctx.world}
+        extra.update(objective.extra_state())
+        return training_state(net, opt, scaler, cfg, pos, extra)
+
+    def save_last() -> None:
+        if main_rank:
+            save_checkpoint(state(), last_path)
+
+    def better(metric: float) -> bool:
+        best = pos["best_metric"]
+        if math.isnan(best):
+            return True
+        return metric > best if higher_better else metric < best
+
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=total,
+        initial=pos["step"],
+        unit="step",
+        desc=described.get("desc", f"train {cfg.model}")
+        + (f" x{ctx.world}" if ctx.distributed else ""),
+        disable=not (cfg.progress and main_rank),
+        dynamic_ncols=True,
+        file=sys.stderr,
+    )
+    t_start = time.perf_counter()
+    last_plot = t_start
+    elapsed0 = pos["elapsed_s"]
+    stop_reason = "epochs"
+    interrupt = _Interrupt()
+    objective.train()
+    try:
+        with interrupt.installed():
+            while pos["epoch"] < cfg.epochs and pos["step"] < total:
+                epoch = pos["epoch"]
+                lr = lr_at(cfg, epoch)
+                for g in opt.param_groups:
+                    g["lr"] = lr
+                loader = train_loader(
+                    data,
+                    cfg.batch_size,
+                    epoch,
+                    cfg.seed,
+                    start_batch=pos["batch_in_epoch"],
+                    workers=rt.workers,
+                    pin_memory=device.type == "cuda",
+                    rank=ctx.rank,
+                    world=ctx.world,
+                    collate_fn=collate_fn,
+                )
+                t_last = time.perf_counter()
+                stopped = False
+                for batch in loader:
+                    batch = objective.batch_to(batch, rt)
+                    loss, parts = step_module(batch, rt)
+                    value = float(loss.detach())
+                    if ctx.distributed:
+                        # the global batch's loss (and parts): the mean of the ranks' slices
+                        names = list(parts)
+                        means = ddp.mean_over_ranks(
+                            ctx, [value] + [parts[k] for k in names], device
+                        )
+                        value, parts = means[0], dict(zip(names, means[1:], strict=True))
+                    if not math.isfinite(value):
+                        where = (
+                            f"{last_path} (step {pos['step']})"
+                            if last_path.is_file()
+                            else "none was written"
+                        )
+                        raise NonFiniteLoss(
+                            f"training loss became {value} at step {pos['step'] + 1} "
+                            f"(epoch {epoch}, lr {lr:g}; parts {parts}); stopped without "
+                            f"saving this state. Last checkpoint: {where}. "
+                            + objective.nonfinite_hint
+                        )
+                    opt.zero_grad(set_to_none=True)
+                    scaler.scale(loss).backward()
+                    if cfg.grad_clip:
+                        scaler.unscale_(opt)
+                        nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+                    scaler.step(opt)
+                    scaler.update()
+                    now = time.perf_counter()
+                    sps = objective.batch_len(batch) * ctx.world / max(now - t_last, 1e-9)
+                    t_last = now
+                    pos["step"] += 1
+                    pos["batch_in_epoch"] += 1
+                    pos["epoch_loss_sum"] += value
+                    pos["epoch_loss_n"] += 1
+                    pos["elapsed_s"] = elapsed0 + now - t_start
+                    record = {
+                        "step": pos["step"],
+                        "epoch": epoch,
+                        "batch": pos["batch_in_epoch"],
+                        "loss": value,
+                        "lr": lr,
+                        "samples_per_s": round(sps, 3),
+                        "elapsed_s": round(pos["elapsed_s"], 3),
+                        **{f"part_{k}": v for k, v in parts.items()},
+                    }
+                    log.step(record)
+                    for h in hooks:
+                        h.after_step(run, record)
+                    bar.update(1)
+                    bar.set_postfix(
+                        loss=f"{value:.4f}", samples_s=f"{sps:.1f}", **objective.postfix(parts)
+                    )
+                    if cfg.save_every and pos["step"] % cfg.save_every == 0:
+                        save_last()
+                    timed_out = cfg.max_time is not None and now - t_start >= cfg.max_time
+                    halt, timed_out, hooked = _any_rank(
+                        ctx, [interrupt.requested, timed_out, run.stop], device
+                    )
+                    if halt:
+                        stopped, stop_reason = True, "interrupted"
+                        break
+                    if pos["step"] >= total:
+                        stopped, stop_reason = True, "max_steps"
+                        break
+                    if timed_out or hooked:
+                        stopped, stop_reason = True, "max_time" if timed_out else "hook"
+                        break
+                if pos["batch_in_epoch"] >= n_batches or not stopped:
+                    # epoch finished
+                    mean = pos["epoch_loss_sum"] / max(pos["epoch_loss_n"], 1)
+                    row = {"epoch": epoch, "last_step": pos["step"], "mean_loss": mean, "lr": lr}
+                    metric = mean
+                    if validate is not None and main_rank:
+                        objective.eval()
+                        row.update(validate.fn(net, rt))
+                        objective.train()
+                        metric = float(row[validate.metric])
+                    row["elapsed_s"] = round(pos["elapsed_s"], 3)
+                    log.epoch(row)
+                    for h in hooks:
+                        h.after_epoch(run, row)
+                    pos.update(
+                        epoch=epoch + 1, batch_in_epoch=0, epoch_loss_sum=0.0, epoch_loss_n=0
+                    )
+                    improved = better(metric)
+                    if improved:
+                        pos["best_metric"], pos["best_epoch"] = float(metric), epoch
+                    save_last()
+                    if improved and main_rank:
+                        atomic_torch_save(state(), best_path)
+                    if main_rank and time.perf_counter() - last_plot >= PLOT_EVERY_S:
+                        log.dump({"config": resolved})
+                        log.plot(run_dir / "loss.png", title)
+                        last_plot = time.perf_counter()
+                if stopped:
+                    break
+            if stop_reason == "interrupted":
+                raise KeyboardInterrupt
+    except KeyboardInterrupt:
+        if stop_reason == "interrupted":  # a clean stop between steps: exact to resume
+            save_last()
+        log.dump({"config": resolved, "stopped": "interrupted"})
+        bar.close()
+        log.close()
+        raise
+    bar.close()
+    save_last()
+    if main_rank and not best_path.is_file():
+        atomic_torch_save(state(), best_path)
+    log.dump({"config": resolved, "stopped": stop_reason})
+    log.plot(run_dir / "loss.png", title)
+    log.close()
+    if ctx.distributed:
+        import torch.distributed as dist
+
+        dist.barrier()  # rank 0's files are complete when any rank returns
+    recent = [r["loss"] for r in log.steps[-10:]]
+    summary = {
+        "run_dir": str(run_dir),
+        "steps": pos["step"],
+        "epochs_done": pos["epoch"],
+        "stopped": stop_reason,
+        "final_loss": recent[-1] if recent else float("nan"),
+        "first_loss": log.steps[0]["loss"] if log.steps else float("nan"),
+        "recent_mean_loss": sum(recent) / len(recent) if recent else float("nan"),
+        "seconds": time.perf_counter() - t_start,
+        "loss": objective.loss_name,
+        "device": str(device),
+        "rank": ctx.rank,
+        "world_size": ctx.world,
+        "resumed_from": str(resumed_from) if resumed_from is not None else None,
+        **described.get("summary", {}),
+    }
+    for h in hooks:
+        h.after_run(run, summary)
+    return summary

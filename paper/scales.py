@@ -1,0 +1,140 @@
+"""The three scales of the reproduction runs, one definition per scale for every table.
+
+* ``full``: the paper's protocol.  Roots from ``KITTI_ROOT`` and ``TUSIMPLE_ROOT`` (a dataset
+  whose root is unset is skipped and said so), 1024 x 512 frames, eigen_zhou / TuSimple train and
+  test splits, the paper's recipe (100 epochs, batch 8, Adam 1e-4 / 5 at 30, 50, 80, full frames),
+  every test frame.  Days of GPU time; ``AMP=bf16`` in the environment turns on autocast,
+  ``PRETRAIN_STEPS`` sets the task networks' pre-training steps (default 20,000).
+* ``smoke`` (the Makefile default): the same pipeline, short, on a 2-core CPU: the built-in demo
+  scenes plus the real samples in ``../shared/data`` when present, 192 x 96 frames, 64 x 64
+  crops, batch 4, bf16 autocast where the hardware has it (``amp=auto``) + channels_last, lr
+  5e-4 (ours: the paper's 1e-4), each run capped by 400 steps and by its share of a 16-minute
+  budget (Table 2; Tables 3 / 5: 25 minutes); evaluation on the first 4 test pairs in float32.
+  Its numbers show that the pipeline works; they are not comparable with the paper.
+* ``cpu``: as smoke at 256 x 128 with 24 demo frames, 96 x 96 crops, every test pair, and every
+  model trained twice (seeds 0 and 1) within a 105-minute budget, so the ranking's stability can
+  be read off; under 2 hours on a 2-core CPU (Table 2 only).
+
+``get_scale(name)`` builds a :class:`Scale` (reading the environment then); ``Scale.tasks`` is
+the recipe of Tables 3 and 5 (None where they have no such scale).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+SCALES = ("smoke", "cpu", "full")
+TASK_SCALES = ("smoke", "full")  # the scales Tables 3 and 5 define
+TASKS = ("lane", "depth", "detection")
+
+SMOKE_BUDGET_S = 16 * 60  # Table 2's whole smoke run, leaving margin under 20 minutes
+CPU_BUDGET_S = 105 * 60  # SCALE=cpu: both seeds, leaving margin under 2 hours
+TASKS_SMOKE_BUDGET_S = 25 * 60  # Tables 3 / 5 at smoke
+# the paper's Adam lr for its own nets (the short scales use 5e-4 for the baselines)
+OURS_RECIPE = {"ours33": {"lr": 1e-4}, "ours71": {"lr": 1e-4}}
+
+
+@dataclass
+class TaskRecipe:
+    """Tables 3 and 5 at one scale."""
+
+    pretrain: dict  # pretrain_task keywords (per task: "steps", "lr")
+    td_train: dict  # TrainConfig keywords of the task-driven runs
+    td_init_from_plain: bool
+    eval_n: int | None  # test pairs scored (None = all)
+    eval_amp: str  # autocast of the enhancers at evaluation
+    plain_max_time: float | None  # a missing plain run's training time (smoke)
+    budget_s: float | None
+
+
+@dataclass
+class Scale:
+    name: str
+    size: tuple[int, int]
+    train: dict  # TrainConfig keywords (Table 2, and the plain runs Tables 3 / 5 fall back on)
+    eval_limit: int | None
+    eval_amp: str
+    seeds: tuple[int, ...] = (0,)  # training seeds; each trains every model on every dataset
+    per_model: dict = field(default_factory=dict)  # model -> TrainConfig keywords over ``train``
+    budget_s: float | None = None  # Table 2's wall-clock budget, shared between its runs
+    demo_frames: int | None = None  # demo frames per split; None: the real datasets (full)
+    tasks: TaskRecipe | None = None  # Tables 3 / 5; None: not defined at this scale
+
+    @property
+    def cpu_sized(self) -> bool:
+        """Sized for a 2-core CPU: one synthesis worker, small shards, best.pt not kept."""
+        return self.demo_frames is not None
+
+
+def get_scale(name: str) -> Scale:
+    """The scale ``name`` (smoke | cpu | full); ``full`` reads ``AMP`` and ``PRETRAIN_STEPS``."""
+    if name in ("smoke", "cpu"):
+        smoke = name == "smoke"
+        return Scale(
+            name,
+            (192, 96) if smoke else (256, 128),
+            dict(
+                epochs=1000 if smoke else 10000,
+                max_steps=400 if smoke else 4000,
+                batch_size=4,
+                crop=64 if smoke else 96,
+                lr=5e-4,
+                amp="auto",  # bf16 where native (AMX / AVX512-BF16, CUDA): ~50x slower emulated
+                channels_last=True,
+            ),
+            eval_limit=4 if smoke else None,
+            eval_amp="none",  # float32: bf16 rounding is amplified by the deep BN chains
+            seeds=(0,) if smoke else (0, 1),
+            per_model=dict(OURS_RECIPE),
+            budget_s=SMOKE_BUDGET_S if smoke else CPU_BUDGET_S,
+            demo_frames=12 if smoke else 24,
+            tasks=_smoke_tasks() if smoke else None,
+        )
+    if name == "full":
+        amp = os.environ.get("AMP", "none")
+        steps = int(os.environ.get("PRETRAIN_STEPS", "20000"))
+        return Scale(
+            "full",
+            (1024, 512),
+            dict(amp=amp),
+            eval_limit=None,
+            eval_amp="none",
+            tasks=TaskRecipe(
+                dict(
+                    steps=dict.fromkeys(TASKS, steps), lr=dict.fromkeys(TASKS, 1e-4), batch_size=8
+                ),
+                dict(amp=amp, crop=None),
+                td_init_from_plain=False,
+                eval_n=None,
+                eval_amp="none",
+                plain_max_time=None,
+                budget_s=None,
+            ),
+        )
+    raise ValueError(f"unknown scale {name!r}; known: {', '.join(SCALES)}")
+
+
+def _smoke_tasks() -> TaskRecipe:
+    return TaskRecipe(
+        # depth at lr 1e-3 saturates its sigmoid disparities (constant 100 m); 3e-4 learns
+        dict(
+            steps={"lane": 80, "depth": 80, "detection": 80},
+            lr={"lane": 1e-3, "depth": 3e-4, "detection": 1e-3},
+            batch_size=4,
+        ),
+        dict(
+            epochs=1000,
+            max_steps=6,
+            batch_size=2,
+            lr=5e-4,
+            amp="auto",
+            channels_last=True,
+            crop=None,
+        ),
+        td_init_from_plain=True,
+        eval_n=12,
+        eval_amp="auto",
+        plain_max_time=45.0,
+        budget_s=TASKS_SMOKE_BUDGET_S,
+    )

@@ -1,0 +1,465 @@
+"""Table 2 (PSNR / SSIM on the synthetic test sets) and Figure 1 (SSIM against cost).
+
+Table 2: synthesise the scale's datasets with weathergen (``paper.data``), train the five models
+on each (``enhance.train``; at the budgeted scales each run gets a share of the time left in
+proportion to its step cost, ``STEP_COST``, so all train for about the same number of steps, as
+the paper trains every model for the same epochs), evaluate them and the bad-weather input at
+full frame size, and write ``table2.{md,csv,json}`` beside the paper's numbers, then
+``figure1.png``.  Figure 1 plots SSIM against MACs with bubble area proportional to parameters,
+one bubble per model, from ``table2.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from paper.cost import cost_rows
+from paper.data import datasets, synthesise
+from paper.runner import Context, ReproduceError, hardware
+from paper.tables import Table, colour_cycle, new_figure, save_figure
+
+MODELS = ("rescan", "deraindrop", "prenet", "ours33", "ours71")  # Table 2's column order
+LABELS = {
+    "rescan": "RESCAN",
+    "deraindrop": "DeRaindrop",
+    "prenet": "PReNet",
+    "ours33": "Ours (33-layer)",
+    "ours71": "Ours (71-layer)",
+}
+# Table 2 of the paper: PSNR / SSIM
+TABLE2: dict[str, dict[str, tuple[float, float]]] = {
+    "kitti": {
+        "rescan": (22.95, 0.7166),
+        "deraindrop": (19.58, 0.6845),
+        "prenet": (25.19, 0.7878),
+        "ours33": (25.56, 0.7932),
+        "ours71": (27.06, 0.8227),
+    },
+    "tusimple": {
+        "rescan": (20.28, 0.6581),
+        "deraindrop": (20.97, 0.7240),
+        "prenet": (27.21, 0.8266),
+        "ours33": (27.79, 0.8059),
+        "ours71": (28.37, 0.8348),
+    },
+}
+# time per training step relative to the baselines' (measured at 192 x 96, 4 x 64^2 crops, bf16,
+# 1 CPU thread: RESCAN / PReNet / DeRaindrop 0.28-0.36 s, ours33 0.66 s, ours71 1.6 s); a
+# budgeted run gives each model a time share in this proportion, so every model trains for about
+# the same number of steps (the paper trains every model for the same epochs), not the same time
+STEP_COST = {"ours33": 2.0, "ours71": 5.0}
+EVAL_GUESS_S = 20.0  # first guess of one evaluation's time (then the measured mean)
+CSV_COLUMNS = [
+    "scale",
+    "seed",
+    "dataset",
+    "source",
+    "model",
+    "psnr",
+    "ssim",
+    "train_steps",
+    "train_seconds",
+    "eval_images",
+]
+
+
+def train_and_evaluate(ctx: Context, shards: Path, run_dir: Path, seed: int, name: str, tkw):
+    """One Table 2 job: train ``name`` on ``shards`` into ``run_dir``, evaluate ``last.pt``."""
+    import time
+
+    from enhance.evaluate import evaluate_checkpoint
+    from enhance.train import TrainConfig, train
+
+    sc = ctx.scale
+    cfg = TrainConfig(
+        shards=str(shards),
+        model=name,
+        out=str(run_dir),
+        device=ctx.device,
+        progress=False,
+        seed=seed,
+        **tkw,
+    )
+    t0 = time.perf_counter()
+    summary = train(cfg)
+    t_train = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ev = evaluate_checkpoint(
+        shards,
+        run_dir / "last.pt",
+        out=run_dir / "eval",
+        device=ctx.device,
+        amp=sc.eval_amp,
+        limit=sc.eval_limit,
+        save_images=1,
+        progress=False,
+    )["results"][0]
+    t_eval = time.perf_counter() - t0
+    if sc.cpu_sized:
+        (run_dir / "best.pt").unlink(missing_ok=True)  # = last.pt here; saves disk
+    return {
+        "model": ev["model"],
+        "identity": ev["identity"],
+        "images": ev["images"],
+        "summary": {k: summary[k] for k in ("steps", "first_loss", "recent_mean_loss", "loss")},
+        "batch_size": cfg.batch_size,
+        "train_seconds": t_train,
+        "eval_seconds": t_eval,
+    }
+
+
+def table2(ctx: Context, models: tuple[str, ...] = MODELS) -> Table:
+    """Run the Table 2 pipeline (every job afresh: a budgeted run's length depends on the time
+    left, so its result is not reusable)."""
+    from weathergen.shards import open_shards
+
+    sc = ctx.scale
+    plans, notes = datasets(sc, ctx.work)
+    for n in notes:
+        ctx.log(n)
+    shards = {p.key: synthesise(ctx, p) for p in plans}
+    budget = ctx.budget
+    jobs = [(seed, p, name) for seed in sc.seeds for p in plans for name in models]
+    results = []
+    for ji, (seed, p, name) in enumerate(jobs):
+        run_dir = ctx.work / "runs" / (f"seed{seed}" if len(sc.seeds) > 1 else "") / p.key / name
+        tkw = {**sc.train, **sc.per_model.get(name, {})}
+        if budget.seconds is not None:
+            # share what is left of the budget between the remaining runs (eval included)
+            evals = [r["eval_seconds"] for r in results]
+            per_eval = sum(evals) / len(evals) if evals else EVAL_GUESS_S
+            tkw["max_time"] = budget.share(
+                STEP_COST.get(name, 1.0),
+                sum(STEP_COST.get(m, 1.0) for _, _, m in jobs[ji:]),
+                reserve=(len(jobs) - ji) * per_eval,
+                lo=10.0,
+            )
+        done, _ = ctx.job(
+            run_dir / "reproduce.json",
+            None,
+            lambda seed=seed, p=p, name=name, tkw=tkw, run_dir=run_dir: train_and_evaluate(
+                ctx, shards[p.key], run_dir, seed, name, tkw
+            ),
+            clear=run_dir,
+        )
+        s = done["summary"]
+        row = {
+            "seed": seed,
+            "dataset": p.key,
+            "dataset_label": p.label,
+            "model": name,
+            "psnr": done["model"]["psnr"],
+            "ssim": done["model"]["ssim"],
+            "identity_psnr": done["identity"]["psnr"],
+            "identity_ssim": done["identity"]["ssim"],
+            "eval_images": done["images"],
+            "train_steps": s["steps"],
+            "train_samples": s["steps"] * done["batch_size"],
+            "first_loss": s["first_loss"],
+            "final_loss": s["recent_mean_loss"],
+            "loss": s["loss"],
+            "train_seconds": round(done["train_seconds"], 1),
+            "eval_seconds": round(done["eval_seconds"], 1),
+            "paper_psnr": TABLE2.get(p.key, {}).get(name, (None, None))[0],
+            "paper_ssim": TABLE2.get(p.key, {}).get(name, (None, None))[1],
+        }
+        results.append(row)
+        ctx.log(
+            f"seed {seed} {p.key:9s} {name:10s} {row['psnr']:6.2f} dB {row['ssim']:.4f} "
+            f"(input {row['identity_psnr']:.2f} / {row['identity_ssim']:.4f}); "
+            f"{s['steps']} steps {done['train_seconds']:.0f} s, eval {done['eval_seconds']:.0f} s"
+        )
+    sizes = {
+        p.key: {
+            "train": len(open_shards(shards[p.key], "train")),
+            "test": len(open_shards(shards[p.key], "test")),
+        }
+        for p in plans
+    }
+    doc = {
+        "scale": sc.name,
+        "size": list(sc.size),
+        "train": sc.train,
+        "per_model": sc.per_model,
+        "seeds": list(sc.seeds),
+        "budget_s": budget.seconds,
+        "eval_limit": sc.eval_limit,
+        "eval_amp": sc.eval_amp,
+        "datasets": [
+            {"key": p.key, "label": p.label, "note": p.note, "pairs": sizes[p.key]} for p in plans
+        ],
+        "notes": notes,
+        "hardware": hardware(),
+        "device": ctx.device,
+        "wall_seconds": round(budget.elapsed(), 1),
+        "results": results,
+        "paper": {k: {m: list(v) for m, v in d.items()} for k, d in TABLE2.items()},
+    }
+    return Table(
+        "table2",
+        doc,
+        format_table2(doc),
+        CSV_COLUMNS,
+        csv_rows(doc, models),
+        {"figure1.png": lambda: figure1_plot(json.loads(json.dumps(doc)))},
+    )
+
+
+def csv_rows(doc: dict, models: tuple[str, ...] = MODELS) -> list[list]:
+    """table2.csv: per (seed, dataset) the input's row, then one per model; then the paper's."""
+    rows = []
+    for r in doc["results"]:
+        if r["model"] == models[0]:
+            rows.append(
+                [
+                    doc["scale"],
+                    r["seed"],
+                    r["dataset"],
+                    "ours",
+                    "bad weather input",
+                    f"{r['identity_psnr']:.4f}",
+                    f"{r['identity_ssim']:.5f}",
+                    "",
+                    "",
+                    r["eval_images"],
+                ]
+            )
+        rows.append(
+            [
+                doc["scale"],
+                r["seed"],
+                r["dataset"],
+                "ours",
+                r["model"],
+                f"{r['psnr']:.4f}",
+                f"{r['ssim']:.5f}",
+                r["train_steps"],
+                r["train_seconds"],
+                r["eval_images"],
+            ]
+        )
+    for key, d in TABLE2.items():
+        for m, (ps, ss) in d.items():
+            rows.append(["paper", "", key, "paper", m, ps, ss, "", "", ""])
+    return rows
+
+
+def _paper_row(key: str, models: list[str]) -> str:
+    paper = [f"{TABLE2[key][m][0]:.2f}/{TABLE2[key][m][1]:.4f}" for m in models]
+    label = {"kitti": "KITTI", "tusimple": "TuSimple"}[key]
+    return f"| {label} | paper | - | " + " | ".join(paper) + " |"
+
+
+def format_table2(doc: dict) -> str:
+    res = doc["results"]
+    models = [m for m in MODELS if any(r["model"] == m for r in res)]
+    hw = doc["hardware"]
+    lines = [f"# Table 2: PSNR / SSIM on synthetic test sets (scale: {doc['scale']})", ""]
+    if doc["scale"] == "smoke":
+        lines += [
+            "> **Smoke run: these numbers are NOT comparable with the paper.** Each model trained "
+            "for one to three minutes on a 2-core CPU (about 100 steps of 4 crops of 64 x 64; see "
+            "the second table) on tiny data at "
+            f"{doc['size'][0]} x {doc['size'][1]}; they only show that synthesis, training and "
+            "evaluation run end to end. The paper trains 100 epochs on 39,810 / 3,626 frames at "
+            "1024 x 512.",
+            "",
+        ]
+    elif doc["scale"] == "cpu":
+        lines += [
+            "> **CPU run: NOT comparable with the paper.** Every model trains for its share of a "
+            f"{(doc.get('budget_s') or 0) / 60:.0f}-minute budget on a 2-core CPU on small data "
+            f"at {doc['size'][0]} x {doc['size'][1]}, twice (seeds "
+            f"{', '.join(str(x) for x in doc.get('seeds', [0]))}), so the ranking can be checked "
+            "for stability; the paper trains 100 epochs on 39,810 / 3,626 frames at 1024 x 512.",
+            "",
+        ]
+    w, h = doc["size"]
+    tr = doc["train"]
+    lines += [
+        f"- Frames: {w} x {h}; evaluation at full frame size"
+        + (f", first {doc['eval_limit']} test pairs" if doc["eval_limit"] else ", every test pair")
+        + f", {doc['eval_amp'] if doc['eval_amp'] != 'none' else 'fp32'} inference.",
+        "- Training: "
+        + ", ".join(f"{k}={v}" for k, v in tr.items())
+        + "".join(
+            f"; {m}: " + ", ".join(f"{k}={v}" for k, v in kw.items())
+            for m, kw in doc.get("per_model", {}).items()
+        )
+        + "; each model's own loss (Charbonnier for ours, -SSIM PReNet, stage MSE RESCAN, "
+        "attention + multi-scale DeRaindrop without its VGG / GAN terms).",
+        f"- Hardware: {hw['cpu']}, {hw['cpu_count']} cores, {hw['torch_threads']} torch threads, "
+        f"GPU: {hw['gpu'] or 'none'}; torch {hw['torch']}. Wall time {doc['wall_seconds']:.0f} s.",
+    ]
+    for d in doc["datasets"]:
+        lines.append(
+            f"- {d['label']}: {d['note']}; {d['pairs']['train']} train / "
+            f"{d['pairs']['test']} test degraded images."
+        )
+    for n in doc["notes"]:
+        lines.append(f"- {n}")
+    lines += [
+        "",
+        "| dataset | source | bad weather input | " + " | ".join(LABELS[m] for m in models) + " |",
+        "|---|---|" + "---:|" * (len(models) + 1),
+    ]
+    seeds = doc.get("seeds", [0])
+    by = {(r.get("seed", 0), r["dataset"], r["model"]): r for r in res}
+    seen = []
+    for d in doc["datasets"]:
+        key = d["key"]
+        seen.append(key)
+        for seed in seeds:
+            rows = [by[(seed, key, m)] for m in models if (seed, key, m) in by]
+            ident = (
+                f"{rows[0]['identity_psnr']:.2f}/{rows[0]['identity_ssim']:.4f}" if rows else "-"
+            )
+            cells = [
+                f"{r['psnr']:.2f}/{r['ssim']:.4f}" if (r := by.get((seed, key, m))) else "-"
+                for m in models
+            ]
+            src = f"ours ({doc['scale']}" + (f", seed {seed})" if len(seeds) > 1 else ")")
+            lines.append(f"| {d['label']} | {src} | {ident} | " + " | ".join(cells) + " |")
+        if key in TABLE2:
+            lines.append(_paper_row(key, models))
+    for key in TABLE2:
+        if key not in seen:
+            lines.append(_paper_row(key, models))
+    lines += [
+        "",
+        "PSNR (dB) / SSIM on 8-bit RGB (SSIM: Gaussian 11, sigma 1.5, data range 255). "
+        "'bad weather input' scores the degraded image itself.",
+        "",
+        *standings(doc, models),
+        "",
+        "| seed | dataset | model | train steps | train s | first -> last loss | eval images | "
+        "eval s |",
+        "|---:|---|---|---:|---:|---|---:|---:|",
+    ]
+    for r in res:
+        lines.append(
+            f"| {r.get('seed', 0)} | {r['dataset']} | {r['model']} | {r['train_steps']} | "
+            f"{r['train_seconds']:.0f} | "
+            f"{r['first_loss']:.4f} -> {r['final_loss']:.4f} ({r['loss']}) | {r['eval_images']} | "
+            f"{r['eval_seconds']:.0f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def ranking(res: list[dict], seed: int, dataset: str, models: list[str]) -> list[str]:
+    """Models of one (seed, dataset) by PSNR, best first (SSIM breaks ties)."""
+    rows = [r for r in res if r.get("seed", 0) == seed and r["dataset"] == dataset]
+    rows = [r for r in rows if r["model"] in models]
+    return [r["model"] for r in sorted(rows, key=lambda r: (-r["psnr"], -r["ssim"]))]
+
+
+def standings(doc: dict, models: list[str]) -> list[str]:
+    """Markdown lines: where ours stands against the input and the baselines, per dataset and
+    seed, and whether the ranking agrees across seeds."""
+    res, seeds = doc["results"], doc.get("seeds", [0])
+    lines = ["Standings (PSNR; SSIM in brackets):", ""]
+    for d in doc["datasets"]:
+        key = d["key"]
+        orders = []
+        for seed in seeds:
+            rows = {r["model"]: r for r in res if r.get("seed", 0) == seed and r["dataset"] == key}
+            if not rows:
+                continue
+            order = ranking(res, seed, key, models)
+            orders.append(order)
+            ident = next(iter(rows.values()))
+            bits = []
+            for ours in (m for m in ("ours71", "ours33") if m in rows):
+                o = rows[ours]
+                vs = [
+                    f"{o['psnr'] - rows[b]['psnr']:+.2f} dB ({o['ssim'] - rows[b]['ssim']:+.4f}) "
+                    f"vs {LABELS[b]}"
+                    for b in ("prenet", "rescan", "deraindrop")
+                    if b in rows
+                ]
+                gain = (
+                    f"{o['psnr'] - ident['identity_psnr']:+.2f} dB "
+                    f"({o['ssim'] - ident['identity_ssim']:+.4f}) vs the input"
+                )
+                bits.append(f"{LABELS[ours]} {gain}, " + ", ".join(vs))
+            tag = f"seed {seed}: " if len(seeds) > 1 else ""
+            lines.append(
+                f"- {d['label']}, {tag}ranking {' > '.join(LABELS[m] for m in order)}; "
+                + "; ".join(bits)
+                + "."
+            )
+        if len(orders) > 1:
+            same = all(o == orders[0] for o in orders)
+            lines.append(
+                f"- {d['label']}: the ranking of the {len(orders[0])} models is "
+                + ("the same for every seed." if same else "NOT the same across seeds.")
+            )
+    return lines
+
+
+# ----------------------------------------------------------------------------------- Figure 1
+def figure1_plot(doc: dict):
+    """SSIM against GMACs (Table 4 convention, 1024 x 512), bubble area = parameters: a
+    matplotlib Figure from a table2.json document."""
+    cost = {r["model"]: r for r in cost_rows(list(MODELS))}
+    fig = new_figure((6.4, 5.0), 120)
+    ax = fig.subplots()
+    colours = colour_cycle()
+    for i, m in enumerate(MODELS):
+        rows = [r for r in doc["results"] if r["model"] == m]
+        if not rows:
+            continue
+        ssim = sum(r["ssim"] for r in rows) / len(rows)
+        g = cost[m]["gmacs"]
+        area = cost[m]["params"] / 1e6 * 250 + 25  # area proportional to parameters
+        c = colours[i % len(colours)]
+        ax.scatter(
+            g,
+            ssim,
+            s=area,
+            color=c,
+            alpha=0.55,
+            edgecolor="k",
+            lw=0.6,
+            label=f"{LABELS[m]} ({cost[m]['params'] / 1e6:.2f} M)",
+        )
+        paper = [TABLE2[k][m][1] for k in TABLE2]
+        ax.scatter(
+            cost[m]["paper_gmacs"],
+            sum(paper) / len(paper),
+            s=area,
+            facecolor="none",
+            edgecolor=c,
+            lw=1.2,
+            ls="--",
+        )
+        ax.annotate(
+            LABELS[m],
+            (g, ssim),
+            fontsize=7,
+            ha="center",
+            va="bottom",
+            xytext=(0, 8),
+            textcoords="offset points",
+        )
+    ax.set_xlabel("GMACs per image at 1024 x 512 (Table 4 convention)")
+    ax.set_ylabel("SSIM (mean over the Table 2 datasets)")
+    title = f"Figure 1: SSIM vs cost; filled = ours ({doc['scale']}), dashed = paper"
+    if doc["scale"] == "smoke":
+        title += "\nsmoke numbers: not comparable with the paper"
+    ax.set_title(title, fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=3, markerscale=0.5)
+    fig.tight_layout()
+    return fig
+
+
+def figure1(out: str | os.PathLike = "results") -> Path:
+    """Draw ``OUT/figure1.png`` from ``OUT/table2.json``."""
+    out = Path(out)
+    path = out / "table2.json"
+    if not path.is_file():
+        raise ReproduceError(f"{path} not found: run `make reproduce-table2` first")
+    return save_figure(figure1_plot(json.loads(path.read_text())), out / "figure1.png")

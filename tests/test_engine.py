@@ -1,0 +1,188 @@
+"""The one training engine (enhance.engine.fit): a real SIGINT resumes exactly, hooks see and
+stop the loop, task-driven training runs under DDP like plain training."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from enhance.engine import Hook, load_checkpoint
+from enhance.models import build
+from enhance.taskdriven import TaskOptions, launch_task_driven, train_task_driven
+from enhance.tasks import build_task, save_task
+from enhance.train import TrainConfig, train
+from tests.conftest import TINY, TINY_ARGS
+
+REPO = Path(__file__).resolve().parents[1]
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def _env() -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO))
+    env.pop("WORLD_SIZE", None)
+    return env
+
+
+def _rows(run: Path) -> list[dict]:
+    path = run / "log.csv"
+    return list(csv.DictReader(open(path))) if path.is_file() else []
+
+
+def _assert_same_state(a: dict, b: dict) -> None:
+    assert a["model"].keys() == b["model"].keys()
+    for k in a["model"]:  # weights and BatchNorm running statistics / counters
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    sa, sb = a["optimizer"]["state"], b["optimizer"]["state"]
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        for name in ("exp_avg", "exp_avg_sq", "step"):
+            assert torch.equal(torch.as_tensor(sa[k][name]), torch.as_tensor(sb[k][name])), k
+
+
+@pytest.mark.slow
+def test_real_sigint_saves_the_finished_step_and_resumes_exactly(shards, tmp_path):
+    steps = 30
+    args = [sys.executable, "-m", "enhance", "train", str(shards), "--model", "ours33"]
+    args += [*TINY_ARGS, "--crop", "32", "--batch-size", "2", "--max-steps", str(steps)]
+    args += ["--quiet", "--threads", "1"]
+    part = tmp_path / "part"
+    proc = subprocess.Popen(
+        [*args, "--out", str(part)],
+        env=_env(),
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    deadline = time.monotonic() + 240
+    while len(_rows(part)) < 3 and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=240)
+    assert proc.returncode != 0, out
+    assert "finishing this step" in out, out
+    ck = load_checkpoint(part / "last.pt")
+    done = int(ck["step"])
+    assert 3 <= done < steps, done
+    assert len(_rows(part)) == done  # the log holds exactly the saved steps
+
+    res = subprocess.run(
+        [*args, "--out", str(part), "--resume"], env=_env(), cwd=REPO, capture_output=True
+    )
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    full = tmp_path / "full"
+    train(
+        TrainConfig(
+            shards=str(shards),
+            model="ours33",
+            model_kwargs=TINY,
+            out=str(full),
+            crop=32,
+            batch_size=2,
+            max_steps=steps,
+            progress=False,
+        )
+    )
+    a, b = load_checkpoint(full / "last.pt"), load_checkpoint(part / "last.pt")
+    assert a["step"] == b["step"] == steps
+    _assert_same_state(a, b)
+    assert [r["loss"] for r in _rows(full)] == [r["loss"] for r in _rows(part)]
+
+
+def test_hooks_see_every_step_and_can_stop_the_run(shards, tmp_path):
+    from enhance.data import PairDataset
+    from enhance.engine import fit
+    from enhance.train import RecoveryObjective
+
+    seen, epochs = [], []
+
+    class StopAtFour(Hook):
+        def after_step(self, run, record):
+            seen.append(record["step"])
+            run.stop = record["step"] == 4
+
+        def after_epoch(self, run, row):
+            epochs.append(row["epoch"])
+
+    cfg = TrainConfig(
+        str(shards), model="ours33", model_kwargs=TINY, out=str(tmp_path / "r"), crop=32
+    )
+    cfg.batch_size, cfg.progress, cfg.epochs = 2, False, 5
+    objective = RecoveryObjective(build("ours33", **TINY), "charbonnier")
+    summary = fit(cfg, objective, PairDataset(cfg.shards, "train", crop=32), hooks=[StopAtFour()])
+    assert seen == [1, 2, 3, 4] and summary["stopped"] == "hook" and summary["steps"] == 4
+    assert load_checkpoint(tmp_path / "r" / "last.pt")["step"] == 4
+    assert epochs == []  # 8 batches per epoch: none finished
+
+
+@pytest.fixture(scope="module")
+def depth_ckpt(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("task") / "depth.pt"
+    save_task(build_task("depth"), path)
+    return path
+
+
+@pytest.mark.slow
+def test_task_driven_ddp_matches_one_process(shards, depth_ckpt, tmp_path):
+    def cfg(out):
+        return TrainConfig(
+            shards=str(shards),
+            model="ours33",
+            model_kwargs=TINY,
+            out=str(out),
+            batch_size=4,
+            max_steps=2,
+            lr=1e-3,
+            progress=False,
+        )
+
+    opts = TaskOptions(task="depth", task_checkpoint=str(depth_ckpt))
+    one = train_task_driven(cfg(tmp_path / "one"), opts)
+    two = launch_task_driven(cfg(tmp_path / "two"), opts, nproc=2, threads=1)
+    assert two["world_size"] == 2 and one["steps"] == two["steps"] == 2
+    a = load_checkpoint(tmp_path / "one" / "last.pt")
+    b = load_checkpoint(tmp_path / "two" / "last.pt")
+    # the same global batches, BatchNorm over the global batch: the losses agree to float
+    # rounding (measured 1e-7 relative; per-rank BatchNorm statistics would not)
+    la = [float(r["loss"]) for r in _rows(tmp_path / "one")]
+    lb = [float(r["loss"]) for r in _rows(tmp_path / "two")]
+    assert la == pytest.approx(lb, rel=1e-5)
+    # gradients averaged over the ranks: the weights moved the same way.  Adam turns rounding
+    # of near-zero gradients into whole steps of size lr, so compare the summed difference with
+    # the summed change from the initial weights (measured 0.025)
+    torch.manual_seed(0)
+    init = build("ours33", **TINY).state_dict()
+    diff = change = 0.0
+    for k, v in a["model"].items():
+        if v.is_floating_point() and "running" not in k:
+            diff += float((v - b["model"][k]).abs().sum())
+            change += float((v - init[k]).abs().sum())
+    assert change > 0 and diff / change < 0.1, diff / change
+    assert a["fie"].keys() == b["fie"].keys()
+
+
+def test_amp_auto_picks_bf16_only_where_native(monkeypatch):
+    from enhance.cli.common import AMP_MODES as CLI_AMP_MODES
+    from enhance.engine import AMP_MODES, autocast_dtype
+
+    assert CLI_AMP_MODES == AMP_MODES  # the torch-free CLI keeps its own copy
+    cpu = torch.device("cpu")
+    for native in (False, True):
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda n=native: n)
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+        assert autocast_dtype("auto", cpu) == (torch.bfloat16 if native else None)
+        assert autocast_dtype("none", cpu) is None
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    with pytest.warns(RuntimeWarning, match="emulated"):
+        assert autocast_dtype("bf16", cpu) == torch.bfloat16

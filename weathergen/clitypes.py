@@ -1,0 +1,150 @@
+"""Click pieces shared by the ``weathergen`` and ``enhance`` command lines (torch-free).
+
+Conventions (both CLIs):
+
+* Exit status 2: a usage error, reported by click (bad option value, missing argument, options
+  that do not go together): :class:`click.UsageError` / :class:`click.BadParameter`.
+* Exit status 1: a runtime failure (a missing or corrupt file, a shard folder without the
+  requested split, a NaN loss, a dead worker...).  A :class:`CLIGroup` turns the library's
+  exceptions (``OSError``, ``ValueError``, ``LookupError``, ``RuntimeError`` and its subclasses
+  ``ShardError`` / ``DatasetError`` / ``NonFiniteLoss``, ``ArithmeticError``, ``MemoryError``)
+  raised by any of its commands into a :class:`RuntimeFailure`: one line ``error: <message>`` on
+  stderr, no traceback.  Set ``WEATHERGEN_TRACEBACK=1`` to get the traceback instead.
+  Anything else (``TypeError``, ``AttributeError``...) is a bug and keeps its traceback.
+* Sizes are ``WIDTHxHEIGHT`` (:data:`SIZE`, :class:`Size`).
+* Every option has help text and shows its default (:data:`CONTEXT_SETTINGS`).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import click
+
+EXIT_RUNTIME = 1
+EXIT_USAGE = 2  # click.UsageError.exit_code
+TRACEBACK_ENV = "WEATHERGEN_TRACEBACK"
+CONTEXT_SETTINGS: dict[str, Any] = {"show_default": True}
+
+# what a library raises for bad input or a failed run (ShardError, DatasetError, DistributedError
+# and NonFiniteLoss are RuntimeErrors; FileNotFoundError / FileExistsError are OSErrors)
+RUNTIME_ERRORS: tuple[type[BaseException], ...] = (
+    OSError,
+    ValueError,
+    LookupError,
+    RuntimeError,
+    ArithmeticError,
+    MemoryError,
+    EOFError,
+)
+
+
+class RuntimeFailure(click.ClickException):
+    """A runtime failure: ``error: <message>`` on stderr, exit status 1."""
+
+    exit_code = EXIT_RUNTIME
+
+    def show(self, file: Any = None) -> None:
+        click.echo(f"error: {self.format_message()}", file=file, err=file is None)
+
+
+def describe(exc: BaseException) -> str:
+    """A one-line message for ``exc`` that names the file or the problem."""
+    if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
+        text = f"{exc.filename}: {exc.strerror}"
+        if exc.filename2 is not None:
+            text += f" (and {exc.filename2})"
+    elif isinstance(exc, KeyError) and len(exc.args) == 1 and isinstance(exc.args[0], str):
+        text = exc.args[0]  # str(KeyError) would quote it
+    else:
+        text = str(exc)
+    text = " ".join(line.strip() for line in text.splitlines() if line.strip())
+    if not text:
+        text = "out of memory" if isinstance(exc, MemoryError) else type(exc).__name__
+    return text
+
+
+def as_runtime_failure(exc: BaseException) -> RuntimeFailure | None:
+    """The :class:`RuntimeFailure` a CLI reports for ``exc``; None for click's own exceptions
+    (usage errors, ``Exit``, ``Abort``) and for exceptions that are bugs (they keep their
+    traceback)."""
+    if isinstance(exc, (click.ClickException, click.exceptions.Exit, click.exceptions.Abort)):
+        return None
+    if not isinstance(exc, RUNTIME_ERRORS):
+        return None
+    return RuntimeFailure(describe(exc))
+
+
+class CLIGroup(click.Group):
+    """A click group whose commands report library errors as :class:`RuntimeFailure` (exit 1)
+    and show every option's default."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        settings = {**CONTEXT_SETTINGS, **(kwargs.pop("context_settings", None) or {})}
+        super().__init__(*args, context_settings=settings, **kwargs)
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except Exception as e:
+            failure = as_runtime_failure(e)
+            if failure is None or os.environ.get(TRACEBACK_ENV, "") not in ("", "0"):
+                raise
+            raise failure from e
+
+
+class Size(click.ParamType):
+    """``WIDTHxHEIGHT`` (``512x256``; ``X`` also accepted) -> ``(width, height)`` ints, each at
+    least ``minimum`` pixels."""
+
+    name = "size"
+
+    def __init__(self, minimum: int = 8) -> None:
+        self.minimum = int(minimum)
+
+    def get_metavar(self, param: click.Parameter, ctx: click.Context | None = None) -> str:
+        return "WxH"
+
+    def convert(
+        self, value: Any, param: click.Parameter | None, ctx: click.Context | None
+    ) -> tuple[int, int]:
+        if isinstance(value, (tuple, list)) and len(value) == 2:
+            parts = [str(v) for v in value]
+        else:
+            parts = str(value).strip().lower().split("x")
+        try:
+            if len(parts) != 2:
+                raise ValueError
+            w, h = (int(p) for p in parts)
+        except ValueError:
+            self.fail(
+                f"expected WIDTHxHEIGHT such as 1024x512, got {value!r}", param=param, ctx=ctx
+            )
+        if w < self.minimum or h < self.minimum:
+            self.fail(
+                f"{w}x{h}: width and height must be at least {self.minimum} px",
+                param=param,
+                ctx=ctx,
+            )
+        return w, h
+
+    def __repr__(self) -> str:
+        return f"Size(minimum={self.minimum})"
+
+
+SIZE = Size()
+
+__all__ = [
+    "CLIGroup",
+    "CONTEXT_SETTINGS",
+    "EXIT_RUNTIME",
+    "EXIT_USAGE",
+    "RUNTIME_ERRORS",
+    "RuntimeFailure",
+    "SIZE",
+    "Size",
+    "TRACEBACK_ENV",
+    "as_runtime_failure",
+    "describe",
+]
