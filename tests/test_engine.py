@@ -19,7 +19,7 @@ from enhance.models import build
 from enhance.taskdriven import TaskOptions, launch_task_driven, train_task_driven
 from enhance.tasks import build_task, save_task
 from enhance.train import TrainConfig, train
-from tests.conftest import TINY, TINY_ARGS
+from tests.conftest import TINY, TINY_ARGS, tiny_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -186,3 +186,22 @@ def test_amp_auto_picks_bf16_only_where_native(monkeypatch):
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
     with pytest.warns(RuntimeWarning, match="emulated"):
         assert autocast_dtype("bf16", cpu) == torch.bfloat16
+
+
+def test_damaged_logs_are_repaired_on_resume(shards, tmp_path):
+    run = tmp_path / "run"
+    cfg = tiny_config(shards, run, max_steps=3)
+    train(cfg)
+    rows = (run / "log.csv").read_text().splitlines()
+    assert len(rows) == 4
+    # a kill in the middle of a row, and a log.json cut short
+    (run / "log.csv").write_text("\n".join(rows[:3]) + "\n" + rows[3][: len(rows[3]) // 2])
+    (run / "log.json").write_text((run / "log.json").read_text()[:40])
+    with pytest.warns(RuntimeWarning) as caught:
+        summary = train(tiny_config(shards, run, max_steps=5), resume=True)
+    text = " ".join(str(w.message) for w in caught)
+    assert "log.csv: line 4 damaged" in text and "log.json: unreadable" in text
+    assert summary["steps"] == 5
+    steps = [int(r["step"]) for r in _rows(run)]
+    assert steps == [1, 2, 4, 5]  # the damaged row 3 is gone, the rest kept and continued
+    assert (run / "log.json").read_text().startswith("{")

@@ -4,7 +4,9 @@ and one summary per epoch) and the loss curve ``loss.png``."""
 from __future__ import annotations
 
 import csv
+import io
 import json
+import warnings
 from pathlib import Path
 
 from weathergen.atomicio import atomic_open, atomic_write_text
@@ -23,25 +25,48 @@ class Logger:
         self.steps: list[dict] = []
         self.epochs: list[dict] = []
         if upto_step is not None:
-            # a resumed run keeps the history up to its checkpoint (log.csv has every step)
-            if self.json_path.is_file():
-                doc = json.loads(self.json_path.read_text())
-                self.epochs = [e for e in doc.get("epochs", []) if e["last_step"] <= upto_step]
-            if self.csv_path.is_file():
-                with open(self.csv_path) as f:
-                    for row in csv.DictReader(f):
-                        r = {k: float(v) for k, v in row.items()}
-                        for k in ("step", "epoch", "batch"):
-                            r[k] = int(r[k])
-                        if r["step"] <= upto_step:
-                            self.steps.append(r)
-        with open(self.csv_path, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(self.COLUMNS)
-            for r in self.steps:
-                w.writerow([r[c] for c in self.COLUMNS])
+            self._read_history(upto_step)
+        text = io.StringIO()
+        w = csv.writer(text)
+        w.writerow(self.COLUMNS)
+        for r in self.steps:
+            w.writerow([r[c] for c in self.COLUMNS])
+        atomic_write_text(self.csv_path, text.getvalue())
         self._csv = open(self.csv_path, "a", newline="")  # noqa: SIM115
         self._writer = csv.writer(self._csv)
+
+    def _read_history(self, upto_step: int) -> None:
+        """A resumed run keeps the history up to its checkpoint's step (log.csv has every step,
+        log.json the epoch summaries).  A damaged log (a partial last row of a killed run, a
+        truncated log.json) loses only what is damaged, with a warning naming the file: the
+        checkpoint, not the log, is what training resumes from."""
+        problems = []
+        if self.json_path.is_file():
+            try:
+                doc = json.loads(self.json_path.read_text())
+                self.epochs = [e for e in doc.get("epochs", []) if e["last_step"] <= upto_step]
+            except (ValueError, KeyError, TypeError, AttributeError) as e:
+                problems.append(f"{self.json_path}: unreadable ({e}); its epoch summaries dropped")
+        if self.csv_path.is_file():
+            with open(self.csv_path, newline="", errors="replace") as f:
+                for line, row in enumerate(csv.DictReader(f), start=2):
+                    try:
+                        r = {k: float(row[k]) for k in row if k is not None}
+                        for k in ("step", "epoch", "batch"):
+                            r[k] = int(r[k])
+                        if None in row or set(self.COLUMNS) - set(r):
+                            raise ValueError("wrong number of fields")
+                    except (TypeError, ValueError, KeyError) as e:
+                        problems.append(f"{self.csv_path}: line {line} damaged ({e}); dropped")
+                        continue
+                    if r["step"] <= upto_step:
+                        self.steps.append(r)
+        for message in problems:
+            warnings.warn(
+                f"{message}; the checkpoint is intact and training resumes from it",
+                RuntimeWarning,
+                stacklevel=3,
+            )
 
     def step(self, row: dict) -> None:
         self.steps.append(row)
