@@ -70,6 +70,7 @@ Task-driven training (``enhance.taskdriven``) is the other.
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 
 from enhance.engine.config import NonFiniteLoss, TrainConfig
@@ -108,9 +109,6 @@ class RecoveryObjective(Objective):
             out = self.enhancer.forward_features(degraded)
         return self.loss_fn(out, degraded, clean)
 
-    def postfix(self, parts: dict[str, float]) -> dict[str, str]:
-        return {}
-
 
 def psnr_validation(cfg: TrainConfig) -> Validation:
     """PSNR / SSIM of the first ``cfg.val_samples`` pairs of ``cfg.val_split``; best = PSNR."""
@@ -143,8 +141,6 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict:
     crop = cfg.crop or None
     if cfg.model == "deraindrop" and crop is not None and crop % 4:
         raise ValueError("deraindrop needs --crop to be a multiple of 4")
-    import torch
-
     torch.manual_seed(cfg.seed)
     objective = RecoveryObjective(
         build(cfg.model, **cfg.model_kwargs), resolve_loss(cfg.loss, cfg.model)

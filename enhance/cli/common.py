@@ -86,14 +86,14 @@ QUIET = click.option("--quiet", is_flag=True, help="no progress output")
 
 def resolve_device(name: str) -> str:
     """``auto`` -> ``cuda`` when available, else ``cpu``; an unavailable CUDA device is a
-    runtime failure (for the commands whose library functions take a concrete device)."""
-    import torch
+    runtime failure (``enhance.engine.runtime.resolve_device``, for the commands whose library
+    functions take a concrete device name)."""
+    from enhance.engine.runtime import resolve_device as resolve
 
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise RuntimeFailure(f"--device {name} requested but CUDA is not available here")
-    return name
+    try:
+        return str(resolve(name))
+    except ValueError as e:
+        raise RuntimeFailure(str(e)) from e
 
 
 def json_object(text: str | None, option: str) -> dict:

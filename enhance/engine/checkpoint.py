@@ -78,20 +78,30 @@ def checkpoint_digest(ckpt: dict) -> str:
 REQUIRED_KEYS = ("model", "optimizer", "scaler", "rng", "config", "step", "epoch")
 
 
+def _read(path: str | os.PathLike, map_location="cpu"):
+    """``torch.load(path, weights_only=True)``; anything unreadable is a ValueError naming it."""
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # a truncated zip, a broken pickle, a pickled object, ...
+        raise ValueError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e})") from e
+
+
+def _verify(ckpt: dict, path: str | os.PathLike) -> dict:
+    """``ckpt`` if its SHA-256 (when it carries one) matches its contents, else ValueError."""
+    if "sha256" in ckpt and checkpoint_digest(ckpt) != ckpt["sha256"]:
+        raise ValueError(f"{path}: checksum mismatch (the file is corrupt)")
+    return ckpt
+
+
 def load_checkpoint(path: str | os.PathLike, map_location="cpu", verify: bool = True) -> dict:
     """Read a checkpoint with ``weights_only=True``; check its format and (``verify``) its
     SHA-256 when it carries one.  Raises ValueError on anything that does not check out."""
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except FileNotFoundError:
-        raise
-    except Exception as e:  # a truncated zip, a broken pickle, ...
-        raise ValueError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e})") from e
+    ckpt = _read(path, map_location)
     if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
         raise ValueError(f"{path}: not an enhance checkpoint")
-    if verify and "sha256" in ckpt and checkpoint_digest(ckpt) != ckpt["sha256"]:
-        raise ValueError(f"{path}: checksum mismatch (the file is corrupt)")
-    return ckpt
+    return _verify(ckpt, path) if verify else ckpt
 
 
 def load_resume_checkpoint(run_dir: str | os.PathLike) -> tuple[dict, Path]:
@@ -141,14 +151,9 @@ def read_enhancer(path: str | os.PathLike) -> tuple[str, dict, dict, dict]:
     Model keywords a checkpoint does not record get the values it was trained with
     (``enhance.models.stored_kwargs``).  Raises ValueError naming ``path`` otherwise.
     """
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise
-    except Exception as e:  # a truncated zip, a broken pickle, a pickled object, ...
-        raise ValueError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e})") from e
+    ckpt = _read(path)
     if isinstance(ckpt, dict) and ckpt.get("format") == CKPT_FORMAT:
-        ckpt = load_checkpoint(path)
+        _verify(ckpt, path)
         name, sd, kw = ckpt["model_name"], ckpt["model"], ckpt.get("model_kwargs", "{}")
     elif (
         isinstance(ckpt, dict)

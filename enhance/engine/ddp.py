@@ -13,6 +13,7 @@ all-reduce per BatchNorm layer in the forward and one in the backward pass
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -96,15 +97,16 @@ def mean_over_ranks(ctx: DistContext, values: list[float], device) -> list[float
     return [float(v) / ctx.world for v in t.cpu()]
 
 
-def from_rank0(ctx: DistContext, flag: bool, device) -> bool:
-    """Rank 0's ``flag`` on every rank (decisions that must agree, e.g. stopping on time)."""
+def any_rank(ctx: DistContext, flags: Sequence[bool], device) -> list[bool]:
+    """Each flag OR-ed over the ranks (decisions that must agree, e.g. stopping on time or on an
+    interrupt): one small all-reduce; the flags themselves in a single process."""
     if not ctx.distributed:
-        return flag
+        return list(flags)
     import torch.distributed as dist
 
-    t = torch.tensor([1.0 if flag else 0.0], device=device)
-    dist.broadcast(t, 0)
-    return bool(t.item())
+    t = torch.tensor([float(f) for f in flags], device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return [bool(v) for v in t.tolist()]
 
 
 def _sum_over_ranks(t: torch.Tensor, group) -> torch.Tensor:

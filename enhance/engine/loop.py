@@ -211,17 +211,6 @@ class _Interrupt:
             signal.signal(signal.SIGINT, self._previous)
 
 
-def _any_rank(ctx: ddp.DistContext, flags: Sequence[bool], device) -> list[bool]:
-    """Each flag OR-ed over the ranks (one small all-reduce; the flags themselves when alone)."""
-    if not ctx.distributed:
-        return list(flags)
-    import torch.distributed as dist
-
-    t = torch.tensor([float(f) for f in flags], device=device)
-    dist.all_reduce(t, op=dist.ReduceOp.MAX)
-    return [bool(v) for v in t.tolist()]
-
-
 def fit(
     cfg: TrainConfig | RunStart,
     objective: Objective,
@@ -461,7 +450,7 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
                     if cfg.save_every and pos["step"] % cfg.save_every == 0:
                         save_last()
                     timed_out = cfg.max_time is not None and now - t_start >= cfg.max_time
-                    halt, timed_out, hooked = _any_rank(
+                    halt, timed_out, hooked = ddp.any_rank(
                         ctx, [interrupt.requested, timed_out, run.stop], device
                     )
                     if halt:
