@@ -27,8 +27,13 @@ def test_verify_inspect_preview(shards, tmp_path):
     assert info["splits"]["train"]["clean"] == 2 and info["splits"]["test"]["degraded"] == 8
     lo, _, hi = info["splits"]["train"]["ranges"]["rain_rate_mm_h"]
     assert 5 <= lo and hi <= 100
+    streaks = info["splits"]["test"]["streaks"]
+    assert set(streaks) == {"light", "heavy"}
+    assert streaks["heavy"]["gt_5dn"] > streaks["light"]["gt_5dn"]
+    assert streaks["heavy"]["gt_5dn"] >= streaks["heavy"]["gt_20dn"]
+    assert 0.05 < info["splits"]["test"]["sky_fraction"]["mean"] < 0.5  # demo frames' sky
     r = runner.invoke(main, ["inspect", str(shards)])
-    assert "| beta |" in r.output
+    assert "| beta |" in r.output and "| heavy |" in r.output and "| sky_fraction |" in r.output
     sheet = tmp_path / "sheet.png"
     r = runner.invoke(main, ["preview", str(shards), "--out", str(sheet), "--split", "test"])
     assert r.exit_code == 0 and sheet.stat().st_size > 1000

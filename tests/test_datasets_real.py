@@ -21,6 +21,7 @@ from weathergen.datasets.folder import FolderDataset
 from weathergen.datasets.kitti import KittiDataset
 from weathergen.datasets.tusimple import TusimpleDataset
 from weathergen.depth.ground import vanishing_point
+from weathergen.depth.lidar import densify
 
 DATA = Path(
     os.environ.get(
@@ -60,7 +61,10 @@ def test_kitti_lidar_frames(tmp_path):
         assert 0.05 < coverage < 0.2, coverage  # ~12% at 512 x 256
         assert np.isfinite(f.depth[-20:]).all() and (f.depth > 0).all()
         assert np.median(f.depth[-20:]) < 20.0
-        assert np.isinf(f.depth[:40]).all()  # above the LiDAR's top beam
+        sky = np.isinf(f.depth)
+        assert 0.03 < sky.mean() < 0.25  # the image's sky only, not all above the top beam
+        assert not (sky & (f.depth_gt > 0)).any()  # a measured return is never far
+        assert not sky[128:].any()
         gt = f.depth_gt > 0
         rel = np.abs(f.depth[gt] - f.depth_gt[gt]) / f.depth_gt[gt]
         assert np.median(rel) < 0.02
@@ -76,7 +80,21 @@ def test_kitti_lidar_full_size_coverage(tmp_path):
     ds = KittiDataset(KITTI, split_file(tmp_path, [f"{DRIVE_A} 3 l"]), size=(1024, 512))
     f = ds.load(0)
     assert 0.02 < (f.depth_gt > 0).mean() < 0.06  # ~3.1%
-    assert 0.4 < np.isfinite(f.depth).mean() < 0.8
+    assert 0.75 < np.isfinite(f.depth).mean() < 0.97  # the sky is about 10-15 %
+
+
+@pytest.mark.integration
+@needs_kitti
+def test_kitti_near_objects_above_the_top_beam_are_not_sky(tmp_path):
+    # Frame 0 of drive A: a truck cab ~3-5 m away and a tanker on the right reach above the
+    # LiDAR's top beam; the sky is the saturated white band at the top middle.
+    ds = KittiDataset(KITTI, split_file(tmp_path, [f"{DRIVE_A} 0 l"]), size=(1242, 375))
+    f = ds.load(0)
+    assert np.isfinite(f.depth[0:60, 1100:1242]).all()  # tanker, top right corner
+    assert np.isfinite(f.depth[60:110, 850:1000]).all()  # truck cab
+    assert np.median(f.depth[60:110, 850:1000]) < 12.0
+    assert np.isinf(f.depth[0:30, 350:650]).mean() > 0.9  # sky
+    assert not (np.isinf(f.depth) & (f.depth_gt > 0)).any()
 
 
 @pytest.mark.integration
@@ -116,7 +134,7 @@ def test_kitti_lidar_plus_stereo_fills_above_top_beam(tmp_path):
     split = split_file(tmp_path, ["2011_09_26/2011_09_26_drive_mix_sync 0 l"])
     lidar_only = KittiDataset(tmp_path, split, size=(256, 128)).load(0)
     fused = KittiDataset(tmp_path, split, size=(256, 128), depth="lidar+stereo").load(0)
-    covered = np.isfinite(lidar_only.depth)
+    covered = np.isfinite(densify(lidar_only.depth_gt)) & np.isfinite(lidar_only.depth)
     assert np.array_equal(fused.depth[covered], lidar_only.depth[covered])
     assert np.array_equal(fused.depth_gt, lidar_only.depth_gt) and fused.depth_gt.any()
     filled = ~covered & np.isfinite(fused.depth)

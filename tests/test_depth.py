@@ -239,3 +239,46 @@ def test_camera_height_from_lane_spacing():
     assert ground.estimate_camera_height(wide, rows, vh) == 3.0
     assert ground.estimate_camera_height(lanes[:1], rows, vh) == ground.DEFAULT_CAMERA_HEIGHT_M
     assert ground.estimate_camera_height(lanes, rows, 800.0) == ground.DEFAULT_CAMERA_HEIGHT_M
+
+
+def test_sky_mask_from_image_evidence():
+    from weathergen.depth.sky import sky_mask
+
+    img = np.full((64, 128, 3), 90, np.uint8)
+    img[:24] = (200, 220, 250)  # smooth bright blue sky
+    img[:40, 96:] = (150, 150, 150)  # a grey tanker reaching the top border
+    img[30:34, 10:30] = (200, 220, 250)  # sky-coloured patch low in the frame: not open to the top
+    img[50:60, 40:60] = (250, 250, 250)  # white marking on the road (lower half)
+    measured = np.zeros((64, 128), np.float32)
+    measured[10, 50] = 7.0  # a return inside the bright region: never sky
+    sky = sky_mask(img, measured)
+    assert sky[:20, 5:45].all() and sky[:20, 60:90].all()
+    assert not sky[:, 96:].any()  # the tanker's colour is not the sky's
+    assert not sky[9:, 50].any()  # at and below the return, in its column
+    assert not sky[40:].any()
+
+
+def test_densify_with_sky_mask_extrapolates_structure_upward():
+    sparse = np.zeros((60, 80), np.float32)
+    sparse[30:, ::3] = 5.0  # a wall 5 m away, measured from row 30 down
+    sparse[30:, 40:] = 0.0
+    sparse[45:, 40::3] = 20.0  # farther structure on the right, measured lower
+    sky = np.zeros((60, 80), bool)
+    sky[:10, 40:] = True
+    dense = lidar.densify(sparse, sky=sky)
+    assert np.isinf(dense[sky]).all() and np.isfinite(dense[~sky]).all()
+    assert np.allclose(dense[:25, :35], 5.0, rtol=0.05)  # the wall continues up
+    assert np.median(dense[15:40, 50:75]) == pytest.approx(20.0, rel=0.1)
+    no_mask = lidar.densify(sparse)
+    assert np.isinf(no_mask[:25, :35]).all()  # without a mask: far above the top return
+
+
+def test_densify_stereo_with_sky_fills_the_invalid_border():
+    z = np.full((40, 60), 8.0, np.float32)
+    z[:, :12] = 0.0  # unmatched left border
+    z[:8] = 0.0  # textureless sky
+    sky = np.zeros((40, 60), bool)
+    sky[:8] = True
+    dense = stereo.densify_stereo(z, sky=sky)
+    assert np.isinf(dense[:8]).all()
+    assert np.allclose(dense[8:], 8.0)

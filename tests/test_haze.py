@@ -70,3 +70,17 @@ def test_guided_filter_removes_blocks_but_keeps_image_edges():
     out = GuidedFilter(guide, radius=8, eps=1e-3, subsample=1)(blocky)
     assert np.std(out[:, 70:]) < np.std(blocky[:, 70:])
     assert out[:, 60].mean() < 0.35 and out[:, 68].mean() > 0.65
+
+
+def test_airlight_comes_from_the_sky_not_the_top_rows():
+    from weathergen.effects.haze import estimate_airlight
+
+    img = np.full((40, 60, 3), 0.2, np.float32)
+    img[:10, :30] = (0.1, 0.3, 0.3)  # a dark teal facade at the top left
+    img[:10, 30:] = (0.8, 0.85, 0.95)  # the sky at the top right
+    dist = np.full((40, 60), 15.0, np.float32)
+    dist[:10, 30:] = np.inf
+    np.testing.assert_allclose(estimate_airlight(img, dist), (0.8, 0.85, 0.95), atol=1e-5)
+    # No sky in view: the brightest 0.1 % of the dark channel (He et al.).
+    img[15:38, 30:55] = 0.9  # bright haze over a patch wider than the 15 px erosion
+    np.testing.assert_allclose(estimate_airlight(img, np.full((40, 60), 15.0)), 0.9, atol=1e-6)

@@ -77,7 +77,7 @@ def test_heavy_rain_covers_more_pixels_than_light():
 def test_drops_behind_surfaces_are_hidden():
     far = np.full((192, 256), np.inf, np.float32)
     wall = far.copy()
-    wall[:, 128:] = 0.5  # a surface 0.5 m away hides almost every drop on the right half
+    wall[:, 128:] = 0.2  # a surface at the nearest drop depth hides the right half's drops
     a, _ = rain_layer(CAM, far, 60.0, 0.0, np.random.default_rng(3))
     b, _ = rain_layer(CAM, wall, 60.0, 0.0, np.random.default_rng(3))
     assert b[:, 140:].sum() < 0.1 * a[:, 140:].sum()
@@ -99,3 +99,55 @@ def test_streaks_are_brighter_than_the_background_and_deterministic():
 def test_no_rain_no_streaks():
     a, s = rain_layer(CAM, np.full((192, 256), 10.0, np.float32), 0.0, 0.0, np.random.default_rng())
     assert s["n_streaks"] == 0 and not a.any()
+
+
+def _srgb(x):
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.maximum(x, 0) ** (1 / 2.4) - 0.055)
+
+
+def _linear(x):
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+def _predicted_visible_fraction(cam, rate, exposure, alpha_min, z_min=0.2, z_max=40.0):
+    """Expected share of the frame covered by streaks whose time-averaged coverage exceeds
+    alpha_min, by direct integration of Marshall-Palmer drops over the frustum (no blur, no
+    overlap): per pixel and metre of depth there are N(D) z^2 / (fx fy) drops, each drawing a
+    track (L + w) px long and max(w, 1) px wide, covered for a fraction pi/4 w^2 / (L max(w, 1))
+    of the exposure (w = f D / z, L = f v T / z)."""
+    lam = 4.1 * rate**-0.21
+    f = np.sqrt(cam.fx * cam.fy)
+    d = np.arange(0.05, 6.0, 0.1)[:, None]
+    z = np.linspace(z_min, z_max, 4000)[None, :]
+    w = f * d * 1e-3 / z
+    track = f * (9.65 - 10.3 * np.exp(-0.6 * d)) * exposure / z
+    cover = np.pi / 4 * w * w / (track * np.maximum(w, 1.0))
+    area = (track + w) * np.maximum(w, 1.0)
+    n = 8000.0 * np.exp(-lam * d) * 0.1 * z * z / (cam.fx * cam.fy) * (z[0, 1] - z[0, 0])
+    return 1.0 - np.exp(-(n * area * (cover > alpha_min)).sum())
+
+
+def test_heavy_rain_is_visible_over_a_dark_road_under_a_bright_sky():
+    # KITTI's camera at full size, 2 ms exposure; a dark road (60 DN) 20 m away, a bright sky
+    # (0.85 of full scale, the drop's wide field of view sees it). Blended in linear light, a
+    # streak changes the road by > 10 DN where its coverage exceeds alpha_10 ~ 0.053.
+    from weathergen.camera import kitti_like
+    from weathergen.effects.rain import composite_streaks
+    from weathergen.effects.util import expand3
+
+    cam = kitti_like()
+    road = np.full((cam.height, cam.width, 3), 60 / 255, np.float32)
+    dist = np.full((cam.height, cam.width), 20.0, np.float32)
+    lb = _linear(60 / 255)
+    e_drop = 0.47 * lb + 0.47 * _linear(0.85)
+    alpha_10 = (_linear(70 / 255) - lb) / (e_drop - lb)
+    seen = {}
+    for rate in (15.0, 75.0):
+        alpha, _ = rain_layer(cam, dist, rate, 0.0, np.random.default_rng(0), exposure_s=0.002)
+        out = composite_streaks(road, expand3(alpha), (0.85, 0.85, 0.85))
+        seen[rate] = float(((out - road).max(axis=2) * 255 > 10).mean())
+        predicted = _predicted_visible_fraction(cam, rate, 0.002, alpha_10)
+        # Blur (drop width, defocus) lowers the peaks, so the render sees less than the bound.
+        assert 0.25 * predicted < seen[rate] < 1.2 * predicted, (rate, seen[rate], predicted)
+    assert seen[75.0] > 0.01  # ~4.6 % (the bound: 10 %); 8-bit blending gave 0.7 %
+    assert seen[75.0] > 3 * seen[15.0]

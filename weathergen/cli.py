@@ -11,6 +11,7 @@ import numpy as np
 
 from weathergen.clitypes import CLIGroup, Size
 from weathergen.datasets import DATASETS, default_splits
+from weathergen.layerstats import sky_share, streak_visibility
 from weathergen.sampling import PROTOCOLS, SamplingConfig
 from weathergen.shards import (
     COMPRESSIONS,
@@ -247,8 +248,10 @@ def verify_cmd(directory, no_checksums):
     click.echo(f"ok: {len(doc['shards'])} shards, {doc['totals']['degraded']} degraded images")
 
 
-def summarise(directory: str) -> dict:
-    """Counts per split and the range of every numeric parameter."""
+def summarise(directory: str, streak_samples: int = 8) -> dict:
+    """Counts per split, the range of every numeric parameter, the sky share of the frames and
+    the visibility of the streak layer per rain preset (``streak_samples`` re-rendered samples
+    per preset; 0 skips it)."""
     doc = read_manifest(directory)
     splits: dict[str, dict] = {}
     out = {"dataset": doc.get("dataset"), "splits": splits, "skipped": len(doc.get("skipped", []))}
@@ -273,6 +276,8 @@ def summarise(directory: str) -> dict:
             "shards": len(s.files),
             "rain_presets": presets,
             "ranges": ranges,
+            "sky_fraction": sky_share(s),
+            "streaks": streak_visibility(s, streak_samples) if streak_samples else {},
         }
         s.close()
     return out
@@ -287,9 +292,18 @@ def summarise(directory: str) -> dict:
     default="md",
     help="Markdown tables or one JSON document",
 )
-def inspect(directory, fmt):
-    """Counts per split and parameter ranges (min / mean / max)."""
-    info = summarise(directory)
+@click.option(
+    "--streak-samples",
+    type=click.IntRange(min=0),
+    default=8,
+    show_default=True,
+    help="samples per rain preset whose streak layer is re-rendered for its statistics (0: skip)",
+)
+def inspect(directory, fmt, streak_samples):
+    """Counts per split, parameter ranges (min / mean / max), the share of sky in the frames and
+    how visible the rain streaks are: the fraction of pixels they change by more than 5, 10 and
+    20 DN (8-bit), per preset, re-rendered from the stored parameters."""
+    info = summarise(directory, streak_samples)
     if fmt == "json":
         click.echo(json.dumps(info, indent=1))
         return
@@ -302,7 +316,21 @@ def inspect(directory, fmt):
         click.echo("| parameter | min | mean | max |\n|---|---|---|---|")
         for name, (lo, mean, hi) in s["ranges"].items():
             click.echo(f"| {name} | {lo:.5g} | {mean:.5g} | {hi:.5g} |")
+        if s["sky_fraction"]:
+            sky = s["sky_fraction"]
+            click.echo(
+                f"| sky_fraction | {sky['min']:.5g} | {sky['mean']:.5g} | {sky['max']:.5g} |"
+            )
         click.echo("")
+        if s["streaks"]:
+            click.echo("| rain preset | samples | pixels > 5 DN | > 10 DN | > 20 DN |")
+            click.echo("|---|---|---|---|---|")
+            for preset, v in s["streaks"].items():
+                click.echo(
+                    f"| {preset} | {v['samples']} | {v['gt_5dn']:.2%} | {v['gt_10dn']:.2%} "
+                    f"| {v['gt_20dn']:.2%} |"
+                )
+            click.echo("")
 
 
 @main.command()

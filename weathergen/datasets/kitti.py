@@ -33,12 +33,14 @@ from weathergen.camera import Camera
 from weathergen.datasets.base import DatasetError, Frame
 from weathergen.depth.lidar import (
     densify,
+    extrapolate_up,
     fuse_depth,
     load_velodyne,
     project_to_depth,
     projection_matrix,
     read_calib_file,
 )
+from weathergen.depth.sky import sky_mask
 from weathergen.depth.stereo import densify_stereo, stereo_depth
 from weathergen.imageio import read_rgb, resize_rgb
 
@@ -166,7 +168,7 @@ class KittiDataset:
         return project_to_depth(points, proj, image_size, self.size)
 
     def stereo_depth(self, item: KittiItem, image: np.ndarray) -> np.ndarray:
-        """Dense stereo z-depth (metres, +inf far) of ``item`` at the output size."""
+        """Sparse stereo z-depth (metres, 0 = invalid) of ``item`` at the output size."""
         other = 3 if item.cam == 2 else 2
         pair = read_rgb(self.root / item.image(other))
         if pair.shape != image.shape:
@@ -181,30 +183,38 @@ class KittiDataset:
         left, right = (image, pair) if item.cam == 2 else (pair, image)
         reference = "left" if item.cam == 2 else "right"
         z = stereo_depth(left, right, fx, baseline_m=baseline, reference=reference)
-        z = cv2.resize(z, self.size, interpolation=cv2.INTER_NEAREST)
-        return densify_stereo(z, max_depth_m=MAX_DEPTH_M)
+        return cv2.resize(z, self.size, interpolation=cv2.INTER_NEAREST)
 
     def load(self, index: int) -> Frame:
-        """Read, resize and compute depth for item ``index``; DatasetError names a bad file."""
+        """Read, resize and compute depth for item ``index``; DatasetError names a bad file.
+
+        The sky comes from the image (:func:`~weathergen.depth.sky.sky_mask`, never where a
+        LiDAR return or a valid disparity lies) and is the only far (+inf) region; everything
+        else gets a finite depth (LiDAR completion, stereo, upward extrapolation).
+        """
         item = self.items[index]
         image = read_rgb(self.root / item.image())
         h0, w0 = image.shape[:2]
         camera = self.camera(item, w0, h0).resized(*self.size)
+        resized = resize_rgb(image, self.size)
         has_scan = (self.root / item.velodyne()).is_file()
         if self.depth == "lidar" or has_scan:
             sparse = self.lidar_depth(item, (w0, h0))
         else:
             sparse = np.zeros(self.size[::-1], dtype=np.float32)
-        if self.depth == "lidar":
-            dense = densify(sparse, max_depth_m=MAX_DEPTH_M)
+        stereo = self.stereo_depth(item, image) if self.depth != "lidar" else None
+        measured = sparse if stereo is None else np.maximum(sparse, stereo)
+        sky = sky_mask(resized, measured)
+        if stereo is None:
+            dense = densify(sparse, max_depth_m=MAX_DEPTH_M, sky=sky)
+        elif self.depth == "lidar+stereo" and has_scan:
+            stereo_dense = densify_stereo(stereo, max_depth_m=MAX_DEPTH_M, sky=sky)
+            dense = fuse_depth(densify(sparse, max_depth_m=MAX_DEPTH_M), stereo_dense, MAX_DEPTH_M)
+            dense = extrapolate_up(dense, sky)
         else:
-            stereo = self.stereo_depth(item, image)
-            if self.depth == "lidar+stereo" and has_scan:
-                dense = fuse_depth(densify(sparse, max_depth_m=MAX_DEPTH_M), stereo, MAX_DEPTH_M)
-            else:
-                dense = stereo
+            dense = densify_stereo(stereo, max_depth_m=MAX_DEPTH_M, sky=sky)
         return Frame(
-            image=resize_rgb(image, self.size),
+            image=resized,
             depth=dense,
             camera=camera,
             source=item.image(),

@@ -2,7 +2,8 @@
 
 Units: points and depth in metres, image coordinates in pixels. A depth map is float32
 z-depth in the rectified camera frame; in a sparse map 0 means "no point", in a dense map
-+inf means far (sky, or no measurement above the LiDAR's top beam).
++inf means far: the sky (found from the image, :mod:`weathergen.depth.sky`), or, without a
+sky mask, everything above the LiDAR's top beam.
 
 Projection follows the KITTI raw devkit: x_img = P_rect_0X . R_rect_00 . [R|T]_velo_to_cam . X_velo.
 Densification follows IP-Basic's fast fill (Ku et al., "In Defense of Classical Image
@@ -260,6 +261,7 @@ def densify(
     stereo: np.ndarray | None = None,
     max_depth_m: float = 120.0,
     extra_passes: int = 2,
+    sky: np.ndarray | None = None,
 ) -> np.ndarray:
     """Complete a sparse LiDAR z-depth map (metres, 0 = none) into a dense one (metres, +inf far).
 
@@ -267,10 +269,16 @@ def densify(
     5 x 5 dilation, 5 x 5 closing, 7 x 7 then 31 x 31 dilation into the remaining holes, then
     up to ``extra_passes`` ~124 x 124 dilations (run at quarter size) while holes remain below
     the top return, 5 x 5 median and 5 x 5 Gaussian smoothing; what is still empty below the
-    top return takes the nearest filled value. Depth is capped at ``max_depth_m``. Every pixel
-    above the topmost LiDAR return of its column (:func:`top_return_rows`) is far (+inf),
-    unless ``stereo`` (a dense z-depth map of the same size, metres, +inf or 0 where unknown)
-    gives a finite depth there. All kernel sizes are in output pixels (tuned for ~1024 x 512).
+    top return takes the nearest filled value. Depth is capped at ``max_depth_m``. All kernel
+    sizes are in output pixels (tuned for ~1024 x 512).
+
+    Above the topmost return of each column (:func:`top_return_rows`) there is no measurement.
+    ``stereo`` (dense z-depth of the same size, metres, +inf or 0 where unknown) gives depth
+    there where it has some. With a ``sky`` mask (:func:`weathergen.depth.sky.sky_mask`) the
+    sky alone is far (+inf): every other pixel above the top return takes the depth of its
+    column's highest filled pixel (IP-Basic's top extrapolation: structure that reaches above
+    the beam, a truck cab or a tree, is upright), median-smoothed across W / 64 columns, and a
+    measured return is never far. Without a mask everything above the top return is far.
     """
     sparse = np.asarray(sparse, dtype=np.float32)
     h, w = sparse.shape
@@ -283,7 +291,43 @@ def densify(
         dense[r0:] = _fill(sparse[r0:], top - r0, max_depth_m, extra_passes)
     if stereo is not None:
         dense = fuse_depth(dense, stereo, max_depth_m=max_depth_m)
-    return dense
+    if sky is None:
+        return dense
+    if sky.shape != (h, w):
+        raise ValueError(f"sky mask is {sky.shape}, depth is {h} x {w}")
+    points = (sparse > 0) & ~np.isfinite(dense)
+    dense[points] = np.minimum(sparse[points], max_depth_m)
+    return extrapolate_up(dense, sky)
+
+
+def extrapolate_up(dense: np.ndarray, sky: np.ndarray) -> np.ndarray:
+    """Give every far (+inf) pixel outside ``sky`` a finite depth (metres); the sky stays +inf.
+
+    Each column's highest finite depth is carried up to the top (upright structure), the
+    per-column profile median-smoothed across about W / 64 columns; columns with no finite
+    depth and any pixel still far take the nearest finite value. Returns a new array.
+    """
+    out = np.array(dense, dtype=np.float32)
+    finite = np.isfinite(out)
+    h, w = out.shape
+    todo = ~finite & ~sky
+    if not todo.any() or not finite.any():
+        out[sky] = np.inf
+        return out
+    has = finite.any(axis=0)
+    first = finite.argmax(axis=0)
+    profile = np.where(has, out[first, np.arange(w)], np.nan)
+    cols = np.arange(w)
+    profile = np.interp(cols, cols[has], profile[has])
+    profile = ndimage.median_filter(profile, size=max(3, (w // 64) | 1), mode="nearest")
+    above = np.arange(h)[:, None] < np.where(has, first, h)[None, :]
+    fill = todo & above
+    out[fill] = np.broadcast_to(profile.astype(np.float32)[None, :], (h, w))[fill]
+    rest = ~np.isfinite(out) & ~sky
+    if rest.any():
+        out = fill_nearest(out, ~np.isfinite(out), rest)
+    out[sky] = np.inf
+    return out
 
 
 def fuse_depth(

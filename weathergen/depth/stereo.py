@@ -92,19 +92,35 @@ def stereo_depth(
 
 
 def densify_stereo(
-    depth: np.ndarray, max_depth_m: float = 120.0, min_sky_width_px: int | None = None
+    depth: np.ndarray,
+    max_depth_m: float = 120.0,
+    min_sky_width_px: int | None = None,
+    sky: np.ndarray | None = None,
 ) -> np.ndarray:
     """Dense z-depth (float32 metres, +inf far) from a stereo depth map (0 = invalid).
 
-    Sky (far, +inf) is every invalid pixel above the first valid pixel of its column (the
-    profile median-smoothed across columns, :func:`~weathergen.depth.lidar.top_return_rows`),
-    plus the parts of invalid regions connected to the top row that contain a square of
-    ``min_sky_width_px`` (default W / 32), such as the sky under a lamp arm. Narrower invalid
-    strips (occlusions beside poles) and other holes take the nearest valid depth. Depth
-    beyond ``max_depth_m`` is far.
+    With a ``sky`` mask (:func:`weathergen.depth.sky.sky_mask`) the sky alone is far; every
+    other invalid pixel (the unmatched border, occlusions, textureless road) takes the nearest
+    valid depth, and valid depth beyond ``max_depth_m`` is capped there: an invalid border is
+    never far. Without a mask, sky is guessed from the disparity alone: every invalid pixel above
+    the first valid pixel of its column (the profile median-smoothed across columns,
+    :func:`~weathergen.depth.lidar.top_return_rows`), plus the parts of invalid regions
+    connected to the top row that contain a square of ``min_sky_width_px`` (default W / 32);
+    other holes take the nearest valid depth and depth beyond ``max_depth_m`` is far.
     """
     depth = np.asarray(depth, dtype=np.float32)
     invalid = ~(depth > 0)
+    if sky is not None:
+        if sky.shape != depth.shape:
+            raise ValueError(f"sky mask is {sky.shape}, depth is {depth.shape}")
+        out = np.minimum(depth, np.float32(max_depth_m))
+        holes = invalid & ~sky
+        if invalid.all():
+            out[holes] = np.float32(max_depth_m)
+        elif holes.any():
+            out = fill_nearest(out, invalid, holes)
+        out[sky] = np.inf
+        return out
     out = np.where(depth > max_depth_m, np.float32(np.inf), depth)
     if not invalid.any():
         return out

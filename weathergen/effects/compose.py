@@ -15,9 +15,9 @@ import numpy as np
 
 from weathergen.camera import Camera
 from weathergen.effects.drops import DropLayer, apply_drops, sample_geometry, trace_drops
-from weathergen.effects.haze import GuidedFilter, haze, rain_extinction
-from weathergen.effects.rain import drop_radiance, rain_layer
-from weathergen.effects.util import expand3, mix, to_float, to_uint8
+from weathergen.effects.haze import GuidedFilter, estimate_airlight, haze, rain_extinction
+from weathergen.effects.rain import composite_streaks, rain_layer
+from weathergen.effects.util import expand3, to_float, to_uint8
 from weathergen.sampling import VariantParams
 
 REFERENCE_BETA = 0.015  # 1/m, the middle of the default extinction range
@@ -60,6 +60,7 @@ class FrameRenderer:
         self.haze_distance = (
             refined_distance(clean, self.distance) if refine_haze else self.distance
         )
+        self.sky_airlight = estimate_airlight(self.image, self.distance)
         self._layers: dict = {}
         self._rain: dict = {}
 
@@ -99,20 +100,36 @@ class FrameRenderer:
             self._rain[p] = (expand3(alpha), s.get("n_visible_streaks", 0))
         return self._rain[p]
 
+    def veiled(self, vp: VariantParams) -> tuple[np.ndarray, np.ndarray]:
+        """The frame after haze and the rain's extinction (float32 RGB) and the airlight used.
+
+        The atmospheric light is the haze draw's A, or without haze the frame's own sky
+        (:func:`~weathergen.effects.haze.estimate_airlight`); it is also the sky radiance that
+        rain drops refract.
+        """
+        beta_rain = rain_extinction(vp.rain.rate_mm_h) if vp.rain is not None else 0.0
+        airlight = np.asarray(
+            vp.haze.airlight if vp.haze is not None else self.sky_airlight, np.float32
+        )
+        beta = (vp.haze.beta if vp.haze is not None else 0.0) + beta_rain
+        img = haze(self.image, self.haze_distance, beta, airlight) if beta > 0 else self.image
+        return img, airlight
+
+    def streak_delta_dn(self, vp: VariantParams) -> np.ndarray:
+        """How much the rain streaks alone change each pixel (H x W, 8-bit DN, max over RGB)."""
+        if vp.rain is None:
+            return np.zeros((self.camera.height, self.camera.width), np.float32)
+        img, airlight = self.veiled(vp)
+        streaked = composite_streaks(img, self.rain(vp.rain)[0], airlight)
+        return np.abs(streaked - img).max(axis=2) * np.float32(255.0)
+
     def render(self, vp: VariantParams) -> tuple[np.ndarray, dict]:
         """Render one variant; returns uint8 RGB and statistics (``n_streaks``)."""
-        img = self.image
-        beta_rain = rain_extinction(vp.rain.rate_mm_h) if vp.rain is not None else 0.0
-        airlight = vp.haze.airlight if vp.haze is not None else None
-        beta = (vp.haze.beta if vp.haze is not None else 0.0) + beta_rain
-        if beta > 0:
-            if airlight is None:
-                airlight = img[: max(1, img.shape[0] // 10)].reshape(-1, 3).mean(axis=0)
-            img = haze(img, self.haze_distance, beta, airlight)
+        img, airlight = self.veiled(vp)
         stats = {"n_streaks": 0}
         if vp.rain is not None:
             alpha3, stats["n_streaks"] = self.rain(vp.rain)
-            img = mix(img, drop_radiance(img, airlight), alpha3)
+            img = composite_streaks(img, alpha3, airlight)
         if vp.drops is not None and vp.drops.n_drops > 0:
             img = apply_drops(img, self.drop_layer(vp.drops))
         return to_uint8(img), stats

@@ -119,3 +119,20 @@ def haze(
 def rain_extinction(rain_rate_mm_h: float) -> float:
     """Extinction coefficient of rain in 1/m (Weber 2015): beta = 0.312 R^0.67 per km."""
     return 0.312e-3 * float(rain_rate_mm_h) ** 0.67 if rain_rate_mm_h > 0 else 0.0
+
+
+def estimate_airlight(image: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
+    """Atmospheric light (RGB, fraction of full scale) of a frame from its sky, or its haze.
+
+    The mean colour of the sky (pixels at +inf distance) where it covers at least 0.5 % of the
+    frame; otherwise the mean colour of the brightest 0.1 % of the dark channel (He et al.,
+    CVPR 2009, as Foggy Cityscapes estimates A). ``image`` uint8 or float RGB in [0, 1].
+    """
+    img = to_float(image)
+    sky = np.isposinf(np.asarray(distance_m))
+    if sky.mean() >= 0.005:
+        return img[sky].mean(axis=0).astype(np.float32)
+    dark = cv2.erode(img.min(axis=2), np.ones((15, 15), np.uint8))
+    n = max(1, dark.size // 1000)
+    brightest = np.argpartition(dark.ravel(), dark.size - n)[-n:]
+    return img.reshape(-1, 3)[brightest].mean(axis=0).astype(np.float32)

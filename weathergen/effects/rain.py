@@ -28,8 +28,8 @@ import cv2
 import numpy as np
 
 from weathergen.camera import Camera
-from weathergen.effects.haze import haze, rain_extinction
-from weathergen.effects.util import expand3, keeps_dtype, mix
+from weathergen.effects.haze import estimate_airlight, haze, rain_extinction
+from weathergen.effects.util import expand3, keeps_dtype, linear_to_srgb, mix, srgb_to_linear
 
 MP_N0 = 8000.0  # Marshall-Palmer intercept, per m^3 per mm
 D_MAX_MM = 6.0  # drops larger than ~6 mm break up
@@ -70,7 +70,7 @@ def sample_drops(
     camera: Camera,
     rate_mm_h: float,
     rng: np.random.Generator,
-    z_min_m: float = 0.4,
+    z_min_m: float = 0.2,
     z_max_m: float = 40.0,
     min_width_px: float = 0.35,
     margin: float = 0.1,
@@ -125,7 +125,7 @@ def rain_layer(
     rng: np.random.Generator,
     exposure_s: float | None = None,
     min_width_px: float = 0.35,
-    z_min_m: float = 0.4,
+    z_min_m: float = 0.2,
     z_max_m: float = 40.0,
     max_samples_per_streak: int = 160,
 ) -> tuple[np.ndarray, dict]:
@@ -204,22 +204,37 @@ def _blur(x: np.ndarray, sigma: float) -> np.ndarray:
 
 
 def drop_radiance(
-    image: np.ndarray, sky_radiance: float | tuple[float, float, float] | np.ndarray | None = None
+    linear: np.ndarray, sky_linear: tuple[float, float, float] | np.ndarray
 ) -> np.ndarray:
-    """Radiance of a drop at every pixel (float32 H x W x 3, same scale as ``image``).
+    """Radiance of a drop at every pixel, in linear light (float32 H x W x 3).
 
     A drop refracts a ~165 degree field of view, so its radiance is ~0.94 of the mean radiance of
-    a wide environment (Garg & Nayar 2007): half the local scene seen at very low resolution, half
-    the sky (the atmospheric light, or the mean of the image's top rows). It never falls below
-    the radiance of the background it covers, so drops are brighter than what they cover.
+    that wide environment (Garg & Nayar 2007): for a forward-looking camera about half of it is
+    the sky above (``sky_linear``, linear RGB) and half the local scene seen at very low
+    resolution (``linear``, the linear-light image). It never falls below the radiance of the
+    background it covers, so drops are brighter than what they cover.
     """
-    h, w = image.shape[:2]
-    small = cv2.resize(image, (max(1, w // 32), max(1, h // 32)), interpolation=cv2.INTER_AREA)
-    if sky_radiance is None:
-        sky_radiance = image[: max(1, h // 10)].reshape(-1, 3).mean(axis=0)
-    env = small * np.float32(0.47) + np.asarray(sky_radiance, np.float32) * np.float32(0.47)
+    h, w = linear.shape[:2]
+    small = cv2.resize(linear, (max(1, w // 32), max(1, h // 32)), interpolation=cv2.INTER_AREA)
+    env = small * np.float32(0.47) + np.asarray(sky_linear, np.float32) * np.float32(0.47)
     env = cv2.resize(env, (w, h), interpolation=cv2.INTER_LINEAR)
-    return np.maximum(env, image)
+    return np.maximum(env, linear)
+
+
+def composite_streaks(
+    image: np.ndarray, alpha3: np.ndarray, sky: tuple[float, float, float] | np.ndarray
+) -> np.ndarray:
+    """Blend the streak layer into ``image`` (float32 sRGB in [0, 1]) in linear light.
+
+    Garg & Nayar's brightness law is one of irradiance, dI = (tau / T)(E_drop - E_bg), so the
+    blend I' = I + alpha (E_drop - I) runs on linear values (the image's sRGB encoding undone and
+    redone); ``alpha3`` is the layer opacity (H x W x 3), ``sky`` the sky's sRGB radiance (the
+    atmospheric light). Done on 8-bit values instead, a streak over a dark road would lose about
+    half its contrast.
+    """
+    linear = srgb_to_linear(image)
+    sky_linear = srgb_to_linear(np.asarray(sky, np.float32).reshape(1, 1, -1)).reshape(-1)
+    return linear_to_srgb(mix(linear, drop_radiance(linear, sky_linear), alpha3))
 
 
 @keeps_dtype
@@ -237,13 +252,15 @@ def rain_streaks(
     """Rain at ``rate_mm_h`` (mm/h) falling at ``angle_deg`` from vertical, over ``image``.
 
     ``image`` H x W x 3 RGB (uint8, or float in [0, 1]); ``distance_m`` the ray distance map in
-    metres. With ``airlight`` given the rain's extinction veil is applied first (toward that
-    atmospheric light); :func:`weathergen.effects.compose.render` folds the veil into the haze
-    instead. Blend: I' = I + alpha (E_drop - I) with alpha the streak layer opacity.
+    metres (+inf = sky). ``airlight`` is the sky's radiance (fraction of full scale); without it
+    it is estimated from the image (:func:`weathergen.effects.haze.estimate_airlight`). The
+    rain's extinction veil toward that light is applied first, then the streaks are blended in
+    linear light (:func:`composite_streaks`).
     """
-    if airlight is not None:
-        image = haze(image, distance_m, rain_extinction(rate_mm_h), airlight)
+    sky = estimate_airlight(image, distance_m) if airlight is None else airlight
+    sky3 = np.broadcast_to(np.asarray(sky, np.float32), (3,))
+    image = haze(image, distance_m, rain_extinction(rate_mm_h), sky3)
     alpha, _ = rain_layer(
         camera, distance_m, rate_mm_h, angle_deg, rng, exposure_s, min_width_px=min_width_px
     )
-    return mix(image, drop_radiance(image, airlight), expand3(alpha))
+    return composite_streaks(image, expand3(alpha), sky3)

@@ -1,4 +1,4 @@
-"""Small helpers shared by the effects: dtype round trips."""
+"""Small helpers shared by the effects: dtype round trips, sRGB <-> linear light."""
 
 from __future__ import annotations
 
@@ -58,3 +58,21 @@ def toward(image: np.ndarray, target: tuple, keep3: np.ndarray) -> np.ndarray:
     """(image - target) * keep3 + target: keep a fraction ``keep3`` of the image, rest -> target."""
     # OpenCV's stubs type src2 as a Mat only; it also takes a Scalar tuple (cv_scalar).
     return cv2.add(cv2.multiply(cv2.subtract(image, target), keep3), target)  # type: ignore[call-overload]
+
+
+def srgb_to_linear(image: np.ndarray) -> np.ndarray:
+    """sRGB-encoded float32 in [0, 1] -> linear light (IEC 61966-2-1), float32."""
+    x = np.asarray(image, dtype=np.float32)
+    out = cv2.pow((np.maximum(x, 0.0) + np.float32(0.055)) * np.float32(1 / 1.055), 2.4)
+    low = x <= np.float32(0.04045)
+    out[low] = x[low] * np.float32(1 / 12.92)
+    return out
+
+
+def linear_to_srgb(image: np.ndarray) -> np.ndarray:
+    """Linear light float32 -> sRGB-encoded float32 (inverse of :func:`srgb_to_linear`)."""
+    y = np.maximum(np.asarray(image, dtype=np.float32), 0.0)
+    out = cv2.pow(y, 1 / 2.4) * np.float32(1.055) - np.float32(0.055)
+    low = y <= np.float32(0.0031308)
+    out[low] = y[low] * np.float32(12.92)
+    return out

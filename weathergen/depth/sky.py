@@ -1,0 +1,88 @@
+"""Sky from image evidence: bright or blue, smooth, open to the top border, never a measured point.
+
+The classic recipe of edge-based sky detection (Laungrungthip et al. 2008; Shen & Wang 2013):
+the sky is the part of the frame that
+
+1. has almost no texture: the gradient magnitude of the (slightly blurred) grey image stays below
+   ``max_gradient`` (fraction of full scale per pixel),
+2. is bright or blue: its brightest channel is at least ``min_brightness``, or blue dominates
+   (B > R, B >= G) at a brightness of at least ``min_blue_brightness``,
+3. is connected to the top border of the frame (sky is above everything it meets), or is a
+   smooth patch in the upper half whose colour matches that sky (sky seen below a wire or an
+   overpass); a region open to the top whose colour differs from the sky's median by more than
+   ``colour_tolerance`` in any channel is not sky either (the roof of a white tanker), and
+4. holds no range measurement: pixels at or next to a LiDAR/stereo point are never sky, and no
+   sky lies below the topmost measured point of its column (a measured return is never far).
+
+Components smaller than ``min_area`` of the frame are dropped. Pure function; units are
+fractions of full scale and pixels of the given image.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def sky_mask(
+    image: np.ndarray,
+    measured: np.ndarray | None = None,
+    max_gradient: float = 0.025,
+    min_brightness: float = 0.75,
+    min_blue_brightness: float = 0.35,
+    min_area: float = 0.002,
+    colour_tolerance: float = 0.12,
+) -> np.ndarray:
+    """Boolean H x W mask of the sky in ``image`` (uint8 RGB, or float RGB in [0, 1]).
+
+    ``measured`` is an optional H x W map of measured depth (> 0 where a LiDAR return or a
+    valid disparity lies, 0 elsewhere) at the image's size.
+    """
+    rgb = image.astype(np.float32) / 255.0 if image.dtype == np.uint8 else image.astype(np.float32)
+    h, w = rgb.shape[:2]
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    gray = cv2.GaussianBlur(gray, (0, 0), 1.0)
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    smooth = cv2.magnitude(gx, gy) < max_gradient
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    value = np.maximum(np.maximum(r, g), b)
+    blue = (b > r) & (b >= g) & (value >= min_blue_brightness)
+    candidate = smooth & ((value >= min_brightness) | blue)
+    if measured is not None:
+        has = np.asarray(measured) > 0
+        if has.shape != (h, w):
+            raise ValueError(f"measured depth is {has.shape}, image is {h} x {w}")
+        near_point = cv2.dilate(has.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+        top = np.where(has.any(axis=0), has.argmax(axis=0), h)
+        candidate &= ~near_point & (np.arange(h)[:, None] < top[None, :])
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(candidate.view(np.uint8), connectivity=8)
+    area = stats[:, cv2.CC_STAT_AREA]
+    open_top = np.zeros(n, bool)
+    open_top[np.unique(labels[0][candidate[0]])] = True
+    open_top[0] = False
+    open_top &= area >= min_area * h * w
+    if not open_top.any():
+        return np.zeros((h, w), bool)
+    colour = _component_colours(rgb, labels, n)
+    sky_colour = np.median(rgb[open_top[labels]], axis=0)
+    close = np.abs(colour - sky_colour).max(axis=1) <= colour_tolerance
+    bottom = stats[:, cv2.CC_STAT_TOP] + stats[:, cv2.CC_STAT_HEIGHT]
+    detached_ok = (area >= 0.25 * min_area * h * w) & (bottom <= h // 2)
+    keep = close & (open_top | detached_ok)
+    keep[0] = False
+    return keep[labels]
+
+
+def _component_colours(rgb: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
+    """Mean RGB of each connected component (n x 3)."""
+    flat = labels.ravel()
+    count = np.maximum(np.bincount(flat, minlength=n), 1)
+    return np.stack(
+        [np.bincount(flat, rgb[..., c].ravel(), minlength=n) / count for c in range(3)], axis=1
+    )
+
+
+def sky_fraction(depth_m: np.ndarray) -> float:
+    """Fraction of the pixels of a depth map (metres) that are sky (+inf)."""
+    return float(np.isposinf(np.asarray(depth_m)).mean())
