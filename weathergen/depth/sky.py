@@ -65,7 +65,7 @@ def sky_mask(
     if not open_top.any():
         return np.zeros((h, w), bool)
     colour = _component_colours(rgb, labels, n)
-    sky_colour = np.median(rgb[open_top[labels]], axis=0)
+    sky_colour = np.median(rgb[open_top[labels]][::7], axis=0)
     close = np.abs(colour - sky_colour).max(axis=1) <= colour_tolerance
     bottom = stats[:, cv2.CC_STAT_TOP] + stats[:, cv2.CC_STAT_HEIGHT]
     detached_ok = (area >= 0.25 * min_area * h * w) & (bottom <= h // 2)
@@ -75,14 +75,9 @@ def sky_mask(
 
 
 def _component_colours(rgb: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
-    """Mean RGB of each connected component (n x 3)."""
-    flat = labels.ravel()
-    count = np.maximum(np.bincount(flat, minlength=n), 1)
-    return np.stack(
-        [np.bincount(flat, rgb[..., c].ravel(), minlength=n) / count for c in range(3)], axis=1
-    )
-
-
-def sky_fraction(depth_m: np.ndarray) -> float:
-    """Fraction of the pixels of a depth map (metres) that are sky (+inf)."""
-    return float(np.isposinf(np.asarray(depth_m)).mean())
+    """Mean RGB of each connected component (n x 3; row 0, the background, is not computed)."""
+    inside = labels > 0
+    lab = labels[inside]
+    pixels = rgb[inside]
+    count = np.maximum(np.bincount(lab, minlength=n), 1)
+    return np.stack([np.bincount(lab, pixels[:, c], minlength=n) / count for c in range(3)], 1)

@@ -61,18 +61,22 @@ def toward(image: np.ndarray, target: tuple, keep3: np.ndarray) -> np.ndarray:
 
 
 def srgb_to_linear(image: np.ndarray) -> np.ndarray:
-    """sRGB-encoded float32 in [0, 1] -> linear light (IEC 61966-2-1), float32."""
-    x = np.asarray(image, dtype=np.float32)
-    out = cv2.pow((np.maximum(x, 0.0) + np.float32(0.055)) * np.float32(1 / 1.055), 2.4)
-    low = x <= np.float32(0.04045)
-    out[low] = x[low] * np.float32(1 / 12.92)
-    return out
+    """sRGB-encoded float32 in [0, 1] -> linear light, float32.
+
+    The power segment of the sRGB curve (IEC 61966-2-1), ((x + 0.055) / 1.055)^2.4, over the
+    whole range: below its 0.04045 junction it differs from the standard's linear toe by less
+    than 0.001 in linear value, and :func:`linear_to_srgb` inverts it exactly.
+    """
+    x = np.maximum(np.asarray(image, dtype=np.float32), np.float32(0.0))
+    x += np.float32(0.055)
+    x *= np.float32(1 / 1.055)
+    return cv2.pow(x, 2.4)
 
 
 def linear_to_srgb(image: np.ndarray) -> np.ndarray:
-    """Linear light float32 -> sRGB-encoded float32 (inverse of :func:`srgb_to_linear`)."""
-    y = np.maximum(np.asarray(image, dtype=np.float32), 0.0)
-    out = cv2.pow(y, 1 / 2.4) * np.float32(1.055) - np.float32(0.055)
-    low = y <= np.float32(0.0031308)
-    out[low] = y[low] * np.float32(12.92)
-    return out
+    """Linear light float32 -> sRGB-encoded float32, the inverse of :func:`srgb_to_linear`."""
+    y = np.maximum(np.asarray(image, dtype=np.float32), np.float32((0.055 / 1.055) ** 2.4))
+    y = cv2.pow(y, 1 / 2.4)
+    y *= np.float32(1.055)
+    y -= np.float32(0.055)
+    return y
