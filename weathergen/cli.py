@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import sys
 from pathlib import Path
 
@@ -22,6 +23,23 @@ from weathergen.shards import (
 )
 
 FRAME_SIZE = Size(minimum=16)  # the synthesised frames
+
+
+class EchoHandler(logging.Handler):
+    """The library's log records as stderr lines: ``warning: ...`` from WARNING up, the bare
+    message below (which split file was used, ...)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        prefix = f"{record.levelname.lower()}: " if record.levelno >= logging.WARNING else ""
+        click.echo(prefix + record.getMessage(), err=True)
+
+
+def report_library_logs() -> None:
+    """Show the ``weathergen`` loggers' INFO and WARNING records on stderr (once per process)."""
+    logger = logging.getLogger("weathergen")
+    if not any(isinstance(h, EchoHandler) for h in logger.handlers):
+        logger.addHandler(EchoHandler())
+    logger.setLevel(logging.INFO)
 
 
 @click.group(cls=CLIGroup)
@@ -50,7 +68,8 @@ def main() -> None:
     "splits",
     multiple=True,
     help="split name (train/test) or a split/label file; repeatable (default: all of the "
-    "dataset's splits; folder datasets have the one split 'all')",
+    "dataset's splits; folder datasets have the one split 'all'). A relative file path is "
+    "looked up under --root first, then in the working directory; the one used is printed",
 )
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="output folder")
 @click.option(
@@ -145,8 +164,13 @@ def synth(
     no_refine,
     quiet,
 ):
-    """Synthesise paired clean/degraded HDF5 shards."""
+    """Synthesise paired clean/degraded HDF5 shards.
+
+    Exit status 1 when nothing was written (every frame skipped, or no frame planned); a
+    warning when the input is smaller than --size (it is upsampled)."""
     from weathergen.pipeline import SynthConfig, run
+
+    report_library_logs()
 
     if num_shards < 1 or not 0 <= shard_index < num_shards:
         raise click.UsageError(
@@ -237,7 +261,8 @@ def merge_cmd(directories, out, mode, no_checksums):
 @click.argument("directory", type=click.Path(exists=True, file_okay=False))
 @click.option("--no-checksums", is_flag=True, help="schema only (faster)")
 def verify_cmd(directory, no_checksums):
-    """Check a shard folder's manifest, checksums and schema (exit 1 on any problem)."""
+    """Check a shard folder's manifest, checksums and schema (exit 1 on any problem, and on a
+    folder without shards)."""
     problems = verify(directory, checksums=not no_checksums)
     for p in problems:
         click.echo(f"problem: {p}", err=True)

@@ -16,6 +16,7 @@ writes a part manifest instead of ``manifest.json``; ``weathergen merge`` joins 
 from __future__ import annotations
 
 import json
+import logging
 import multiprocessing as mp
 import os
 import time
@@ -44,6 +45,12 @@ from weathergen.shards import (
 
 if TYPE_CHECKING:
     from multiprocessing.sharedctypes import Synchronized
+
+log = logging.getLogger(__name__)
+
+
+class SynthesisError(RuntimeError):
+    """A run that produced nothing: no frame planned, or every frame skipped."""
 
 
 @dataclass(frozen=True)
@@ -163,6 +170,7 @@ def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None)
     }
     writer = None
     skipped = []
+    small: tuple[int, int] | None = None  # the first source image smaller than cfg.size
     try:
         for i in range(task.start, task.stop):
             try:
@@ -176,6 +184,8 @@ def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None)
                 if progress is not None:
                     progress(1)
                 continue
+            if small is None and _smaller(frame.source_size, cfg.size):
+                small = frame.source_size
             seed = frame_seed(cfg.seed, task.split, i)
             images, rows = render_frame(frame, cfg, seed)
             if writer is None:
@@ -196,10 +206,14 @@ def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None)
             writer.abort()
         raise
     if writer is None:
-        return {"task": task, "info": None, "skipped": skipped}
+        return {"task": task, "info": None, "skipped": skipped, "upsampled_from": small}
     writer.close(skipped)
     info, _ = shard_info(out_dir / task.name)
-    return {"task": task, "info": info, "skipped": skipped}
+    return {"task": task, "info": info, "skipped": skipped, "upsampled_from": small}
+
+
+def _smaller(source: tuple[int, int] | None, size: tuple[int, int]) -> bool:
+    return source is not None and (source[0] < size[0] or source[1] < size[1])
 
 
 def _existing(path: Path, cfg: SynthConfig) -> tuple[ShardInfo, list[dict]] | None:
@@ -326,6 +340,11 @@ def run(
     out = Path(out_dir)
     t0 = time.perf_counter()
     tasks = plan(cfg)
+    if not tasks:
+        raise SynthesisError(
+            f"nothing to synthesise: the {cfg.dataset} splits "
+            f"{', '.join(cfg.resolved_splits())} list no frames"
+        )
     mine = select(tasks, num_shards, shard_index)
     partial = num_shards > 1
     manifest_name = part_manifest_name(shard_index, num_shards) if partial else MANIFEST
@@ -349,8 +368,21 @@ def run(
         desc=f"synth {cfg.dataset}" + (f" part {shard_index}/{num_shards}" if partial else ""),
     )
 
+    upsampled: list[tuple[int, int]] = []
+
     def record(r: dict) -> None:
         outcome[r["task"].name] = (r["info"], r["skipped"])
+        small = r.get("upsampled_from")
+        if small is not None and not upsampled:
+            log.warning(
+                "input %d x %d (%s) is smaller than --size %d x %d: frames are upsampled",
+                small[0],
+                small[1],
+                r["task"].split,
+                *cfg.size,
+            )
+        if small is not None:
+            upsampled.append(small)
         if on_shard is not None:
             on_shard(r)
 
@@ -383,6 +415,12 @@ def run(
     # Workers that died mid-shard (a killed Dask worker, an OOM kill) leave temporary files; the
     # manifest never lists them, and now that every shard of this run is final they can go.
     _remove_temps(out, [t.name for t in mine])
+    if total and not infos:
+        first = skipped[0] if skipped else {}
+        raise SynthesisError(
+            f"every frame was skipped ({len(skipped)} of {total}), no shard written; first: "
+            f"{first.get('file')}: {first.get('error')} (all of them in {manifest})"
+        )
     seconds = time.perf_counter() - t0
     made = total - resumed
     return {
@@ -397,4 +435,5 @@ def run(
         "manifest": str(manifest),
         "part": (shard_index, num_shards),
         "planned_shards": len(tasks),
+        "upsampled_shards": len(upsampled),
     }

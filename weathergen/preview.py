@@ -32,16 +32,54 @@ def describe(row: np.void) -> list[str]:
     return lines
 
 
+FONT = cv2.FONT_HERSHEY_SIMPLEX
+MARGIN_PX = 6
+MAX_PATH_LINES = 3
+
+
+def caption_scale(width: int) -> float:
+    """Font scale of the captions under a tile ``width`` pixels wide."""
+    return max(0.35, width / 1400)
+
+
+def path_lines(prefix: str, path: str, width: int, max_lines: int = MAX_PATH_LINES) -> list[str]:
+    """``prefix`` + ``path`` wrapped into caption lines that fit ``width`` pixels, broken only
+    after a ``/``; when that takes more than ``max_lines`` lines the leading folders give way
+    to ``.../``. A single name wider than the tile keeps a line of its own, whole."""
+    scale = caption_scale(width)
+
+    def fits(text: str) -> bool:
+        return cv2.getTextSize(text, FONT, scale, 1)[0][0] <= width - 2 * MARGIN_PX
+
+    def wrap(parts: list[str], lead: str) -> list[str]:
+        lines, current = [], lead
+        for part in parts:
+            if current.strip() and not fits(current + part):
+                lines.append(current.rstrip())
+                current = ""
+            current += part
+        return [*lines, current]
+
+    names = path.split("/")
+    parts = [name + "/" for name in names[:-1]] + names[-1:]
+    lines = wrap(parts, prefix)
+    for dropped in range(1, len(parts)):
+        if len(lines) <= max_lines:
+            break
+        lines = wrap(parts[dropped:], prefix + ".../")
+    return lines
+
+
 def _caption(img: np.ndarray, lines: list[str], width: int) -> np.ndarray:
-    scale = max(0.35, width / 1400)
+    scale = caption_scale(width)
     line_h = int(22 * scale / 0.5)
     pad = np.full((line_h * max(len(lines), 1) + 8, img.shape[1], 3), 255, np.uint8)
     for k, text in enumerate(lines):
         cv2.putText(
             pad,
             text,
-            (6, line_h * (k + 1)),
-            cv2.FONT_HERSHEY_SIMPLEX,
+            (MARGIN_PX, line_h * (k + 1)),
+            FONT,
             scale,
             (0, 0, 0),
             1,
@@ -59,7 +97,7 @@ def contact_sheet(shards: ShardSet, clean_rows: list[int], tile_width: int = 384
         if not members:
             continue
         first = shards.sample(int(members[0]))
-        tiles = [(first["clean"], [f"clean: {first['source'][-48:]}"])]
+        tiles = [(first["clean"], path_lines("clean: ", first["source"], tile_width))]
         for m in members:
             s = shards.sample(int(m))
             tiles.append((s["degraded"], describe(s["params"])))

@@ -554,12 +554,19 @@ def check_schema(path: Path) -> list[str]:
 
 
 def verify(directory: str | os.PathLike, checksums: bool = True) -> list[str]:
-    """Every problem with a shard folder: manifest, files, checksums, schema. Empty = valid."""
+    """Every problem with a shard folder: manifest, files, checksums, schema. Empty = valid.
+
+    A manifest that lists no shard is a problem: nothing was written (every frame skipped, or
+    no frame planned)."""
     directory = Path(directory)
     try:
         doc = read_manifest(directory)
     except ShardError as e:
         return [str(e)]
+    if not doc["shards"]:
+        skipped = doc.get("skipped") or []
+        why = f"; {len(skipped)} frames were skipped, listed under 'skipped'" if skipped else ""
+        return [f"{directory / MANIFEST}: lists no shards (the run wrote nothing{why})"]
     problems = []
     for entry in doc["shards"]:
         path = directory / entry["file"]

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import logging
+import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
 from weathergen.camera import Camera
+
+log = logging.getLogger(__name__)
 
 
 class DatasetError(RuntimeError):
@@ -29,6 +34,7 @@ class Frame:
     lanes: int32 n_lanes x n_rows x-coordinates at output scale, -2 = no point (TuSimple), or None;
     h_samples: int32 rows of those points at output scale. source: path of the clean image
     relative to the dataset root (or a demo id). split: the split this frame belongs to.
+    source_size: (W, H) of the image as read, before resizing (None: rendered at the size).
     """
 
     image: np.ndarray
@@ -39,6 +45,7 @@ class Frame:
     depth_gt: np.ndarray | None = None
     lanes: np.ndarray | None = None
     h_samples: np.ndarray | None = None
+    source_size: tuple[int, int] | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -65,3 +72,31 @@ def iterate(dataset: Dataset) -> Iterator[Frame]:
     """Yield every frame of ``dataset`` in order."""
     for i in range(len(dataset)):
         yield dataset.load(i)
+
+
+def resolve_split_path(split: str | os.PathLike, root: str | os.PathLike) -> Path:
+    """The file a ``--split`` path names: absolute as given; relative, under ``root`` first,
+    then under the working directory (a split or label file usually lives in the dataset).
+
+    For a relative path, logs (INFO, logger ``weathergen.datasets.base``) which file was used
+    and why; raises DatasetError listing every place looked at when none is a file.
+    """
+    given = Path(split)
+    if given.is_absolute():
+        if not given.is_file():
+            raise DatasetError(str(given), "split file not found")
+        return given
+    places = [
+        (Path(root) / given, "relative to --root"),
+        (Path.cwd() / given, "relative to the working directory"),
+    ]
+    found = [(path, how) for path, how in places if path.is_file()]
+    if not found:
+        looked = " and ".join(str(path) for path, _ in places)
+        raise DatasetError(str(split), f"split file not found (looked at {looked})")
+    path, how = found[0]
+    note = ""
+    if len(found) > 1 and not found[1][0].samefile(path):
+        note = f"; {found[1][0]} also exists and was not used"
+    log.info("--split %s: using %s (%s%s)", split, path, how, note)
+    return path

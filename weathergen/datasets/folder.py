@@ -105,5 +105,6 @@ class FolderDataset:
             camera=camera,
             source=rel,
             split=self.split,
+            source_size=(w0, h0),
             extra={"depth_source": source},
         )

@@ -11,7 +11,8 @@ Splits: ``train`` is eigen_zhou's ``train_files.txt`` (39,810 frames) and ``test
 validation list, not Eigen's 697-frame test split. The split folder is, in order: the
 ``split_dir`` option, the environment variable ``WEATHERGEN_KITTI_SPLITS``, or
 ``<root>/splits``; it may hold the files directly or in an ``eigen_zhou`` subfolder. Any
-other split value is a path to a split file (the frames' split name is then its stem).
+other split value is a path to a split file (the frames' split name is then its stem); a
+relative path is looked up under the root first, then in the working directory.
 
 Depth (metres, z in the rectified camera of the image): ``depth="lidar"`` projects the
 velodyne scan and densifies it (far above the top beam); ``"stereo"`` uses semi-global
@@ -30,7 +31,7 @@ import cv2
 import numpy as np
 
 from weathergen.camera import Camera
-from weathergen.datasets.base import DatasetError, Frame
+from weathergen.datasets.base import DatasetError, Frame, resolve_split_path
 from weathergen.depth.lidar import (
     densify,
     fuse_depth,
@@ -88,13 +89,10 @@ def parse_split_file(path: str | os.PathLike) -> list[KittiItem]:
 
 
 def resolve_split(root: Path, split: str, split_dir: str | os.PathLike | None) -> Path:
-    """The split file for ``split`` ('train', 'test' or a path to a split file)."""
+    """The split file for ``split``: 'train', 'test' or a path to a split file (relative: under
+    the root first, then the working directory; see :func:`resolve_split_path`)."""
     if split not in SPLIT_FILES:
-        if not Path(split).is_file():
-            raise DatasetError(
-                str(split), "split file not found (split is 'train', 'test' or a split file path)"
-            )
-        return Path(split)
+        return resolve_split_path(split, root)
     base = split_dir or os.environ.get(SPLITS_ENV) or root / "splits"
     base = Path(base)
     name = SPLIT_FILES[split]
@@ -210,4 +208,5 @@ class KittiDataset:
             source=item.image(),
             split=self.split,
             depth_gt=sparse,
+            source_size=(w0, h0),
         )

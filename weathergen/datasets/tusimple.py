@@ -6,7 +6,9 @@ is relative to the dataset root. Splits: ``train`` reads label_data_0313.json,
 label_data_0531.json and label_data_0601.json (2858 + 358 + 410 frames; each may also be
 the ``*_with_classes.json`` variant, in the root or in ``labels/``; the parts present are
 used), ``test`` reads test_label.json (2,782 frames; test_tasks_0627.json lists the raw files
-without lanes). Any other split value is the path of a label file (split name: its stem).
+without lanes). Any other split value is the path of a label file (split name: its stem),
+looked up under the root first, then in the working directory. Labels must lie inside the
+image they label: labels of the 1280 x 720 originals used with resized copies are an error.
 
 There is no calibration and no depth: the depth is the flat-road prior of
 :mod:`weathergen.depth.ground` with the horizon at the lanes' vanishing point and the camera
@@ -25,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from weathergen.camera import Camera
-from weathergen.datasets.base import DatasetError, Frame
+from weathergen.datasets.base import DatasetError, Frame, resolve_split_path
 from weathergen.depth.ground import (
     TUSIMPLE_FOCAL_PX,
     TUSIMPLE_SIZE,
@@ -131,15 +133,35 @@ def _test_file(root: Path) -> Path:
 
 
 def scale_lanes(
-    lanes: np.ndarray, h_samples: np.ndarray, sx: float, sy: float
+    lanes: np.ndarray, h_samples: np.ndarray, size: tuple[int, int], source: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Lanes (x * sx) and rows (y * sy) rounded to int32, padded to 6 x 56 / 56 with -2."""
+    """Lanes and rows of a ``source`` (W, H) image scaled to ``size`` (W, H): x * W / w and
+    y * H / h rounded to int32 and kept inside the frame (the last column / row at most),
+    padded to 6 x 56 / 56 with -2."""
+    (w, h), (w0, h0) = size, source
     out_lanes = np.full((MAX_LANES, MAX_ROWS), MISSING, dtype=np.int32)
     out_rows = np.full(MAX_ROWS, MISSING, dtype=np.int32)
     n, r = lanes.shape[0], h_samples.size
-    out_lanes[:n, :r] = np.where(lanes >= 0, np.rint(lanes * sx), MISSING)
-    out_rows[:r] = np.where(h_samples >= 0, np.rint(h_samples * sy), MISSING)
+    x = np.minimum(np.rint(lanes * (w / w0)), w - 1)
+    y = np.minimum(np.rint(h_samples * (h / h0)), h - 1)
+    out_lanes[:n, :r] = np.where(lanes >= 0, x, MISSING)
+    out_rows[:r] = np.where(h_samples >= 0, y, MISSING)
     return out_lanes, out_rows
+
+
+def check_inside(label: LaneLabel, width: int, height: int) -> None:
+    """Raise DatasetError (label file, line) when a lane point or row of ``label`` lies outside
+    its ``width`` x ``height`` image (pixels): labels made for a larger copy of the image."""
+    xs = label.lanes[label.lanes >= 0]
+    ys = label.h_samples[label.h_samples >= 0]
+    if (xs.size and xs.max() >= width) or (ys.size and ys.max() >= height):
+        x_max = float(xs.max()) if xs.size else 0.0
+        y_max = float(ys.max()) if ys.size else 0.0
+        raise DatasetError(
+            label.label_file,
+            f"line {label.line}: lane points reach x = {x_max:g}, y = {y_max:g}, outside the "
+            f"{width} x {height} image {label.raw_file} (labels of a larger copy of the image?)",
+        )
 
 
 def horizon_row(lanes: np.ndarray, h_samples: np.ndarray, height: int) -> float:
@@ -170,12 +192,7 @@ class TusimpleDataset:
         elif split == "test":
             files = [_test_file(self.root)]
         else:
-            if not Path(split).is_file():
-                raise DatasetError(
-                    str(split),
-                    "label file not found (split is 'train', 'test' or a label file path)",
-                )
-            files = [Path(split)]
+            files = [resolve_split_path(split, self.root)]
         self.label_files = files
         self.split = split if split in ("train", "test") else Path(split).stem
         self.size = (int(size[0]), int(size[1]))
@@ -194,6 +211,7 @@ class TusimpleDataset:
         label = self.labels[index]
         image = read_rgb(self.root / label.raw_file)
         h0, w0 = image.shape[:2]
+        check_inside(label, w0, h0)
         w, h = self.size
         horizon0 = horizon_row(label.lanes, label.h_samples, h0)
         height_m = estimate_camera_height(label.lanes, label.h_samples, horizon0)
@@ -208,7 +226,7 @@ class TusimpleDataset:
             height_m=height_m,
         ).resized(w, h)
         horizon = (horizon0 + 0.5) * h / h0 - 0.5
-        lanes, rows = scale_lanes(label.lanes, label.h_samples, w / w0, h / h0)
+        lanes, rows = scale_lanes(label.lanes, label.h_samples, self.size, (w0, h0))
         return Frame(
             image=resize_rgb(image, self.size),
             depth=flat_road_depth(camera, horizon, height_m),
@@ -217,5 +235,6 @@ class TusimpleDataset:
             split=self.split,
             lanes=lanes,
             h_samples=rows,
+            source_size=(w0, h0),
             extra={"horizon_v": float(horizon)},
         )
