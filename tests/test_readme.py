@@ -42,7 +42,8 @@ SKIPPED: dict[str, str] = {
     "tests/test_reproduce.py checks their planning and table writing, and table4 end to end "
     "(also run here as `enhance reproduce table4`)",
     r"--dataset (kitti|tusimple)": "needs the KITTI / TuSimple download; "
-    "tests/test_datasets_real.py runs both readers on the ../shared/data samples",
+    "tests/test_datasets_real.py runs both readers on the ../shared/data samples, "
+    "tests/test_kitti_object.py the object-benchmark reader on a layout built from them",
     r"examples/train_demo\.py": "30 training steps with bf16 autocast and an ONNX export "
     "(minutes on one core); the same path as the enhance commands run here",
 }

@@ -56,20 +56,24 @@ def main() -> None:
     "--dataset",
     type=click.Choice(DATASETS),
     default="demo",
-    help="input dataset (demo: procedural scenes, nothing to download)",
+    help="input dataset (demo: procedural scenes, nothing to download; kitti: KITTI raw; "
+    "kitti-object: the KITTI 3D-object benchmark, training/ and testing/ as downloaded, "
+    "label_2 boxes into the shards)",
 )
 @click.option(
     "--root",
     type=click.Path(file_okay=False),
-    help="dataset root folder (required for kitti, tusimple and folder)",
+    help="dataset root folder (required for all but demo)",
 )
 @click.option(
     "--split",
     "splits",
     multiple=True,
-    help="split name (train/test) or a split/label file; repeatable (default: all of the "
-    "dataset's splits; folder datasets have the one split 'all'). A relative file path is "
-    "looked up under --root first, then in the working directory; the one used is printed",
+    help="split name or a split/label file, repeatable. Names: kitti and tusimple train/test, "
+    "kitti-object any ImageSets/<name>.txt (train/val/test...) or training/testing for every "
+    "frame of that folder, folder only 'all'. A relative file path is looked up under --root "
+    "first, then in the working directory; the one used is printed (default: the dataset's "
+    "splits: train + test, kitti-object train + val)",
 )
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="output folder")
 @click.option(
@@ -132,7 +136,7 @@ def main() -> None:
     "depth_mode",
     type=click.Choice(["lidar", "stereo", "lidar+stereo"]),
     default=None,
-    help="KITTI depth source (default lidar)",
+    help="KITTI / KITTI object depth source (default lidar)",
 )
 @click.option(
     "--demo-frames",
@@ -184,8 +188,8 @@ def synth(
         )
     options = {}
     if depth_mode is not None:
-        if dataset != "kitti":
-            raise click.UsageError("--depth applies to --dataset kitti only")
+        if dataset not in ("kitti", "kitti-object"):
+            raise click.UsageError("--depth applies to --dataset kitti and kitti-object only")
         options["depth"] = depth_mode
     if demo_frames is not None:
         options["n_frames"] = demo_frames

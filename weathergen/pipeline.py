@@ -197,6 +197,7 @@ def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None)
                     lanes_shape=None if frame.lanes is None else frame.lanes.shape,
                     with_depth_gt=frame.depth_gt is not None,
                     compression=cfg.compression,
+                    with_boxes=frame.boxes is not None,
                 )
             writer.add(frame, i, seed, images, rows)
             if progress is not None:

@@ -9,6 +9,10 @@ One shard holds a run of consecutive frames of one split. Datasets (one image pe
     depth_gt     float32 N_clean x H x W       sparse LiDAR depth (m), 0 = no point   (KITTI)
     lanes        int32   N_clean x 6 x R       lane x at each h_sample row, -2 = none  (TuSimple)
     h_samples    int32   N_clean x R           rows of the lane points, -2 = padding   (TuSimple)
+    boxes        struct  N_boxes               one row per labelled object, its clean frame's
+                                               row in ``clean_index``, ascending (KITTI object;
+                                               datasets.boxes.BOX_DTYPE: 2D box in output px,
+                                               3D box in metres)
     intrinsics   float64 N_clean x 4           fx, fy, cx, cy at the output size
     frame_index  int64   N_clean               index of the frame in its split list
     frame_seed   uint64  N_clean               seed every variant's parameters came from
@@ -40,6 +44,7 @@ import hdf5plugin
 import numpy as np
 
 from weathergen.atomicio import atomic_write_text, sha256_file, temp_path
+from weathergen.datasets.boxes import BOX_DTYPE
 from weathergen.sampling import PARAMS_DTYPE
 
 MANIFEST = "manifest.json"
@@ -87,6 +92,7 @@ class ShardWriter:
         lanes_shape: tuple[int, int] | None = None,
         with_depth_gt: bool = False,
         compression: str = "zstd",
+        with_boxes: bool = False,
     ):
         self.path = Path(path)
         self.tmp = temp_path(self.path)
@@ -121,6 +127,8 @@ class ShardWriter:
                 track_times=False,
             )
         small = dict(maxshape=(None,), chunks=(256,), track_times=False)
+        if with_boxes:
+            f.create_dataset("boxes", shape=(0,), dtype=BOX_DTYPE, **small)
         f.create_dataset("clean_index", shape=(0,), dtype="<i8", **small)
         f.create_dataset("params", shape=(0,), dtype=PARAMS_DTYPE, **small)
         f.create_dataset("frame_index", shape=(0,), dtype="<i8", **small)
@@ -167,8 +175,10 @@ class ShardWriter:
         depth_gt: np.ndarray | None = None,
         lanes: np.ndarray | None = None,
         h_samples: np.ndarray | None = None,
+        boxes: np.ndarray | None = None,
     ) -> None:
-        """Append one clean frame and its degraded variants (params: one row per variant)."""
+        """Append one clean frame and its degraded variants (params: one row per variant;
+        boxes: BOX_DTYPE rows of its objects, possibly none)."""
         f = self._ds
         ci = self.n_clean
         self._append(f["clean"], clean[None])
@@ -186,6 +196,13 @@ class ShardWriter:
                 raise ValueError(f"{self.path}: this shard stores lanes; the frame has none")
             self._append(f["lanes"], lanes[None].astype(np.int32))
             self._append(f["h_samples"], h_samples[None].astype(np.int32))
+        if "boxes" in f:
+            if boxes is None:
+                raise ValueError(f"{self.path}: this shard stores boxes; the frame has none")
+            if len(boxes):
+                objects = np.asarray(boxes, BOX_DTYPE).copy()
+                objects["clean_index"] = ci
+                self._append(f["boxes"], objects)
         rows = np.asarray(params, PARAMS_DTYPE).copy()
         rows["clean_index"] = ci
         self._append(f["degraded"], np.stack(degraded))
@@ -209,6 +226,7 @@ class ShardWriter:
             depth_gt=frame.depth_gt,
             lanes=frame.lanes,
             h_samples=frame.h_samples,
+            boxes=frame.boxes,
         )
 
     def close(self, skipped: list[dict] | None = None) -> None:
@@ -547,10 +565,23 @@ def check_schema(path: Path) -> list[str]:
             f["params"].dtype.names
         ):
             problems.append(f"{path}: 'params' lacks fields of the parameter table")
+        if "boxes" in f:
+            problems += _box_problems(path, f["boxes"], n_c)
         ci = f["clean_index"][:]
         if ci.size and (ci.min() < 0 or ci.max() >= n_c):
             problems.append(f"{path}: 'clean_index' points outside 'clean'")
     return problems
+
+
+def _box_problems(path: Path, boxes: h5py.Dataset, n_clean: int) -> list[str]:
+    """Schema problems of a shard's ``boxes`` table."""
+    names = boxes.dtype.names or ()
+    if set(BOX_DTYPE.names or ()) - set(names):
+        return [f"{path}: 'boxes' lacks fields of the box table"]
+    ci = boxes["clean_index"] if boxes.shape[0] else np.zeros(0, np.int64)
+    if ci.size and (ci.min() < 0 or ci.max() >= n_clean or (np.diff(ci) < 0).any()):
+        return [f"{path}: 'boxes' clean_index is not ascending within 'clean'"]
+    return []
 
 
 def verify(directory: str | os.PathLike, checksums: bool = True) -> list[str]:
@@ -610,6 +641,7 @@ class ShardSet:
         clean_counts = np.array([e["n_clean"] for e in entries], np.int64)
         self._clean_offsets = np.concatenate([[0], np.cumsum(clean_counts)])
         self._handles: dict[int, h5py.File] = {}
+        self._box_rows: dict[int, np.ndarray] = {}
         self._pid: int | None = None
 
     def __len__(self) -> int:
@@ -621,12 +653,12 @@ class ShardSet:
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        state["_handles"], state["_pid"] = {}, None
+        state["_handles"], state["_box_rows"], state["_pid"] = {}, {}, None
         return state
 
     def _file(self, k: int) -> h5py.File:
         if self._pid != os.getpid():
-            self._handles, self._pid = {}, os.getpid()
+            self._handles, self._box_rows, self._pid = {}, {}, os.getpid()
         if k not in self._handles:
             self._handles[k] = h5py.File(self.files[k], "r")
         return self._handles[k]
@@ -687,6 +719,30 @@ class ShardSet:
         src = f["source"][int(f["clean_index"][row])]
         return src.decode() if isinstance(src, bytes) else str(src)
 
+    @property
+    def has_boxes(self) -> bool:
+        """Whether the shards carry object labels (``boxes``)."""
+        return "boxes" in self._file(0)
+
+    def _boxes_of(self, k: int, ci: int) -> np.ndarray:
+        f = self._file(k)
+        if k not in self._box_rows:
+            column = f["boxes"]["clean_index"] if f["boxes"].shape[0] else np.zeros(0, np.int64)
+            self._box_rows[k] = np.searchsorted(column, np.arange(f["clean"].shape[0] + 1))
+        start, stop = self._box_rows[k][ci], self._box_rows[k][ci + 1]
+        return f["boxes"][start:stop] if stop > start else np.zeros(0, f["boxes"].dtype)
+
+    def boxes(self, index: int) -> np.ndarray:
+        """The labelled objects of sample ``index``'s clean frame: BOX_DTYPE rows
+        (:mod:`weathergen.datasets.boxes`; ``type`` is ASCII bytes, ``bbox`` x1 y1 x2 y2 in
+        pixels of the shard's size, the 3D box in metres). ShardError when the shards store
+        no boxes."""
+        k, row = self.locate(index)
+        f = self._file(k)
+        if "boxes" not in f:
+            raise ShardError(f"{self.files[k]}: no 'boxes' (only KITTI object shards have them)")
+        return self._boxes_of(k, int(f["clean_index"][row]))
+
     def pair(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """(degraded, clean) uint8 RGB images of sample ``index``."""
         k, row = self.locate(index)
@@ -694,7 +750,8 @@ class ShardSet:
         return f["degraded"][row], f["clean"][int(f["clean_index"][row])]
 
     def sample(self, index: int) -> dict:
-        """Everything about sample ``index``: images, depth, labels, parameters and source."""
+        """Everything about sample ``index``: images, depth, labels (``depth_gt``, ``lanes`` /
+        ``h_samples``, ``boxes`` as in :meth:`boxes`, where stored), parameters and source."""
         k, row = self.locate(index)
         f = self._file(k)
         ci = int(f["clean_index"][row])
@@ -712,6 +769,8 @@ class ShardSet:
         for name in ("depth_gt", "lanes", "h_samples"):
             if name in f:
                 out[name] = f[name][ci]
+        if "boxes" in f:
+            out["boxes"] = self._boxes_of(k, ci)
         return out
 
     __getitem__ = sample

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from weathergen.datasets.base import Dataset, DatasetError, Frame
 
-DATASETS = ("kitti", "tusimple", "folder", "demo")
+DATASETS = ("kitti", "kitti-object", "tusimple", "folder", "demo")
 
 
 def default_splits(name: str) -> tuple[str, ...]:
     """The split names synthesised when ``--split all`` is given."""
     return {
         "kitti": ("train", "test"),
+        "kitti-object": ("train", "val"),
         "tusimple": ("train", "test"),
         "demo": ("train", "test"),
     }.get(name, ("all",))
@@ -28,6 +29,10 @@ def build(name: str, root: str | None, split: str, size: tuple[int, int], **opti
         from weathergen.datasets.kitti import KittiDataset
 
         return KittiDataset(root, split=split, size=size, **options)
+    if name == "kitti-object":
+        from weathergen.datasets.kitti_object import KittiObjectDataset
+
+        return KittiObjectDataset(root, split=split, size=size, **options)
     if name == "tusimple":
         from weathergen.datasets.tusimple import TusimpleDataset
 

@@ -24,6 +24,7 @@ does not cover, and falls back to stereo alone when a frame has no velodyne scan
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
@@ -105,6 +106,58 @@ def resolve_split(root: Path, split: str, split_dir: str | os.PathLike | None) -
     )
 
 
+def projection_camera(p: np.ndarray, width: int, height: int) -> Camera:
+    """The pinhole camera (pixels) of a rectified 3 x 4 projection matrix at ``width x height``."""
+    return Camera(
+        fx=float(p[0, 0]),
+        fy=float(p[1, 1]),
+        cx=float(p[0, 2]),
+        cy=float(p[1, 2]),
+        width=int(width),
+        height=int(height),
+    )
+
+
+def pair_depth(
+    image: np.ndarray,
+    pair_path: Path,
+    cam: int,
+    projections: tuple[np.ndarray, np.ndarray],
+    size: tuple[int, int],
+) -> np.ndarray:
+    """Dense stereo z-depth (metres, +inf far) at ``size`` of ``image`` from camera ``cam``
+    (2 = left, 3 = right colour camera) against the other camera's rectified image at
+    ``pair_path``; ``projections`` = the two cameras' 3 x 4 matrices (P2, P3), whose x
+    translations give the baseline."""
+    pair = read_rgb(pair_path)
+    if pair.shape != image.shape:
+        raise DatasetError(
+            str(pair_path),
+            f"size {pair.shape[1]} x {pair.shape[0]} differs from its pair's "
+            f"({image.shape[1]} x {image.shape[0]})",
+        )
+    p2, p3 = projections
+    fx = float(p2[0, 0])
+    baseline = abs(p2[0, 3] - p3[0, 3]) / fx
+    left, right = (image, pair) if cam == 2 else (pair, image)
+    reference = "left" if cam == 2 else "right"
+    z = stereo_depth(left, right, fx, baseline_m=baseline, reference=reference)
+    z = cv2.resize(z, size, interpolation=cv2.INTER_NEAREST)
+    return densify_stereo(z, max_depth_m=MAX_DEPTH_M)
+
+
+def combine_depth(
+    mode: str, sparse: np.ndarray, has_scan: bool, stereo: Callable[[], np.ndarray]
+) -> np.ndarray:
+    """The dense z-depth (metres, +inf far) of depth ``mode`` from the sparse LiDAR map
+    (metres, 0 = none) and ``stereo()`` (called only when the mode needs it)."""
+    if mode == "lidar":
+        return densify(sparse, max_depth_m=MAX_DEPTH_M)
+    if mode == "lidar+stereo" and has_scan:
+        return fuse_depth(densify(sparse, max_depth_m=MAX_DEPTH_M), stereo(), MAX_DEPTH_M)
+    return stereo()
+
+
 class KittiDataset:
     """KITTI raw frames of one split, resized to ``size`` = (W, H), with metric depth."""
 
@@ -146,14 +199,7 @@ class KittiDataset:
     def camera(self, item: KittiItem, width: int, height: int) -> Camera:
         """The P_rect camera of ``item``'s side at the original ``width x height``."""
         p = self._calib_file(item.date, "calib_cam_to_cam.txt")[f"P_rect_0{item.cam}"]
-        return Camera(
-            fx=float(p[0, 0]),
-            fy=float(p[1, 1]),
-            cx=float(p[0, 2]),
-            cy=float(p[1, 2]),
-            width=int(width),
-            height=int(height),
-        )
+        return projection_camera(p, width, height)
 
     def lidar_depth(self, item: KittiItem, image_size: tuple[int, int]) -> np.ndarray:
         """Sparse LiDAR z-depth (metres, 0 = none) of ``item`` at the output size."""
@@ -166,21 +212,14 @@ class KittiDataset:
     def stereo_depth(self, item: KittiItem, image: np.ndarray) -> np.ndarray:
         """Dense stereo z-depth (metres, +inf far) of ``item`` at the output size."""
         other = 3 if item.cam == 2 else 2
-        pair = read_rgb(self.root / item.image(other))
-        if pair.shape != image.shape:
-            raise DatasetError(
-                str(self.root / item.image(other)),
-                f"size {pair.shape[1]} x {pair.shape[0]} differs from "
-                f"{item.image()} ({image.shape[1]} x {image.shape[0]})",
-            )
         cam_calib = self._calib_file(item.date, "calib_cam_to_cam.txt")
-        fx = float(cam_calib["P_rect_02"][0, 0])
-        baseline = abs(cam_calib["P_rect_02"][0, 3] - cam_calib["P_rect_03"][0, 3]) / fx
-        left, right = (image, pair) if item.cam == 2 else (pair, image)
-        reference = "left" if item.cam == 2 else "right"
-        z = stereo_depth(left, right, fx, baseline_m=baseline, reference=reference)
-        z = cv2.resize(z, self.size, interpolation=cv2.INTER_NEAREST)
-        return densify_stereo(z, max_depth_m=MAX_DEPTH_M)
+        return pair_depth(
+            image,
+            self.root / item.image(other),
+            item.cam,
+            (cam_calib["P_rect_02"], cam_calib["P_rect_03"]),
+            self.size,
+        )
 
     def load(self, index: int) -> Frame:
         """Read, resize and compute depth for item ``index``; DatasetError names a bad file."""
@@ -193,14 +232,7 @@ class KittiDataset:
             sparse = self.lidar_depth(item, (w0, h0))
         else:
             sparse = np.zeros(self.size[::-1], dtype=np.float32)
-        if self.depth == "lidar":
-            dense = densify(sparse, max_depth_m=MAX_DEPTH_M)
-        else:
-            stereo = self.stereo_depth(item, image)
-            if self.depth == "lidar+stereo" and has_scan:
-                dense = fuse_depth(densify(sparse, max_depth_m=MAX_DEPTH_M), stereo, MAX_DEPTH_M)
-            else:
-                dense = stereo
+        dense = combine_depth(self.depth, sparse, has_scan, lambda: self.stereo_depth(item, image))
         return Frame(
             image=resize_rgb(image, self.size),
             depth=dense,

@@ -25,9 +25,11 @@ from weathergen.datasets.base import DatasetError
 CAM_TO_CAM_KEYS = ("P_rect_02", "P_rect_03", "R_rect_00")
 VELO_TO_CAM_KEYS = ("R", "T")
 
+# raw-layout keys (calib_cam_to_cam.txt, calib_velo_to_cam.txt) and the object benchmark's
+# per-frame keys (P0..P3, R0_rect, Tr_velo_to_cam, Tr_imu_to_velo)
 _SHAPES = (
-    (re.compile(r"^P_rect_\d\d$"), (3, 4)),
-    (re.compile(r"^(R_rect_\d\d|R_\d\d|K_\d\d|R)$"), (3, 3)),
+    (re.compile(r"^(P_rect_\d\d|P\d|Tr_\w+)$"), (3, 4)),
+    (re.compile(r"^(R_rect_\d\d|R_\d\d|K_\d\d|R|R0_rect)$"), (3, 3)),
     (re.compile(r"^(T_\d\d|T)$"), (3,)),
 )
 
@@ -63,12 +65,13 @@ def read_calib_file(
 ) -> dict[str, np.ndarray]:
     """Parse a KITTI calibration file (``key: v1 v2 ...`` per line) into float64 arrays.
 
-    Known matrices are reshaped: P_rect_XX 3 x 4, R_rect_XX / R_XX / K_XX / R 3 x 3, T_XX / T
-    length 3; other numeric keys stay 1-D. Lines with non-numeric values of unknown keys
-    (``calib_time``) are skipped. ``required`` defaults, by file name, to P_rect_02, P_rect_03,
-    R_rect_00 for ``calib_cam_to_cam.txt`` and R, T for ``calib_velo_to_cam.txt``. Raises
-    DatasetError naming the file and the key when the file is missing, a required key is
-    absent, or a known key has the wrong number of values or a non-numeric value.
+    Known matrices are reshaped: P_rect_XX / PX / Tr_* 3 x 4, R_rect_XX / R_XX / K_XX / R /
+    R0_rect 3 x 3, T_XX / T length 3; other numeric keys stay 1-D. Lines with non-numeric
+    values of unknown keys (``calib_time``) are skipped. ``required`` defaults, by file name,
+    to P_rect_02, P_rect_03, R_rect_00 for ``calib_cam_to_cam.txt`` and R, T for
+    ``calib_velo_to_cam.txt``. Raises DatasetError naming the file and the key when the file
+    is missing, a required key is absent, or a known key has the wrong number of values or a
+    non-numeric value.
     """
     path = Path(path)
     if not path.is_file():
