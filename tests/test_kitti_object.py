@@ -9,6 +9,7 @@ benchmark's per-frame calib file) to check that both layouts give the same numbe
 from __future__ import annotations
 
 import cv2
+import h5py
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -130,6 +131,15 @@ def test_boxes_round_trip_into_shards(synthetic_root, tmp_path):
     assert shards.boxes(groups[2][0])["type"].tolist() == [b"Car"]
     val = open_shards(tmp_path / "shards", "val")
     assert val.boxes(len(val) - 1)["type"].tolist() == [b"Car"]
+    shards.close()
+    with h5py.File(tmp_path / "shards" / "train-00000.h5", "r+") as f:
+        rows = f["boxes"][:]
+        rows["clean_index"][0] = 1  # frame 0's objects: 1, 0, 0 (not ascending)
+        f["boxes"][:] = rows
+    assert verify(tmp_path / "shards", checksums=False) == [
+        f"{tmp_path / 'shards' / 'train-00000.h5'}: 'boxes' clean_index is not ascending "
+        "within 'clean'"
+    ]
 
 
 def test_cli_synth_default_splits(synthetic_root, tmp_path):
@@ -180,6 +190,9 @@ def test_split_files_where_looked(synthetic_root, tmp_path, monkeypatch):
     ds = KittiObjectDataset(synthetic_root, "trainval")
     assert ds.ids == ["000000", "000002"] and ds.split == "trainval"
     assert len(KittiObjectDataset(synthetic_root, "training")) == 3
+    (synthetic_root / "ImageSets" / "test.txt").write_text("000000\n")
+    test = KittiObjectDataset(synthetic_root, "test")  # test.txt lists testing/
+    assert test.sources() == ["testing/image_2/000000.png"] and not test.has_labels
     monkeypatch.chdir(tmp_path)
     ds = KittiObjectDataset(synthetic_root, "ImageSets/val.txt")  # relative to the root
     assert ds.ids == ["000002"] and ds.split == "val"
