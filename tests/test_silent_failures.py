@@ -159,3 +159,21 @@ def test_preview_caption_breaks_the_path_at_separators(width):
     for line in lines:
         wide = cv2.getTextSize(line, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] > width - 12
         assert not wide or "/" not in line.rstrip("/")  # only a lone, too-long name overflows
+
+
+def test_contact_sheet_captions_the_source_with_path_lines(tmp_path, monkeypatch):
+    from weathergen import preview
+    from weathergen.shards import open_shards
+
+    folder = tmp_path / "frames" / "2011_09_26_drive_0022_sync" / "image_02" / "data"
+    images(folder, 1, (64, 32))
+    cfg = SynthConfig(dataset="folder", root=str(tmp_path / "frames"), size=(64, 32))
+    run(cfg, tmp_path / "shards", progress=False)
+    captions = []
+    real = preview._caption
+    monkeypatch.setattr(
+        preview, "_caption", lambda img, lines, w: captions.append(lines) or real(img, lines, w)
+    )
+    preview.contact_sheet(open_shards(tmp_path / "shards"), [0], tile_width=120)
+    source = "2011_09_26_drive_0022_sync/image_02/data/frame0.png"
+    assert captions[0] == path_lines("clean: ", source, 120) and len(captions[0]) > 1
