@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import sys
 from pathlib import Path
 
@@ -25,6 +26,23 @@ from weathergen.shards import (
 FRAME_SIZE = Size(minimum=16)  # the synthesised frames
 
 
+class EchoHandler(logging.Handler):
+    """The library's log records as stderr lines: ``warning: ...`` from WARNING up, the bare
+    message below (which split file was used, ...)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        prefix = f"{record.levelname.lower()}: " if record.levelno >= logging.WARNING else ""
+        click.echo(prefix + record.getMessage(), err=True)
+
+
+def report_library_logs() -> None:
+    """Show the ``weathergen`` loggers' INFO and WARNING records on stderr (once per process)."""
+    logger = logging.getLogger("weathergen")
+    if not any(isinstance(h, EchoHandler) for h in logger.handlers):
+        logger.addHandler(EchoHandler())
+    logger.setLevel(logging.INFO)
+
+
 @click.group(cls=CLIGroup)
 @click.version_option(package_name="weathergen-enhance")
 def main() -> None:
@@ -39,19 +57,24 @@ def main() -> None:
     "--dataset",
     type=click.Choice(DATASETS),
     default="demo",
-    help="input dataset (demo: procedural scenes, nothing to download)",
+    help="input dataset (demo: procedural scenes, nothing to download; kitti: KITTI raw; "
+    "kitti-object: the KITTI 3D-object benchmark, training/ and testing/ as downloaded, "
+    "label_2 boxes into the shards)",
 )
 @click.option(
     "--root",
     type=click.Path(file_okay=False),
-    help="dataset root folder (required for kitti, tusimple and folder)",
+    help="dataset root folder (required for all but demo)",
 )
 @click.option(
     "--split",
     "splits",
     multiple=True,
-    help="split name (train/test) or a split/label file; repeatable (default: all of the "
-    "dataset's splits; folder datasets have the one split 'all')",
+    help="split name or a split/label file, repeatable. Names: kitti and tusimple train/test, "
+    "kitti-object any ImageSets/<name>.txt (train/val/test...) or training/testing for every "
+    "frame of that folder, folder only 'all'. A relative file path is looked up under --root "
+    "first, then in the working directory; the one used is printed (default: the dataset's "
+    "splits: train + test, kitti-object train + val)",
 )
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="output folder")
 @click.option(
@@ -114,7 +137,7 @@ def main() -> None:
     "depth_mode",
     type=click.Choice(["lidar", "stereo", "lidar+stereo"]),
     default=None,
-    help="KITTI depth source (default lidar)",
+    help="KITTI / KITTI object depth source (default lidar)",
 )
 @click.option(
     "--demo-frames",
@@ -146,8 +169,13 @@ def synth(
     no_refine,
     quiet,
 ):
-    """Synthesise paired clean/degraded HDF5 shards."""
+    """Synthesise paired clean/degraded HDF5 shards.
+
+    Exit status 1 when nothing was written (every frame skipped, or no frame planned); a
+    warning when the input is smaller than --size (it is upsampled)."""
     from weathergen.pipeline import SynthConfig, run
+
+    report_library_logs()
 
     if num_shards < 1 or not 0 <= shard_index < num_shards:
         raise click.UsageError(
@@ -161,8 +189,8 @@ def synth(
         )
     options = {}
     if depth_mode is not None:
-        if dataset != "kitti":
-            raise click.UsageError("--depth applies to --dataset kitti only")
+        if dataset not in ("kitti", "kitti-object"):
+            raise click.UsageError("--depth applies to --dataset kitti and kitti-object only")
         options["depth"] = depth_mode
     if demo_frames is not None:
         options["n_frames"] = demo_frames
@@ -238,7 +266,8 @@ def merge_cmd(directories, out, mode, no_checksums):
 @click.argument("directory", type=click.Path(exists=True, file_okay=False))
 @click.option("--no-checksums", is_flag=True, help="schema only (faster)")
 def verify_cmd(directory, no_checksums):
-    """Check a shard folder's manifest, checksums and schema (exit 1 on any problem)."""
+    """Check a shard folder's manifest, checksums and schema (exit 1 on any problem, and on a
+    folder without shards)."""
     problems = verify(directory, checksums=not no_checksums)
     for p in problems:
         click.echo(f"problem: {p}", err=True)

@@ -11,7 +11,8 @@ Splits: ``train`` is eigen_zhou's ``train_files.txt`` (39,810 frames) and ``test
 validation list, not Eigen's 697-frame test split. The split folder is, in order: the
 ``split_dir`` option, the environment variable ``WEATHERGEN_KITTI_SPLITS``, or
 ``<root>/splits``; it may hold the files directly or in an ``eigen_zhou`` subfolder. Any
-other split value is a path to a split file (the frames' split name is then its stem).
+other split value is a path to a split file (the frames' split name is then its stem); a
+relative path is looked up under the root first, then in the working directory.
 
 Depth (metres, z in the rectified camera of the image): ``depth="lidar"`` projects the
 velodyne scan and densifies it (far above the top beam); ``"stereo"`` uses semi-global
@@ -23,6 +24,7 @@ does not cover, and falls back to stereo alone when a frame has no velodyne scan
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import NamedTuple
 
@@ -30,7 +32,7 @@ import cv2
 import numpy as np
 
 from weathergen.camera import Camera
-from weathergen.datasets.base import DatasetError, Frame
+from weathergen.datasets.base import DatasetError, Frame, resolve_split_path
 from weathergen.depth.lidar import (
     densify,
     extrapolate_up,
@@ -90,13 +92,10 @@ def parse_split_file(path: str | os.PathLike) -> list[KittiItem]:
 
 
 def resolve_split(root: Path, split: str, split_dir: str | os.PathLike | None) -> Path:
-    """The split file for ``split`` ('train', 'test' or a path to a split file)."""
+    """The split file for ``split``: 'train', 'test' or a path to a split file (relative: under
+    the root first, then the working directory; see :func:`resolve_split_path`)."""
     if split not in SPLIT_FILES:
-        if not Path(split).is_file():
-            raise DatasetError(
-                str(split), "split file not found (split is 'train', 'test' or a split file path)"
-            )
-        return Path(split)
+        return resolve_split_path(split, root)
     base = split_dir or os.environ.get(SPLITS_ENV) or root / "splits"
     base = Path(base)
     name = SPLIT_FILES[split]
@@ -107,6 +106,72 @@ def resolve_split(root: Path, split: str, split_dir: str | os.PathLike | None) -
         str(base / "eigen_zhou" / name),
         f"split file for {split!r} not found; pass split_dir= or set {SPLITS_ENV}",
     )
+
+
+def projection_camera(p: np.ndarray, width: int, height: int) -> Camera:
+    """The pinhole camera (pixels) of a rectified 3 x 4 projection matrix at ``width x height``."""
+    return Camera(
+        fx=float(p[0, 0]),
+        fy=float(p[1, 1]),
+        cx=float(p[0, 2]),
+        cy=float(p[1, 2]),
+        width=int(width),
+        height=int(height),
+    )
+
+
+def pair_depth(
+    image: np.ndarray,
+    pair_path: Path,
+    cam: int,
+    projections: tuple[np.ndarray, np.ndarray],
+    size: tuple[int, int],
+) -> np.ndarray:
+    """Sparse stereo z-depth (metres, 0 = invalid) at ``size`` of ``image`` from camera ``cam``
+    (2 = left, 3 = right colour camera) against the other camera's rectified image at
+    ``pair_path``; ``projections`` = the two cameras' 3 x 4 matrices (P2, P3), whose x
+    translations give the baseline."""
+    pair = read_rgb(pair_path)
+    if pair.shape != image.shape:
+        raise DatasetError(
+            str(pair_path),
+            f"size {pair.shape[1]} x {pair.shape[0]} differs from its pair's "
+            f"({image.shape[1]} x {image.shape[0]})",
+        )
+    p2, p3 = projections
+    fx = float(p2[0, 0])
+    baseline = abs(p2[0, 3] - p3[0, 3]) / fx
+    left, right = (image, pair) if cam == 2 else (pair, image)
+    reference = "left" if cam == 2 else "right"
+    z = stereo_depth(left, right, fx, baseline_m=baseline, reference=reference)
+    return cv2.resize(z, size, interpolation=cv2.INTER_NEAREST)
+
+
+def combine_depth(
+    mode: str,
+    image: np.ndarray,
+    sparse: np.ndarray,
+    has_scan: bool,
+    stereo: Callable[[], np.ndarray],
+) -> np.ndarray:
+    """The dense z-depth (metres, +inf = sky) of depth ``mode`` for the output-size ``image``
+    from the sparse LiDAR map (metres, 0 = none) and ``stereo()`` (sparse stereo depth, called
+    only when the mode needs it).
+
+    The sky comes from the image (:func:`~weathergen.depth.sky.sky_mask`, never where a LiDAR
+    return or a valid disparity lies) and is the only far region; everything else gets a
+    finite depth (LiDAR completion, stereo, upward extrapolation).
+    """
+    z_stereo = stereo() if mode != "lidar" else None
+    measured = sparse if z_stereo is None else np.maximum(sparse, z_stereo)
+    sky = sky_mask(image, measured)
+    if z_stereo is None:
+        return densify(sparse, max_depth_m=MAX_DEPTH_M, sky=sky)
+    stereo_dense = densify_stereo(z_stereo, max_depth_m=MAX_DEPTH_M, sky=sky)
+    if mode == "lidar+stereo" and has_scan:
+        fused = fuse_depth(densify(sparse, max_depth_m=MAX_DEPTH_M), stereo_dense, MAX_DEPTH_M)
+        return extrapolate_up(fused, sky)
+    return stereo_dense
 
 
 class KittiDataset:
@@ -150,14 +215,7 @@ class KittiDataset:
     def camera(self, item: KittiItem, width: int, height: int) -> Camera:
         """The P_rect camera of ``item``'s side at the original ``width x height``."""
         p = self._calib_file(item.date, "calib_cam_to_cam.txt")[f"P_rect_0{item.cam}"]
-        return Camera(
-            fx=float(p[0, 0]),
-            fy=float(p[1, 1]),
-            cx=float(p[0, 2]),
-            cy=float(p[1, 2]),
-            width=int(width),
-            height=int(height),
-        )
+        return projection_camera(p, width, height)
 
     def lidar_depth(self, item: KittiItem, image_size: tuple[int, int]) -> np.ndarray:
         """Sparse LiDAR z-depth (metres, 0 = none) of ``item`` at the output size."""
@@ -170,49 +228,30 @@ class KittiDataset:
     def stereo_depth(self, item: KittiItem, image: np.ndarray) -> np.ndarray:
         """Sparse stereo z-depth (metres, 0 = invalid) of ``item`` at the output size."""
         other = 3 if item.cam == 2 else 2
-        pair = read_rgb(self.root / item.image(other))
-        if pair.shape != image.shape:
-            raise DatasetError(
-                str(self.root / item.image(other)),
-                f"size {pair.shape[1]} x {pair.shape[0]} differs from "
-                f"{item.image()} ({image.shape[1]} x {image.shape[0]})",
-            )
         cam_calib = self._calib_file(item.date, "calib_cam_to_cam.txt")
-        fx = float(cam_calib["P_rect_02"][0, 0])
-        baseline = abs(cam_calib["P_rect_02"][0, 3] - cam_calib["P_rect_03"][0, 3]) / fx
-        left, right = (image, pair) if item.cam == 2 else (pair, image)
-        reference = "left" if item.cam == 2 else "right"
-        z = stereo_depth(left, right, fx, baseline_m=baseline, reference=reference)
-        return cv2.resize(z, self.size, interpolation=cv2.INTER_NEAREST)
+        return pair_depth(
+            image,
+            self.root / item.image(other),
+            item.cam,
+            (cam_calib["P_rect_02"], cam_calib["P_rect_03"]),
+            self.size,
+        )
 
     def load(self, index: int) -> Frame:
-        """Read, resize and compute depth for item ``index``; DatasetError names a bad file.
-
-        The sky comes from the image (:func:`~weathergen.depth.sky.sky_mask`, never where a
-        LiDAR return or a valid disparity lies) and is the only far (+inf) region; everything
-        else gets a finite depth (LiDAR completion, stereo, upward extrapolation).
-        """
+        """Read, resize and compute depth for item ``index``; DatasetError names a bad file."""
         item = self.items[index]
         image = read_rgb(self.root / item.image())
         h0, w0 = image.shape[:2]
         camera = self.camera(item, w0, h0).resized(*self.size)
-        resized = resize_rgb(image, self.size)
         has_scan = (self.root / item.velodyne()).is_file()
         if self.depth == "lidar" or has_scan:
             sparse = self.lidar_depth(item, (w0, h0))
         else:
             sparse = np.zeros(self.size[::-1], dtype=np.float32)
-        stereo = self.stereo_depth(item, image) if self.depth != "lidar" else None
-        measured = sparse if stereo is None else np.maximum(sparse, stereo)
-        sky = sky_mask(resized, measured)
-        if stereo is None:
-            dense = densify(sparse, max_depth_m=MAX_DEPTH_M, sky=sky)
-        elif self.depth == "lidar+stereo" and has_scan:
-            stereo_dense = densify_stereo(stereo, max_depth_m=MAX_DEPTH_M, sky=sky)
-            dense = fuse_depth(densify(sparse, max_depth_m=MAX_DEPTH_M), stereo_dense, MAX_DEPTH_M)
-            dense = extrapolate_up(dense, sky)
-        else:
-            dense = densify_stereo(stereo, max_depth_m=MAX_DEPTH_M, sky=sky)
+        resized = resize_rgb(image, self.size)
+        dense = combine_depth(
+            self.depth, resized, sparse, has_scan, lambda: self.stereo_depth(item, image)
+        )
         return Frame(
             image=resized,
             depth=dense,
@@ -220,4 +259,5 @@ class KittiDataset:
             source=item.image(),
             split=self.split,
             depth_gt=sparse,
+            source_size=(w0, h0),
         )
