@@ -39,11 +39,13 @@ SKIPPED: dict[str, str] = {
     r"^make test$": "the whole suite (this test is part of it)",
     r"^make bench": "benchmarks: minutes to tens of minutes, run by hand (benchmarks/)",
     r"^(\S+=\S+ )*make reproduce-table[2-5]$": "the paper's tables: 20 min to hours; "
-    "tests/test_reproduce.py checks their planning and table writing, and table4 end to end "
-    "(also run here as `enhance reproduce table4`)",
+    "tests/test_reproduce.py checks their planning and table writing, and table4 end to end",
     r"--dataset (kitti|tusimple)": "needs the KITTI / TuSimple download; "
     "tests/test_datasets_real.py runs both readers on the ../shared/data samples, "
     "tests/test_kitti_object.py the object-benchmark reader on a layout built from them",
+    r"^enhance reproduce table4 ": "run as written, in-process, by tests/test_reproduce.py "
+    "(test_cli_table4_writes_markdown_json_csv); a fresh process spends ~20 s warming up the "
+    "meta-device kernels that `enhance cost --all` (run here) already exercises",
     r"examples/train_demo\.py": "30 training steps with bf16 autocast and an ONNX export "
     "(minutes on one core); the same path as the enhance commands run here",
 }
