@@ -126,11 +126,15 @@ def test_kitti_lidar_plus_stereo_fills_above_top_beam(tmp_path):
 
 @pytest.mark.integration
 @needs_kitti
-def test_kitti_lidar_mode_needs_velodyne(tmp_path):
+def test_kitti_lidar_mode_without_velodyne_uses_the_prior(tmp_path):
+    # drive B has image_02/03 and the calibration but no scans: the ground prior, with
+    # P_rect_02's intrinsics (tests/test_ground_prior.py checks it against LiDAR)
     ds = KittiDataset(KITTI, split_file(tmp_path, [f"{DRIVE_B} 0 l"]), size=(256, 128))
-    with pytest.raises(DatasetError, match="velodyne") as err:
-        ds.load(0)
-    assert err.value.path.endswith(f"{DRIVE_B}/velodyne_points/data/0000000000.bin")
+    f = ds.load(0)
+    assert f.extra["depth_source"] == "prior" and not f.depth_gt.any()
+    assert f.camera.fx == pytest.approx(721.5377 * 256 / 1242)
+    assert 0.4 < f.extra["horizon_v"] / 128 < 0.55
+    assert np.isfinite(f.depth[-20:]).all() and np.median(f.depth[-10:]) < 15.0
 
 
 @pytest.mark.integration
@@ -215,8 +219,8 @@ def test_tusimple_sample_frames():
         horizon = f.extra["horizon_v"]
         assert 0 < horizon < 256
         below = np.arange(256) > horizon
-        assert np.isfinite(f.depth[below]).all() and np.isinf(f.depth[~below]).all()
-        assert (np.diff(f.depth[below, 0]) <= 0).all() and f.depth[-1, 0] < 10.0
+        assert np.isfinite(f.depth[below]).all() and np.isinf(f.depth[:10]).all()
+        assert f.depth[-1, 256] < 10.0 and f.extra["depth_source"] == "prior"
         assert f.camera.fx == pytest.approx(1000.0 * 512 / 1280)
         assert f.camera.fy == pytest.approx(1000.0 * 256 / 720)
         assert 1.0 <= f.camera.height_m <= 3.0
@@ -247,8 +251,9 @@ def test_folder_of_real_images():
     f = ds.load(0)
     assert f.image.shape == (128, 256, 3) and f.extra["depth_source"] == "prior"
     assert f.camera.fx == pytest.approx(0.8 * 1280 * 256 / 1280)
-    horizon = 0.45 * 128
-    assert np.isinf(f.depth[: int(horizon) + 1]).all() and np.isfinite(f.depth[58:]).all()
+    assert f.extra["horizon_source"] == "image"  # tests/test_ground_prior.py: where it is
+    horizon = f.extra["horizon_v"]
+    assert np.isinf(f.depth[:10]).all() and np.isfinite(f.depth[int(horizon) + 1 :]).all()
 
 
 # Synthetic inputs (no sample data needed).
@@ -285,13 +290,13 @@ def test_folder_with_depth_maps(tmp_path):
     depth = np.full((60, 80), 10 * 256, np.uint16)
     depth[:20] = 0
     cv2.imwrite(str(tmp_path / "depth" / "seq" / "b.png"), depth)
-    ds = FolderDataset(tmp_path, size=(40, 30), focal_px=100.0)
+    ds = FolderDataset(tmp_path, size=(40, 30), fx=100.0)
     assert ds.sources() == ["a.PNG", "seq/b.jpg"]  # depth/ is not a frame
     a, b = ds.load(0), ds.load(1)
     assert a.extra["depth_source"] == "prior" and b.extra["depth_source"] == "file"
     assert b.depth.shape == (30, 40)
     assert np.isinf(b.depth[:10]).all() and np.allclose(b.depth[10:], 10.0)
-    assert a.camera.fx == pytest.approx(50.0)
+    assert a.camera.fx == pytest.approx(50.0) and a.camera.fy == pytest.approx(50.0)
     with pytest.raises(ValueError, match="only the split 'all'"):
         FolderDataset(tmp_path, split="train")
     (tmp_path / "empty").mkdir()

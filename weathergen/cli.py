@@ -22,6 +22,31 @@ from weathergen.shards import (
 )
 
 FRAME_SIZE = Size(minimum=16)  # the synthesised frames
+POSITIVE = click.FloatRange(min=0.0, min_open=True)
+FOLDER_CAMERA = ("fx", "fy", "cx", "cy", "calib", "camera_height", "horizon", "depth_dir")
+
+
+def _horizon(ctx: click.Context, param: click.Parameter, value: str | None) -> str | float | None:
+    """``auto`` or a fraction of the image height in (0, 1)."""
+    if value is None or value.strip().lower() == "auto":
+        return value
+    try:
+        fraction = float(value)
+    except ValueError:
+        raise click.BadParameter(f"'auto' or a fraction of the height, got {value!r}") from None
+    if not 0.0 < fraction < 1.0:
+        raise click.BadParameter(f"a fraction of the height in (0, 1), got {fraction}")
+    return fraction
+
+
+def folder_camera_options(given: dict) -> dict:
+    """FolderDataset options from the folder-camera CLI values (None = not given)."""
+    names = {"camera_height": "camera_height_m"}
+    opts = {names.get(k, k): v for k, v in given.items() if v is not None}
+    pinned = [f"--{k}" for k in ("fx", "fy", "cx", "cy") if k in opts]
+    if "calib" in opts and pinned:
+        raise click.UsageError(f"--calib gives the intrinsics; drop {', '.join(pinned)}")
+    return opts
 
 
 @click.group(cls=CLIGroup)
@@ -116,6 +141,52 @@ def main() -> None:
     help="KITTI depth source (default lidar)",
 )
 @click.option(
+    "--fx",
+    type=POSITIVE,
+    metavar="PX",
+    help="folder: focal length in x, pixels at the images' own size (default 0.8 x the width, "
+    "a 64 deg field of view, a typical dash camera; KITTI's is 0.58 x); --fy defaults to it",
+)
+@click.option("--fy", type=POSITIVE, metavar="PX", help="folder: focal length in y (default --fx)")
+@click.option(
+    "--cx",
+    type=click.FloatRange(min=0.0),
+    metavar="PX",
+    help="folder: principal point x (default the image centre)",
+)
+@click.option(
+    "--cy",
+    type=click.FloatRange(min=0.0),
+    metavar="PX",
+    help="folder: principal point y (default the image centre)",
+)
+@click.option(
+    "--calib",
+    type=click.Path(exists=True, dir_okay=False),
+    help="folder: intrinsics from a file instead of --fx/--fy/--cx/--cy: a KITTI "
+    'calib_cam_to_cam.txt (its P_rect_02 line), or K as JSON ({"K": 3x3}, or fx/fy/cx/cy '
+    "keys) or as 9 numbers of text",
+)
+@click.option(
+    "--camera-height",
+    type=POSITIVE,
+    metavar="M",
+    help="folder: camera height above the road in metres for the ground prior (default 1.65)",
+)
+@click.option(
+    "--horizon",
+    callback=_horizon,
+    metavar="FRACTION|auto",
+    help="folder: horizon row as a fraction of the height for the ground prior; auto (default) "
+    "= vanishing point of the image's lane-like lines, else the principal point's row",
+)
+@click.option(
+    "--depth-dir",
+    type=click.Path(exists=True, file_okay=False),
+    help="folder: 16-bit depth PNGs (metres x 256) mirroring the image paths (default "
+    "ROOT/depth); images without one get the obstacle-aware ground prior",
+)
+@click.option(
     "--demo-frames",
     type=click.IntRange(min=1),
     help="frames per demo split (default: the demo dataset's own count)",
@@ -141,6 +212,14 @@ def synth(
     compression,
     on_error,
     depth_mode,
+    fx,
+    fy,
+    cx,
+    cy,
+    calib,
+    camera_height,
+    horizon,
+    depth_dir,
     demo_frames,
     no_refine,
     quiet,
@@ -163,6 +242,15 @@ def synth(
         if dataset != "kitti":
             raise click.UsageError("--depth applies to --dataset kitti only")
         options["depth"] = depth_mode
+    camera = dict(
+        zip(FOLDER_CAMERA, (fx, fy, cx, cy, calib, camera_height, horizon, depth_dir), strict=True)
+    )
+    if dataset != "folder":
+        extra = [f"--{k.replace('_', '-')}" for k, v in camera.items() if v is not None]
+        if extra:
+            raise click.UsageError(f"{', '.join(extra)}: for --dataset folder only")
+    else:
+        options.update(folder_camera_options(camera))
     if demo_frames is not None:
         options["n_frames"] = demo_frames
     if splits == ("all",) or not splits:

@@ -4,10 +4,18 @@ Every ``*.png``, ``*.jpg`` and ``*.jpeg`` under the root (recursive, sorted by r
 is a frame. A depth map for ``a/b/img.jpg`` is ``<depth_dir>/a/b/img.png``: 16-bit PNG of
 metres * ``depth_scale`` (KITTI convention, 256), 0 = no depth, read as far (+inf), so the
 maps should be dense. ``depth_dir`` defaults to ``<root>/depth``, whose files are not frames.
-Frames without a depth map get the flat-road prior of :mod:`weathergen.depth.ground` with
-the horizon at 0.45 H and a camera 1.65 m above the road. The camera has its principal
-point at the image centre and the focal length ``focal_px`` (pixels at the image's own size;
-default 0.8 x its width, about a 64 degree horizontal field of view).
+Frames without a depth map get the obstacle-aware ground prior of
+:mod:`weathergen.depth.stixels` for a camera ``camera_height_m`` above a flat road (default
+1.65 m, KITTI's). ``horizon`` is the horizon row as a fraction of the height, or ``"auto"``:
+the vanishing point of the image's lane-like line segments, falling back to the principal
+point's row (the horizon of a level camera).
+
+Intrinsics, in pixels at each image's own size: ``fx``, ``fy``, ``cx``, ``cy`` (one focal
+length given stands for both), or ``calib``, a file read by
+:func:`weathergen.datasets.calib.read_intrinsics` (KITTI ``P_rect_02`` or a 3 x 3 K). Without
+them the principal point is the image centre and the focal length 0.8 x the width (a 64
+degree horizontal field of view, a typical dash camera; KITTI's is 0.58 x, TuSimple's about
+0.78 x). The camera is resized with the image.
 """
 
 from __future__ import annotations
@@ -20,12 +28,29 @@ import numpy as np
 
 from weathergen.camera import Camera
 from weathergen.datasets.base import DatasetError, Frame
-from weathergen.depth.ground import flat_road_depth
+from weathergen.datasets.calib import read_intrinsics
+from weathergen.depth.ground import DEFAULT_CAMERA_HEIGHT_M
+from weathergen.depth.stixels import image_prior
 from weathergen.imageio import read_depth_png, read_rgb, resize_rgb
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 DEFAULT_FOCAL_FRACTION = 0.8
-DEFAULT_HORIZON = 0.45
+INTRINSICS = ("fx", "fy", "cx", "cy")
+
+
+def check_horizon(horizon: float | str) -> float | None:
+    """``"auto"`` -> None, else the horizon as a fraction of the height in (0, 1)."""
+    if isinstance(horizon, str) and horizon.strip().lower() == "auto":
+        return None
+    try:
+        fraction = float(horizon)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"horizon must be 'auto' or a fraction of the height, got {horizon!r}"
+        ) from None
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"horizon must be a fraction of the height in (0, 1), got {fraction}")
+    return fraction
 
 
 class FolderDataset:
@@ -38,7 +63,13 @@ class FolderDataset:
         root: str | os.PathLike,
         split: str = "all",
         size: tuple[int, int] = (1024, 512),
-        focal_px: float | None = None,
+        fx: float | None = None,
+        fy: float | None = None,
+        cx: float | None = None,
+        cy: float | None = None,
+        calib: str | os.PathLike | None = None,
+        camera_height_m: float = DEFAULT_CAMERA_HEIGHT_M,
+        horizon: float | str = "auto",
         depth_dir: str | os.PathLike | None = None,
         depth_scale: float = 256.0,
     ):
@@ -55,7 +86,22 @@ class FolderDataset:
         self.depth_dir = Path(depth_dir) if depth_dir is not None else self.root / "depth"
         self.split = split
         self.size = (int(size[0]), int(size[1]))
-        self.focal_px = focal_px
+        values = dict(zip(INTRINSICS, (fx, fy, cx, cy), strict=True))
+        given = {k: float(v) for k, v in values.items() if v is not None}
+        if calib is not None and given:
+            raise ValueError(f"give calib or {', '.join(given)}, not both")
+        if calib is not None:
+            given = dict(zip(INTRINSICS, read_intrinsics(calib), strict=True))
+        for key in ("fx", "fy"):
+            if key in given and not given[key] > 0:
+                raise ValueError(
+                    f"{key} must be a positive focal length in pixels, got {given[key]}"
+                )
+        if not camera_height_m > 0:
+            raise ValueError(f"camera height must be positive (metres), got {camera_height_m}")
+        self.intrinsics = given
+        self.camera_height_m = float(camera_height_m)
+        self.horizon = check_horizon(horizon)
         self.depth_scale = float(depth_scale)
         root_abs, depth_abs = self.root.resolve(), self.depth_dir.resolve()
         rels = [
@@ -80,30 +126,43 @@ class FolderDataset:
         """Where the depth map of item ``index`` would be."""
         return self.depth_dir / Path(self.files[index]).with_suffix(".png")
 
+    def camera(self, width: int, height: int) -> Camera:
+        """The camera of an image of ``width x height`` pixels (before resizing)."""
+        k = self.intrinsics
+        fx = k.get("fx", k.get("fy", DEFAULT_FOCAL_FRACTION * width))
+        return Camera(
+            fx=fx,
+            fy=k.get("fy", fx),
+            cx=k.get("cx", (width - 1) / 2.0),
+            cy=k.get("cy", (height - 1) / 2.0),
+            width=int(width),
+            height=int(height),
+            height_m=self.camera_height_m,
+        )
+
     def load(self, index: int) -> Frame:
-        """Read and resize item ``index``; depth from its depth map or the flat-road prior."""
+        """Read and resize item ``index``; depth from its depth map or the ground prior."""
         rel = self.files[index]
         image = read_rgb(self.root / rel)
         h0, w0 = image.shape[:2]
-        w, h = self.size
-        focal = float(self.focal_px) if self.focal_px else DEFAULT_FOCAL_FRACTION * w0
-        camera = Camera(
-            fx=focal, fy=focal, cx=(w0 - 1) / 2.0, cy=(h0 - 1) / 2.0, width=w0, height=h0
-        ).resized(w, h)
+        camera = self.camera(w0, h0).resized(*self.size)
+        frame_image = resize_rgb(image, self.size)
+        extra: dict = {}
         depth_file = self.depth_path(index)
         if depth_file.is_file():
             depth = read_depth_png(depth_file, self.depth_scale)
             depth = cv2.resize(depth, self.size, interpolation=cv2.INTER_NEAREST)
             depth[~(depth > 0)] = np.inf
-            source = "file"
+            extra["depth_source"] = "file"
         else:
-            depth = flat_road_depth(camera, DEFAULT_HORIZON * h, camera.height_m)
-            source = "prior"
+            given = None if self.horizon is None else self.horizon * camera.height
+            depth, horizon_v, source = image_prior(frame_image, camera, self.camera_height_m, given)
+            extra.update(depth_source="prior", horizon_v=horizon_v, horizon_source=source)
         return Frame(
-            image=resize_rgb(image, self.size),
+            image=frame_image,
             depth=depth,
             camera=camera,
             source=rel,
             split=self.split,
-            extra={"depth_source": source},
+            extra=extra,
         )

@@ -17,6 +17,11 @@ Depth (metres, z in the rectified camera of the image): ``depth="lidar"`` projec
 velodyne scan and densifies it (far above the top beam); ``"stereo"`` uses semi-global
 matching against the other colour camera; ``"lidar+stereo"`` lets stereo fill what the LiDAR
 does not cover, and falls back to stereo alone when a frame has no velodyne scan.
+A frame without a velodyne scan in ``"lidar"`` mode (``image_02`` and the per-date
+calibration only) gets the obstacle-aware ground prior of :mod:`weathergen.depth.stixels`
+with its P_rect intrinsics, the KITTI camera height 1.65 m and the horizon from the image's
+vanishing point (else the principal point's row). ``Frame.extra["depth_source"]`` says which
+source made the depth (``lidar``, ``stereo``, ``lidar+stereo`` or ``prior``).
 ``Frame.depth_gt`` is the sparse LiDAR map at the output size (all 0 without a scan).
 """
 
@@ -40,12 +45,14 @@ from weathergen.depth.lidar import (
     read_calib_file,
 )
 from weathergen.depth.stereo import densify_stereo, stereo_depth
+from weathergen.depth.stixels import image_prior
 from weathergen.imageio import read_rgb, resize_rgb
 
 SPLITS_ENV = "WEATHERGEN_KITTI_SPLITS"
 SPLIT_FILES = {"train": "train_files.txt", "test": "val_files.txt"}
 DEPTH_MODES = ("lidar", "stereo", "lidar+stereo")
 MAX_DEPTH_M = 120.0
+CAMERA_HEIGHT_M = 1.65  # the KITTI recording platform's colour cameras above the road
 
 
 class KittiItem(NamedTuple):
@@ -191,23 +198,30 @@ class KittiDataset:
         h0, w0 = image.shape[:2]
         camera = self.camera(item, w0, h0).resized(*self.size)
         has_scan = (self.root / item.velodyne()).is_file()
-        if self.depth == "lidar" or has_scan:
+        frame_image = resize_rgb(image, self.size)
+        extra: dict = {"depth_source": self.depth}
+        if has_scan:
             sparse = self.lidar_depth(item, (w0, h0))
         else:
             sparse = np.zeros(self.size[::-1], dtype=np.float32)
-        if self.depth == "lidar":
+        if self.depth == "lidar" and has_scan:
             dense = densify(sparse, max_depth_m=MAX_DEPTH_M)
+        elif self.depth == "lidar":
+            dense, horizon_v, source = image_prior(frame_image, camera, CAMERA_HEIGHT_M)
+            extra.update(depth_source="prior", horizon_v=horizon_v, horizon_source=source)
         else:
             stereo = self.stereo_depth(item, image)
             if self.depth == "lidar+stereo" and has_scan:
                 dense = fuse_depth(densify(sparse, max_depth_m=MAX_DEPTH_M), stereo, MAX_DEPTH_M)
             else:
                 dense = stereo
+                extra["depth_source"] = "stereo"
         return Frame(
-            image=resize_rgb(image, self.size),
+            image=frame_image,
             depth=dense,
             camera=camera,
             source=item.image(),
             split=self.split,
             depth_gt=sparse,
+            extra=extra,
         )

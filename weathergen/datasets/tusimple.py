@@ -8,9 +8,11 @@ the ``*_with_classes.json`` variant, in the root or in ``labels/``; the parts pr
 used), ``test`` reads test_label.json (2,782 frames; test_tasks_0627.json lists the raw files
 without lanes). Any other split value is the path of a label file (split name: its stem).
 
-There is no calibration and no depth: the depth is the flat-road prior of
-:mod:`weathergen.depth.ground` with the horizon at the lanes' vanishing point and the camera
-height estimated from the lane spacing; the focal length defaults to 1000 px at 1280 x 720.
+There is no calibration and no depth: the depth is the obstacle-aware ground prior of
+:mod:`weathergen.depth.stixels` (vehicles take the depth of their ground contact) with the
+horizon at the lanes' vanishing point (without usable lanes: the vanishing point of the
+image's line segments, else 0.4 H) and the camera height estimated from the lane spacing;
+the focal length defaults to 1000 px at 1280 x 720.
 Lanes and rows are returned at the output size, padded to fixed shapes (6 lanes x 56 rows)
 with -2 so that frames stack.
 """
@@ -30,9 +32,10 @@ from weathergen.depth.ground import (
     TUSIMPLE_FOCAL_PX,
     TUSIMPLE_SIZE,
     estimate_camera_height,
-    flat_road_depth,
+    horizon_from_image,
     vanishing_point,
 )
+from weathergen.depth.stixels import obstacle_aware_depth
 from weathergen.imageio import read_rgb, resize_rgb
 
 TRAIN_PARTS = ("label_data_0313", "label_data_0531", "label_data_0601")
@@ -142,11 +145,13 @@ def scale_lanes(
     return out_lanes, out_rows
 
 
-def horizon_row(lanes: np.ndarray, h_samples: np.ndarray, height: int) -> float:
-    """Horizon row (pixels): the lanes' vanishing point clamped to 0.2-0.55 H, else 0.4 H."""
+def horizon_row(lanes: np.ndarray, h_samples: np.ndarray, image: np.ndarray) -> float:
+    """Horizon row (pixels) of ``image``: the lanes' vanishing point clamped to 0.2-0.55 H;
+    without one, the image's (:func:`~weathergen.depth.ground.horizon_from_image`), else 0.4 H."""
+    height = image.shape[0]
     vp = vanishing_point(lanes, h_samples)
     if vp is None:
-        return DEFAULT_HORIZON * height
+        return horizon_from_image(image, DEFAULT_HORIZON * height)[0]
     return float(np.clip(vp[1], HORIZON_BAND[0] * height, HORIZON_BAND[1] * height))
 
 
@@ -195,7 +200,7 @@ class TusimpleDataset:
         image = read_rgb(self.root / label.raw_file)
         h0, w0 = image.shape[:2]
         w, h = self.size
-        horizon0 = horizon_row(label.lanes, label.h_samples, h0)
+        horizon0 = horizon_row(label.lanes, label.h_samples, image)
         height_m = estimate_camera_height(label.lanes, label.h_samples, horizon0)
         focal = self.focal_px * w0 / TUSIMPLE_SIZE[0]
         camera = Camera(
@@ -209,13 +214,14 @@ class TusimpleDataset:
         ).resized(w, h)
         horizon = (horizon0 + 0.5) * h / h0 - 0.5
         lanes, rows = scale_lanes(label.lanes, label.h_samples, w / w0, h / h0)
+        frame_image = resize_rgb(image, self.size)
         return Frame(
-            image=resize_rgb(image, self.size),
-            depth=flat_road_depth(camera, horizon, height_m),
+            image=frame_image,
+            depth=obstacle_aware_depth(frame_image, camera, horizon, height_m),
             camera=camera,
             source=label.raw_file,
             split=self.split,
             lanes=lanes,
             h_samples=rows,
-            extra={"horizon_v": float(horizon)},
+            extra={"horizon_v": float(horizon), "depth_source": "prior"},
         )
