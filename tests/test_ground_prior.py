@@ -322,6 +322,11 @@ def test_folder_camera_options_are_checked(kitti_sized_images, tmp_path, options
     assert r.exit_code == 2 and message in r.output, r.output
 
 
+def test_principal_point_outside_the_image_names_the_file(kitti_sized_images, tmp_path):
+    r = synth_folder(kitti_sized_images, tmp_path / "out", "--cx", "1500")
+    assert r.exit_code == 1 and "0.png: principal point (1500, 187)" in r.output, r.output
+
+
 def test_camera_options_are_for_folder_only(tmp_path):
     r = CliRunner().invoke(main, ["synth", "--out", str(tmp_path), "--fx", "700"])
     assert r.exit_code == 2 and "--fx: for --dataset folder only" in r.output

@@ -6,8 +6,8 @@ command can use what an earlier one wrote: ``shards/``, ``runs/ours33/best.pt``,
 Only the sizes are made tiny, by the documented table ``SUBSTITUTIONS`` below. A command is
 either run or listed in ``SKIPPED`` with its reason; one that is neither (a new kind of command)
 fails the test, and so does a ``SKIPPED`` entry that no longer matches any README command.
-Folders a user brings (``my_images/``, ``camera/``) are made by ``INPUTS`` before the first
-command that names them.
+Folders and files a user brings (``my_images/``, ``camera/``, ``camera.json``) are made by
+``INPUTS`` before the first command that names them.
 """
 
 from __future__ import annotations
@@ -171,10 +171,12 @@ def _images(folder: Path, n: int, size: tuple[int, int]) -> None:
         cv2.imwrite(str(folder / f"frame{i:02d}.png"), img)
 
 
-# folder a README command reads but no README command makes -> how the test makes it
+# folder or file a README command reads but no README command makes -> how the test makes it
+KITTI_K = {"K": [[721.5377, 0, 609.5593], [0, 721.5377, 172.854], [0, 0, 1]]}
 INPUTS = {
-    "my_images/": lambda d: _images(d / "my_images", 3, (96, 48)),
+    "my_images/": lambda d: _images(d / "my_images", 3, (1242, 375)),  # KITTI's size
     "camera/": lambda d: _images(d / "camera", 2, (80, 48)),
+    "camera.json": lambda d: (d / "camera.json").write_text(json.dumps(KITTI_K)),
 }
 
 

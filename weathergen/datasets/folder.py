@@ -126,15 +126,23 @@ class FolderDataset:
         """Where the depth map of item ``index`` would be."""
         return self.depth_dir / Path(self.files[index]).with_suffix(".png")
 
-    def camera(self, width: int, height: int) -> Camera:
-        """The camera of an image of ``width x height`` pixels (before resizing)."""
+    def camera(self, width: int, height: int, source: str = "image") -> Camera:
+        """The camera of an image of ``width x height`` pixels (before resizing); a principal
+        point outside the image raises DatasetError naming ``source``."""
         k = self.intrinsics
         fx = k.get("fx", k.get("fy", DEFAULT_FOCAL_FRACTION * width))
+        cx, cy = k.get("cx", (width - 1) / 2.0), k.get("cy", (height - 1) / 2.0)
+        if not (0 <= cx < width and 0 <= cy < height):
+            raise DatasetError(
+                source,
+                f"principal point ({cx:g}, {cy:g}) lies outside the {width} x {height} image "
+                "(intrinsics are pixels at the image's own size)",
+            )
         return Camera(
             fx=fx,
             fy=k.get("fy", fx),
-            cx=k.get("cx", (width - 1) / 2.0),
-            cy=k.get("cy", (height - 1) / 2.0),
+            cx=cx,
+            cy=cy,
             width=int(width),
             height=int(height),
             height_m=self.camera_height_m,
@@ -145,7 +153,7 @@ class FolderDataset:
         rel = self.files[index]
         image = read_rgb(self.root / rel)
         h0, w0 = image.shape[:2]
-        camera = self.camera(w0, h0).resized(*self.size)
+        camera = self.camera(w0, h0, str(self.root / rel)).resized(*self.size)
         frame_image = resize_rgb(image, self.size)
         extra: dict = {}
         depth_file = self.depth_path(index)
