@@ -68,9 +68,9 @@ def road_scene(
     road = np.broadcast_to(shade, (h, w))[..., None] + rng.normal(0, 3, (h, w, 3))
     image[below] = road[below]
     paint = below & (np.abs(np.abs(x_m) - 1.8) < 0.08)
-    seam = below & (np.abs(z_road - 8.0) < 0.15)
+    seam = below & (np.abs(z_road - 8.0) < 0.25)
     image[paint] = 235.0
-    image[seam] = 70.0
+    image[seam] = 30.0
     if box_z_m is None:
         return np.clip(image, 0, 255).astype(np.uint8), cam, z_road.astype(np.float32), ~below
     bottom_v = cam.cy + cam.fy * cam.height_m / box_z_m
@@ -98,8 +98,18 @@ def test_box_takes_the_depth_of_its_ground_contact():
 
 def test_road_paint_and_seams_stay_road():
     image, cam, truth, box = road_scene()
-    z = stixels.obstacle_aware_depth(image, cam, cam.cy, cam.height_m)
     rows = np.arange(cam.height)[:, None]
+    non_road = stixels.non_road_mask(image, cam, cam.cy, cam.height_m)
+    obstacles = stixels.obstacle_mask(non_road, cam, cam.cy, cam.height_m)
+    near_box = cv2.dilate(box.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
+    below = (rows > cam.cy + 3) & ~near_box
+    seam = below & (image.max(axis=2) < 50)
+    # paint away from the seam (where the two cross, a small blob survives)
+    paint = below & (image.min(axis=2) > 200) & (np.abs(truth - 8.0) > 1.5)
+    assert paint.sum() > 200 and seam.sum() > 100
+    assert non_road[paint].mean() > 0.9 and non_road[seam].mean() > 0.9  # unlike asphalt...
+    assert obstacles[paint].mean() < 0.05 and obstacles[seam].mean() < 0.05  # ...but flat
+    z = stixels.obstacle_aware_depth(image, cam, cam.cy, cam.height_m)
     road = np.isfinite(truth) & ~box & (rows > cam.cy + 3)
     rel = np.abs(z[road] - truth[road]) / truth[road]
     assert np.mean(rel < 0.02) > 0.97, np.mean(rel < 0.02)
@@ -133,9 +143,12 @@ def test_tall_structure_is_capped_and_sky_mask_is_far():
     # far above 4 m, but where lane paint runs into the wall's foot (a nearer contact)
     assert np.isinf(z[high]).mean() > 0.8
     sky = np.zeros_like(wall)
-    sky[: int(cam.cy) - 10] = True  # say the top of the wall is sky: far, whatever it is
+    sky[50:54] = True  # a sky mask across the wall ~2.6-3 m up: far, and it ends the wall
     z = stixels.obstacle_aware_depth(image, cam, cam.cy, cam.height_m, sky=sky)
-    assert np.isinf(z[sky]).all() and np.median(z[low & ~sky]) == pytest.approx(20.0, rel=0.2)
+    assert np.isinf(z[sky]).all() and np.median(z[low & (rows > 54)]) == pytest.approx(
+        20.0, rel=0.2
+    )
+    assert np.isinf(z[wall & (rows < 50) & (height_m < 3.8)]).mean() > 0.8
 
 
 def test_horizon_from_the_image_of_a_pitched_camera():
