@@ -68,7 +68,7 @@ def road_scene(
     road = np.broadcast_to(shade, (h, w))[..., None] + rng.normal(0, 3, (h, w, 3))
     image[below] = road[below]
     paint = below & (np.abs(np.abs(x_m) - 1.8) < 0.08)
-    seam = below & (np.abs(z_road - 8.0) < 0.25)
+    seam = below & (np.abs(z_road - 8.0) < 0.15)
     image[paint] = 235.0
     image[seam] = 30.0
     if box_z_m is None:
