@@ -64,7 +64,7 @@ def road_scene(
     x_m = u * z_road / cam.fx  # lateral position on the road, metres
     image = np.empty((h, w, 3), np.float64)
     image[:] = (205.0, 215.0, 230.0)  # sky
-    shade = 100.0 + 25.0 * np.clip(z_road / 60.0, 0.0, 1.0)  # the road lightens far away
+    shade = 100.0 + 50.0 * np.clip(z_road / 60.0, 0.0, 1.0)  # the road lightens far away
     road = np.broadcast_to(shade, (h, w))[..., None] + rng.normal(0, 3, (h, w, 3))
     image[below] = road[below]
     paint = below & (np.abs(np.abs(x_m) - 1.8) < 0.08)
