@@ -83,8 +83,9 @@ def road_scene(
     return np.clip(image, 0, 255).astype(np.uint8), cam, depth, box
 
 
-def test_box_takes_the_depth_of_its_ground_contact():
-    image, cam, truth, box = road_scene()
+@pytest.mark.parametrize("size", [(256, 128), (1024, 512)])  # 1024: masks found at 512
+def test_box_takes_the_depth_of_its_ground_contact(size):
+    image, cam, truth, box = road_scene(size=size)
     z = stixels.obstacle_aware_depth(image, cam, cam.cy, cam.height_m)
     assert z.shape == truth.shape and z.dtype == np.float32
     assert np.median(z[box]) == pytest.approx(15.0, rel=0.2)
