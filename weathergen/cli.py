@@ -26,17 +26,16 @@ POSITIVE = click.FloatRange(min=0.0, min_open=True)
 FOLDER_CAMERA = ("fx", "fy", "cx", "cy", "calib", "camera_height", "horizon", "depth_dir")
 
 
-def _horizon(ctx: click.Context, param: click.Parameter, value: str | None) -> str | float | None:
-    """``auto`` or a fraction of the image height in (0, 1)."""
-    if value is None or value.strip().lower() == "auto":
-        return value
-    try:
-        fraction = float(value)
-    except ValueError:
-        raise click.BadParameter(f"'auto' or a fraction of the height, got {value!r}") from None
-    if not 0.0 < fraction < 1.0:
-        raise click.BadParameter(f"a fraction of the height in (0, 1), got {fraction}")
-    return fraction
+def _horizon(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
+    """``auto`` or a fraction of the image height in (0, 1) (checked as the dataset will)."""
+    from weathergen.datasets.folder import check_horizon
+
+    if value is not None:
+        try:
+            check_horizon(value)
+        except ValueError as err:
+            raise click.BadParameter(str(err)) from None
+    return value
 
 
 def folder_camera_options(given: dict) -> dict:
