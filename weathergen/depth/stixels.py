@@ -14,14 +14,17 @@ dropped, gaps up to ``gap_m`` tall are bridged.
 Every column is then read from the bottom up, as in the stixel world (Badino et al. 2009):
 road pixels below the horizon get the flat-road depth z = f_y h / (v - v_h); a non-road run
 whose lowest row (its ground contact) lies below the horizon is upright structure and takes,
-up to ``max_height_m`` above the ground, the constant depth of that contact row; everything
-else (above the horizon, above an obstacle's top, the optional sky mask) is far (``far_m``,
+up to ``max_height_m`` above the ground, the constant depth of that contact row. Above the
+horizon, pixels that look like the top band of the frame (sky, tree crowns:
+:func:`background_mask`) or that the optional ``sky`` mask marks end a run. Everything else
+(above the horizon and not part of a run from below, above a run's top) is far (``far_m``,
 +inf by default: treated as sky). Units: metres and pixels at the image's size.
 
 Limits: the road model is appearance only. Hard shadows, road paint patches and grey vehicles
 whose bodies match the asphalt (crowded, sunny KITTI scenes) are misread in places; the
 default ``max_height_m`` (4 m, a truck) also gives roadside scenery above a kerb or barrier
-the barrier's depth up to that height. A sky mask (``sky``) keeps the sky far.
+the barrier's depth up to that height, and a large vehicle that fills the top band of the
+frame is taken for background above the horizon. A sky mask (``sky``) keeps the sky far.
 """
 
 from __future__ import annotations
