@@ -5,16 +5,81 @@
 ``os.replace`` and the folder is fsynced, so a reader (or a run killed at any moment) sees either
 the old file or the complete new one.  On any exception the temporary file is removed and
 ``path`` is untouched.
+
+A write that fails for lack of room (a full disk, a quota, the file size limit of ``ulimit -f``)
+is re-raised as :class:`OutOfSpace` naming the file: ``<path>: no space left on device (...)``.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import os
+import re
+import resource
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
+
+
+class OutOfSpace(OSError):
+    """A write that failed for lack of room; ``str`` names the file and the reason."""
+
+
+# errno -> what ran out
+_SPACE = {
+    errno.ENOSPC: "the file system is full",
+    errno.EDQUOT: "the disk quota is used up",
+    errno.EFBIG: "the file reached the file size limit",
+}
+_HDF5_ERRNO = re.compile(r"errno = (\d+)")  # HDF5 reports a failed write(2) in its message only
+
+
+def _errno_of(exc: BaseException) -> int | None:
+    """The errno of the first space-related failure in ``exc``'s chain (HDF5 messages too)."""
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, OSError) and e.errno in _SPACE:
+            return e.errno
+        m = _HDF5_ERRNO.search(str(e))
+        if m and int(m.group(1)) in _SPACE:
+            return int(m.group(1))
+        e = e.__cause__ or e.__context__
+    return None
+
+
+def out_of_space(path: str | os.PathLike, exc: BaseException) -> OutOfSpace | None:
+    """:class:`OutOfSpace` naming ``path`` when ``exc`` is a write that found no room, else None."""
+    code = _errno_of(exc)
+    if code is None:
+        return None
+    detail = _SPACE[code]
+    if code == errno.EFBIG:
+        limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+        if limit != resource.RLIM_INFINITY:
+            detail += f" of {limit} bytes (ulimit -f)"
+    else:
+        with contextlib.suppress(OSError):
+            detail += f"; {shutil.disk_usage(Path(path).parent).free / 1e9:.2f} GB free there"
+    return OutOfSpace(code, f"no space left on device ({detail})", str(path))
+
+
+@contextlib.contextmanager
+def space_errors(path: str | os.PathLike) -> Iterator[None]:
+    """Re-raise a failed write inside the block as :class:`OutOfSpace` naming ``path``."""
+    try:
+        yield
+    except OutOfSpace:
+        raise
+    except Exception as e:
+        space = out_of_space(path, e)
+        if space is None:
+            raise
+        raise space from e
 
 
 def temp_path(path: str | os.PathLike) -> Path:
@@ -49,13 +114,14 @@ def atomic_open(
     path = Path(path)
     tmp = temp_path(path)
     try:
-        with open(tmp, "wb") as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        if keep_previous is not None and path.exists():
-            os.replace(path, keep_previous)
-        os.replace(tmp, path)
+        with space_errors(path):
+            with open(tmp, "wb") as f:
+                yield f
+                f.flush()
+                os.fsync(f.fileno())
+            if keep_previous is not None and path.exists():
+                os.replace(path, keep_previous)
+            os.replace(tmp, path)
     finally:
         with contextlib.suppress(OSError):
             tmp.unlink()

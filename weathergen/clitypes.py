@@ -18,6 +18,7 @@ Conventions (both CLIs):
 from __future__ import annotations
 
 import os
+import re
 from typing import Any
 
 import click
@@ -49,6 +50,24 @@ class RuntimeFailure(click.ClickException):
         click.echo(f"error: {self.format_message()}", file=file, err=file is None)
 
 
+# torch re-raises an exception of a DataLoader worker with the worker's traceback as its message
+_WORKER_WRAPPED = re.compile(r"Caught \w+ in (DataLoader worker process \d+)\.")
+_EXCEPTION_LINE = re.compile(r"[A-Za-z_][\w.]*: ")
+
+
+def _unwrap_worker(text: str) -> str:
+    """The original message of a DataLoader worker's exception, and which worker."""
+    m = _WORKER_WRAPPED.match(text)
+    if m is None:
+        return text
+    lines = text.splitlines()
+    last = max((i for i, ln in enumerate(lines) if _EXCEPTION_LINE.match(ln)), default=None)
+    if last is None:
+        return text
+    message = "\n".join([lines[last].split(": ", 1)[1], *lines[last + 1 :]])
+    return f"{message} (in {m.group(1)})"
+
+
 def describe(exc: BaseException) -> str:
     """A one-line message for ``exc`` that names the file or the problem."""
     if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
@@ -58,7 +77,7 @@ def describe(exc: BaseException) -> str:
     elif isinstance(exc, KeyError) and len(exc.args) == 1 and isinstance(exc.args[0], str):
         text = exc.args[0]  # str(KeyError) would quote it
     else:
-        text = str(exc)
+        text = _unwrap_worker(str(exc))
     text = " ".join(line.strip() for line in text.splitlines() if line.strip())
     if not text:
         text = "out of memory" if isinstance(exc, MemoryError) else type(exc).__name__

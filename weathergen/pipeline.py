@@ -3,7 +3,9 @@
 A run is split into shard tasks (consecutive frames of one split). Every frame's seed depends only
 on the run seed, the split and the frame's index, and every shard is written by one worker under
 a temporary name and renamed when complete, so the output is byte-identical whatever the number
-of workers, the order they finish in, or how often the run was interrupted and restarted.
+of workers, the order they finish in, or how often the run was interrupted and restarted. A rerun
+keeps a finished shard only while it is intact (the manifest's SHA-256, else its chunk checksums)
+and holds the output folder's lock (:mod:`weathergen.runlock`) for the whole run.
 
 Three ways to execute the tasks, same bytes from each: in this process (``workers=1``), a local
 multiprocessing pool (``workers=N``), or a Dask cluster (``scheduler="tcp://HOST:PORT"`` or
@@ -19,6 +21,7 @@ import json
 import multiprocessing as mp
 import os
 import time
+import warnings
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -30,12 +33,14 @@ import numpy as np
 from weathergen import __version__
 from weathergen.datasets import DatasetError, build, default_splits
 from weathergen.effects.compose import FrameRenderer
+from weathergen.runlock import FolderLock
 from weathergen.sampling import SamplingConfig, frame_seed, sample_variants, to_row
 from weathergen.shards import (
     MANIFEST,
     ShardError,
     ShardInfo,
     ShardWriter,
+    check_chunks,
     part_manifest_name,
     shard_info,
     write_manifest,
@@ -191,19 +196,40 @@ def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None)
             writer.add(frame, i, seed, images, rows)
             if progress is not None:
                 progress(1)
+        if writer is not None:
+            writer.close(skipped)
     except BaseException:
         if writer is not None:
             writer.abort()
         raise
     if writer is None:
         return {"task": task, "info": None, "skipped": skipped}
-    writer.close(skipped)
     info, _ = shard_info(out_dir / task.name)
     return {"task": task, "info": info, "skipped": skipped}
 
 
-def _existing(path: Path, cfg: SynthConfig) -> tuple[ShardInfo, list[dict]] | None:
-    """A finished shard from an earlier run of the same configuration, or None."""
+def _recorded_digests(out: Path, names: list[str], cfg: SynthConfig) -> dict[str, str]:
+    """file -> SHA-256 of the shards that the manifests ``names`` in ``out`` list for ``cfg``."""
+    digests: dict[str, str] = {}
+    for name in names:
+        try:
+            doc = json.loads((out / name).read_text())
+            if doc["config"] == json.loads(cfg.to_json()):
+                digests.update({e["file"]: e["sha256"] for e in doc["shards"]})
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # no manifest (an interrupted first run) or a damaged one
+    return digests
+
+
+def _existing(
+    path: Path, cfg: SynthConfig, digest: str | None
+) -> tuple[ShardInfo, list[dict]] | None:
+    """A finished, intact shard from an earlier run of the same configuration, or None.
+
+    Intact: its SHA-256 is ``digest`` (what the earlier run's manifest recorded) or, when no
+    manifest lists it, every chunk passes its checksum. A damaged shard is deleted (with a
+    warning) so the run writes it again.
+    """
     if not path.is_file():
         return None
     import h5py
@@ -219,7 +245,16 @@ def _existing(path: Path, cfg: SynthConfig) -> tuple[ShardInfo, list[dict]] | No
             f"{path}: written with a different configuration; use another --out folder or "
             "delete the old shards"
         )
-    return shard_info(path)
+    found = shard_info(path)
+    if digest is not None:
+        damage = [] if found[0].sha256 == digest else ["its SHA-256 differs from the manifest's"]
+    else:
+        damage = check_chunks(path)
+    if damage:
+        warnings.warn(f"{path}: {damage[0]}; synthesising it again", RuntimeWarning, stacklevel=2)
+        path.unlink()
+        return None
+    return found
 
 
 _COUNTER: Synchronized[int] | None = None  # the pool's frame counter, in each worker
@@ -329,72 +364,75 @@ def run(
     mine = select(tasks, num_shards, shard_index)
     partial = num_shards > 1
     manifest_name = part_manifest_name(shard_index, num_shards) if partial else MANIFEST
-    out.mkdir(parents=True, exist_ok=True)
-    _remove_temps(out, [t.name for t in mine] + [manifest_name])
-    outcome: dict[str, tuple[ShardInfo | None, list[dict]]] = {}
-    todo = []
-    for t in mine:
-        prev = _existing(out / t.name, cfg)
-        if prev is None:
-            todo.append(t)
-        else:
-            outcome[t.name] = prev
-    total = sum(t.stop - t.start for t in mine)
-    resumed = sum(t.stop - t.start for t in mine if t.name in outcome)
-    bar = tqdm(
-        total=total,
-        initial=resumed,
-        unit="frame",
-        disable=not progress,
-        desc=f"synth {cfg.dataset}" + (f" part {shard_index}/{num_shards}" if partial else ""),
-    )
-
-    def record(r: dict) -> None:
-        outcome[r["task"].name] = (r["info"], r["skipped"])
-        if on_shard is not None:
-            on_shard(r)
-
-    try:
-        _execute(todo, cfg, out, workers, scheduler, retries, bar, record)
-    finally:
-        bar.close()
-    # Everything in plan order, whatever order the shards finished in.
-    infos = [info for t in mine if (info := outcome[t.name][0]) is not None]
-    skipped = [s for t in mine for s in outcome[t.name][1]]
-    meta = {
-        "dataset": cfg.dataset,
-        "version": __version__,
-        "config": json.loads(cfg.to_json()),
-        "skipped": skipped,
-    }
-    if partial:
-        manifest = write_part_manifest(
-            out,
-            shard_index,
-            num_shards,
-            planned=[(t.name, t.split, t.start, t.stop) for t in tasks],
-            tasks=[t.name for t in mine],
-            shards=infos,
-            skipped_by_task={t.name: outcome[t.name][1] for t in mine if outcome[t.name][1]},
-            meta=meta,
+    with FolderLock(out, (shard_index, num_shards) if partial else None):
+        # Held to the end: temporary files left here are from runs that are gone, and no other run
+        # writes into the folder meanwhile.
+        _remove_temps(out, [t.name for t in mine] + [manifest_name])
+        digests = _recorded_digests(out, [manifest_name, MANIFEST] if partial else [MANIFEST], cfg)
+        outcome: dict[str, tuple[ShardInfo | None, list[dict]]] = {}
+        todo = []
+        for t in mine:
+            prev = _existing(out / t.name, cfg, digests.get(t.name))
+            if prev is None:
+                todo.append(t)
+            else:
+                outcome[t.name] = prev
+        total = sum(t.stop - t.start for t in mine)
+        resumed = sum(t.stop - t.start for t in mine if t.name in outcome)
+        bar = tqdm(
+            total=total,
+            initial=resumed,
+            unit="frame",
+            disable=not progress,
+            desc=f"synth {cfg.dataset}" + (f" part {shard_index}/{num_shards}" if partial else ""),
         )
-    else:
-        manifest = write_manifest(out, infos, meta)
-    # Workers that died mid-shard (a killed Dask worker, an OOM kill) leave temporary files; the
-    # manifest never lists them, and now that every shard of this run is final they can go.
-    _remove_temps(out, [t.name for t in mine])
-    seconds = time.perf_counter() - t0
-    made = total - resumed
-    return {
-        "shards": len(infos),
-        "clean": sum(i.n_clean for i in infos),
-        "degraded": sum(i.n_degraded for i in infos),
-        "skipped": len(skipped),
-        "resumed_frames": resumed,
-        "seconds": seconds,
-        "frames_per_s": made / seconds if seconds > 0 else 0.0,
-        "bytes": sum(i.bytes for i in infos),
-        "manifest": str(manifest),
-        "part": (shard_index, num_shards),
-        "planned_shards": len(tasks),
-    }
+
+        def record(r: dict) -> None:
+            outcome[r["task"].name] = (r["info"], r["skipped"])
+            if on_shard is not None:
+                on_shard(r)
+
+        try:
+            _execute(todo, cfg, out, workers, scheduler, retries, bar, record)
+        finally:
+            bar.close()
+        # Everything in plan order, whatever order the shards finished in.
+        infos = [info for t in mine if (info := outcome[t.name][0]) is not None]
+        skipped = [s for t in mine for s in outcome[t.name][1]]
+        meta = {
+            "dataset": cfg.dataset,
+            "version": __version__,
+            "config": json.loads(cfg.to_json()),
+            "skipped": skipped,
+        }
+        if partial:
+            manifest = write_part_manifest(
+                out,
+                shard_index,
+                num_shards,
+                planned=[(t.name, t.split, t.start, t.stop) for t in tasks],
+                tasks=[t.name for t in mine],
+                shards=infos,
+                skipped_by_task={t.name: outcome[t.name][1] for t in mine if outcome[t.name][1]},
+                meta=meta,
+            )
+        else:
+            manifest = write_manifest(out, infos, meta)
+        # Workers that died mid-shard (a killed Dask worker, an OOM kill) leave temporary files; the
+        # manifest never lists them, and now that every shard of this run is final they can go.
+        _remove_temps(out, [t.name for t in mine])
+        seconds = time.perf_counter() - t0
+        made = total - resumed
+        return {
+            "shards": len(infos),
+            "clean": sum(i.n_clean for i in infos),
+            "degraded": sum(i.n_degraded for i in infos),
+            "skipped": len(skipped),
+            "resumed_frames": resumed,
+            "seconds": seconds,
+            "frames_per_s": made / seconds if seconds > 0 else 0.0,
+            "bytes": sum(i.bytes for i in infos),
+            "manifest": str(manifest),
+            "part": (shard_index, num_shards),
+            "planned_shards": len(tasks),
+        }

@@ -16,6 +16,9 @@ One shard holds a run of consecutive frames of one split. Datasets (one image pe
     source       str     N_clean               path of the clean image within the dataset root
 
 Attributes: split, dataset, size (W, H), camera (JSON), config (JSON), version, skipped (JSON).
+Every dataset but ``source`` (variable-length strings, which HDF5 cannot filter) stores a
+Fletcher-32 checksum per chunk: the reader raises ShardError naming the shard and the image for a
+chunk that does not match, where the codec alone would decode damaged bytes to noise.
 A ``manifest.json`` beside the shards lists them with counts and SHA-256 checksums; it is written
 last, atomically. Nothing here imports torch: :func:`open_shards` is the reader ``enhance`` uses.
 
@@ -27,6 +30,7 @@ the shard files into one folder and writes the ``manifest.json`` a single run wo
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -39,7 +43,8 @@ import h5py
 import hdf5plugin
 import numpy as np
 
-from weathergen.atomicio import atomic_write_text, sha256_file, temp_path
+from weathergen.atomicio import atomic_write_text, sha256_file, space_errors, temp_path
+from weathergen.runlock import FolderLock
 from weathergen.sampling import PARAMS_DTYPE
 
 MANIFEST = "manifest.json"
@@ -49,6 +54,9 @@ FORMAT_VERSION = 1
 REQUIRED = ("clean", "degraded", "clean_index", "depth", "params", "source", "intrinsics")
 REQUIRED_ATTRS = ("split", "dataset", "size", "camera", "config", "version")
 COMPRESSIONS = ("zstd", "lz4", "gzip", "none")
+# A Fletcher-32 checksum per chunk, over the bytes as stored (after the codec): a damaged chunk
+# fails to read instead of decoding to garbage. Cost: benchmarks/bench_shards.py.
+CHECKSUM = {"fletcher32": True}
 
 
 class ShardError(RuntimeError):
@@ -90,16 +98,43 @@ class ShardWriter:
     ):
         self.path = Path(path)
         self.tmp = temp_path(self.path)
-        w, h = size
         self.f = h5py.File(self.tmp, "w", libver="earliest", track_order=False)
-        comp = compression_options(compression)
+        self._fd: int | None = self.f.id.get_vfd_handle()  # None once closed cleanly
+        try:
+            with space_errors(self.path):
+                self._create(size, attrs, lanes_shape, with_depth_gt, compression)
+        except BaseException:
+            self.abort()
+            raise
+        # One handle per dataset for the writer's whole life, each flushed right after its
+        # append: HDF5 allocates a chunk's file space when the chunk leaves the cache, so the
+        # layout (and the bytes) must not depend on when Python happens to drop a transient
+        # handle (a sampling profiler such as a Dask worker's holds frames, and their locals,
+        # for a while).
+        self._ds = {name: self.f[name] for name in self.f}
+        self.n_clean = 0
+        self.n_degraded = 0
+
+    def _create(
+        self,
+        size: tuple[int, int],
+        attrs: dict,
+        lanes_shape: tuple[int, int] | None,
+        with_depth_gt: bool,
+        compression: str,
+    ) -> None:
+        w, h = size
+        # every numeric dataset's chunks carry a checksum (CHECKSUM); ``source`` holds
+        # variable-length strings, which HDF5 filters cannot take
+        codec = compression_options(compression)
+        comp = {**codec, **CHECKSUM}
         img = dict(shape=(0, h, w, 3), maxshape=(None, h, w, 3), chunks=(1, h, w, 3), dtype="u1")
         plane = dict(shape=(0, h, w), maxshape=(None, h, w), chunks=(1, h, w), dtype="<f4")
         f = self.f
         f.create_dataset("clean", **img, **comp, track_times=False)
         f.create_dataset("degraded", **img, **comp, track_times=False)
         # Byte shuffle before the codec: dense float depth compresses 3.5x instead of 2.2x.
-        f.create_dataset("depth", **plane, **comp, shuffle=bool(comp), track_times=False)
+        f.create_dataset("depth", **plane, **comp, shuffle=bool(codec), track_times=False)
         if with_depth_gt:
             f.create_dataset("depth_gt", **plane, **comp, track_times=False)
         if lanes_shape is not None:
@@ -111,6 +146,7 @@ class ShardWriter:
                 dtype="<i4",
                 chunks=(64, n_l, n_r),
                 track_times=False,
+                **CHECKSUM,
             )
             f.create_dataset(
                 "h_samples",
@@ -119,12 +155,13 @@ class ShardWriter:
                 dtype="<i4",
                 chunks=(64, n_r),
                 track_times=False,
+                **CHECKSUM,
             )
         small = dict(maxshape=(None,), chunks=(256,), track_times=False)
-        f.create_dataset("clean_index", shape=(0,), dtype="<i8", **small)
-        f.create_dataset("params", shape=(0,), dtype=PARAMS_DTYPE, **small)
-        f.create_dataset("frame_index", shape=(0,), dtype="<i8", **small)
-        f.create_dataset("frame_seed", shape=(0,), dtype="<u8", **small)
+        f.create_dataset("clean_index", shape=(0,), dtype="<i8", **small, **CHECKSUM)
+        f.create_dataset("params", shape=(0,), dtype=PARAMS_DTYPE, **small, **CHECKSUM)
+        f.create_dataset("frame_index", shape=(0,), dtype="<i8", **small, **CHECKSUM)
+        f.create_dataset("frame_seed", shape=(0,), dtype="<u8", **small, **CHECKSUM)
         f.create_dataset("source", shape=(0,), dtype=h5py.string_dtype(), **small)
         f.create_dataset(
             "intrinsics",
@@ -133,26 +170,19 @@ class ShardWriter:
             dtype="<f8",
             chunks=(256, 4),
             track_times=False,
+            **CHECKSUM,
         )
         for k, v in attrs.items():
             f.attrs[k] = v
-        # One handle per dataset for the writer's whole life, each flushed right after its
-        # append: HDF5 allocates a chunk's file space when the chunk leaves the cache, so the
-        # layout (and the bytes) must not depend on when Python happens to drop a transient
-        # handle (a sampling profiler such as a Dask worker's holds frames, and their locals,
-        # for a while).
-        self._ds = {name: f[name] for name in f}
-        self.n_clean = 0
-        self.n_degraded = 0
 
-    @staticmethod
-    def _append(ds: h5py.Dataset, value) -> None:
+    def _append(self, ds: h5py.Dataset, value) -> None:
         n = ds.shape[0]
         value = np.asarray(value)
         count = value.shape[0]
-        ds.resize(n + count, axis=0)
-        ds[n : n + count] = value
-        ds.id.flush()
+        with space_errors(self.path):
+            ds.resize(n + count, axis=0)
+            ds[n : n + count] = value
+            ds.id.flush()
 
     def add_frame(
         self,
@@ -213,18 +243,31 @@ class ShardWriter:
 
     def close(self, skipped: list[dict] | None = None) -> None:
         """Finish the file and atomically move it to its final name."""
-        self.f.attrs["skipped"] = json.dumps(skipped or [])
-        self.f.close()
-        with open(self.tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(self.tmp, self.path)
+        with space_errors(self.path):
+            self.f.attrs["skipped"] = json.dumps(skipped or [])
+            self.f.close()
+            self._fd = None
+            with open(self.tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+            os.replace(self.tmp, self.path)
 
     def abort(self) -> None:
-        """Drop the temporary file."""
-        try:
-            self.f.close()
-        finally:
-            self.tmp.unlink(missing_ok=True)
+        """Drop the temporary file (after any failure, a failed write included).
+
+        HDF5 cannot close a file whose last write failed (a full disk): it retries the flush, and
+        a handle left open crashes the interpreter at exit. So the file's descriptor is first
+        pointed at ``/dev/null``, where the flush succeeds, and the file is closed and deleted.
+        """
+        if self._fd is not None:
+            null = os.open(os.devnull, os.O_RDWR)
+            try:
+                os.dup2(null, self._fd)
+            finally:
+                os.close(null)
+            self._fd = None
+            with contextlib.suppress(Exception):  # the error that brought us here goes on
+                self.f.close()
+        self.tmp.unlink(missing_ok=True)
 
 
 @dataclass(frozen=True)
@@ -366,18 +409,23 @@ def _transfer(src: Path, dst: Path, mode: str) -> None:
     """Put ``src`` at ``dst`` (copy, hard link falling back to copy, or move), atomically."""
     tmp = temp_path(dst)
     tmp.unlink(missing_ok=True)
-    if mode == "move":
-        shutil.move(src, tmp)
-    elif mode == "link":
-        try:
-            os.link(src, tmp)
-        except OSError:
-            shutil.copyfile(src, tmp)
-    elif mode == "copy":
-        shutil.copyfile(src, tmp)
-    else:
-        raise ValueError(f"unknown merge mode {mode!r}; choose copy, link or move")
-    os.replace(tmp, dst)
+    try:
+        with space_errors(dst):
+            if mode == "move":
+                shutil.move(src, tmp)
+            elif mode == "link":
+                try:
+                    os.link(src, tmp)
+                except OSError:
+                    shutil.copyfile(src, tmp)
+            elif mode == "copy":
+                shutil.copyfile(src, tmp)
+            else:
+                raise ValueError(f"unknown merge mode {mode!r}; choose copy, link or move")
+            os.replace(tmp, dst)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 MERGE_MODES = ("copy", "link", "move")
@@ -486,27 +534,28 @@ def merge(
             entries[name] = (e, src)
         skipped_by_task.update(doc.get("skipped_by_task", {}))
 
-    out.mkdir(parents=True, exist_ok=True)
-    for name in planned:
-        if name not in entries:
-            continue
-        e, src = entries[name]
-        dst = out / name
-        if dst.exists() and (
-            dst.resolve() == src.resolve()
-            or dst.stat().st_size == e["bytes"]
-            and sha256_file(dst) == e["sha256"]
-        ):
-            continue  # already in place (the same folder, or an earlier merge got this far)
-        _transfer(src, dst, mode)
-    shards = [ShardInfo(**entries[n][0]) for n in planned if n in entries]
-    meta = {
-        "dataset": first["dataset"],
-        "version": first["version"],
-        "config": first["config"],
-        "skipped": [s for n in planned for s in skipped_by_task.get(n, [])],
-    }
-    return write_manifest(out, shards, meta)
+    # checked, now written: locked, so no synth or other merge writes there meanwhile
+    with FolderLock(out):
+        for name in planned:
+            if name not in entries:
+                continue
+            e, src = entries[name]
+            dst = out / name
+            if dst.exists() and (
+                dst.resolve() == src.resolve()
+                or dst.stat().st_size == e["bytes"]
+                and sha256_file(dst) == e["sha256"]
+            ):
+                continue  # already in place (the same folder, or an earlier merge got this far)
+            _transfer(src, dst, mode)
+        shards = [ShardInfo(**entries[n][0]) for n in planned if n in entries]
+        meta = {
+            "dataset": first["dataset"],
+            "version": first["version"],
+            "config": first["config"],
+            "skipped": [s for n in planned for s in skipped_by_task.get(n, [])],
+        }
+        return write_manifest(out, shards, meta)
 
 
 def check_schema(path: Path) -> list[str]:
@@ -550,6 +599,35 @@ def check_schema(path: Path) -> list[str]:
         ci = f["clean_index"][:]
         if ci.size and (ci.min() < 0 or ci.max() >= n_c):
             problems.append(f"{path}: 'clean_index' points outside 'clean'")
+    return problems
+
+
+def describe_h5(e: BaseException) -> str:
+    """HDF5's message of a failed read without its error-stack detail."""
+    return str(e).split("\n")[0].strip()
+
+
+def check_chunks(path: str | os.PathLike) -> list[str]:
+    """Chunks of a shard file that fail their checksum or do not decode (empty list = fine).
+
+    Reads every chunk of every dataset: for shards that a manifest does not vouch for.
+    """
+    problems = []
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        return [f"{path}: not a readable HDF5 file ({describe_h5(e)})"]
+    with f:
+        for name, ds in f.items():
+            step = ds.chunks[0] if ds.chunks else max(ds.shape[0], 1)
+            for start in range(0, ds.shape[0], step):
+                try:
+                    ds[start : start + step]
+                except OSError as e:
+                    problems.append(
+                        f"{path}: '{name}' rows {start}..{min(start + step, ds.shape[0]) - 1} "
+                        f"are corrupt ({describe_h5(e)})"
+                    )
     return problems
 
 
@@ -631,6 +709,26 @@ class ShardSet:
         k = int(np.searchsorted(self._offsets, index, side="right") - 1)
         return k, int(index - self._offsets[k])
 
+    def _read(self, k: int, name: str, sel=slice(None), index: int | None = None):
+        """``dataset[sel]`` of shard ``k``; a chunk that fails its checksum or does not decode
+        is a ShardError naming the shard, the image (or row) and the sample."""
+        ds = self._file(k)[name]
+        try:
+            return ds[sel]
+        except OSError as e:
+            what = "image" if name in ("clean", "degraded") else "row"
+            where = f"{name} {what} {sel}" if isinstance(sel, int) else f"'{name}'"
+            sample = f" (sample {index})" if index is not None else ""
+            raise ShardError(
+                f"{self.files[k]}: {where}{sample} is corrupt: its chunk fails the checksum or "
+                f"does not decode ({describe_h5(e)}); rerun the synth that wrote it to redo the "
+                "shard"
+            ) from e
+
+    def _text(self, k: int, row: int, index: int | None = None) -> str:
+        src = self._read(k, "source", row, index)
+        return src.decode() if isinstance(src, bytes) else str(src)
+
     def attrs(self, k: int = 0) -> dict:
         """Attributes of shard ``k`` (JSON ones decoded)."""
         f = self._file(k)
@@ -648,20 +746,21 @@ class ShardSet:
         from weathergen.camera import Camera
 
         k, row = self.locate(index)
-        f = self._file(k)
-        fx, fy, cx, cy = (float(x) for x in f["intrinsics"][int(f["clean_index"][row])])
-        return replace(Camera(**json.loads(f.attrs["camera"])), fx=fx, fy=fy, cx=cx, cy=cy)
+        ci = int(self._read(k, "clean_index", row, index))
+        fx, fy, cx, cy = (float(x) for x in self._read(k, "intrinsics", ci, index))
+        camera = Camera(**json.loads(self._file(k).attrs["camera"]))
+        return replace(camera, fx=fx, fy=fy, cx=cx, cy=cy)
 
     def clean_id(self, index: int) -> int:
         """Number (0 .. n_clean - 1, over this view's shards) of the clean frame behind degraded
         sample ``index``."""
         k, row = self.locate(index)
-        return int(self._clean_offsets[k]) + int(self._file(k)["clean_index"][row])
+        return int(self._clean_offsets[k]) + int(self._read(k, "clean_index", row, index))
 
     def clean_ids(self) -> np.ndarray:
         """``clean_id`` of every degraded sample, in index order (int64, read in one pass)."""
         parts = [
-            self._clean_offsets[k] + self._file(k)["clean_index"][:].astype(np.int64)
+            self._clean_offsets[k] + self._read(k, "clean_index").astype(np.int64)
             for k in range(len(self.files))
         ]
         return np.concatenate(parts).astype(np.int64)
@@ -676,42 +775,37 @@ class ShardSet:
     def source(self, index: int) -> str:
         """The ``source`` string (dataset path / id) of sample ``index``, without its images."""
         k, row = self.locate(index)
-        f = self._file(k)
-        src = f["source"][int(f["clean_index"][row])]
-        return src.decode() if isinstance(src, bytes) else str(src)
+        return self._text(k, int(self._read(k, "clean_index", row, index)), index)
 
     def pair(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """(degraded, clean) uint8 RGB images of sample ``index``."""
         k, row = self.locate(index)
-        f = self._file(k)
-        return f["degraded"][row], f["clean"][int(f["clean_index"][row])]
+        ci = int(self._read(k, "clean_index", row, index))
+        return self._read(k, "degraded", row, index), self._read(k, "clean", ci, index)
 
     def sample(self, index: int) -> dict:
         """Everything about sample ``index``: images, depth, labels, parameters and source."""
         k, row = self.locate(index)
-        f = self._file(k)
-        ci = int(f["clean_index"][row])
+        ci = int(self._read(k, "clean_index", row, index))
         out = {
-            "degraded": f["degraded"][row],
-            "clean": f["clean"][ci],
-            "depth": f["depth"][ci],
-            "params": f["params"][row],
-            "source": f["source"][ci].decode()
-            if isinstance(f["source"][ci], bytes)
-            else str(f["source"][ci]),
-            "intrinsics": f["intrinsics"][ci],
+            "degraded": self._read(k, "degraded", row, index),
+            "clean": self._read(k, "clean", ci, index),
+            "depth": self._read(k, "depth", ci, index),
+            "params": self._read(k, "params", row, index),
+            "source": self._text(k, ci, index),
+            "intrinsics": self._read(k, "intrinsics", ci, index),
             "clean_id": int(self._clean_offsets[k] + ci),
         }
         for name in ("depth_gt", "lanes", "h_samples"):
-            if name in f:
-                out[name] = f[name][ci]
+            if name in self._file(k):
+                out[name] = self._read(k, name, ci, index)
         return out
 
     __getitem__ = sample
 
     def params(self) -> np.ndarray:
         """The parameter rows of every sample, concatenated."""
-        return np.concatenate([self._file(k)["params"][:] for k in range(len(self.files))])
+        return np.concatenate([self._read(k, "params") for k in range(len(self.files))])
 
     def __iter__(self) -> Iterator[dict]:
         for i in range(len(self)):

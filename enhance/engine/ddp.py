@@ -46,6 +46,11 @@ def env_world() -> int:
     return int(os.environ.get("WORLD_SIZE", "1") or 1)
 
 
+def env_rank() -> int:
+    """This process's global rank as the launcher's environment says (0 without a launcher)."""
+    return int(os.environ.get("RANK", "0") or 0)
+
+
 def setup_distributed(device_name: str) -> tuple[DistContext, torch.device]:
     """Join the process group the environment describes (``WORLD_SIZE`` > 1, or an already
     initialised group); (context, this rank's device).  gloo on CPU, nccl on CUDA."""

@@ -48,6 +48,7 @@ from enhance.engine.logging import PLOT_EVERY_S, Logger, NullLogger
 from enhance.engine.runtime import Runtime
 from enhance.models import pin_kwargs, stored_kwargs
 from weathergen.atomicio import atomic_write_text
+from weathergen.runlock import FolderLock
 
 OBJECTIVE_KEY = "objective"  # checkpoint entry: the Objective.kind that wrote it
 
@@ -133,6 +134,12 @@ class RunStart:
     cfg: TrainConfig
     checkpoint: dict | None = None
     resumed_from: Path | None = None
+    lock: FolderLock | None = None  # the run folder's, held by the main rank until fit ends
+
+    def release(self) -> None:
+        """Let another run have the folder (``fit`` does this when it ends)."""
+        if self.lock is not None:
+            self.lock.release()
 
 
 @dataclass
@@ -158,7 +165,23 @@ def prepare_run(cfg: TrainConfig, resume: bool = False, kind: str = "recovery") 
     (``enhance.models.pin_kwargs``) and refuses a folder that already holds a run; a resume
     loads the folder's good checkpoint (``load_resume_checkpoint``), checks it was written by
     the same ``kind`` of training, and takes its stored configuration with the fields of
-    ``RESUME_OVERRIDES`` from ``cfg``."""
+    ``RESUME_OVERRIDES`` from ``cfg``.
+
+    The main rank locks the run folder first (``weathergen.runlock``; FolderBusy naming the
+    holder when another run has it) and the returned :class:`RunStart` holds the lock until
+    :func:`fit` ends: two trainings into one folder refuse instead of mixing checkpoints."""
+    lock = FolderLock(cfg.out).acquire() if ddp.env_rank() == 0 else None
+    try:
+        start = _prepare_run(cfg, resume, kind)
+    except BaseException:
+        if lock is not None:
+            lock.release()
+        raise
+    start.lock = lock
+    return start
+
+
+def _prepare_run(cfg: TrainConfig, resume: bool, kind: str) -> RunStart:
     run_dir = Path(cfg.out)
     last = run_dir / "last.pt"
     if not resume:
@@ -229,11 +252,14 @@ def fit(
     one rank of a DDP run (see ``enhance.train``); the summary's ``rank`` says which.
     """
     start = cfg if isinstance(cfg, RunStart) else prepare_run(cfg, False, objective.kind)
-    ctx, device = ddp.setup_distributed(start.cfg.device)
     try:
-        return _fit(start, objective, data, collate_fn, validate, hooks, ctx, device)
+        ctx, device = ddp.setup_distributed(start.cfg.device)
+        try:
+            return _fit(start, objective, data, collate_fn, validate, hooks, ctx, device)
+        finally:
+            ddp.teardown(ctx)
     finally:
-        ddp.teardown(ctx)
+        start.release()
 
 
 def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, device) -> dict:
