@@ -1,14 +1,17 @@
 """Shard compression: write and read MB/s and ratio per lossless filter, side by side.
 
-The measurement behind the default (``zstd`` level 1). Uses real frames (KITTI sample) when
-present, else demo scenes; one image per chunk, as the writer stores them.
+The measurement behind the default (``zstd`` level 1), and the cost of the per-chunk Fletcher-32
+checksum every shard dataset carries (throughput with / without it: "write x", "read x" < 1
+means slower with it). Uses real frames (KITTI sample) when present, else demo scenes; one image
+per chunk, as the writer stores them.
 
-    python benchmarks/bench_shards.py [--images 24]
+    python benchmarks/bench_shards.py [--images 24] [--repeat 3]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -17,14 +20,15 @@ import h5py
 import numpy as np
 
 from weathergen.imageio import read_rgb, resize_rgb
-from weathergen.shards import COMPRESSIONS, compression_options
+from weathergen.shards import CHECKSUM, COMPRESSIONS, compression_options
 
 REPO = Path(__file__).resolve().parents[1]
 SIZE = (1024, 512)
 
 
 def images(n: int) -> np.ndarray:
-    folder = REPO.parent / "shared" / "data" / "kitti_raw" / "2011_09_26"
+    root = Path(os.environ.get("WEATHERGEN_TEST_DATA", REPO.parent / "shared" / "data"))
+    folder = root / "kitti_raw" / "2011_09_26"
     files = sorted(folder.glob("*/image_02/data/*.png"))[:n]
     if files:
         imgs = [resize_rgb(read_rgb(p), SIZE) for p in files]
@@ -36,39 +40,65 @@ def images(n: int) -> np.ndarray:
     return np.stack(imgs), ("KITTI sample" if files else "demo scenes")
 
 
+def _write_read(data: np.ndarray, path: Path, opts: dict) -> tuple[float, float]:
+    """Seconds to write ``data`` image by image with ``opts``, and to read it back."""
+    path.unlink(missing_ok=True)
+    t = time.perf_counter()
+    with h5py.File(path, "w") as f:
+        ds = f.create_dataset(
+            "x", shape=data.shape, dtype="u1", chunks=(1, *data.shape[1:]), **opts
+        )
+        for i in range(len(data)):
+            ds[i] = data[i]
+    w = time.perf_counter() - t
+    t = time.perf_counter()
+    with h5py.File(path, "r") as f:
+        for i in range(len(data)):
+            f["x"][i]
+    return w, time.perf_counter() - t
+
+
+def measure(data: np.ndarray, path: Path, variants: list[dict], repeat: int) -> list[tuple]:
+    """(compression ratio, best write s, best read s) per option set of ``variants``, run in
+    turns (A B A B ...) so that a busy machine slows them alike."""
+    best = [(np.inf, np.inf)] * len(variants)
+    ratio = [0.0] * len(variants)
+    for _ in range(repeat):
+        for k, opts in enumerate(variants):
+            w, r = _write_read(data, path, opts)
+            best[k] = (min(best[k][0], w), min(best[k][1], r))
+            ratio[k] = data.nbytes / path.stat().st_size
+    return [(ratio[k], *best[k]) for k in range(len(variants))]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--images", type=int, default=24)
+    ap.add_argument("--repeat", type=int, default=3, help="best of this many runs")
     args = ap.parse_args()
     data, source = images(args.images)
     raw_mb = data.nbytes / 1e6
     print(f"# Shard compression, {len(data)} RGB images {SIZE[0]}x{SIZE[1]} from {source}\n")
-    print("| filter | ratio | write MB/s | read MB/s | ms per image write |")
-    print("|---|---:|---:|---:|---:|")
+    print(
+        "Without and with the per-chunk Fletcher-32 checksum the writer adds (CHECKSUM); "
+        f"best of {args.repeat}, the two in turns.\n"
+    )
+    print(
+        "| filter | ratio | write MB/s | read MB/s | ms per image write "
+        "| write MB/s +fletcher32 | read MB/s +fletcher32 | write x | read x |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "x.h5"
         for name in COMPRESSIONS:
-            path = Path(tmp) / f"{name}.h5"
-            t = time.perf_counter()
-            with h5py.File(path, "w") as f:
-                ds = f.create_dataset(
-                    "x",
-                    shape=data.shape,
-                    dtype="u1",
-                    chunks=(1, *data.shape[1:]),
-                    **compression_options(name),
-                )
-                for i in range(len(data)):
-                    ds[i] = data[i]
-            w = time.perf_counter() - t
-            t = time.perf_counter()
-            with h5py.File(path, "r") as f:
-                for i in range(len(data)):
-                    f["x"][i]
-            r = time.perf_counter() - t
-            ratio = data.nbytes / path.stat().st_size
+            codec = compression_options(name)
+            (ratio, w, r), (_, wc, rc) = measure(
+                data, path, [codec, {**codec, **CHECKSUM}], args.repeat
+            )
             print(
                 f"| {name} | {ratio:.2f} | {raw_mb / w:.0f} | {raw_mb / r:.0f} | "
-                f"{1e3 * w / len(data):.1f} |"
+                f"{1e3 * w / len(data):.1f} | {raw_mb / wc:.0f} | {raw_mb / rc:.0f} | "
+                f"{w / wc:.2f} | {r / rc:.2f} |"
             )
 
 

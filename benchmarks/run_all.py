@@ -4,7 +4,7 @@ Each benchmark runs as its own process (its stdout, Markdown, goes into RESULTS.
 stderr shows progress here), in this order:
 
     synth   bench_synth.py   ms/image per effect and end to end, albumentations beside it
-    shards  bench_shards.py  HDF5 write / read MB/s and ratio per compression filter
+    shards  bench_shards.py  HDF5 write / read MB/s and ratio per filter, Fletcher-32 cost
     memory  bench_memory.py  RSS over a long synthesis run and its slope
     train   bench_train.py   training samples/s, inference latency and memory per model
     ddp     bench_ddp.py     training samples/s, 1 process vs DDP 2 processes
