@@ -255,3 +255,24 @@ def test_out_of_space_survives_pickling_to_the_client(tmp_path):
     back = pickle.loads(pickle.dumps(e))
     assert type(back) is OutOfSpace and str(back) == str(e) and back.filename == e.filename
     assert out_of_space(tmp_path, OSError(errno.EACCES, "Permission denied")) is None
+
+
+def test_a_log_row_that_does_not_fit_names_the_log(tmp_path):
+    import csv
+    import errno
+
+    from enhance.engine.logging import Logger
+    from weathergen.atomicio import OutOfSpace
+    from weathergen.clitypes import describe
+
+    class Full:
+        def write(self, text):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    log = Logger(tmp_path, None)
+    log._writer = csv.writer(Full())
+    with pytest.raises(OutOfSpace) as e:
+        log.step({c: 0 for c in Logger.COLUMNS})
+    log.close()
+    expected = f"{tmp_path / 'log.csv'}: no space left on device (the file system is full; "
+    assert describe(e.value).startswith(expected)

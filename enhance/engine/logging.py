@@ -9,7 +9,7 @@ import json
 import warnings
 from pathlib import Path
 
-from weathergen.atomicio import atomic_open, atomic_write_text
+from weathergen.atomicio import atomic_open, atomic_write_text, space_errors
 
 PLOT_EVERY_S = 30.0  # log.json and the curve at most this often (and at the stop)
 
@@ -70,8 +70,9 @@ class Logger:
 
     def step(self, row: dict) -> None:
         self.steps.append(row)
-        self._writer.writerow([row[c] for c in self.COLUMNS])
-        self._csv.flush()
+        with space_errors(self.csv_path):
+            self._writer.writerow([row[c] for c in self.COLUMNS])
+            self._csv.flush()
 
     def epoch(self, row: dict) -> None:
         self.epochs.append(row)
