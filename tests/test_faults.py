@@ -251,7 +251,7 @@ def test_out_of_space_survives_pickling_to_the_client(tmp_path):
     from weathergen.atomicio import OutOfSpace, out_of_space
 
     e = out_of_space(tmp_path / "x.h5", OSError(errno.ENOSPC, "No space left on device"))
-    assert isinstance(e, OutOfSpace) and "GB free there" in str(e)
+    assert isinstance(e, OutOfSpace) and "B free there" in str(e)
     back = pickle.loads(pickle.dumps(e))
     assert type(back) is OutOfSpace and str(back) == str(e) and back.filename == e.filename
     assert out_of_space(tmp_path, OSError(errno.EACCES, "Permission denied")) is None

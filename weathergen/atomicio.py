@@ -52,6 +52,10 @@ def _errno_of(exc: BaseException) -> int | None:
     return None
 
 
+def _size(n: int) -> str:
+    return f"{n / 1e9:.1f} GB" if n >= 1e9 else f"{n / 1e6:.1f} MB"
+
+
 def out_of_space(path: str | os.PathLike, exc: BaseException) -> OutOfSpace | None:
     """:class:`OutOfSpace` naming ``path`` when ``exc`` is a write that found no room, else None."""
     code = _errno_of(exc)
@@ -64,7 +68,8 @@ def out_of_space(path: str | os.PathLike, exc: BaseException) -> OutOfSpace | No
             detail += f" of {limit} bytes (ulimit -f)"
     else:
         with contextlib.suppress(OSError):
-            detail += f"; {shutil.disk_usage(Path(path).parent).free / 1e9:.2f} GB free there"
+            free = shutil.disk_usage(Path(path).parent).free
+            detail += f"; {_size(free)} free there"
     return OutOfSpace(code, f"no space left on device ({detail})", str(path))
 
 
