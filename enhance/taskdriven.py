@@ -387,73 +387,78 @@ def train_task_driven(cfg, opts: TaskOptions | None, resume: bool = False) -> di
     from enhance.tasks.base import TaskShardDataset, load_task
 
     start = prepare_run(cfg, resume, TaskDrivenObjective.kind)
-    cfg = start.cfg
-    if start.checkpoint is not None:
-        opts = TaskOptions.from_json(start.checkpoint[TASK_CONFIG_KEY])
-    if opts is None:
-        raise ValueError("task-driven training needs TaskOptions (--task, --task-checkpoint)")
-    if cfg.crop:
-        raise ValueError(
-            "task-driven training uses full frames (--crop 0): the task labels (lanes at the "
-            "h_samples rows, boxes, depth) are defined on the whole frame"
+    with start:  # the run folder's lock, released however this ends
+        cfg = start.cfg
+        if start.checkpoint is not None:
+            opts = TaskOptions.from_json(start.checkpoint[TASK_CONFIG_KEY])
+        if opts is None:
+            raise ValueError("task-driven training needs TaskOptions (--task, --task-checkpoint)")
+        if cfg.crop:
+            raise ValueError(
+                "task-driven training uses full frames (--crop 0): the task labels (lanes at the "
+                "h_samples rows, boxes, depth) are defined on the whole frame"
+            )
+        task = load_task(opts.task_checkpoint, opts.task, **opts.task_kwargs)
+        ctx = task_context(opts)
+        torch.manual_seed(cfg.seed)
+        model = build(cfg.model, **cfg.model_kwargs)
+        if opts.init and start.checkpoint is None:
+            name, _, sd, _ = read_enhancer(opts.init)
+            if name != cfg.model:
+                raise ValueError(f"--init {opts.init} holds a {name!r} model, not {cfg.model!r}")
+            model.load_state_dict(sd)
+        loss_name = resolve_loss(cfg.loss, cfg.model)
+        objective = TaskDrivenObjective(
+            model,
+            task,
+            alpha=opts.alpha,
+            beta=opts.beta,
+            use_fie=opts.use_fie,
+            recovery_loss=get_loss(loss_name),
         )
-    task = load_task(opts.task_checkpoint, opts.task, **opts.task_kwargs)
-    ctx = task_context(opts)
-    torch.manual_seed(cfg.seed)
-    model = build(cfg.model, **cfg.model_kwargs)
-    if opts.init and start.checkpoint is None:
-        name, _, sd, _ = read_enhancer(opts.init)
-        if name != cfg.model:
-            raise ValueError(f"--init {opts.init} holds a {name!r} model, not {cfg.model!r}")
-        model.load_state_dict(sd)
-    loss_name = resolve_loss(cfg.loss, cfg.model)
-    objective = TaskDrivenObjective(
-        model,
-        task,
-        alpha=opts.alpha,
-        beta=opts.beta,
-        use_fie=opts.use_fie,
-        recovery_loss=get_loss(loss_name),
-    )
-    objective.task_config = opts.to_json()
-    objective.loss_name = f"{loss_name} + {objective.alpha:g} L_HT({opts.task})" + (
-        f" + {objective.beta:g} L_FI" if objective.fie is not None else ", no FIE"
-    )
-    data = TaskShardDataset(cfg.shards, task, cfg.train_split, flip=cfg.flip, seed=cfg.seed, **ctx)
-    validate = None
-    if cfg.val_samples > 0:
-        val = TaskShardDataset(cfg.shards, task, cfg.val_split, limit=cfg.val_samples, **ctx)
-        metric = task.main_metric
-        psnr = psnr_validation(cfg)
+        objective.task_config = opts.to_json()
+        objective.loss_name = f"{loss_name} + {objective.alpha:g} L_HT({opts.task})" + (
+            f" + {objective.beta:g} L_FI" if objective.fie is not None else ", no FIE"
+        )
+        data = TaskShardDataset(
+            cfg.shards, task, cfg.train_split, flip=cfg.flip, seed=cfg.seed, **ctx
+        )
+        validate = None
+        if cfg.val_samples > 0:
+            val = TaskShardDataset(cfg.shards, task, cfg.val_split, limit=cfg.val_samples, **ctx)
+            metric = task.main_metric
+            psnr = psnr_validation(cfg)
 
-        def run_validation(net: nn.Module, rt: Runtime) -> dict:
-            res = evaluate_task(task, val, enhancer=net, device=rt.device)
-            row = {f"val_{k}": v for k, v in res.items() if k != "seconds"}
-            row.update(psnr.fn(net, rt))
-            return row
+            def run_validation(net: nn.Module, rt: Runtime) -> dict:
+                res = evaluate_task(task, val, enhancer=net, device=rt.device)
+                row = {f"val_{k}": v for k, v in res.items() if k != "seconds"}
+                row.update(psnr.fn(net, rt))
+                return row
 
-        higher = bool(task.metric_directions.get(metric, False))
-        validate = Validation(run_validation, f"val_{metric}", higher_better=higher)
-    task_doc = json.loads(opts.to_json())
-    task_doc.update(
-        resolved_alpha=objective.alpha,
-        task_feature_channels=task.feature_channels,
-        task_parameters=sum(p.numel() for p in task.network.parameters()),
-        fie_parameters=(sum(p.numel() for p in objective.fie.parameters()) if objective.fie else 0),
-        main_metric=task.main_metric,
-    )
-    objective.info = {
-        "config": {"task": task_doc},
-        "title": f"{cfg.model} + {opts.task} task on {Path(cfg.shards).name}",
-        "desc": f"train {cfg.model} + {opts.task}",
-        "summary": {
-            "task": opts.task,
-            "alpha": objective.alpha,
-            "beta": objective.beta,
-            "use_fie": objective.fie is not None,
-        },
-    }
-    return fit(start, objective, data, collate_fn=collate, validate=validate)
+            higher = bool(task.metric_directions.get(metric, False))
+            validate = Validation(run_validation, f"val_{metric}", higher_better=higher)
+        task_doc = json.loads(opts.to_json())
+        task_doc.update(
+            resolved_alpha=objective.alpha,
+            task_feature_channels=task.feature_channels,
+            task_parameters=sum(p.numel() for p in task.network.parameters()),
+            fie_parameters=(
+                sum(p.numel() for p in objective.fie.parameters()) if objective.fie else 0
+            ),
+            main_metric=task.main_metric,
+        )
+        objective.info = {
+            "config": {"task": task_doc},
+            "title": f"{cfg.model} + {opts.task} task on {Path(cfg.shards).name}",
+            "desc": f"train {cfg.model} + {opts.task}",
+            "summary": {
+                "task": opts.task,
+                "alpha": objective.alpha,
+                "beta": objective.beta,
+                "use_fie": objective.fie is not None,
+            },
+        }
+        return fit(start, objective, data, collate_fn=collate, validate=validate)
 
 
 def launch_task_driven(

@@ -137,17 +137,18 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict:
     from enhance.data import PairDataset
 
     start: RunStart = prepare_run(cfg, resume, RecoveryObjective.kind)
-    cfg = start.cfg
-    crop = cfg.crop or None
-    if cfg.model == "deraindrop" and crop is not None and crop % 4:
-        raise ValueError("deraindrop needs --crop to be a multiple of 4")
-    torch.manual_seed(cfg.seed)
-    objective = RecoveryObjective(
-        build(cfg.model, **cfg.model_kwargs), resolve_loss(cfg.loss, cfg.model)
-    )
-    data = PairDataset(cfg.shards, cfg.train_split, crop=crop, flip=cfg.flip, seed=cfg.seed)
-    validate = psnr_validation(cfg) if cfg.val_samples > 0 else None
-    return fit(start, objective, data, validate=validate)
+    with start:  # the run folder's lock, released however this ends
+        cfg = start.cfg
+        crop = cfg.crop or None
+        if cfg.model == "deraindrop" and crop is not None and crop % 4:
+            raise ValueError("deraindrop needs --crop to be a multiple of 4")
+        torch.manual_seed(cfg.seed)
+        objective = RecoveryObjective(
+            build(cfg.model, **cfg.model_kwargs), resolve_loss(cfg.loss, cfg.model)
+        )
+        data = PairDataset(cfg.shards, cfg.train_split, crop=crop, flip=cfg.flip, seed=cfg.seed)
+        validate = psnr_validation(cfg) if cfg.val_samples > 0 else None
+        return fit(start, objective, data, validate=validate)
 
 
 def launch(

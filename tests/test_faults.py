@@ -205,6 +205,18 @@ def test_two_trainings_into_one_folder_refuse(shards, tmp_path):
     prepare_run(tiny_config(shards, tmp_path)).release()
 
 
+def test_a_training_that_fails_before_its_first_step_frees_the_folder(shards, tmp_path):
+    from enhance.engine.loop import prepare_run
+    from enhance.train import train
+    from tests.conftest import tiny_config
+
+    bad = tiny_config(shards, tmp_path, model="deraindrop", model_kwargs={}, crop=30)
+    with pytest.raises(ValueError, match="multiple of 4") as failed:
+        train(bad)  # ``failed`` keeps the frames alive, and with them the RunStart
+    prepare_run(tiny_config(shards, tmp_path)).release()
+    assert failed.value
+
+
 # -- 3. out of space ----------------------------------------------------------------------------
 
 

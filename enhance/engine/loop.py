@@ -141,6 +141,12 @@ class RunStart:
         if self.lock is not None:
             self.lock.release()
 
+    def __enter__(self) -> RunStart:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()  # also when the caller fails before it reaches fit
+
 
 @dataclass
 class RunState:
