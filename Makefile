@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 SCALE ?= smoke
 
-.PHONY: venv demo test test-fast lint bench bench-synth bench-shards bench-memory bench-io bench-dask bench-ddp clean
+.PHONY: venv demo test test-fast mutate lint bench bench-synth bench-shards bench-memory bench-io bench-dask bench-ddp clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -33,6 +33,12 @@ test: $(STAMP)
 
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m "not slow"
+
+## Mutation check (benchmarks/mutate.py): 22 deliberate bugs, each run against the tests that
+## should catch it in a scratch copy of the tree; prints a killed/survived table (~15 min, one
+## process).  MUTATE_ARGS="--only drops,onnx" for a subset, "--list" to see them.
+mutate: $(STAMP)
+	$(BIN)/python benchmarks/mutate.py $(MUTATE_ARGS)
 
 ## Style and types (run by .ci/run after the tests): ruff on the whole tree, mypy on weathergen.
 lint: $(STAMP)

@@ -72,6 +72,95 @@ def test_sampler_slices_the_single_process_batches():
         EpochSampler(3, 7, 3, 4, rank=0, world=world)
 
 
+def _global_bn_rank(rank: int, port: int, parts: list, conn) -> None:
+    """One of two gloo ranks: GlobalBatchNorm (via convert_sync_batchnorm) in training mode on
+    this rank's slice; sends back the output, the input / weight / bias gradients and the
+    running statistics."""
+    import torch.distributed as dist
+
+    from enhance.engine.ddp import DistContext, GlobalBatchNorm, convert_sync_batchnorm
+
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=2)
+    try:
+        x, dy, weight, bias = (t.clone() for t in parts[rank])
+        bn = torch.nn.BatchNorm2d(x.shape[1], momentum=0.3)
+        with torch.no_grad():
+            bn.weight.copy_(weight)
+            bn.bias.copy_(bias)
+        ctx = DistContext(rank=rank, world=2, bn_group=dist.new_group([0, 1]))
+        bn = convert_sync_batchnorm(bn, ctx, torch.device("cpu")).train()
+        assert isinstance(bn, GlobalBatchNorm)
+        x.requires_grad_(True)
+        y = bn(x)
+        y.backward(dy)
+        out = [y, x.grad, bn.weight.grad, bn.bias.grad, bn.running_mean, bn.running_var]
+        conn.send([t.detach().numpy().copy() for t in out])  # numpy: no shared-memory handles
+    finally:
+        dist.destroy_process_group()
+        conn.close()
+
+
+def test_global_batchnorm_equals_batchnorm_over_the_whole_batch():
+    """GlobalBatchNorm on two gloo ranks holding 3 and 5 samples of a batch of 8 against one
+    nn.BatchNorm2d holding all 8: outputs, input gradients, running statistics and the ranks'
+    summed weight / bias gradients agree with float64 to 1e-6 of their scale (float32 rounding,
+    measured <= 1.1e-7; the statistics are summed in float64).  Per-rank statistics, a missing
+    all-reduce or a backward without the global-mean terms are off by ~1e-1."""
+    import multiprocessing as mp
+
+    from enhance.engine import free_port
+
+    g = torch.Generator().manual_seed(0)
+    c = 4
+    x = torch.randn(8, c, 5, 6, generator=g) * torch.tensor([0.5, 1.0, 2.0, 4.0]).view(1, c, 1, 1)
+    x += torch.tensor([-1.0, 0.0, 2.0, 5.0]).view(1, c, 1, 1)
+    dy = torch.randn(8, c, 5, 6, generator=g)
+    weight, bias = torch.rand(c, generator=g) + 0.5, torch.randn(c, generator=g)
+    ref = torch.nn.BatchNorm2d(c, momentum=0.3).double().train()  # the float64 truth
+    with torch.no_grad():
+        ref.weight.copy_(weight)
+        ref.bias.copy_(bias)
+    xr = x.double().requires_grad_(True)
+    y = ref(xr)
+    y.backward(dy.double())
+    split = [slice(0, 3), slice(3, 8)]
+    parts = [(x[s], dy[s], weight, bias) for s in split]
+    fork = mp.get_context("fork")  # no re-import of torch: ~0.5 s for both ranks
+    port = free_port()
+    pipes = [fork.Pipe(duplex=False) for _ in range(2)]
+    procs = [
+        fork.Process(target=_global_bn_rank, args=(r, port, parts, pipes[r][1])) for r in range(2)
+    ]
+    for p in procs:
+        p.start()
+    try:
+        got = [pipes[r][0].recv() if pipes[r][0].poll(60) else None for r in range(2)]
+    finally:
+        for p in procs:
+            p.join(30)
+            if p.is_alive():
+                p.kill()
+    assert all(p.exitcode == 0 for p in procs) and None not in got, [p.exitcode for p in procs]
+    (y0, gx0, gw0, gb0, rm0, rv0), (y1, gx1, gw1, gb1, rm1, rv1) = (
+        [torch.from_numpy(a).double() for a in rank] for rank in got
+    )
+    for name, a, b in (
+        ("output", torch.cat([y0, y1]), y),
+        ("input gradient", torch.cat([gx0, gx1]), xr.grad),
+        ("weight gradient", gw0 + gw1, ref.weight.grad),  # DDP then averages them
+        ("bias gradient", gb0 + gb1, ref.bias.grad),
+        ("running mean", rm0, ref.running_mean),
+        ("running var", rv0, ref.running_var),
+        ("running mean rank 1", rm1, ref.running_mean),
+        ("running var rank 1", rv1, ref.running_var),
+    ):
+        b = b.detach()
+        err = float((a - b).abs().max()) / max(1.0, float(b.abs().max()))
+        print(f"{name}: {err:.1e}")
+        assert err <= 1e-6, (name, err)
+
+
 @pytest.mark.slow
 def test_ddp_two_processes_match_single_and_resume_across_world_sizes(shards, tmp_path):
     single = tmp_path / "single"

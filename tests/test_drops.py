@@ -79,3 +79,92 @@ def test_tilted_windscreen_still_inverts():
     inside = (layer.mask > 0) & (layer.shade > 0.5)
     v, _ = np.nonzero(inside)
     assert np.polyfit(v, layer.map_y[inside], 1)[0] < 0
+
+
+def _refract(d: np.ndarray, normal: np.ndarray, n1: float, n2: float) -> np.ndarray | None:
+    """Vector Snell's law for one unit ray ``d`` at a unit ``normal`` on the ray's side of
+    travel (d . normal > 0): the tangential part scales by n1 / n2; None on total internal
+    reflection."""
+    cos_i = float(d @ normal)
+    tangential = d - cos_i * normal
+    t = (n1 / n2) * tangential
+    s2 = float(t @ t)
+    if s2 >= 1.0:
+        return None
+    return t + np.sqrt(1.0 - s2) * normal
+
+
+def _trace_one(cam, u, v, centre, r_g, tau, glass_m, background_m, tilt_deg):
+    """Where pixel (u, v) looks through one drop, by hand: the pixel ray meets the glass plane,
+    refracts air -> glass (n 1.5) -> water (n 1.333) there, crosses the water to the spherical
+    cap (sphere of radius r_g / sin(tau), centre R cos(tau) on the camera side of the glass),
+    refracts water -> air at the cap's outward normal and meets the background plane z = B,
+    re-projected with K.  None if the ray misses the footprint or is totally reflected."""
+    psi = np.radians(tilt_deg)
+    n = np.array([0.0, -np.sin(psi), np.cos(psi)])  # toward the scene
+    d = np.linalg.solve(cam.K, [u, v, 1.0])
+    d /= np.linalg.norm(d)
+    p = d * (glass_m * n[2]) / (d @ n)  # the plane through (0, 0, M)
+    if np.linalg.norm(p - centre) >= r_g:
+        return None
+    d_glass = _refract(d, n, 1.0, 1.5)
+    d_water = _refract(d_glass, n, 1.5, 1.333)
+    radius = r_g / np.sin(tau)
+    c = centre - radius * np.cos(tau) * n
+    # |p + s d - c| = R, the exit (larger) root: p lies inside the sphere
+    oc = p - c
+    b = d_water @ oc
+    s = -b + np.sqrt(b * b - (oc @ oc - radius * radius))
+    q = p + s * d_water
+    d_air = _refract(d_water, (q - c) / radius, 1.333, 1.0)
+    if d_air is None or d_air[2] <= 0:
+        return None
+    hit = q + (background_m - q[2]) / d_air[2] * d_air
+    uvw = cam.K @ hit
+    return uvw[0] / uvw[2], uvw[1] / uvw[2]
+
+
+@pytest.mark.parametrize("tilt", [0.0, 35.0])
+def test_off_axis_drop_refracts_like_an_independent_ray_trace(tilt):
+    """A drop at (0.07, 0.05) m on the glass, far off the optical axis: every covered pixel's
+    source pixel agrees with the hand-traced ray within 1 px (dropping either refraction or
+    putting the sphere's centre on the scene side moves it by tens of pixels)."""
+    glass, background, r_g, tau = 0.2, 6.0, 3e-3, np.radians(40.0)
+    layer = trace_drops(CAM, one_drop(3.0, 40.0, x=0.07, y=0.05), glass, background, tilt)
+    psi = np.radians(tilt)
+    e_y = np.cross([0.0, -np.sin(psi), np.cos(psi)], [1.0, 0.0, 0.0])
+    centre = np.array([0.0, 0.0, glass]) + 0.07 * np.array([1.0, 0.0, 0.0]) + 0.05 * e_y
+    v, u = np.nonzero(layer.mask)
+    assert u.min() > 240 and v.min() > 150  # well off-axis (the centre is at 159.5, 119.5)
+    errors, seen_through = [], 0
+    for vi, ui in zip(v, u, strict=True):
+        ref = _trace_one(CAM, float(ui), float(vi), centre, r_g, tau, glass, background, tilt)
+        if ref is None:
+            assert layer.shade[vi, ui] == 0.0  # lost rays are dark
+            continue
+        seen_through += 1
+        errors.append(np.hypot(layer.map_x[vi, ui] - ref[0], layer.map_y[vi, ui] - ref[1]))
+    assert seen_through > 0.7 * len(u)  # the rest: total internal reflection
+    errors = np.array(errors)
+    print(f"tilt {tilt}: {seen_through} px, error mean {errors.mean():.3f} max {errors.max():.3f}")
+    assert errors.max() < 1.0, (errors.mean(), errors.max())
+    # and it is a real refraction: the view moved far from the pixel itself
+    inside = layer.mask > 0
+    assert np.hypot(layer.map_x[inside] - np.nonzero(inside)[1], 0).mean() > 20
+
+
+def test_meniscus_darkens_the_rim_by_the_given_fraction():
+    """The contact-line meniscus takes ``rim_darkening * m^2`` of the light, m rising from 0 to 1
+    over the outer ``rim_width`` of the footprint: the same drop traced with and without it
+    differs exactly by that factor (Fresnel and total internal reflection alone would leave
+    the ratio at 1)."""
+    geom = one_drop(4.0)
+    with_rim = trace_drops(CAM, geom, 0.2, 6.0, rim_width=0.2, rim_darkening=0.6)
+    without = trace_drops(CAM, geom, 0.2, 6.0, rim_width=0.2, rim_darkening=0.0)
+    v, u = np.nonzero((with_rim.mask > 0) & (without.shade > 0.05))
+    d = np.stack([(u - CAM.cx) / CAM.fx, (v - CAM.cy) / CAM.fy, np.ones_like(u, float)], 1)
+    rho = np.hypot(d[:, 0], d[:, 1]) * 0.2 / 4e-3  # where the ray meets the glass, / r_g
+    m = np.clip((rho - 0.8) / 0.2, 0.0, 1.0)
+    ratio = with_rim.shade[v, u] / without.shade[v, u]
+    np.testing.assert_allclose(ratio, 1.0 - 0.6 * m**2, atol=1e-5)
+    assert ratio[rho > 0.95].mean() < 0.6 and (ratio[rho < 0.75] == 1.0).all()

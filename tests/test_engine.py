@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from torch.optim.optimizer import register_optimizer_step_post_hook
 
 from enhance.engine import Hook, load_checkpoint
 from enhance.models import build
@@ -205,3 +206,127 @@ def test_damaged_logs_are_repaired_on_resume(shards, tmp_path):
     steps = [int(r["step"]) for r in _rows(run)]
     assert steps == [1, 2, 4, 5]  # the damaged row 3 is gone, the rest kept and continued
     assert (run / "log.json").read_text().startswith("{")
+
+
+def _noisy_objective():
+    """The recovery objective with input noise drawn from torch's global RNG each step, so that
+    a resume which does not restore the RNG trains on other noise (the plain objective draws
+    nothing at random: its crops and flips are seeded per sample)."""
+    from enhance.train import RecoveryObjective
+
+    class Noisy(RecoveryObjective):
+        def training_loss(self, batch, runtime):
+            degraded, clean = batch
+            noisy = degraded + 0.05 * torch.randn_like(degraded)
+            return super().training_loss((noisy, clean), runtime)
+
+    torch.manual_seed(0)
+    return Noisy(build("ours33", **TINY), "charbonnier")
+
+
+class _SigintAt:
+    """Sends a real SIGINT to this process at one point of the ``at``-th training step
+    (``point``: 'load', 'forward', 'backward', 'optimizer_step', 'after_step') or in the first
+    epoch-end validation ('validation')."""
+
+    def __init__(self, point: str, at: int = 2):
+        self.point, self.at, self.calls, self.sent = point, at, {}, False
+
+    def fire(self, point: str) -> None:
+        self.calls[point] = self.calls.get(point, 0) + 1
+        count = {"load": 4 * self.at, "validation": 1}.get(point, self.at)  # 4 samples a batch
+        if point == self.point and self.calls[point] == count and not self.sent:
+            self.sent = True
+            os.kill(os.getpid(), signal.SIGINT)
+
+
+_POINTS = ["load", "forward", "backward", "optimizer_step", "after_step", "validation"]
+
+
+def _sigint_run(shards, out, sigint: _SigintAt | None = None, resume: bool = False) -> dict:
+    """fit() of the noisy objective for 6 steps (batch 4: 4 per epoch), validating at each epoch
+    end; ``sigint`` hooks a SIGINT into the data loading, forward, backward, the optimizer's
+    step, the after-step hook or the validation."""
+    from enhance.data import PairDataset
+    from enhance.engine import Validation, fit, prepare_run
+
+    cfg = tiny_config(shards, out, max_steps=6, lr=1e-3)
+    objective = _noisy_objective()
+    data = PairDataset(cfg.shards, "train", crop=32, flip=True, seed=0)
+    fire = sigint.fire if sigint is not None else (lambda point: None)
+
+    class Fetch(torch.utils.data.Dataset):
+        def __len__(self):
+            return len(data)
+
+        def __getitem__(self, key):
+            fire("load")
+            return data[key]
+
+    class AfterStep(Hook):
+        def after_step(self, run, record):
+            fire("after_step")
+
+    def validation(net, rt):
+        fire("validation")
+        return {"score": 0.0}
+
+    convs = [m for m in objective.enhancer.modules() if isinstance(m, torch.nn.Conv2d)]
+    convs[0].register_forward_pre_hook(lambda m, a: fire("forward"))  # the first layer's input
+    convs[-1].register_full_backward_pre_hook(lambda m, g: fire("backward"))  # the first grad
+    handle = register_optimizer_step_post_hook(lambda opt, a, k: fire("optimizer_step"))
+    try:
+        start = prepare_run(cfg, resume, objective.kind)
+        if resume:  # the weights and the noise must come from the checkpoint, not from here
+            torch.manual_seed(12345)
+        return fit(
+            start,
+            objective,
+            Fetch(),
+            validate=Validation(validation, "score"),
+            hooks=[AfterStep()],
+        )
+    finally:
+        handle.remove()
+
+
+@pytest.fixture
+def no_plot(monkeypatch):
+    """loss.png is not what these tests check (and costs ~0.3 s a run)."""
+    from enhance.engine.logging import Logger
+
+    monkeypatch.setattr(Logger, "plot", lambda self, *a, **k: None)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(shards, tmp_path_factory):
+    """The 6-step noisy run without interruption: (its folder, the RNG state it ended with)."""
+    run = tmp_path_factory.mktemp("uninterrupted") / "run"
+    _sigint_run(shards, run)
+    return run, torch.get_rng_state()
+
+
+@pytest.mark.usefixtures("no_plot")
+@pytest.mark.parametrize("point", _POINTS)
+def test_sigint_at_any_point_of_a_step_resumes_exactly(shards, uninterrupted, tmp_path, point):
+    """A real SIGINT (os.kill to this process) in the data loading, the forward or backward
+    pass, right after optimizer.step(), in a hook or in the epoch-end validation: the step in
+    flight finishes, last.pt holds that step, and the resumed run ends in the uninterrupted
+    run's state: weights, BatchNorm statistics, Adam moments, position, losses and RNG."""
+    full, rng_after = uninterrupted
+    run = tmp_path / "run"
+    sigint = _SigintAt(point)
+    with pytest.raises(KeyboardInterrupt):
+        _sigint_run(shards, run, sigint)
+    assert sigint.sent
+    ck = load_checkpoint(run / "last.pt")
+    done = 5 if point == "validation" else 2  # validation at step 4, then step 5 finishes
+    assert int(ck["step"]) == done and len(_rows(run)) == done
+    assert (int(ck["epoch"]), int(ck["batch_in_epoch"])) == divmod(done, 4)
+    summary = _sigint_run(shards, run, resume=True)
+    assert summary["steps"] == 6 and summary["stopped"] == "max_steps"
+    a, b = load_checkpoint(full / "last.pt"), load_checkpoint(run / "last.pt")
+    _assert_same_state(a, b)
+    assert (a["epoch"], a["batch_in_epoch"]) == (b["epoch"], b["batch_in_epoch"])
+    assert [r["loss"] for r in _rows(full)] == [r["loss"] for r in _rows(run)]
+    assert torch.equal(torch.get_rng_state(), rng_after)  # the RNG continued, not re-seeded

@@ -1,0 +1,308 @@
+"""Mutation check: break the code in known, plausible ways and see whether the tests notice.
+
+Each :class:`Mutation` is one textual replacement in one file (the old text must occur exactly
+once, or the script stops: the list has to follow the code) and the tests that should catch it.
+The script copies the tracked and untracked-but-not-ignored files of the working tree into a
+scratch folder, checks that the listed tests pass there unmutated, then for each mutation applies
+it, runs its tests (one process, ``-x``, a timeout), restores the file, and prints a Markdown
+table: killed (a test failed), survived (all passed), timeout, or error (pytest could not run
+them, e.g. a listed test is missing).  Exit status 1 if any mutation survived or errored.
+
+    python benchmarks/mutate.py                 # all of them (~10-15 min on one core)
+    python benchmarks/mutate.py --only drops,onnx --timeout 300
+    python benchmarks/mutate.py --list
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True)
+class Mutation:
+    """Replace ``old`` (exactly once in ``file``) by ``new``; ``tests`` should then fail."""
+
+    name: str
+    file: str
+    old: str
+    new: str
+    tests: tuple[str, ...]
+
+
+COMPOSE = "weathergen/effects/compose.py"
+DROPS = "weathergen/effects/drops.py"
+T_COMPOSE = "tests/test_compose.py"
+T_DROPS = "tests/test_drops.py"
+T_SIGINT = "tests/test_engine.py::test_sigint_at_any_point_of_a_step_resumes_exactly"
+T_RESUME = "tests/test_train.py::test_resume_equals_uninterrupted"
+T_GBN = "tests/test_ddp.py::test_global_batchnorm_equals_batchnorm_over_the_whole_batch"
+
+MUTATIONS: list[Mutation] = [
+    Mutation(
+        "streaks never composited",
+        COMPOSE,
+        "            img = composite_streaks(img, alpha3, airlight)\n",
+        "            img = img\n",
+        (T_COMPOSE, "tests/test_sampling.py"),
+    ),
+    Mutation(
+        "haze on z-depth, not ray distance",
+        COMPOSE,
+        "img = haze(self.image, self.haze_distance, beta, airlight)",
+        "img = haze(self.image, self.haze_distance / self.camera.ray_length_factor(), beta, "
+        "airlight)",
+        (T_COMPOSE, "tests/test_sampling.py"),
+    ),
+    Mutation(
+        "guided-filter refinement dropped",
+        COMPOSE,
+        "refined_distance(clean, self.distance) if refine_haze else self.distance",
+        "self.distance",
+        (T_COMPOSE, "tests/test_sampling.py"),
+    ),
+    Mutation(
+        "no Snell refraction glass -> water",
+        DROPS,
+        "d_w, _ = _refract(d, nn, 1.0 / N_WATER)",
+        "d_w = d",
+        (T_DROPS,),
+    ),
+    Mutation(
+        "sphere centre on the wrong side of the glass",
+        DROPS,
+        "sphere_c = centres[drop] - (radius * np.cos(tau))[:, None] * n",
+        "sphere_c = centres[drop] + (radius * np.cos(tau))[:, None] * n",
+        (T_DROPS,),
+    ),
+    Mutation(
+        "no meniscus term",
+        DROPS,
+        "shade = t_in * t_out * (1.0 - rim_darkening * meniscus**2)",
+        "shade = t_in * t_out",
+        (T_DROPS,),
+    ),
+    Mutation(
+        "ONNX check compares PyTorch with itself",
+        "enhance/export.py",
+        'lambda x: sess.run(["enhanced"], {"degraded": x.numpy()})[0]',
+        "lambda x: model(x).detach()",
+        ("tests/test_export.py",),
+    ),
+    Mutation(
+        "RNG state not restored on resume",
+        "enhance/engine/loop.py",
+        'set_rng_state(ckpt["rng"])',
+        'ckpt["rng"]',
+        (T_SIGINT, T_RESUME),
+    ),
+    Mutation(
+        "haze t <-> 1 - t",
+        "weathergen/effects/haze.py",
+        "return toward(j, cv_scalar(airlight), expand3(t))",
+        "return toward(j, cv_scalar(airlight), expand3(1.0 - t))",
+        ("tests/test_haze.py", T_COMPOSE),
+    ),
+    Mutation(
+        "no Snell refraction water -> air",
+        DROPS,
+        "d_a, tir = _refract(d_w, m, N_WATER)",
+        "d_a, tir = d_w, np.zeros(len(d_w), bool)",
+        (T_DROPS,),
+    ),
+    Mutation(
+        "drops not inverted (upright view)",
+        DROPS,
+        "my = np.where(lost, pv, camera.fy * hit[:, 1] / hz + camera.cy)",
+        "my = np.where(lost, pv, 2 * pv - (camera.fy * hit[:, 1] / hz + camera.cy))",
+        (T_DROPS,),
+    ),
+    Mutation(
+        "SSIM window 7 instead of 11",
+        "enhance/metrics.py",
+        "win_size=11, win_sigma=1.5)",
+        "win_size=7, win_sigma=1.5)",
+        ("tests/test_metrics.py",),
+    ),
+    Mutation(
+        "SSIM sigma 1.0 instead of 1.5",
+        "enhance/metrics.py",
+        "win_size=11, win_sigma=1.5)",
+        "win_size=11, win_sigma=1.0)",
+        ("tests/test_metrics.py",),
+    ),
+    Mutation(
+        "TuSimple threshold without / cos(angle)",
+        "enhance/tasks/lane.py",
+        "threshs = [pixel_thresh / np.cos(angle) for angle in angles]",
+        "threshs = [pixel_thresh for angle in angles]",
+        ("tests/test_lane_metric.py",),
+    ),
+    Mutation(
+        "streak coverage x 0.1",
+        "weathergen/effects/rain.py",
+        "mass = (np.pi / 4 * width * width / n_s).astype(np.float32)",
+        "mass = (0.1 * np.pi / 4 * width * width / n_s).astype(np.float32)",
+        ("tests/test_rain.py", T_COMPOSE),
+    ),
+    Mutation(
+        "GlobalBatchNorm backward without the mean terms",
+        "enhance/engine/ddp.py",
+        "c = -wi * sums[0] - a * mean.double()",
+        "c = torch.zeros_like(a)",
+        (T_GBN, "tests/test_ddp.py"),
+    ),
+    Mutation(
+        "GlobalBatchNorm forward without the all-reduce",
+        "enhance/engine/ddp.py",
+        "sums = _sum_over_ranks(torch.stack([n, n * mean, n * (var + mean * mean)]), group)",
+        "sums = torch.stack([n, n * mean, n * (var + mean * mean)])",
+        (T_GBN, "tests/test_ddp.py"),
+    ),
+    Mutation(
+        "GlobalBatchNorm backward without the all-reduce",
+        "enhance/engine/ddp.py",
+        "sums = _sum_over_ranks(torch.stack([gb, gw]).double(), ctx.group) / ctx.total",
+        "sums = torch.stack([gb, gw]).double() / ctx.total",
+        (T_GBN, "tests/test_ddp.py"),
+    ),
+    Mutation(
+        "network fed zeros",
+        "enhance/train.py",
+        "out = self.enhancer.forward_features(degraded)",
+        "out = self.enhancer.forward_features(torch.zeros_like(degraded))",
+        ("tests/test_train.py",),
+    ),
+    Mutation(
+        "ONNX export in train mode",
+        "enhance/export.py",
+        "        prog = torch.onnx.export(\n            ImageOnly(model).eval(),",
+        "        prog = torch.onnx.export(\n            ImageOnly(model).train(),",
+        ("tests/test_export.py",),
+    ),
+    Mutation(
+        "optimizer state not restored on resume",
+        "enhance/engine/loop.py",
+        'opt.load_state_dict(ckpt["optimizer"])',
+        'ckpt["optimizer"]',
+        (T_SIGINT, T_RESUME),
+    ),
+    Mutation(
+        "epoch position not restored on resume",
+        "enhance/engine/loop.py",
+        "        for k in pos:\n            pos[k] = ckpt[k]\n",
+        "        for k in pos:\n"
+        '            pos[k] = ckpt[k] if k not in ("epoch", "batch_in_epoch") else pos[k]\n',
+        (T_SIGINT, T_RESUME),
+    ),
+]
+
+
+def scratch_copy(dest: Path) -> None:
+    """The working tree's tracked and untracked-not-ignored files, copied under ``dest``."""
+    files = subprocess.run(
+        ["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
+        cwd=REPO,
+        capture_output=True,
+        check=True,
+    ).stdout.split(b"\0")
+    for name in filter(None, files):
+        src = REPO / os.fsdecode(name)
+        if src.is_file():
+            target = dest / os.fsdecode(name)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, target)
+
+
+def check_list(mutations: list[Mutation], root: Path) -> None:
+    """Stop with a message unless every old text occurs exactly once in its file."""
+    bad = []
+    for m in mutations:
+        text = (root / m.file).read_text()
+        n = text.count(m.old)
+        if n != 1:
+            bad.append(f"{m.name}: old text found {n} times in {m.file}: {m.old!r}")
+    if bad:
+        sys.exit("mutation list out of sync with the code:\n  " + "\n  ".join(bad))
+
+
+def run_tests(root: Path, tests: tuple[str, ...], timeout: float) -> tuple[str, float, str]:
+    """(outcome, seconds, last output line) of ``pytest -x tests`` in ``root``."""
+    env = dict(os.environ, PYTHONPATH=str(root), OMP_NUM_THREADS="1")
+    env.pop("WORLD_SIZE", None)
+    cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:xdist", "-p", "no:cacheprovider"]
+    t0 = time.perf_counter()
+    try:
+        res = subprocess.run(
+            [*cmd, *tests], cwd=root, env=env, capture_output=True, text=True, timeout=timeout
+        )
+    except subprocess.TimeoutExpired:
+        return "timeout", time.perf_counter() - t0, ""
+    dt = time.perf_counter() - t0
+    lines = [x for x in res.stdout.strip().splitlines() if x.strip()]
+    tail = lines[-1] if lines else res.stderr.strip()[-200:]
+    if res.returncode == 0:
+        return "survived", dt, tail
+    if res.returncode == 1:
+        return "killed", dt, tail
+    return "error", dt, tail
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--only", default="", help="comma-separated substrings of mutation names")
+    ap.add_argument("--timeout", type=float, default=600.0, help="seconds per mutation")
+    ap.add_argument("--list", action="store_true", help="print the mutations and exit")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the unmutated run")
+    args = ap.parse_args(argv)
+    chosen = MUTATIONS
+    if args.only:
+        keys = [k.strip().lower() for k in args.only.split(",") if k.strip()]
+        chosen = [m for m in MUTATIONS if any(k in m.name.lower() for k in keys)]
+    check_list(MUTATIONS, REPO)
+    if args.list:
+        for i, m in enumerate(chosen, 1):
+            print(f"{i:2d}. {m.name} ({m.file}): {' '.join(m.tests)}")
+        return 0
+    with tempfile.TemporaryDirectory(prefix="mutate-") as tmp:
+        root = Path(tmp)
+        scratch_copy(root)
+        check_list(chosen, root)
+        if not args.no_baseline:
+            tests = tuple(dict.fromkeys(t for m in chosen for t in m.tests))
+            outcome, dt, tail = run_tests(root, tests, args.timeout * 2)
+            print(f"baseline (unmutated): {outcome} in {dt:.0f} s: {tail}", file=sys.stderr)
+            if outcome != "survived":
+                sys.exit("the listed tests do not pass on the unmutated tree; fix that first")
+        rows = []
+        for i, m in enumerate(chosen, 1):
+            path = root / m.file
+            original = path.read_text()
+            path.write_text(original.replace(m.old, m.new, 1))
+            try:
+                outcome, dt, tail = run_tests(root, m.tests, args.timeout)
+            finally:
+                path.write_text(original)
+            print(f"[{i}/{len(chosen)}] {m.name}: {outcome} ({dt:.0f} s) {tail}", file=sys.stderr)
+            rows.append((m, outcome, dt, tail))
+    print("| # | mutation | file | tests | result | s |")
+    print("|---|---|---|---|---|---|")
+    for i, (m, outcome, dt, _) in enumerate(rows, 1):
+        tests = ", ".join(t.removeprefix("tests/") for t in m.tests)
+        print(f"| {i} | {m.name} | {m.file} | {tests} | {outcome} | {dt:.0f} |")
+    killed = sum(r[1] in ("killed", "timeout") for r in rows)
+    print(f"\n{killed} of {len(rows)} killed")
+    return 0 if all(r[1] in ("killed", "timeout") for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
