@@ -182,11 +182,13 @@ MUTATIONS: list[Mutation] = [
         "out = self.enhancer.forward_features(torch.zeros_like(degraded))",
         ("tests/test_train.py",),
     ),
+    # (the ONNX exporters evaluate BatchNorm with its running statistics whatever the module's
+    # mode, so a train-mode ONNX export is no change; a TorchScript trace is one)
     Mutation(
-        "ONNX export in train mode",
+        "export in train mode (TorchScript trace)",
         "enhance/export.py",
-        "        prog = torch.onnx.export(\n            ImageOnly(model).eval(),",
-        "        prog = torch.onnx.export(\n            ImageOnly(model).train(),",
+        "torch.jit.trace(ImageOnly(model).eval(), x, check_trace=False)",
+        "torch.jit.trace(ImageOnly(model).train(), x, check_trace=False)",
         ("tests/test_export.py",),
     ),
     Mutation(

@@ -1,10 +1,14 @@
 import json
 
+import cv2
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
 from tests.conftest import shared_data
 from weathergen.cli import main
+from weathergen.imageio import read_rgb
+from weathergen.shards import open_shards
 
 SMALL = ["--size", "128x64", "--shard-size", "2", "--demo-frames", "2", "--quiet"]
 
@@ -35,8 +39,21 @@ def test_verify_inspect_preview(shards, tmp_path):
     r = runner.invoke(main, ["inspect", str(shards)])
     assert "| beta |" in r.output and "| heavy |" in r.output and "| sky_fraction |" in r.output
     sheet = tmp_path / "sheet.png"
-    r = runner.invoke(main, ["preview", str(shards), "--out", str(sheet), "--split", "test"])
-    assert r.exit_code == 0 and sheet.stat().st_size > 1000
+    args = ["preview", str(shards), "--out", str(sheet), "--split", "test", "--tile-width", "64"]
+    r = runner.invoke(main, args)
+    assert r.exit_code == 0, r.output
+    # one row per clean frame: clean, its 4 variants, depth, 64 px tiles 4 px apart, each the
+    # shard's image (INTER_AREA to 64 x 32) above its caption
+    img = read_rgb(sheet)
+    assert img.shape[1] == 6 * (64 + 4)
+    test = open_shards(shards, "test")
+    first = test.clean_groups()[0]
+    tiles = [test.sample(first[0])["clean"]] + [test.sample(i)["degraded"] for i in first]
+    assert len(tiles) == 5
+    for k, tile in enumerate(tiles):
+        want = cv2.resize(tile, (64, 32), interpolation=cv2.INTER_AREA)
+        np.testing.assert_array_equal(img[:32, k * 68 : k * 68 + 64], want)
+    assert (img[32:36, : 5 * 68] > 200).all()  # the caption strip starts white
 
 
 def test_verify_fails_on_a_damaged_folder(shards, tmp_path):

@@ -27,10 +27,15 @@ from enhance.train import train
 from tests.conftest import TINY, TINY_ARGS, tiny_config
 
 REPO = Path(__file__).resolve().parents[1]
-# Float tolerance of a DDP step against the single-process one: the gradients are the same
-# sums in another order (measured: loss within 3e-6 relative over 6 steps at lr 1e-4; merely
-# permuting the samples inside a single-process batch moves it by as much).
-LOSS_RTOL = 1e-4
+# Float tolerances of the 2-rank DDP run against the single-process one (4 steps, global batch
+# 4, GlobalBatchNorm): the same sums in another order.  Measured on this machine (AVX-512,
+# torch 2.13): loss 1.3e-7 relative, parameters 1.7e-4 of the update, BatchNorm running
+# statistics 9e-5 of their scale.  The bounds leave ~10x for other CPUs' rounding (an earlier
+# build measured 3e-6 on the loss) and stay ~10x below what a real fault gives: a backward
+# pass without the all-reduce moved the loss by 1.9e-4.
+LOSS_RTOL = 2e-5
+PARAM_RTOL = 2e-3
+BN_RTOL = 1e-3
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -203,21 +208,26 @@ def test_ddp_two_processes_match_single_and_resume_across_world_sizes(shards, tm
         f"{max(abs(a - b) / abs(b) for a, b in zip(got, ref, strict=True)):.2e}"
     )
 
-    # the parameters: the runs' difference is small next to what 4 steps moved them.  Adam's
-    # first steps move a weight by ~lr whatever its gradient, so weights whose gradient is at the
-    # rounding level go either way: one process fed each batch in another sample order already
-    # ends 6e-3 of the update away (measured); DDP here, 1e-2.
+    # the parameters: the runs' difference is small next to what 4 steps moved them (Adam's
+    # first steps move a weight by ~lr whatever its gradient, so weights whose gradient is at
+    # the rounding level may go either way: PARAM_RTOL)
     torch.manual_seed(0)
     init = dict(build("ours33", **TINY).named_parameters())  # the weights, not the BN buffers
     a = load_checkpoint(single / "last.pt")["model"]
     b = load_checkpoint(ddp / "last.pt")["model"]
     moved = sum(float((a[k] - init[k].detach()).norm() ** 2) for k in init) ** 0.5
     diff = sum(float((a[k] - b[k]).norm() ** 2) for k in init) ** 0.5
-    for k in a:  # and the BatchNorm running statistics (over the global batch under DDP)
-        if k not in init and a[k].is_floating_point():
-            assert torch.allclose(a[k], b[k], rtol=1e-3, atol=1e-5), k
+    # and the BatchNorm running statistics (over the global batch under DDP), relative to each
+    # buffer's scale
+    bn = max(
+        float((a[k] - b[k]).abs().max()) / max(float(a[k].abs().max()), 1e-3)
+        for k in a
+        if k not in init and a[k].is_floating_point()
+    )
     print(f"DDP vs single-process parameters: |diff| / |update| = {diff / moved:.2e}")
-    assert diff < 5e-2 * moved, (diff, moved)
+    print(f"DDP vs single-process BatchNorm running statistics: max relative {bn:.2e}")
+    assert bn < BN_RTOL, bn
+    assert diff < PARAM_RTOL * moved, (diff, moved)
 
 
 KILL_SCRIPT = """

@@ -156,6 +156,20 @@ def test_trained_checkpoint_onnx_matches(trained, tmp_path, exporter, dynamic):
     assert [p.name for p in tmp_path.iterdir()] == ["trained.onnx"]  # no temporary left
 
 
+def test_trained_checkpoint_torchscript_matches(trained, tmp_path):
+    """TorchScript traces what the module does when traced: a trace in training mode would
+    bake in batch statistics (off by ~10 here, where the BatchNorm running statistics are far
+    from the defaults); the eval-mode trace matches PyTorch to ATOL at another input size."""
+    model, ck = trained
+    out = tmp_path / "trained.ts"
+    res = export_checkpoint(ck, "torchscript", out, size=(64, 32))
+    assert res["verdict"] == "OK" and res["ok"] and res["max_abs_diff"] <= ATOL, res
+    x = torch.rand(2, 3, 48, 40, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        got, ref = torch.jit.load(str(out))(x), model(x)
+    assert (got - ref).abs().max() <= ATOL
+
+
 def test_check_onnx_flags_a_different_model(trained, tmp_path):
     """check_onnx must compare the file with the model it is given (a check comparing PyTorch
     with itself, or the file with itself, would pass here)."""

@@ -61,7 +61,12 @@ def test_feature_identity_loss_two_branches():
     f_en = torch.randn(2, 32, 16, 32, requires_grad=True)
     f_ht = torch.randn(2, 16, 8, 8, requires_grad=True)
     loss = fi(f_en, f_ht)
-    assert 0 <= float(loss.detach()) <= 4
+    a, b = (e.detach().double() for e in fi.embed(f_en, f_ht))
+    torch.testing.assert_close(a.norm(dim=1), torch.ones(2, dtype=torch.float64))  # hypersphere
+    torch.testing.assert_close(b.norm(dim=1), torch.ones(2, dtype=torch.float64))
+    # L_FI = |n(a) - n(b)|^2 = 2 - 2 cos(a, b), the batch mean
+    expected = (2.0 - 2.0 * (a * b).sum(1)).mean()
+    assert float(loss.detach()) == pytest.approx(float(expected), rel=1e-5)
     loss.backward()
     assert f_en.grad is not None and f_ht.grad is not None
     assert fi.fie_en.convs[0].weight.grad is not None and fi.fie_ht.convs[0].weight.grad is not None
@@ -106,11 +111,16 @@ def test_gradients_reach_enhancer_and_fie_not_task(shards):
     assert enh.stage.conv1[0].weight.grad.abs().sum() > 0
 
 
-def test_task_driven_steps_change_the_task_metric(shards, tmp_path):
+def test_task_driven_steps_bring_the_task_metric_toward_clean(shards, tmp_path):
+    """The frozen (here untrained) task network's depth metrics on enhanced degraded images
+    move toward its metrics on the clean images: an enhancer trained to recover the clean
+    frame must close the gap (measured: by ~35 % in 3 steps at lr 1e-2, on every metric).  A
+    metric that merely changes, or gets worse, fails."""
     torch.manual_seed(0)
     task = build_task("depth")
     enh = build("ours33", stages=1)
     test = TaskShardDataset(shards, task, "test", limit=2)
+    clean = evaluate_task(task, test, input="clean")
     before = evaluate_task(task, test, enhancer=enh)
     task_state = {k: v.clone() for k, v in task.state_dict().items()}
     obj = TaskDrivenObjective(enh, task, beta=0.01)
@@ -123,7 +133,7 @@ def test_task_driven_steps_change_the_task_metric(shards, tmp_path):
         out=str(tmp_path / "run"),
         batch_size=2,
         max_steps=3,
-        lr=1e-3,
+        lr=1e-2,
         progress=False,
     )
     fie_proj = {}
@@ -139,8 +149,9 @@ def test_task_driven_steps_change_the_task_metric(shards, tmp_path):
     assert fie_proj
     assert summary["steps"] == 3 and math.isfinite(summary["final_loss"])
     after = evaluate_task(task, test, enhancer=enh)
-    assert after["rmse"] != pytest.approx(before["rmse"], rel=1e-6)
-    assert after["abs_rel"] != pytest.approx(before["abs_rel"], rel=1e-6)
+    for key in ("rmse", "abs_rel", "rmse_log"):
+        gap_before, gap_after = abs(before[key] - clean[key]), abs(after[key] - clean[key])
+        assert gap_after < 0.85 * gap_before, (key, gap_before, gap_after)
     for k, v in task.state_dict().items():  # the frozen task net did not move
         assert torch.equal(v, task_state[k]), k
     for k, v in obj.fie.state_dict().items():

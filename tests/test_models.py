@@ -139,11 +139,28 @@ def test_deraindrop_outputs():
         m(torch.rand(1, 3, 30, 48))
 
 
-def test_deraindrop_discriminator_runs():
-    d = DeRaindropDiscriminator()
-    mask, prob = d(torch.rand(2, 3, 48, 64))
-    assert mask.shape == (2, 1, 48, 64) and prob.shape == (2, 1)
+def test_deraindrop_discriminator_layers_and_attention_gate():
+    """The released layer list (5 x 5 convs 3-8-16-64-128-128-128, the 1-channel map, the two
+    stride-4 convs 128-64-32, FC 32*14*14-1024-1), counted by hand; the map gates the features
+    the probability is computed from (a zero map makes every input look the same)."""
+    d = DeRaindropDiscriminator().eval()
+    convs = [(3, 8), (8, 16), (16, 64), (64, 128), (128, 128), (128, 128), (128, 1)]
+    convs += [(128, 64), (64, 32)]
+    expected = sum(25 * i * o + o for i, o in convs) + (32 * 14 * 14 + 1) * 1024 + 1024 + 1
+    assert sum(p.numel() for p in d.parameters()) == expected == 7_737_746
+    x = torch.rand(2, 3, 32, 40, generator=torch.Generator().manual_seed(0), requires_grad=True)
+    mask, prob = d(x)
+    assert mask.shape == (2, 1, 32, 40) and prob.shape == (2, 1)
     assert ((prob > 0) & (prob < 1)).all()
+    prob.sum().backward()
+    assert x.grad.abs().sum() > 0 and d.conv1[0].weight.grad.abs().sum() > 0
+    with torch.no_grad():
+        d.conv_mask[0].weight.zero_()
+        d.conv_mask[0].bias.zero_()
+    x.grad = None
+    mask, prob = d(x)
+    prob.sum().backward()
+    assert not mask.any() and not x.grad.any()  # nothing reaches the decision past the map
 
 
 def test_official_state_dict_keys():

@@ -149,3 +149,26 @@ def test_protocol_option_changes_variant_count(tmp_path):
     )
     s = open_shards(tmp_path)
     assert len(s) == 6 and np.all(s.params()["rain_rate_mm_h"] == 0)
+
+
+@pytest.mark.xfail(strict=True, reason="needs per-chunk checksums (issue 11)")
+@pytest.mark.parametrize("compression", ["none", "zstd"])
+def test_a_corrupt_image_chunk_fails_on_read_naming_the_shard(tmp_path, compression):
+    """One byte flipped inside one stored degraded image: reading that sample through the
+    public reader is an error that names the shard file (not silently wrong pixels, and not a
+    bare HDF5 filter error), while the other samples of the shard still read."""
+    run(cfg(compression=compression), tmp_path, progress=False)
+    shards = open_shards(tmp_path, "train")
+    k, row = shards.locate(1)
+    path = shards.files[k]
+    good = shards.pair(0)[0].copy()
+    shards.close()
+    with h5py.File(path, "r") as f:
+        chunk = f["degraded"].id.get_chunk_info_by_coord((row, 0, 0, 0))
+    data = bytearray(path.read_bytes())
+    data[chunk.byte_offset + chunk.size // 2] ^= 0x5A
+    path.write_bytes(bytes(data))
+    shards = open_shards(tmp_path, "train")
+    np.testing.assert_array_equal(shards.pair(0)[0], good)
+    with pytest.raises(Exception, match=path.name):
+        shards.pair(1)

@@ -307,6 +307,31 @@ def test_map_of_perfect_predictions_is_one():
     )
 
 
+def test_map_of_a_ranked_list_with_a_known_answer():
+    """One class, two cars; detections ranked TP (0.9), FP (0.8), TP (0.7) -> precision 1, 1/2,
+    2/3 at recall 1/2, 1/2, 1.  COCO interpolates (the best precision at any recall >= r) over
+    101 recall points: 51 points at 1, 50 at 2/3, AP = (51 + 100/3) / 101 at every IoU for
+    exact boxes.  With the second car's box cut to IoU 0.62 it is a hit only at IoU 0.5, 0.55
+    and 0.6; at the 7 stricter thresholds AP = 51/101 (recall stops at 1/2)."""
+    gt = [{"boxes": np.array([[0, 0, 40, 40], [100, 0, 200, 100.0]]), "labels": [0, 0]}]
+    gt[0]["iscrowd"] = np.array([False, False])
+    fp = [300, 300, 340, 340.0]
+    for second, ap50, ap in (
+        ([100, 0, 200, 100.0], (51 + 100 / 3) / 101, (51 + 100 / 3) / 101),
+        ([100, 0, 200, 62.0], (51 + 100 / 3) / 101, (3 * (51 + 100 / 3) + 7 * 51) / 1010),
+    ):
+        pred = [
+            {
+                "boxes": np.array([[0, 0, 40, 40.0], fp, second]),
+                "scores": np.array([0.9, 0.8, 0.7]),
+                "labels": np.array([0, 0, 0]),
+            }
+        ]
+        res = coco_map(pred, gt, 1)
+        assert res["map50"] == pytest.approx(ap50, abs=1e-6)
+        assert res["map"] == pytest.approx(ap, abs=1e-6)
+
+
 def test_box_readers(tmp_path):
     (tmp_path / "kitti").mkdir()
     (tmp_path / "kitti" / "000001.txt").write_text(
@@ -431,7 +456,7 @@ def test_eval_task_cli_with_plain_state_dict_and_enhancer(shards, tmp_path):
     assert acc == pytest.approx(doc["rows"]["clean"]["accuracy"], abs=1e-6)
 
 
-def test_detection_needs_boxes_and_rid_folder(shards, tmp_path):
+def test_detection_needs_boxes_and_rid_folder(shards, tmp_path, monkeypatch):
     r = CliRunner().invoke(
         task_commands,
         ["pretrain-task", str(shards), "--task", "detection", "--out", str(tmp_path / "run")],
@@ -472,10 +497,29 @@ def test_detection_needs_boxes_and_rid_folder(shards, tmp_path):
         "--out",
         str(tmp_path / "rid.json"),
     ]
+    # predictions with a known answer: image 0's car found (score 0.9); image 1's found
+    # (0.5) behind a false alarm (0.95).  Ranked: FP, TP, TP -> precision 0, 1/2, 2/3 at recall
+    # 0, 1/2, 1; interpolated, 2/3 at every recall: AP = 2/3 at every IoU threshold.
+    from enhance.tasks.detection import DetectionTask
+
+    def known(self, outputs, batch=None):
+        out = []
+        for t in self.targets(batch):
+            i = len(known.seen)
+            known.seen.append(i)
+            boxes, scores = t["boxes"], [0.9]
+            if i == 1:
+                boxes, scores = np.concatenate([[[44.0, 50, 60, 62]], boxes]), [0.95, 0.5]
+            out.append({"boxes": boxes, "scores": np.array(scores), "labels": [0] * len(boxes)})
+        return out
+
+    known.seen = []
+    monkeypatch.setattr(DetectionTask, "predict", known)
     r = CliRunner().invoke(task_commands, args)
     assert r.exit_code == 0, r.output
     row = json.loads((tmp_path / "rid.json").read_text())["rows"]["degraded"]
-    assert row["n_gt"] == 2 and 0.0 <= row["map"] <= 1.0
+    assert row["n_gt"] == 2 and known.seen == [0, 1]
+    assert row["map"] == pytest.approx(2 / 3) and row["map50"] == pytest.approx(2 / 3)
 
 
 def test_pretrain_task_cli_then_eval(shards, tmp_path):
