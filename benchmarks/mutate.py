@@ -8,7 +8,7 @@ it, runs its tests (one process, ``-x``, a timeout), restores the file, and prin
 table: killed (a test failed), survived (all passed), timeout, or error (pytest could not run
 them, e.g. a listed test is missing).  Exit status 1 if any mutation survived or errored.
 
-    python benchmarks/mutate.py                 # all of them (~10-15 min on one core)
+    python benchmarks/mutate.py                 # all of them (~15 min on one core)
     python benchmarks/mutate.py --only drops,onnx --timeout 300
     python benchmarks/mutate.py --list
 """
@@ -45,6 +45,7 @@ T_COMPOSE = "tests/test_compose.py"
 T_DROPS = "tests/test_drops.py"
 T_SIGINT = "tests/test_engine.py::test_sigint_at_any_point_of_a_step_resumes_exactly"
 T_RESUME = "tests/test_train.py::test_resume_equals_uninterrupted"
+T_ENGINE = "tests/test_engine.py"
 T_GBN = "tests/test_ddp.py::test_global_batchnorm_equals_batchnorm_over_the_whole_batch"
 
 MUTATIONS: list[Mutation] = [
@@ -205,6 +206,27 @@ MUTATIONS: list[Mutation] = [
         "        for k in pos:\n"
         '            pos[k] = ckpt[k] if k not in ("epoch", "batch_in_epoch") else pos[k]\n',
         (T_SIGINT, T_RESUME),
+    ),  # beyond the issue's 22: the engine options that had no test
+    Mutation(
+        "grad_clip ignored",
+        "enhance/engine/loop.py",
+        "nn.utils.clip_grad_norm_(params, cfg.grad_clip)",
+        'nn.utils.clip_grad_norm_(params, float("inf"))',
+        (f"{T_ENGINE}::test_grad_clip_bounds_the_gradient_norm_each_step",),
+    ),
+    Mutation(
+        "max_time ignored",
+        "enhance/engine/loop.py",
+        "timed_out = cfg.max_time is not None and now - t_start >= cfg.max_time",
+        "timed_out = False",
+        (f"{T_ENGINE}::test_max_time_stops_after_the_step_that_reaches_it_and_resumes",),
+    ),
+    Mutation(
+        "--amp ignored (autocast never enabled)",
+        "enhance/engine/runtime.py",
+        "enabled=self.amp_dtype is not None,",
+        "enabled=False,",
+        (f"{T_ENGINE}::test_amp_bf16_runs_the_forward_in_bfloat16",),
     ),
 ]
 

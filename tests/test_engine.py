@@ -330,3 +330,71 @@ def test_sigint_at_any_point_of_a_step_resumes_exactly(shards, uninterrupted, tm
     assert (a["epoch"], a["batch_in_epoch"]) == (b["epoch"], b["batch_in_epoch"])
     assert [r["loss"] for r in _rows(full)] == [r["loss"] for r in _rows(run)]
     assert torch.equal(torch.get_rng_state(), rng_after)  # the RNG continued, not re-seeded
+
+
+def test_grad_clip_bounds_the_gradient_norm_each_step(shards, tmp_path, no_plot):
+    """--grad-clip c: the gradients the optimizer steps on have norm <= c (here c = 1e-3, well
+    below the unclipped norm, which the same run without clipping shows)."""
+    from enhance.data import PairDataset
+    from enhance.engine import fit
+    from enhance.train import RecoveryObjective
+
+    norms: dict[str, list[float]] = {}
+
+    class GradNorm(Hook):
+        def __init__(self, key):
+            self.key = key
+
+        def after_step(self, run, record):  # the gradients are still there until the next step
+            grads = [p.grad for p in run.objective.trainable_parameters() if p.grad is not None]
+            norms.setdefault(self.key, []).append(
+                float(
+                    torch.linalg.vector_norm(
+                        torch.stack([torch.linalg.vector_norm(g) for g in grads])
+                    )
+                )
+            )
+
+    for key, clip in (("clipped", 1e-3), ("plain", None)):
+        cfg = tiny_config(shards, tmp_path / key, max_steps=2, grad_clip=clip)
+        torch.manual_seed(0)
+        objective = RecoveryObjective(build("ours33", **TINY), "charbonnier")
+        data = PairDataset(cfg.shards, "train", crop=32, flip=True, seed=0)
+        fit(cfg, objective, data, hooks=[GradNorm(key)])
+    assert len(norms["clipped"]) == 2 and max(norms["clipped"]) <= 1e-3 * (1 + 1e-5)
+    assert min(norms["plain"]) > 1e-2, norms
+
+
+def test_max_time_stops_after_the_step_that_reaches_it_and_resumes(shards, tmp_path, no_plot):
+    run = tmp_path / "run"
+    summary = train(tiny_config(shards, run, max_steps=5, max_time=0.0))
+    assert summary["stopped"] == "max_time" and summary["steps"] == 1
+    assert int(load_checkpoint(run / "last.pt")["step"]) == 1
+    summary = train(tiny_config(shards, run, max_steps=3, max_time=None), resume=True)
+    assert summary["steps"] == 3 and summary["stopped"] == "max_steps"
+
+
+def test_amp_bf16_runs_the_forward_in_bfloat16(shards, tmp_path, no_plot):
+    """--amp bf16: the convolutions run in bfloat16 under autocast (float32 without), the
+    weights and the logged loss stay float32 and finite."""
+    import warnings
+
+    from enhance.data import PairDataset
+    from enhance.engine import fit
+    from enhance.train import RecoveryObjective
+
+    for amp, dtype in (("bf16", torch.bfloat16), ("none", torch.float32)):
+        seen = set()
+        cfg = tiny_config(shards, tmp_path / amp, max_steps=2, amp=amp)
+        torch.manual_seed(0)
+        objective = RecoveryObjective(build("ours33", **TINY), "charbonnier")
+        conv = next(m for m in objective.enhancer.modules() if isinstance(m, torch.nn.Conv2d))
+        conv.register_forward_hook(lambda m, a, out, seen=seen: seen.add(out.dtype))
+        data = PairDataset(cfg.shards, "train", crop=32, flip=True, seed=0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # "emulated" on CPUs without bf16
+            summary = fit(cfg, objective, data)
+        assert seen == {dtype}, (amp, seen)
+        assert summary["steps"] == 2 and summary["final_loss"] == summary["final_loss"]
+        ck = load_checkpoint(tmp_path / amp / "last.pt")
+        assert all(v.dtype == torch.float32 for v in ck["model"].values() if v.is_floating_point())
