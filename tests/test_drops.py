@@ -148,9 +148,8 @@ def test_off_axis_drop_refracts_like_an_independent_ray_trace(tilt):
     errors = np.array(errors)
     print(f"tilt {tilt}: {seen_through} px, error mean {errors.mean():.3f} max {errors.max():.3f}")
     assert errors.max() < 1.0, (errors.mean(), errors.max())
-    # and it is a real refraction: the view moved far from the pixel itself
-    inside = layer.mask > 0
-    assert np.hypot(layer.map_x[inside] - np.nonzero(inside)[1], 0).mean() > 20
+    # and it is a real refraction: each pixel looks far from where it points
+    assert np.abs(layer.map_x[v, u] - u).mean() > 20
 
 
 def test_meniscus_darkens_the_rim_by_the_given_fraction():
