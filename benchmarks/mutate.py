@@ -304,8 +304,12 @@ def main(argv: list[str] | None = None) -> int:
         if not args.no_baseline:
             tests = tuple(dict.fromkeys(t for m in chosen for t in m.tests))
             outcome, dt, tail = run_tests(root, tests, args.timeout * 2)
-            print(f"baseline (unmutated): {outcome} in {dt:.0f} s: {tail}", file=sys.stderr)
-            if outcome != "survived":
+            ok = outcome == "survived"  # every test passed
+            print(
+                f"baseline (unmutated): {'pass' if ok else outcome} in {dt:.0f} s: {tail}",
+                file=sys.stderr,
+            )
+            if not ok:
                 sys.exit("the listed tests do not pass on the unmutated tree; fix that first")
         rows = []
         for i, m in enumerate(chosen, 1):
