@@ -27,10 +27,15 @@ from enhance.train import train
 from tests.conftest import TINY, TINY_ARGS, tiny_config
 
 REPO = Path(__file__).resolve().parents[1]
-# Float tolerance of a DDP step against the single-process one: the gradients are the same
-# sums in another order (measured: loss within 3e-6 relative over 6 steps at lr 1e-4; merely
-# permuting the samples inside a single-process batch moves it by as much).
-LOSS_RTOL = 1e-4
+# Float tolerances of the 2-rank DDP run against the single-process one (4 steps, global batch
+# 4, GlobalBatchNorm): the same sums in another order.  Measured on this machine (AVX-512,
+# torch 2.13): loss 1.3e-7 relative, parameters 1.7e-4 of the update, BatchNorm running
+# statistics 9e-5 of their scale.  The bounds leave ~10x for other CPUs' rounding (an earlier
+# build measured 3e-6 on the loss) and stay ~10x below what a real fault gives: a backward
+# pass without the all-reduce moved the loss by 1.9e-4.
+LOSS_RTOL = 2e-5
+PARAM_RTOL = 2e-3
+BN_RTOL = 1e-3
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -70,6 +75,95 @@ def test_sampler_slices_the_single_process_batches():
         EpochSampler(n, 7, 3, 5, rank=0, world=world)
     with pytest.raises(ValueError, match="fewer than one global batch"):
         EpochSampler(3, 7, 3, 4, rank=0, world=world)
+
+
+def _global_bn_rank(rank: int, port: int, parts: list, conn) -> None:
+    """One of two gloo ranks: GlobalBatchNorm (via convert_sync_batchnorm) in training mode on
+    this rank's slice; sends back the output, the input / weight / bias gradients and the
+    running statistics."""
+    import torch.distributed as dist
+
+    from enhance.engine.ddp import DistContext, GlobalBatchNorm, convert_sync_batchnorm
+
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=2)
+    try:
+        x, dy, weight, bias = (t.clone() for t in parts[rank])
+        bn = torch.nn.BatchNorm2d(x.shape[1], momentum=0.3)
+        with torch.no_grad():
+            bn.weight.copy_(weight)
+            bn.bias.copy_(bias)
+        ctx = DistContext(rank=rank, world=2, bn_group=dist.new_group([0, 1]))
+        bn = convert_sync_batchnorm(bn, ctx, torch.device("cpu")).train()
+        assert isinstance(bn, GlobalBatchNorm)
+        x.requires_grad_(True)
+        y = bn(x)
+        y.backward(dy)
+        out = [y, x.grad, bn.weight.grad, bn.bias.grad, bn.running_mean, bn.running_var]
+        conn.send([t.detach().numpy().copy() for t in out])  # numpy: no shared-memory handles
+    finally:
+        dist.destroy_process_group()
+        conn.close()
+
+
+def test_global_batchnorm_equals_batchnorm_over_the_whole_batch():
+    """GlobalBatchNorm on two gloo ranks holding 3 and 5 samples of a batch of 8 against one
+    nn.BatchNorm2d holding all 8: outputs, input gradients, running statistics and the ranks'
+    summed weight / bias gradients agree with float64 to 1e-6 of their scale (float32 rounding,
+    measured <= 1.1e-7; the statistics are summed in float64).  Per-rank statistics, a missing
+    all-reduce or a backward without the global-mean terms are off by ~1e-1."""
+    import multiprocessing as mp
+
+    from enhance.engine import free_port
+
+    g = torch.Generator().manual_seed(0)
+    c = 4
+    x = torch.randn(8, c, 5, 6, generator=g) * torch.tensor([0.5, 1.0, 2.0, 4.0]).view(1, c, 1, 1)
+    x += torch.tensor([-1.0, 0.0, 2.0, 5.0]).view(1, c, 1, 1)
+    dy = torch.randn(8, c, 5, 6, generator=g)
+    weight, bias = torch.rand(c, generator=g) + 0.5, torch.randn(c, generator=g)
+    ref = torch.nn.BatchNorm2d(c, momentum=0.3).double().train()  # the float64 truth
+    with torch.no_grad():
+        ref.weight.copy_(weight)
+        ref.bias.copy_(bias)
+    xr = x.double().requires_grad_(True)
+    y = ref(xr)
+    y.backward(dy.double())
+    split = [slice(0, 3), slice(3, 8)]
+    parts = [(x[s], dy[s], weight, bias) for s in split]
+    fork = mp.get_context("fork")  # no re-import of torch: ~0.5 s for both ranks
+    port = free_port()
+    pipes = [fork.Pipe(duplex=False) for _ in range(2)]
+    procs = [
+        fork.Process(target=_global_bn_rank, args=(r, port, parts, pipes[r][1])) for r in range(2)
+    ]
+    for p in procs:
+        p.start()
+    try:
+        got = [pipes[r][0].recv() if pipes[r][0].poll(60) else None for r in range(2)]
+    finally:
+        for p in procs:
+            p.join(30)
+            if p.is_alive():
+                p.kill()
+    assert all(p.exitcode == 0 for p in procs) and None not in got, [p.exitcode for p in procs]
+    (y0, gx0, gw0, gb0, rm0, rv0), (y1, gx1, gw1, gb1, rm1, rv1) = (
+        [torch.from_numpy(a).double() for a in rank] for rank in got
+    )
+    for name, a, b in (
+        ("output", torch.cat([y0, y1]), y),
+        ("input gradient", torch.cat([gx0, gx1]), xr.grad),
+        ("weight gradient", gw0 + gw1, ref.weight.grad),  # DDP then averages them
+        ("bias gradient", gb0 + gb1, ref.bias.grad),
+        ("running mean", rm0, ref.running_mean),
+        ("running var", rv0, ref.running_var),
+        ("running mean rank 1", rm1, ref.running_mean),
+        ("running var rank 1", rv1, ref.running_var),
+    ):
+        b = b.detach()
+        err = float((a - b).abs().max()) / max(1.0, float(b.abs().max()))
+        print(f"{name}: {err:.1e}")
+        assert err <= 1e-6, (name, err)
 
 
 @pytest.mark.slow
@@ -114,21 +208,26 @@ def test_ddp_two_processes_match_single_and_resume_across_world_sizes(shards, tm
         f"{max(abs(a - b) / abs(b) for a, b in zip(got, ref, strict=True)):.2e}"
     )
 
-    # the parameters: the runs' difference is small next to what 4 steps moved them.  Adam's
-    # first steps move a weight by ~lr whatever its gradient, so weights whose gradient is at the
-    # rounding level go either way: one process fed each batch in another sample order already
-    # ends 6e-3 of the update away (measured); DDP here, 1e-2.
+    # the parameters: the runs' difference is small next to what 4 steps moved them (Adam's
+    # first steps move a weight by ~lr whatever its gradient, so weights whose gradient is at
+    # the rounding level may go either way: PARAM_RTOL)
     torch.manual_seed(0)
     init = dict(build("ours33", **TINY).named_parameters())  # the weights, not the BN buffers
     a = load_checkpoint(single / "last.pt")["model"]
     b = load_checkpoint(ddp / "last.pt")["model"]
     moved = sum(float((a[k] - init[k].detach()).norm() ** 2) for k in init) ** 0.5
     diff = sum(float((a[k] - b[k]).norm() ** 2) for k in init) ** 0.5
-    for k in a:  # and the BatchNorm running statistics (over the global batch under DDP)
-        if k not in init and a[k].is_floating_point():
-            assert torch.allclose(a[k], b[k], rtol=1e-3, atol=1e-5), k
+    # and the BatchNorm running statistics (over the global batch under DDP), relative to each
+    # buffer's scale
+    bn = max(
+        float((a[k] - b[k]).abs().max()) / max(float(a[k].abs().max()), 1e-3)
+        for k in a
+        if k not in init and a[k].is_floating_point()
+    )
     print(f"DDP vs single-process parameters: |diff| / |update| = {diff / moved:.2e}")
-    assert diff < 5e-2 * moved, (diff, moved)
+    print(f"DDP vs single-process BatchNorm running statistics: max relative {bn:.2e}")
+    assert bn < BN_RTOL, bn
+    assert diff < PARAM_RTOL * moved, (diff, moved)
 
 
 KILL_SCRIPT = """
