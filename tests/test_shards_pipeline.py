@@ -151,7 +151,6 @@ def test_protocol_option_changes_variant_count(tmp_path):
     assert len(s) == 6 and np.all(s.params()["rain_rate_mm_h"] == 0)
 
 
-@pytest.mark.xfail(strict=True, reason="needs per-chunk checksums (issue 11)")
 @pytest.mark.parametrize("compression", ["none", "zstd"])
 def test_a_corrupt_image_chunk_fails_on_read_naming_the_shard(tmp_path, compression):
     """One byte flipped inside one stored degraded image: reading that sample through the
