@@ -5,6 +5,7 @@ refinement moves the haze's edges onto the image's."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from weathergen.camera import Camera
 from weathergen.effects.compose import FrameRenderer
@@ -91,3 +92,23 @@ def test_guided_refinement_moves_haze_edges_onto_image_edges():
     plain = FrameRenderer(clean, depth, cam, refine_haze=False).render(vp)[0]
     refined = FrameRenderer(clean, depth, cam, refine_haze=True).render(vp)[0]
     assert np.abs(plain[:, 101:111].astype(int) - refined[:, 101:111]).mean() > 5
+
+
+def test_rain_veil_keeps_a_real_skys_texture_and_the_facade_below_it():
+    """Rain alone (no haze draw): the sky keeps its clouds (A(x) = J(x) along sky rays) and a
+    facade at the top of the frame is veiled toward the sky's mean, not replaced by it."""
+    rng = np.random.default_rng(0)
+    cam = Camera(fx=200.0, fy=200.0, cx=63.5, cy=31.5, width=128, height=64)
+    img = np.full((64, 128, 3), 80, np.uint8)
+    img[:20, 64:] = np.clip(200 + rng.normal(0, 12, (20, 64, 3)), 0, 255)  # cloudy sky
+    img[:20, :64] = np.clip(60 + rng.normal(0, 15, (20, 64, 3)), 0, 255)  # textured facade
+    depth = np.full((64, 128), 12.0, np.float32)
+    depth[:20, 64:] = np.inf
+    r = FrameRenderer(img, depth, cam, refine_haze=False)
+    vp = VariantParams(0, 0, 0, 0, None, RainParams("heavy", 100.0, 0.0, 0.002, 1), None)
+    veiled, airlight = r.veiled(vp)
+    sky, facade = veiled[:20, 64:] * 255, veiled[:20, :64] * 255
+    np.testing.assert_allclose(sky, img[:20, 64:], atol=1e-3)
+    np.testing.assert_allclose(airlight, img[:20, 64:].reshape(-1, 3).mean(0) / 255, atol=1e-4)
+    t = np.exp(-0.312e-3 * 100.0**0.67 * 12.0 * np.sqrt(1 + ((np.arange(64) - 63.5) / 200) ** 2))
+    assert facade.std() == pytest.approx(img[:20, :64].std() * t.mean(), rel=0.02)

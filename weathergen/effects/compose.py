@@ -61,6 +61,7 @@ class FrameRenderer:
             refined_distance(clean, self.distance) if refine_haze else self.distance
         )
         self.sky_airlight = estimate_airlight(self.image, self.distance)
+        self.sky3 = np.isposinf(self.distance)[..., None]
         self._layers: dict = {}
         self._rain: dict = {}
 
@@ -105,14 +106,21 @@ class FrameRenderer:
 
         The atmospheric light is the haze draw's A, or without haze the frame's own sky
         (:func:`~weathergen.effects.haze.estimate_airlight`); it is also the sky radiance that
-        rain drops refract.
+        rain drops refract. Under the rain's veil alone the sky keeps its own radiance: the
+        airlight along a sky ray is what that ray shows (A(x) = J(x), so I = J there), which keeps
+        a real sky's clouds instead of flattening them to their mean. A haze draw's A replaces
+        the sky, as in Foggy Cityscapes (a fog sky is flat).
         """
         beta_rain = rain_extinction(vp.rain.rate_mm_h) if vp.rain is not None else 0.0
         airlight = np.asarray(
             vp.haze.airlight if vp.haze is not None else self.sky_airlight, np.float32
         )
         beta = (vp.haze.beta if vp.haze is not None else 0.0) + beta_rain
-        img = haze(self.image, self.haze_distance, beta, airlight) if beta > 0 else self.image
+        if beta <= 0:
+            return self.image, airlight
+        img = haze(self.image, self.haze_distance, beta, airlight)
+        if vp.haze is None:
+            np.copyto(img, self.image, where=self.sky3)
         return img, airlight
 
     def streak_delta_dn(self, vp: VariantParams) -> np.ndarray:
