@@ -25,6 +25,7 @@ from weathergen.shards import (
 
 FRAME_SIZE = Size(minimum=16)  # the synthesised frames
 POSITIVE = click.FloatRange(min=0.0, min_open=True)
+SEED = click.IntRange(min=0, max=2**63 - 1)  # numpy's SeedSequence takes non-negative ints
 FOLDER_CAMERA = ("fx", "fy", "cx", "cy", "calib", "camera_height", "horizon", "depth_dir")
 
 
@@ -103,6 +104,7 @@ def main() -> None:
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="output folder")
 @click.option(
     "--workers",
+    type=click.IntRange(min=1),
     default=1,
     help="worker processes (this machine's pool, or the LocalCluster of --scheduler local)",
 )
@@ -115,24 +117,32 @@ def main() -> None:
 )
 @click.option(
     "--retries",
+    type=click.IntRange(min=0),
     default=2,
     help="with --scheduler: resubmit a shard task that raised this many times",
 )
 @click.option(
     "--num-shards",
+    type=click.IntRange(min=1),
     default=1,
     help="split the run into this many array-job parts (planned shard k goes to part "
     "k % N); each writes manifest-part-I-of-N.json, join them with `weathergen merge`",
 )
 @click.option(
     "--shard-index",
+    type=click.IntRange(min=0),
     default=0,
     help="which part this job runs, 0..N-1 (e.g. $SLURM_ARRAY_TASK_ID)",
 )
 @click.option(
     "--limit", type=click.IntRange(min=1), help="at most this many frames per split (default: all)"
 )
-@click.option("--seed", default=0, help="base seed: each frame's seed is (seed, split, index)")
+@click.option(
+    "--seed",
+    type=SEED,
+    default=0,
+    help="base seed: each frame's seed is (seed, split, index)",
+)
 @click.option("--size", type=FRAME_SIZE, default="1024x512", help="output WIDTHxHEIGHT")
 @click.option("--shard-size", type=click.IntRange(min=1), default=64, help="clean frames per shard")
 @click.option(
@@ -142,7 +152,10 @@ def main() -> None:
     help="paper = 2 rain x 1 drop layer x 2 haze; or all/haze/rain/drops",
 )
 @click.option(
-    "--variants", default=4, help="degraded variants per clean frame (non-paper protocols)"
+    "--variants",
+    type=click.IntRange(min=1),
+    default=4,
+    help="degraded variants per clean frame (non-paper protocols)",
 )
 @click.option(
     "--compression",

@@ -11,9 +11,12 @@ import numpy as np
 from weathergen.atomicio import atomic_write_bytes
 from weathergen.datasets.base import DatasetError
 
+MIN_SIDE = 8  # px (the CLIs' smallest size): a 1 x 1 or 4 x 3 input holds no scene to degrade
+
 
 def read_rgb(path: str | os.PathLike) -> np.ndarray:
-    """Read an image file as uint8 RGB (H x W x 3); raise DatasetError naming the file."""
+    """Read an image file as uint8 RGB (H x W x 3); raise DatasetError naming the file (also
+    for an image under :data:`MIN_SIDE` px a side)."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(str(path), "file not found")
@@ -21,6 +24,9 @@ def read_rgb(path: str | os.PathLike) -> np.ndarray:
     img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
     if img is None:
         raise DatasetError(str(path), "not a readable image (corrupt or unsupported format)")
+    if min(img.shape[:2]) < MIN_SIDE:
+        h, w = img.shape[:2]
+        raise DatasetError(str(path), f"{w} x {h} px, under {MIN_SIDE} px a side: not a frame")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 

@@ -112,7 +112,7 @@ def _dataset(cfg: SynthConfig, split: str):
     key = (cfg.to_json(), split)
     ds = _DATASETS.pop(key, None)
     if ds is None:
-        ds = build(cfg.dataset, cfg.root, split, cfg.size, **cfg.dataset_options)
+        ds = build(cfg.dataset, cfg.root, split, cfg.size, cfg.on_error, **cfg.dataset_options)
     _DATASETS[key] = ds
     while len(_DATASETS) > _DATASETS_MAX:
         _DATASETS.popitem(last=False)
@@ -134,6 +134,16 @@ def plan(cfg: SynthConfig) -> list[ShardTask]:
         for k, start in enumerate(range(0, n, cfg.shard_size)):
             tasks.append(ShardTask(ds.split, k, start, min(n, start + cfg.shard_size), split))
     return tasks
+
+
+def skipped_lines(cfg: SynthConfig) -> list[dict]:
+    """The split / label lines the datasets of ``cfg`` skipped (``on_error="skip"``), as
+    manifest ``skipped`` rows: split, file, line, error."""
+    rows = []
+    for split in cfg.resolved_splits():
+        ds = _dataset(cfg, split)
+        rows += [{"split": ds.split, **row} for row in getattr(ds, "skipped_lines", [])]
+    return rows
 
 
 def select(tasks: list[ShardTask], num_shards: int = 1, shard_index: int = 0) -> list[ShardTask]:
@@ -431,7 +441,7 @@ def run(
             bar.close()
         # Everything in plan order, whatever order the shards finished in.
         infos = [info for t in mine if (info := outcome[t.name][0]) is not None]
-        skipped = [s for t in mine for s in outcome[t.name][1]]
+        skipped = skipped_lines(cfg) + [s for t in mine for s in outcome[t.name][1]]
         meta = {
             "dataset": cfg.dataset,
             "version": __version__,

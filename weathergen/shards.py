@@ -19,7 +19,9 @@ One shard holds a run of consecutive frames of one split. Datasets (one image pe
     params       struct  N                     one row per degraded image (sampling.PARAMS_DTYPE)
     source       str     N_clean               path of the clean image within the dataset root
 
-Attributes: split, dataset, size (W, H), camera (JSON), config (JSON), version, skipped (JSON).
+Attributes: split, dataset, size (W, H), camera (JSON), config (JSON), version (of weathergen),
+format_version (``MAJOR.MINOR`` of this layout), skipped (JSON). Readers refuse a shard or manifest
+of another major format version (:func:`check_format`); a minor version only adds to the layout.
 Every dataset but ``source`` (variable-length strings, which HDF5 cannot filter) stores a
 Fletcher-32 checksum per chunk: the reader raises ShardError naming the shard and the image for a
 chunk that does not match, where the codec alone would decode damaged bytes to noise.
@@ -49,13 +51,16 @@ import numpy as np
 
 from weathergen.atomicio import atomic_write_text, sha256_file, space_errors, temp_path
 from weathergen.datasets.boxes import BOX_DTYPE
+from weathergen.paths import leaves_folder
 from weathergen.runlock import FolderLock
 from weathergen.sampling import PARAMS_DTYPE
 
 MANIFEST = "manifest.json"
 PART_GLOB = "manifest-part-*-of-*.json"
 _PART_RE = re.compile(r"manifest-part-(\d+)-of-(\d+)\.json")
-FORMAT_VERSION = 1
+FORMAT_VERSION = "1.0"  # MAJOR.MINOR of the shard and manifest layout (module docstring)
+FORMAT_MAJOR = 1  # the major version this reader reads
+ENTRY_KEYS = {"file": str, "split": str, "n_clean": int, "n_degraded": int, "sha256": str}
 REQUIRED = ("clean", "degraded", "clean_index", "depth", "params", "source", "intrinsics")
 REQUIRED_ATTRS = ("split", "dataset", "size", "camera", "config", "version")
 COMPRESSIONS = ("zstd", "lz4", "gzip", "none")
@@ -66,6 +71,40 @@ CHECKSUM = {"fletcher32": True}
 
 class ShardError(RuntimeError):
     """A shard or manifest that is missing, corrupt or does not follow the schema."""
+
+
+def check_format(value, where: str | os.PathLike) -> None:
+    """Raise ShardError naming ``where`` unless ``value`` (a ``format_version``: ``"1.0"``, or
+    the int 1 of manifests written before the minor number; None = a shard written before
+    shards carried one) is of major version :data:`FORMAT_MAJOR`."""
+    if value is None:
+        return
+    text = value.decode() if isinstance(value, bytes) else str(value)
+    m = re.fullmatch(r"(\d+)(?:\.\d+)?", text.strip())
+    if m is None or int(m[1]) != FORMAT_MAJOR:
+        raise ShardError(
+            f"{where}: format version {text} is not one this weathergen reads "
+            f"({FORMAT_MAJOR}.x); read it with the weathergen that wrote it, or synthesise it again"
+        )
+
+
+def check_entries(path: Path, entries) -> None:
+    """ShardError naming manifest ``path`` and the entry for a shard entry that lacks a key of
+    :data:`ENTRY_KEYS` (or has the wrong type) or whose file leaves the folder."""
+    if not isinstance(entries, list):
+        raise ShardError(f"{path}: malformed manifest ('shards' is not a list)")
+    for k, e in enumerate(entries):
+        if not isinstance(e, dict):
+            raise ShardError(f"{path}: shard entry {k} is not an object")
+        where = f"{path}: shard entry {k} ({e.get('file')!r})"
+        missing = [key for key in ENTRY_KEYS if key not in e]
+        if missing:
+            raise ShardError(f"{where} lacks {', '.join(missing)}")
+        wrong = [key for key, t in ENTRY_KEYS.items() if not isinstance(e[key], t)]
+        if wrong:
+            raise ShardError(f"{where}: {', '.join(wrong)} of the wrong type")
+        if leaves_folder(e["file"]):
+            raise ShardError(f"{where}: the file leaves the folder {path.parent}")
 
 
 def compression_options(name: str) -> dict:
@@ -183,6 +222,7 @@ class ShardWriter:
         )
         for k, v in attrs.items():
             f.attrs[k] = v
+        f.attrs["format_version"] = FORMAT_VERSION
 
     def _append(self, ds: h5py.Dataset, value) -> None:
         n = ds.shape[0]
@@ -347,6 +387,8 @@ def read_manifest(directory: str | os.PathLike) -> dict:
         doc["shards"]
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise ShardError(f"{path}: malformed manifest ({e})") from e
+    check_format(doc.get("format_version"), path)
+    check_entries(path, doc["shards"])
     return doc
 
 
@@ -413,6 +455,13 @@ def find_parts(directories: Sequence[str | os.PathLike]) -> list[tuple[Path, dic
                 raise ShardError(f"{path}: malformed part manifest ({e})") from e
             if not ok:
                 raise ShardError(f"{path}: names part {m[1]} of {m[2]} but says {part}")
+            check_format(doc.get("format_version"), path)
+            check_entries(path, doc["shards"])
+            names = [("planned shard", str(p[0])) for p in doc["planned"]]
+            names += [("task", str(t)) for t in doc["tasks"]]
+            for what, name in names:
+                if leaves_folder(name):
+                    raise ShardError(f"{path}: {what} {name!r} leaves the folder of the shards")
             found.append((path, doc))
     found.sort(key=lambda pd: pd[1]["part"]["index"])  # stable: folders in the order given
     return found
@@ -572,7 +621,8 @@ def merge(
             "dataset": first["dataset"],
             "version": first["version"],
             "config": first["config"],
-            "skipped": [s for n in planned for s in skipped_by_task.get(n, [])],
+            "skipped": [s for s in first.get("skipped", []) if "line" in s]  # split lines
+            + [s for n in planned for s in skipped_by_task.get(n, [])],
         }
         return write_manifest(out, shards, meta)
 
@@ -591,6 +641,10 @@ def check_schema(path: Path) -> list[str]:
         for name in REQUIRED_ATTRS:
             if name not in f.attrs:
                 problems.append(f"{path}: missing attribute '{name}'")
+        try:
+            check_format(f.attrs.get("format_version"), path)
+        except ShardError as e:
+            problems.append(str(e))
         if problems:
             return problems
         n_c, n_d = f["clean"].shape[0], f["degraded"].shape[0]
@@ -698,6 +752,34 @@ def verify(directory: str | os.PathLike, checksums: bool = True) -> list[str]:
     return problems
 
 
+def open_shard(path: Path) -> h5py.File:
+    """One shard file open for reading, checked: readable HDF5 (not truncated), of this
+    reader's major format version, with every dataset and attribute of the schema; else a
+    ShardError naming the file."""
+    if not path.is_file():
+        raise ShardError(f"{path}: listed in the manifest but missing")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise ShardError(
+            f"{path}: not a readable HDF5 file ({describe_h5(e)}); truncated or not a shard, "
+            "rerun the synth that wrote it"
+        ) from e
+    try:
+        check_format(f.attrs.get("format_version"), path)
+        missing = [n for n in REQUIRED if n not in f]
+        missing += [f"attribute {n}" for n in REQUIRED_ATTRS if n not in f.attrs]
+        if missing:
+            raise ShardError(
+                f"{path}: lacks {', '.join(missing)} (an older or foreign shard layout); "
+                "synthesise it again with this weathergen"
+            )
+    except BaseException:
+        f.close()
+        raise
+    return f
+
+
 class ShardSet:
     """Read-only view of the degraded/clean pairs of a shard folder (optionally one split).
 
@@ -739,7 +821,7 @@ class ShardSet:
         if self._pid != os.getpid():
             self._handles, self._box_rows, self._pid = {}, {}, os.getpid()
         if k not in self._handles:
-            self._handles[k] = h5py.File(self.files[k], "r")
+            self._handles[k] = open_shard(self.files[k])
         return self._handles[k]
 
     def locate(self, index: int) -> tuple[int, int]:

@@ -3,10 +3,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import click
+from click.core import ParameterSource
 
 from enhance.cli.common import (
     LOSS,
@@ -23,6 +25,8 @@ from enhance.cli.common import (
 )
 from enhance.threads import set_threads
 from weathergen.clitypes import RuntimeFailure
+
+POSITIVE = click.FloatRange(min=0.0, min_open=True)
 
 TASK_OPTIONS = ("task", "task_checkpoint", "task_kwargs", "alpha", "beta", "no_fie", "boxes")
 
@@ -64,6 +68,26 @@ def _task_options(kw: dict, resume: bool, out: str):
     )
 
 
+# train's parameters that set a TrainConfig field of another name
+FIELD_OF_PARAM = {"model_args_": "model_kwargs", "no_flip": "flip", "quiet": "progress"}
+
+
+def typed_fields(ctx: click.Context) -> tuple[str, ...]:
+    """The TrainConfig fields set by what was typed (not by a default): SHARDS and every option
+    given on the command line or through the environment."""
+    from enhance.train import TrainConfig
+
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    typed = []
+    for name in ctx.params:
+        source = ctx.get_parameter_source(name)
+        if source in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT):
+            field = FIELD_OF_PARAM.get(name, name)
+            if field in fields:
+                typed.append(field)
+    return tuple(typed)
+
+
 @click.command()
 @click.argument("shards", type=click.Path(exists=True, file_okay=False))
 @click.option("--model", type=MODEL, default="ours71", help="enhancer (enhance.models registry)")
@@ -87,8 +111,8 @@ def _task_options(kw: dict, resume: bool, out: str):
 )
 @click.option("--epochs", type=click.IntRange(min=1), default=100, help="epochs in all")
 @click.option("--milestones", default="30,50,80", help="epochs at which the lr is multiplied")
-@click.option("--lr-gamma", default=0.2, help="lr factor at each milestone")
-@click.option("--lr", default=1e-4, help="Adam learning rate")
+@click.option("--lr-gamma", type=POSITIVE, default=0.2, help="lr factor at each milestone")
+@click.option("--lr", type=POSITIVE, default=1e-4, help="Adam learning rate")
 @click.option(
     "--batch-size",
     type=click.IntRange(min=1),
@@ -122,8 +146,15 @@ def _task_options(kw: dict, resume: bool, out: str):
     default=None,
     help="memory format (default: channels_last)",
 )
-@click.option("--workers", default=-1, help="DataLoader workers; -1 = 0 on CPU, 4 on CUDA")
-@click.option("--seed", default=0, help="seed of the init, data order and crops")
+@click.option(
+    "--workers",
+    type=click.IntRange(min=-1),
+    default=-1,
+    help="DataLoader workers; -1 = 0 on CPU, 4 on CUDA",
+)
+@click.option(
+    "--seed", type=click.IntRange(min=0), default=0, help="seed of the init, data order and crops"
+)
 @click.option(
     "--save-every",
     type=click.IntRange(min=0),
@@ -223,6 +254,7 @@ def train(
         flip=not no_flip,
         crop=kw.pop("crop") or None,
         progress=not quiet,
+        explicit=typed_fields(click.get_current_context()),
         **kw,
     )
     # library errors (FileExistsError without --resume, NonFiniteLoss, ShardError...): exit 1
@@ -235,7 +267,7 @@ def train(
     if summary.get("rank", 0) != 0:
         return  # under torchrun only rank 0 reports
     click.echo(
-        f"trained {model}: {summary['steps']} steps, {summary['epochs_done']} epochs, "
+        f"trained {summary['model']}: {summary['steps']} steps, {summary['epochs_done']} epochs, "
         f"stopped on {summary['stopped']}, loss {summary['first_loss']:.4f} -> "
         f"{summary['final_loss']:.4f} ({summary['loss']}), {summary['seconds']:.1f} s; "
         f"run folder {summary['run_dir']}"

@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from enhance.models import build, stored_kwargs
+from enhance.models import build, load_weights, stored_kwargs
 from weathergen.atomicio import atomic_open
 
 CKPT_FORMAT = "enhance-checkpoint-1"
@@ -176,8 +176,13 @@ def model_from_checkpoint(
     """(model in eval mode on ``device``, checkpoint dict) of an enhancer file
     (:func:`read_enhancer`)."""
     name, kwargs, sd, ckpt = read_enhancer(path)
-    model = build(name, **kwargs)
-    model.load_state_dict(sd)
+    try:
+        model = build(name, **kwargs)
+    except KeyError as e:
+        raise ValueError(f"{path}: {e.args[0]}") from None
+    except TypeError as e:  # keywords of another architecture
+        raise ValueError(f"{path}: model_kwargs {kwargs} do not build {name} ({e})") from None
+    load_weights(model, sd, str(path), name)
     return model.to(device).eval(), ckpt
 
 

@@ -5,14 +5,34 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 AMP_MODES = ("none", "auto", "bf16", "fp16")  # auto: bf16 where the hardware has it
 # fields a --resume may change (they set how long / where it runs, not what it computes)
 RESUME_OVERRIDES = ("epochs", "max_steps", "max_time", "workers", "save_every", "progress")
 
 
+# the command-line option of a field, where it is not --field-name
+OPTION_NAMES = {
+    "shards": "SHARDS",
+    "model_kwargs": "--model-arg",
+    "flip": "--no-flip",
+    "train_split": "--split",
+    "progress": "--quiet",
+}
+
+
 class NonFiniteLoss(RuntimeError):
     """The training loss became NaN or infinite."""
+
+
+class ResumeConflict(ValueError):
+    """A --resume given settings that differ from the run's stored configuration."""
+
+
+def option_name(name: str) -> str:
+    """The ``enhance train`` option that sets TrainConfig field ``name``."""
+    return OPTION_NAMES.get(name, "--" + name.replace("_", "-"))
 
 
 @dataclass
@@ -45,10 +65,14 @@ class TrainConfig:
     grad_clip: float | None = None
     progress: bool = True
     sync_bn: bool = True  # under DDP: BatchNorm statistics over the global batch
+    # fields the caller set on purpose (the CLI: the options typed); not stored.  A --resume
+    # refuses those outside RESUME_OVERRIDES that differ from the stored run (resume_conflicts)
+    explicit: tuple[str, ...] = ()
 
     def to_json(self) -> str:
         d = dataclasses.asdict(self)
         d["milestones"] = list(self.milestones)
+        del d["explicit"]
         return json.dumps(d, sort_keys=True)
 
     @classmethod
@@ -58,6 +82,29 @@ class TrainConfig:
         d = {k: v for k, v in d.items() if k in names}
         d["milestones"] = tuple(d.get("milestones", ()))
         return cls(**d)
+
+
+def _same(name: str, stored, given) -> bool:
+    if name == "shards":
+        return Path(stored).resolve() == Path(given).resolve()
+    if name == "model_kwargs":  # the stored ones hold the pinned defaults too
+        return all(k in stored and stored[k] == v for k, v in given.items())
+    if name == "milestones":
+        return tuple(stored) == tuple(given)
+    return stored == given
+
+
+def resume_conflicts(stored: TrainConfig, given: TrainConfig) -> list[str]:
+    """``--crop 32 (stored: 64)`` for each field of ``given.explicit`` that a resume may not
+    change (all but RESUME_OVERRIDES and ``out``) and whose value differs from ``stored``'s."""
+    out = []
+    for name in given.explicit:
+        if name in RESUME_OVERRIDES or name == "out":
+            continue
+        mine, theirs = getattr(given, name), getattr(stored, name)
+        if not _same(name, theirs, mine):
+            out.append(f"{option_name(name)} {mine!r} (stored: {theirs!r})")
+    return out
 
 
 def lr_at(cfg: TrainConfig, epoch: int) -> float:

@@ -43,7 +43,15 @@ from enhance.engine.checkpoint import (
     set_rng_state,
     training_state,
 )
-from enhance.engine.config import RESUME_OVERRIDES, NonFiniteLoss, TrainConfig, lr_at
+from enhance.engine.config import (
+    RESUME_OVERRIDES,
+    NonFiniteLoss,
+    ResumeConflict,
+    TrainConfig,
+    lr_at,
+    option_name,
+    resume_conflicts,
+)
 from enhance.engine.logging import PLOT_EVERY_S, Logger, NullLogger
 from enhance.engine.runtime import Runtime
 from enhance.models import pin_kwargs, stored_kwargs
@@ -204,6 +212,14 @@ def _prepare_run(cfg: TrainConfig, resume: bool, kind: str) -> RunStart:
         how = "with --task" if found == "task-driven" else "without --task"
         raise ValueError(f"{run_dir}: a {found} run, not {kind} (resume it {how})")
     stored = TrainConfig.from_json(ckpt["config"])
+    conflicts = resume_conflicts(stored, cfg)
+    if conflicts:
+        allowed = ", ".join(option_name(n) for n in RESUME_OVERRIDES)
+        raise ResumeConflict(
+            f"{run_dir}: --resume continues the run as stored, but was given "
+            f"{'; '.join(conflicts)}. Only {allowed} may change on --resume: drop the "
+            "others, or train a new run into another --out"
+        )
     for name in RESUME_OVERRIDES:
         setattr(stored, name, getattr(cfg, name))
     stored.out = cfg.out
@@ -546,6 +562,7 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
     recent = [r["loss"] for r in log.steps[-10:]]
     summary = {
         "run_dir": str(run_dir),
+        "model": cfg.model,
         "steps": pos["step"],
         "epochs_done": pos["epoch"],
         "stopped": stop_reason,

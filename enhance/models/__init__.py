@@ -11,7 +11,7 @@ from .common import EnhanceOutput
 from .deraindrop import DeRaindropDiscriminator, DeRaindropGenerator
 from .ours import OursNet
 from .prenet import PReNet
-from .registry import build, list_models, pin_kwargs, register, stored_kwargs
+from .registry import build, list_models, load_weights, pin_kwargs, register, stored_kwargs
 from .rescan import RESCAN
 
 __all__ = [
@@ -23,6 +23,7 @@ __all__ = [
     "PReNet",
     "build",
     "list_models",
+    "load_weights",
     "pin_kwargs",
     "register",
     "stored_kwargs",

@@ -38,6 +38,32 @@ def build(name: str, **kwargs) -> nn.Module:
     return factory(**kwargs)
 
 
+def load_weights(net: nn.Module, state_dict, source: str, what: str, strict: bool = True) -> None:
+    """``net.load_state_dict(state_dict)``; weights of another architecture are one ValueError
+    naming ``source`` (the file) and ``what`` (the architecture) with counts of the missing,
+    unexpected and differently shaped tensors, instead of torch's list of every key."""
+    try:
+        net.load_state_dict(state_dict, strict=strict)
+    except (RuntimeError, KeyError, TypeError, AttributeError) as e:
+        if not isinstance(state_dict, dict):
+            raise ValueError(f"{source}: holds no state dict for {what}") from e
+        mine = net.state_dict()
+        kinds = {
+            "missing": [k for k in mine if k not in state_dict],
+            "unexpected": [k for k in state_dict if k not in mine],
+            "of another shape": [
+                k
+                for k in mine
+                if k in state_dict
+                and tuple(getattr(state_dict[k], "shape", ())) != tuple(mine[k].shape)
+            ],
+        }
+        found = [f"{len(v)} {kind}, e.g. {v[0]!r}" for kind, v in kinds.items() if v]
+        raise ValueError(
+            f"{source}: its weights are not those of {what} ({'; '.join(found) or e})"
+        ) from None
+
+
 def list_models() -> list[str]:
     """Sorted names of the registered models."""
     return sorted(_REGISTRY)

@@ -408,22 +408,32 @@ def load_task(
     holding one) needs ``name``; the task is built with ``kwargs`` and the weights go through
     ``Task.convert_state_dict`` first.
     """
+    from enhance.models import load_weights
+
+    source = "the state dict" if isinstance(path_or_state, dict) else str(path_or_state)
     obj = path_or_state if isinstance(path_or_state, dict) else read_checkpoint(path_or_state)
+    if not isinstance(obj, dict):
+        raise ValueError(f"{source}: not a task checkpoint or state dict")
     if obj.get("format") == TASK_FORMAT:
         stored = json.loads(obj["task_kwargs"])
         if name is not None and name != obj["task"]:
-            raise ValueError(f"checkpoint holds task {obj['task']!r}, not {name!r}")
+            raise ValueError(f"{source}: checkpoint holds task {obj['task']!r}, not {name!r}")
         task = build_task(obj["task"], **{**stored, **kwargs})
-        task.load_state_dict(obj["state_dict"], strict=strict)
+        load_weights(task, obj["state_dict"], source, f"the {obj['task']} task", strict)
         return task
+    if isinstance(obj.get("format"), str) and "objective" in obj:
+        raise ValueError(
+            f"{source}: an enhancer training checkpoint ({obj.get('model_name')}), not a task "
+            "network (enhance pretrain-task writes one)"
+        )
     if name is None:
-        raise ValueError("a plain state dict needs the task name")
+        raise ValueError(f"{source}: a plain state dict needs the task name")
     for key in ("state_dict", "model"):
         if isinstance(obj.get(key), dict):
             obj = obj[key]
             break
     task = build_task(name, **kwargs)
-    task.load_state_dict(obj, strict=strict)
+    load_weights(task, obj, source, f"the {name} task", strict)
     return task
 
 

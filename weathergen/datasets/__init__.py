@@ -17,8 +17,18 @@ def default_splits(name: str) -> tuple[str, ...]:
     }.get(name, ("all",))
 
 
-def build(name: str, root: str | None, split: str, size: tuple[int, int], **options) -> Dataset:
-    """Open dataset ``name`` at ``root`` for ``split`` with frames resized to ``size`` (W, H)."""
+def build(
+    name: str,
+    root: str | None,
+    split: str,
+    size: tuple[int, int],
+    on_error: str = "raise",
+    **options,
+) -> Dataset:
+    """Open dataset ``name`` at ``root`` for ``split`` with frames resized to ``size`` (W, H).
+
+    ``on_error="skip"``: the adapters that read split or label lines (kitti, tusimple) record a
+    bad line in their ``skipped_lines`` instead of raising."""
     if name == "demo":
         from weathergen.datasets.demo import DemoDataset
 
@@ -28,7 +38,7 @@ def build(name: str, root: str | None, split: str, size: tuple[int, int], **opti
     if name == "kitti":
         from weathergen.datasets.kitti import KittiDataset
 
-        return KittiDataset(root, split=split, size=size, **options)
+        return KittiDataset(root, split=split, size=size, on_error=on_error, **options)
     if name == "kitti-object":
         from weathergen.datasets.kitti_object import KittiObjectDataset
 
@@ -36,7 +46,7 @@ def build(name: str, root: str | None, split: str, size: tuple[int, int], **opti
     if name == "tusimple":
         from weathergen.datasets.tusimple import TusimpleDataset
 
-        return TusimpleDataset(root, split=split, size=size, **options)
+        return TusimpleDataset(root, split=split, size=size, on_error=on_error, **options)
     if name == "folder":
         from weathergen.datasets.folder import FolderDataset
 

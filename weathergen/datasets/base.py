@@ -25,6 +25,14 @@ class DatasetError(RuntimeError):
         self.problem = problem
 
 
+def keep_going(error: DatasetError, skipped: list[dict] | None, line: int) -> None:
+    """Raise ``error`` (a bad line of a split or label file), or with ``skipped`` (a run with
+    ``--on-error skip``) record it there as ``{"file", "line", "error"}`` and go on."""
+    if skipped is None:
+        raise error
+    skipped.append({"file": error.path, "line": line, "error": error.problem})
+
+
 @dataclass
 class Frame:
     """One clean frame resized to the output size.

@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 
 from weathergen.camera import Camera
-from weathergen.datasets.base import DatasetError, Frame, resolve_split_path
+from weathergen.datasets.base import DatasetError, Frame, keep_going, resolve_split_path
 from weathergen.depth.lidar import (
     densify,
     extrapolate_up,
@@ -51,6 +51,7 @@ from weathergen.depth.sky import sky_mask
 from weathergen.depth.stereo import densify_stereo, stereo_depth
 from weathergen.depth.stixels import image_prior
 from weathergen.imageio import read_rgb, resize_rgb
+from weathergen.paths import leaves_folder
 
 SPLITS_ENV = "WEATHERGEN_KITTI_SPLITS"
 SPLIT_FILES = {"train": "train_files.txt", "test": "val_files.txt"}
@@ -79,21 +80,26 @@ class KittiItem(NamedTuple):
         return f"{self.folder}/velodyne_points/data/{self.frame:010d}.bin"
 
 
-def parse_split_file(path: str | os.PathLike) -> list[KittiItem]:
-    """Parse a Monodepth2 split file; a malformed line raises DatasetError (file, line)."""
+def parse_split_file(path: str | os.PathLike, skipped: list[dict] | None = None) -> list[KittiItem]:
+    """Parse a Monodepth2 split file; a malformed line (or a drive folder that leaves the root)
+    raises DatasetError (file, line), or is recorded in ``skipped`` (:func:`keep_going`)."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(str(path), "split file not found")
     items = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(path.read_text(errors="replace").splitlines(), start=1):
         if not line.strip():
             continue
         parts = line.split()
         ok = len(parts) == 3 and "/" in parts[0] and parts[1].isdigit() and parts[2] in ("l", "r")
         if not ok:
-            raise DatasetError(
-                str(path), f"line {lineno}: expected '<date>/<drive> <frame> <l|r>', got {line!r}"
-            )
+            problem = f"line {lineno}: expected '<date>/<drive> <frame> <l|r>', got {line!r}"
+            keep_going(DatasetError(str(path), problem), skipped, lineno)
+            continue
+        if leaves_folder(parts[0].strip("/")):
+            problem = f"line {lineno}: drive folder {parts[0]!r} leaves the dataset root"
+            keep_going(DatasetError(str(path), problem), skipped, lineno)
+            continue
         items.append(KittiItem(parts[0].strip("/"), int(parts[1]), 2 if parts[2] == "l" else 3))
     return items
 
@@ -193,6 +199,7 @@ class KittiDataset:
         size: tuple[int, int] = (1024, 512),
         depth: str = "lidar",
         split_dir: str | os.PathLike | None = None,
+        on_error: str = "raise",
     ):
         if depth not in DEPTH_MODES:
             raise ValueError(f"depth must be one of {', '.join(DEPTH_MODES)}, got {depth!r}")
@@ -203,7 +210,9 @@ class KittiDataset:
         self.split = split if split in SPLIT_FILES else self.split_file.stem
         self.size = (int(size[0]), int(size[1]))
         self.depth = depth
-        self.items = parse_split_file(self.split_file)
+        self.skipped_lines: list[dict] = []  # bad split lines, with on_error="skip"
+        skipped = self.skipped_lines if on_error == "skip" else None
+        self.items = parse_split_file(self.split_file, skipped)
         self._calib: dict[tuple[str, str], dict[str, np.ndarray]] = {}
 
     def __len__(self) -> int:

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from weathergen.camera import Camera
-from weathergen.datasets.base import DatasetError, Frame, resolve_split_path
+from weathergen.datasets.base import DatasetError, Frame, keep_going, resolve_split_path
 from weathergen.depth.ground import (
     TUSIMPLE_FOCAL_PX,
     TUSIMPLE_SIZE,
@@ -40,6 +40,7 @@ from weathergen.depth.ground import (
 from weathergen.depth.sky import sky_mask
 from weathergen.depth.stixels import obstacle_aware_depth
 from weathergen.imageio import read_rgb, resize_rgb
+from weathergen.paths import leaves_folder
 
 TRAIN_PARTS = ("label_data_0313", "label_data_0531", "label_data_0601")
 TEST_LABELS = "test_label.json"
@@ -61,17 +62,21 @@ class LaneLabel:
     line: int
 
 
-def parse_label_file(path: str | os.PathLike) -> list[LaneLabel]:
-    """Parse a TuSimple JSON-lines label file; a bad line raises DatasetError (file, line)."""
+def parse_label_file(path: str | os.PathLike, skipped: list[dict] | None = None) -> list[LaneLabel]:
+    """Parse a TuSimple JSON-lines label file; a bad line raises DatasetError (file, line), or
+    is recorded in ``skipped`` (:func:`~weathergen.datasets.base.keep_going`)."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(str(path), "label file not found")
     labels = []
-    with path.open() as fh:
+    with path.open(errors="replace") as fh:
         for lineno, line in enumerate(fh, start=1):
             if not line.strip():
                 continue
-            labels.append(_parse_line(path, lineno, line))
+            try:
+                labels.append(_parse_line(path, lineno, line))
+            except DatasetError as e:
+                keep_going(e, skipped, lineno)
     return labels
 
 
@@ -91,6 +96,8 @@ def _parse_line(path: Path, lineno: int, line: str) -> LaneLabel:
     raw_file, lanes, rows = record["raw_file"], record["lanes"], record["h_samples"]
     if not isinstance(raw_file, str) or not raw_file:
         raise bad("raw_file must be a non-empty string")
+    if leaves_folder(raw_file):
+        raise bad(f"raw_file {raw_file!r} leaves the dataset root")
     if not isinstance(lanes, list) or not isinstance(rows, list):
         raise bad("lanes and h_samples must be lists")
     try:
@@ -189,6 +196,7 @@ class TusimpleDataset:
         split: str = "train",
         size: tuple[int, int] = (1024, 512),
         focal_px: float = TUSIMPLE_FOCAL_PX,
+        on_error: str = "raise",
     ):
         self.root = Path(root)
         if not self.root.is_dir():
@@ -203,7 +211,9 @@ class TusimpleDataset:
         self.split = split if split in ("train", "test") else Path(split).stem
         self.size = (int(size[0]), int(size[1]))
         self.focal_px = float(focal_px)
-        self.labels = [label for f in files for label in parse_label_file(f)]
+        self.skipped_lines: list[dict] = []  # bad label lines, with on_error="skip"
+        skipped = self.skipped_lines if on_error == "skip" else None
+        self.labels = [label for f in files for label in parse_label_file(f, skipped)]
 
     def __len__(self) -> int:
         return len(self.labels)
