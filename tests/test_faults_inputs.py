@@ -128,7 +128,10 @@ def test_a_manifest_entry_outside_the_folder_is_refused(shards, tmp_path):
         open_shards(mine, "train")
 
 
-def test_merge_writes_nothing_outside_out(tmp_path):
+@pytest.mark.parametrize("entry", [True, False])
+def test_merge_writes_nothing_outside_out(tmp_path, entry):
+    """A crafted part manifest names ``../escape.h5`` as a task (and, with ``entry``, as the
+    file of its shard entry): merge refuses it before writing anything."""
     parts = tmp_path / "parts"
     cfg = SynthConfig(
         dataset="demo", size=(64, 32), shard_size=2, limit=2, dataset_options={"n_frames": 2}
@@ -138,16 +141,17 @@ def test_merge_writes_nothing_outside_out(tmp_path):
     part = parts / "manifest-part-0-of-2.json"
     doc = json.loads(part.read_text())
     name = doc["tasks"][0]
-    shutil.copy(parts / name, tmp_path / "escape.h5")
     doc["tasks"][0] = doc["planned"][0][0] = "../escape.h5"
     for e in doc["shards"]:
-        if e["file"] == name:
+        if entry and e["file"] == name:
             e["file"] = "../escape.h5"
     part.write_text(json.dumps(doc))
-    (tmp_path / "escape.h5").unlink()
-    with pytest.raises(ShardError, match=r"manifest-part-0-of-2\.json: .*'\.\./escape\.h5'"):
+    shutil.copy(parts / name, tmp_path / "escape.h5")
+    with pytest.raises(
+        ShardError, match=r"manifest-part-0-of-2\.json: .*'\.\./escape\.h5'.* leaves"
+    ):
         merge([parts], tmp_path / "out")
-    assert not (tmp_path / "escape.h5").exists() and not (tmp_path / "out").exists()
+    assert not (tmp_path / "out").exists()
 
 
 def tusimple_root(tmp_path: Path, lines: list) -> Path:
