@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 SCALE ?= smoke
 
-.PHONY: venv demo test test-fast lint bench bench-synth bench-shards bench-memory bench-io bench-dask bench-ddp clean
+.PHONY: venv demo test test-fast lint faults bench bench-synth bench-shards bench-memory bench-io bench-dask bench-ddp clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -43,6 +43,11 @@ lint: $(STAMP)
 .PHONY: typecheck
 typecheck: $(STAMP)
 	$(BIN)/mypy weathergen
+
+## Fault injection (benchmarks/faults.py, ~1-2 min): kill -9, flipped bytes, a full disk, two runs
+## in one folder, Ctrl-C, a damaged log, a path-escaping manifest; the table -> benchmarks/FAULTS.md
+faults: $(STAMP)
+	$(BIN)/python benchmarks/faults.py
 
 bench-synth: $(STAMP)
 	$(BIN)/pip install --quiet "albumentations==2.0.8"
