@@ -135,6 +135,8 @@ def kill_synth(work: Path, ref: Path) -> Row:
         if len(list(out.glob("*.h5"))) >= 2:
             break
         time.sleep(0.02)
+    if proc.poll() is not None:
+        return Row("kill -9 mid-synth, rerun", "not run: synth ended before the kill", "-")
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     kept = len(list(out.glob("*.h5")))
