@@ -3,6 +3,9 @@
 The commands are run as a user would type them, in README order, in one temporary folder (so a
 command can use what an earlier one wrote: ``shards/``, ``runs/ours33/best.pt``, ...), with the
 ``weathergen`` / ``enhance`` of this interpreter's environment on PATH and ``OMP_NUM_THREADS=1``.
+The first command of each of the two programs runs as its console script in a fresh process, the
+later ones through the same click entry point in the test's process (saving a fresh torch,
+dynamo and matplotlib import, ~5 s, per command); ``python`` commands always run in a process.
 Only the sizes are made tiny, by the documented table ``SUBSTITUTIONS`` below. A command is
 either run or listed in ``SKIPPED`` with its reason; one that is neither (a new kind of command)
 fails the test, and so does a ``SKIPPED`` entry that no longer matches any README command.
@@ -193,6 +196,25 @@ def _run(argv: list[str], cwd: Path, env: dict, label: str) -> None:
     print(f"{time.perf_counter() - t0:6.1f} s  {label}")  # shown by pytest -s
 
 
+def _run_in_process(argv: list[str], env: dict, label: str) -> None:
+    """A ``weathergen`` / ``enhance`` command through its click entry point in this process
+    (cwd already set): the same parsing, exit codes and output as the console script, without
+    a fresh interpreter importing torch, dynamo and matplotlib again (~5 s a command)."""
+    from click.testing import CliRunner
+
+    from enhance.cli import main as enhance_main
+    from weathergen.cli import main as weathergen_main
+
+    program = {"weathergen": weathergen_main, "enhance": enhance_main}[Path(argv[0]).name]
+    t0 = time.perf_counter()
+    res = CliRunner().invoke(program, argv[1:], env=env, catch_exceptions=False)
+    assert res.exit_code == 0, (
+        f"README command failed (exit {res.exit_code}): {label}\nran: {shlex.join(argv)}\n"
+        f"--- output\n{res.output[-5000:]}"
+    )
+    print(f"{time.perf_counter() - t0:6.1f} s  {label} (in process)")
+
+
 def test_every_readme_command_is_run_or_skipped():
     """Static checks (no command is run): each README command is one the runner knows or one
     skipped with a reason; each skip still matches a README command; no CPU example asks for
@@ -224,11 +246,15 @@ def test_parser_handles_env_continuations_and_comments():
 
 
 @pytest.mark.slow
-def test_readme_runs(tmp_path):
-    """Every README command and the API snippet, in README order, at the tiny sizes."""
+def test_readme_runs(tmp_path, monkeypatch):
+    """Every README command and the API snippet, in README order, at the tiny sizes. The first
+    command of each program runs as its console script in a fresh process; the later ones
+    through the same click entry point in this process (see ``_run_in_process``)."""
+    monkeypatch.chdir(tmp_path)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "WEATHERGEN_TRACEBACK": "1"}
     env["PATH"] = f"{BIN}{os.pathsep}{env.get('PATH', '')}"
     made: set[str] = set()
+    started: set[str] = set()  # programs whose console script already ran once
     ran: list[Command | str] = []
     skipped = 0
     for n, (lang, body) in enumerate(readme_blocks()):
@@ -249,7 +275,12 @@ def test_readme_runs(tmp_path):
                 if folder not in made and folder in cmd.argv:
                     make(tmp_path)
                     made.add(folder)
-            _run(tiny(cmd), tmp_path, {**env, **cmd.env}, cmd.line)
+            argv = tiny(cmd)
+            if cmd.argv[0] in ("weathergen", "enhance") and cmd.argv[0] in started:
+                _run_in_process(argv, cmd.env, cmd.line)
+            else:
+                _run(argv, tmp_path, {**env, **cmd.env}, cmd.line)
+                started.add(cmd.argv[0])
             ran.append(cmd)
     assert len(ran) > 20 and skipped > 0
     # what the README says these commands write
