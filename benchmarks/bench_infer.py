@@ -28,7 +28,7 @@ import sys
 import time
 
 import common
-from common import device_name, fmt, has_cuda, rss_mb
+from common import device_name, fmt, has_cuda, resolve_precision, rss_mb
 
 MODELS = ("ours71", "ours33", "prenet", "rescan", "deraindrop")
 OURS = ("ours71", "ours33")
@@ -205,7 +205,11 @@ def main() -> None:
     ap.add_argument("--form", default="eager", help=argparse.SUPPRESS)
     ap.add_argument("--grad-checkpoint", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--models", default=",".join(MODELS))
-    ap.add_argument("--precision", default="bf16", help="bf16 (autocast) or fp32")
+    ap.add_argument(
+        "--precision",
+        default="auto",
+        help="bf16 (autocast), fp32, or auto: bf16 where the device has it natively, else fp32",
+    )
     ap.add_argument("--size", default="1024x512", help="inference WIDTHxHEIGHT")
     ap.add_argument("--tile", type=int, default=0, help="also time tiled deploy inference")
     ap.add_argument("--overlap", type=int, default=64, help="tile halo (px)")
@@ -226,6 +230,7 @@ def main() -> None:
     import torch
 
     t0 = time.perf_counter()
+    ns.precision = resolve_precision(ns.precision, ns.device)
     models = ns.models.split(",")
     size = f"{ns.size[0]}x{ns.size[1]}"
     gemm = run_child(ns, mode="gemm")

@@ -63,3 +63,16 @@ def run_child(script: str, ns, **kw) -> dict:
         lines = res.stderr.strip().splitlines()
         return {"error": lines[-1] if lines else f"exit {res.returncode}"}
     return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def resolve_precision(precision: str, device: str) -> str:
+    """'auto' -> 'bf16' where ``device`` computes bf16 natively
+    (:func:`enhance.engine.runtime.native_bf16`), else 'fp32' (emulated bf16 on an AVX2 CPU is
+    ~50x slower than float32); 'bf16' / 'fp32' are returned as given."""
+    if precision != "auto":
+        return precision
+    import torch
+
+    from enhance.engine.runtime import native_bf16
+
+    return "bf16" if native_bf16(torch.device(device)) else "fp32"
