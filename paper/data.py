@@ -91,7 +91,7 @@ def sample_plans(work: Path) -> list[DatasetPlan]:
                     splits=(str(d / "train.json"), str(d / "test.json")),
                 ),
                 f"{len(lines) - n_test} train / {n_test} test labelled frames of "
-                "label_data_sample.json, flat-road depth",
+                "label_data_sample.json, ground-prior depth",
             )
         )
     return plans

@@ -163,28 +163,34 @@ def pair_depth(
 def combine_depth(
     mode: str,
     image: np.ndarray,
+    camera: Camera,
     sparse: np.ndarray,
     has_scan: bool,
     stereo: Callable[[], np.ndarray],
-) -> np.ndarray:
+) -> tuple[np.ndarray, dict]:
     """The dense z-depth (metres, +inf = sky) of depth ``mode`` for the output-size ``image``
-    from the sparse LiDAR map (metres, 0 = none) and ``stereo()`` (sparse stereo depth, called
-    only when the mode needs it).
+    (seen by ``camera``) from the sparse LiDAR map (metres, 0 = none) and ``stereo()`` (sparse
+    stereo depth, called only when the mode needs it), and the ``Frame.extra`` entries saying
+    where the depth came from.
 
     The sky comes from the image (:func:`~weathergen.depth.sky.sky_mask`, never where a LiDAR
     return or a valid disparity lies) and is the only far region; everything else gets a
-    finite depth (LiDAR completion, stereo, upward extrapolation).
+    finite depth (LiDAR completion, stereo, upward extrapolation). ``lidar`` without a scan
+    falls back to the obstacle-aware ground prior (camera ``CAMERA_HEIGHT_M`` above the road).
     """
     z_stereo = stereo() if mode != "lidar" else None
     measured = sparse if z_stereo is None else np.maximum(sparse, z_stereo)
     sky = sky_mask(image, measured)
+    if z_stereo is None and not has_scan:
+        dense, horizon_v, source = image_prior(image, camera, CAMERA_HEIGHT_M, sky=sky)
+        return dense, {"depth_source": "prior", "horizon_v": horizon_v, "horizon_source": source}
     if z_stereo is None:
-        return densify(sparse, max_depth_m=MAX_DEPTH_M, sky=sky)
+        return densify(sparse, max_depth_m=MAX_DEPTH_M, sky=sky), {"depth_source": mode}
     stereo_dense = densify_stereo(z_stereo, max_depth_m=MAX_DEPTH_M, sky=sky)
     if mode == "lidar+stereo" and has_scan:
         fused = fuse_depth(densify(sparse, max_depth_m=MAX_DEPTH_M), stereo_dense, MAX_DEPTH_M)
-        return extrapolate_up(fused, sky)
-    return stereo_dense
+        return extrapolate_up(fused, sky), {"depth_source": mode}
+    return stereo_dense, {"depth_source": "stereo"}
 
 
 class KittiDataset:
@@ -261,21 +267,18 @@ class KittiDataset:
         camera = self.camera(item, w0, h0).resized(*self.size)
         has_scan = (self.root / item.velodyne()).is_file()
         frame_image = resize_rgb(image, self.size)
-        extra: dict = {"depth_source": self.depth}
         if has_scan:
             sparse = self.lidar_depth(item, (w0, h0))
         else:
             sparse = np.zeros(self.size[::-1], dtype=np.float32)
-        if self.depth == "lidar" and not has_scan:
-            sky = sky_mask(frame_image)
-            dense, horizon_v, source = image_prior(frame_image, camera, CAMERA_HEIGHT_M, sky=sky)
-            extra.update(depth_source="prior", horizon_v=horizon_v, horizon_source=source)
-        else:
-            dense = combine_depth(
-                self.depth, frame_image, sparse, has_scan, lambda: self.stereo_depth(item, image)
-            )
-            if self.depth != "lidar" and not has_scan:
-                extra["depth_source"] = "stereo"
+        dense, extra = combine_depth(
+            self.depth,
+            frame_image,
+            camera,
+            sparse,
+            has_scan,
+            lambda: self.stereo_depth(item, image),
+        )
         return Frame(
             image=frame_image,
             depth=dense,

@@ -193,9 +193,10 @@ class KittiObjectDataset:
             sparse = np.zeros(self.size[::-1], dtype=np.float32)
         pair = self.root / self.path("image_3", index)
         resized = resize_rgb(image, self.size)
-        dense = combine_depth(
+        dense, _ = combine_depth(
             self.depth,
             resized,
+            camera,
             sparse,
             has_scan,
             lambda: pair_depth(image, pair, 2, (p2, calib["P3"]), self.size),
