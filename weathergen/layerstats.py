@@ -42,7 +42,7 @@ def streak_visibility(shards: ShardSet, max_per_preset: int = 8) -> dict[str, di
 def sky_share(shards: ShardSet) -> dict[str, float]:
     """Min / mean / max over the clean frames of the fraction of pixels that are sky (+inf)."""
     fractions = [
-        float(np.isposinf(shards.sample(group[0])["depth"]).mean())
+        float(np.isposinf(shards.depth(group[0])).mean())
         for group in shards.clean_groups().values()
     ]
     if not fractions:

@@ -923,6 +923,12 @@ class ShardSet:
             raise ShardError(f"{self.files[k]}: no 'boxes' (only KITTI object shards have them)")
         return self._boxes_of(k, int(f["clean_index"][row]))
 
+    def depth(self, index: int) -> np.ndarray:
+        """The z-depth map (float32 metres, +inf = sky) of sample ``index``'s clean frame."""
+        k, row = self.locate(index)
+        ci = int(self._read(k, "clean_index", row, index))
+        return self._read(k, "depth", ci, index)
+
     def pair(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """(degraded, clean) uint8 RGB images of sample ``index``."""
         k, row = self.locate(index)
