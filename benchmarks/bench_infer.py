@@ -2,12 +2,16 @@
 
 One run measures, in this order and on the same machine: the bf16 and fp32 GEMM rates (a
 4096^3 ``torch.matmul``), then for every model inference at 1024 x 512 (batch 1; the eager
-eval-mode model and its ``enhance.fuse.deploy`` form: BatchNorm folded, activations fused, no
-channel concats; optionally tiled), then a training step at ``--crop`` x ``--crop`` x
-``--batch`` (each model's own loss, Adam; ours with and without activation checkpointing).
+eval-mode model, its ``enhance.fuse.deploy`` form: BatchNorm folded, activations fused, no
+channel concats, and that form row-streamed by ``enhance.stream`` in strips of
+``--stream-rows`` rows, for the nets that stream; optionally tiled), then a training step at
+``--crop`` x ``--crop`` x ``--batch`` (each model's own loss, Adam; ours with and without
+activation checkpointing).
 Achieved GFLOP/s = 2 x MACs / seconds, MACs of the whole forward (every recursive stage, thop
 convention) and 3 x that for a training step (forward + two backward GEMMs).  The targets of the
-enhancer issue are checked in the same run and printed as a table.
+enhancer issue are checked in the same run and printed as a table: latency and memory compare
+the best form of each model; the training rate is compared with the GEMM rate at the precision
+the run uses (bf16 where the device has it natively, else fp32: emulated bf16 is no yardstick).
 
 Every measurement runs in its own subprocess so its peak memory is its own: on CPU the rise of
 the process's maximum resident set size over the measured work (activations and workspace; the
@@ -44,12 +48,16 @@ def _sync(dev) -> None:
 def _gemm(ns) -> dict:
     import torch
 
+    from enhance.engine.runtime import native_bf16
+
     dev = torch.device(ns.device)
     n = 4096 if dev.type == "cuda" else 2048
     out = {}
     for name, dt in (("bf16", torch.bfloat16), ("fp32", torch.float32)):
-        a = torch.randn(n, n, device=dev, dtype=dt)
-        b = torch.randn(n, n, device=dev, dtype=dt)
+        # emulated bf16 (an AVX2 CPU) runs at ~0.3 GFLOP/s: 512^3 measures that rate in seconds
+        size = n if name == "fp32" or native_bf16(dev) else 512
+        a = torch.randn(size, size, device=dev, dtype=dt)
+        b = torch.randn(size, size, device=dev, dtype=dt)
         torch.matmul(a, b)
         _sync(dev)
         reps = 3
@@ -57,7 +65,8 @@ def _gemm(ns) -> dict:
         for _ in range(reps):
             torch.matmul(a, b)
         _sync(dev)
-        out[f"gemm_{name}_gflops"] = 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
+        out[f"gemm_{name}_gflops"] = 2 * size**3 * reps / (time.perf_counter() - t) / 1e9
+        out[f"gemm_{name}_n"] = size
     out["gemm_n"] = n
     return out
 
@@ -135,6 +144,13 @@ def child(ns) -> dict:
         net = deploy(model) if ns.form == "deploy" else model
         amp_mode = "bf16" if ns.precision == "bf16" else "none"
         runner = TorchRunner(net, dev, amp_mode, fuse=False) if ns.tile else None  # net is fused
+        if ns.form == "stream":
+            from enhance.stream import NotStreamable, StreamedModel
+
+            try:
+                net = StreamedModel(deploy(model), ns.stream_rows)
+            except NotStreamable as e:
+                return {"model": ns.model, "mode": ns.mode, "skipped": str(e)}
         out["form"] = ns.form
         out["tile"] = ns.tile
         x = torch.rand(1, 3, h, w, device=dev).contiguous(memory_format=torch.channels_last)
@@ -149,11 +165,16 @@ def child(ns) -> dict:
         base = rss_mb()
         dt = _timed(fwd, ns.steps, dev)
         out.update(latency_s=dt, gflops=2 * out["gmacs"] / dt)
-        if ns.form == "deploy" and not ns.tile:
+        if ns.form in ("deploy", "stream") and not ns.tile:
+            # deploy against the eager model; streamed against deploy on the whole frame (its
+            # own exactness; the two bound streamed vs eager)
+            refnet = model if ns.form == "deploy" else net.model
             with torch.no_grad(), torch.autocast(**amp):
-                ref = model(x).float()
+                ref = refnet(x).float()
                 got = net(x).float()
-            out["max_abs_diff_vs_eager"] = float((got - ref).abs().max())
+            out["max_abs_diff_vs_eager" if ns.form == "deploy" else "max_abs_diff_vs_deploy"] = (
+                float((got - ref).abs().max())
+            )
     out["peak_mb"] = _peak(dev, base)
     return out
 
@@ -166,27 +187,55 @@ def _ratio(a, b):
     return a / b if a is not None and b else None
 
 
-def targets(rows: dict, gemm: dict) -> list[tuple[str, str, float | None, str]]:
+INFER_FORMS = ("infer_eager", "infer_deploy", "infer_stream")
+
+
+def targets(
+    rows: dict, gemm: dict, precision: str = "bf16"
+) -> list[tuple[str, str, float | None, str]]:
     """(measure, target, value, verdict) for the enhancer issue's targets."""
 
     def get(m, key, field):
         return rows.get(m, {}).get(key, {}).get(field)
 
-    best = "infer_deploy"
-    bf16 = gemm.get("gemm_bf16_gflops")
-    t71 = get("ours71", best, "latency_s")
-    t33 = get("ours33", best, "latency_s")
-    tpre_e, tpre_d = get("prenet", "infer_eager", "latency_s"), get("prenet", best, "latency_s")
-    tpre = min(v for v in (tpre_e, tpre_d) if v is not None) if (tpre_e or tpre_d) else None
-    m71, mpre = get("ours71", best, "peak_mb"), get("prenet", "infer_eager", "peak_mb")
+    def best(m, field):  # the best inference form of model m (lowest latency / peak)
+        vals = [get(m, k, field) for k in INFER_FORMS]
+        vals = [v for v in vals if v is not None]
+        return min(vals) if vals else None
+
+    gemm_rate = gemm.get(f"gemm_{precision}_gflops")
     g71 = get("ours71", "train_ckpt", "gflops") or get("ours71", "train", "gflops")
     tm71 = get("ours71", "train_ckpt", "peak_mb")
     tmpre = get("prenet", "train", "peak_mb")
+    whole = ("infer_eager", "infer_deploy")
+    m71_whole = min(
+        (v for k in whole if (v := get("ours71", k, "peak_mb")) is not None), default=None
+    )
+    mpre_whole = min(
+        (v for k in whole if (v := get("prenet", k, "peak_mb")) is not None), default=None
+    )
     out = [
-        ("ours71 latency / PReNet's (best form of each)", "<= 1", _ratio(t71, tpre)),
-        ("ours71 peak memory / PReNet's", "<= 0.5", _ratio(m71, mpre)),
-        ("ours33 latency / PReNet's", "<= 0.5", _ratio(t33, tpre)),
-        ("ours71 training GFLOP/s / bf16 GEMM GFLOP/s", ">= 0.25", _ratio(g71, bf16)),
+        (
+            "ours71 latency / PReNet's (best form of each)",
+            "<= 1",
+            _ratio(best("ours71", "latency_s"), best("prenet", "latency_s")),
+        ),
+        (
+            "ours71 peak memory / PReNet's (best form of each)",
+            "<= 0.5",
+            _ratio(best("ours71", "peak_mb"), best("prenet", "peak_mb")),
+        ),
+        (
+            "ours71 peak memory / PReNet's (whole-frame forms)",
+            "<= 0.5",
+            _ratio(m71_whole, mpre_whole),
+        ),
+        (
+            "ours33 latency / PReNet's (best form of each)",
+            "<= 0.5",
+            _ratio(best("ours33", "latency_s"), best("prenet", "latency_s")),
+        ),
+        (f"ours71 training GFLOP/s / {precision} GEMM GFLOP/s", ">= 0.25", _ratio(g71, gemm_rate)),
         ("ours71 training peak (checkpointed) / PReNet's", "<= 1", _ratio(tm71, tmpre)),
     ]
     res = []
@@ -212,6 +261,9 @@ def main() -> None:
     )
     ap.add_argument("--size", default="1024x512", help="inference WIDTHxHEIGHT")
     ap.add_argument("--tile", type=int, default=0, help="also time tiled deploy inference")
+    ap.add_argument(
+        "--stream-rows", type=int, default=16, help="rows per strip of streamed inference (0: off)"
+    )
     ap.add_argument("--overlap", type=int, default=64, help="tile halo (px)")
     ap.add_argument("--crop", type=int, default=96, help="training crop (square)")
     ap.add_argument("--batch", type=int, default=4, help="training batch")
@@ -240,6 +292,13 @@ def main() -> None:
     for m in models:
         plans = [("infer_eager", dict(mode="infer", form="eager", size=size))]
         plans.append(("infer_deploy", dict(mode="infer", form="deploy", size=size)))
+        if ns.stream_rows:
+            plans.append(
+                (
+                    "infer_stream",
+                    dict(mode="infer", form="stream", size=size, stream_rows=ns.stream_rows),
+                )
+            )
         if ns.tile:
             plans.append(
                 (
@@ -265,8 +324,9 @@ def main() -> None:
     lines = [
         f"## bench_infer on {ns.device} ({dev}), torch {torch.__version__}, {ns.threads} thread(s)",
         "",
-        f"GEMM ({gemm.get('gemm_n')}^3 matmul): bf16 {fmt(gemm.get('gemm_bf16_gflops'), '.0f')} "
-        f"GFLOP/s, fp32 {fmt(gemm.get('gemm_fp32_gflops'), '.0f')} GFLOP/s. Inference: 1 x 3 x "
+        f"GEMM ({gemm.get('gemm_n')}^3 matmul): bf16 {fmt(gemm.get('gemm_bf16_gflops'), '.1f')} "
+        f"GFLOP/s (at {gemm.get('gemm_bf16_n', gemm.get('gemm_n'))}^3), "
+        f"fp32 {fmt(gemm.get('gemm_fp32_gflops'), '.0f')} GFLOP/s. Inference: 1 x 3 x "
         f"{ns.size[1]} x {ns.size[0]}, {ns.precision}; training: {ns.batch} x {ns.crop} x "
         f"{ns.crop}, {ns.precision}, each model's own loss. channels_last; GFLOP/s = 2 x MACs of "
         "the whole forward (all stages) / s (x3 for a training step); peak = max-RSS rise "
@@ -281,6 +341,12 @@ def main() -> None:
         ("infer_deploy", "gflops", "deploy GFLOP/s", ".1f"),
         ("infer_deploy", "max_abs_diff_vs_eager", "deploy vs eager max diff", ".1e"),
     ]
+    if ns.stream_rows:
+        cols += [
+            ("infer_stream", "latency_s", f"streamed {ns.stream_rows} rows s", ".2f"),
+            ("infer_stream", "peak_mb", "streamed peak MB", ".0f"),
+            ("infer_stream", "max_abs_diff_vs_deploy", "streamed vs deploy max diff", ".1e"),
+        ]
     if ns.tile:
         cols += [
             ("infer_tiled", "latency_s", f"tiled {ns.tile} s", ".2f"),
@@ -305,11 +371,16 @@ def main() -> None:
         "| target (enhancer issue) | required | measured | verdict |",
         "|---|---|---:|---|",
     ]
-    for name, tgt, v, verdict in targets(rows, gemm):
+    for name, tgt, v, verdict in targets(rows, gemm, ns.precision):
         lines.append(f"| {name} | {tgt} | {fmt(v, '.2f')} | {verdict} |")
     errors = [
         f"- {m} {k}: {r['error']}" for m in models for k, r in rows[m].items() if "error" in r
     ]
+    skipped = [
+        f"- {m} {k}: {r['skipped']}" for m in models for k, r in rows[m].items() if "skipped" in r
+    ]
+    if skipped:
+        lines += ["", "Not streamable (whole-frame forms only):", *skipped]
     if errors:
         lines += ["", "Errors:", *errors]
     lines += ["", f"(total {time.perf_counter() - t0:.0f} s)"]

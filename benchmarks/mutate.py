@@ -46,6 +46,8 @@ T_DROPS = "tests/test_drops.py"
 T_SIGINT = "tests/test_engine.py::test_sigint_at_any_point_of_a_step_resumes_exactly"
 T_RESUME = "tests/test_train.py::test_resume_equals_uninterrupted"
 T_ENGINE = "tests/test_engine.py"
+STREAM = "enhance/stream.py"
+T_STREAM = "tests/test_stream.py"
 T_GBN = "tests/test_ddp.py::test_global_batchnorm_equals_batchnorm_over_the_whole_batch"
 
 MUTATIONS: list[Mutation] = [
@@ -227,6 +229,27 @@ MUTATIONS: list[Mutation] = [
         "enabled=self.amp_dtype is not None,",
         "enabled=False,",
         (f"{T_ENGINE}::test_amp_bf16_runs_the_forward_in_bfloat16",),
+    ),
+    Mutation(
+        "streamed conv halo: edge rows repeated instead of zero padding",
+        STREAM,
+        "pieces.insert(at, pieces[0].new_zeros(shape).contiguous(memory_format=fmt))",
+        "pieces.insert(at, pieces[0][:, :, :1].expand(shape).contiguous(memory_format=fmt))",
+        (T_STREAM,),
+    ),
+    Mutation(
+        "streamed lag ignores the conv's padding",
+        STREAM,
+        "n.lag = max((i.lag for i in inputs), default=0) + radius",
+        "n.lag = max((i.lag for i in inputs), default=0)",
+        (T_STREAM,),
+    ),
+    Mutation(
+        "line buffer drops the halo rows a consumer still reads",
+        STREAM,
+        "keep = min((u.hi - u.radius for u in self.users), default=self.hi)",
+        "keep = min((u.hi for u in self.users), default=self.hi)",
+        (T_STREAM,),
     ),
 ]
 

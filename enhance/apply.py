@@ -280,7 +280,12 @@ def apply(
             if "out of memory" not in text and "can't allocate memory" not in text:
                 raise
             h, w = image.shape[:2]
-            hint = "a smaller --tile" if opts.tile else "--tile 512"
+            streamed = getattr(runner, "streamed", False)
+            hint = (
+                "a smaller --tile"
+                if opts.tile
+                else ("--tile 512" if streamed else "--tile 512 or --stream-rows 16")
+            )
             raise MemoryError(f"{name}: out of memory at {w}x{h}; try {hint}") from e
         return to_bgr(y, opts.bit_depth)
 

@@ -32,6 +32,12 @@ from torch.nn import functional as F
 
 MULTIPLE = 4
 DEFAULT_OVERLAP = 32
+# rows per strip of row-streamed CPU inference (``enhance.stream``).  Measured at 1024 x 512, one
+# thread, float32, deploy form, seconds / peak RSS rise: ours71 whole frame 76.9 s / ~1.7 GB,
+# 16 rows 50.1 s / 68 MB; PReNet 33.3 s / 896 MB against 24.5 s / 50 MB; ours33 17.5 s / 25 MB
+# at 16 rows.  32-row strips were no faster and, their strips being larger, held more memory.
+# benchmarks/bench_infer.py has the current figures.
+DEFAULT_STREAM_ROWS = 16
 
 # N x 3 x h x w float32 CPU tensor in [0, 1] -> same shape, float32 CPU, not clamped
 Runner = Callable[[torch.Tensor], torch.Tensor]
@@ -98,7 +104,11 @@ class TorchRunner:
     """A PyTorch model as a :data:`Runner`: moves each batch to ``device`` (channels_last), runs it
     under ``torch.autocast`` for ``amp`` in none | bf16 | fp16, returns float32 on the CPU.
     ``fuse``: run ``enhance.fuse.deploy(model)`` (BatchNorm folded, activations fused; equal to the
-    eval-mode model to ~1e-6 in float32, 2-3x faster on the CPU)."""
+    eval-mode model to ~1e-6 in float32, 2-3x faster on the CPU).
+    ``stream_rows``: run the frame in strips of this many rows through ``enhance.stream``
+    (exact; memory bounded by the frame width, not its area); 0 = the whole frame at once;
+    None = :data:`DEFAULT_STREAM_ROWS` on the CPU for a network that streams (ours, PReNet),
+    else 0.  ``streamed`` says which was chosen, ``stream_note`` why not where it was asked."""
 
     def __init__(
         self,
@@ -106,14 +116,28 @@ class TorchRunner:
         device: str | torch.device = "cpu",
         amp: str = "none",
         fuse: bool = True,
+        stream_rows: int | None = None,
     ):
         from enhance.engine.runtime import autocast_dtype
         from enhance.fuse import deploy
+        from enhance.stream import NotStreamable, StreamedModel
 
         self.device = torch.device(device)
         model = model.to(self.device, memory_format=torch.channels_last).eval()
         self.model = deploy(model) if fuse else model
         self.amp_dtype = autocast_dtype(amp, self.device)
+        if stream_rows is not None and stream_rows < 0:
+            raise ValueError(f"stream_rows must be >= 0, got {stream_rows}")
+        rows = stream_rows
+        if rows is None:
+            rows = DEFAULT_STREAM_ROWS if self.device.type == "cpu" else 0
+        self.streamed, self.stream_note = False, ""
+        if rows:
+            try:
+                self.model = StreamedModel(self.model, rows)
+                self.streamed = True
+            except NotStreamable as e:
+                self.stream_note = f"whole frames: {e}"
 
     @torch.no_grad()
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
@@ -196,13 +220,15 @@ def load_runner(
     amp: str = "none",
     threads: int | None = None,
     export_size: tuple[int, int] = (64, 64),
+    stream_rows: int | None = None,
 ) -> tuple[Runner, dict]:
     """(runner, description) for an enhance checkpoint (.pt) or an exported ``.onnx`` file.
 
     backend: 'torch', 'onnxruntime' or 'auto' (onnxruntime for .onnx, else torch).  A checkpoint
     run with onnxruntime is first exported (legacy exporter, dynamic H / W, WIDTH x HEIGHT
-    ``export_size`` example) to a temporary file.  Raises ValueError / OSError with a message
-    naming the file for a missing, unreadable or incompatible checkpoint."""
+    ``export_size`` example) to a temporary file.  ``stream_rows``: see :class:`TorchRunner`
+    (torch only).  Raises ValueError / OSError with a message naming the file for a missing,
+    unreadable or incompatible checkpoint."""
     path = Path(checkpoint)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint file")
@@ -215,6 +241,8 @@ def load_runner(
         raise ValueError(f"{path}: an ONNX file runs with --backend onnxruntime, not torch")
     if backend == "onnxruntime" and amp != "none":
         raise ValueError("--amp applies to --backend torch only (the ONNX graph is float32)")
+    if backend == "onnxruntime" and stream_rows:
+        raise ValueError("--stream-rows applies to --backend torch only (use --tile)")
     info = {"checkpoint": str(path), "backend": backend, "model": path.name}
     if is_onnx:
         runner = OnnxRunner(path, device, threads)
@@ -241,7 +269,11 @@ def load_runner(
     info["model"] = ckpt["model_name"]
     if backend == "torch":
         info["device"] = str(dev)
-        return TorchRunner(model, dev, amp), info
+        runner = TorchRunner(model, dev, amp, stream_rows=stream_rows)
+        info["stream_rows"] = runner.model.rows if runner.streamed else 0
+        if runner.stream_note:
+            info["stream_note"] = runner.stream_note
+        return runner, info
 
     import tempfile
 

@@ -136,6 +136,13 @@ def test_checkpoint_output_equals_model(tmp_path):
     assert got.shape == (H, W, 3)
     assert np.abs(want.astype(int) - _rgb(img)).max() > 10  # really not the identity
     np.testing.assert_array_equal(got, want)
+    # streamed (the CPU default) and whole frames through the CLI give the same PNG
+    res, text = _run(img, "--checkpoint", ck, "--out", tmp_path / "w", "--stream-rows", 0)
+    assert res.exit_code == 0, text
+    np.testing.assert_array_equal(_rgb(tmp_path / "w" / "cam.png"), want)
+    res, text = _run(img, "--checkpoint", ck, "--out", tmp_path / "s", "--stream-rows", 5)
+    assert res.exit_code == 0, text  # 5-row strips: float rounding may move a level
+    assert np.abs(_rgb(tmp_path / "s" / "cam.png").astype(int) - want).max() <= 1
     # tiled through the CLI: 24 px tiles, 16 px halo (> the 9 px receptive-field radius)
     res, text = _run(img, "--checkpoint", ck, "--out", tmp_path / "t", "--tile", 24)
     assert res.exit_code == 0, text
@@ -338,3 +345,16 @@ def test_out_of_memory_names_the_frame_and_hints_tile(tmp_path):
     with pytest.raises(MemoryError, match=r"big\.png: out of memory at 70x45; try --tile 512"):
         apply(runner, img, tmp_path / "out", ApplyOptions(progress=False))
     assert list((tmp_path / "out").iterdir()) == []
+
+
+def test_torch_backend_streams_rows_by_default_on_the_cpu(tmp_path):
+    from enhance.infer import DEFAULT_STREAM_ROWS, load_runner
+
+    ck = tmp_path / "m.pt"
+    _checkpoint(ck)
+    runner, info = load_runner(ck, device="cpu")
+    assert runner.streamed and info["stream_rows"] == DEFAULT_STREAM_ROWS
+    runner, info = load_runner(ck, device="cpu", stream_rows=0)
+    assert not runner.streamed and info["stream_rows"] == 0
+    with pytest.raises(ValueError, match="--stream-rows applies to --backend torch"):
+        load_runner(ck, backend="onnxruntime", stream_rows=8)

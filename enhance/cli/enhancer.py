@@ -445,6 +445,14 @@ def export(checkpoint, fmt, out, size, no_check, static, exporter):
     "--tile-overlap", type=click.IntRange(min=0), default=32, help="halo of each tile in px"
 )
 @click.option(
+    "--stream-rows",
+    type=click.IntRange(min=0),
+    default=None,
+    show_default="16 on the CPU for ours / PReNet, else 0",
+    help="torch backend: rows per strip of row-streamed inference (exact; memory grows with "
+    "the width, not the area); 0 = whole frames",
+)
+@click.option(
     "--backend",
     type=click.Choice(["auto", "torch", "onnxruntime"]),
     default="auto",
@@ -466,12 +474,17 @@ def export(checkpoint, fmt, out, size, no_check, static, exporter):
 )
 @THREADS
 @click.option("--quiet", is_flag=True, help="no progress bar")
-def apply_cmd(source, checkpoint, out, tile, tile_overlap, backend, device, amp, threads, **kw):
+def apply_cmd(
+    source, checkpoint, out, tile, tile_overlap, stream_rows, backend, device, amp, threads, **kw
+):
     """Enhance real frames (image folder, image or video) at their original size.
 
     Writes lossless PNGs OUT/<relative name>.png (a video: OUT/<stem>/000000.png ..., or with
     --video-out OUT/<stem>.mkv, FFV1 at the source fps).  Existing outputs are kept, so a rerun
-    resumes.  --tile N: N x N tiles with a --tile-overlap halo (cropped).  --backend auto:
+    resumes.  --tile N: N x N tiles with a --tile-overlap halo (cropped; approximate where the
+    receptive field is wider than the halo).  --stream-rows: the torch backend runs each frame
+    in strips of rows, every layer keeping only the rows the next still reads (exact, bounded
+    memory at any frame size; see enhance/stream.py).  --backend auto:
     onnxruntime for a .onnx file, else torch.  --on-error skip: unreadable inputs are listed in
     OUT/skipped.json and the run goes on.  See enhance/apply.py."""
 
@@ -481,7 +494,9 @@ def apply_cmd(source, checkpoint, out, tile, tile_overlap, backend, device, amp,
     threads = set_threads(threads)
     bits, quiet = int(kw.pop("bit_depth")), kw.pop("quiet")
     opts = ApplyOptions(tile=tile, overlap=tile_overlap, bit_depth=bits, progress=not quiet, **kw)
-    runner, _ = load_runner(checkpoint, backend, device, amp, threads)
+    runner, info = load_runner(checkpoint, backend, device, amp, threads, stream_rows=stream_rows)
+    if stream_rows and info.get("stream_note"):
+        click.echo(f"warning: --stream-rows {stream_rows}: {info['stream_note']}", err=True)
     summary = apply(runner, source, out, opts, warn=lambda m: click.echo(m, err=True))
     click.echo(format_summary(summary))
 

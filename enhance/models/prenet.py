@@ -45,15 +45,15 @@ class PReNet(nn.Module):
         self.conv = nn.Sequential(nn.Conv2d(c, 3, 3, 1, 1))
 
     def forward_features(self, inp: Tensor, iterations: int | None = None) -> EnhanceOutput:
-        n, _, hgt, wid = inp.shape
         steps = self.iterations if iterations is None else iterations
-        h = inp.new_zeros(n, self.channels, hgt, wid)
-        c = inp.new_zeros(n, self.channels, hgt, wid)
+        h = c = None  # the LSTM state starts at 0 (zeros_like keeps the graph free of shapes)
         x = inp
         outs: list[Tensor] = []
-        feat = h
+        feat = inp
         for _ in range(steps):
             x = self.conv0(torch.cat((inp, x), 1))
+            if h is None or c is None:
+                h, c = torch.zeros_like(x), torch.zeros_like(x)
             xh = torch.cat((x, h), 1)
             gi, gf, gg, go = self.conv_i(xh), self.conv_f(xh), self.conv_g(xh), self.conv_o(xh)
             c = gf * c + gi * gg

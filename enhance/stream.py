@@ -1,0 +1,373 @@
+"""Row-streamed inference: a fully convolutional enhancer run over a frame in horizontal strips,
+every layer keeping only the rows its consumers still need (a line buffer per layer).
+
+Why.  The ours nets are chains of 1x1 and depthwise convolutions over 14-132 channel maps at full
+resolution.  Run layer by layer on a whole 1024 x 512 frame, each map (up to ~70 MB in float32)
+is written to DRAM and read back by the next layer, so these layers are bound by memory traffic,
+not arithmetic, and the live maps of a harmonic block (its links) hold ~1.7 GB.  Streamed, a
+layer's new strip of ``rows`` rows is read by the next layer while it is still in cache, and
+peak memory is that of the line buffers: about ``width x (rows + receptive field) x channels``,
+independent of the frame height.
+
+Exact.  Every layer computes each output row once (no halo recomputation, unlike tiling), with
+the same weights, on exactly the input rows it reads on the whole frame: rows outside the frame
+are zeros, as the convolution's own zero padding gives.  The result equals the whole-frame
+forward up to float rounding (the kernels block the work differently; ``tests/test_stream.py``
+bounds it at 1e-5 in float32).
+
+Scope.  The network is traced with ``torch.fx`` (convolutions, BatchNorm, activations and
+``enhance.fuse``'s fused convolutions as leaves).  Every node must be a stride-1 convolution with
+"same" zero padding, or an op that is pointwise in space (BatchNorm in eval mode, activations,
+add / sub / mul, a channel concat, ``zeros_like``).  That holds for ours33 / ours71 and PReNet;
+RESCAN's squeeze-excitation (a global mean) and DeRaindrop's down-sampling are not streamable and
+raise :class:`NotStreamable` (callers then run the whole frame).
+
+Schedule.  ``lag(n)`` = the rows node ``n`` trails the input by: the max over its inputs of
+their lag, plus its own vertical padding (0 for pointwise ops).  When the input has delivered
+rows ``[0, r)``, node ``n`` can compute rows up to ``r - lag(n)``; ``r`` advances by ``rows``
+per step (past the frame's height until the deepest node has finished, so the end of the frame
+drains strip by strip too); nodes run in graph order, each appending its new rows to its buffer,
+and a buffer drops the rows no consumer will read again as soon as its consumers have run (a
+consumer with padding ``p`` next reads from its own frontier minus ``p``).
+"""
+
+from __future__ import annotations
+
+import copy
+import inspect
+import operator
+from dataclasses import dataclass, field
+
+import torch
+import torch.fx as fx
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from enhance.fuse import ConcatConv2d, FusedConv2d
+
+
+class NotStreamable(ValueError):
+    """The network holds an op that is neither a same-padded stride-1 conv nor pointwise."""
+
+
+_POINTWISE_MODULES = (
+    nn.BatchNorm2d,
+    nn.ReLU,
+    nn.LeakyReLU,
+    nn.Sigmoid,
+    nn.Tanh,
+    nn.Identity,
+    ConcatConv2d,  # a 1x1 convolution over a channel concat
+)
+_POINTWISE_FUNCTIONS = {
+    torch.cat,
+    torch.add,
+    torch.sub,
+    torch.mul,
+    torch.relu,
+    torch.sigmoid,
+    torch.tanh,
+    torch.zeros_like,
+    torch.clamp,
+    F.relu,
+    operator.add,
+    operator.sub,
+    operator.mul,
+    operator.truediv,
+}
+_POINTWISE_METHODS = {"relu", "sigmoid", "tanh", "clamp", "add", "sub", "mul", "contiguous"}
+
+
+class _Tracer(fx.Tracer):
+    def is_leaf_module(self, m: nn.Module, qualname: str) -> bool:
+        if isinstance(m, (nn.Conv2d, FusedConv2d, *_POINTWISE_MODULES)):
+            return True
+        return super().is_leaf_module(m, qualname)
+
+
+def _conv_radius(m: nn.Module, name: str) -> tuple[int, nn.Module]:
+    """(vertical padding, a copy of ``m`` with no vertical padding) for a stride-1 'same' conv."""
+    kh, kw = m.weight.shape[-2:]
+    stride, dilation, padding = tuple(m.stride), tuple(m.dilation), m.padding
+    if isinstance(padding, str) or getattr(m, "padding_mode", "zeros") != "zeros":
+        raise NotStreamable(f"{name}: needs numeric zero padding, has {padding!r}")
+    ph, pw = tuple(padding)
+    same = all(2 * p == d * (k - 1) for p, d, k in ((ph, dilation[0], kh), (pw, dilation[1], kw)))
+    if stride != (1, 1) or not same:
+        raise NotStreamable(
+            f"{name}: a {kh}x{kw} conv with stride {stride}, padding {padding}, dilation "
+            f"{dilation} changes the frame size (needs stride 1 and 'same' padding)"
+        )
+    flat = copy.copy(m)  # shares the parameters; only the padding attribute differs
+    flat.padding = [0, pw] if isinstance(m, FusedConv2d) else (0, pw)
+    return ph, flat
+
+
+@dataclass(eq=False)
+class _Node:
+    """One graph node at run time: ``call(*inputs)`` on rows of its inputs, and its line buffer:
+    the output rows it still holds, up to ``hi``, as a list of chunks, one per step that produced
+    rows (a read inside one chunk is a view; only a read across chunks, e.g. a convolution's
+    halo, copies)."""
+
+    name: str
+    call: object  # callable on the substituted args, or None for the input
+    args: tuple
+    kwargs: dict
+    inputs: list[_Node]
+    radius: int  # vertical padding read around each output row (0: pointwise)
+    lag: int = 0
+    users: list[_Node] = field(default_factory=list)
+    chunks: list[tuple[int, Tensor]] = field(default_factory=list)  # (first row, rows)
+    hi: int = 0
+    capacity: int = 0  # rows kept between steps in steady state: max over users of lag + radius
+    keep: Tensor | None = None
+
+    def rows(self, a: int, b: int, height: int) -> Tensor:
+        """Rows [a, b) of this node's output; rows outside [0, height) are zeros."""
+        a0, b0 = max(a, 0), min(b, height)
+        assert self.chunks and self.chunks[0][0] <= a0 and b0 <= self.hi, (self.name, a, b)
+        pieces = []
+        for r0, t in self.chunks:
+            r1 = r0 + t.shape[2]
+            if r1 > a0 and r0 < b0:
+                pieces.append(t[:, :, max(a0, r0) - r0 : min(b0, r1) - r0])
+        fmt = _format(pieces[0])
+        if a0 > a or b > b0:  # outside the frame: the zero rows of the convolution's padding
+            shape = list(pieces[0].shape)
+            pad = [(0, a0 - a), (len(pieces), b - b0)]
+            for at, n in reversed(pad):
+                if n:
+                    shape[2] = n
+                    pieces.insert(at, pieces[0].new_zeros(shape).contiguous(memory_format=fmt))
+        if len(pieces) == 1:
+            part = pieces[0]
+        else:
+            part = torch.cat(pieces, 2)
+        if part.shape[0] > 1:  # a row slice of a batch is strided; the kernels want it dense
+            part = part.contiguous(memory_format=fmt)
+        return part
+
+    def append(self, new: Tensor) -> None:
+        self.chunks.append((self.hi, new))
+        self.hi += new.shape[2]
+
+    def trim(self) -> None:
+        """Drop the rows no consumer will read again (a consumer next reads from its own
+        frontier minus its padding).  The few rows still needed (a convolution's halo, a skip
+        connection's lag) are copied into ``keep``, one buffer per node for the whole forward:
+        a fresh small copy each step would pin the freed strips around it in the heap, and the
+        process's resident memory would grow far beyond the rows actually held."""
+        keep = min((u.hi - u.radius for u in self.users), default=self.hi)
+        while self.chunks and self.chunks[0][0] + self.chunks[0][1].shape[2] <= keep:
+            self.chunks.pop(0)
+        if not self.chunks or keep <= self.chunks[0][0]:
+            return
+        left = self.hi - keep
+        if left > self.capacity:  # filling or flushing: more rows are pending than in steady state
+            r0, t = self.chunks[0]
+            self.chunks[0] = (keep, t[:, :, keep - r0 :])
+            return
+        rows = self.rows(keep, self.hi, self.hi)
+        if self.keep is None:
+            shape = list(rows.shape)
+            shape[2] = self.capacity
+            self.keep = rows.new_empty(shape).contiguous(memory_format=_format(rows))
+        if self.keep.data_ptr() == rows.data_ptr():  # already there
+            self.chunks = [(keep, rows)]
+            return
+        mine = self.keep.untyped_storage().data_ptr()
+        if any(t.untyped_storage().data_ptr() == mine for _, t in self.chunks):
+            rows = rows.clone()  # the source overlaps the buffer it is copied into
+        self.keep[:, :, :left].copy_(rows)
+        self.chunks = [(keep, self.keep[:, :, :left])]
+
+
+class StreamedModel(nn.Module):
+    """``model`` (eval mode) run over N x C x H x W frames in strips of ``rows`` rows; same
+    output as ``model(x)`` up to float rounding (see the module docstring).
+
+    Raises :class:`NotStreamable` at construction for a network outside the streamable ops."""
+
+    def __init__(self, model: nn.Module, rows: int = 16):
+        super().__init__()
+        if rows < 1:
+            raise ValueError(f"rows must be >= 1, got {rows}")
+        self.rows = rows
+        self.peak_rows = 0  # rows held by all line buffers together, at most, in the last forward
+        self.model = model.eval()
+        try:
+            graph = _Tracer().trace(self.model, concrete_args=_defaults(self.model.forward))
+        except Exception as e:  # fx raises TraceError, TypeError, ... on data-dependent Python
+            raise NotStreamable(
+                f"{type(model).__name__}: cannot be traced ({type(e).__name__}: {e})"
+            ) from e
+        graph = fx.GraphModule(self.model, graph).graph  # owned, for the purity check
+        for node in reversed(graph.nodes):  # the guards fx adds for the fixed keyword arguments
+            if getattr(node.target, "__name__", "") in ("_assert", "_assert_is_none"):
+                graph.erase_node(node)
+        graph.eliminate_dead_code()
+        self._plan = self._compile(graph)
+
+    def _compile(self, graph: fx.Graph) -> tuple[list[tuple[fx.Node, int, object]], fx.Node]:
+        modules = dict(self.model.named_modules())
+        plan, out = [], None
+        for node in graph.nodes:
+            if node.op == "placeholder":
+                if plan and node.users:
+                    raise NotStreamable("the network takes more than one tensor input")
+                if not plan:
+                    plan.append((node, 0, None))  # later ones: keyword arguments held fixed
+            elif node.op == "call_module":
+                m = modules[node.target]
+                if isinstance(m, (nn.Conv2d, FusedConv2d)):
+                    radius, flat = _conv_radius(m, node.target)
+                    plan.append((node, radius, flat))
+                elif isinstance(m, _POINTWISE_MODULES):
+                    if isinstance(m, nn.BatchNorm2d) and not m.track_running_stats:
+                        raise NotStreamable(f"{node.target}: BatchNorm without running statistics")
+                    plan.append((node, 0, _not_inplace(m)))
+                else:
+                    raise NotStreamable(f"{node.target}: {type(m).__name__} is not streamable")
+            elif node.op == "call_function":
+                if node.target not in _POINTWISE_FUNCTIONS:
+                    raise NotStreamable(f"{node.name}: {node.target} is not streamable")
+                if node.target is torch.cat and _cat_dim(node) not in (1, -3):
+                    raise NotStreamable(f"{node.name}: a concat along dim {_cat_dim(node)}")
+                plan.append((node, 0, node.target))
+            elif node.op == "call_method":
+                if node.target not in _POINTWISE_METHODS:
+                    raise NotStreamable(f"{node.name}: .{node.target}() is not streamable")
+                plan.append((node, 0, node.target))
+            elif node.op == "output":
+                out = node.args[0]
+                if not isinstance(out, fx.Node):
+                    raise NotStreamable("the network must return one tensor")
+            else:
+                raise NotStreamable(f"{node.name}: {node.op} {node.target} is not streamable")
+        if out is None:
+            raise NotStreamable("the traced graph has no output")
+        return plan, out
+
+    def _nodes(self) -> tuple[list[_Node], _Node]:
+        """Fresh run-time nodes (buffers empty) for one forward."""
+        plan, out = self._plan
+        made: dict[fx.Node, _Node] = {}
+        for node, radius, fn in plan:
+            inputs = [made[a] for a in node.all_input_nodes]
+            n = _Node(node.name, fn, node.args, dict(node.kwargs), inputs, radius)
+            if node.op == "call_method":
+                n.call = _method(fn)
+            if node.op == "placeholder":
+                n.call = None
+            n.lag = max((i.lag for i in inputs), default=0) + radius
+            for i in inputs:
+                i.users.append(n)
+            made[node] = n
+        for n in made.values():
+            n.capacity = max((u.lag - n.lag + u.radius for u in n.users), default=0)
+        sink = made[out]
+        if sink.users:
+            raise NotStreamable("the output node is also read inside the network")
+        return list(made.values()), sink
+
+    def extra_repr(self) -> str:
+        return f"rows={self.rows}"
+
+    @torch.no_grad()
+    def forward(self, x: Tensor) -> Tensor:
+        if x.dim() != 4:
+            raise ValueError(f"expected N x C x H x W, got shape {tuple(x.shape)}")
+        height = x.shape[2]
+        nodes, sink = self._nodes()
+        result: Tensor | None = None
+        self.peak_rows = 0
+        try:
+            depth = max(n.lag for n in nodes)
+            # the input frontier moves on past the last row until the deepest node is done, so
+            # the frame's end drains in strips too, never as one deep block of rows
+            for top in range(self.rows, height + depth + self.rows, self.rows):
+                for n in nodes:
+                    target = max(0, min(height, top - n.lag))
+                    if target <= n.hi:
+                        continue
+                    a, b = n.hi, target
+                    if n.call is None:
+                        new = x[:, :, a:b]
+                    else:
+                        strips = {i: i.rows(a - n.radius, b + n.radius, height) for i in n.inputs}
+                        new = _run(n, strips)
+                        if new.shape[2] != b - a:
+                            raise NotStreamable(
+                                f"{n.name}: gave {new.shape[2]} rows for {b - a} (not row-local)"
+                            )
+                    n.append(new)
+                    for i in n.inputs:  # free what no consumer reads again, as soon as it can
+                        i.trim()
+                    if n is sink:
+                        if result is None:
+                            result = new.new_empty((*new.shape[:2], height, new.shape[3]))
+                            result = result.contiguous(memory_format=_format(new))
+                        result[:, :, a:b] = new
+                sink.chunks.clear()  # its rows are in the result
+                held = sum(t.shape[2] for n in nodes for _, t in n.chunks)
+                self.peak_rows = max(self.peak_rows, held)
+        finally:  # the nodes reference each other (users / inputs): free their rows now, not
+            for n in nodes:  # whenever the cyclic garbage collector runs
+                n.chunks.clear()
+                n.keep = None
+        assert result is not None
+        return result
+
+
+def _defaults(fn) -> dict:
+    """Every parameter of ``fn`` after the first, at its default (fixed while tracing)."""
+    params = list(inspect.signature(fn).parameters.values())[1:]
+    return {p.name: p.default for p in params if p.default is not inspect.Parameter.empty}
+
+
+def _run(n: _Node, strips: dict[_Node, Tensor]) -> Tensor:
+    lookup = {i.name: s for i, s in strips.items()}
+
+    def sub(a):
+        return lookup[a.name] if isinstance(a, fx.Node) else a
+
+    args = fx.node.map_aggregate(n.args, sub)
+    kwargs = fx.node.map_aggregate(n.kwargs, sub)
+    return n.call(*args, **kwargs)
+
+
+def _method(name: str):
+    def call(self, *args, **kwargs):
+        return getattr(self, name)(*args, **kwargs)
+
+    return call
+
+
+def _not_inplace(m: nn.Module) -> nn.Module:
+    """``m``, or a copy computing out of place (a strip may be a view of a shared buffer)."""
+    if getattr(m, "inplace", False):
+        m = copy.copy(m)
+        m.inplace = False
+    return m
+
+
+def _cat_dim(node: fx.Node) -> int:
+    return node.kwargs.get("dim", node.args[1] if len(node.args) > 1 else 0)
+
+
+def _format(t: Tensor) -> torch.memory_format:
+    return (
+        torch.channels_last
+        if t.is_contiguous(memory_format=torch.channels_last)
+        else torch.contiguous_format
+    )
+
+
+def streamable(model: nn.Module) -> bool:
+    """Whether :class:`StreamedModel` accepts ``model``."""
+    try:
+        StreamedModel(model)
+    except NotStreamable:
+        return False
+    return True

@@ -1,0 +1,102 @@
+"""``enhance.stream``: row-streamed inference equals the whole-frame forward, with memory bounded
+by the width, and refuses what it cannot stream."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from enhance.fuse import deploy
+from enhance.infer import TorchRunner
+from enhance.models import build
+from enhance.stream import NotStreamable, StreamedModel
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+# two stages of a small ours net: harmonic links (lags differ between a layer's inputs), the
+# block skip add, the 3x3 between blocks and the stage recursion (the bad image read by both)
+TINY = {"stages": 2, "n_layers": [4, 2], "growth": [8, 16]}
+
+
+def _trained_like(model: nn.Module, seed: int = 0) -> nn.Module:
+    """Moved BatchNorm statistics and a non-zero head, as after training."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, nn.BatchNorm2d):
+                m.running_mean.copy_(torch.rand(m.num_features, generator=g) * 0.4 - 0.2)
+                m.running_var.copy_(torch.rand(m.num_features, generator=g) * 1.5 + 0.5)
+                m.weight.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+                m.bias.copy_(torch.rand(m.num_features, generator=g) * 0.2 - 0.1)
+        for p in model.parameters():
+            if not p.any():  # the zero-initialised head
+                p.copy_(torch.randn(p.shape, generator=g) * 0.05)
+    return model.eval()
+
+
+def _frames(n: int, h: int, w: int, seed: int = 1) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(n, 3, h, w, generator=g).contiguous(memory_format=torch.channels_last)
+
+
+@pytest.mark.parametrize(
+    "name, kw", [("ours33", TINY), ("prenet", {"iterations": 2, "num_res_blocks": 2})]
+)
+@pytest.mark.parametrize("fused", [False, True])
+def test_streamed_equals_whole_frame(name, kw, fused):
+    model = _trained_like(build(name, **kw))
+    net = (deploy(model) if fused else model).to(memory_format=torch.channels_last)
+    x = _frames(2, 37, 29)  # odd height: a partial last strip; batch 2: strided row slices
+    with torch.no_grad():
+        whole = net(x)
+    assert (whole - x).abs().max() > 0.02  # the net does something
+    # 1 row, strips smaller and larger than the receptive field, and one strip for everything
+    for rows in (1, 4, 9, 64):
+        got = StreamedModel(net, rows)(x)
+        assert got.shape == whole.shape
+        assert (got - whole).abs().max() < 1e-5, rows
+
+
+def test_full_ours71_streams_exactly():
+    """The real 71-layer net (3 stages, 5 blocks, 16-layer harmonic links)."""
+    net = deploy(_trained_like(build("ours71"))).to(memory_format=torch.channels_last)
+    x = _frames(1, 24, 20)
+    with torch.no_grad():
+        whole = net(x)
+    assert (StreamedModel(net, 5)(x) - whole).abs().max() < 1e-5
+
+
+def test_buffers_do_not_grow_with_the_frame_height():
+    net = deploy(_trained_like(build("ours33", **TINY))).to(memory_format=torch.channels_last)
+    streamed = StreamedModel(net, 4)
+    peaks = {}
+    for h in (96, 384):
+        streamed(_frames(1, h, 16))
+        peaks[h] = streamed.peak_rows
+    # the rows held by all line buffers together: the same at 4x the height, and far less than
+    # the whole frame's live maps (every node's output, all rows)
+    assert peaks[384] == peaks[96]
+    nodes = len(streamed._nodes()[0])
+    assert peaks[384] < 0.2 * nodes * 384
+
+
+def test_not_streamable_models_are_refused_and_run_whole():
+    for name in ("rescan", "deraindrop"):  # SE global pooling; down-sampling / attention
+        with pytest.raises(NotStreamable):
+            StreamedModel(build(name).eval())
+    runner = TorchRunner(build("rescan"), "cpu")  # auto: falls back to whole frames
+    assert not runner.streamed and "whole frames" in runner.stream_note
+    strided = nn.Sequential(nn.Conv2d(3, 3, 3, stride=2, padding=1))
+    with pytest.raises(NotStreamable, match="stride"):
+        StreamedModel(strided)
+    with pytest.raises(NotStreamable, match="padding"):
+        StreamedModel(nn.Sequential(nn.Conv2d(3, 3, 3, padding=0)))
+
+
+def test_runner_streams_on_the_cpu_by_default():
+    model = _trained_like(build("ours33", **TINY))
+    auto, whole = TorchRunner(model, "cpu"), TorchRunner(model, "cpu", stream_rows=0)
+    assert auto.streamed and not whole.streamed
+    x = torch.rand(1, 3, 44, 36)
+    assert (auto(x) - whole(x)).abs().max() < 1e-5
