@@ -9,7 +9,8 @@
   scenes plus the real samples in ``../shared/data`` when present, 192 x 96 frames, 64 x 64
   crops, batch 4, bf16 autocast where the hardware has it (``amp=auto``) + channels_last, lr
   5e-4 (ours: the paper's 1e-4), each run capped by 400 steps and by its share of a 16-minute
-  budget (Table 2; Tables 3 / 5: 25 minutes); evaluation on the first 4 test pairs in float32.
+  budget (Table 2; Tables 3 / 5: 25 minutes); evaluation on the first 16 test pairs
+  (``SMOKE_EVAL_PAIRS``) in float32.
   Its numbers show that the pipeline works; they are not comparable with the paper.
 * ``cpu``: as smoke at 256 x 128 with 24 demo frames, 96 x 96 crops, every test pair, and every
   model trained twice (seeds 0 and 1) within a 105-minute budget, so the ranking's stability can
@@ -31,6 +32,14 @@ TASKS = ("lane", "depth", "detection")
 SMOKE_BUDGET_S = 16 * 60  # Table 2's whole smoke run, leaving margin under 20 minutes
 CPU_BUDGET_S = 105 * 60  # SCALE=cpu: both seeds, leaving margin under 2 hours
 TASKS_SMOKE_BUDGET_S = 25 * 60  # Tables 3 / 5 at smoke
+# smoke evaluates the first 16 test pairs.  Test pairs are stored frame by frame, each clean frame's
+# 4 weather variants in a row, so the former limit of 4 scored ONE scene: on the KITTI sample
+# (16 test pairs = 4 frames) ours71 after 30 steps scored 19.20 / 0.7896 on the first 4 (input
+# 18.86 / 0.8120) but 18.11 / 0.7938 on all 16 (input 17.41 / 0.7755); its per-pair SSIM gain ran
+# from -0.107 to +0.109, by scene and variant.  16 = the whole test split of both real samples
+# (4 KITTI, 2 TuSimple frames) and 4 of the 12 demo frames, ~2 minutes of the budget's evaluation
+# time on a 2-core CPU, where every pair (48 demo) would take ~4
+SMOKE_EVAL_PAIRS = 16
 # the paper's Adam lr for its own nets (the short scales use 5e-4 for the baselines)
 OURS_RECIPE = {"ours33": {"lr": 1e-4}, "ours71": {"lr": 1e-4}}
 
@@ -83,7 +92,7 @@ def get_scale(name: str) -> Scale:
                 amp="auto",  # bf16 where native (AMX / AVX512-BF16, CUDA): ~50x slower emulated
                 channels_last=True,
             ),
-            eval_limit=4 if smoke else None,
+            eval_limit=SMOKE_EVAL_PAIRS if smoke else None,
             eval_amp="none",  # float32: bf16 rounding is amplified by the deep BN chains
             seeds=(0,) if smoke else (0, 1),
             per_model=dict(OURS_RECIPE),
