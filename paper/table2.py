@@ -2,11 +2,12 @@
 
 Table 2: synthesise the scale's datasets with weathergen (``paper.data``), train the five models
 on each (``enhance.train``; at the budgeted scales each run gets a share of the time left in
-proportion to its step cost, ``STEP_COST``, so all train for about the same number of steps, as
-the paper trains every model for the same epochs), evaluate them and the bad-weather input at
-full frame size, and write ``table2.{md,csv,json}`` beside the paper's numbers, then
-``figure1.png``.  Figure 1 plots SSIM against MACs with bubble area proportional to parameters,
-one bubble per model, from ``table2.json``.
+proportion to its seconds per training step measured on this machine, so all train for about the
+same number of steps, as the paper trains every model for the same epochs: see
+:func:`measure_step_costs`), evaluate them and the bad-weather input at full frame size, and
+write ``table2.{md,csv,json}`` beside the paper's numbers, then ``figure1.png``.  Figure 1 plots
+SSIM against MACs with bubble area proportional to parameters, one bubble per model, from
+``table2.json``.
 """
 
 from __future__ import annotations
@@ -45,11 +46,18 @@ TABLE2: dict[str, dict[str, tuple[float, float]]] = {
         "ours71": (28.37, 0.8348),
     },
 }
-# time per training step relative to the baselines' (measured at 192 x 96, 4 x 64^2 crops, bf16,
-# 1 CPU thread: RESCAN / PReNet / DeRaindrop 0.28-0.36 s, ours33 0.66 s, ours71 1.6 s); a
-# budgeted run gives each model a time share in this proportion, so every model trains for about
-# the same number of steps (the paper trains every model for the same epochs), not the same time
-STEP_COST = {"ours33": 2.0, "ours71": 5.0}
+# A budgeted run gives each model a time share in proportion to its seconds per training step,
+# so every model trains for about the same number of steps (the paper trains every model for the
+# same epochs), not the same time.  The step cost is measured here, at run time
+# (measure_step_costs: CALIBRATION_STEPS steps of each model at the scale's exact training
+# settings, the first excluded as warm-up; then each model's mean over its finished runs), as it
+# depends on the CPU and the precision (bf16 with AMX, fp32 on AVX2: not the same proportions).
+CALIBRATION_STEPS = 3
+# FALLBACK only, used when the measurement fails: time per step relative to the baselines'
+# (measured at 192 x 96, 4 x 64^2 crops, bf16, 1 thread on an AMX CPU: RESCAN / PReNet /
+# DeRaindrop 0.28-0.36 s, ours33 0.66 s, ours71 1.6 s; on an AVX2 CPU in fp32 the proportions
+# differ: baselines 1.5-2.6 s, ours33 1.7 s, ours71 4.9 s)
+FALLBACK_STEP_COST = {"ours33": 2.0, "ours71": 5.0}
 EVAL_GUESS_S = 20.0  # first guess of one evaluation's time (then the measured mean)
 CSV_COLUMNS = [
     "scale",
@@ -63,6 +71,77 @@ CSV_COLUMNS = [
     "train_seconds",
     "eval_images",
 ]
+
+
+def step_seconds(log_csv: str | os.PathLike) -> float | None:
+    """Mean seconds per training step of a run from its ``log.csv`` (``elapsed_s`` per step),
+    the first step excluded (warm-up: allocations, first-call dispatch); None with < 2 steps."""
+    import csv
+
+    try:
+        with open(log_csv, newline="") as f:
+            elapsed = [float(r["elapsed_s"]) for r in csv.DictReader(f)]
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
+    if len(elapsed) < 2 or not elapsed[-1] > elapsed[0]:
+        return None
+    return (elapsed[-1] - elapsed[0]) / (len(elapsed) - 1)
+
+
+def time_steps(ctx: Context, shards: Path, name: str, tkw: dict, steps: int) -> float:
+    """Seconds per training step of ``name`` on ``shards`` with the run's own TrainConfig
+    keywords ``tkw`` (crop, batch, amp, channels_last; torch's threads as set for the table):
+    ``steps`` steps of ``enhance.train`` in ``WORK/calibrate/NAME`` (removed after), the first
+    excluded."""
+    import shutil
+
+    from enhance.train import TrainConfig, train
+
+    run_dir = ctx.work / "calibrate" / name
+    shutil.rmtree(run_dir, ignore_errors=True)
+    kw = {**tkw, "max_steps": steps, "max_time": None, "save_every": 0, "val_samples": 0}
+    cfg = TrainConfig(
+        shards=str(shards), model=name, out=str(run_dir), device=ctx.device, progress=False, **kw
+    )
+    try:
+        train(cfg)
+        sec = step_seconds(run_dir / "log.csv")
+    finally:
+        shutil.rmtree(run_dir, ignore_errors=True)
+    if sec is None:
+        raise RuntimeError(f"{name}: no step time in its log.csv")
+    return sec
+
+
+def measure_step_costs(ctx: Context, shards: Path, models: tuple[str, ...]) -> dict:
+    """Each model's seconds per training step on this machine, before the budget is shared:
+    :func:`time_steps` with ``CALIBRATION_STEPS`` steps per model on ``shards`` (crops of fixed
+    size: the cost does not depend on the dataset).  Its time counts inside the budget (a few
+    seconds per model at smoke).  If any model's measurement fails, every model falls back to the
+    relative constants ``FALLBACK_STEP_COST`` (baselines 1), with the error recorded."""
+    import time
+
+    sc = ctx.scale
+    t0 = time.perf_counter()
+    doc: dict = {"steps": CALIBRATION_STEPS, "warmup_steps_excluded": 1}
+    try:
+        sec = {
+            m: time_steps(
+                ctx, shards, m, {**sc.train, **sc.per_model.get(m, {})}, CALIBRATION_STEPS
+            )
+            for m in models
+        }
+        doc.update(method="measured", calibration=sec)
+    except Exception as e:  # noqa: BLE001 - any failure: the documented fallback
+        sec = {m: FALLBACK_STEP_COST.get(m, 1.0) for m in models}
+        doc.update(method="fallback", calibration=sec, error=f"{type(e).__name__}: {e}")
+    doc["seconds"] = round(time.perf_counter() - t0, 1)
+    ctx.log(
+        f"step cost ({doc['method']}, {doc['seconds']:.0f} s): "
+        + ", ".join(f"{m} {v:.2f}" for m, v in sec.items())
+        + (" s/step" if doc["method"] == "measured" else f" (relative; {doc['error']})")
+    )
+    return doc
 
 
 def train_and_evaluate(ctx: Context, shards: Path, run_dir: Path, seed: int, name: str, tkw):
@@ -107,6 +186,7 @@ def train_and_evaluate(ctx: Context, shards: Path, run_dir: Path, seed: int, nam
         "batch_size": cfg.batch_size,
         "train_seconds": t_train,
         "eval_seconds": t_eval,
+        "seconds_per_step": step_seconds(run_dir / "log.csv"),
     }
 
 
@@ -123,16 +203,29 @@ def table2(ctx: Context, models: tuple[str, ...] = MODELS) -> Table:
     budget = ctx.budget
     jobs = [(seed, p, name) for seed in sc.seeds for p in plans for name in models]
     results = []
+    step_cost = None
+    if budget.seconds is not None:
+        step_cost = measure_step_costs(ctx, shards[plans[0].key], models)
+    run_sps: dict[str, list[float]] = {}  # model -> seconds per step of its finished runs
+
+    def cost(m: str) -> float:
+        """A model's step cost: the mean of its finished runs' (measured) if any, else the
+        calibration's."""
+        if step_cost["method"] == "measured" and run_sps.get(m):
+            return sum(run_sps[m]) / len(run_sps[m])
+        return step_cost["calibration"][m]
+
     for ji, (seed, p, name) in enumerate(jobs):
         run_dir = ctx.work / "runs" / (f"seed{seed}" if len(sc.seeds) > 1 else "") / p.key / name
         tkw = {**sc.train, **sc.per_model.get(name, {})}
         if budget.seconds is not None:
-            # share what is left of the budget between the remaining runs (eval included)
+            # share what is left of the budget between the remaining runs (eval included), in
+            # proportion to their step costs: about the same number of steps for every run
             evals = [r["eval_seconds"] for r in results]
             per_eval = sum(evals) / len(evals) if evals else EVAL_GUESS_S
             tkw["max_time"] = budget.share(
-                STEP_COST.get(name, 1.0),
-                sum(STEP_COST.get(m, 1.0) for _, _, m in jobs[ji:]),
+                cost(name),
+                sum(cost(m) for _, _, m in jobs[ji:]),
                 reserve=(len(jobs) - ji) * per_eval,
                 lo=10.0,
             )
@@ -162,15 +255,23 @@ def table2(ctx: Context, models: tuple[str, ...] = MODELS) -> Table:
             "loss": s["loss"],
             "train_seconds": round(done["train_seconds"], 1),
             "eval_seconds": round(done["eval_seconds"], 1),
+            "max_time": round(tkw["max_time"], 1) if "max_time" in tkw else None,
+            "seconds_per_step": (
+                round(done["seconds_per_step"], 3) if done.get("seconds_per_step") else None
+            ),
             "paper_psnr": TABLE2.get(p.key, {}).get(name, (None, None))[0],
             "paper_ssim": TABLE2.get(p.key, {}).get(name, (None, None))[1],
         }
         results.append(row)
+        if row["seconds_per_step"]:
+            run_sps.setdefault(name, []).append(row["seconds_per_step"])
         ctx.log(
             f"seed {seed} {p.key:9s} {name:10s} {row['psnr']:6.2f} dB {row['ssim']:.4f} "
             f"(input {row['identity_psnr']:.2f} / {row['identity_ssim']:.4f}); "
             f"{s['steps']} steps {done['train_seconds']:.0f} s, eval {done['eval_seconds']:.0f} s"
         )
+    if step_cost is not None:
+        step_cost["runs"] = {m: round(sum(v) / len(v), 3) for m in models if (v := run_sps.get(m))}
     sizes = {
         p.key: {
             "train": len(open_shards(shards[p.key], "train")),
@@ -185,6 +286,7 @@ def table2(ctx: Context, models: tuple[str, ...] = MODELS) -> Table:
         "per_model": sc.per_model,
         "seeds": list(sc.seeds),
         "budget_s": budget.seconds,
+        "step_cost": step_cost,
         "eval_limit": sc.eval_limit,
         "eval_amp": sc.eval_amp,
         "datasets": [
@@ -258,13 +360,15 @@ def format_table2(doc: dict) -> str:
     hw = doc["hardware"]
     lines = [f"# Table 2: PSNR / SSIM on synthetic test sets (scale: {doc['scale']})", ""]
     if doc["scale"] == "smoke":
+        tr = doc["train"]
         lines += [
             "> **Smoke run: these numbers are NOT comparable with the paper.** Each model trained "
-            "for one to three minutes on a 2-core CPU (about 100 steps of 4 crops of 64 x 64; see "
-            "the second table) on tiny data at "
-            f"{doc['size'][0]} x {doc['size'][1]}; they only show that synthesis, training and "
-            "evaluation run end to end. The paper trains 100 epochs on 39,810 / 3,626 frames at "
-            "1024 x 512.",
+            f"for {_span([r['train_seconds'] for r in res], 's')} on a "
+            f"{hw['cpu_count']}-core CPU ({_span([r['train_steps'] for r in res], 'steps')} of "
+            f"{tr.get('batch_size')} crops of {tr.get('crop')} x {tr.get('crop')}; see the "
+            f"second table) on tiny data at {doc['size'][0]} x {doc['size'][1]}; they only show "
+            "that synthesis, training and evaluation run end to end. The paper trains 100 epochs "
+            "on 39,810 / 3,626 frames at 1024 x 512.",
             "",
         ]
     elif doc["scale"] == "cpu":
@@ -293,6 +397,7 @@ def format_table2(doc: dict) -> str:
         f"- Hardware: {hw['cpu']}, {hw['cpu_count']} cores, {hw['torch_threads']} torch threads, "
         f"GPU: {hw['gpu'] or 'none'}; torch {hw['torch']}. Wall time {doc['wall_seconds']:.0f} s.",
     ]
+    lines += step_cost_lines(doc, models)
     for d in doc["datasets"]:
         lines.append(
             f"- {d['label']}: {d['note']}; {d['pairs']['train']} train / "
@@ -334,18 +439,75 @@ def format_table2(doc: dict) -> str:
         "",
         *standings(doc, models),
         "",
-        "| seed | dataset | model | train steps | train s | first -> last loss | eval images | "
-        "eval s |",
-        "|---:|---|---|---:|---:|---|---:|---:|",
+        "| seed | dataset | model | train steps | train s | s / step | first -> last loss | "
+        "eval images | eval s |",
+        "|---:|---|---|---:|---:|---:|---|---:|---:|",
     ]
     for r in res:
+        sps = f"{r['seconds_per_step']:.2f}" if r.get("seconds_per_step") else "-"
         lines.append(
             f"| {r.get('seed', 0)} | {r['dataset']} | {r['model']} | {r['train_steps']} | "
-            f"{r['train_seconds']:.0f} | "
+            f"{r['train_seconds']:.0f} | {sps} | "
             f"{r['first_loss']:.4f} -> {r['final_loss']:.4f} ({r['loss']}) | {r['eval_images']} | "
             f"{r['eval_seconds']:.0f} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _span(values: list[float], unit: str) -> str:
+    """'12-37 steps' (or '30 steps' when all are equal) of a list of numbers."""
+    if not values:
+        return f"? {unit}"
+    lo, hi = round(min(values)), round(max(values))
+    return f"{lo} {unit}" if lo == hi else f"{lo}-{hi} {unit}"
+
+
+def step_cost_lines(doc: dict, models: list[str]) -> list[str]:
+    """Markdown bullets: the step costs the budget was shared by, and the steps each model
+    actually trained (per dataset and seed, from the results)."""
+    res = doc["results"]
+    lines = []
+    sc = doc.get("step_cost")
+    if sc:
+        cal = sc.get("calibration", {})
+        if sc.get("method") == "measured":
+            lines.append(
+                "- Time shares: each run's time cap is its share of the budget left in proportion "
+                "to its model's seconds per training step, measured on this machine before "
+                f"training ({sc['steps']} steps per model at these settings, the first excluded "
+                f"as warm-up; {sc['seconds']:.0f} s of the budget), then each model's mean over "
+                "its finished runs: calibration "
+                + ", ".join(f"{m} {cal[m]:.2f}" for m in models if m in cal)
+                + " s/step"
+                + (
+                    "; in the runs "
+                    + ", ".join(f"{m} {v:.2f}" for m, v in sc["runs"].items())
+                    + " s/step."
+                    if sc.get("runs")
+                    else "."
+                )
+            )
+        else:
+            lines.append(
+                "- Time shares: the step-cost measurement failed "
+                f"({sc.get('error', '?')}), so the budget was shared by the fallback relative "
+                "costs "
+                + ", ".join(f"{m} {cal[m]:g}" for m in models if m in cal)
+                + " (measured in bf16 on another CPU): the step counts below may differ by model."
+            )
+    if res:
+        per = []
+        for m in models:
+            steps = [str(r["train_steps"]) for r in res if r["model"] == m]
+            if steps:
+                per.append(f"{m} {' / '.join(steps)}")
+        keys = " / ".join(
+            f"{r['dataset']}" + (f" s{r.get('seed', 0)}" if len(doc.get("seeds", [0])) > 1 else "")
+            for r in res
+            if r["model"] == res[0]["model"]
+        )
+        lines.append(f"- Training steps per model ({keys}): " + "; ".join(per) + ".")
+    return lines
 
 
 def ranking(res: list[dict], seed: int, dataset: str, models: list[str]) -> list[str]:

@@ -190,3 +190,97 @@ def test_cli_figure1_from_table2_json(tmp_path):
     res = CliRunner().invoke(reproduce, ["figure1", "--out", str(tmp_path), "--threads", "1"])
     assert res.exit_code == 0, res.output
     assert (tmp_path / "figure1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# Table 2's time shares: fake seconds per step (ours71 twice as slow as ours33; none in the
+# proportions of the bf16 fallback constants)
+FAKE_SPS = {"rescan": 1.5, "deraindrop": 2.6, "prenet": 2.0, "ours33": 1.7, "ours71": 3.4}
+
+
+def _fake_table2(tmp_path, monkeypatch, calibrate_fails: bool = False):
+    """Table 2 with synthesis, training and evaluation stubbed: calibration's ``train`` writes a
+    log.csv at FAKE_SPS (its first step 10x slower: warm-up), a run "takes" its max_time (the
+    budget's clock is moved on) and trains max_time / FAKE_SPS steps."""
+    import paper.table2 as t2
+    from paper.data import DatasetPlan
+
+    plans = [DatasetPlan(k, k, {}, "n") for k in ("demo", "kitti")]
+    monkeypatch.setattr(t2, "datasets", lambda sc, work: (plans, []))
+    monkeypatch.setattr(t2, "synthesise", lambda ctx, p: tmp_path / p.key)
+    monkeypatch.setattr("weathergen.shards.open_shards", lambda path, split: [0] * 4)
+
+    def fake_train(cfg):
+        if calibrate_fails:
+            raise RuntimeError("no AVX")
+        out = tmp_path / "calibrate" / cfg.model
+        assert cfg.out == str(out) and cfg.max_steps == t2.CALIBRATION_STEPS
+        assert (cfg.crop, cfg.batch_size) == (64, 4)  # the scale's settings
+        out.mkdir(parents=True, exist_ok=True)
+        sps = FAKE_SPS[cfg.model]
+        rows = [10 * sps + i * sps for i in range(cfg.max_steps)]
+        (out / "log.csv").write_text(
+            "step,elapsed_s\n" + "".join(f"{i + 1},{e}\n" for i, e in enumerate(rows))
+        )
+        return {}
+
+    monkeypatch.setattr("enhance.train.train", fake_train)
+    ctx = Context("table2", get_scale("smoke"), tmp_path, tmp_path, "cpu", Budget(3000.0))
+    shares = []
+
+    def fake_run(ctx_, shards, run_dir, seed, name, tkw):
+        shares.append((shards.name, name, tkw["max_time"]))
+        # the run and its evaluation (as long as the first guess) took this long
+        ctx.budget.t0 -= tkw["max_time"] + t2.EVAL_GUESS_S
+        steps = int(tkw["max_time"] / FAKE_SPS[name])
+        ident = {"psnr": 15.0, "ssim": 0.8}
+        return {
+            "model": {"psnr": 16.0, "ssim": 0.81},
+            "identity": ident,
+            "images": 4,
+            "summary": {"steps": steps, "first_loss": 0.2, "recent_mean_loss": 0.1, "loss": "x"},
+            "batch_size": 4,
+            "train_seconds": tkw["max_time"],
+            "eval_seconds": t2.EVAL_GUESS_S,
+            "seconds_per_step": FAKE_SPS[name],
+        }
+
+    monkeypatch.setattr(t2, "train_and_evaluate", fake_run)
+    return t2.table2(ctx), shares
+
+
+def test_table2_shares_the_budget_by_the_measured_step_costs(tmp_path, monkeypatch):
+    table, shares = _fake_table2(tmp_path, monkeypatch)
+    sc = table.doc["step_cost"]
+    assert sc["method"] == "measured"
+    for m, v in FAKE_SPS.items():  # the warm-up step excluded
+        assert sc["calibration"][m] == pytest.approx(v) and sc["runs"][m] == pytest.approx(v)
+    t = {(d, m): s for d, m, s in shares}
+    for d in ("demo", "kitti"):  # twice as slow: twice the time; the baselines in proportion
+        assert t[d, "ours71"] / t[d, "ours33"] == pytest.approx(2.0, rel=0.02)
+        assert t[d, "deraindrop"] / t[d, "rescan"] == pytest.approx(2.6 / 1.5, rel=0.02)
+    steps = [r["train_steps"] for r in table.doc["results"]]
+    assert max(steps) - min(steps) <= 1 and min(steps) > 50  # the same number of steps
+    md = table.markdown
+    assert "about 100 steps" not in md
+    assert f"({min(steps)}-{max(steps)} steps of 4 crops of 64 x 64" in md or (
+        f"({min(steps)} steps of 4 crops" in md
+    )
+    assert "calibration rescan 1.50, deraindrop 2.60, prenet 2.00, ours33 1.70, ours71 3.40" in md
+    assert f"ours71 {steps[4]} / {steps[9]}" in md  # steps per model, per dataset
+    assert not (tmp_path / "calibrate" / "ours71").exists()  # calibration runs removed
+
+
+def test_table2_falls_back_to_the_constants_when_measuring_fails(tmp_path, monkeypatch):
+    table, shares = _fake_table2(tmp_path, monkeypatch, calibrate_fails=True)
+    sc = table.doc["step_cost"]
+    assert sc["method"] == "fallback" and "no AVX" in sc["error"]
+    assert sc["calibration"] == {
+        "rescan": 1.0,
+        "deraindrop": 1.0,
+        "prenet": 1.0,
+        "ours33": 2.0,
+        "ours71": 5.0,
+    }
+    t = {(d, m): s for d, m, s in shares}
+    assert t["demo", "ours71"] / t["demo", "rescan"] == pytest.approx(5.0, rel=0.02)
+    assert "the step-cost measurement failed (RuntimeError: no AVX)" in table.markdown
