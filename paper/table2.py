@@ -116,9 +116,11 @@ def time_steps(ctx: Context, shards: Path, name: str, tkw: dict, steps: int) -> 
 def measure_step_costs(ctx: Context, shards: Path, models: tuple[str, ...]) -> dict:
     """Each model's seconds per training step on this machine, before the budget is shared:
     :func:`time_steps` with ``CALIBRATION_STEPS`` steps per model on ``shards`` (crops of fixed
-    size: the cost does not depend on the dataset).  Its time counts inside the budget (a few
-    seconds per model at smoke).  If any model's measurement fails, every model falls back to the
-    relative constants ``FALLBACK_STEP_COST`` (baselines 1), with the error recorded."""
+    size: the cost does not depend on the dataset).  Its time counts inside the budget (at smoke
+    on a 2-core AVX2 CPU in fp32 about 50 s in all: ~14 s of steps per round of the five
+    models).  If any model's measurement fails, every model falls back to the relative constants
+    ``FALLBACK_STEP_COST`` (baselines 1), with the error recorded, until every model has a
+    finished run to measure."""
     import time
 
     sc = ctx.scale
@@ -131,7 +133,7 @@ def measure_step_costs(ctx: Context, shards: Path, models: tuple[str, ...]) -> d
             )
             for m in models
         }
-        doc.update(method="measured", calibration=sec)
+        doc.update(method="measured", calibration={m: round(v, 3) for m, v in sec.items()})
     except Exception as e:  # noqa: BLE001 - any failure: the documented fallback
         sec = {m: FALLBACK_STEP_COST.get(m, 1.0) for m in models}
         doc.update(method="fallback", calibration=sec, error=f"{type(e).__name__}: {e}")
@@ -210,8 +212,10 @@ def table2(ctx: Context, models: tuple[str, ...] = MODELS) -> Table:
 
     def cost(m: str) -> float:
         """A model's step cost: the mean of its finished runs' (measured) if any, else the
-        calibration's."""
-        if step_cost["method"] == "measured" and run_sps.get(m):
+        calibration's; after a failed calibration (relative fallback constants, not seconds)
+        the runs' only once every model has one."""
+        measured = step_cost["method"] == "measured" or all(run_sps.get(x) for x in models)
+        if measured and run_sps.get(m):
             return sum(run_sps[m]) / len(run_sps[m])
         return step_cost["calibration"][m]
 
@@ -493,7 +497,14 @@ def step_cost_lines(doc: dict, models: list[str]) -> list[str]:
                 f"({sc.get('error', '?')}), so the budget was shared by the fallback relative "
                 "costs "
                 + ", ".join(f"{m} {cal[m]:g}" for m in models if m in cal)
-                + " (measured in bf16 on another CPU): the step counts below may differ by model."
+                + " (measured in bf16 on another CPU) until every model had a finished run, then "
+                "by the runs' measured seconds per step"
+                + (
+                    " (" + ", ".join(f"{m} {v:.2f}" for m, v in sc["runs"].items()) + " s/step)"
+                    if sc.get("runs")
+                    else ""
+                )
+                + ": the step counts below may differ by model."
             )
     if res:
         per = []

@@ -283,4 +283,6 @@ def test_table2_falls_back_to_the_constants_when_measuring_fails(tmp_path, monke
     }
     t = {(d, m): s for d, m, s in shares}
     assert t["demo", "ours71"] / t["demo", "rescan"] == pytest.approx(5.0, rel=0.02)
+    # once every model has a finished run, its measured seconds per step
+    assert t["kitti", "ours71"] / t["kitti", "rescan"] == pytest.approx(3.4 / 1.5, rel=0.02)
     assert "the step-cost measurement failed (RuntimeError: no AVX)" in table.markdown
