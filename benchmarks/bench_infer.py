@@ -164,7 +164,7 @@ def child(ns) -> dict:
 
         base = rss_mb()
         dt = _timed(fwd, ns.steps, dev)
-        out.update(latency_s=dt, gflops=2 * out["gmacs"] / dt)
+        out.update(latency_s=dt, gflops=2 * out["gmacs"] / dt, peak_mb=_peak(dev, base))
         if ns.form in ("deploy", "stream") and not ns.tile:
             # deploy against the eager model; streamed against deploy on the whole frame (its
             # own exactness; the two bound streamed vs eager)
@@ -175,6 +175,7 @@ def child(ns) -> dict:
             out["max_abs_diff_vs_eager" if ns.form == "deploy" else "max_abs_diff_vs_deploy"] = (
                 float((got - ref).abs().max())
             )
+        return out  # the peak is the timed runs', not the reference comparison's
     out["peak_mb"] = _peak(dev, base)
     return out
 

@@ -315,6 +315,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.only:
         keys = [k.strip().lower() for k in args.only.split(",") if k.strip()]
         chosen = [m for m in MUTATIONS if any(k in m.name.lower() for k in keys)]
+        if not chosen:  # else pytest would get no test ids and run the whole suite
+            ap.error(f"--only {args.only!r} matches no mutation name (see --list)")
     check_list(MUTATIONS, REPO)
     if args.list:
         for i, m in enumerate(chosen, 1):

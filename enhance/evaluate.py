@@ -207,8 +207,18 @@ def evaluate_checkpoint(
     amp_dtype = autocast_dtype(amp, dev)
     model, ckpt = model_from_checkpoint(checkpoint, dev)
     channels_last = True  # NCHW depthwise convs (ours) are ~10x slower on CPU
-    # BatchNorm folded, activations fused: the eval-mode model to ~1e-6, 2-3x faster on the CPU
+    # BatchNorm folded, activations fused: the eval-mode model to ~1e-6, 2-3x faster on the CPU;
+    # there also row-streamed where the net allows (enhance.stream: exact, memory bounded by the
+    # frame width; ours71 at 1024 x 512: ~70 MB instead of ~1.8 GB, and faster)
     model = deploy(model.to(memory_format=torch.channels_last))
+    if dev.type == "cpu":
+        from enhance.infer import DEFAULT_STREAM_ROWS
+        from enhance.stream import NotStreamable, StreamedModel
+
+        try:
+            model = StreamedModel(model, DEFAULT_STREAM_ROWS)
+        except NotStreamable:
+            pass  # RESCAN, DeRaindrop: whole frames
     out_dir = Path(out) if out else Path(checkpoint).resolve().parent / f"eval-{split}"
     out_dir.mkdir(parents=True, exist_ok=True)
     name = ckpt["model_name"]

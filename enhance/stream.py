@@ -230,6 +230,11 @@ class StreamedModel(nn.Module):
                 else:
                     raise NotStreamable(f"{node.target}: {type(m).__name__} is not streamable")
             elif node.op == "call_function":
+                if node.target is getattr:
+                    raise NotStreamable(
+                        f"{node.name}: reads .{node.args[1]} of a tensor (a property of the "
+                        "whole frame, e.g. its shape or a global mean)"
+                    )
                 if node.target not in _POINTWISE_FUNCTIONS:
                     raise NotStreamable(f"{node.name}: {node.target} is not streamable")
                 if node.target is torch.cat and _cat_dim(node) not in (1, -3):
