@@ -213,10 +213,10 @@ def evaluate_checkpoint(
     model = deploy(model.to(memory_format=torch.channels_last))
     if dev.type == "cpu":
         from enhance.infer import DEFAULT_STREAM_ROWS
-        from enhance.stream import NotStreamable, StreamedModel
+        from enhance.stream import AUTO_MIN_WIDTH, NotStreamable, StreamedModel
 
-        try:
-            model = StreamedModel(model, DEFAULT_STREAM_ROWS)
+        try:  # frames narrower than AUTO_MIN_WIDTH run whole (faster there)
+            model = StreamedModel(model, DEFAULT_STREAM_ROWS, AUTO_MIN_WIDTH)
         except NotStreamable:
             pass  # RESCAN, DeRaindrop: whole frames
     out_dir = Path(out) if out else Path(checkpoint).resolve().parent / f"eval-{split}"

@@ -107,8 +107,9 @@ class TorchRunner:
     eval-mode model to ~1e-6 in float32, 2-3x faster on the CPU).
     ``stream_rows``: run the frame in strips of this many rows through ``enhance.stream``
     (exact; memory bounded by the frame width, not its area); 0 = the whole frame at once;
-    None = :data:`DEFAULT_STREAM_ROWS` on the CPU for a network that streams (ours, PReNet),
-    else 0.  ``streamed`` says which was chosen, ``stream_note`` why not where it was asked."""
+    None = :data:`DEFAULT_STREAM_ROWS` on the CPU for a network that streams (ours, PReNet) and
+    frames at least ``enhance.stream.AUTO_MIN_WIDTH`` (768) pixels wide, else whole frames.
+    ``streamed`` says whether the runner streams, ``stream_note`` why not where asked."""
 
     def __init__(
         self,
@@ -120,7 +121,7 @@ class TorchRunner:
     ):
         from enhance.engine.runtime import autocast_dtype
         from enhance.fuse import deploy
-        from enhance.stream import NotStreamable, StreamedModel
+        from enhance.stream import AUTO_MIN_WIDTH, NotStreamable, StreamedModel
 
         self.device = torch.device(device)
         model = model.to(self.device, memory_format=torch.channels_last).eval()
@@ -128,13 +129,14 @@ class TorchRunner:
         self.amp_dtype = autocast_dtype(amp, self.device)
         if stream_rows is not None and stream_rows < 0:
             raise ValueError(f"stream_rows must be >= 0, got {stream_rows}")
-        rows = stream_rows
-        if rows is None:
+        rows, min_width = stream_rows, 0
+        if rows is None:  # auto: on the CPU, for frames wide enough to gain from it
             rows = DEFAULT_STREAM_ROWS if self.device.type == "cpu" else 0
+            min_width = AUTO_MIN_WIDTH
         self.streamed, self.stream_note = False, ""
         if rows:
             try:
-                self.model = StreamedModel(self.model, rows)
+                self.model = StreamedModel(self.model, rows, min_width)
                 self.streamed = True
             except NotStreamable as e:
                 self.stream_note = f"whole frames: {e}"

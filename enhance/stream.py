@@ -45,6 +45,13 @@ from torch.nn import functional as F
 
 from enhance.fuse import ConcatConv2d, FusedConv2d
 
+# the narrowest frame worth streaming when the caller leaves it to us: a layer call costs
+# ~50-175 us whatever its size, and a strip's work grows with the width.  Measured, one thread,
+# float32, fused, 16-row strips against the whole frame, seconds: at 1024 x 512 ours71 33.4 /
+# 63.2, ours33 10.1 / 20.5, PReNet 16.1 / 23.0; at 512 x 256 ours71 7.9 / 9.2, ours33 4.0 /
+# 3.2, PReNet 5.8 / 5.0; at 256 x 128 and 192 x 96 streaming is 1.1-2.6x slower
+AUTO_MIN_WIDTH = 768
+
 
 class NotStreamable(ValueError):
     """The network holds an op that is neither a same-padded stride-1 conv nor pointwise."""
@@ -185,15 +192,18 @@ class _Node:
 
 class StreamedModel(nn.Module):
     """``model`` (eval mode) run over N x C x H x W frames in strips of ``rows`` rows; same
-    output as ``model(x)`` up to float rounding (see the module docstring).
+    output as ``model(x)`` up to float rounding (see the module docstring).  Frames narrower
+    than ``min_width`` pixels run whole (``model(x)``): each strip's layer calls then do too
+    little work for their fixed cost (see :data:`AUTO_MIN_WIDTH`).
 
     Raises :class:`NotStreamable` at construction for a network outside the streamable ops."""
 
-    def __init__(self, model: nn.Module, rows: int = 16):
+    def __init__(self, model: nn.Module, rows: int = 16, min_width: int = 0):
         super().__init__()
         if rows < 1:
             raise ValueError(f"rows must be >= 1, got {rows}")
         self.rows = rows
+        self.min_width = min_width
         self.peak_rows = 0  # rows held by all line buffers together, at most, in the last forward
         self.model = model.eval()
         try:
@@ -283,6 +293,8 @@ class StreamedModel(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         if x.dim() != 4:
             raise ValueError(f"expected N x C x H x W, got shape {tuple(x.shape)}")
+        if x.shape[3] < self.min_width:
+            return self.model(x)
         height = x.shape[2]
         nodes, sink = self._nodes()
         result: Tensor | None = None

@@ -136,7 +136,8 @@ def test_checkpoint_output_equals_model(tmp_path):
     assert got.shape == (H, W, 3)
     assert np.abs(want.astype(int) - _rgb(img)).max() > 10  # really not the identity
     np.testing.assert_array_equal(got, want)
-    # streamed (the CPU default) and whole frames through the CLI give the same PNG
+    # whole frames (--stream-rows 0; also the CPU default at this width) and streamed ones give
+    # the same PNG
     res, text = _run(img, "--checkpoint", ck, "--out", tmp_path / "w", "--stream-rows", 0)
     assert res.exit_code == 0, text
     np.testing.assert_array_equal(_rgb(tmp_path / "w" / "cam.png"), want)

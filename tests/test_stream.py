@@ -10,7 +10,7 @@ from torch import nn
 from enhance.fuse import deploy
 from enhance.infer import TorchRunner
 from enhance.models import build
-from enhance.stream import NotStreamable, StreamedModel
+from enhance.stream import AUTO_MIN_WIDTH, NotStreamable, StreamedModel
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -98,5 +98,19 @@ def test_runner_streams_on_the_cpu_by_default():
     model = _trained_like(build("ours33", **TINY))
     auto, whole = TorchRunner(model, "cpu"), TorchRunner(model, "cpu", stream_rows=0)
     assert auto.streamed and not whole.streamed
+    assert auto.model.min_width == AUTO_MIN_WIDTH  # narrow frames run whole (faster there)
+    assert TorchRunner(model, "cpu", stream_rows=8).model.min_width == 0  # asked: always
     x = torch.rand(1, 3, 44, 36)
     assert (auto(x) - whole(x)).abs().max() < 1e-5
+
+
+def test_frames_narrower_than_min_width_run_whole():
+    net = deploy(_trained_like(build("ours33", **TINY))).to(memory_format=torch.channels_last)
+    x = _frames(1, 40, 24)
+    narrow = StreamedModel(net, 4, min_width=25)
+    with torch.no_grad():
+        assert torch.equal(narrow(x), net(x))
+    assert narrow.peak_rows == 0  # never streamed
+    wide = StreamedModel(net, 4, min_width=24)
+    wide(x)
+    assert wide.peak_rows > 0

@@ -448,7 +448,7 @@ def export(checkpoint, fmt, out, size, no_check, static, exporter):
     "--stream-rows",
     type=click.IntRange(min=0),
     default=None,
-    show_default="16 on the CPU for ours / PReNet, else 0",
+    show_default="16 on the CPU for ours / PReNet and frames >= 768 px wide, else 0",
     help="torch backend: rows per strip of row-streamed inference (exact; memory grows with "
     "the width, not the area); 0 = whole frames",
 )
