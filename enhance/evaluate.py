@@ -209,7 +209,7 @@ def evaluate_checkpoint(
     channels_last = True  # NCHW depthwise convs (ours) are ~10x slower on CPU
     # BatchNorm folded, activations fused: the eval-mode model to ~1e-6, 2-3x faster on the CPU;
     # there also row-streamed where the net allows (enhance.stream: exact, memory bounded by the
-    # frame width; ours71 at 1024 x 512: ~70 MB instead of ~1.8 GB, and faster)
+    # frame width; ours71 at 1024 x 512: 390 MB instead of 1.3 GB, and 1.9x faster)
     model = deploy(model.to(memory_format=torch.channels_last))
     if dev.type == "cpu":
         from enhance.infer import DEFAULT_STREAM_ROWS

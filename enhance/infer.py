@@ -32,11 +32,10 @@ from torch.nn import functional as F
 
 MULTIPLE = 4
 DEFAULT_OVERLAP = 32
-# rows per strip of row-streamed CPU inference (``enhance.stream``).  Measured at 1024 x 512, one
-# thread, float32, deploy form, seconds / peak RSS rise: ours71 whole frame 76.9 s / ~1.7 GB,
-# 16 rows 50.1 s / 68 MB; PReNet 33.3 s / 896 MB against 24.5 s / 50 MB; ours33 17.5 s / 25 MB
-# at 16 rows.  32-row strips were no faster and, their strips being larger, held more memory.
-# benchmarks/bench_infer.py has the current figures.
+# rows per strip of row-streamed CPU inference (``enhance.stream``).  benchmarks/bench_infer.md,
+# 1024 x 512, one thread, float32, fused, seconds / peak RSS rise with the first frame: ours71
+# whole frame 63.2 s / 1344 MB, 16-row strips 33.4 s / 390 MB (68 MB once warm); PReNet 23.0 s /
+# 978 MB against 16.1 s / 140 MB.  32-row strips were no faster and held more memory.
 DEFAULT_STREAM_ROWS = 16
 
 # N x 3 x h x w float32 CPU tensor in [0, 1] -> same shape, float32 CPU, not clamped
