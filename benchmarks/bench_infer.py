@@ -199,9 +199,8 @@ def targets(
     def get(m, key, field):
         return rows.get(m, {}).get(key, {}).get(field)
 
-    def best(m, field):  # the best inference form of model m (lowest latency / peak)
-        vals = [get(m, k, field) for k in INFER_FORMS]
-        vals = [v for v in vals if v is not None]
+    def best(m, field, forms=INFER_FORMS):  # model m's best form (lowest latency / peak)
+        vals = [v for k in forms if (v := get(m, k, field)) is not None]
         return min(vals) if vals else None
 
     gemm_rate = gemm.get(f"gemm_{precision}_gflops")
@@ -209,12 +208,6 @@ def targets(
     tm71 = get("ours71", "train_ckpt", "peak_mb")
     tmpre = get("prenet", "train", "peak_mb")
     whole = ("infer_eager", "infer_deploy")
-    m71_whole = min(
-        (v for k in whole if (v := get("ours71", k, "peak_mb")) is not None), default=None
-    )
-    mpre_whole = min(
-        (v for k in whole if (v := get("prenet", k, "peak_mb")) is not None), default=None
-    )
     out = [
         (
             "ours71 latency / PReNet's (best form of each)",
@@ -229,7 +222,7 @@ def targets(
         (
             "ours71 peak memory / PReNet's (whole-frame forms)",
             "<= 0.5",
-            _ratio(m71_whole, mpre_whole),
+            _ratio(best("ours71", "peak_mb", whole), best("prenet", "peak_mb", whole)),
         ),
         (
             "ours33 latency / PReNet's (best form of each)",

@@ -200,6 +200,7 @@ def evaluate_checkpoint(
     from enhance.engine.checkpoint import model_from_checkpoint
     from enhance.engine.runtime import autocast_dtype, resolve_device
     from enhance.fuse import deploy
+    from enhance.stream import stream_for
 
     if isinstance(shards, (str, os.PathLike)):
         shards = [shards]
@@ -211,14 +212,7 @@ def evaluate_checkpoint(
     # there also row-streamed where the net allows (enhance.stream: exact, memory bounded by the
     # frame width; ours71 at 1024 x 512: 390 MB instead of 1.3 GB, and 1.9x faster)
     model = deploy(model.to(memory_format=torch.channels_last))
-    if dev.type == "cpu":
-        from enhance.infer import DEFAULT_STREAM_ROWS
-        from enhance.stream import AUTO_MIN_WIDTH, NotStreamable, StreamedModel
-
-        try:  # frames narrower than AUTO_MIN_WIDTH run whole (faster there)
-            model = StreamedModel(model, DEFAULT_STREAM_ROWS, AUTO_MIN_WIDTH)
-        except NotStreamable:
-            pass  # RESCAN, DeRaindrop: whole frames
+    model = stream_for(model, dev)[0]  # the automatic rule of enhance apply
     out_dir = Path(out) if out else Path(checkpoint).resolve().parent / f"eval-{split}"
     out_dir.mkdir(parents=True, exist_ok=True)
     name = ckpt["model_name"]

@@ -30,13 +30,10 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from enhance.stream import stream_for
+
 MULTIPLE = 4
 DEFAULT_OVERLAP = 32
-# rows per strip of row-streamed CPU inference (``enhance.stream``).  benchmarks/bench_infer.md,
-# 1024 x 512, one thread, float32, fused, seconds / peak RSS rise with the first frame: ours71
-# whole frame 63.2 s / 1344 MB, 16-row strips 33.4 s / 390 MB (68 MB once warm); PReNet 23.0 s /
-# 978 MB against 16.1 s / 140 MB.  32-row strips were no faster and held more memory.
-DEFAULT_STREAM_ROWS = 16
 
 # N x 3 x h x w float32 CPU tensor in [0, 1] -> same shape, float32 CPU, not clamped
 Runner = Callable[[torch.Tensor], torch.Tensor]
@@ -106,8 +103,8 @@ class TorchRunner:
     eval-mode model to ~1e-6 in float32, 2-3x faster on the CPU).
     ``stream_rows``: run the frame in strips of this many rows through ``enhance.stream``
     (exact; memory bounded by the frame width, not its area); 0 = the whole frame at once;
-    None = :data:`DEFAULT_STREAM_ROWS` on the CPU for a network that streams (ours, PReNet) and
-    frames at least ``enhance.stream.AUTO_MIN_WIDTH`` (768) pixels wide, else whole frames.
+    None = automatic (``enhance.stream.stream_for``: 16 rows on the CPU for a network that
+    streams, ours and PReNet, and frames at least 768 pixels wide, else whole frames).
     ``streamed`` says whether the runner streams, ``stream_note`` why not where asked."""
 
     def __init__(
@@ -120,25 +117,14 @@ class TorchRunner:
     ):
         from enhance.engine.runtime import autocast_dtype
         from enhance.fuse import deploy
-        from enhance.stream import AUTO_MIN_WIDTH, NotStreamable, StreamedModel
 
         self.device = torch.device(device)
         model = model.to(self.device, memory_format=torch.channels_last).eval()
         self.model = deploy(model) if fuse else model
         self.amp_dtype = autocast_dtype(amp, self.device)
-        if stream_rows is not None and stream_rows < 0:
-            raise ValueError(f"stream_rows must be >= 0, got {stream_rows}")
-        rows, min_width = stream_rows, 0
-        if rows is None:  # auto: on the CPU, for frames wide enough to gain from it
-            rows = DEFAULT_STREAM_ROWS if self.device.type == "cpu" else 0
-            min_width = AUTO_MIN_WIDTH
-        self.streamed, self.stream_note = False, ""
-        if rows:
-            try:
-                self.model = StreamedModel(self.model, rows, min_width)
-                self.streamed = True
-            except NotStreamable as e:
-                self.stream_note = f"whole frames: {e}"
+        self.model, self.streamed, self.stream_note = stream_for(
+            self.model, self.device, stream_rows
+        )
 
     @torch.no_grad()
     def __call__(self, x: torch.Tensor) -> torch.Tensor:

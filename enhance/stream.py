@@ -51,6 +51,11 @@ from enhance.fuse import ConcatConv2d, FusedConv2d
 # 63.2, ours33 10.1 / 20.5, PReNet 16.1 / 23.0; at 512 x 256 ours71 7.9 / 9.2, ours33 4.0 /
 # 3.2, PReNet 5.8 / 5.0; at 256 x 128 and 192 x 96 streaming is 1.1-2.6x slower
 AUTO_MIN_WIDTH = 768
+# rows per strip by default.  benchmarks/bench_infer.md, 1024 x 512, one thread, float32, fused,
+# seconds / peak RSS rise with the first frame: ours71 whole frame 63.2 s / 1344 MB, 16-row
+# strips 33.4 s / 390 MB (68 MB once warm); PReNet 23.0 s / 978 MB against 16.1 s / 140 MB.
+# 32-row strips were no faster and held more memory.
+DEFAULT_STREAM_ROWS = 16
 
 
 class NotStreamable(ValueError):
@@ -198,7 +203,7 @@ class StreamedModel(nn.Module):
 
     Raises :class:`NotStreamable` at construction for a network outside the streamable ops."""
 
-    def __init__(self, model: nn.Module, rows: int = 16, min_width: int = 0):
+    def __init__(self, model: nn.Module, rows: int = DEFAULT_STREAM_ROWS, min_width: int = 0):
         super().__init__()
         if rows < 1:
             raise ValueError(f"rows must be >= 1, got {rows}")
@@ -253,7 +258,7 @@ class StreamedModel(nn.Module):
             elif node.op == "call_method":
                 if node.target not in _POINTWISE_METHODS:
                     raise NotStreamable(f"{node.name}: .{node.target}() is not streamable")
-                plan.append((node, 0, node.target))
+                plan.append((node, 0, _method(node.target)))
             elif node.op == "output":
                 out = node.args[0]
                 if not isinstance(out, fx.Node):
@@ -271,10 +276,6 @@ class StreamedModel(nn.Module):
         for node, radius, fn in plan:
             inputs = [made[a] for a in node.all_input_nodes]
             n = _Node(node.name, fn, node.args, dict(node.kwargs), inputs, radius)
-            if node.op == "call_method":
-                n.call = _method(fn)
-            if node.op == "placeholder":
-                n.call = None
             n.lag = max((i.lag for i in inputs), default=0) + radius
             for i in inputs:
                 i.users.append(n)
@@ -381,10 +382,23 @@ def _format(t: Tensor) -> torch.memory_format:
     )
 
 
-def streamable(model: nn.Module) -> bool:
-    """Whether :class:`StreamedModel` accepts ``model``."""
+def stream_for(
+    model: nn.Module, device: torch.device, rows: int | None = None
+) -> tuple[nn.Module, bool, str]:
+    """(the model to run, whether it streams, why not where asked) for inference on ``device``.
+
+    ``rows``: strip height; 0 = whole frames; None = automatic: :data:`DEFAULT_STREAM_ROWS` on
+    the CPU for frames at least :data:`AUTO_MIN_WIDTH` pixels wide, whole frames elsewhere.  A
+    network that does not stream runs whole, with the reason as the note."""
+    if rows is not None and rows < 0:
+        raise ValueError(f"stream_rows must be >= 0, got {rows}")
+    min_width = 0
+    if rows is None:
+        rows = DEFAULT_STREAM_ROWS if device.type == "cpu" else 0
+        min_width = AUTO_MIN_WIDTH
+    if not rows:
+        return model, False, ""
     try:
-        StreamedModel(model)
-    except NotStreamable:
-        return False
-    return True
+        return StreamedModel(model, rows, min_width), True, ""
+    except NotStreamable as e:
+        return model, False, f"whole frames: {e}"

@@ -349,7 +349,8 @@ def test_out_of_memory_names_the_frame_and_hints_tile(tmp_path):
 
 
 def test_torch_backend_streams_rows_by_default_on_the_cpu(tmp_path):
-    from enhance.infer import DEFAULT_STREAM_ROWS, load_runner
+    from enhance.infer import load_runner
+    from enhance.stream import DEFAULT_STREAM_ROWS
 
     ck = tmp_path / "m.pt"
     _checkpoint(ck)
