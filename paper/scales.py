@@ -12,9 +12,12 @@
   budget (Table 2; Tables 3 / 5: 25 minutes); evaluation on the first 16 test pairs
   (``SMOKE_EVAL_PAIRS``) in float32.
   Its numbers show that the pipeline works; they are not comparable with the paper.
-* ``cpu``: as smoke at 256 x 128 with 24 demo frames, 96 x 96 crops, every test pair, and every
-  model trained twice (seeds 0 and 1) within a 105-minute budget, so the ranking's stability can
-  be read off; under 2 hours on a 2-core CPU (Table 2 only).
+* ``cpu``: as smoke at 256 x 128 with 24 demo frames, every test pair, and every model trained
+  twice (seeds 0 and 1), so the ranking's stability can be read off: the two seeds train side by
+  side, one process per core, each within a 105-minute budget (on one core, in turn, sharing
+  it); under 2 hours on a 2-core CPU (Table 2 only).  64 x 64 crops, as smoke: 2.2x the steps of
+  96 x 96 in the same time (the last run at 96 x 96, seeds in turn, trained 7-60 steps per model,
+  too few for a stable ranking).
 
 ``get_scale(name)`` builds a :class:`Scale` (reading the environment then); ``Scale.tasks`` is
 the recipe of Tables 3 and 5 (None where they have no such scale).
@@ -87,7 +90,7 @@ def get_scale(name: str) -> Scale:
                 epochs=1000 if smoke else 10000,
                 max_steps=400 if smoke else 4000,
                 batch_size=4,
-                crop=64 if smoke else 96,
+                crop=64,
                 lr=5e-4,
                 amp="auto",  # bf16 where native (AMX / AVX512-BF16, CUDA): ~50x slower emulated
                 channels_last=True,

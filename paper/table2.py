@@ -59,6 +59,9 @@ CALIBRATION_STEPS = 3
 # differ: baselines 1.5-2.6 s, ours33 1.7 s, ours71 4.9 s)
 FALLBACK_STEP_COST = {"ours33": 2.0, "ours71": 5.0}
 EVAL_GUESS_S = 20.0  # first guess of one evaluation's time (then the measured mean)
+# how the seed processes start: spawn, as a forked child of a process whose OpenMP threads ran
+# can hang in its first parallel region (the stubbed tests fork, to keep their stubs)
+SEED_START_METHOD = "spawn"
 CSV_COLUMNS = [
     "scale",
     "seed",
@@ -88,16 +91,18 @@ def step_seconds(log_csv: str | os.PathLike) -> float | None:
     return (elapsed[-1] - elapsed[0]) / (len(elapsed) - 1)
 
 
-def time_steps(ctx: Context, shards: Path, name: str, tkw: dict, steps: int) -> float:
+def time_steps(
+    ctx: Context, shards: Path, name: str, tkw: dict, steps: int, sub: str = ""
+) -> float:
     """Seconds per training step of ``name`` on ``shards`` with the run's own TrainConfig
     keywords ``tkw`` (crop, batch, amp, channels_last; torch's threads as set for the table):
-    ``steps`` steps of ``enhance.train`` in ``WORK/calibrate/NAME`` (removed after), the first
-    excluded."""
+    ``steps`` steps of ``enhance.train`` in ``WORK/calibrate/[SUB/]NAME`` (removed after), the
+    first excluded."""
     import shutil
 
     from enhance.train import TrainConfig, train
 
-    run_dir = ctx.work / "calibrate" / name
+    run_dir = ctx.work / "calibrate" / sub / name
     shutil.rmtree(run_dir, ignore_errors=True)
     kw = {**tkw, "max_steps": steps, "max_time": None, "save_every": 0, "val_samples": 0}
     cfg = TrainConfig(
@@ -113,14 +118,14 @@ def time_steps(ctx: Context, shards: Path, name: str, tkw: dict, steps: int) -> 
     return sec
 
 
-def measure_step_costs(ctx: Context, shards: Path, models: tuple[str, ...]) -> dict:
+def measure_step_costs(ctx: Context, shards: Path, models: tuple[str, ...], sub: str = "") -> dict:
     """Each model's seconds per training step on this machine, before the budget is shared:
     :func:`time_steps` with ``CALIBRATION_STEPS`` steps per model on ``shards`` (crops of fixed
     size: the cost does not depend on the dataset).  Its time counts inside the budget (at smoke
     on a 2-core AVX2 CPU in fp32 about 50 s in all: ~14 s of steps per round of the five
     models).  If any model's measurement fails, every model falls back to the relative constants
     ``FALLBACK_STEP_COST`` (baselines 1), with the error recorded, until every model has a
-    finished run to measure."""
+    finished run to measure.  ``sub``: the calibration runs' subfolder (one per seed process)."""
     import time
 
     sc = ctx.scale
@@ -129,7 +134,7 @@ def measure_step_costs(ctx: Context, shards: Path, models: tuple[str, ...]) -> d
     try:
         sec = {
             m: time_steps(
-                ctx, shards, m, {**sc.train, **sc.per_model.get(m, {})}, CALIBRATION_STEPS
+                ctx, shards, m, {**sc.train, **sc.per_model.get(m, {})}, CALIBRATION_STEPS, sub
             )
             for m in models
         }
@@ -192,22 +197,37 @@ def train_and_evaluate(ctx: Context, shards: Path, run_dir: Path, seed: int, nam
     }
 
 
-def table2(ctx: Context, models: tuple[str, ...] = MODELS) -> Table:
-    """Run the Table 2 pipeline (every job afresh: a budgeted run's length depends on the time
-    left, so its result is not reusable)."""
-    from weathergen.shards import open_shards
+def seed_workers(ctx: Context, n_seeds: int) -> list[set[int] | None]:
+    """The CPU sets of the processes that train the seeds side by side: on the CPU with a
+    budget and more than one seed, one process per seed when there is a usable CPU for each
+    (each pinned to its own CPUs, so every seed gets the whole budget on its own cores, as two
+    sequential halves would get half of it); else one entry, None: the seeds in turn here."""
+    from enhance.threads import usable_cpus
 
+    if n_seeds < 2 or ctx.device != "cpu" or ctx.budget.seconds is None:
+        return [None]
+    if usable_cpus() < n_seeds:
+        return [None]
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # no affinity API: unpinned processes
+        return [set() for _ in range(n_seeds)]
+    return [set(cpus[i::n_seeds]) for i in range(n_seeds)]
+
+
+def run_jobs(
+    ctx: Context, seeds: tuple[int, ...], plans: list, shards: dict, models: tuple[str, ...]
+) -> tuple[list[dict], dict | None]:
+    """Train and evaluate every model on every dataset for each of ``seeds`` in turn, sharing
+    what is left of ``ctx.budget`` (results, the step-cost record; None without a budget)."""
     sc = ctx.scale
-    plans, notes = datasets(sc, ctx.work)
-    for n in notes:
-        ctx.log(n)
-    shards = {p.key: synthesise(ctx, p) for p in plans}
     budget = ctx.budget
-    jobs = [(seed, p, name) for seed in sc.seeds for p in plans for name in models]
-    results = []
+    jobs = [(seed, p, name) for seed in seeds for p in plans for name in models]
+    results: list[dict] = []
     step_cost = None
     if budget.seconds is not None:
-        step_cost = measure_step_costs(ctx, shards[plans[0].key], models)
+        sub = f"seed{seeds[0]}" if len(seeds) < len(sc.seeds) else ""  # a seed's own process
+        step_cost = measure_step_costs(ctx, shards[plans[0].key], models, sub)
     run_sps: dict[str, list[float]] = {}  # model -> seconds per step of its finished runs
 
     def cost(m: str) -> float:
@@ -276,6 +296,83 @@ def table2(ctx: Context, models: tuple[str, ...] = MODELS) -> Table:
         )
     if step_cost is not None:
         step_cost["runs"] = {m: round(sum(v) / len(v), 3) for m in models if (v := run_sps.get(m))}
+    return results, step_cost
+
+
+def _seed_process(ctx: Context, seed: int, plans, shards, models, cpus: set[int], threads: int):
+    """One seed's :func:`run_jobs` in its own process, pinned to ``cpus`` (empty: unpinned)."""
+    import torch
+
+    if cpus:
+        os.sched_setaffinity(0, cpus)
+    torch.set_num_threads(threads)
+    return run_jobs(ctx, (seed,), plans, shards, models)
+
+
+def merge_step_costs(docs: list[dict | None]) -> dict | None:
+    """One step-cost record of seeds calibrated side by side: the first seed's fields with each
+    model's calibration and run means averaged over the seeds, and every seed's own in
+    ``by_seed``."""
+    docs = [d for d in docs if d is not None]
+    if not docs:
+        return None
+
+    def mean(field: str) -> dict:
+        keys = [m for m in docs[0].get(field, {}) if all(m in d.get(field, {}) for d in docs)]
+        return {m: round(sum(d[field][m] for d in docs) / len(docs), 3) for m in keys}
+
+    ok = all(d["method"] == "measured" for d in docs)
+    merged = {**docs[0], "calibration": mean("calibration") if ok else docs[0]["calibration"]}
+    merged.update(
+        method="measured" if ok else "fallback",
+        seconds=max(d["seconds"] for d in docs),
+        runs=mean("runs"),
+        by_seed=docs,
+    )
+    if not ok:
+        merged["error"] = next(d["error"] for d in docs if d["method"] != "measured")
+    return merged
+
+
+def table2(ctx: Context, models: tuple[str, ...] = MODELS) -> Table:
+    """Run the Table 2 pipeline (every job afresh: a budgeted run's length depends on the time
+    left, so its result is not reusable).  Several seeds on a CPU with a core for each train
+    side by side, one process per seed (:func:`seed_workers`); else in turn."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    import torch
+
+    from weathergen.shards import open_shards
+
+    sc = ctx.scale
+    plans, notes = datasets(sc, ctx.work)
+    for n in notes:
+        ctx.log(n)
+    shards = {p.key: synthesise(ctx, p) for p in plans}
+    budget = ctx.budget
+    workers = seed_workers(ctx, len(sc.seeds))
+    threads = torch.get_num_threads()
+    if len(workers) > 1:
+        per = max(1, threads // len(workers))
+        ctx.log(
+            f"{len(workers)} seeds side by side, one process each on CPUs "
+            + " / ".join(",".join(map(str, sorted(c))) or "any" for c in workers)
+            + f", {per} torch thread(s) each"
+        )
+        start = multiprocessing.get_context(SEED_START_METHOD)
+        with ProcessPoolExecutor(len(workers), mp_context=start) as pool:
+            futures = [
+                pool.submit(_seed_process, ctx, seed, plans, shards, models, cpus, per)
+                for seed, cpus in zip(sc.seeds, workers, strict=True)
+            ]
+            parts = [f.result() for f in futures]
+        results = [r for part, _ in parts for r in part]
+        step_cost = merge_step_costs([c for _, c in parts])
+        parallel = {"processes": len(workers), "threads_each": per}
+    else:
+        results, step_cost = run_jobs(ctx, sc.seeds, plans, shards, models)
+        parallel = None
     sizes = {
         p.key: {
             "train": len(open_shards(shards[p.key], "train")),
@@ -289,6 +386,7 @@ def table2(ctx: Context, models: tuple[str, ...] = MODELS) -> Table:
         "train": sc.train,
         "per_model": sc.per_model,
         "seeds": list(sc.seeds),
+        "seeds_side_by_side": parallel,
         "budget_s": budget.seconds,
         "step_cost": step_cost,
         "eval_limit": sc.eval_limit,
@@ -380,8 +478,10 @@ def format_table2(doc: dict) -> str:
             "> **CPU run: NOT comparable with the paper.** Every model trains for its share of a "
             f"{(doc.get('budget_s') or 0) / 60:.0f}-minute budget on a 2-core CPU on small data "
             f"at {doc['size'][0]} x {doc['size'][1]}, twice (seeds "
-            f"{', '.join(str(x) for x in doc.get('seeds', [0]))}), so the ranking can be checked "
-            "for stability; the paper trains 100 epochs on 39,810 / 3,626 frames at 1024 x 512.",
+            f"{', '.join(str(x) for x in doc.get('seeds', [0]))}"
+            + ("; side by side, one core each" if doc.get("seeds_side_by_side") else "")
+            + "), so the ranking can be checked for stability; the paper trains 100 epochs on "
+            "39,810 / 3,626 frames at 1024 x 512.",
             "",
         ]
     w, h = doc["size"]
@@ -398,7 +498,7 @@ def format_table2(doc: dict) -> str:
         )
         + "; each model's own loss (Charbonnier for ours, -SSIM PReNet, stage MSE RESCAN, "
         "attention + multi-scale DeRaindrop without its VGG / GAN terms).",
-        f"- Hardware: {hw['cpu']}, {hw['cpu_count']} cores, {hw['torch_threads']} torch threads, "
+        f"- Hardware: {hw['cpu']}, {hw['cpu_count']} cores, {_threads_text(doc)}, "
         f"GPU: {hw['gpu'] or 'none'}; torch {hw['torch']}. Wall time {doc['wall_seconds']:.0f} s.",
     ]
     lines += step_cost_lines(doc, models)
@@ -458,6 +558,17 @@ def format_table2(doc: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _threads_text(doc: dict) -> str:
+    """'1 torch threads', or how the seeds shared the CPU when they trained side by side."""
+    par = doc.get("seeds_side_by_side")
+    if not par:
+        return f"{doc['hardware']['torch_threads']} torch threads"
+    return (
+        f"the {par['processes']} seeds trained side by side, one process per seed on its own "
+        f"core(s) with {par['threads_each']} torch thread(s), each seed with the whole budget"
+    )
+
+
 def _span(values: list[float], unit: str) -> str:
     """'12-37 steps' (or '30 steps' when all are equal) of a list of numbers."""
     if not values:
@@ -479,8 +590,13 @@ def step_cost_lines(doc: dict, models: list[str]) -> list[str]:
                 "- Time shares: each run's time cap is its share of the budget left in proportion "
                 "to its model's seconds per training step, measured on this machine before "
                 f"training ({sc['steps']} steps per model at these settings, the first excluded "
-                f"as warm-up; {sc['seconds']:.0f} s of the budget), then each model's mean over "
-                "its finished runs: calibration "
+                f"as warm-up; {sc['seconds']:.0f} s of the budget"
+                + (
+                    "; each seed's process measured its own, the mean of the seeds is shown"
+                    if sc.get("by_seed")
+                    else ""
+                )
+                + "), then each model's mean over its finished runs: calibration "
                 + ", ".join(f"{m} {cal[m]:.2f}" for m in models if m in cal)
                 + " s/step"
                 + (

@@ -7,8 +7,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
+from pathlib import Path
 
 import pytest
+import torch
 from click.testing import CliRunner
 
 from paper.cli import reproduce
@@ -197,7 +200,7 @@ def test_cli_figure1_from_table2_json(tmp_path):
 FAKE_SPS = {"rescan": 1.5, "deraindrop": 2.6, "prenet": 2.0, "ours33": 1.7, "ours71": 3.4}
 
 
-def _fake_table2(tmp_path, monkeypatch, calibrate_fails: bool = False):
+def _fake_table2(tmp_path, monkeypatch, calibrate_fails: bool = False, scale: str = "smoke"):
     """Table 2 with synthesis, training and evaluation stubbed: calibration's ``train`` writes a
     log.csv at FAKE_SPS (its first step 10x slower: warm-up), a run "takes" its max_time (the
     budget's clock is moved on) and trains max_time / FAKE_SPS steps."""
@@ -212,8 +215,9 @@ def _fake_table2(tmp_path, monkeypatch, calibrate_fails: bool = False):
     def fake_train(cfg):
         if calibrate_fails:
             raise RuntimeError("no AVX")
-        out = tmp_path / "calibrate" / cfg.model
-        assert cfg.out == str(out) and cfg.max_steps == t2.CALIBRATION_STEPS
+        out = Path(cfg.out)
+        assert tmp_path / "calibrate" in (out.parent, out.parent.parent)  # [seedN/]model
+        assert out.name == cfg.model and cfg.max_steps == t2.CALIBRATION_STEPS
         assert (cfg.crop, cfg.batch_size) == (64, 4)  # the scale's settings
         out.mkdir(parents=True, exist_ok=True)
         sps = FAKE_SPS[cfg.model]
@@ -224,13 +228,13 @@ def _fake_table2(tmp_path, monkeypatch, calibrate_fails: bool = False):
         return {}
 
     monkeypatch.setattr("enhance.train.train", fake_train)
-    ctx = Context("table2", get_scale("smoke"), tmp_path, tmp_path, "cpu", Budget(3000.0))
+    ctx = Context("table2", get_scale(scale), tmp_path, tmp_path, "cpu", Budget(3000.0))
     shares = []
 
     def fake_run(ctx_, shards, run_dir, seed, name, tkw):
         shares.append((shards.name, name, tkw["max_time"]))
         # the run and its evaluation (as long as the first guess) took this long
-        ctx.budget.t0 -= tkw["max_time"] + t2.EVAL_GUESS_S
+        ctx_.budget.t0 -= tkw["max_time"] + t2.EVAL_GUESS_S  # the ctx it runs in
         steps = int(tkw["max_time"] / FAKE_SPS[name])
         ident = {"psnr": 15.0, "ssim": 0.8}
         return {
@@ -286,3 +290,36 @@ def test_table2_falls_back_to_the_constants_when_measuring_fails(tmp_path, monke
     # once every model has a finished run, its measured seconds per step
     assert t["kitti", "ours71"] / t["kitti", "rescan"] == pytest.approx(3.4 / 1.5, rel=0.02)
     assert "the step-cost measurement failed (RuntimeError: no AVX)" in table.markdown
+
+
+@pytest.mark.parametrize("side_by_side", [False, True])
+def test_table2_cpu_seeds_side_by_side_each_get_the_whole_budget(
+    tmp_path, monkeypatch, side_by_side
+):
+    """SCALE=cpu's two seeds: in one process in turn they share the budget; side by side (one
+    process per core; forked here so the stubs carry over) each seed's runs share all of it,
+    each seed calibrates in its own folder, and the results come back in seed order."""
+    import paper.table2 as t2
+
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    workers = [set(cpus[:1]), set(cpus[:1])] if side_by_side else [None]
+    monkeypatch.setattr(t2, "seed_workers", lambda ctx, n: workers)
+    monkeypatch.setattr(t2, "SEED_START_METHOD", "fork")
+    table, _ = _fake_table2(tmp_path, monkeypatch, scale="cpu")
+    res = table.doc["results"]
+    assert [r["seed"] for r in res] == [0] * 10 + [1] * 10
+    steps = [r["train_steps"] for r in res]
+    assert max(steps) - min(steps) <= 1
+    # 3000 s, less 20 s per evaluation, for the 2 datasets x 5 models of each seed: in turn
+    # shared by both seeds' 20 runs, side by side by each seed's 10
+    runs = 10 if side_by_side else 20
+    expect = (3000 - runs * t2.EVAL_GUESS_S) / (runs / 5 * sum(FAKE_SPS.values()))
+    assert min(steps) == pytest.approx(expect, abs=2)
+    par = table.doc["seeds_side_by_side"]
+    md = table.markdown
+    if side_by_side:
+        assert par == {"processes": 2, "threads_each": max(1, torch.get_num_threads() // 2)}
+        assert len(table.doc["step_cost"]["by_seed"]) == 2
+        assert "seeds trained side by side" in md and "side by side, one core each" in md
+    else:
+        assert par is None and "side by side" not in md
