@@ -564,6 +564,83 @@ def _fmt(metric: str, v) -> str:
     return f"{v:.2f}" if metric in PERCENT else f"{v:.3f}"
 
 
+def _delta(metric: str, v: float, ref: float) -> str:
+    """'+1.25 (better)' for ``v`` against ``ref`` in ``metric``'s direction (percentage points for
+    the percentages)."""
+    d = v - ref
+    digits = 2 if metric in PERCENT else 3
+    if round(d, digits) == 0:
+        return f"{d:+.{digits}f} (equal)"
+    better = (d > 0) == HIGHER_BETTER[metric]
+    return f"{d:+.{digits}f} ({'better' if better else 'WORSE'})"
+
+
+def _finite(v) -> bool:
+    return v is not None and not (isinstance(v, float) and np.isnan(v))
+
+
+def vs_input(
+    title: str, metric: str, values: dict[str, float | None], labels: dict, ref: str, ours: tuple
+) -> tuple[str, list[bool]]:
+    """One standings bullet: the columns of ``values`` ranked best first in ``metric``'s
+    direction, then each of ``ours`` against the column ``ref`` (the bad-weather input); and
+    whether each of ``ours`` is strictly better than it."""
+    vals = {c: v for c, v in values.items() if _finite(v)}
+    order = sorted(vals, key=lambda c: -vals[c] if HIGHER_BETTER[metric] else vals[c])
+    line = f"- {title}: ranking " + " > ".join(labels[c] for c in order)
+    wins = []
+    if _finite(vals.get(ref)):
+        bits = [f"{labels[c]} {_delta(metric, vals[c], vals[ref])}" for c in ours if c in vals]
+        wins = [_delta(metric, vals[c], vals[ref]).endswith("(better)") for c in ours if c in vals]
+        line += f"; vs {labels[ref]}: " + ", ".join(bits)
+    return line + ".", wins
+
+
+def _summary(wins: list[bool], what: str) -> str:
+    n = sum(wins)
+    return f"- {what} is better than the bad-weather input in {n} of {len(wins)} cells" + (
+        "." if n == len(wins) else f"; not better in {len(wins) - n}."
+    )
+
+
+def table3_standings(doc: dict) -> list[str]:
+    """Markdown lines: per task metric the columns ranked (the clean reference left out) and
+    ours, plain and task-driven, against the bad-weather input."""
+    lines = ["Standings against the task net on the bad-weather input (clean input left out):", ""]
+    ours = ("ours33", "ours71", "ours33_td", "ours71_td")
+    wins: list[bool] = []
+    for t in doc["tasks"]:
+        for metric in METRICS[t]:
+            vals = {
+                c: _value(t, metric, doc["results"][t].get(c)) for c in T3_COLUMNS if c != "clean"
+            }
+            title = f"{TASK_LABELS[t]}, {METRIC_LABELS[metric]}"
+            line, w = vs_input(title, metric, vals, T3_LABELS, "degraded", ours)
+            lines.append(line)
+            wins += w
+    if wins:
+        lines.append(_summary(wins, "Ours (plain or task-driven)"))
+    return lines
+
+
+def table5_standings(doc: dict) -> list[str]:
+    """Markdown lines: per task, model and metric the ablation's columns ranked and (b)-(d)
+    against (a), the task net on the bad-weather input."""
+    lines = ["Standings against (a), the task net on the bad-weather input:", ""]
+    wins: list[bool] = []
+    for t in doc["tasks"]:
+        for m in OURS:
+            for metric in METRICS[t]:
+                vals = {c: _value(t, metric, doc["results"][t][m].get(c)) for c in T5_COLUMNS}
+                title = f"{TASK_LABELS[t]}, {m}, {METRIC_LABELS[metric]}"
+                line, w = vs_input(title, metric, vals, T5_LABELS, "a", ("c", "c2", "d"))
+                lines.append(line)
+                wins += w
+    if wins:
+        lines.append(_summary(wins, "A trained enhancer ((c), (c') or (d))"))
+    return lines
+
+
 def _finish(s: TaskSetup, table: str, ev: Evaluator, task_driven: dict, results, paper) -> dict:
     doc = common_doc(s, table)
     doc.update(
@@ -684,6 +761,8 @@ def format_table3(doc: dict) -> str:
         "",
         "The paper's 'Ours' columns are its task-driven models; it prints no plainly trained ours "
         "and no clean-input row. Detection is RID / KITTI in the paper.",
+        "",
+        *table3_standings(doc),
         *_td_rows(doc, with_fie=True),
         "",
         "All metrics per column are in table3.json (depth: abs rel, sq rel, delta).",
@@ -855,6 +934,7 @@ def format_table5(doc: dict) -> str:
                     + " | ".join(_fmt(metric, _value(t, metric, r[c])) for c in T5_COLUMNS)
                     + " |"
                 )
+    lines += ["", *table5_standings(doc)]
     lines += _td_rows(doc, with_fie=False)
     return "\n".join(lines) + "\n"
 

@@ -323,3 +323,60 @@ def test_table2_cpu_seeds_side_by_side_each_get_the_whole_budget(
         assert "seeds trained side by side" in md and "side by side, one core each" in md
     else:
         assert par is None and "side by side" not in md
+
+
+def test_task_table_standings_rank_and_compare_ours_with_the_input():
+    """Tables 3 / 5: columns ranked in each metric's direction (lane FP: lower is better), each
+    ours column against the bad-weather input, and a count of the cells where it is better."""
+    from paper.tasks import table3_standings, table5_standings
+
+    lane = {
+        "degraded": {"accuracy": 0.90, "fp": 0.05, "fn": 0.05},
+        "prenet": {"accuracy": 0.91, "fp": 0.06, "fn": 0.05},
+        "ours33": {"accuracy": 0.92, "fp": 0.04, "fn": 0.05},
+        "ours71": {"accuracy": 0.89, "fp": 0.03, "fn": 0.04},
+        "ours33_td": {"accuracy": 0.93, "fp": 0.04, "fn": 0.04},
+        "ours71_td": {"accuracy": 0.95, "fp": 0.02, "fn": 0.03},
+        "clean": {"accuracy": 0.99, "fp": 0.0, "fn": 0.0},
+    }
+    depth = {"degraded": {"rmse": 7.0, "rmse_log": 0.3}, "ours33": {"rmse": 6.0, "rmse_log": 0.4}}
+    doc = {"tasks": ["lane", "depth"], "results": {"lane": lane, "depth": depth}}
+    lines = table3_standings(doc)
+    acc = next(x for x in lines if "Acc (%)" in x)
+    assert acc.startswith(
+        "- Lane detection, Acc (%): ranking Ours71 (task-driven) > Ours33 (task-driven) > "
+        "Ours33 (plain) > PReNet > Bad weather > Ours71 (plain)"
+    )
+    assert "Clean input" not in acc
+    assert "Ours33 (plain) +2.00 (better)" in acc and "Ours71 (plain) -1.00 (WORSE)" in acc
+    fp = next(x for x in lines if "FP (%)" in x)
+    assert "ranking Ours71 (task-driven) > Ours71 (plain) > " in fp and fp.endswith(
+        "Bad weather > PReNet; vs Bad weather: Ours33 (plain) -1.00 (better), Ours71 (plain) "
+        "-2.00 (better), Ours33 (task-driven) -1.00 (better), Ours71 (task-driven) -3.00 (better)."
+    )
+    fn = next(x for x in lines if "FN (%)" in x)
+    assert "Ours33 (plain) +0.00 (equal)" in fn
+    rmse = next(x for x in lines if "RMSE (m)" in x)
+    assert "ranking Ours33 (plain) > Bad weather" in rmse and "-1.000 (better)" in rmse
+    # lane 4 + 4 + 4 cells (1 worse, 1 equal), depth rmse better, rmse_log worse
+    assert lines[-1] == (
+        "- Ours (plain or task-driven) is better than the bad-weather input in 11 of 14 cells; "
+        "not better in 3."
+    )
+    t5 = {
+        "depth": {
+            m: {
+                "a": {"rmse": 7.0, "rmse_log": 0.3},
+                "b": {"rmse": 9.0, "rmse_log": 0.5},
+                "c": {"rmse": 6.5, "rmse_log": 0.3},
+                "c2": {"rmse": 6.0, "rmse_log": 0.29},
+                "d": {"rmse": 5.5, "rmse_log": 0.28},
+            }
+            for m in ("ours33", "ours71")
+        }
+    }
+    lines5 = table5_standings({"tasks": ["depth"], "results": t5})
+    r = next(x for x in lines5 if "ours71, RMSE (m)" in x)
+    assert "ranking (d) +FIE (ours) > (c') +EN joint w/o FIE > (c) +EN trained (plain) > (a) HLT" in r
+    assert r.endswith("(d) +FIE (ours) -1.500 (better).")
+    assert lines5[-1].endswith("in 10 of 12 cells; not better in 2.")  # (c) rmse_log equal x2
