@@ -683,9 +683,27 @@ def standings(doc: dict, models: list[str]) -> list[str]:
             same = all(o == orders[0] for o in orders)
             lines.append(
                 f"- {d['label']}: the ranking of the {len(orders[0])} models is "
-                + ("the same for every seed." if same else "NOT the same across seeds.")
+                + ("the same for every seed." if same else "NOT the same across seeds: ")
+                + ("" if same else swaps(res, key, seeds, orders[0]) + ".")
             )
     return lines
+
+
+def swaps(res: list[dict], dataset: str, seeds: list[int], order: list[str]) -> str:
+    """The pairs of models whose order differs between the seeds of ``dataset``, each with its
+    PSNR gap per seed ('DeRaindrop vs Ours (71-layer): -0.01 / +0.41 dB (seeds 0 / 1)')."""
+    psnr = {(r.get("seed", 0), r["model"]): r["psnr"] for r in res if r["dataset"] == dataset}
+    out = []
+    for i, a in enumerate(order):
+        for b in order[i + 1 :]:
+            gaps = [psnr[(s, a)] - psnr[(s, b)] for s in seeds if (s, a) in psnr and (s, b) in psnr]
+            if any(g > 0 for g in gaps) and any(g <= 0 for g in gaps):
+                out.append(
+                    f"{LABELS[a]} vs {LABELS[b]}: "
+                    + " / ".join(f"{g:+.2f}" for g in gaps)
+                    + f" dB (seeds {' / '.join(str(s) for s in seeds)})"
+                )
+    return "; ".join(out)
 
 
 # ----------------------------------------------------------------------------------- Figure 1

@@ -94,6 +94,11 @@ def test_standings_flag_a_ranking_that_changes_with_the_seed():
     text = "\n".join(standings(_doc({0: SEED0, 1: seed1}), list(MODELS)))
     assert "NOT the same across seeds" in text
     assert "-0.50 dB (-0.0100) vs PReNet" in text  # ours71 against PReNet, seed 1
+    # the pairs that swap, with their gaps per seed (ours71 > ours33 holds for both seeds)
+    assert text.splitlines()[-1].endswith(
+        "NOT the same across seeds: Ours (71-layer) vs PReNet: +1.00 / -0.50 dB (seeds 0 / 1); "
+        "Ours (33-layer) vs PReNet: +0.50 / -1.00 dB (seeds 0 / 1)."
+    )
 
 
 def test_scales_plan(tmp_path):
