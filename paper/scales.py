@@ -56,8 +56,11 @@ class TaskRecipe:
     td_init_from_plain: bool
     eval_n: int | None  # test pairs scored (None = all)
     eval_amp: str  # autocast of the enhancers at evaluation
-    plain_max_time: float | None  # a missing plain run's training time (smoke)
+    plain_max_time: float | None  # a missing plain run's time cap (smoke; None: none allowed)
     budget_s: float | None
+    # a missing plain run's steps, the same for every model (Table 2 shares its budget so that
+    # every model trains about the same steps); None: the time cap alone
+    plain_steps: int | None = None
 
 
 @dataclass
@@ -147,6 +150,9 @@ def _smoke_tasks() -> TaskRecipe:
         td_init_from_plain=True,
         eval_n=12,
         eval_amp="auto",
-        plain_max_time=45.0,
+        # 24 steps (Table 2's smoke runs: 15-27) at Table 2's per-model recipe (ours: lr 1e-4):
+        # ~5.5 min for the five on a 2-core AVX2 CPU in fp32 (ours71 ~5 s / step), cap 4 min each
+        plain_max_time=240.0,
         budget_s=TASKS_SMOKE_BUDGET_S,
+        plain_steps=24,
     )

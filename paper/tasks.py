@@ -18,7 +18,8 @@ did not change is reused, so ``table5`` after ``table3`` only adds what Table 5 
    then frozen: lane and depth (ground truth: the demo's dense analytic depth); detection only
    with box labels (``DETECTION_BOXES``; the demo shards hold none, so it is skipped and said so);
 3. the plain enhancers: Table 2's runs (``OUT/work-smoke/runs/demo/<model>/last.pt``) when they
-   exist for these shards, else short runs of ``enhance.train`` with Table 2's smoke recipe;
+   exist for these shards, else short runs of ``enhance.train`` with Table 2's smoke recipe and
+   per-model overrides (ours: lr 1e-4), the same steps for every model (``plain_steps``);
 4. task-driven runs of ours33 / ours71 per task (``enhance.taskdriven.train_task_driven``);
 5. task metrics on a fixed subset of test pairs (one degraded variant per test frame, cycling
    through the variants), enhancer outputs clamped to [0, 1].
@@ -341,8 +342,12 @@ def _plain_run(s: TaskSetup, data: Path, m: str) -> dict:
     if s.recipe.plain_max_time is None:
         raise ReproduceError(f"no Table 2 run of {m} for {data}: run reproduce table2 first")
     d = s.work / "runs" / "plain" / data.name / m
-    # Table 2's recipe at this scale without its per-model overrides (as the cached runs were)
-    tkw = dict(s.ctx.scale.train, max_time=s.recipe.plain_max_time)
+    # Table 2's recipe at this scale with its per-model overrides (ours: the paper's lr), the
+    # same step cap for every model, as Table 2's runs train about the same steps
+    sc = s.ctx.scale
+    tkw = {**sc.train, **sc.per_model.get(m, {}), "max_time": s.recipe.plain_max_time}
+    if s.recipe.plain_steps:
+        tkw["max_steps"] = s.recipe.plain_steps
     cfg = TrainConfig(
         shards=str(data), model=m, out=str(d), device=s.ctx.device, progress=False, **tkw
     )
@@ -983,7 +988,7 @@ def _header(doc: dict, title: str) -> list[str]:
             "> **Smoke run: these numbers are NOT comparable with the paper.** Demo data "
             "(procedural scenes), task networks pre-trained for a few dozen steps on a dozen "
             "clean frames, "
-            "enhancers trained for seconds to a minute on a 2-core CPU (Table 2's smoke runs: "
+            "enhancers trained for a few dozen steps on a 2-core CPU (Table 2's smoke runs: "
             "tens of 64 x 64 crops), task-driven runs of a handful of steps; the task metrics are "
             "on a dozen test pairs. They show that the pipeline (pre-training, freezing, "
             "task-driven training with L_HT and the FIE, evaluation) runs end to end.",

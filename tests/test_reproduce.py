@@ -382,6 +382,35 @@ def test_task_table_standings_rank_and_compare_ours_with_the_input():
     }
     lines5 = table5_standings({"tasks": ["depth"], "results": t5})
     r = next(x for x in lines5 if "ours71, RMSE (m)" in x)
-    assert "ranking (d) +FIE (ours) > (c') +EN joint w/o FIE > (c) +EN trained (plain) > (a) HLT" in r
+    assert (
+        "ranking (d) +FIE (ours) > (c') +EN joint w/o FIE > (c) +EN trained (plain) > (a) HLT" in r
+    )
     assert r.endswith("(d) +FIE (ours) -1.500 (better).")
     assert lines5[-1].endswith("in 10 of 12 cells; not better in 2.")  # (c) rmse_log equal x2
+
+
+def test_tables_3_5_plain_runs_use_table2s_per_model_recipe_and_equal_steps(tmp_path, monkeypatch):
+    """A missing plain run (no Table 2 run to reuse) trains with Table 2's smoke recipe and its
+    per-model overrides (ours at the paper's lr 1e-4, the baselines at 5e-4), every model for
+    the same steps, under the time cap."""
+    from paper.runner import Budget, Context
+    from paper.tasks import TaskSetup, _plain_run
+
+    sc = get_scale("smoke")
+    ctx = Context("table3", sc, tmp_path, tmp_path, "cpu", Budget(None))
+    s = TaskSetup(ctx, sc.tasks, {}, [], {})
+    seen = {}
+
+    def fake_train(cfg):
+        seen[cfg.model] = cfg
+        Path(cfg.out).mkdir(parents=True, exist_ok=True)
+        (Path(cfg.out) / "last.pt").write_bytes(b"x")
+        return {"steps": cfg.max_steps, "seconds": 1.0}
+
+    monkeypatch.setattr("enhance.train.train", fake_train)
+    for m in ("prenet", "ours71"):
+        assert _plain_run(s, tmp_path / "demo", m)["steps"] == sc.tasks.plain_steps
+    assert seen["ours71"].lr == 1e-4 and seen["prenet"].lr == 5e-4
+    for cfg in seen.values():
+        assert cfg.max_steps == sc.tasks.plain_steps == 24
+        assert cfg.max_time == sc.tasks.plain_max_time and (cfg.crop, cfg.batch_size) == (64, 4)
