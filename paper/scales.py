@@ -140,7 +140,7 @@ def _smoke_tasks() -> TaskRecipe:
         ),
         dict(
             epochs=1000,
-            max_steps=6,
+            max_steps=8,
             batch_size=2,
             lr=5e-4,
             amp="auto",

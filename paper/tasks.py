@@ -28,7 +28,8 @@ Scales (``paper.scales``, ``Scale.tasks``):
 
 * ``smoke`` (default): demo data at 192 x 96 on a 2-core CPU. Task nets: 80 Adam steps of 4
   clean frames each (lr 1e-3 lane, 3e-4 depth); task-driven runs fine-tune the plain checkpoint
-  (``--init``) for 6 steps of 2 full frames (bf16 autocast, channels_last, lr 5e-4); evaluation
+  (``--init``) for 8 steps of 2 full frames (bf16 autocast where native, channels_last, lr 1e-4:
+  Table 2's per-model lr of ours, the paper's); evaluation
   on 12 test pairs with bf16 autocast for the enhancers.  These numbers show that the pipeline
   runs end to end; they are NOT comparable with the paper (the enhancers have seen a few dozen
   crops).
@@ -392,7 +393,9 @@ def td_run(s: TaskSetup, task: str, model: str, use_fie: bool, runs_left: int) -
         out=str(d),
         device=s.ctx.device,
         progress=False,
-        **s.recipe.td_train,
+        # the scale's per-model overrides, as the plain runs (ours: the paper's lr 1e-4; a
+        # fine-tune at the baselines' 5e-4 undid ours33's plain gain: depth RMSE 6.01 -> 6.69 m)
+        **{**s.recipe.td_train, **s.ctx.scale.per_model.get(model, {})},
     )
     key = stamp(
         {

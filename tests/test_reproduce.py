@@ -414,3 +414,36 @@ def test_tables_3_5_plain_runs_use_table2s_per_model_recipe_and_equal_steps(tmp_
     for cfg in seen.values():
         assert cfg.max_steps == sc.tasks.plain_steps == 24
         assert cfg.max_time == sc.tasks.plain_max_time and (cfg.crop, cfg.batch_size) == (64, 4)
+
+
+def test_tables_3_5_task_driven_runs_use_the_per_model_lr(tmp_path, monkeypatch):
+    """The task-driven fine-tune of ours runs at Table 2's per-model lr (the paper's 1e-4), not
+    the baselines' 5e-4 of the scale's shared recipe."""
+    import paper.tasks as tasks
+    from paper.runner import Budget, Context
+
+    sc = get_scale("smoke")
+    ctx = Context("table3", sc, tmp_path, tmp_path, "cpu", Budget(None))
+    s = tasks.TaskSetup(ctx, sc.tasks, {"lane": tmp_path / "demo"}, ["lane"], {})
+    s.task_ckpt["lane"] = tmp_path / "task.pt"
+    s.task_ckpt["lane"].write_bytes(b"t")
+    plain = tmp_path / "plain.pt"
+    plain.write_bytes(b"p")
+    s.plain[str(tmp_path / "demo")] = {"ours71": {"ckpt": plain}}
+    seen = []
+
+    def fake_td(cfg, opts):
+        seen.append((cfg, opts))
+        out = Path(cfg.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "last.pt").write_bytes(b"x")
+        (out / "log.json").write_text(json.dumps({"steps": [{"loss": 0.1}]}))
+        keys = ("steps", "seconds", "stopped", "loss", "alpha", "beta", "first_loss")
+        return {**dict.fromkeys(keys, 0), "final_loss": 0.0, "loss": "charbonnier"}
+
+    monkeypatch.setattr("enhance.taskdriven.train_task_driven", fake_td)
+    tasks.td_run(s, "lane", "ours71", True, 1)
+    ((cfg, opts),) = seen
+    assert cfg.lr == 1e-4 and sc.tasks.td_train["lr"] == 5e-4
+    assert cfg.max_steps == sc.tasks.td_train["max_steps"] == 8
+    assert opts.init == str(plain)  # fine-tuned from the plain run
