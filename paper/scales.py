@@ -76,6 +76,10 @@ class Scale:
     demo_frames: int | None = None  # demo frames per split; None: the real datasets (full)
     tasks: TaskRecipe | None = None  # Tables 3 / 5; None: not defined at this scale
 
+    def train_for(self, model: str) -> dict:
+        """``model``'s TrainConfig keywords: ``train`` with its ``per_model`` overrides."""
+        return {**self.train, **self.per_model.get(model, {})}
+
     @property
     def cpu_sized(self) -> bool:
         """Sized for a 2-core CPU: one synthesis worker, small shards, best.pt not kept."""

@@ -133,10 +133,7 @@ def measure_step_costs(ctx: Context, shards: Path, models: tuple[str, ...], sub:
     doc: dict = {"steps": CALIBRATION_STEPS, "warmup_steps_excluded": 1}
     try:
         sec = {
-            m: time_steps(
-                ctx, shards, m, {**sc.train, **sc.per_model.get(m, {})}, CALIBRATION_STEPS, sub
-            )
-            for m in models
+            m: time_steps(ctx, shards, m, sc.train_for(m), CALIBRATION_STEPS, sub) for m in models
         }
         doc.update(method="measured", calibration={m: round(v, 3) for m, v in sec.items()})
     except Exception as e:  # noqa: BLE001 - any failure: the documented fallback
@@ -216,18 +213,23 @@ def seed_workers(ctx: Context, n_seeds: int) -> list[set[int] | None]:
 
 
 def run_jobs(
-    ctx: Context, seeds: tuple[int, ...], plans: list, shards: dict, models: tuple[str, ...]
+    ctx: Context,
+    seeds: tuple[int, ...],
+    plans: list,
+    shards: dict,
+    models: tuple[str, ...],
+    calibrate_sub: str = "",
 ) -> tuple[list[dict], dict | None]:
     """Train and evaluate every model on every dataset for each of ``seeds`` in turn, sharing
-    what is left of ``ctx.budget`` (results, the step-cost record; None without a budget)."""
+    what is left of ``ctx.budget`` (results, the step-cost record; None without a budget);
+    ``calibrate_sub``: the step-cost calibration's subfolder (a seed process's own)."""
     sc = ctx.scale
     budget = ctx.budget
     jobs = [(seed, p, name) for seed in seeds for p in plans for name in models]
     results: list[dict] = []
     step_cost = None
     if budget.seconds is not None:
-        sub = f"seed{seeds[0]}" if len(seeds) < len(sc.seeds) else ""  # a seed's own process
-        step_cost = measure_step_costs(ctx, shards[plans[0].key], models, sub)
+        step_cost = measure_step_costs(ctx, shards[plans[0].key], models, calibrate_sub)
     run_sps: dict[str, list[float]] = {}  # model -> seconds per step of its finished runs
 
     def cost(m: str) -> float:
@@ -241,7 +243,7 @@ def run_jobs(
 
     for ji, (seed, p, name) in enumerate(jobs):
         run_dir = ctx.work / "runs" / (f"seed{seed}" if len(sc.seeds) > 1 else "") / p.key / name
-        tkw = {**sc.train, **sc.per_model.get(name, {})}
+        tkw = sc.train_for(name)
         if budget.seconds is not None:
             # share what is left of the budget between the remaining runs (eval included), in
             # proportion to their step costs: about the same number of steps for every run
@@ -306,7 +308,7 @@ def _seed_process(ctx: Context, seed: int, plans, shards, models, cpus: set[int]
     if cpus:
         os.sched_setaffinity(0, cpus)
     torch.set_num_threads(threads)
-    return run_jobs(ctx, (seed,), plans, shards, models)
+    return run_jobs(ctx, (seed,), plans, shards, models, calibrate_sub=f"seed{seed}")
 
 
 def merge_step_costs(docs: list[dict | None]) -> dict | None:
@@ -321,16 +323,11 @@ def merge_step_costs(docs: list[dict | None]) -> dict | None:
         keys = [m for m in docs[0].get(field, {}) if all(m in d.get(field, {}) for d in docs)]
         return {m: round(sum(d[field][m] for d in docs) / len(docs), 3) for m in keys}
 
-    ok = all(d["method"] == "measured" for d in docs)
-    merged = {**docs[0], "calibration": mean("calibration") if ok else docs[0]["calibration"]}
-    merged.update(
-        method="measured" if ok else "fallback",
-        seconds=max(d["seconds"] for d in docs),
-        runs=mean("runs"),
-        by_seed=docs,
-    )
-    if not ok:
-        merged["error"] = next(d["error"] for d in docs if d["method"] != "measured")
+    failed = [d for d in docs if d["method"] != "measured"]
+    merged = {**(failed[0] if failed else docs[0])}  # a failure's fallback constants and error
+    if not failed:
+        merged["calibration"] = mean("calibration")
+    merged.update(seconds=max(d["seconds"] for d in docs), runs=mean("runs"), by_seed=docs)
     return merged
 
 

@@ -346,7 +346,7 @@ def _plain_run(s: TaskSetup, data: Path, m: str) -> dict:
     # Table 2's recipe at this scale with its per-model overrides (ours: the paper's lr), the
     # same step cap for every model, as Table 2's runs train about the same steps
     sc = s.ctx.scale
-    tkw = {**sc.train, **sc.per_model.get(m, {}), "max_time": s.recipe.plain_max_time}
+    tkw = {**sc.train_for(m), "max_time": s.recipe.plain_max_time}
     if s.recipe.plain_steps:
         tkw["max_steps"] = s.recipe.plain_steps
     cfg = TrainConfig(
@@ -572,15 +572,16 @@ def _fmt(metric: str, v) -> str:
     return f"{v:.2f}" if metric in PERCENT else f"{v:.3f}"
 
 
-def _delta(metric: str, v: float, ref: float) -> str:
-    """'+1.25 (better)' for ``v`` against ``ref`` in ``metric``'s direction (percentage points for
-    the percentages)."""
+def _delta(metric: str, v: float, ref: float) -> tuple[str, str]:
+    """(``v - ref`` as text, its verdict in ``metric``'s direction: better | WORSE | equal at
+    the printed digits; percentage points for the percentages)."""
     d = v - ref
     digits = 2 if metric in PERCENT else 3
     if round(d, digits) == 0:
-        return f"{d:+.{digits}f} (equal)"
-    better = (d > 0) == HIGHER_BETTER[metric]
-    return f"{d:+.{digits}f} ({'better' if better else 'WORSE'})"
+        verdict = "equal"
+    else:
+        verdict = "better" if (d > 0) == HIGHER_BETTER[metric] else "WORSE"
+    return f"{d:+.{digits}f}", verdict
 
 
 def _finite(v) -> bool:
@@ -598,9 +599,11 @@ def vs_input(
     line = f"- {title}: ranking " + " > ".join(labels[c] for c in order)
     wins = []
     if _finite(vals.get(ref)):
-        bits = [f"{labels[c]} {_delta(metric, vals[c], vals[ref])}" for c in ours if c in vals]
-        wins = [_delta(metric, vals[c], vals[ref]).endswith("(better)") for c in ours if c in vals]
-        line += f"; vs {labels[ref]}: " + ", ".join(bits)
+        deltas = {c: _delta(metric, vals[c], vals[ref]) for c in ours if c in vals}
+        wins = [verdict == "better" for _, verdict in deltas.values()]
+        line += f"; vs {labels[ref]}: " + ", ".join(
+            f"{labels[c]} {d} ({verdict})" for c, (d, verdict) in deltas.items()
+        )
     return line + ".", wins
 
 

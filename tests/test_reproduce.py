@@ -447,3 +447,20 @@ def test_tables_3_5_task_driven_runs_use_the_per_model_lr(tmp_path, monkeypatch)
     assert cfg.lr == 1e-4 and sc.tasks.td_train["lr"] == 5e-4
     assert cfg.max_steps == sc.tasks.td_train["max_steps"] == 8
     assert opts.init == str(plain)  # fine-tuned from the plain run
+
+
+def test_merged_step_costs_of_side_by_side_seeds():
+    """Both seeds measured: the per-model means; one seed's calibration failed: that seed's
+    fallback constants and error (never the other seed's seconds labelled as a fallback)."""
+    from paper.table2 import merge_step_costs
+
+    a = {"method": "measured", "steps": 3, "seconds": 50.0, "calibration": {"x": 1.0, "y": 3.0}}
+    b = {**a, "seconds": 52.0, "calibration": {"x": 2.0, "y": 5.0}}
+    a["runs"], b["runs"] = {"x": 1.5}, {"x": 2.5}
+    m = merge_step_costs([a, None, b])
+    assert m["method"] == "measured" and m["calibration"] == {"x": 1.5, "y": 4.0}
+    assert m["runs"] == {"x": 2.0} and m["seconds"] == 52.0 and m["by_seed"] == [a, b]
+    bad = {**b, "method": "fallback", "calibration": {"x": 1.0, "y": 5.0}, "error": "E: no"}
+    m = merge_step_costs([a, bad])
+    assert (m["method"], m["calibration"], m["error"]) == ("fallback", bad["calibration"], "E: no")
+    assert merge_step_costs([None]) is None
