@@ -237,8 +237,10 @@ def test_tusimple_sample_frames():
         horizon = f.extra["horizon_v"]
         assert 0 < horizon < 256
         below = np.arange(256) > horizon
-        assert np.isfinite(f.depth[below]).all() and (f.depth[:10] >= 200).all()
-        assert 0.3 < np.isinf(f.depth[:10]).mean() < 0.95  # the image's sky only is +inf
+        assert np.isfinite(f.depth[below]).all()
+        top = f.depth[:10]  # the image's sky only is +inf, the trees are scenery behind the road
+        assert 0.3 < np.isinf(top).mean() < 0.95
+        assert (top[np.isfinite(top)] >= 8.0).all() and (top[np.isfinite(top)] <= 200.0).all()
         assert f.depth[-1, 256] < 10.0 and f.extra["depth_source"] == "prior"
         assert f.camera.fx == pytest.approx(1000.0 * 512 / 1280)
         assert f.camera.fy == pytest.approx(1000.0 * 256 / 720)
@@ -272,8 +274,10 @@ def test_folder_of_real_images():
     assert f.camera.fx == pytest.approx(0.8 * 1280 * 256 / 1280)
     assert f.extra["horizon_source"] == "image"  # tests/test_ground_prior.py: where it is
     horizon = f.extra["horizon_v"]
-    assert (f.depth[:10] >= 200).all() and np.isfinite(f.depth[int(horizon) + 1 :]).all()
-    assert 0.2 < np.isinf(f.depth[:10]).mean() < 0.95  # the image's sky only is +inf
+    assert np.isfinite(f.depth[int(horizon) + 1 :]).all()
+    top = f.depth[:10]  # the image's sky only is +inf, the trees are scenery behind the road
+    assert 0.2 < np.isinf(top).mean() < 0.95
+    assert (top[np.isfinite(top)] >= 8.0).all() and (top[np.isfinite(top)] <= 200.0).all()
 
 
 # Synthetic inputs (no sample data needed).

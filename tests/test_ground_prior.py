@@ -149,8 +149,40 @@ def test_tall_structure_is_capped_and_sky_mask_is_far():
     assert np.isinf(z[sky]).all() and np.median(z[low & (rows > 54)]) == pytest.approx(
         20.0, rel=0.2
     )
-    # above the sky band the wall's run has ended: distant background (max_depth_m), not sky
-    assert (z[wall & (rows < 50) & (height_m < 3.8)] == 200.0).mean() > 0.8
+    # above the sky band the wall's run has ended: scenery, behind the wall (its contact at
+    # 20 m is a lower bound), neither sky nor max_depth_m
+    scenery = z[wall & (rows < 50) & (height_m < 3.8)]
+    assert np.isfinite(scenery).all() and (scenery >= 0.8 * 20.0).all()
+    assert np.median(scenery) < 100.0
+
+
+def test_scenery_stands_behind_the_structure_below_it():
+    """A barrier 40 m ahead across the frame, a car 10 m ahead hiding part of it: the scenery
+    above the car is behind the barrier, not on the car."""
+    h, w, fx = 40, 200, 500.0
+    contacts = np.full((h, w), np.nan)
+    contacts[30:, :] = 40.0
+    contacts[20:, 90:110] = 10.0  # the car hides the barrier's foot in these columns
+    z = stixels.scenery_depth(contacts, fx, max_depth_m=200.0, width_m=2.0)
+    assert z.shape == (w,)
+    np.testing.assert_allclose(z, 40.0, rtol=0.02)
+    # nothing upright in the frame: the far bound; a contact beyond it: capped
+    assert (stixels.scenery_depth(np.full((h, w), np.nan), fx, 200.0) == 200.0).all()
+    assert stixels.scenery_depth(np.full((h, w), 500.0), fx, 200.0) == pytest.approx(200.0)
+
+
+def test_scenery_depth_has_no_seams():
+    """A row of trees behind a barrier 20 m ahead on the left, 80 m on the right, nothing in
+    between: the depth passes from one to the other smoothly, no step in the haze."""
+    h, w, fx = 20, 400, 500.0
+    contacts = np.full((h, w), np.nan)
+    contacts[15:, :150] = 20.0
+    contacts[15:, 250:] = 80.0
+    z = stixels.scenery_depth(contacts, fx, max_depth_m=200.0, width_m=2.0)
+    assert z[:80] == pytest.approx(20.0, rel=0.05) and z[-80:] == pytest.approx(80.0, rel=0.05)
+    inv = 1.0 / z
+    assert np.all(np.diff(inv) <= 1e-9)  # monotone: farther to the right
+    assert np.abs(np.diff(inv)).max() < 0.1 * (1 / 20.0 - 1 / 80.0)  # no step
 
 
 def test_horizon_from_the_image_of_a_pitched_camera():
@@ -182,6 +214,23 @@ def test_image_horizon_on_tusimple_frames():
         label = lanes[f"clips/{rel}"]
         _, v_lanes = ground.vanishing_point(label.lanes, label.h_samples)
         assert fraction == pytest.approx(v_lanes / 720, abs=0.03), rel
+
+
+@pytest.mark.integration
+@needs_tusimple
+def test_tusimple_scenery_keeps_contrast_in_fog():
+    """The trees and poles above the barrier (20-60 m away) are scenery, not 200 m background:
+    under MOR 350 m fog they keep contrast (before: t(200 m) = 0.18 on all of them, the upper
+    third of every frame washed out), while the sky stays at the atmospheric light."""
+    ds = TusimpleDataset(TUSIMPLE, split=str(TUSIMPLE / "label_data_sample.json"), size=(512, 256))
+    fog = beta_from_visibility(350.0)
+    for i in range(len(ds)):
+        f = ds.load(i)
+        above = np.broadcast_to(np.arange(256)[:, None] < f.extra["horizon_v"], f.depth.shape)
+        scenery = above & np.isfinite(f.depth)
+        assert scenery.mean() > 0.1 and np.isinf(f.depth[above]).mean() > 0.1, i
+        t = transmission(f.camera.ray_distance(f.depth), fog)[scenery]
+        assert np.median(t) > 0.4, (i, float(np.median(t)))
 
 
 @pytest.mark.integration

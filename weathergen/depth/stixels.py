@@ -18,19 +18,30 @@ up to ``max_height_m`` above the ground, the constant depth of that contact row.
 horizon, pixels that look like the top band of the frame (sky, tree crowns:
 :func:`background_mask`) or that the optional ``sky`` mask marks end a run. Everything else
 (above the horizon and not part of a run from below, above a run's top) is far (``far_m``,
-+inf by default: treated as sky). Units: metres and pixels at the image's size.
++inf by default: treated as sky). With a sky mask only the sky is far: what is neither sky
+nor road nor upright structure (the trees, poles and hills that rise above a barrier, a kerb
+or a vehicle) is *scenery*, which stands behind the farthest ground its column sees, so it
+takes that depth (:func:`scenery_depth`: the farthest road or ground contact below the
+horizon in the column and in the columns within ``scenery_width_m`` of it at that depth, so a
+near vehicle does not pull the trees behind it forward), at most ``max_depth_m``. Before, it
+was all ``max_depth_m``: on TuSimple frames (trees 20-60 m away behind the barrier) fog of MOR
+350 m, t(200 m) = 0.18, erased the upper third of the frame. Units: metres and pixels at the
+image's size.
 
 Limits: the road model is appearance only. Hard shadows, road paint patches and grey vehicles
 whose bodies match the asphalt (crowded, sunny KITTI scenes) are misread in places; the
 default ``max_height_m`` (4 m, a truck) also gives roadside scenery above a kerb or barrier
 the barrier's depth up to that height, and a large vehicle that fills the top band of the
 frame is taken for background above the horizon. A sky mask (``sky``) keeps the sky far.
+Scenery depth is a lower bound: distant hills just above the horizon, seen over a barrier or
+a car ahead, take that structure's depth, so they keep more contrast in fog than they would.
 """
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+from scipy.ndimage import gaussian_filter1d
 
 from weathergen.camera import Camera
 from weathergen.depth.ground import horizon_from_image, road_depth_rows
@@ -42,6 +53,7 @@ MIN_TEXTURE_TOL = 4.0  # floor of the gradient-energy spread
 TRACK_MIN_SHARE = 0.2  # share of a row's corridor that must match the road to update it
 TRACK_RATE = 0.3  # how far a row's road reference moves toward its matching pixels
 BACKGROUND_CLUSTERS = 3  # colours of the frame's top band (sky, tree crowns, hills)
+SCENERY_WIDTH_M = 2.0  # metres either side of a column whose ground bounds its scenery (a car)
 
 
 def _colour_differs(diff: np.ndarray, tol) -> np.ndarray:
@@ -219,6 +231,38 @@ def run_bottom_rows(mask: np.ndarray) -> np.ndarray:
     return first_false_below - 1
 
 
+def scenery_depth(
+    contacts: np.ndarray, fx: float, max_depth_m: float, width_m: float = SCENERY_WIDTH_M
+) -> np.ndarray:
+    """Depth (metres, W) of the scenery above each column, from ``contacts`` (H x W metres: the
+    ground-contact depth of upright structure, NaN elsewhere).
+
+    A column's bound is its farthest contact, widened to the columns within ``width_m`` of it
+    at that depth (fx width_m / z pixels either side, the larger bound winning: a car in front
+    of the barrier does not pull the trees behind the barrier forward).  The bounds are then
+    smoothed across columns in inverse depth (a Gaussian of ``width_m`` at their median depth,
+    normalised over the columns that have one), so the haze has no vertical seams and columns
+    without structure take their neighbours'; ``max_depth_m`` where none is in reach.  At most
+    ``max_depth_m``."""
+    far = np.where(np.isfinite(contacts), contacts, -np.inf).max(axis=0)
+    w = far.shape[0]
+    bound = np.full(w, -np.inf)
+    reach = np.where(far > 0, np.ceil(fx * width_m / np.maximum(far, 1e-6)), 0).astype(int)
+    for c in np.flatnonzero(np.isfinite(far) & (far > 0)):
+        a, b = max(0, c - reach[c]), min(w, c + reach[c] + 1)
+        bound[a:b] = np.maximum(bound[a:b], far[c])
+    known = np.isfinite(bound)
+    if not known.any():
+        return np.full(w, max_depth_m)
+    sigma = fx * width_m / float(np.median(np.minimum(bound[known], max_depth_m)))
+    inv = np.where(known, 1.0 / np.minimum(bound, max_depth_m), 0.0)
+    num = gaussian_filter1d(inv, sigma, mode="nearest")
+    den = gaussian_filter1d(known.astype(np.float64), sigma, mode="nearest")
+    inv_far = 1.0 / max_depth_m
+    smooth = np.where(den > 1e-3, num / np.maximum(den, 1e-3), inv_far)
+    return np.minimum(1.0 / np.maximum(smooth, inv_far), max_depth_m)
+
+
 def stixel_depth(
     obstacles: np.ndarray,
     camera: Camera,
@@ -228,6 +272,7 @@ def stixel_depth(
     max_depth_m: float = 200.0,
     far_m: float = np.inf,
     sky: np.ndarray | None = None,
+    scenery_width_m: float = SCENERY_WIDTH_M,
 ) -> np.ndarray:
     """Z-depth (float32 metres, H x W) from an obstacle mask and the flat-road geometry.
 
@@ -235,14 +280,12 @@ def stixel_depth(
     ``max_depth_m``. An obstacle run whose lowest row c is below the horizon gets the road
     depth of row c on its pixels up to ``max_height_m`` above the ground; the rest is
     ``far_m``. ``sky`` (H x W bool, optional) is always +inf and ends the runs under it; with a
-    sky mask only the sky (above the horizon) is far, and what would be ``far_m = inf`` gets
-    ``max_depth_m`` (distant background, not sky).
+    sky mask only the sky (above the horizon) is far, and the rest is scenery: the
+    :func:`scenery_depth` of its column (``scenery_width_m``; ``far_m`` is not used).
     """
     h, w = obstacles.shape
     if sky is not None:
         sky = sky & (np.arange(h)[:, None] < horizon_v)  # no sky below the horizon
-        if not np.isfinite(far_m):
-            far_m = max_depth_m
     z_row = road_depth_rows(camera.fy, h, horizon_v, camera_height_m, max_depth_m)
     mask = obstacles if sky is None else obstacles & ~sky
     contact = run_bottom_rows(mask)
@@ -253,9 +296,15 @@ def stixel_depth(
     height_m[finite] = rise_px[finite] * z_contact[finite] / camera.fy
     upright = mask & (height_m <= max_height_m)
     depth = np.broadcast_to(z_row[:, None], (h, w)).copy()
-    depth[mask | ~np.isfinite(depth)] = far_m
+    rest = (mask | ~np.isfinite(depth)) & ~upright
     depth[upright] = z_contact[upright]
-    if sky is not None:
+    if sky is None:
+        depth[rest] = far_m
+    else:
+        contacts = np.where(upright, z_contact, np.nan)
+        depth[rest] = np.broadcast_to(
+            scenery_depth(contacts, camera.fx, max_depth_m, scenery_width_m)[None, :], (h, w)
+        )[rest]
         depth[sky] = np.inf
     return depth.astype(np.float32)
 
