@@ -20,10 +20,11 @@ horizon, pixels that look like the top band of the frame (sky, tree crowns:
 (above the horizon and not part of a run from below, above a run's top) is far (``far_m``,
 +inf by default: treated as sky). With a sky mask only the sky is far: what is neither sky
 nor road nor upright structure (the trees, poles and hills that rise above a barrier, a kerb
-or a vehicle) is *scenery*, which stands behind the farthest ground its column sees, so it
-takes that depth (:func:`scenery_depth`: the farthest road or ground contact below the
-horizon in the column and in the columns within ``scenery_width_m`` of it at that depth, so a
-near vehicle does not pull the trees behind it forward), at most ``max_depth_m``. Before, it
+or a vehicle) is *scenery*, which stands behind the upright structure its column sees, so it
+takes a lower bound (:func:`scenery_depth`: the farthest ground contact of upright structure
+in the column and in the columns within ``scenery_width_m`` of it at that depth, so a near
+vehicle does not pull the trees behind it forward, smoothed across columns), at most
+``max_depth_m``. Before, it
 was all ``max_depth_m``: on TuSimple frames (trees 20-60 m away behind the barrier) fog of MOR
 350 m, t(200 m) = 0.18, erased the upper third of the frame. Units: metres and pixels at the
 image's size.
