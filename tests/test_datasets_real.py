@@ -208,6 +208,14 @@ def test_kitti_malformed_split_line(tmp_path):
         KittiDataset(KITTI, path, depth="radar")
 
 
+def assert_sky_and_scenery(top: np.ndarray, min_sky: float) -> None:
+    """The top rows of a prior depth map: the image's sky only is +inf (a share above
+    ``min_sky``), the rest (trees, poles) is scenery behind the road, 8-200 m."""
+    assert min_sky < np.isinf(top).mean() < 0.95
+    scenery = top[np.isfinite(top)]
+    assert (scenery >= 8.0).all() and (scenery <= 200.0).all()
+
+
 @pytest.mark.integration
 @needs_tusimple
 def test_tusimple_sample_frames():
@@ -238,9 +246,7 @@ def test_tusimple_sample_frames():
         assert 0 < horizon < 256
         below = np.arange(256) > horizon
         assert np.isfinite(f.depth[below]).all()
-        top = f.depth[:10]  # the image's sky only is +inf, the trees are scenery behind the road
-        assert 0.3 < np.isinf(top).mean() < 0.95
-        assert (top[np.isfinite(top)] >= 8.0).all() and (top[np.isfinite(top)] <= 200.0).all()
+        assert_sky_and_scenery(f.depth[:10], min_sky=0.3)
         assert f.depth[-1, 256] < 10.0 and f.extra["depth_source"] == "prior"
         assert f.camera.fx == pytest.approx(1000.0 * 512 / 1280)
         assert f.camera.fy == pytest.approx(1000.0 * 256 / 720)
@@ -275,9 +281,7 @@ def test_folder_of_real_images():
     assert f.extra["horizon_source"] == "image"  # tests/test_ground_prior.py: where it is
     horizon = f.extra["horizon_v"]
     assert np.isfinite(f.depth[int(horizon) + 1 :]).all()
-    top = f.depth[:10]  # the image's sky only is +inf, the trees are scenery behind the road
-    assert 0.2 < np.isinf(top).mean() < 0.95
-    assert (top[np.isfinite(top)] >= 8.0).all() and (top[np.isfinite(top)] <= 200.0).all()
+    assert_sky_and_scenery(f.depth[:10], min_sky=0.2)
 
 
 # Synthetic inputs (no sample data needed).
