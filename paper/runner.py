@@ -63,6 +63,62 @@ class Budget:
         return max(lo, min(hi, fraction * (self.left() - reserve) * weight / of))
 
 
+# ------------------------------------------------------------------------ side by side
+# how worker processes start: spawn, as a forked child of a process whose OpenMP threads ran
+# can hang in its first parallel region (the stubbed tests fork, to keep their stubs)
+WORKER_START_METHOD = "spawn"
+
+
+def worker_cpus(ctx: Context, n: int) -> list[set[int] | None]:
+    """The CPU sets of ``n`` processes working side by side: on the CPU with a budget and
+    ``n`` > 1, one process per job when there is a usable CPU for each (each pinned to its own
+    CPUs, so each gets the whole budget on its own cores, as ``n`` sequential parts would get
+    1 / ``n`` of it; empty set: no affinity API, unpinned); else one entry, None: in turn here."""
+    from enhance.threads import usable_cpus
+
+    if n < 2 or ctx.device != "cpu" or ctx.budget.seconds is None or usable_cpus() < n:
+        return [None]
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return [set() for _ in range(n)]
+    return [set(cpus[i::n]) for i in range(n)]
+
+
+def _pinned(fn: Callable, cpus: set[int], threads: int, args: tuple):
+    import torch
+
+    if cpus:
+        os.sched_setaffinity(0, cpus)
+    torch.set_num_threads(threads)
+    return fn(*args)
+
+
+def side_by_side(
+    ctx: Context, what: str, fn: Callable, jobs: list[tuple], cpus: list[set[int]]
+) -> tuple[list, int]:
+    """``[fn(*args) for args in jobs]``, each call in its own process pinned to its CPU set
+    (:func:`worker_cpus`), the torch threads split between them; (results in job order, torch
+    threads per process).  ``what`` names the jobs in the log line."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    import torch
+
+    per = max(1, torch.get_num_threads() // len(jobs))
+    ctx.log(
+        f"{len(jobs)} {what} side by side, one process each on CPUs "
+        + " / ".join(",".join(map(str, sorted(c))) or "any" for c in cpus)
+        + f", {per} torch thread(s) each"
+    )
+    start = multiprocessing.get_context(WORKER_START_METHOD)
+    with ProcessPoolExecutor(len(jobs), mp_context=start) as pool:
+        futures = [
+            pool.submit(_pinned, fn, c, per, args) for args, c in zip(jobs, cpus, strict=True)
+        ]
+        return [f.result() for f in futures], per
+
+
 # --------------------------------------------------------------------------------- stamps
 def stamp(obj) -> str:
     """Short hash of a JSON-able description of a job's inputs."""

@@ -29,12 +29,13 @@ import os
 from dataclasses import dataclass, field
 
 SCALES = ("smoke", "cpu", "full")
-TASK_SCALES = ("smoke", "full")  # the scales Tables 3 and 5 define
+TASK_SCALES = SCALES  # the scales Tables 3 and 5 define
 TASKS = ("lane", "depth", "detection")
 
 SMOKE_BUDGET_S = 16 * 60  # Table 2's whole smoke run, leaving margin under 20 minutes
 CPU_BUDGET_S = 105 * 60  # SCALE=cpu: both seeds, leaving margin under 2 hours
 TASKS_SMOKE_BUDGET_S = 25 * 60  # Tables 3 / 5 at smoke
+TASKS_CPU_BUDGET_S = 105 * 60  # Tables 3 / 5 at cpu, each invocation
 # smoke evaluates the first 16 test pairs.  Test pairs are stored frame by frame, each clean frame's
 # 4 weather variants in a row, so the former limit of 4 scored ONE scene: on the KITTI sample
 # (16 test pairs = 4 frames) ours71 after 30 steps scored 19.20 / 0.7896 on the first 4 (input
@@ -61,6 +62,11 @@ class TaskRecipe:
     # a missing plain run's steps, the same for every model (Table 2 shares its budget so that
     # every model trains about the same steps); None: the time cap alone
     plain_steps: int | None = None
+    # each task's pre-training and task-driven runs in a process of its own, pinned to its own
+    # core (``paper.runner.worker_cpus``), when there is one per task (a CPU with a budget)
+    side_by_side: bool = False
+    # a task-driven run's time cap in seconds (the step cap is meant to stop it first)
+    td_max_time: float = 600.0
 
 
 @dataclass
@@ -108,7 +114,7 @@ def get_scale(name: str) -> Scale:
             per_model=dict(OURS_RECIPE),
             budget_s=SMOKE_BUDGET_S if smoke else CPU_BUDGET_S,
             demo_frames=12 if smoke else 24,
-            tasks=_smoke_tasks() if smoke else None,
+            tasks=_smoke_tasks() if smoke else _cpu_tasks(),
         )
     if name == "full":
         amp = os.environ.get("AMP", "none")
@@ -159,4 +165,35 @@ def _smoke_tasks() -> TaskRecipe:
         plain_max_time=240.0,
         budget_s=TASKS_SMOKE_BUDGET_S,
         plain_steps=24,
+    )
+
+
+def _cpu_tasks() -> TaskRecipe:
+    return TaskRecipe(
+        # 300 steps of 4 at 256 x 128 (~1 s each on one AVX2 core), the smoke lrs
+        dict(
+            steps=dict.fromkeys(TASKS, 300),
+            lr={"lane": 1e-3, "depth": 3e-4, "detection": 1e-3},
+            batch_size=4,
+        ),
+        # 48 steps of 2 full 256 x 128 frames: on one AVX2 core in fp32 ~6 s a step for ours33,
+        # ~16 s for ours71 (L_HT and the FIE included); the two tasks side by side
+        dict(
+            epochs=10000,
+            max_steps=48,
+            batch_size=2,
+            lr=5e-4,
+            amp="auto",
+            channels_last=True,
+            crop=None,
+        ),
+        td_init_from_plain=True,
+        eval_n=None,
+        eval_amp="none",
+        # a missing plain run (no SCALE=cpu Table 2 in OUT/work-cpu): 120 steps, 10 min at most
+        plain_max_time=600.0,
+        budget_s=TASKS_CPU_BUDGET_S,
+        plain_steps=120,
+        side_by_side=True,
+        td_max_time=1500.0,
     )

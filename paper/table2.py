@@ -18,7 +18,7 @@ from pathlib import Path
 
 from paper.cost import cost_rows
 from paper.data import datasets, synthesise
-from paper.runner import Context, ReproduceError, hardware
+from paper.runner import Context, ReproduceError, hardware, side_by_side, worker_cpus
 from paper.tables import Table, colour_cycle, new_figure, save_figure
 
 MODELS = ("rescan", "deraindrop", "prenet", "ours33", "ours71")  # Table 2's column order
@@ -59,9 +59,6 @@ CALIBRATION_STEPS = 3
 # differ: baselines 1.5-2.6 s, ours33 1.7 s, ours71 4.9 s)
 FALLBACK_STEP_COST = {"ours33": 2.0, "ours71": 5.0}
 EVAL_GUESS_S = 20.0  # first guess of one evaluation's time (then the measured mean)
-# how the seed processes start: spawn, as a forked child of a process whose OpenMP threads ran
-# can hang in its first parallel region (the stubbed tests fork, to keep their stubs)
-SEED_START_METHOD = "spawn"
 CSV_COLUMNS = [
     "scale",
     "seed",
@@ -194,24 +191,6 @@ def train_and_evaluate(ctx: Context, shards: Path, run_dir: Path, seed: int, nam
     }
 
 
-def seed_workers(ctx: Context, n_seeds: int) -> list[set[int] | None]:
-    """The CPU sets of the processes that train the seeds side by side: on the CPU with a
-    budget and more than one seed, one process per seed when there is a usable CPU for each
-    (each pinned to its own CPUs, so every seed gets the whole budget on its own cores, as two
-    sequential halves would get half of it); else one entry, None: the seeds in turn here."""
-    from enhance.threads import usable_cpus
-
-    if n_seeds < 2 or ctx.device != "cpu" or ctx.budget.seconds is None:
-        return [None]
-    if usable_cpus() < n_seeds:
-        return [None]
-    try:
-        cpus = sorted(os.sched_getaffinity(0))
-    except (AttributeError, OSError):  # no affinity API: unpinned processes
-        return [set() for _ in range(n_seeds)]
-    return [set(cpus[i::n_seeds]) for i in range(n_seeds)]
-
-
 def run_jobs(
     ctx: Context,
     seeds: tuple[int, ...],
@@ -301,13 +280,8 @@ def run_jobs(
     return results, step_cost
 
 
-def _seed_process(ctx: Context, seed: int, plans, shards, models, cpus: set[int], threads: int):
-    """One seed's :func:`run_jobs` in its own process, pinned to ``cpus`` (empty: unpinned)."""
-    import torch
-
-    if cpus:
-        os.sched_setaffinity(0, cpus)
-    torch.set_num_threads(threads)
+def _seed_jobs(ctx: Context, seed: int, plans, shards, models):
+    """One seed's :func:`run_jobs` (in its own process, side by side with the other seeds)."""
     return run_jobs(ctx, (seed,), plans, shards, models, calibrate_sub=f"seed{seed}")
 
 
@@ -334,12 +308,7 @@ def merge_step_costs(docs: list[dict | None]) -> dict | None:
 def table2(ctx: Context, models: tuple[str, ...] = MODELS) -> Table:
     """Run the Table 2 pipeline (every job afresh: a budgeted run's length depends on the time
     left, so its result is not reusable).  Several seeds on a CPU with a core for each train
-    side by side, one process per seed (:func:`seed_workers`); else in turn."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    import torch
-
+    side by side, one process per seed (:func:`paper.runner.worker_cpus`); else in turn."""
     from weathergen.shards import open_shards
 
     sc = ctx.scale
@@ -348,22 +317,10 @@ def table2(ctx: Context, models: tuple[str, ...] = MODELS) -> Table:
         ctx.log(n)
     shards = {p.key: synthesise(ctx, p) for p in plans}
     budget = ctx.budget
-    workers = seed_workers(ctx, len(sc.seeds))
-    threads = torch.get_num_threads()
+    workers = worker_cpus(ctx, len(sc.seeds))
     if len(workers) > 1:
-        per = max(1, threads // len(workers))
-        ctx.log(
-            f"{len(workers)} seeds side by side, one process each on CPUs "
-            + " / ".join(",".join(map(str, sorted(c))) or "any" for c in workers)
-            + f", {per} torch thread(s) each"
-        )
-        start = multiprocessing.get_context(SEED_START_METHOD)
-        with ProcessPoolExecutor(len(workers), mp_context=start) as pool:
-            futures = [
-                pool.submit(_seed_process, ctx, seed, plans, shards, models, cpus, per)
-                for seed, cpus in zip(sc.seeds, workers, strict=True)
-            ]
-            parts = [f.result() for f in futures]
+        jobs = [(ctx, seed, plans, shards, models) for seed in sc.seeds]
+        parts, per = side_by_side(ctx, "seeds", _seed_jobs, jobs, workers)
         results = [r for part, _ in parts for r in part]
         step_cost = merge_step_costs([c for _, c in parts])
         parallel = {"processes": len(workers), "threads_each": per}

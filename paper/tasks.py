@@ -12,12 +12,12 @@ joint task-driven training without the FIE (the paper's text describes its (c) a
 Pipeline, every stage a cached job under the work folder (``paper.runner``: a stage whose inputs
 did not change is reused, so ``table5`` after ``table3`` only adds what Table 5 needs):
 
-1. data: Table 2's demo shards (``OUT/work-smoke/shards/demo``) when present, else the same
+1. data: Table 2's demo shards (``OUT/work-SCALE/shards/demo``) when present, else the same
    demo plan synthesised here (``paper.data``);
 2. task networks pre-trained on the CLEAN train frames (``enhance.taskdriven.pretrain_task``),
    then frozen: lane and depth (ground truth: the demo's dense analytic depth); detection only
    with box labels (``DETECTION_BOXES``; the demo shards hold none, so it is skipped and said so);
-3. the plain enhancers: Table 2's runs (``OUT/work-smoke/runs/demo/<model>/last.pt``) when they
+3. the plain enhancers: Table 2's runs (``OUT/work-SCALE/runs/demo/<model>/last.pt``) when they
    exist for these shards, else short runs of ``enhance.train`` with Table 2's smoke recipe and
    per-model overrides (ours: lr 1e-4), the same steps for every model (``plain_steps``);
 4. task-driven runs of ours33 / ours71 per task (``enhance.taskdriven.train_task_driven``);
@@ -33,6 +33,11 @@ Scales (``paper.scales``, ``Scale.tasks``):
   on 12 test pairs with bf16 autocast for the enhancers.  These numbers show that the pipeline
   runs end to end; they are NOT comparable with the paper (the enhancers have seen a few dozen
   crops).
+* ``cpu``: demo data at 256 x 128 (24 frames per split: SCALE=cpu Table 2's shards and its
+  seed-0 runs, ``OUT/work-cpu/runs/seed0/demo/<model>``, when present, else short plain runs of
+  120 steps), task nets pre-trained for 300 steps, task-driven fine-tunes of 48 steps of 2 full
+  frames, every test frame scored in float32; the two tasks side by side, one process per core
+  (``TaskRecipe.side_by_side``); Table 3 then Table 5 in about an hour on a 2-core CPU.
 * ``full``: the paper's protocol on ``OUT/work-full`` (``reproduce table2 --scale full``
   first): lane on TuSimple, depth and detection (``DETECTION_BOXES`` = KITTI label_2) on KITTI,
   task-driven runs from scratch with the paper's recipe, every test frame.  Not run here.
@@ -50,7 +55,16 @@ import numpy as np
 import torch
 
 from paper.data import demo_plan, synthesise
-from paper.runner import Context, ReproduceError, file_stamp, hardware, resolve_path, stamp
+from paper.runner import (
+    Context,
+    ReproduceError,
+    file_stamp,
+    hardware,
+    resolve_path,
+    side_by_side,
+    stamp,
+    worker_cpus,
+)
 from paper.scales import TASKS, TaskRecipe
 from paper.table2 import MODELS
 from paper.tables import Table, colour_cycle, new_figure
@@ -226,8 +240,8 @@ class TaskSetup:
 
 
 def table2_work(ctx: Context) -> Path:
-    """Table 2's work folder whose shards and runs Tables 3 / 5 reuse (smoke: work-smoke)."""
-    return ctx.out / ("work-smoke" if ctx.scale.name == "smoke" else "work-full")
+    """Table 2's work folder whose shards and runs Tables 3 / 5 reuse (OUT/work-SCALE)."""
+    return ctx.out / f"work-{ctx.scale.name}"
 
 
 def setup(ctx: Context) -> TaskSetup:
@@ -313,7 +327,7 @@ def pretrain_tasks(s: TaskSetup) -> None:
 
 def plain_runs(s: TaskSetup, models=MODELS) -> None:
     """Per shard folder the tasks use: Table 2's runs for it where they exist, else short runs
-    of enhance.train (smoke)."""
+    of enhance.train (smoke, cpu)."""
     for data in dict.fromkeys(str(s.shards[t]) for t in s.tasks):
         s.plain[data] = {m: _plain_run(s, Path(data), m) for m in models}
 
@@ -321,8 +335,9 @@ def plain_runs(s: TaskSetup, models=MODELS) -> None:
 def _table2_run(s: TaskSetup, data: Path, m: str) -> Path | None:
     """Table 2's run of ``m`` on the shard folder ``data``, if there is one."""
     keys = ("demo",) if s.ctx.scale.demo_frames is not None else ("kitti", "tusimple")
-    for ds_key in keys:
-        d = table2_work(s.ctx) / "runs" / ds_key / m
+    runs = table2_work(s.ctx) / "runs"
+    # one seed: runs/<dataset>/<model>; several (cpu): runs/seed<N>/..., of which seed 0's
+    for d in [r / k / m for r in (runs, runs / "seed0") for k in keys]:
         conf = d / "config.json"
         if (d / "last.pt").is_file() and conf.is_file():
             src = resolve_path(json.loads(conf.read_text())["shards"])
@@ -409,7 +424,9 @@ def td_run(s: TaskSetup, task: str, model: str, use_fie: bool, runs_left: int) -
     def run() -> dict:
         if s.ctx.budget.seconds is not None:
             # a time cap from what is left of the budget (the step cap normally stops it first)
-            cfg.max_time = s.ctx.budget.share(1, max(runs_left, 1), fraction=0.6, lo=30, hi=600)
+            cfg.max_time = s.ctx.budget.share(
+                1, max(runs_left, 1), fraction=0.6, lo=30, hi=s.recipe.td_max_time
+            )
         summary = train_task_driven(cfg, opts)
         rows = json.loads((d / "log.json").read_text())["steps"]
         s.ctx.log(
@@ -516,20 +533,44 @@ def _spec_td(s: TaskSetup, task: str, m: str, fie: bool) -> dict:
     return {"kind": "ckpt", "ckpt": str(_td_dir(s, task, m, fie) / "last.pt"), "model": m}
 
 
-def start(ctx: Context) -> TaskSetup:
-    """The stages both tables share: set-up, task networks, plain runs."""
+TdRun = tuple[str, str, bool]  # (task, model, with the FIE)
+
+
+def start(ctx: Context, fies: tuple[bool, ...]) -> tuple[TaskSetup, dict[TdRun, dict]]:
+    """The stages both tables share: set-up, plain runs, task networks, and the task-driven
+    runs of ours, with the FIE (``fies`` True), without it (False) or both; (the set-up, each
+    run's record).  With ``side_by_side`` (cpu) each task's net and runs are made in a process
+    of its own first (:func:`_task_jobs`), and the steps below find them done."""
     s = setup(ctx)
     for n in s.notes:
         ctx.log(n)
     for t, why in s.skipped.items():
         ctx.log(f"{t}: {why}")
     t0 = time.perf_counter()
+    plain_runs(s)
+    s.timings["plain_runs_s"] = round(time.perf_counter() - t0, 1)
+    runs = [(t, m, fie) for t in s.tasks for m in OURS for fie in fies]
+    cpus = worker_cpus(ctx, len(s.tasks)) if s.recipe.side_by_side else [None]
+    if len(cpus) > 1:
+        t0 = time.perf_counter()
+        jobs = [(s, t, [r for r in runs if r[0] == t]) for t in s.tasks]
+        side_by_side(ctx, "tasks", _task_jobs, jobs, cpus)
+        s.timings["side_by_side_s"] = round(time.perf_counter() - t0, 1)
+    t0 = time.perf_counter()
     pretrain_tasks(s)
     s.timings["pretrain_s"] = round(time.perf_counter() - t0, 1)
     t0 = time.perf_counter()
-    plain_runs(s)
-    s.timings["plain_runs_s"] = round(time.perf_counter() - t0, 1)
-    return s
+    td = {r: td_run(s, *r, len(runs) - i) for i, r in enumerate(runs)}
+    s.timings["task_driven_s"] = round(time.perf_counter() - t0, 1)
+    return s, td
+
+
+def _task_jobs(s: TaskSetup, task: str, runs: list[TdRun]) -> None:
+    """One task's net and task-driven runs (in a process of its own; cached for the caller)."""
+    s.tasks = [task]
+    pretrain_tasks(s)
+    for i, r in enumerate(runs):
+        td_run(s, *r, len(runs) - i)
 
 
 def common_doc(s: TaskSetup, table: str) -> dict:
@@ -667,14 +708,7 @@ def _finish(s: TaskSetup, table: str, ev: Evaluator, task_driven: dict, results,
 
 # ------------------------------------------------------------------------------------ Table 3
 def table3(ctx: Context) -> Table:
-    s = start(ctx)
-    td = {}
-    t0 = time.perf_counter()
-    n_runs = len(s.tasks) * len(OURS)
-    for i, t in enumerate(s.tasks):
-        for j, m in enumerate(OURS):
-            td[(t, m)] = td_run(s, t, m, True, n_runs - (i * len(OURS) + j))
-    s.timings["task_driven_s"] = round(time.perf_counter() - t0, 1)
+    s, td = start(ctx, (True,))
     t0 = time.perf_counter()
     ev = Evaluator(s)
     results: dict[str, dict[str, dict]] = {}
@@ -687,7 +721,9 @@ def table3(ctx: Context) -> Table:
         cols.update({f"{m}_td": _spec_td(s, t, m, True) for m in OURS})
         results[t] = {c: ev.metrics(t, c, cols[c]) for c in T3_COLUMNS if c in cols}
     s.timings["eval_s"] = round(time.perf_counter() - t0, 1)
-    doc = _finish(s, "table3", ev, {f"{t}/{m}": v for (t, m), v in td.items()}, results, PAPER_T3)
+    doc = _finish(
+        s, "table3", ev, {f"{t}/{m}": v for (t, m, _), v in td.items()}, results, PAPER_T3
+    )
     rows = []
     for t in s.tasks:
         for metric in METRICS[t]:
@@ -800,7 +836,7 @@ def _bar_figure(title: str, ours: dict, paper: dict, ylabel: str, scale: str):
         ax.grid(axis="y", alpha=0.3)
         if not ys:
             ax.text(0.5, 0.5, "no value", ha="center", transform=ax.transAxes)
-    note = " -- smoke: not comparable with the paper" if scale == "smoke" else ""
+    note = f" -- {scale}: not comparable with the paper" if scale != "full" else ""
     fig.suptitle(title + note, fontsize=9)
     fig.tight_layout()
     return fig
@@ -820,13 +856,7 @@ def plot_table3(doc: dict, t: str, metric: str):
 
 # ------------------------------------------------------------------------------------ Table 5
 def table5(ctx: Context) -> Table:
-    s = start(ctx)
-    td = {}
-    t0 = time.perf_counter()
-    runs = [(t, m, fie) for t in s.tasks for m in OURS for fie in (True, False)]
-    for i, (t, m, fie) in enumerate(runs):
-        td[(t, m, fie)] = td_run(s, t, m, fie, len(runs) - i)
-    s.timings["task_driven_s"] = round(time.perf_counter() - t0, 1)
+    s, td = start(ctx, (True, False))
     t0 = time.perf_counter()
     ev = Evaluator(s)
     results: dict[str, dict[str, dict[str, dict]]] = {}
@@ -979,7 +1009,7 @@ def plot_table5(doc: dict, t: str, metric: str):
         ax.set_ylabel(METRIC_LABELS[metric])
         ax.grid(axis="y", alpha=0.3)
         ax.legend(fontsize=7)
-    note = " -- smoke: not comparable with the paper" if doc["scale"] == "smoke" else ""
+    note = f" -- {doc['scale']}: not comparable with the paper" if doc["scale"] != "full" else ""
     fig.suptitle(f"Table 5: {TASK_LABELS[t]} {METRIC_LABELS[metric]}{note}", fontsize=9)
     fig.tight_layout()
     return fig
@@ -998,6 +1028,17 @@ def _header(doc: dict, title: str) -> list[str]:
             "tens of 64 x 64 crops), task-driven runs of a handful of steps; the task metrics are "
             "on a dozen test pairs. They show that the pipeline (pre-training, freezing, "
             "task-driven training with L_HT and the FIE, evaluation) runs end to end.",
+            "",
+        ]
+    elif doc["scale"] == "cpu":
+        lines += [
+            "> **CPU run: these numbers are NOT comparable with the paper.** Demo data "
+            "(procedural scenes) at 256 x 128, task networks pre-trained for a few hundred "
+            "steps on two dozen clean frames, enhancers trained for a few hundred 64 x 64 crops "
+            "(SCALE=cpu Table 2's seed-0 runs) and fine-tuned task-driven for a few dozen steps "
+            "of full frames on a 2-core CPU, every test frame scored. Larger than smoke, so the "
+            "differences between the columns mean more; the paper trains for days on 39,810 "
+            "KITTI / 3,626 TuSimple frames.",
             "",
         ]
     lines.append(

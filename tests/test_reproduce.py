@@ -107,7 +107,11 @@ def test_scales_plan(tmp_path):
     assert smoke.seeds == (0,) and cpu.seeds == (0, 1)
     assert smoke.budget_s <= 20 * 60 and cpu.budget_s <= 2 * 3600
     assert plans[0].key == "demo"
-    assert smoke.tasks is not None and cpu.tasks is None  # Tables 3 / 5: smoke and full only
+    assert smoke.tasks is not None and not smoke.tasks.side_by_side
+    # Tables 3 / 5 at cpu: every test pair in fp32, the tasks side by side, under 2 hours each
+    assert cpu.tasks.eval_n is None and cpu.tasks.eval_amp == "none" and cpu.tasks.side_by_side
+    assert cpu.tasks.budget_s <= 2 * 3600 and cpu.tasks.td_init_from_plain
+    assert cpu.tasks.td_train["max_steps"] > smoke.tasks.td_train["max_steps"]
     assert get_scale("full").tasks.td_init_from_plain is False
     with pytest.raises(ValueError):
         get_scale("huge")
@@ -186,7 +190,7 @@ def test_cli_errors_and_usage(tmp_path):
     r = CliRunner()
     res = r.invoke(reproduce, ["figure1", "--out", str(tmp_path)])  # no table2.json yet
     assert res.exit_code == 1 and "table2.json not found" in res.output
-    assert r.invoke(reproduce, ["table3", "--scale", "cpu"]).exit_code == 2  # smoke | full
+    assert r.invoke(reproduce, ["table3", "--scale", "huge"]).exit_code == 2
     assert r.invoke(reproduce, ["table2", "--scale", "huge"]).exit_code == 2
     res = r.invoke(reproduce, ["table3", "--help"], env={"SCALE": "full"})
     assert res.exit_code == 0 and "--device" in res.output
@@ -308,8 +312,8 @@ def test_table2_cpu_seeds_side_by_side_each_get_the_whole_budget(
 
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     workers = [set(cpus[:1]), set(cpus[:1])] if side_by_side else [None]
-    monkeypatch.setattr(t2, "seed_workers", lambda ctx, n: workers)
-    monkeypatch.setattr(t2, "SEED_START_METHOD", "fork")
+    monkeypatch.setattr(t2, "worker_cpus", lambda ctx, n: workers)
+    monkeypatch.setattr("paper.runner.WORKER_START_METHOD", "fork")
     table, _ = _fake_table2(tmp_path, monkeypatch, scale="cpu")
     res = table.doc["results"]
     assert [r["seed"] for r in res] == [0] * 10 + [1] * 10
@@ -464,3 +468,62 @@ def test_merged_step_costs_of_side_by_side_seeds():
     m = merge_step_costs([a, bad])
     assert (m["method"], m["calibration"], m["error"]) == ("fallback", bad["calibration"], "E: no")
     assert merge_step_costs([None]) is None
+
+
+def test_tables_3_5_at_cpu_reuse_table2s_seed0_runs(tmp_path):
+    """SCALE=cpu Tables 3 / 5 take Table 2's cpu runs of seed 0 (OUT/work-cpu/runs/seed0/...)
+    for the shards they use, not a run on other shards, and train none of their own."""
+    from paper.runner import Budget, Context
+    from paper.tasks import TaskSetup, _plain_run
+
+    sc = get_scale("cpu")
+    ctx = Context("table3", sc, tmp_path, tmp_path / "work-tasks-cpu", "cpu", Budget(None))
+    shards = tmp_path / "work-cpu" / "shards" / "demo"
+    for seed, src in ((1, shards), (0, shards), (0, tmp_path / "other")):
+        d = tmp_path / "work-cpu" / "runs" / f"seed{seed}" / "demo" / "ours71"
+        if src != shards:
+            d = tmp_path / "work-smoke" / "runs" / "demo" / "ours71"  # another scale's run
+        d.mkdir(parents=True)
+        (d / "last.pt").write_bytes(b"x")
+        (d / "config.json").write_text(json.dumps({"shards": str(src)}))
+        (d / "log.json").write_text(json.dumps({"steps": [{}] * (100 + seed)}))
+    s = TaskSetup(ctx, sc.tasks, {}, [], {})
+    got = _plain_run(s, shards, "ours71")
+    assert got["ckpt"] == tmp_path / "work-cpu" / "runs" / "seed0" / "demo" / "ours71" / "last.pt"
+    assert got["steps"] == 100
+
+
+def test_tables_3_5_side_by_side_make_each_tasks_stages_in_its_own_process(tmp_path, monkeypatch):
+    """With ``side_by_side`` (cpu) each task's net and task-driven runs are made in a process of
+    its own, and the table's own pass finds them cached instead of making them again."""
+    import paper.runner as runner
+    import paper.tasks as tasks
+    from paper.runner import Budget, Context
+
+    sc = get_scale("cpu")
+    ctx = Context("table5", sc, tmp_path, tmp_path, "cpu", Budget(3000.0))
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    monkeypatch.setattr(tasks, "worker_cpus", lambda ctx, n: [set(cpus[:1])] * n)
+    monkeypatch.setattr(runner, "WORKER_START_METHOD", "fork")
+    monkeypatch.setattr(
+        tasks, "setup", lambda ctx: tasks.TaskSetup(ctx, sc.tasks, {}, ["lane", "depth"], {})
+    )
+    monkeypatch.setattr(tasks, "plain_runs", lambda s: None)
+
+    def fake_pretrain(s):
+        for t in s.tasks:
+            s.ctx.job(tmp_path / f"net-{t}.json", t, lambda: {"pid": os.getpid()})
+
+    def fake_td(s, task, model, fie, runs_left):
+        rec = tmp_path / f"td-{task}-{model}-{fie}.json"
+        return s.ctx.job(rec, "k", lambda: {"pid": os.getpid(), "task": task})[0]
+
+    monkeypatch.setattr(tasks, "pretrain_tasks", fake_pretrain)
+    monkeypatch.setattr(tasks, "td_run", fake_td)
+    s, td = tasks.start(ctx, (True, False))
+    assert len(td) == 2 * 2 * 2 and "side_by_side_s" in s.timings
+    pids = {t: {r["pid"] for r in td.values() if r["task"] == t} for t in ("lane", "depth")}
+    nets = {t: json.loads((tmp_path / f"net-{t}.json").read_text())["pid"] for t in pids}
+    assert all(len(p) == 1 for p in pids.values())  # one process per task ...
+    assert pids["lane"] != pids["depth"] and os.getpid() not in pids["lane"] | pids["depth"]
+    assert {t: {n} for t, n in nets.items()} == pids  # ... which also made its task net
