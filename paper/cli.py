@@ -3,7 +3,7 @@
 Registered with the enhance CLI through the ``enhance.commands`` entry point (pyproject.toml).
 Exit status (``weathergen.clitypes``): 0 done; 1 the run failed (missing data, a missing Table 2
 result, no CUDA, ...: ``error: <message>`` on stderr, ``WEATHERGEN_TRACEBACK=1`` for the
-traceback); 2 usage (a bad option value, e.g. ``table3 --scale cpu``).
+traceback); 2 usage (a bad option value, e.g. ``table3 --scale huge``).
 """
 
 from __future__ import annotations
@@ -33,9 +33,12 @@ def _options(
     work: str = "OUT/work-SCALE",
     threads: str = "the idle cores",
     used: bool = True,
+    scale_help: dict[str, str] | None = None,
 ):
-    """--scale --out --work --device --threads (the same on every subcommand)."""
+    """--scale --out --work --device --threads (the same on every subcommand); ``scale_help``
+    overrides SCALE_HELP's line of a scale."""
     unused = "" if used else " (not used by this command)"
+    helps = {**SCALE_HELP, **(scale_help or {})}
 
     def deco(f):
         for opt in reversed(
@@ -45,7 +48,7 @@ def _options(
                     type=click.Choice(list(scales)),
                     default=lambda: os.environ.get("SCALE", "smoke"),
                     show_default="$SCALE, else smoke",
-                    help="; ".join(SCALE_HELP[x] for x in scales) + " (paper/scales.py)" + unused,
+                    help="; ".join(helps[x] for x in scales) + " (paper/scales.py)" + unused,
                 ),
                 click.option(
                     "--out",
@@ -104,7 +107,11 @@ def table2(**kw):
     _run("table2", **kw)
 
 
-TASK_OPTS = dict(work="OUT/work-tasks-SCALE", threads="$TORCH_THREADS, else 1 at smoke")
+TASK_OPTS = dict(
+    work="OUT/work-tasks-SCALE",
+    threads="$TORCH_THREADS, else 1 at smoke",
+    scale_help={"cpu": "cpu: ~1 h on a 2-core CPU, the tasks side by side (after table2 cpu)"},
+)
 
 
 @reproduce.command()

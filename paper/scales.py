@@ -82,9 +82,10 @@ class Scale:
     demo_frames: int | None = None  # demo frames per split; None: the real datasets (full)
     tasks: TaskRecipe | None = None  # Tables 3 / 5; None: not defined at this scale
 
-    def train_for(self, model: str) -> dict:
-        """``model``'s TrainConfig keywords: ``train`` with its ``per_model`` overrides."""
-        return {**self.train, **self.per_model.get(model, {})}
+    def train_for(self, model: str, base: dict | None = None) -> dict:
+        """``model``'s TrainConfig keywords: ``base`` (default ``train``; Tables 3 / 5 pass their
+        ``td_train``) with its ``per_model`` overrides."""
+        return {**(self.train if base is None else base), **self.per_model.get(model, {})}
 
     @property
     def cpu_sized(self) -> bool:

@@ -335,15 +335,28 @@ def plain_runs(s: TaskSetup, models=MODELS) -> None:
 def _table2_run(s: TaskSetup, data: Path, m: str) -> Path | None:
     """Table 2's run of ``m`` on the shard folder ``data``, if there is one."""
     keys = ("demo",) if s.ctx.scale.demo_frames is not None else ("kitti", "tusimple")
-    runs = table2_work(s.ctx) / "runs"
+    root = table2_work(s.ctx)
     # one seed: runs/<dataset>/<model>; several (cpu): runs/seed<N>/..., of which seed 0's
-    for d in [r / k / m for r in (runs, runs / "seed0") for k in keys]:
+    for d in [r / k / m for r in (root / "runs", root / "runs" / "seed0") for k in keys]:
         conf = d / "config.json"
         if (d / "last.pt").is_file() and conf.is_file():
-            src = resolve_path(json.loads(conf.read_text())["shards"])
-            if src.resolve() == data.resolve():
+            if _trained_on(json.loads(conf.read_text()), d, root, data):
                 return d
     return None
+
+
+def _trained_on(conf: dict, run: Path, root: Path, data: Path) -> bool:
+    """Whether the run in ``run`` (its ``config.json``: ``conf``) trained on ``data``: its
+    recorded shard folder, or, where Table 2's work folder ``root`` was moved or copied since
+    the run (the run's recorded ``out`` is elsewhere), the same place inside ``root``."""
+    src = resolve_path(conf["shards"])
+    if src.resolve() == data.resolve():
+        return True
+    old_root = Path(conf.get("out", run)).parents[len(run.relative_to(root).parts) - 1]
+    try:
+        return (root / src.relative_to(old_root)).resolve() == data.resolve()
+    except ValueError:  # shards outside the old work folder: another run's data
+        return False
 
 
 def _plain_run(s: TaskSetup, data: Path, m: str) -> dict:
@@ -410,7 +423,7 @@ def td_run(s: TaskSetup, task: str, model: str, use_fie: bool, runs_left: int) -
         progress=False,
         # the scale's per-model overrides, as the plain runs (ours: the paper's lr 1e-4; a
         # fine-tune at the baselines' 5e-4 undid ours33's plain gain: depth RMSE 6.01 -> 6.69 m)
-        **{**s.recipe.td_train, **s.ctx.scale.per_model.get(model, {})},
+        **s.ctx.scale.train_for(model, s.recipe.td_train),
     )
     key = stamp(
         {

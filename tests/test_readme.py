@@ -41,8 +41,9 @@ SKIPPED: dict[str, str] = {
     "commands (synth demo, verify, inspect, preview) are README commands run here",
     r"^make test$": "the whole suite (this test is part of it)",
     r"^make bench": "benchmarks: minutes to tens of minutes, run by hand (benchmarks/)",
-    r"^(\S+=\S+ )*make reproduce-table[2-5]$": "the paper's tables: 20 min to hours; "
-    "tests/test_reproduce.py checks their planning and table writing, and table4 end to end",
+    r"^(\S+=\S+ )*make reproduce-table[2-5]( reproduce-table[2-5])*$": "the paper's tables: "
+    "20 min to hours; tests/test_reproduce.py checks their planning and table writing, and "
+    "table4 end to end",
     r"--dataset (kitti|tusimple)": "needs the KITTI / TuSimple download; "
     "tests/test_datasets_real.py runs both readers on the ../shared/data samples, "
     "tests/test_kitti_object.py the object-benchmark reader on a layout built from them",

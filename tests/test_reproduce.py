@@ -219,6 +219,10 @@ def _fake_table2(tmp_path, monkeypatch, calibrate_fails: bool = False, scale: st
     plans = [DatasetPlan(k, k, {}, "n") for k in ("demo", "kitti")]
     monkeypatch.setattr(t2, "datasets", lambda sc, work: (plans, []))
     monkeypatch.setattr(t2, "synthesise", lambda ctx, p: tmp_path / p.key)
+    # imported before open_shards is stubbed: enhance.data binds it at import (enhance.train
+    # imports it), and a first import under the stub kept the fake for every later test
+    import enhance.train  # noqa: F401
+
     monkeypatch.setattr("weathergen.shards.open_shards", lambda path, split: [0] * 4)
 
     def fake_train(cfg):
@@ -471,26 +475,39 @@ def test_merged_step_costs_of_side_by_side_seeds():
 
 
 def test_tables_3_5_at_cpu_reuse_table2s_seed0_runs(tmp_path):
-    """SCALE=cpu Tables 3 / 5 take Table 2's cpu runs of seed 0 (OUT/work-cpu/runs/seed0/...)
-    for the shards they use, not a run on other shards, and train none of their own."""
+    """SCALE=cpu Tables 3 / 5 take Table 2's cpu run of seed 0 (OUT/work-cpu/runs/seed0/...)
+    for the shards they use, also when OUT was moved since Table 2 ran (the run's recorded
+    paths are under the old OUT), and neither another seed's run nor a run on other shards."""
     from paper.runner import Budget, Context
-    from paper.tasks import TaskSetup, _plain_run
+    from paper.tasks import TaskSetup, _plain_run, _table2_run
 
     sc = get_scale("cpu")
-    ctx = Context("table3", sc, tmp_path, tmp_path / "work-tasks-cpu", "cpu", Budget(None))
-    shards = tmp_path / "work-cpu" / "shards" / "demo"
-    for seed, src in ((1, shards), (0, shards), (0, tmp_path / "other")):
-        d = tmp_path / "work-cpu" / "runs" / f"seed{seed}" / "demo" / "ours71"
-        if src != shards:
-            d = tmp_path / "work-smoke" / "runs" / "demo" / "ours71"  # another scale's run
-        d.mkdir(parents=True)
+    work = tmp_path / "new" / "work-cpu"
+    data = work / "shards" / "demo"
+
+    def table2_run(seed: int, old_out: Path, shards: Path) -> Path:
+        d = work / "runs" / f"seed{seed}" / "demo" / "ours71"
+        d.mkdir(parents=True, exist_ok=True)
         (d / "last.pt").write_bytes(b"x")
-        (d / "config.json").write_text(json.dumps({"shards": str(src)}))
+        out = old_out / "work-cpu" / d.relative_to(work)
+        (d / "config.json").write_text(json.dumps({"shards": str(shards), "out": str(out)}))
         (d / "log.json").write_text(json.dumps({"steps": [{}] * (100 + seed)}))
+        return d
+
+    ctx = Context(
+        "table3", sc, tmp_path / "new", tmp_path / "new" / "work-tasks-cpu", "cpu", Budget(None)
+    )
     s = TaskSetup(ctx, sc.tasks, {}, [], {})
-    got = _plain_run(s, shards, "ours71")
-    assert got["ckpt"] == tmp_path / "work-cpu" / "runs" / "seed0" / "demo" / "ours71" / "last.pt"
-    assert got["steps"] == 100
+    table2_run(1, tmp_path / "new", data)
+    for old_out, shards in (
+        (tmp_path / "new", data),  # where Table 2 ran
+        (tmp_path / "old", tmp_path / "old" / "work-cpu" / "shards" / "demo"),  # OUT moved
+    ):
+        d = table2_run(0, old_out, shards)
+        got = _plain_run(s, data, "ours71")
+        assert got["ckpt"] == d / "last.pt" and got["steps"] == 100
+    table2_run(0, tmp_path / "old", tmp_path / "elsewhere" / "demo")  # other shards
+    assert _table2_run(s, data, "ours71") is None
 
 
 def test_tables_3_5_side_by_side_make_each_tasks_stages_in_its_own_process(tmp_path, monkeypatch):
