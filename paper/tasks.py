@@ -22,7 +22,7 @@ did not change is reused, so ``table5`` after ``table3`` only adds what Table 5 
    per-model overrides (ours: lr 1e-4), the same steps for every model (``plain_steps``);
 4. task-driven runs of ours33 / ours71 per task (``enhance.taskdriven.train_task_driven``);
 5. task metrics on a fixed subset of test pairs (one degraded variant per test frame, cycling
-   through the variants), enhancer outputs clamped to [0, 1].
+   through the variants; cpu and full: every pair), enhancer outputs clamped to [0, 1].
 
 Scales (``paper.scales``, ``Scale.tasks``):
 
@@ -586,6 +586,12 @@ def _task_jobs(s: TaskSetup, task: str, runs: list[TdRun]) -> None:
         td_run(s, *r, len(runs) - i)
 
 
+def _td_recipes(s: TaskSetup) -> dict:
+    per = {m: s.ctx.scale.train_for(m, s.recipe.td_train) for m in OURS}
+    first = per[OURS[0]]
+    return first if all(kw == first for kw in per.values()) else per
+
+
 def common_doc(s: TaskSetup, table: str) -> dict:
     return {
         "table": table,
@@ -604,7 +610,9 @@ def common_doc(s: TaskSetup, table: str) -> dict:
             }
             for data, runs in s.plain.items()
         },
-        "td_train": s.recipe.td_train,
+        # the recipe as ours' task-driven runs train with it: the scale's per-model overrides
+        # (ours: lr 1e-4) over td_train, once when they agree, else per model
+        "td_train": _td_recipes(s),
         "td_init_from_plain": s.recipe.td_init_from_plain,
         "eval_n": s.recipe.eval_n,
         "eval_amp": s.recipe.eval_amp,
@@ -683,9 +691,28 @@ def table3_standings(doc: dict) -> list[str]:
             line, w = vs_input(title, metric, vals, T3_LABELS, "degraded", ours)
             lines.append(line)
             wins += w
+        room = _room(t, doc["results"][t])
+        if room:
+            lines.append(room)
     if wins:
         lines.append(_summary(wins, "Ours (plain or task-driven)"))
     return lines
+
+
+def _room(t: str, res: dict) -> str | None:
+    """A bullet on what the weather costs the task net (bad-weather against clean input, per
+    metric): roughly the room an enhancer has; None without both columns."""
+    pairs = [
+        (m, _value(t, m, res.get("degraded")), _value(t, m, res.get("clean"))) for m in METRICS[t]
+    ]
+    if not all(_finite(a) and _finite(b) for _, a, b in pairs):
+        return None
+    return (
+        f"- {TASK_LABELS[t]}, what the weather costs the task net (bad weather -> clean input, "
+        "roughly the room an enhancer has): "
+        + ", ".join(f"{METRIC_LABELS[m]} {_fmt(m, a)} -> {_fmt(m, b)}" for m, a, b in pairs)
+        + "."
+    )
 
 
 def table5_standings(doc: dict) -> list[str]:
@@ -1083,7 +1110,13 @@ def _header(doc: dict, title: str) -> list[str]:
     lines.append(
         "- Task-driven runs: L = L_R (the model's loss: Charbonnier) + alpha L_HT + beta L_FI "
         "(alpha 0.01 lane / 0.05 depth / 0.002 detection, beta 0.01), task net frozen; "
-        + ", ".join(f"{k}={v}" for k, v in tr.items())
+        + (
+            "; ".join(
+                f"{m}: " + ", ".join(f"{k}={v}" for k, v in kw.items()) for m, kw in tr.items()
+            )
+            if all(isinstance(kw, dict) for kw in tr.values())
+            else ", ".join(f"{k}={v}" for k, v in tr.items())
+        )
         + (
             ", full frames; **started from the plain checkpoint** (fine-tuning; the paper "
             "trains from scratch)"
@@ -1094,7 +1127,12 @@ def _header(doc: dict, title: str) -> list[str]:
     )
     lines.append(
         f"- Evaluation: {', '.join(f'{t} {n}' for t, n in doc['eval_images'].items())} test pairs "
-        "(one degraded variant per test frame), enhancer outputs clamped to [0, 1]"
+        + (
+            "(every degraded variant of every test frame)"
+            if doc["eval_n"] is None
+            else "(one degraded variant per test frame)"
+        )
+        + ", enhancer outputs clamped to [0, 1]"
         + (f", enhancers under {doc['eval_amp']} autocast" if doc["eval_amp"] != "none" else "")
         + ". Lane: TuSimple metric (threshold 20 px x W / 1280), in %; depth: Monodepth2 protocol "
         "(Garg crop fractions, 80 m cap, no median scaling), RMSE in metres."

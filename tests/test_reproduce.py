@@ -371,6 +371,10 @@ def test_task_table_standings_rank_and_compare_ours_with_the_input():
     assert "Ours33 (plain) +0.00 (equal)" in fn
     rmse = next(x for x in lines if "RMSE (m)" in x)
     assert "ranking Ours33 (plain) > Bad weather" in rmse and "-1.000 (better)" in rmse
+    # the weather's cost where the clean input was scored (lane), none where not (depth)
+    room = [x for x in lines if "what the weather costs" in x]
+    assert len(room) == 1 and room[0].startswith("- Lane detection, ")
+    assert room[0].endswith("Acc (%) 90.00 -> 99.00, FP (%) 5.00 -> 0.00, FN (%) 5.00 -> 0.00.")
     # lane 4 + 4 + 4 cells (1 worse, 1 equal), depth rmse better, rmse_log worse
     assert lines[-1] == (
         "- Ours (plain or task-driven) is better than the bad-weather input in 11 of 14 cells; "
@@ -544,3 +548,24 @@ def test_tables_3_5_side_by_side_make_each_tasks_stages_in_its_own_process(tmp_p
     assert all(len(p) == 1 for p in pids.values())  # one process per task ...
     assert pids["lane"] != pids["depth"] and os.getpid() not in pids["lane"] | pids["depth"]
     assert {t: {n} for t, n in nets.items()} == pids  # ... which also made its task net
+
+
+@pytest.mark.parametrize("scale", ["smoke", "cpu"])
+def test_task_table_header_states_the_recipe_ours_trained_with(tmp_path, scale):
+    """The header of Tables 3 / 5 gives the task-driven recipe with ours' per-model lr (1e-4, not
+    the baselines' 5e-4 of the shared recipe) and says which test pairs were scored."""
+    from paper.runner import Budget, Context
+    from paper.tasks import TaskSetup, _header, common_doc
+
+    sc = get_scale(scale)
+    s = TaskSetup(
+        Context("table3", sc, tmp_path, tmp_path, "cpu", Budget(None)), sc.tasks, {}, [], {}
+    )
+    doc = {**common_doc(s, "table3"), "wall_seconds": 1.0, "timings": {}}
+    doc["eval_images"] = {"depth": 96}
+    text = "\n".join(_header(doc, "Table 3"))
+    assert "lr=0.0001" in text and "lr=0.0005" not in text
+    every = "every degraded variant of every test frame"
+    assert (every in text) == (scale == "cpu")
+    assert ("one degraded variant per test frame" in text) == (scale == "smoke")
+    assert ("CPU run" in text) == (scale == "cpu") and ("Smoke run" in text) == (scale == "smoke")
