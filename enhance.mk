@@ -18,7 +18,7 @@ reproduce-table2: $(STAMP)
 # Table 2's demo runs when present (else short plain runs), lane + depth task nets pre-trained on the
 # clean frames, task-driven fine-tuning, <30 min on a 2-core CPU; SCALE=cpu: the same at 256 x 128
 # from SCALE=cpu Table 2's seed-0 runs, longer, every test frame, the two tasks side by side (one
-# core each), about an hour for both tables; stages are cached under
+# core each), ~75 min for both tables; stages are cached under
 # $(RESULTS)/work-tasks-$(SCALE), so table5 after table3 only adds what it needs.
 reproduce-table3: $(STAMP)
 	$(REPRODUCE) table3 --scale $(SCALE) --out $(RESULTS)

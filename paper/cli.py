@@ -110,7 +110,7 @@ def table2(**kw):
 TASK_OPTS = dict(
     work="OUT/work-tasks-SCALE",
     threads="$TORCH_THREADS, else 1 at smoke",
-    scale_help={"cpu": "cpu: ~1 h on a 2-core CPU, the tasks side by side (after table2 cpu)"},
+    scale_help={"cpu": "cpu: ~75 min on a 2-core CPU, the tasks side by side (after table2 cpu)"},
 )
 
 

@@ -37,7 +37,7 @@ Scales (``paper.scales``, ``Scale.tasks``):
   seed-0 runs, ``OUT/work-cpu/runs/seed0/demo/<model>``, when present, else short plain runs of
   120 steps), task nets pre-trained for 300 steps, task-driven fine-tunes of 48 steps of 2 full
   frames, every test frame scored in float32; the two tasks side by side, one process per core
-  (``TaskRecipe.side_by_side``); Table 3 then Table 5 in about an hour on a 2-core CPU.
+  (``TaskRecipe.side_by_side``); Table 3 then Table 5 in ~75 minutes on a 2-core CPU.
 * ``full``: the paper's protocol on ``OUT/work-full`` (``reproduce table2 --scale full``
   first): lane on TuSimple, depth and detection (``DETECTION_BOXES`` = KITTI label_2) on KITTI,
   task-driven runs from scratch with the paper's recipe, every test frame.  Not run here.
