@@ -682,6 +682,7 @@ def table3_standings(doc: dict) -> list[str]:
     lines = ["Standings against the task net on the bad-weather input (clean input left out):", ""]
     ours = ("ours33", "ours71", "ours33_td", "ours71_td")
     wins: list[bool] = []
+    beats: list[bool] = []
     for t in doc["tasks"]:
         for metric in METRICS[t]:
             vals = {
@@ -691,12 +692,40 @@ def table3_standings(doc: dict) -> list[str]:
             line, w = vs_input(title, metric, vals, T3_LABELS, "degraded", ours)
             lines.append(line)
             wins += w
+            vs_base = _best_vs_baselines(metric, vals, ours)
+            if vs_base:
+                lines.append(f"  - {vs_base[0]}")
+                beats.append(vs_base[1])
         room = _room(t, doc["results"][t])
         if room:
             lines.append(room)
     if wins:
         lines.append(_summary(wins, "Ours (plain or task-driven)"))
+    if beats:
+        lines.append(
+            f"- The best of ours beats every baseline (RESCAN, DeRaindrop, PReNet) in {sum(beats)} "
+            f"of {len(beats)} metrics."
+        )
     return lines
+
+
+BASELINES = ("rescan", "deraindrop", "prenet")
+
+
+def _best_vs_baselines(metric: str, vals: dict, ours: tuple) -> tuple[str, bool] | None:
+    """(the best of ``ours`` in ``metric`` against each baseline, as text; whether it is better
+    than all three); None without an ours or a baseline value."""
+    have = {c: v for c, v in vals.items() if _finite(v)}
+    mine = [c for c in ours if c in have]
+    base = [c for c in BASELINES if c in have]
+    if not mine or not base:
+        return None
+    best = (max if HIGHER_BETTER[metric] else min)(mine, key=lambda c: have[c])
+    deltas = {c: _delta(metric, have[best], have[c]) for c in base}
+    text = f"best of ours, {T3_LABELS[best]} {_fmt(metric, have[best])}, against " + ", ".join(
+        f"{T3_LABELS[c]} {d} ({verdict})" for c, (d, verdict) in deltas.items()
+    )
+    return text + ".", all(v == "better" for _, v in deltas.values())
 
 
 def _room(t: str, res: dict) -> str | None:

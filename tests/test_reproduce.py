@@ -375,10 +375,20 @@ def test_task_table_standings_rank_and_compare_ours_with_the_input():
     room = [x for x in lines if "what the weather costs" in x]
     assert len(room) == 1 and room[0].startswith("- Lane detection, ")
     assert room[0].endswith("Acc (%) 90.00 -> 99.00, FP (%) 5.00 -> 0.00, FN (%) 5.00 -> 0.00.")
+    # the best of ours against each baseline, per metric (here PReNet only; FN: a tie)
+    i = lines.index(acc)
+    assert lines[i + 1] == (
+        "  - best of ours, Ours71 (task-driven) 95.00, against PReNet +4.00 (better)."
+    )
+    assert lines[lines.index(fn) + 1].endswith("against PReNet -2.00 (better).")
+    assert not lines[lines.index(rmse) + 1].startswith("  - best of ours")  # no baseline scored
     # lane 4 + 4 + 4 cells (1 worse, 1 equal), depth rmse better, rmse_log worse
-    assert lines[-1] == (
+    assert lines[-2] == (
         "- Ours (plain or task-driven) is better than the bad-weather input in 11 of 14 cells; "
         "not better in 3."
+    )
+    assert lines[-1] == (
+        "- The best of ours beats every baseline (RESCAN, DeRaindrop, PReNet) in 3 of 3 metrics."
     )
     t5 = {
         "depth": {
