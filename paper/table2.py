@@ -46,13 +46,18 @@ TABLE2: dict[str, dict[str, tuple[float, float]]] = {
         "ours71": (28.37, 0.8348),
     },
 }
-# A budgeted run gives each model a time share in proportion to its seconds per training step,
-# so every model trains for about the same number of steps (the paper trains every model for the
-# same epochs), not the same time.  The step cost is measured here, at run time
+# A budgeted run gives every model the same number of training steps (the paper trains every
+# model for the same epochs), not the same time: before each run, what is left of the budget (less
+# the evaluations still to come) over the summed seconds per step of the runs still to go is the
+# step count of this run, and its time cap (STEP_TIME_SLACK x those steps at its step cost) is only
+# a safety net.  (A time share alone, the earlier rule, gave 110-179 steps on one dataset at
+# SCALE=cpu, as a step cost measured in a few steps is off by tens of percent, and the same model
+# 110 / 127 steps for the two seeds.)  The step cost is measured here, at run time
 # (measure_step_costs: CALIBRATION_STEPS steps of each model at the scale's exact training
 # settings, the first excluded as warm-up; then each model's mean over its finished runs), as it
 # depends on the CPU and the precision (bf16 with AMX, fp32 on AVX2: not the same proportions).
 CALIBRATION_STEPS = 3
+STEP_TIME_SLACK = 2.0  # a run's time cap: this x its steps at its step cost (a slower model)
 # FALLBACK only, used when the measurement fails: time per step relative to the baselines'
 # (measured at 192 x 96, 4 x 64^2 crops, bf16, 1 thread on an AMX CPU: RESCAN / PReNet /
 # DeRaindrop 0.28-0.36 s, ours33 0.66 s, ours71 1.6 s; on an AVX2 CPU in fp32 the proportions
@@ -211,12 +216,15 @@ def run_jobs(
         step_cost = measure_step_costs(ctx, shards[plans[0].key], models, calibrate_sub)
     run_sps: dict[str, list[float]] = {}  # model -> seconds per step of its finished runs
 
+    def in_seconds() -> bool:
+        """Whether the step costs are seconds: a measured calibration, or after a failed one
+        (relative fallback constants) once every model has a finished run."""
+        return step_cost["method"] == "measured" or all(run_sps.get(x) for x in models)
+
     def cost(m: str) -> float:
-        """A model's step cost: the mean of its finished runs' (measured) if any, else the
-        calibration's; after a failed calibration (relative fallback constants, not seconds)
-        the runs' only once every model has one."""
-        measured = step_cost["method"] == "measured" or all(run_sps.get(x) for x in models)
-        if measured and run_sps.get(m):
+        """A model's step cost: the mean of its finished runs' if any (once ``in_seconds``),
+        else the calibration's."""
+        if in_seconds() and run_sps.get(m):
             return sum(run_sps[m]) / len(run_sps[m])
         return step_cost["calibration"][m]
 
@@ -224,16 +232,20 @@ def run_jobs(
         run_dir = ctx.work / "runs" / (f"seed{seed}" if len(sc.seeds) > 1 else "") / p.key / name
         tkw = sc.train_for(name)
         if budget.seconds is not None:
-            # share what is left of the budget between the remaining runs (eval included), in
-            # proportion to their step costs: about the same number of steps for every run
+            # one step count for every run still to go: what is left of the budget (less their
+            # evaluations) over their summed step costs; the time cap only a safety net.  With
+            # relative step costs (a failed calibration) a time share in their proportion.
             evals = [r["eval_seconds"] for r in results]
             per_eval = sum(evals) / len(evals) if evals else EVAL_GUESS_S
-            tkw["max_time"] = budget.share(
-                cost(name),
-                sum(cost(m) for _, _, m in jobs[ji:]),
-                reserve=(len(jobs) - ji) * per_eval,
-                lo=10.0,
-            )
+            reserve = (len(jobs) - ji) * per_eval
+            total = sum(cost(m) for _, _, m in jobs[ji:])
+            share = budget.share(cost(name), total, reserve=reserve, lo=10.0)
+            if in_seconds():
+                steps = max(2, int(share / cost(name)))
+                tkw["max_steps"] = min(tkw.get("max_steps", steps), steps)
+                cap = STEP_TIME_SLACK * tkw["max_steps"] * cost(name)
+                share = max(10.0, min(cap, budget.left() - reserve))
+            tkw["max_time"] = share
         done, _ = ctx.job(
             run_dir / "reproduce.json",
             None,

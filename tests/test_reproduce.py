@@ -209,10 +209,13 @@ def test_cli_figure1_from_table2_json(tmp_path):
 FAKE_SPS = {"rescan": 1.5, "deraindrop": 2.6, "prenet": 2.0, "ours33": 1.7, "ours71": 3.4}
 
 
-def _fake_table2(tmp_path, monkeypatch, calibrate_fails: bool = False, scale: str = "smoke"):
+def _fake_table2(
+    tmp_path, monkeypatch, calibrate_fails: bool = False, scale: str = "smoke", slower=None
+):
     """Table 2 with synthesis, training and evaluation stubbed: calibration's ``train`` writes a
-    log.csv at FAKE_SPS (its first step 10x slower: warm-up), a run "takes" its max_time (the
-    budget's clock is moved on) and trains max_time / FAKE_SPS steps."""
+    log.csv at FAKE_SPS (its first step 10x slower: warm-up); a run trains at FAKE_SPS (times
+    ``slower[model]``: slower in the runs than calibrated) until its max_steps or max_time, and
+    "takes" that long (the budget's clock is moved on).  Shares: (dataset, model, seconds)."""
     import paper.table2 as t2
     from paper.data import DatasetPlan
 
@@ -245,10 +248,11 @@ def _fake_table2(tmp_path, monkeypatch, calibrate_fails: bool = False, scale: st
     shares = []
 
     def fake_run(ctx_, shards, run_dir, seed, name, tkw):
-        shares.append((shards.name, name, tkw["max_time"]))
+        sps = FAKE_SPS[name] * (slower or {}).get(name, 1.0)
+        steps = min(tkw.get("max_steps", 10**9), int(tkw["max_time"] / sps))
+        shares.append((shards.name, name, steps * sps))
         # the run and its evaluation (as long as the first guess) took this long
-        ctx_.budget.t0 -= tkw["max_time"] + t2.EVAL_GUESS_S  # the ctx it runs in
-        steps = int(tkw["max_time"] / FAKE_SPS[name])
+        ctx_.budget.t0 -= steps * sps + t2.EVAL_GUESS_S  # the ctx it runs in
         ident = {"psnr": 15.0, "ssim": 0.8}
         return {
             "model": {"psnr": 16.0, "ssim": 0.81},
@@ -256,9 +260,9 @@ def _fake_table2(tmp_path, monkeypatch, calibrate_fails: bool = False, scale: st
             "images": 4,
             "summary": {"steps": steps, "first_loss": 0.2, "recent_mean_loss": 0.1, "loss": "x"},
             "batch_size": 4,
-            "train_seconds": tkw["max_time"],
+            "train_seconds": steps * sps,
             "eval_seconds": t2.EVAL_GUESS_S,
-            "seconds_per_step": FAKE_SPS[name],
+            "seconds_per_step": sps,
         }
 
     monkeypatch.setattr(t2, "train_and_evaluate", fake_run)
@@ -285,6 +289,23 @@ def test_table2_shares_the_budget_by_the_measured_step_costs(tmp_path, monkeypat
     assert "calibration rescan 1.50, deraindrop 2.60, prenet 2.00, ours33 1.70, ours71 3.40" in md
     assert f"ours71 {steps[4]} / {steps[9]}" in md  # steps per model, per dataset
     assert not (tmp_path / "calibrate" / "ours71").exists()  # calibration runs removed
+
+
+def test_table2_trains_every_model_the_same_steps_when_one_is_slower_than_calibrated(
+    tmp_path, monkeypatch
+):
+    """A model slower in its runs than its calibration said (PReNet 1.5x) still trains the
+    steps every other model trains (a time share gave it 2/3 of them); the others' steps shrink a
+    little to pay for it, the budget holds, and once its runs are measured the steps are equal."""
+    import paper.table2 as t2
+
+    table, _ = _fake_table2(tmp_path, monkeypatch, slower={"prenet": 1.5})
+    res = table.doc["results"]
+    steps = {d: [r["train_steps"] for r in res if r["dataset"] == d] for d in ("demo", "kitti")}
+    assert max(steps["demo"]) / min(steps["demo"]) < 1.15  # the re-planning after PReNet
+    assert max(steps["kitti"]) - min(steps["kitti"]) <= 1
+    spent = sum(r["train_seconds"] + t2.EVAL_GUESS_S for r in res)
+    assert 0.9 * 3000 < spent <= 3000
 
 
 def test_table2_falls_back_to_the_constants_when_measuring_fails(tmp_path, monkeypatch):
