@@ -1,10 +1,10 @@
 """Table 2 (PSNR / SSIM on the synthetic test sets) and Figure 1 (SSIM against cost).
 
 Table 2: synthesise the scale's datasets with weathergen (``paper.data``), train the five models
-on each (``enhance.train``; at the budgeted scales each run gets a share of the time left in
-proportion to its seconds per training step measured on this machine, so all train for about the
-same number of steps, as the paper trains every model for the same epochs: see
-:func:`measure_step_costs`), evaluate them and the bad-weather input at full frame size, and
+on each (``enhance.train``; at the budgeted scales every model trains the same number of
+steps, as the paper trains every model for the same epochs, planned from the time left and the
+seconds per training step measured on this machine: see :func:`measure_step_costs` and
+:func:`run_jobs`), evaluate them and the bad-weather input at full frame size, and
 write ``table2.{md,csv,json}`` beside the paper's numbers, then ``figure1.png``.  Figure 1 plots
 SSIM against MACs with bubble area proportional to parameters, one bubble per model, from
 ``table2.json``.
@@ -553,8 +553,10 @@ def step_cost_lines(doc: dict, models: list[str]) -> list[str]:
         cal = sc.get("calibration", {})
         if sc.get("method") == "measured":
             lines.append(
-                "- Time shares: each run's time cap is its share of the budget left in proportion "
-                "to its model's seconds per training step, measured on this machine before "
+                "- Step plan: before each run, the budget left (less the evaluations to come) "
+                "over the summed seconds per step of the runs still to go is the step count of "
+                f"that run, its time cap ({STEP_TIME_SLACK:g}x those steps) only a safety net; "
+                "the seconds per step measured on this machine before "
                 f"training ({sc['steps']} steps per model at these settings, the first excluded "
                 f"as warm-up; {sc['seconds']:.0f} s of the budget"
                 + (
