@@ -115,7 +115,7 @@ def get_scale(name: str) -> Scale:
             per_model=dict(OURS_RECIPE),
             budget_s=SMOKE_BUDGET_S if smoke else CPU_BUDGET_S,
             demo_frames=12 if smoke else 24,
-            tasks=_smoke_tasks() if smoke else _cpu_tasks(),
+            tasks=_demo_tasks(smoke),
         )
     if name == "full":
         amp = os.environ.get("AMP", "none")
@@ -141,17 +141,21 @@ def get_scale(name: str) -> Scale:
     raise ValueError(f"unknown scale {name!r}; known: {', '.join(SCALES)}")
 
 
-def _smoke_tasks() -> TaskRecipe:
+def _demo_tasks(smoke: bool) -> TaskRecipe:
+    """Tables 3 / 5 on the demo data at smoke (``smoke``) or cpu."""
     return TaskRecipe(
-        # depth at lr 1e-3 saturates its sigmoid disparities (constant 100 m); 3e-4 learns
+        # depth at lr 1e-3 saturates its sigmoid disparities (constant 100 m); 3e-4 learns.
+        # cpu: 300 steps of 4 at 256 x 128 (~1 s each on one AVX2 core)
         dict(
-            steps={"lane": 80, "depth": 80, "detection": 80},
+            steps=dict.fromkeys(TASKS, 80 if smoke else 300),
             lr={"lane": 1e-3, "depth": 3e-4, "detection": 1e-3},
             batch_size=4,
         ),
+        # cpu: 48 steps of 2 full 256 x 128 frames: on one AVX2 core in fp32 ~6 s a step for
+        # ours33, ~16 s for ours71 (L_HT and the FIE included); the two tasks side by side
         dict(
-            epochs=1000,
-            max_steps=8,
+            epochs=1000 if smoke else 10000,
+            max_steps=8 if smoke else 48,
             batch_size=2,
             lr=5e-4,
             amp="auto",
@@ -159,42 +163,15 @@ def _smoke_tasks() -> TaskRecipe:
             crop=None,
         ),
         td_init_from_plain=True,
-        eval_n=12,
-        eval_amp="auto",
-        # 24 steps (Table 2's smoke runs: 15-27) at Table 2's per-model recipe (ours: lr 1e-4):
-        # ~5.5 min for the five on a 2-core AVX2 CPU in fp32 (ours71 ~5 s / step), cap 4 min each
-        plain_max_time=240.0,
-        budget_s=TASKS_SMOKE_BUDGET_S,
-        plain_steps=24,
-    )
-
-
-def _cpu_tasks() -> TaskRecipe:
-    return TaskRecipe(
-        # 300 steps of 4 at 256 x 128 (~1 s each on one AVX2 core), the smoke lrs
-        dict(
-            steps=dict.fromkeys(TASKS, 300),
-            lr={"lane": 1e-3, "depth": 3e-4, "detection": 1e-3},
-            batch_size=4,
-        ),
-        # 48 steps of 2 full 256 x 128 frames: on one AVX2 core in fp32 ~6 s a step for ours33,
-        # ~16 s for ours71 (L_HT and the FIE included); the two tasks side by side
-        dict(
-            epochs=10000,
-            max_steps=48,
-            batch_size=2,
-            lr=5e-4,
-            amp="auto",
-            channels_last=True,
-            crop=None,
-        ),
-        td_init_from_plain=True,
-        eval_n=None,
-        eval_amp="none",
-        # a missing plain run (no SCALE=cpu Table 2 in OUT/work-cpu): 120 steps, 10 min at most
-        plain_max_time=600.0,
-        budget_s=TASKS_CPU_BUDGET_S,
-        plain_steps=120,
-        side_by_side=True,
-        td_max_time=1500.0,
+        eval_n=12 if smoke else None,
+        eval_amp="auto" if smoke else "none",
+        # a missing plain run (no Table 2 run of this scale), at Table 2's per-model recipe
+        # (ours: lr 1e-4).  smoke: 24 steps (Table 2's smoke runs: 15-27), ~5.5 min for the five
+        # on a 2-core AVX2 CPU in fp32 (ours71 ~5 s / step), cap 4 min each; cpu: 120 steps,
+        # 10 min at most each
+        plain_max_time=240.0 if smoke else 600.0,
+        budget_s=TASKS_SMOKE_BUDGET_S if smoke else TASKS_CPU_BUDGET_S,
+        plain_steps=24 if smoke else 120,
+        side_by_side=not smoke,
+        td_max_time=600.0 if smoke else 1500.0,
     )
