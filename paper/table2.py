@@ -48,11 +48,11 @@ TABLE2: dict[str, dict[str, tuple[float, float]]] = {
 }
 # A budgeted run gives every model the same number of training steps (the paper trains every
 # model for the same epochs), not the same time: before each run, what is left of the budget (less
-# the evaluations still to come) over the summed seconds per step of the runs still to go is the
-# step count of this run, and its time cap (STEP_TIME_SLACK x those steps at its step cost) is only
-# a safety net.  (A time share alone, the earlier rule, gave 110-179 steps on one dataset at
-# SCALE=cpu, as a step cost measured in a few steps is off by tens of percent, and the same model
-# 110 / 127 steps for the two seeds.)  The step cost is measured here, at run time
+# the evaluations still to come, EVAL_FORWARD_SHARE) over the summed seconds per step of the runs
+# still to go is the step count of this run, and its time cap (STEP_TIME_SLACK x those steps at its
+# step cost) is only a safety net.  (A time share alone, the earlier rule, gave 110-179 steps on
+# one dataset at SCALE=cpu, as a step cost measured in a few steps is off by tens of percent, and
+# the same model 110 / 127 steps for the two seeds.)  The step cost is measured here, at run time
 # (measure_step_costs: CALIBRATION_STEPS steps of each model at the scale's exact training
 # settings, the first excluded as warm-up; then each model's mean over its finished runs), as it
 # depends on the CPU and the precision (bf16 with AMX, fp32 on AVX2: not the same proportions).
@@ -63,7 +63,16 @@ STEP_TIME_SLACK = 2.0  # a run's time cap: this x its steps at its step cost (a 
 # DeRaindrop 0.28-0.36 s, ours33 0.66 s, ours71 1.6 s; on an AVX2 CPU in fp32 the proportions
 # differ: baselines 1.5-2.6 s, ours33 1.7 s, ours71 4.9 s)
 FALLBACK_STEP_COST = {"ours33": 2.0, "ours71": 5.0}
-EVAL_GUESS_S = 20.0  # first guess of one evaluation's time (then the measured mean)
+# An evaluation's expected time, reserved out of the budget for the runs still to go: the test
+# images x seconds per image, that model's measured seconds per image once it has a finished run;
+# before, its step cost x the seconds per image per second of step cost of the finished runs; before
+# any, EVAL_FORWARD_SHARE of a training step per as many pixels (a forward of the full frame
+# against the forward + backward of a batch of crops; measured at SCALE=cpu on the old time
+# shares: 0.40-0.60 of a step per 256 x 128 image at batch 4 x 64^2, against 2/3 from this rule).
+# (The mean of the evaluations so far, the earlier reserve, guessed 20 s for demo's 96-image
+# evaluations of 60-157 s, so its first run trained ~10% more steps than the rest of the row.)
+EVAL_FORWARD_SHARE = 1 / 3
+EVAL_GUESS_S = 20.0  # one evaluation, with relative step costs and no finished run yet
 CSV_COLUMNS = [
     "scale",
     "seed",
@@ -202,10 +211,12 @@ def run_jobs(
     plans: list,
     shards: dict,
     models: tuple[str, ...],
+    test_images: dict[str, int],
     calibrate_sub: str = "",
 ) -> tuple[list[dict], dict | None]:
     """Train and evaluate every model on every dataset for each of ``seeds`` in turn, sharing
     what is left of ``ctx.budget`` (results, the step-cost record; None without a budget);
+    ``test_images``: the images each dataset's evaluation scores, by plan key;
     ``calibrate_sub``: the step-cost calibration's subfolder (a seed process's own)."""
     sc = ctx.scale
     budget = ctx.budget
@@ -228,6 +239,22 @@ def run_jobs(
             return sum(run_sps[m]) / len(run_sps[m])
         return step_cost["calibration"][m]
 
+    def eval_cost(key: str, m: str) -> float:
+        """The seconds ``m``'s evaluation on dataset ``key`` is expected to take (see
+        EVAL_FORWARD_SHARE)."""
+        done = [r for r in results if r["eval_images"]]
+        own = [r["eval_seconds"] / r["eval_images"] for r in done if r["model"] == m]
+        if own:
+            return test_images[key] * sum(own) / len(own)
+        per_cost = [r["eval_seconds"] / (r["eval_images"] * cost(r["model"])) for r in done]
+        if per_cost:
+            return test_images[key] * cost(m) * sum(per_cost) / len(per_cost)
+        if not in_seconds():
+            return EVAL_GUESS_S
+        t, frame = sc.train_for(m), sc.size[0] * sc.size[1]
+        step_pixels = t["batch_size"] * (t["crop"] ** 2 if t.get("crop") else frame)
+        return test_images[key] * cost(m) * EVAL_FORWARD_SHARE * frame / step_pixels
+
     for ji, (seed, p, name) in enumerate(jobs):
         run_dir = ctx.work / "runs" / (f"seed{seed}" if len(sc.seeds) > 1 else "") / p.key / name
         tkw = sc.train_for(name)
@@ -235,9 +262,7 @@ def run_jobs(
             # one step count for every run still to go: what is left of the budget (less their
             # evaluations) over their summed step costs; the time cap only a safety net.  With
             # relative step costs (a failed calibration) a time share in their proportion.
-            evals = [r["eval_seconds"] for r in results]
-            per_eval = sum(evals) / len(evals) if evals else EVAL_GUESS_S
-            reserve = (len(jobs) - ji) * per_eval
+            reserve = sum(eval_cost(q.key, m) for _, q, m in jobs[ji:])
             total = sum(cost(m) for _, _, m in jobs[ji:])
             share = budget.share(cost(name), total, reserve=reserve, lo=10.0)
             if in_seconds():
@@ -292,9 +317,9 @@ def run_jobs(
     return results, step_cost
 
 
-def _seed_jobs(ctx: Context, seed: int, plans, shards, models):
+def _seed_jobs(ctx: Context, seed: int, plans, shards, models, test_images):
     """One seed's :func:`run_jobs` (in its own process, side by side with the other seeds)."""
-    return run_jobs(ctx, (seed,), plans, shards, models, calibrate_sub=f"seed{seed}")
+    return run_jobs(ctx, (seed,), plans, shards, models, test_images, f"seed{seed}")
 
 
 def merge_step_costs(docs: list[dict | None]) -> dict | None:
@@ -328,17 +353,6 @@ def table2(ctx: Context, models: tuple[str, ...] = MODELS) -> Table:
     for n in notes:
         ctx.log(n)
     shards = {p.key: synthesise(ctx, p) for p in plans}
-    budget = ctx.budget
-    workers = worker_cpus(ctx, len(sc.seeds))
-    if len(workers) > 1:
-        jobs = [(ctx, seed, plans, shards, models) for seed in sc.seeds]
-        parts, per = side_by_side(ctx, "seeds", _seed_jobs, jobs, workers)
-        results = [r for part, _ in parts for r in part]
-        step_cost = merge_step_costs([c for _, c in parts])
-        parallel = {"processes": len(workers), "threads_each": per}
-    else:
-        results, step_cost = run_jobs(ctx, sc.seeds, plans, shards, models)
-        parallel = None
     sizes = {
         p.key: {
             "train": len(open_shards(shards[p.key], "train")),
@@ -346,6 +360,18 @@ def table2(ctx: Context, models: tuple[str, ...] = MODELS) -> Table:
         }
         for p in plans
     }
+    n_eval = {k: min(v["test"], sc.eval_limit or v["test"]) for k, v in sizes.items()}
+    budget = ctx.budget
+    workers = worker_cpus(ctx, len(sc.seeds))
+    if len(workers) > 1:
+        jobs = [(ctx, seed, plans, shards, models, n_eval) for seed in sc.seeds]
+        parts, per = side_by_side(ctx, "seeds", _seed_jobs, jobs, workers)
+        results = [r for part, _ in parts for r in part]
+        step_cost = merge_step_costs([c for _, c in parts])
+        parallel = {"processes": len(workers), "threads_each": per}
+    else:
+        results, step_cost = run_jobs(ctx, sc.seeds, plans, shards, models, n_eval)
+        parallel = None
     doc = {
         "scale": sc.name,
         "size": list(sc.size),
@@ -553,7 +579,8 @@ def step_cost_lines(doc: dict, models: list[str]) -> list[str]:
         cal = sc.get("calibration", {})
         if sc.get("method") == "measured":
             lines.append(
-                "- Step plan: before each run, the budget left (less the evaluations to come) "
+                "- Step plan: before each run, the budget left (less the evaluations to come, "
+                "each its test images x the model's seconds per image) "
                 "over the summed seconds per step of the runs still to go is the step count of "
                 f"that run, its time cap ({STEP_TIME_SLACK:g}x those steps) only a safety net; "
                 "the seconds per step measured on this machine before "

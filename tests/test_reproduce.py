@@ -210,12 +210,19 @@ FAKE_SPS = {"rescan": 1.5, "deraindrop": 2.6, "prenet": 2.0, "ours33": 1.7, "our
 
 
 def _fake_table2(
-    tmp_path, monkeypatch, calibrate_fails: bool = False, scale: str = "smoke", slower=None
+    tmp_path,
+    monkeypatch,
+    calibrate_fails: bool = False,
+    scale: str = "smoke",
+    slower=None,
+    test_pairs=None,
 ):
     """Table 2 with synthesis, training and evaluation stubbed: calibration's ``train`` writes a
     log.csv at FAKE_SPS (its first step 10x slower: warm-up); a run trains at FAKE_SPS (times
-    ``slower[model]``: slower in the runs than calibrated) until its max_steps or max_time, and
-    "takes" that long (the budget's clock is moved on).  Shares: (dataset, model, seconds)."""
+    ``slower[model]``: slower in the runs than calibrated) until its max_steps or max_time, then
+    evaluates ``test_pairs[dataset]`` images (4 by default) at the first guess's seconds per
+    image (``_fake_eval_s``), and "takes" that long (the budget's clock is moved on).  Shares:
+    (dataset, model, seconds)."""
     import paper.table2 as t2
     from paper.data import DatasetPlan
 
@@ -226,7 +233,10 @@ def _fake_table2(
     # imports it), and a first import under the stub kept the fake for every later test
     import enhance.train  # noqa: F401
 
-    monkeypatch.setattr("weathergen.shards.open_shards", lambda path, split: [0] * 4)
+    pairs = {"demo": 4, "kitti": 4, **(test_pairs or {})}
+    monkeypatch.setattr(
+        "weathergen.shards.open_shards", lambda path, split: [0] * pairs[Path(path).name]
+    )
 
     def fake_train(cfg):
         if calibrate_fails:
@@ -251,22 +261,33 @@ def _fake_table2(
         sps = FAKE_SPS[name] * (slower or {}).get(name, 1.0)
         steps = min(tkw.get("max_steps", 10**9), int(tkw["max_time"] / sps))
         shares.append((shards.name, name, steps * sps))
-        # the run and its evaluation (as long as the first guess) took this long
-        ctx_.budget.t0 -= steps * sps + t2.EVAL_GUESS_S  # the ctx it runs in
+        images = min(pairs[shards.name], ctx_.scale.eval_limit or pairs[shards.name])
+        eval_s = images * _fake_eval_s(ctx_.scale, name)
+        ctx_.budget.t0 -= steps * sps + eval_s  # the run and its evaluation took this long
         ident = {"psnr": 15.0, "ssim": 0.8}
         return {
             "model": {"psnr": 16.0, "ssim": 0.81},
             "identity": ident,
-            "images": 4,
+            "images": images,
             "summary": {"steps": steps, "first_loss": 0.2, "recent_mean_loss": 0.1, "loss": "x"},
             "batch_size": 4,
             "train_seconds": steps * sps,
-            "eval_seconds": t2.EVAL_GUESS_S,
+            "eval_seconds": eval_s,
             "seconds_per_step": sps,
         }
 
     monkeypatch.setattr(t2, "train_and_evaluate", fake_run)
     return t2.table2(ctx), shares
+
+
+def _fake_eval_s(sc, name: str) -> float:
+    """Seconds per evaluated image of ``name`` in the fakes: what table2's first guess gives (a
+    full-frame forward = EVAL_FORWARD_SHARE of a training step per as many pixels)."""
+    import paper.table2 as t2
+
+    t = sc.train_for(name)
+    frame = sc.size[0] * sc.size[1]
+    return FAKE_SPS[name] * t2.EVAL_FORWARD_SHARE * frame / (t["batch_size"] * t["crop"] ** 2)
 
 
 def test_table2_shares_the_budget_by_the_measured_step_costs(tmp_path, monkeypatch):
@@ -297,15 +318,30 @@ def test_table2_trains_every_model_the_same_steps_when_one_is_slower_than_calibr
     """A model slower in its runs than its calibration said (PReNet 1.5x) still trains the
     steps every other model trains (a time share gave it 2/3 of them); the others' steps shrink a
     little to pay for it, the budget holds, and once its runs are measured the steps are equal."""
-    import paper.table2 as t2
 
     table, _ = _fake_table2(tmp_path, monkeypatch, slower={"prenet": 1.5})
     res = table.doc["results"]
     steps = {d: [r["train_steps"] for r in res if r["dataset"] == d] for d in ("demo", "kitti")}
     assert max(steps["demo"]) / min(steps["demo"]) < 1.15  # the re-planning after PReNet
     assert max(steps["kitti"]) - min(steps["kitti"]) <= 1
-    spent = sum(r["train_seconds"] + t2.EVAL_GUESS_S for r in res)
+    spent = sum(r["train_seconds"] + r["eval_seconds"] for r in res)
     assert 0.9 * 3000 < spent <= 3000
+
+
+def test_table2_reserves_each_evaluation_by_its_images_and_model(tmp_path, monkeypatch):
+    """SCALE=cpu (two seeds in turn, every test pair scored), a dataset with 24x the test
+    images of the next (demo's 96 against KITTI's 4) and evaluations that cost in proportion to
+    the model's step: the first run trains the steps of the rest.  (Reserving the mean of the
+    evaluations so far, 20 s before any, gave the first run 58 steps and later ones 5-22.)"""
+    import paper.table2 as t2
+
+    monkeypatch.setattr(t2, "worker_cpus", lambda ctx, n: [None])
+    table, _ = _fake_table2(tmp_path, monkeypatch, scale="cpu", test_pairs={"demo": 96})
+    res = table.doc["results"]
+    steps = [r["train_steps"] for r in res]
+    assert max(steps) - min(steps) <= 1
+    spent = sum(r["train_seconds"] + r["eval_seconds"] for r in res)
+    assert 0.97 * 3000 < spent <= 3000
 
 
 def test_table2_falls_back_to_the_constants_when_measuring_fails(tmp_path, monkeypatch):
@@ -320,7 +356,9 @@ def test_table2_falls_back_to_the_constants_when_measuring_fails(tmp_path, monke
         "ours71": 5.0,
     }
     t = {(d, m): s for d, m, s in shares}
-    assert t["demo", "ours71"] / t["demo", "rescan"] == pytest.approx(5.0, rel=0.02)
+    # in the constants' proportion (the measured one is 2.27); the evaluations, shorter than
+    # their first guess of 20 s each, leave the later runs ~6% more
+    assert t["demo", "ours71"] / t["demo", "rescan"] == pytest.approx(5.0, rel=0.1)
     # once every model has a finished run, its measured seconds per step
     assert t["kitti", "ours71"] / t["kitti", "rescan"] == pytest.approx(3.4 / 1.5, rel=0.02)
     assert "the step-cost measurement failed (RuntimeError: no AVX)" in table.markdown
@@ -344,10 +382,11 @@ def test_table2_cpu_seeds_side_by_side_each_get_the_whole_budget(
     assert [r["seed"] for r in res] == [0] * 10 + [1] * 10
     steps = [r["train_steps"] for r in res]
     assert max(steps) - min(steps) <= 1
-    # 3000 s, less 20 s per evaluation, for the 2 datasets x 5 models of each seed: in turn
-    # shared by both seeds' 20 runs, side by side by each seed's 10
+    # 3000 s, less the evaluations (4 images each), for the 2 datasets x 5 models of each seed:
+    # in turn shared by both seeds' 20 runs, side by side by each seed's 10
     runs = 10 if side_by_side else 20
-    expect = (3000 - runs * t2.EVAL_GUESS_S) / (runs / 5 * sum(FAKE_SPS.values()))
+    evals = runs / 5 * 4 * sum(_fake_eval_s(get_scale("cpu"), m) for m in FAKE_SPS)
+    expect = (3000 - evals) / (runs / 5 * sum(FAKE_SPS.values()))
     assert min(steps) == pytest.approx(expect, abs=2)
     par = table.doc["seeds_side_by_side"]
     md = table.markdown
