@@ -85,7 +85,7 @@ def worker_cpus(ctx: Context, n: int) -> list[set[int] | None]:
     return [set(cpus[i::n]) for i in range(n)]
 
 
-def _pinned(fn: Callable, cpus: set[int], threads: int, args: tuple):
+def _pinned(fn: Callable, cpus: set[int] | None, threads: int, args: tuple):
     import torch
 
     if cpus:
@@ -94,14 +94,40 @@ def _pinned(fn: Callable, cpus: set[int], threads: int, args: tuple):
     return fn(*args)
 
 
+def _worker(results, index: int, fn: Callable, cpus, threads: int, args: tuple) -> None:
+    """One side-by-side job in its own process: posts ``(index, True, result)``, or ``(index,
+    False, (exception, traceback text))`` when ``fn`` raises."""
+    import pickle
+    import traceback
+
+    try:
+        results.put((index, True, _pinned(fn, cpus, threads, args)))
+    except BaseException as e:  # noqa: BLE001 - every failure goes back to the parent
+        try:
+            pickle.dumps(e)
+        except Exception:  # noqa: BLE001 - an exception that cannot travel: its text does
+            e = RuntimeError(f"{type(e).__name__}: {e}")
+        results.put((index, False, (e, traceback.format_exc())))
+
+
+class WorkerError(ReproduceError):
+    """A side-by-side job's process died without a result (killed, out of memory)."""
+
+
 def side_by_side(
     ctx: Context, what: str, fn: Callable, jobs: list[tuple], cpus: list[set[int]]
 ) -> tuple[list, int]:
     """``[fn(*args) for args in jobs]``, each call in its own process pinned to its CPU set
     (:func:`worker_cpus`), the torch threads split between them; (results in job order, torch
-    threads per process).  ``what`` names the jobs in the log line."""
+    threads per process).  ``what`` names the jobs in the log line.
+
+    The first job to fail stops the others at once (its exception is raised here, with the
+    worker's traceback as its cause), rather than after the others' hours of work; so do Ctrl-C
+    and SIGTERM to this process, which would otherwise leave the workers running orphaned."""
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
+    import queue
+    import signal
+    import threading
 
     import torch
 
@@ -111,12 +137,52 @@ def side_by_side(
         + " / ".join(",".join(map(str, sorted(c))) or "any" for c in cpus)
         + f", {per} torch thread(s) each"
     )
-    start = multiprocessing.get_context(WORKER_START_METHOD)
-    with ProcessPoolExecutor(len(jobs), mp_context=start) as pool:
-        futures = [
-            pool.submit(_pinned, fn, c, per, args) for args, c in zip(jobs, cpus, strict=True)
-        ]
-        return [f.result() for f in futures], per
+    mp = multiprocessing.get_context(WORKER_START_METHOD)
+    posted = mp.Queue()
+    procs = [
+        mp.Process(target=_worker, args=(posted, i, fn, c, per, args), name=f"{what}-{i}")
+        for i, (args, c) in enumerate(zip(jobs, cpus, strict=True))
+    ]
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.getsignal(signal.SIGTERM) if main else None
+
+    def terminated(signum, frame):
+        raise SystemExit(128 + signum)
+
+    if main:
+        signal.signal(signal.SIGTERM, terminated)
+    done: dict[int, object] = {}
+    try:
+        for p in procs:
+            p.start()
+        while len(done) < len(procs):
+            try:
+                i, ok, value = posted.get(timeout=1.0)
+            except queue.Empty:
+                dead = [
+                    (k, p.exitcode) for k, p in enumerate(procs) if k not in done and p.exitcode
+                ]
+                if dead:
+                    k, code = dead[0]
+                    raise WorkerError(
+                        f"{what} job {k} ({procs[k].name}) died without a result "
+                        f"(exit code {code}: killed or out of memory?)"
+                    ) from None
+                continue
+            if not ok:
+                err, text = value
+                raise err from WorkerError(f"in {what} job {i}'s process:\n{text}")
+            done[i] = value
+        return [done[i] for i in range(len(procs))], per
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            if p.pid is not None:
+                p.join()
+        if main:
+            signal.signal(signal.SIGTERM, previous)
 
 
 # --------------------------------------------------------------------------------- stamps
