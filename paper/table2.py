@@ -70,7 +70,7 @@ FALLBACK_STEP_COST = {"ours33": 2.0, "ours71": 5.0}
 # against the forward + backward of a batch of crops; measured at SCALE=cpu on the old time
 # shares: 0.40-0.60 of a step per 256 x 128 image at batch 4 x 64^2, against 2/3 from this rule).
 # (The mean of the evaluations so far, the earlier reserve, guessed 20 s for demo's 96-image
-# evaluations of 60-157 s, so its first run trained ~10% more steps than the rest of the row.)
+# evaluations of 50-120 s, so at SCALE=cpu its first run trained 225 steps, the rest 188-203.)
 EVAL_FORWARD_SHARE = 1 / 3
 EVAL_GUESS_S = 20.0  # one evaluation, with relative step costs and no finished run yet
 CSV_COLUMNS = [
