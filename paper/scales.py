@@ -8,9 +8,9 @@
 * ``smoke`` (the Makefile default): the same pipeline, short, on a 2-core CPU: the built-in demo
   scenes plus the real samples in ``../shared/data`` when present, 192 x 96 frames, 64 x 64
   crops, batch 4, bf16 autocast where the hardware has it (``amp=auto``) + channels_last, lr
-  5e-4 (ours: the paper's 1e-4), each run capped by 400 steps and by its share of a 16-minute
-  budget (Table 2; Tables 3 / 5: 25 minutes); evaluation on the first 16 test pairs
-  (``SMOKE_EVAL_PAIRS``) in float32.
+  5e-4 (ours: the paper's 1e-4), every model the same number of steps (at most 400), planned to
+  fit a 16-minute budget (Table 2; Tables 3 / 5: 25 minutes); evaluation on the first 16 test
+  pairs (``SMOKE_EVAL_PAIRS``) in float32.
   Its numbers show that the pipeline works; they are not comparable with the paper.
 * ``cpu``: as smoke at 256 x 128 with 24 demo frames, every test pair, and every model trained
   twice (seeds 0 and 1), so the ranking's stability can be read off: the two seeds train side by

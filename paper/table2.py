@@ -467,8 +467,9 @@ def format_table2(doc: dict) -> str:
         ]
     elif doc["scale"] == "cpu":
         lines += [
-            "> **CPU run: NOT comparable with the paper.** Every model trains for its share of a "
-            f"{(doc.get('budget_s') or 0) / 60:.0f}-minute budget on a 2-core CPU on small data "
+            "> **CPU run: NOT comparable with the paper.** Every model trains the same number of "
+            "steps, planned to fit a "
+            f"{(doc.get('budget_s') or 0) / 60:.0f}-minute budget, on a 2-core CPU on small data "
             f"at {doc['size'][0]} x {doc['size'][1]}, twice (seeds "
             f"{', '.join(str(x) for x in doc.get('seeds', [0]))}"
             + ("; side by side, one core each" if doc.get("seeds_side_by_side") else "")
