@@ -682,7 +682,43 @@ def standings(doc: dict, models: list[str]) -> list[str]:
                 + ("the same for every seed." if same else "NOT the same across seeds: ")
                 + ("" if same else swaps(res, key, seeds, orders[0]) + ".")
             )
+            lines.append(seed_spread_line(res, d, seeds, models, orders[0]))
     return lines
+
+
+def seed_spread_line(res: list[dict], d: dict, seeds: list[int], models: list[str], order) -> str:
+    """A Markdown bullet for dataset ``d`` trained with several seeds: the ranking by the
+    seeds' mean PSNR, each model's seed-to-seed PSNR spread (max - min), and how many of the
+    pairs whose order changes with the seed are closer, for every seed, than the larger of
+    their two models' spreads (the noise a single seed's ranking is read against)."""
+    psnr: dict[str, list[float]] = {}
+    for r in res:
+        if r["dataset"] == d["key"] and r.get("seed", 0) in seeds:
+            psnr.setdefault(r["model"], []).append(r["psnr"])
+    ms = [m for m in models if len(psnr.get(m, [])) == len(seeds)]
+    mean = {m: sum(psnr[m]) / len(seeds) for m in ms}
+    spread = {m: max(psnr[m]) - min(psnr[m]) for m in ms}
+    by_mean = sorted(ms, key=lambda m: -mean[m])
+    swapped = within = 0
+    for i, a in enumerate(m for m in order if m in ms):
+        for b in [m for m in order if m in ms][i + 1 :]:
+            gaps = [x - y for x, y in zip(psnr[a], psnr[b], strict=True)]
+            if any(g > 0 for g in gaps) and any(g <= 0 for g in gaps):
+                swapped += 1
+                within += all(abs(g) <= max(spread[a], spread[b]) for g in gaps)
+    return (
+        f"- {d['label']}, mean of the {len(seeds)} seeds: ranking "
+        + " > ".join(f"{LABELS[m]} {mean[m]:.2f}" for m in by_mean)
+        + " dB; seed-to-seed PSNR spread (max - min) "
+        + ", ".join(f"{LABELS[m]} {spread[m]:.2f}" for m in ms)
+        + " dB"
+        + (
+            f"; {within} of the {swapped} pairs that swap are closer than the larger spread "
+            "of their two models."
+            if swapped
+            else "."
+        )
+    )
 
 
 def swaps(res: list[dict], dataset: str, seeds: list[int], order: list[str]) -> str:

@@ -84,6 +84,11 @@ def test_ranking_and_standings_same_across_seeds():
     assert "+3.00 dB (+0.0500) vs the input" in text  # ours71, seed 0
     assert "+1.00 dB (+0.0200) vs PReNet" in text
     assert "the same for every seed" in text
+    assert text.splitlines()[-1] == (
+        "- demo, mean of the 2 seeds: ranking Ours (71-layer) 18.05 > Ours (33-layer) 17.55 > "
+        "PReNet 17.05 > RESCAN 16.05 > DeRaindrop 15.55 dB; seed-to-seed PSNR spread (max - min) "
+        "RESCAN 0.10, DeRaindrop 0.10, PReNet 0.10, Ours (33-layer) 0.10, Ours (71-layer) 0.10 dB."
+    )
     md = format_table2(doc)
     assert "ours (cpu, seed 0)" in md and "ours (cpu, seed 1)" in md
     assert "18.00/0.8500" in md and "18.10/0.8500" in md
@@ -95,9 +100,18 @@ def test_standings_flag_a_ranking_that_changes_with_the_seed():
     assert "NOT the same across seeds" in text
     assert "-0.50 dB (-0.0100) vs PReNet" in text  # ours71 against PReNet, seed 1
     # the pairs that swap, with their gaps per seed (ours71 > ours33 holds for both seeds)
-    assert text.splitlines()[-1].endswith(
+    assert text.splitlines()[-2].endswith(
         "NOT the same across seeds: Ours (71-layer) vs PReNet: +1.00 / -0.50 dB (seeds 0 / 1); "
         "Ours (33-layer) vs PReNet: +0.50 / -1.00 dB (seeds 0 / 1)."
+    )
+    # the seeds' mean ranks PReNet (17.75) between the ours nets; both swaps are within its
+    # spread of 1.50 dB
+    assert text.splitlines()[-1] == (
+        "- demo, mean of the 2 seeds: ranking Ours (71-layer) 18.00 > PReNet 17.75 > "
+        "Ours (33-layer) 17.50 > RESCAN 16.00 > DeRaindrop 15.50 dB; seed-to-seed PSNR spread "
+        "(max - min) RESCAN 0.00, DeRaindrop 0.00, PReNet 1.50, Ours (33-layer) 0.00, "
+        "Ours (71-layer) 0.00 dB; 2 of the 2 pairs that swap are closer than the larger spread "
+        "of their two models."
     )
 
 
