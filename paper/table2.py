@@ -712,12 +712,21 @@ def seed_spread_line(res: list[dict], d: dict, seeds: list[int], models: list[st
         + " dB; seed-to-seed PSNR spread (max - min) "
         + ", ".join(f"{LABELS[m]} {spread[m]:.2f}" for m in ms)
         + " dB"
-        + (
-            f"; {within} of the {swapped} pairs that swap are closer than the larger spread "
-            "of their two models."
-            if swapped
-            else "."
-        )
+        + _swaps_within(swapped, within)
+    )
+
+
+def _swaps_within(swapped: int, within: int) -> str:
+    """The end of :func:`seed_spread_line`: of the ``swapped`` pairs, ``within`` are closer
+    than their models' spread."""
+    if not swapped:
+        return "."
+    if swapped == 1:
+        verb = "is" if within else "is NOT"
+        return f"; the pair that swaps {verb} closer than the larger spread of its two models."
+    return (
+        f"; {within} of the {swapped} pairs that swap are closer than the larger spread of "
+        "their two models."
     )
 
 
