@@ -47,12 +47,15 @@ TABLE2: dict[str, dict[str, tuple[float, float]]] = {
     },
 }
 # A budgeted run gives every model the same number of training steps (the paper trains every
-# model for the same epochs), not the same time: before each run, what is left of the budget (less
-# the evaluations still to come, EVAL_FORWARD_SHARE) over the summed seconds per step of the runs
-# still to go is the step count of this run, and its time cap (STEP_TIME_SLACK x those steps at its
-# step cost) is only a safety net.  (A time share alone, the earlier rule, gave 110-179 steps on
-# one dataset at SCALE=cpu, as a step cost measured in a few steps is off by tens of percent, and
-# the same model 110 / 127 steps for the two seeds.)  The step cost is measured here, at run time
+# model for the same epochs), not the same time: before each dataset's runs, what is left of the
+# budget (less the evaluations still to come, EVAL_FORWARD_SHARE) over the summed seconds per step
+# of the runs still to go is the step count of each of that dataset's runs, and a run's time cap
+# (STEP_TIME_SLACK x those steps at its step cost) is only a safety net.  (Planned before every
+# run instead, a step cost misjudged by the calibration moved the steps within a row: PReNet
+# calibrated at 2.06 s and trained at 1.60 s / step, and the demo row got 196-220 steps.  A time
+# share alone, the first rule, gave 110-179 steps on one dataset at SCALE=cpu, as a step cost
+# measured in a few steps is off by tens of percent, and the same model 110 / 127 steps for the
+# two seeds.)  The step cost is measured here, at run time
 # (measure_step_costs: CALIBRATION_STEPS steps of each model at the scale's exact training
 # settings, the first excluded as warm-up; then each model's mean over its finished runs), as it
 # depends on the CPU and the precision (bf16 with AMX, fp32 on AVX2: not the same proportions).
@@ -255,18 +258,22 @@ def run_jobs(
         step_pixels = t["batch_size"] * (t["crop"] ** 2 if t.get("crop") else frame)
         return test_images[key] * cost(m) * EVAL_FORWARD_SHARE * frame / step_pixels
 
+    row_steps: dict[tuple[int, str], int] = {}  # (seed, dataset) -> its runs' steps
     for ji, (seed, p, name) in enumerate(jobs):
         run_dir = ctx.work / "runs" / (f"seed{seed}" if len(sc.seeds) > 1 else "") / p.key / name
         tkw = sc.train_for(name)
         if budget.seconds is not None:
-            # one step count for every run still to go: what is left of the budget (less their
-            # evaluations) over their summed step costs; the time cap only a safety net.  With
-            # relative step costs (a failed calibration) a time share in their proportion.
+            # at a dataset's first run (per seed), one step count for every run still to go:
+            # what is left of the budget (less their evaluations) over their summed step costs,
+            # kept for the dataset's other runs, so a step cost misjudged by the calibration
+            # moves the next dataset's steps, not the rest of this row's; the time cap only a
+            # safety net.  With relative step costs (a failed calibration; seconds from the
+            # second dataset on) a time share in their proportion.
             reserve = sum(eval_cost(q.key, m) for _, q, m in jobs[ji:])
             total = sum(cost(m) for _, _, m in jobs[ji:])
             share = budget.share(cost(name), total, reserve=reserve, lo=10.0)
             if in_seconds():
-                steps = max(2, int(share / cost(name)))
+                steps = row_steps.setdefault((seed, p.key), max(2, int(share / cost(name))))
                 tkw["max_steps"] = min(tkw.get("max_steps", steps), steps)
                 cap = STEP_TIME_SLACK * tkw["max_steps"] * cost(name)
                 share = max(10.0, min(cap, budget.left() - reserve))
@@ -580,10 +587,11 @@ def step_cost_lines(doc: dict, models: list[str]) -> list[str]:
         cal = sc.get("calibration", {})
         if sc.get("method") == "measured":
             lines.append(
-                "- Step plan: before each run, the budget left (less the evaluations to come, "
-                "each its test images x the model's seconds per image) "
-                "over the summed seconds per step of the runs still to go is the step count of "
-                f"that run, its time cap ({STEP_TIME_SLACK:g}x those steps) only a safety net; "
+                "- Step plan: before each dataset's runs, the budget left (less the evaluations "
+                "to come, each its test images x the model's seconds per image) over the summed "
+                "seconds per step of the runs still to go is the step count of each of that "
+                f"dataset's runs, a run's time cap ({STEP_TIME_SLACK:g}x those steps) only a "
+                "safety net; "
                 "the seconds per step measured on this machine before "
                 f"training ({sc['steps']} steps per model at these settings, the first excluded "
                 f"as warm-up; {sc['seconds']:.0f} s of the budget"

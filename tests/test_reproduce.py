@@ -330,14 +330,14 @@ def test_table2_trains_every_model_the_same_steps_when_one_is_slower_than_calibr
     tmp_path, monkeypatch
 ):
     """A model slower in its runs than its calibration said (PReNet 1.5x) still trains the
-    steps every other model trains (a time share gave it 2/3 of them); the others' steps shrink a
-    little to pay for it, the budget holds, and once its runs are measured the steps are equal."""
-
+    steps every other model of its dataset trains (a time share gave it 2/3 of them; planning
+    every run anew gave the models after it ~13% fewer); the next dataset's steps pay for it,
+    and the budget holds."""
     table, _ = _fake_table2(tmp_path, monkeypatch, slower={"prenet": 1.5})
     res = table.doc["results"]
     steps = {d: [r["train_steps"] for r in res if r["dataset"] == d] for d in ("demo", "kitti")}
-    assert max(steps["demo"]) / min(steps["demo"]) < 1.15  # the re-planning after PReNet
-    assert max(steps["kitti"]) - min(steps["kitti"]) <= 1
+    assert len(set(steps["demo"])) == 1 and len(set(steps["kitti"])) == 1
+    assert steps["kitti"][0] < steps["demo"][0]
     spent = sum(r["train_seconds"] + r["eval_seconds"] for r in res)
     assert 0.9 * 3000 < spent <= 3000
 
