@@ -707,20 +707,15 @@ def seed_spread_line(res: list[dict], d: dict, seeds: list[int], models: list[st
     mean = {m: sum(psnr[m]) / len(seeds) for m in ms}
     spread = {m: max(psnr[m]) - min(psnr[m]) for m in ms}
     by_mean = sorted(ms, key=lambda m: -mean[m])
-    swapped = within = 0
-    for i, a in enumerate(m for m in order if m in ms):
-        for b in [m for m in order if m in ms][i + 1 :]:
-            gaps = [x - y for x, y in zip(psnr[a], psnr[b], strict=True)]
-            if any(g > 0 for g in gaps) and any(g <= 0 for g in gaps):
-                swapped += 1
-                within += all(abs(g) <= max(spread[a], spread[b]) for g in gaps)
+    pairs = swapped_pairs(res, d["key"], seeds, [m for m in order if m in ms])
+    within = sum(all(abs(g) <= max(spread[a], spread[b]) for g in gaps) for a, b, gaps in pairs)
     return (
         f"- {d['label']}, mean of the {len(seeds)} seeds: ranking "
         + " > ".join(f"{LABELS[m]} {mean[m]:.2f}" for m in by_mean)
         + " dB; seed-to-seed PSNR spread (max - min) "
         + ", ".join(f"{LABELS[m]} {spread[m]:.2f}" for m in ms)
         + " dB"
-        + _swaps_within(swapped, within)
+        + _swaps_within(len(pairs), within)
     )
 
 
@@ -738,21 +733,30 @@ def _swaps_within(swapped: int, within: int) -> str:
     )
 
 
-def swaps(res: list[dict], dataset: str, seeds: list[int], order: list[str]) -> str:
-    """The pairs of models whose order differs between the seeds of ``dataset``, each with its
-    PSNR gap per seed ('DeRaindrop vs Ours (71-layer): -0.01 / +0.41 dB (seeds 0 / 1)')."""
+def swapped_pairs(
+    res: list[dict], dataset: str, seeds: list[int], order: list[str]
+) -> list[tuple[str, str, list[float]]]:
+    """The pairs ``(a, b, gaps)`` of models, ``a`` ahead of ``b`` in ``order``, whose PSNR order
+    differs between the seeds of ``dataset``; ``gaps``: a's PSNR - b's, per seed."""
     psnr = {(r.get("seed", 0), r["model"]): r["psnr"] for r in res if r["dataset"] == dataset}
     out = []
     for i, a in enumerate(order):
         for b in order[i + 1 :]:
             gaps = [psnr[(s, a)] - psnr[(s, b)] for s in seeds if (s, a) in psnr and (s, b) in psnr]
             if any(g > 0 for g in gaps) and any(g <= 0 for g in gaps):
-                out.append(
-                    f"{LABELS[a]} vs {LABELS[b]}: "
-                    + " / ".join(f"{g:+.2f}" for g in gaps)
-                    + f" dB (seeds {' / '.join(str(s) for s in seeds)})"
-                )
-    return "; ".join(out)
+                out.append((a, b, gaps))
+    return out
+
+
+def swaps(res: list[dict], dataset: str, seeds: list[int], order: list[str]) -> str:
+    """The pairs of models whose order differs between the seeds of ``dataset``, each with its
+    PSNR gap per seed ('DeRaindrop vs Ours (71-layer): -0.01 / +0.41 dB (seeds 0 / 1)')."""
+    return "; ".join(
+        f"{LABELS[a]} vs {LABELS[b]}: "
+        + " / ".join(f"{g:+.2f}" for g in gaps)
+        + f" dB (seeds {' / '.join(str(s) for s in seeds)})"
+        for a, b, gaps in swapped_pairs(res, dataset, seeds, order)
+    )
 
 
 # ----------------------------------------------------------------------------------- Figure 1
