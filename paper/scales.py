@@ -17,7 +17,8 @@
   side, one process per core, each within a 105-minute budget (on one core, in turn, sharing
   it); under 2 hours on a 2-core CPU (Table 2 only).  64 x 64 crops, as smoke: 2.2x the steps of
   96 x 96 in the same time (the last run at 96 x 96, seeds in turn, trained 7-60 steps per model,
-  too few for a stable ranking).
+  too few for a stable ranking).  Its lr drops to 1/5 at 70% and again at 90% of each run's
+  steps (``CPU_LR_DECAY``): at a constant lr the seeds' last iterates differed by up to 1.4 dB.
 
 ``get_scale(name)`` builds a :class:`Scale` (reading the environment then); ``Scale.tasks`` is
 the recipe of Tables 3 and 5 (None where they have no such scale).
@@ -46,6 +47,12 @@ TASKS_CPU_BUDGET_S = 105 * 60  # Tables 3 / 5 at cpu, each invocation
 SMOKE_EVAL_PAIRS = 16
 # the paper's Adam lr for its own nets (the short scales use 5e-4 for the baselines)
 OURS_RECIPE = {"ours33": {"lr": 1e-4}, "ours71": {"lr": 1e-4}}
+# cpu: the lr / 5 at 70% and again at 90% of each run's planned steps.  At a constant lr the
+# last iterate of a ~220-step run is as noisy as the models' differences (the seeds' PSNR
+# differed by up to 1.4 dB per model, and the ranking with them); the paper's 30 / 50 / 80%
+# would leave a run this far from converged at lr / 5 or less for 70% of its steps.  smoke
+# (15-30 steps) keeps the constant lr.
+CPU_LR_DECAY = {"milestones": (70, 90), "milestone_unit": "percent"}
 
 
 @dataclass
@@ -108,6 +115,7 @@ def get_scale(name: str) -> Scale:
                 lr=5e-4,
                 amp="auto",  # bf16 where native (AMX / AVX512-BF16, CUDA): ~50x slower emulated
                 channels_last=True,
+                **({} if smoke else CPU_LR_DECAY),
             ),
             eval_limit=SMOKE_EVAL_PAIRS if smoke else None,
             eval_amp="none",  # float32: bf16 rounding is amplified by the deep BN chains

@@ -85,3 +85,22 @@ def test_python_m_enhance():
     )
     for cmd in ("train", "eval", "cost", "export"):
         assert cmd in out.stdout
+
+
+def test_train_milestones_in_percent_of_the_steps(demo_shards, tmp_path):
+    """``--milestones 50%`` drops the lr at half of the run's --max-steps (4 of 4 batches per
+    epoch: within epoch 0); mixed units, or a percent outside (0, 100), exit 2 naming the
+    option; a resume may not change the unit."""
+    r = CliRunner()
+    run = tmp_path / "run"
+    args = ["train", str(demo_shards), "--model", "ours33", *TINY, "--out", str(run)]
+    args += ["--crop", "32", "--batch-size", "4", "--max-steps", "4", "--lr", "1e-3", "--quiet"]
+    res = r.invoke(main, [*args, "--milestones", "50%", "--lr-gamma", "0.5"])
+    assert res.exit_code == 0, res.output
+    lrs = [float(line.split(",")[4]) for line in (run / "log.csv").read_text().splitlines()[1:]]
+    assert lrs == [1e-3, 1e-3, 5e-4, 5e-4], lrs
+    res = r.invoke(main, [*args[:-3], "--max-steps", "5", "--milestones", "2", "--resume"])
+    assert res.exit_code == 1 and "--milestones '2' (stored: '50%')" in res.output
+    for bad in ("30,50%", "0%", "100%", "x%"):
+        res = r.invoke(main, [*args, "--out", str(tmp_path / bad), "--milestones", bad])
+        assert res.exit_code == 2 and "--milestones" in res.output, (bad, res.output)

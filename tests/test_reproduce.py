@@ -14,6 +14,8 @@ import pytest
 import torch
 from click.testing import CliRunner
 
+from enhance.engine import lr_at
+from enhance.train import TrainConfig
 from paper.cli import reproduce
 from paper.data import datasets
 from paper.runner import Budget, Context, cached, stamp
@@ -127,6 +129,12 @@ def test_scales_plan(tmp_path):
     assert cpu.tasks.budget_s <= 2 * 3600 and cpu.tasks.td_init_from_plain
     assert cpu.tasks.td_train["max_steps"] > smoke.tasks.td_train["max_steps"]
     assert get_scale("full").tasks.td_init_from_plain is False
+    # cpu anneals every model's lr at 70 / 90% of its planned steps; smoke keeps epoch milestones
+    for m in MODELS:
+        c = TrainConfig(shards="x", **cpu.train_for(m))
+        assert (c.milestone_unit, c.milestones) == ("percent", (70, 90)), m
+        assert lr_at(c, 0, 139, 200) == c.lr and lr_at(c, 0, 199, 200) == pytest.approx(c.lr / 25)
+        assert TrainConfig(shards="x", **smoke.train_for(m)).milestone_unit == "epoch", m
     with pytest.raises(ValueError):
         get_scale("huge")
 

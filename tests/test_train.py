@@ -49,6 +49,32 @@ def test_lr_schedule_paper_defaults():
     assert lr_at(cfg, 99) == pytest.approx(8e-7)
 
 
+def test_lr_schedule_percent_of_the_runs_steps():
+    cfg = TrainConfig(shards="x", lr=1e-3, milestones=(70, 90), milestone_unit="percent")
+    lrs = [lr_at(cfg, 0, step, 10) for step in range(10)]
+    assert lrs == pytest.approx([1e-3] * 7 + [2e-4] * 2 + [4e-5])
+    # the same fractions of a longer run; the epoch is ignored
+    assert lr_at(cfg, 99, 139, 200) == pytest.approx(1e-3)
+    assert lr_at(cfg, 0, 140, 200) == pytest.approx(2e-4)
+    with pytest.raises(ValueError, match="total_steps"):
+        lr_at(cfg, 0, 3)
+    with pytest.raises(ValueError, match="milestone_unit"):
+        lr_at(TrainConfig(shards="x", milestone_unit="epochs"), 0)
+
+
+def test_training_applies_the_percent_schedule_step_by_step(demo_shards, tmp_path):
+    """Milestones at 70 / 90% of a 10-step run (4 batches per epoch): the lr drops within an
+    epoch, at steps 8 and 10, not at the epoch starts (steps 1, 5, 9)."""
+    cfg = _cfg(
+        demo_shards, tmp_path / "run", max_steps=10, milestones=(70, 90), milestone_unit="percent"
+    )
+    train(cfg)
+    rows = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))
+    assert [float(r["lr"]) for r in rows] == pytest.approx([2e-3] * 7 + [4e-4] * 2 + [8e-5])
+    stored = TrainConfig.from_json((tmp_path / "run" / "config.json").read_text())
+    assert (stored.milestones, stored.milestone_unit) == ((70, 90), "percent")
+
+
 def test_charbonnier_formula():
     x, y = torch.zeros(1, 3, 4, 4), torch.full((1, 3, 4, 4), 0.1)
     assert float(charbonnier(x, y)) == pytest.approx(np.sqrt(0.01 + 5e-3**2), rel=1e-6)

@@ -85,7 +85,33 @@ def typed_fields(ctx: click.Context) -> tuple[str, ...]:
             field = FIELD_OF_PARAM.get(name, name)
             if field in fields:
                 typed.append(field)
+            if field == "milestones":  # the option sets the unit too
+                typed.append("milestone_unit")
     return tuple(typed)
+
+
+def parse_milestones(text: str) -> tuple[tuple[int, ...], str]:
+    """``--milestones``: "30,50,80" (epochs) or "30%,50%,80%" (percent of the run's steps)
+    -> (milestones, TrainConfig.milestone_unit)."""
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    percent = [x.endswith("%") for x in items]
+    if any(percent) and not all(percent):
+        raise click.BadParameter(
+            f"{text!r} mixes epochs and percents; give all as epochs or all with %",
+            param_hint="--milestones",
+        )
+    try:
+        ms = tuple(int(x.rstrip("%")) for x in items)
+    except ValueError as e:
+        raise click.BadParameter(
+            f"not a comma-separated list of epochs or percents: {e}", param_hint="--milestones"
+        ) from e
+    if any(percent) and not all(0 < m < 100 for m in ms):
+        raise click.BadParameter(
+            f"{text!r}: percents of the run lie strictly between 0 and 100",
+            param_hint="--milestones",
+        )
+    return ms, "percent" if any(percent) else "epoch"
 
 
 @click.command()
@@ -110,7 +136,12 @@ def typed_fields(ctx: click.Context) -> tuple[str, ...]:
     help="split scored each epoch by --val-samples (folder shards: all)",
 )
 @click.option("--epochs", type=click.IntRange(min=1), default=100, help="epochs in all")
-@click.option("--milestones", default="30,50,80", help="epochs at which the lr is multiplied")
+@click.option(
+    "--milestones",
+    default="30,50,80",
+    help="epochs at which the lr is multiplied, or percent of the run's steps (30%,50%,80%: "
+    "of min(epochs x batches, --max-steps), for a run stopped by --max-steps)",
+)
 @click.option("--lr-gamma", type=POSITIVE, default=0.2, help="lr factor at each milestone")
 @click.option("--lr", type=POSITIVE, default=1e-4, help="Adam learning rate")
 @click.option(
@@ -230,12 +261,7 @@ def train(
     A run folder that already holds a run needs --resume (or another --out)."""
     out = out or f"runs/{model}"
     task_opts = _task_options(kw, resume, out)
-    try:
-        ms = tuple(int(x) for x in milestones.split(",") if x.strip())
-    except ValueError as e:
-        raise click.BadParameter(
-            f"not a comma-separated list of epochs: {e}", param_hint="--milestones"
-        ) from e
+    ms, unit = parse_milestones(milestones)
     if not resume:  # a resumed run keeps its stored splits
         check_split(shards, kw["train_split"], "--split")
         if kw["val_samples"]:
@@ -251,6 +277,7 @@ def train(
         model_kwargs=model_args(model_args_),
         out=out,
         milestones=ms,
+        milestone_unit=unit,
         flip=not no_flip,
         crop=kw.pop("crop") or None,
         progress=not quiet,

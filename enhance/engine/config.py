@@ -53,6 +53,10 @@ class TrainConfig:
     out: str = "runs/train"
     epochs: int = 100
     milestones: tuple[int, ...] = (30, 50, 80)
+    # "epoch": milestones are epochs; "percent": percent of the run's planned steps
+    # (min(epochs x batches per epoch, max_steps)), the paper's 30 / 50 / 80 of 100 epochs
+    # carried over to a run stopped by max_steps
+    milestone_unit: str = "epoch"
     lr_gamma: float = 0.2
     lr: float = 1e-4
     batch_size: int = 8
@@ -97,8 +101,6 @@ def _same(name: str, stored, given) -> bool:
         return Path(stored).resolve() == Path(given).resolve()
     if name == "model_kwargs":  # the stored ones hold the pinned defaults too
         return all(k in stored and stored[k] == v for k, v in given.items())
-    if name == "milestones":
-        return tuple(stored) == tuple(given)
     return stored == given
 
 
@@ -107,14 +109,39 @@ def resume_conflicts(stored: TrainConfig, given: TrainConfig) -> list[str]:
     change (all but RESUME_OVERRIDES and ``out``) and whose value differs from ``stored``'s."""
     out = []
     for name in given.explicit:
-        if name in RESUME_OVERRIDES or name == "out":
+        if name in RESUME_OVERRIDES or name in ("out", "milestone_unit"):
             continue
         mine, theirs = getattr(given, name), getattr(stored, name)
+        if name == "milestones":  # one option, two fields: as typed
+            mine, theirs = milestones_text(given), milestones_text(stored)
         if not _same(name, theirs, mine):
             out.append(f"{option_name(name)} {mine!r} (stored: {theirs!r})")
     return out
 
 
-def lr_at(cfg: TrainConfig, epoch: int) -> float:
-    """Step schedule: lr * gamma^(number of milestones reached by ``epoch``, 0-based)."""
-    return cfg.lr * cfg.lr_gamma ** sum(1 for m in cfg.milestones if epoch >= m)
+def milestones_text(cfg: TrainConfig) -> str:
+    """The ``--milestones`` text of ``cfg``: "30,50,80" (epochs) or "70%,90%" (percent)."""
+    mark = "%" if cfg.milestone_unit == "percent" else ""
+    return ",".join(f"{m}{mark}" for m in cfg.milestones)
+
+
+MILESTONE_UNITS = ("epoch", "percent")
+
+
+def lr_at(cfg: TrainConfig, epoch: int, step: int = 0, total_steps: int | None = None) -> float:
+    """Step schedule: lr * gamma^(number of milestones reached).
+
+    ``milestone_unit`` "epoch": reached by ``epoch`` (0-based).  "percent": reached by ``step``
+    (steps done, 0-based) of a run of ``total_steps``: milestone m at step ceil(m / 100 x
+    total_steps)."""
+    if cfg.milestone_unit == "epoch":
+        reached = sum(1 for m in cfg.milestones if epoch >= m)
+    elif cfg.milestone_unit == "percent":
+        if total_steps is None:
+            raise ValueError("milestone_unit 'percent' needs the run's total_steps")
+        reached = sum(1 for m in cfg.milestones if 100 * step >= m * total_steps)
+    else:
+        raise ValueError(
+            f"milestone_unit {cfg.milestone_unit!r}; known: {', '.join(MILESTONE_UNITS)}"
+        )
+    return cfg.lr * cfg.lr_gamma**reached

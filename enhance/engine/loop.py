@@ -423,9 +423,7 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
         with interrupt.installed():
             while pos["epoch"] < cfg.epochs and pos["step"] < total:
                 epoch = pos["epoch"]
-                lr = lr_at(cfg, epoch)
-                for g in opt.param_groups:
-                    g["lr"] = lr
+                lr = lr_at(cfg, epoch, pos["step"], total)
                 loader = train_loader(
                     data,
                     cfg.batch_size,
@@ -441,6 +439,9 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
                 t_last = time.perf_counter()
                 stopped = False
                 for batch in loader:
+                    lr = lr_at(cfg, epoch, pos["step"], total)
+                    for g in opt.param_groups:
+                        g["lr"] = lr
                     batch = objective.batch_to(batch, rt)
                     loss, parts = step_module(batch, rt)
                     value = float(loss.detach())
