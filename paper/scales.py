@@ -50,8 +50,9 @@ OURS_RECIPE = {"ours33": {"lr": 1e-4}, "ours71": {"lr": 1e-4}}
 # cpu: the lr / 5 at 70% and again at 90% of each run's planned steps.  At a constant lr the
 # last iterate of a ~220-step run is as noisy as the models' differences (the seeds' PSNR
 # differed by up to 1.4 dB per model, and the ranking with them); the paper's 30 / 50 / 80%
-# would leave a run this far from converged at lr / 5 or less for 70% of its steps.  smoke
-# (15-30 steps) keeps the constant lr.
+# would leave a run this far from converged at lr / 5 or less for 70% of its steps.  Measured
+# (benchmarks/table2_cpu_avx2.md): 2 pairs swap between the seeds, on demo and KITTI, against 5,
+# on all three datasets, at a constant lr.  smoke (15-30 steps) keeps the constant lr.
 CPU_LR_DECAY = {"milestones": (70, 90), "milestone_unit": "percent"}
 
 
