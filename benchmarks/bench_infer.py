@@ -4,7 +4,9 @@ One run measures, in this order and on the same machine: the bf16 and fp32 GEMM 
 4096^3 ``torch.matmul``), then for every model inference at 1024 x 512 (batch 1; the eager
 eval-mode model, its ``enhance.fuse.deploy`` form: BatchNorm folded, activations fused, no
 channel concats, and that form row-streamed by ``enhance.stream`` in strips of
-``--stream-rows`` rows, for the nets that stream; optionally tiled), then a training step at
+``--stream-rows`` rows, for the nets that stream, with its dense 1x1 convolutions as matrix
+products (``enhance.rowgemm``, the default) and as oneDNN modules; optionally tiled), then a
+training step at
 ``--crop`` x ``--crop`` x ``--batch`` (each model's own loss, Adam; ours with and without
 activation checkpointing).
 Achieved GFLOP/s = 2 x MACs / seconds, MACs of the whole forward (every recursive stage, thop
@@ -144,11 +146,11 @@ def child(ns) -> dict:
         net = deploy(model) if ns.form == "deploy" else model
         amp_mode = "bf16" if ns.precision == "bf16" else "none"
         runner = TorchRunner(net, dev, amp_mode, fuse=False) if ns.tile else None  # net is fused
-        if ns.form == "stream":
+        if ns.form in ("stream", "stream_modules"):
             from enhance.stream import NotStreamable, StreamedModel
 
-            try:
-                net = StreamedModel(deploy(model), ns.stream_rows)
+            try:  # stream_modules: every layer as its module (no 1x1 matrix forms)
+                net = StreamedModel(deploy(model), ns.stream_rows, gemm=ns.form == "stream")
             except NotStreamable as e:
                 return {"model": ns.model, "mode": ns.mode, "skipped": str(e)}
         out["form"] = ns.form
@@ -165,7 +167,7 @@ def child(ns) -> dict:
         base = rss_mb()
         dt = _timed(fwd, ns.steps, dev)
         out.update(latency_s=dt, gflops=2 * out["gmacs"] / dt, peak_mb=_peak(dev, base))
-        if ns.form in ("deploy", "stream") and not ns.tile:
+        if ns.form in ("deploy", "stream", "stream_modules") and not ns.tile:
             # deploy against the eager model; streamed against deploy on the whole frame (its
             # own exactness; the two bound streamed vs eager)
             refnet = model if ns.form == "deploy" else net.model
@@ -188,7 +190,7 @@ def _ratio(a, b):
     return a / b if a is not None and b else None
 
 
-INFER_FORMS = ("infer_eager", "infer_deploy", "infer_stream")
+INFER_FORMS = ("infer_eager", "infer_deploy", "infer_stream", "infer_stream_modules")
 
 
 def targets(
@@ -287,12 +289,13 @@ def main() -> None:
         plans = [("infer_eager", dict(mode="infer", form="eager", size=size))]
         plans.append(("infer_deploy", dict(mode="infer", form="deploy", size=size)))
         if ns.stream_rows:
-            plans.append(
-                (
-                    "infer_stream",
-                    dict(mode="infer", form="stream", size=size, stream_rows=ns.stream_rows),
+            for form in ("stream", "stream_modules"):
+                plans.append(
+                    (
+                        f"infer_{form}",
+                        dict(mode="infer", form=form, size=size, stream_rows=ns.stream_rows),
+                    )
                 )
-            )
         if ns.tile:
             plans.append(
                 (
@@ -340,6 +343,8 @@ def main() -> None:
             ("infer_stream", "latency_s", f"streamed {ns.stream_rows} rows s", ".2f"),
             ("infer_stream", "peak_mb", "streamed peak MB", ".0f"),
             ("infer_stream", "max_abs_diff_vs_deploy", "streamed vs deploy max diff", ".1e"),
+            ("infer_stream_modules", "latency_s", "streamed, 1x1 as modules s", ".2f"),
+            ("infer_stream_modules", "peak_mb", "streamed, 1x1 as modules peak MB", ".0f"),
         ]
     if ns.tile:
         cols += [

@@ -15,6 +15,12 @@ are zeros, as the convolution's own zero padding gives.  The result equals the w
 forward up to float rounding (the kernels block the work differently; ``tests/test_stream.py``
 bounds it at 1e-5 in float32).
 
+Copies.  In float32 on the CPU, every dense 1x1 convolution runs in its matrix form
+(``enhance.rowgemm``): summed part by part and row piece by row piece, it reads a channel concat
+or rows spanning two chunks without materialising them, and one that a 3x3 convolution reads
+writes its strip straight into a contiguous line buffer, so that halo read is a view too.
+Elsewhere (autocast, CUDA) each layer runs as its module, and reads across chunks are copies.
+
 Scope.  The network is traced with ``torch.fx`` (convolutions, BatchNorm, activations and
 ``enhance.fuse``'s fused convolutions as leaves).  Every node must be a stride-1 convolution with
 "same" zero padding, or an op that is pointwise in space (BatchNorm in eval mode, activations,
@@ -43,6 +49,7 @@ import torch.fx as fx
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from enhance import rowgemm
 from enhance.fuse import ConcatConv2d, FusedConv2d
 
 # the narrowest frame worth streaming when the caller leaves it to us: a layer call costs
@@ -115,6 +122,30 @@ def _conv_radius(m: nn.Module, name: str) -> tuple[int, nn.Module]:
     return ph, flat
 
 
+class _Pool:
+    """Free line buffers by shape, dtype and device: a buffer holds a strip only while its
+    consumers read it (its halo rows then move to the node's ``keep``), so the nodes of one
+    width share a few buffers, and streaming holds about as much memory as with copies."""
+
+    def __init__(self) -> None:
+        self.free: dict[tuple, list[Tensor]] = {}
+
+    @staticmethod
+    def _key(shape: tuple[int, ...], like: Tensor) -> tuple:
+        return (tuple(shape), like.dtype, like.device)
+
+    def take(self, shape: tuple[int, ...], like: Tensor) -> Tensor:
+        free = self.free.get(self._key(shape, like))
+        return free.pop() if free else _empty_channels_last(shape, like)
+
+    def give(self, t: Tensor) -> None:
+        self.free.setdefault(self._key(t.shape, t), []).append(t)
+
+
+# one planned node: (fx node, vertical padding, callable on rows, module with a matrix form)
+_Step = tuple[fx.Node, int, object, nn.Module | None]
+
+
 @dataclass(eq=False)
 class _Node:
     """One graph node at run time: ``call(*inputs)`` on rows of its inputs, and its line buffer:
@@ -134,6 +165,67 @@ class _Node:
     hi: int = 0
     capacity: int = 0  # rows kept between steps in steady state: max over users of lag + radius
     keep: Tensor | None = None
+    gemm: rowgemm.RowGemm | None = None  # a dense 1x1 convolution's matrix form
+    parts: list[_Node] = field(default_factory=list)  # its input parts, in channel order
+    # a contiguous line buffer (gemm nodes read with a halo): rows [base, base + its height);
+    # the held rows [chunks[0][0], hi) are one view of it, so a halo read copies nothing
+    buf: Tensor | None = None
+    base: int = 0
+    pool: _Pool | None = None  # where the line buffer comes from and goes back to
+
+    def pieces(self, a: int, b: int) -> list[tuple[int, Tensor]]:
+        """Rows [a, b) (inside the frame) as views, one per chunk they span: (first row, rows)."""
+        out = []
+        for r0, t in self.chunks:
+            lo, hi = max(a, r0), min(b, r0 + t.shape[2])
+            if lo < hi:
+                out.append((lo, t[:, :, lo - r0 : hi - r0]))
+        covered = sum(t.shape[2] for _, t in out)
+        assert out and out[0][0] == a and covered == b - a, (self.name, a, b)
+        return out
+
+    def reserve(self, like: Tensor, channels: int, k: int, rows: int) -> Tensor:
+        """A view of this node's line buffer for its next ``k`` rows [hi, hi + k), to compute
+        into (``commit`` then makes them held).  The buffer, from the forward's pool, holds
+        ``capacity + rows`` rows, one strip more than are kept between steps (batch, width and
+        dtype as ``like``'s, ``channels`` channels), the held rows (a halo: a few) at its top."""
+        n, _, _, width = like.shape
+        lo = self.chunks[0][0] if self.chunks else self.hi
+        held = self.hi - lo
+        if self.buf is None or held + k > self.buf.shape[2]:
+            assert self.pool is not None, self.name
+            buf = self.pool.take((n, channels, max(self.capacity + rows, held + k), width), like)
+            if held:
+                buf[:, :, :held].copy_(self.rows(lo, self.hi, self.hi))
+            if self.buf is not None:
+                self.pool.give(self.buf)
+            self.buf, self.base = buf, lo
+        elif self.hi + k - self.base > self.buf.shape[2]:  # move the held rows to the top
+            rest = self.buf[:, :, lo - self.base : self.hi - self.base]
+            if lo - self.base < held:  # source and destination overlap
+                rest = rest.clone()
+            self.buf[:, :, :held].copy_(rest)
+            self.base = lo
+        if self.chunks:
+            self.chunks = [(lo, self.buf[:, :, lo - self.base : self.hi - self.base])]
+        return self.buf[:, :, self.hi - self.base : self.hi - self.base + k]
+
+    def commit(self, k: int) -> None:
+        """The ``k`` rows written into ``reserve``'s view are now held."""
+        lo = self.chunks[0][0] if self.chunks else self.hi
+        self.hi += k
+        assert self.buf is not None
+        self.chunks = [(lo, self.buf[:, :, lo - self.base : self.hi - self.base])]
+
+    def release(self) -> None:
+        """Return the line buffer to the pool once no held rows are in it (they are in
+        ``keep``, or none are held)."""
+        if self.buf is None or self.pool is None:
+            return
+        mine = self.buf.untyped_storage().data_ptr()
+        if all(t.untyped_storage().data_ptr() != mine for _, t in self.chunks):
+            self.pool.give(self.buf)
+            self.buf = None
 
     def rows(self, a: int, b: int, height: int) -> Tensor:
         """Rows [a, b) of this node's output; rows outside [0, height) are zeros."""
@@ -174,6 +266,7 @@ class _Node:
         while self.chunks and self.chunks[0][0] + self.chunks[0][1].shape[2] <= keep:
             self.chunks.pop(0)
         if not self.chunks or keep <= self.chunks[0][0]:
+            self.release()
             return
         left = self.hi - keep
         if left > self.capacity:  # filling or flushing: more rows are pending than in steady state
@@ -193,6 +286,7 @@ class _Node:
             rows = rows.clone()  # the source overlaps the buffer it is copied into
         self.keep[:, :, :left].copy_(rows)
         self.chunks = [(keep, self.keep[:, :, :left])]
+        self.release()
 
 
 class StreamedModel(nn.Module):
@@ -203,12 +297,19 @@ class StreamedModel(nn.Module):
 
     Raises :class:`NotStreamable` at construction for a network outside the streamable ops."""
 
-    def __init__(self, model: nn.Module, rows: int = DEFAULT_STREAM_ROWS, min_width: int = 0):
+    def __init__(
+        self,
+        model: nn.Module,
+        rows: int = DEFAULT_STREAM_ROWS,
+        min_width: int = 0,
+        gemm: bool = True,
+    ):
         super().__init__()
         if rows < 1:
             raise ValueError(f"rows must be >= 1, got {rows}")
         self.rows = rows
         self.min_width = min_width
+        self.gemm = gemm  # dense 1x1 convolutions as matrix products where they apply
         self.peak_rows = 0  # rows held by all line buffers together, at most, in the last forward
         self.model = model.eval()
         try:
@@ -221,27 +322,36 @@ class StreamedModel(nn.Module):
         for node in reversed(graph.nodes):  # the guards fx adds for the fixed keyword arguments
             if getattr(node.target, "__name__", "") in ("_assert", "_assert_is_none"):
                 graph.erase_node(node)
+        modules = dict(self.model.named_modules())
+        for node in list(graph.nodes):  # deploy's Identity stand-ins for folded BN / ReLU
+            if node.op == "call_module" and isinstance(modules.get(node.target), nn.Identity):
+                node.replace_all_uses_with(node.args[0])
+                graph.erase_node(node)
         graph.eliminate_dead_code()
         self._plan = self._compile(graph)
 
-    def _compile(self, graph: fx.Graph) -> tuple[list[tuple[fx.Node, int, object]], fx.Node]:
+    def _compile(self, graph: fx.Graph) -> tuple[list[_Step], fx.Node]:
+        """The graph's nodes in order as (node, vertical padding, the callable on rows, the
+        module where it may have a matrix form: a 1x1 convolution), and the output node."""
         modules = dict(self.model.named_modules())
-        plan, out = [], None
+        plan: list[_Step] = []
+        out = None
         for node in graph.nodes:
             if node.op == "placeholder":
                 if plan and node.users:
                     raise NotStreamable("the network takes more than one tensor input")
                 if not plan:
-                    plan.append((node, 0, None))  # later ones: keyword arguments held fixed
+                    plan.append((node, 0, None, None))  # later ones: keyword arguments held fixed
             elif node.op == "call_module":
                 m = modules[node.target]
                 if isinstance(m, (nn.Conv2d, FusedConv2d)):
                     radius, flat = _conv_radius(m, node.target)
-                    plan.append((node, radius, flat))
+                    plan.append((node, radius, flat, m if radius == 0 else None))
                 elif isinstance(m, _POINTWISE_MODULES):
                     if isinstance(m, nn.BatchNorm2d) and not m.track_running_stats:
                         raise NotStreamable(f"{node.target}: BatchNorm without running statistics")
-                    plan.append((node, 0, _not_inplace(m)))
+                    gemm_of = m if isinstance(m, ConcatConv2d) else None
+                    plan.append((node, 0, _not_inplace(m), gemm_of))
                 else:
                     raise NotStreamable(f"{node.target}: {type(m).__name__} is not streamable")
             elif node.op == "call_function":
@@ -254,11 +364,11 @@ class StreamedModel(nn.Module):
                     raise NotStreamable(f"{node.name}: {node.target} is not streamable")
                 if node.target is torch.cat and _cat_dim(node) not in (1, -3):
                     raise NotStreamable(f"{node.name}: a concat along dim {_cat_dim(node)}")
-                plan.append((node, 0, node.target))
+                plan.append((node, 0, node.target, None))
             elif node.op == "call_method":
                 if node.target not in _POINTWISE_METHODS:
                     raise NotStreamable(f"{node.name}: .{node.target}() is not streamable")
-                plan.append((node, 0, _method(node.target)))
+                plan.append((node, 0, _method(node.target), None))
             elif node.op == "output":
                 out = node.args[0]
                 if not isinstance(out, fx.Node):
@@ -269,16 +379,24 @@ class StreamedModel(nn.Module):
             raise NotStreamable("the traced graph has no output")
         return plan, out
 
-    def _nodes(self) -> tuple[list[_Node], _Node]:
-        """Fresh run-time nodes (buffers empty) for one forward."""
+    def _nodes(self, gemm: bool = False) -> tuple[list[_Node], _Node]:
+        """Fresh run-time nodes (buffers empty) for one forward; ``gemm``: with the matrix
+        forms of the 1x1 convolutions (``enhance.rowgemm``)."""
         plan, out = self._plan
         made: dict[fx.Node, _Node] = {}
-        for node, radius, fn in plan:
+        for node, radius, fn, module in plan:
             inputs = [made[a] for a in node.all_input_nodes]
             n = _Node(node.name, fn, node.args, dict(node.kwargs), inputs, radius)
             n.lag = max((i.lag for i in inputs), default=0) + radius
             for i in inputs:
                 i.users.append(n)
+            arg = node.args[0] if node.args else None
+            parts = arg if isinstance(arg, (list, tuple)) else [arg]
+            if gemm and module is not None and all(isinstance(a, fx.Node) for a in parts):
+                n.gemm = rowgemm.row_gemm_of(module)
+                n.parts = [made[a] for a in parts]
+                if n.gemm is not None and len(n.gemm.weights) != len(n.parts):
+                    n.gemm = None
             made[node] = n
         for n in made.values():
             n.capacity = max((u.lag - n.lag + u.radius for u in n.users), default=0)
@@ -288,7 +406,7 @@ class StreamedModel(nn.Module):
         return list(made.values()), sink
 
     def extra_repr(self) -> str:
-        return f"rows={self.rows}"
+        return f"rows={self.rows}, gemm={self.gemm}"
 
     @torch.no_grad()
     def forward(self, x: Tensor) -> Tensor:
@@ -297,7 +415,11 @@ class StreamedModel(nn.Module):
         if x.shape[3] < self.min_width:
             return self.model(x)
         height = x.shape[2]
-        nodes, sink = self._nodes()
+        nodes, sink = self._nodes(gemm=self.gemm and rowgemm.applies(x))
+        buffered = {n for n in nodes if n.gemm is not None and any(u.radius for u in n.users)}
+        pool = _Pool()
+        for n in buffered:
+            n.pool = pool
         result: Tensor | None = None
         self.peak_rows = 0
         try:
@@ -312,6 +434,15 @@ class StreamedModel(nn.Module):
                     a, b = n.hi, target
                     if n.call is None:
                         new = x[:, :, a:b]
+                    elif n.gemm is not None:
+                        pieces = [i.pieces(a, b) for i in n.parts]
+                        like = pieces[0][0][1]
+                        if n in buffered:
+                            new = n.reserve(like, n.gemm.cout, b - a, self.rows)
+                        else:
+                            shape = (like.shape[0], n.gemm.cout, b - a, like.shape[3])
+                            new = _empty_channels_last(shape, like)
+                        rowgemm.run_into(n.gemm, new, pieces, a)
                     else:
                         strips = {i: i.rows(a - n.radius, b + n.radius, height) for i in n.inputs}
                         new = _run(n, strips)
@@ -319,7 +450,10 @@ class StreamedModel(nn.Module):
                             raise NotStreamable(
                                 f"{n.name}: gave {new.shape[2]} rows for {b - a} (not row-local)"
                             )
-                    n.append(new)
+                    if n in buffered:
+                        n.commit(b - a)
+                    else:
+                        n.append(_unaliased(new, n.inputs))
                     for i in n.inputs:  # free what no consumer reads again, as soon as it can
                         i.trim()
                     if n is sink:
@@ -333,9 +467,25 @@ class StreamedModel(nn.Module):
         finally:  # the nodes reference each other (users / inputs): free their rows now, not
             for n in nodes:  # whenever the cyclic garbage collector runs
                 n.chunks.clear()
-                n.keep = None
+                n.keep = n.buf = None
         assert result is not None
         return result
+
+
+def _empty_channels_last(shape: tuple[int, ...], like: Tensor) -> Tensor:
+    return torch.empty(
+        shape, dtype=like.dtype, device=like.device, memory_format=torch.channels_last
+    )
+
+
+def _unaliased(new: Tensor, inputs: list[_Node]) -> Tensor:
+    """``new``, or a copy where it shares memory with an input's line buffer (an op that returns
+    its input, e.g. ``.contiguous()``): the buffer's rows move, a view of them would too."""
+    mine = new.untyped_storage().data_ptr()
+    for i in inputs:
+        if i.buf is not None and i.buf.untyped_storage().data_ptr() == mine:
+            return new.clone()
+    return new
 
 
 def _defaults(fn) -> dict:

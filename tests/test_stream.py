@@ -7,7 +7,8 @@ import pytest
 import torch
 from torch import nn
 
-from enhance.fuse import deploy
+from enhance import rowgemm
+from enhance.fuse import ConcatConv2d, deploy
 from enhance.infer import TorchRunner
 from enhance.models import build
 from enhance.stream import AUTO_MIN_WIDTH, NotStreamable, StreamedModel
@@ -114,3 +115,47 @@ def test_frames_narrower_than_min_width_run_whole():
     wide = StreamedModel(net, 4, min_width=24)
     wide(x)
     assert wide.peak_rows > 0
+
+
+def test_row_gemm_sums_channel_parts_and_row_pieces_like_the_convolution():
+    """A 1x1 conv-BN-ReLU over a 3-part concat, its input split into row pieces at other rows
+    per part, written into rows 5-17 of a larger buffer: the convolution's output there, the
+    buffer's other rows untouched."""
+    g = torch.Generator().manual_seed(3)
+    conv = nn.Conv2d(12, 7, 1, bias=False)
+    bn = _trained_like(nn.Sequential(nn.BatchNorm2d(7)))[0]
+    cat_conv = ConcatConv2d(conv, bn, "relu", [3, 5, 4])
+    parts = [
+        torch.randn(2, c, 12, 9, generator=g).contiguous(memory_format=torch.channels_last)
+        for c in (3, 5, 4)
+    ]
+    with torch.no_grad():
+        want = cat_conv.full(torch.cat(parts, 1))
+    cuts = [(0, 12), (0, 4, 12), (0, 1, 7, 12)]  # part i split at these rows of the strip
+    pieces = [
+        [(40 + a, p[:, :, a:b]) for a, b in zip(c[:-1], c[1:], strict=True)]
+        for p, c in zip(parts, cuts, strict=True)
+    ]
+    buf = torch.full((2, 7, 30, 9), 7.0).contiguous(memory_format=torch.channels_last)
+    g_ = rowgemm.row_gemm_of(cat_conv)
+    assert g_ is not None and [w.shape[0] for w in g_.weights] == [3, 5, 4]
+    rowgemm.run_into(g_, buf[:, :, 5:17], pieces, 40)
+    assert (buf[:, :, 5:17] - want).abs().max() < 1e-5
+    assert (buf[:, :, :5] == 7).all() and (buf[:, :, 17:] == 7).all()
+    assert rowgemm.row_gemm_of(nn.Conv2d(4, 4, 3, padding=1)) is None  # not 1x1
+    assert rowgemm.row_gemm_of(nn.Conv2d(4, 4, 1, stride=2)) is None
+
+
+def test_streamed_ours_runs_its_1x1_convolutions_as_gemms_in_float32_only():
+    """On the CPU in float32 the 1x1 convolutions stream as matrix products into line buffers
+    (and still equal the whole frame, above); under autocast they run as modules."""
+    net = deploy(_trained_like(build("ours33", **TINY))).to(memory_format=torch.channels_last)
+    streamed = StreamedModel(net, 4)
+    x = _frames(1, 20, 16)
+    nodes, _ = streamed._nodes(gemm=rowgemm.applies(x))
+    gemms = [n for n in nodes if n.gemm is not None]
+    assert len(gemms) >= 8 and any(n.parts and len(n.parts) > 1 for n in gemms)
+    assert not any(n.call is not None and isinstance(n.call, nn.Identity) for n in nodes)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert not rowgemm.applies(x)
+    assert not rowgemm.applies(x.double())
