@@ -328,12 +328,14 @@ class StreamedModel(nn.Module):
                 node.replace_all_uses_with(node.args[0])
                 graph.erase_node(node)
         graph.eliminate_dead_code()
-        self._plan = self._compile(graph)
+        self._plan = self._compile(graph, modules)
 
-    def _compile(self, graph: fx.Graph) -> tuple[list[_Step], fx.Node]:
+    def _compile(
+        self, graph: fx.Graph, modules: dict[str, nn.Module]
+    ) -> tuple[list[_Step], fx.Node]:
         """The graph's nodes in order as (node, vertical padding, the callable on rows, the
-        module where it may have a matrix form: a 1x1 convolution), and the output node."""
-        modules = dict(self.model.named_modules())
+        module where it may have a matrix form: a 1x1 convolution), and the output node;
+        ``modules``: the model's, by qualified name."""
         plan: list[_Step] = []
         out = None
         for node in graph.nodes:
