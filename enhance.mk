@@ -8,7 +8,7 @@
 RESULTS ?= results
 REPRODUCE := $(BIN)/python -m paper
 
-.PHONY: reproduce-table2 reproduce-table4 figure1 bench-train bench-infer enhance-test
+.PHONY: reproduce-table2 reproduce-table4 figure1 bench-train bench-infer bench-bounds enhance-test
 .PHONY: reproduce-table3 reproduce-table5 tasks-test
 
 reproduce-table2: $(STAMP)
@@ -42,6 +42,11 @@ bench-train: $(STAMP)
 bench-infer: $(STAMP)
 	$(BIN)/python benchmarks/bench_infer.py --md benchmarks/bench_infer.md \
 		--json benchmarks/bench_infer.json $(BENCH_INFER_ARGS)
+
+# Streamed inference against its own kernels (~3 min): each model's kernel-time floor and line
+# buffers beside PReNet's; writes benchmarks/bench_bounds.md
+bench-bounds: $(STAMP)
+	$(BIN)/python benchmarks/bench_bounds.py --md benchmarks/bench_bounds.md
 
 enhance-test: $(STAMP)
 	$(BIN)/python -m pytest -q tests/test_train.py tests/test_metrics.py tests/test_export.py tests/test_enhance_cli.py

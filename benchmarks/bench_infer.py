@@ -167,6 +167,8 @@ def child(ns) -> dict:
         base = rss_mb()
         dt = _timed(fwd, ns.steps, dev)
         out.update(latency_s=dt, gflops=2 * out["gmacs"] / dt, peak_mb=_peak(dev, base))
+        if ns.form in ("stream", "stream_modules"):  # the line buffers' own share of the peak
+            out["buffers_mb"] = net.peak_bytes / 2**20
         if ns.form in ("deploy", "stream", "stream_modules") and not ns.tile:
             # deploy against the eager model; streamed against deploy on the whole frame (its
             # own exactness; the two bound streamed vs eager)
@@ -327,7 +329,8 @@ def main() -> None:
         f"{ns.size[1]} x {ns.size[0]}, {ns.precision}; training: {ns.batch} x {ns.crop} x "
         f"{ns.crop}, {ns.precision}, each model's own loss. channels_last; GFLOP/s = 2 x MACs of "
         "the whole forward (all stages) / s (x3 for a training step); peak = max-RSS rise "
-        f"(CPU). {ns.steps} timed runs after 1 warm-up.",
+        "(CPU); streamed line buffers = the bytes the stream's buffers hold between strips, at "
+        f"most (StreamedModel.peak_bytes). {ns.steps} timed runs after 1 warm-up.",
         "",
     ]
     cols = [
@@ -342,6 +345,7 @@ def main() -> None:
         cols += [
             ("infer_stream", "latency_s", f"streamed {ns.stream_rows} rows s", ".2f"),
             ("infer_stream", "peak_mb", "streamed peak MB", ".0f"),
+            ("infer_stream", "buffers_mb", "streamed line buffers MB", ".0f"),
             ("infer_stream", "max_abs_diff_vs_deploy", "streamed vs deploy max diff", ".1e"),
             ("infer_stream_modules", "latency_s", "streamed, 1x1 as modules s", ".2f"),
             ("infer_stream_modules", "peak_mb", "streamed, 1x1 as modules peak MB", ".0f"),

@@ -311,6 +311,10 @@ class StreamedModel(nn.Module):
         self.min_width = min_width
         self.gemm = gemm  # dense 1x1 convolutions as matrix products where they apply
         self.peak_rows = 0  # rows held by all line buffers together, at most, in the last forward
+        # bytes of those buffers (held chunks, halo keeps, pooled line buffers) between strips,
+        # at most, in the last forward: the stream's own working set, without the input and
+        # output frames and a strip's temporaries
+        self.peak_bytes = 0
         self.model = model.eval()
         try:
             graph = _Tracer().trace(self.model, concrete_args=_defaults(self.model.forward))
@@ -423,7 +427,7 @@ class StreamedModel(nn.Module):
         for n in buffered:
             n.pool = pool
         result: Tensor | None = None
-        self.peak_rows = 0
+        self.peak_rows = self.peak_bytes = 0
         try:
             depth = max(n.lag for n in nodes)
             # the input frontier moves on past the last row until the deepest node is done, so
@@ -466,12 +470,31 @@ class StreamedModel(nn.Module):
                 sink.chunks.clear()  # its rows are in the result
                 held = sum(t.shape[2] for n in nodes for _, t in n.chunks)
                 self.peak_rows = max(self.peak_rows, held)
-        finally:  # the nodes reference each other (users / inputs): free their rows now, not
-            for n in nodes:  # whenever the cyclic garbage collector runs
+                self.peak_bytes = max(self.peak_bytes, _buffer_bytes(nodes, pool, x))
+        finally:  # the nodes reference each other (users / inputs): break the cycles, so that
+            # their rows and the pool's buffers are freed now, not whenever the cyclic garbage
+            # collector next runs.  Left to it, ours71's ~45 MB per 1024 x 256 frame piled up:
+            # RSS 555 MB after the first frame, 1129 MB after the 14th
+            for n in nodes:
                 n.chunks.clear()
-                n.keep = n.buf = None
+                n.users.clear()
+                n.inputs.clear()
+                n.parts.clear()
+                n.keep = n.buf = n.pool = None
+            pool.free.clear()
         assert result is not None
         return result
+
+
+def _buffer_bytes(nodes: list[_Node], pool: _Pool, frame: Tensor) -> int:
+    """Bytes of the distinct storages the line buffers hold (chunks, keeps, pooled buffers),
+    leaving out the input ``frame`` (the input node's chunks are views of it)."""
+    held = [t for n in nodes for _, t in n.chunks]
+    held += [t for n in nodes for t in (n.keep, n.buf) if t is not None]
+    held += [t for free in pool.free.values() for t in free]
+    storages = {t.untyped_storage().data_ptr(): t.untyped_storage().nbytes() for t in held}
+    storages.pop(frame.untyped_storage().data_ptr(), None)
+    return sum(storages.values())
 
 
 def _empty_channels_last(shape: tuple[int, ...], like: Tensor) -> Tensor:

@@ -3,6 +3,8 @@ by the width, and refuses what it cannot stream."""
 
 from __future__ import annotations
 
+import gc
+
 import pytest
 import torch
 from torch import nn
@@ -11,7 +13,7 @@ from enhance import rowgemm
 from enhance.fuse import ConcatConv2d, deploy
 from enhance.infer import TorchRunner
 from enhance.models import build
-from enhance.stream import AUTO_MIN_WIDTH, NotStreamable, StreamedModel
+from enhance.stream import AUTO_MIN_WIDTH, NotStreamable, StreamedModel, _Node, _Pool
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -71,15 +73,36 @@ def test_full_ours71_streams_exactly():
 def test_buffers_do_not_grow_with_the_frame_height():
     net = deploy(_trained_like(build("ours33", **TINY))).to(memory_format=torch.channels_last)
     streamed = StreamedModel(net, 4)
-    peaks = {}
-    for h in (96, 384):
-        streamed(_frames(1, h, 16))
-        peaks[h] = streamed.peak_rows
+    peaks, nbytes = {}, {}
+    for h, w in ((96, 16), (384, 16), (96, 32)):
+        streamed(_frames(1, h, w))
+        peaks[h, w], nbytes[h, w] = streamed.peak_rows, streamed.peak_bytes
+    # the buffers' bytes: the same at 4x the height, twice at twice the width
+    assert nbytes[384, 16] == nbytes[96, 16] > 0
+    assert nbytes[96, 32] == 2 * nbytes[96, 16]
+    peaks = {h: peaks[h, 16] for h in (96, 384)}
     # the rows held by all line buffers together: the same at 4x the height, and far less than
     # the whole frame's live maps (every node's output, all rows)
     assert peaks[384] == peaks[96]
     nodes = len(streamed._nodes()[0])
     assert peaks[384] < 0.2 * nodes * 384
+
+
+def test_a_forward_frees_its_line_buffers_without_the_garbage_collector():
+    """Frame after frame (a video), each forward's nodes and buffers must go when it returns: left
+    to the cyclic collector, ours71's piled up by ~45 MB per 1024 x 256 frame."""
+    net = deploy(_trained_like(build("ours33", **TINY))).to(memory_format=torch.channels_last)
+    streamed = StreamedModel(net, 4)
+    x = _frames(1, 24, 16)
+    gc.collect()
+    gc.disable()
+    try:
+        outs = [streamed(x) for _ in range(3)]
+        alive = sum(isinstance(o, (_Node, _Pool)) for o in gc.get_objects())
+    finally:
+        gc.enable()
+    assert alive == 0, f"{alive} stream nodes / pools outlive their forward"
+    assert all(torch.equal(o, outs[0]) for o in outs)
 
 
 def test_not_streamable_models_are_refused_and_run_whole():
