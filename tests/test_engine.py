@@ -50,7 +50,10 @@ def _assert_same_state(a: dict, b: dict) -> None:
 
 
 @pytest.mark.slow
-def test_real_sigint_saves_the_finished_step_and_resumes_exactly(shards, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_real_signal_saves_the_finished_step_and_resumes_exactly(shards, tmp_path, sig):
+    """Ctrl-C, or the SIGTERM of a batch scheduler / ``kill``: the step in flight finishes,
+    last.pt holds it, the exit status is 128 + the signal, and --resume continues exactly."""
     steps = 30
     args = [sys.executable, "-m", "enhance", "train", str(shards), "--model", "ours33"]
     args += [*TINY_ARGS, "--crop", "32", "--batch-size", "2", "--max-steps", str(steps)]
@@ -68,10 +71,11 @@ def test_real_sigint_saves_the_finished_step_and_resumes_exactly(shards, tmp_pat
     while len(_rows(part)) < 3 and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
     assert proc.poll() is None, "the run ended before it could be interrupted"
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     out, _ = proc.communicate(timeout=240)
-    assert proc.returncode != 0, out
+    assert proc.returncode == 128 + sig, out
     assert "finishing this step" in out, out
+    assert "--resume" in out and "Traceback" not in out, out
     ck = load_checkpoint(part / "last.pt")
     done = int(ck["step"])
     assert 3 <= done < steps, done
@@ -98,6 +102,29 @@ def test_real_sigint_saves_the_finished_step_and_resumes_exactly(shards, tmp_pat
     assert a["step"] == b["step"] == steps
     _assert_same_state(a, b)
     assert [r["loss"] for r in _rows(full)] == [r["loss"] for r in _rows(part)]
+
+
+@pytest.mark.slow
+def test_sigterm_to_the_ddp_launcher_stops_every_rank_at_a_saved_step(shards, tmp_path):
+    """``kill`` / ``docker stop`` signal the launcher alone: it forwards SIGTERM to the ranks,
+    which finish the same step and save it; none is left training on its own."""
+    run = tmp_path / "ddp"
+    args = [sys.executable, "-m", "enhance", "train", str(shards), "--model", "ours33"]
+    args += [*TINY_ARGS, "--crop", "32", "--batch-size", "2", "--max-steps", "400"]
+    args += ["--quiet", "--threads", "1", "--nproc", "2", "--out", str(run)]
+    proc = subprocess.Popen(
+        args, env=_env(), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    deadline = time.monotonic() + 240
+    while len(_rows(run)) < 3 and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=240)
+    assert proc.returncode == 128 + signal.SIGTERM, out
+    assert out.count("finishing this step") == 2, out  # both ranks got it
+    done = int(load_checkpoint(run / "last.pt")["step"])
+    assert 3 <= done < 400 and len(_rows(run)) == done, (done, out)
 
 
 def test_hooks_see_every_step_and_can_stop_the_run(shards, tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -12,6 +13,7 @@ import numpy as np
 
 from weathergen.clitypes import CLIGroup, Size
 from weathergen.datasets import DATASETS, default_splits
+from weathergen.interrupt import signal_of, sigterm_interrupts
 from weathergen.layerstats import sky_share, streak_visibility
 from weathergen.sampling import PROTOCOLS, SamplingConfig
 from weathergen.shards import (
@@ -310,16 +312,26 @@ def synth(
         dataset_options=options,
         sampling=SamplingConfig(protocol=protocol, n_variants=variants),
     )
-    summary = run(  # library errors: exit 1 with their message (weathergen.clitypes)
-        cfg,
-        out,
-        workers=workers,
-        progress=not quiet,
-        scheduler=scheduler,
-        num_shards=num_shards,
-        shard_index=shard_index,
-        retries=retries,
-    )
+    try:  # library errors: exit 1 with their message (weathergen.clitypes)
+        with sigterm_interrupts():  # SIGTERM as Ctrl-C: the pool and the folder lock close
+            summary = run(
+                cfg,
+                out,
+                workers=workers,
+                progress=not quiet,
+                scheduler=scheduler,
+                num_shards=num_shards,
+                shard_index=shard_index,
+                retries=retries,
+            )
+    except KeyboardInterrupt as e:
+        signum = signal_of(e)
+        click.echo(
+            f"interrupted ({signal.Signals(signum).name}): the shards finished in {out} are "
+            "kept; run the same command again to resume",
+            err=True,
+        )
+        sys.exit(128 + signum)
     gb = summary["bytes"] / 1e9
     part = ""
     if num_shards > 1:

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import signal
+import sys
 from pathlib import Path
 
 import click
@@ -25,6 +27,7 @@ from enhance.cli.common import (
 )
 from enhance.threads import set_threads
 from weathergen.clitypes import RuntimeFailure
+from weathergen.interrupt import Interrupted, signal_of
 
 POSITIVE = click.FloatRange(min=0.0, min_open=True)
 
@@ -285,12 +288,24 @@ def train(
         **kw,
     )
     # library errors (FileExistsError without --resume, NonFiniteLoss, ShardError...): exit 1
-    if task_opts is not None:
-        from enhance.taskdriven import launch_task_driven
+    try:
+        if task_opts is not None:
+            from enhance.taskdriven import launch_task_driven
 
-        summary = launch_task_driven(cfg, task_opts, resume=resume, nproc=nproc, threads=threads)
-    else:
-        summary = launch(cfg, resume=resume, nproc=nproc, threads=threads)
+            summary = launch_task_driven(
+                cfg, task_opts, resume=resume, nproc=nproc, threads=threads
+            )
+        else:
+            summary = launch(cfg, resume=resume, nproc=nproc, threads=threads)
+    except KeyboardInterrupt as e:  # Ctrl-C, SIGTERM: exit 128 + the signal, as the shell does
+        signum = signal_of(e)
+        saved = "holds the last finished step" if isinstance(e, Interrupted) else "stays as saved"
+        click.echo(
+            f"interrupted ({signal.Signals(signum).name}): {Path(out) / 'last.pt'} {saved}; "
+            "continue with the same command and --resume",
+            err=True,
+        )
+        sys.exit(128 + signum)
     if summary.get("rank", 0) != 0:
         return  # under torchrun only rank 0 reports
     click.echo(

@@ -28,8 +28,10 @@ from enhance.engine.config import AMP_MODES, NonFiniteLoss, TrainConfig, lr_at
 from enhance.engine.launch import free_port, launch
 from enhance.engine.loop import Hook, Objective, RunStart, RunState, Validation, fit, prepare_run
 from enhance.engine.runtime import Runtime, autocast_dtype, resolve_device
+from weathergen.interrupt import Interrupted
 
 __all__ = [
+    "Interrupted",
     "AMP_MODES",
     "CKPT_FORMAT",
     "Hook",

@@ -5,8 +5,10 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import signal
 import socket
 import tempfile
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -14,6 +16,7 @@ import torch
 
 from enhance.engine.config import NonFiniteLoss
 from enhance.engine.ddp import env_world
+from weathergen.interrupt import Interrupted
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -102,6 +105,16 @@ def launch(
             pc = mp.start_processes(
                 _spawned, args=spawn_args, nprocs=nproc, join=False, start_method=method
             )
+            terminated: list[int] = []
+
+            def forward(signum, frame):  # SIGTERM to this process only (kill, docker stop):
+                terminated.append(signum)  # the ranks save last.pt and stop at the same step
+                for proc in pc.processes:
+                    if proc.is_alive():
+                        os.kill(proc.pid, signum)
+
+            main = threading.current_thread() is threading.main_thread()
+            previous = signal.signal(signal.SIGTERM, forward) if main else None
             try:
                 while not pc.join():
                     pass
@@ -111,6 +124,10 @@ def launch(
                     proc.join(timeout=120)
                 raise
             except (mp.ProcessRaisedException, mp.ProcessExitedException) as e:
+                if terminated:
+                    for proc in pc.processes:
+                        proc.join(timeout=120)
+                    raise Interrupted(terminated[0]) from e
                 # the rank that failed first, then any other that left a report
                 first = Path(tmp) / f"error-{getattr(e, 'error_index', 0)}.json"
                 errors = [first] if first.is_file() else sorted(Path(tmp).glob("error-*.json"))
@@ -119,6 +136,11 @@ def launch(
                     cls = _ERRORS.get(doc["type"], RuntimeError)
                     raise cls(doc["message"]) from e
                 raise RuntimeError(f"a training process failed: {e}") from e
+            finally:
+                if main:
+                    signal.signal(signal.SIGTERM, previous)
+            if terminated:  # every rank had finished its last step before the signal came
+                raise Interrupted(terminated[0])
             return json.loads((Path(tmp) / "summary.json").read_text())
     finally:
         for k, v in saved.items():

@@ -7,11 +7,14 @@ SHA-256 checkpoints), exact resume, DDP, the learning-rate schedule, gradient cl
 stop, ``max_steps`` / ``max_time`` (agreed across ranks), the progress bar, validation and
 ``best.pt``, and the interrupt.
 
-Interrupt (Ctrl-C / SIGINT): the step in flight finishes, ``last.pt`` is written with the state
-after that step (weights, optimizer, BatchNorm statistics and position all of the same step, so
-``--resume`` continues exactly), then ``KeyboardInterrupt`` is raised.  A second Ctrl-C stops at
-once without saving (the latest saved checkpoint stays).  Under DDP every rank stops at the same
-step (the flag is all-reduced with the step's other stop conditions).
+Interrupt (Ctrl-C / SIGINT, and SIGTERM, what a batch scheduler or ``kill`` sends): the step in
+flight finishes, ``last.pt`` is written with the state after that step (weights, optimizer,
+BatchNorm statistics and position all of the same step, so ``--resume`` continues exactly), then
+``KeyboardInterrupt`` is raised.  A second Ctrl-C stops at once without saving (the latest saved
+checkpoint stays); a second SIGTERM changes nothing (a scheduler may deliver it to every process
+of the job and the launcher forwards it too; the stop-now signal after a grace period is
+SIGKILL).  Under DDP every rank stops at the same step (the flag is all-reduced with the step's
+other stop conditions).
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ from enhance.engine.logging import PLOT_EVERY_S, Logger, NullLogger
 from enhance.engine.runtime import Runtime
 from enhance.models import pin_kwargs, stored_kwargs
 from weathergen.atomicio import atomic_write_text
+from weathergen.interrupt import Interrupted
 from weathergen.runlock import FolderLock
 
 OBJECTIVE_KEY = "objective"  # checkpoint entry: the Objective.kind that wrote it
@@ -228,19 +232,27 @@ def _prepare_run(cfg: TrainConfig, resume: bool, kind: str) -> RunStart:
 
 
 class _Interrupt:
-    """SIGINT while installed: the first sets ``requested`` (the loop stops after the step in
-    flight), the second raises KeyboardInterrupt at once.  A no-op outside the main thread."""
+    """SIGINT and SIGTERM while installed: the first sets ``requested`` (the loop stops after
+    the step in flight); a second SIGINT raises KeyboardInterrupt at once, a second SIGTERM is
+    ignored.  ``signal`` is the first one's number.  A no-op outside the main thread."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self):
         self.requested = False
-        self._previous = None
+        self.signal: int | None = None
+        self._previous: dict[int, object] = {}
 
     def _handler(self, signum, frame):
         if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            return
+        self.requested, self.signal = True, signum
+        again = " (Ctrl-C again to stop now)" if signum == signal.SIGINT else ""
         print(
-            "\ninterrupt: finishing this step and saving last.pt (Ctrl-C again to stop now)",
+            f"\ninterrupt ({signal.Signals(signum).name}): finishing this step and saving "
+            f"last.pt{again}",
             file=sys.stderr,
         )
 
@@ -249,11 +261,12 @@ class _Interrupt:
         if threading.current_thread() is not threading.main_thread():
             yield self
             return
-        self._previous = signal.signal(signal.SIGINT, self._handler)
+        self._previous = {sig: signal.signal(sig, self._handler) for sig in self.SIGNALS}
         try:
             yield self
         finally:
-            signal.signal(signal.SIGINT, self._previous)
+            for sig, previous in self._previous.items():
+                signal.signal(sig, previous)
 
 
 def fit(
@@ -541,7 +554,7 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
                 if stopped:
                     break
             if stop_reason == "interrupted":
-                raise KeyboardInterrupt
+                raise Interrupted(interrupt.signal or signal.SIGINT)
     except KeyboardInterrupt:
         if stop_reason == "interrupted":  # a clean stop between steps: exact to resume
             save_last()

@@ -1,0 +1,54 @@
+"""SIGTERM (a batch scheduler, ``kill``, ``timeout``, ``docker stop``) stops the long commands as
+Ctrl-C does: clean-up runs, finished files stay, the exit status is 128 + the signal."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from weathergen.interrupt import Interrupted, signal_of, sigterm_interrupts
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_sigterm_raises_interrupted_while_installed_only():
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(Interrupted) as info, sigterm_interrupts():
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(1)  # the handler runs at the next bytecode; never reached
+    assert signal_of(info.value) == signal.SIGTERM and str(info.value) == "SIGTERM"
+    assert signal.getsignal(signal.SIGTERM) is before
+    assert signal_of(KeyboardInterrupt()) == signal.SIGINT
+
+
+@pytest.mark.slow
+def test_synth_with_a_worker_pool_stops_cleanly_on_sigterm_and_resumes(tmp_path):
+    out = tmp_path / "shards"
+    args = [sys.executable, "-m", "weathergen.cli", "synth", "--dataset", "demo", "--out", str(out)]
+    args += ["--demo-frames", "120", "--size", "512x256", "--shard-size", "4", "--workers", "2"]
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO))
+    proc = subprocess.Popen(
+        [*args, "--quiet"], env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
+    deadline = time.monotonic() + 120
+    while not list(out.glob("*.h5")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+    proc.send_signal(signal.SIGTERM)
+    text = proc.communicate(timeout=60)[0].decode()
+    assert proc.returncode == 128 + signal.SIGTERM, text
+    # the pool was closed, not left writing into a dead pipe (one traceback per worker)
+    assert "Traceback" not in text and "leaked" not in text, text
+    assert "run the same command again to resume" in text, text
+    kept = sorted(p.name for p in out.glob("*.h5"))  # finished shards stay
+    assert kept
+    res = subprocess.run([*args, "--quiet"], env=env, cwd=REPO, capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr  # the folder lock was released
+    assert " 0 frames resumed" not in res.stdout, res.stdout
+    assert set(kept) <= {p.name for p in out.glob("*.h5")}
