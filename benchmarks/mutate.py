@@ -251,6 +251,36 @@ MUTATIONS: list[Mutation] = [
         "keep = min((u.hi for u in self.users), default=self.hi)",
         (T_STREAM,),
     ),
+    Mutation(
+        "streamed forward leaves its node graph to the garbage collector",
+        STREAM,
+        "                n.users.clear()\n                n.inputs.clear()\n",
+        "",
+        (T_STREAM,),
+    ),
+    Mutation(
+        "training ignores SIGTERM (killed without saving)",
+        "enhance/engine/loop.py",
+        "    SIGNALS = (signal.SIGINT, signal.SIGTERM)",
+        "    SIGNALS = (signal.SIGINT,)",
+        ("tests/test_engine.py::test_real_signal_saves_the_finished_step_and_resumes_exactly",),
+    ),
+    Mutation(
+        "DDP launcher keeps SIGTERM to itself",
+        "enhance/engine/launch.py",
+        "                        os.kill(proc.pid, signum)",
+        "                        pass",
+        (
+            "tests/test_engine.py::test_sigterm_to_the_ddp_launcher_stops_every_rank_at_a_saved_step",
+        ),
+    ),
+    Mutation(
+        "SIGTERM handler never installed (synth's pool left writing into a dead pipe)",
+        "weathergen/interrupt.py",
+        "    previous = signal.signal(signal.SIGTERM, raise_)",
+        "    previous = signal.getsignal(signal.SIGTERM)",
+        ("tests/test_interrupt.py",),
+    ),
 ]
 
 

@@ -18,12 +18,20 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def test_sigterm_raises_interrupted_while_installed_only():
-    before = signal.getsignal(signal.SIGTERM)
-    with pytest.raises(Interrupted) as info, sigterm_interrupts():
-        os.kill(os.getpid(), signal.SIGTERM)
-        time.sleep(1)  # the handler runs at the next bytecode; never reached
-    assert signal_of(info.value) == signal.SIGTERM and str(info.value) == "SIGTERM"
-    assert signal.getsignal(signal.SIGTERM) is before
+    caught: list[int] = []
+
+    def outer(signum, frame):  # stands for the default action, which would end pytest
+        caught.append(signum)
+
+    before = signal.signal(signal.SIGTERM, outer)
+    try:
+        with pytest.raises(Interrupted) as info, sigterm_interrupts():
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1)  # the handler runs at the next bytecode; never reached
+        assert signal_of(info.value) == signal.SIGTERM and str(info.value) == "SIGTERM"
+        assert signal.getsignal(signal.SIGTERM) is outer and not caught  # restored, not reached
+    finally:
+        signal.signal(signal.SIGTERM, before)
     assert signal_of(KeyboardInterrupt()) == signal.SIGINT
 
 
