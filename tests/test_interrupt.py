@@ -60,3 +60,38 @@ def test_synth_with_a_worker_pool_stops_cleanly_on_sigterm_and_resumes(tmp_path)
     assert res.returncode == 0, res.stdout + res.stderr  # the folder lock was released
     assert " 0 frames resumed" not in res.stdout, res.stdout
     assert set(kept) <= {p.name for p in out.glob("*.h5")}
+
+
+def test_every_command_of_a_cli_group_runs_its_clean_up_on_sigterm_and_exits_143():
+    """``enhance apply`` writing a video, ``eval``, ``merge``...: the command's ``finally`` (its
+    temporary file removed) runs as for Ctrl-C, where SIGTERM's default would skip it."""
+    import click
+    from click.testing import CliRunner
+
+    from weathergen.clitypes import CLIGroup
+
+    cleaned: list[bool] = []
+
+    @click.group(cls=CLIGroup)
+    def cli():
+        pass
+
+    @cli.command()
+    def work():
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(2)  # the handler runs at the next bytecode; never reached
+        finally:
+            cleaned.append(True)
+
+    def outer(signum, frame):  # stands for the default action, which would end pytest
+        pass
+
+    before = signal.signal(signal.SIGTERM, outer)
+    try:
+        res = CliRunner().invoke(cli, ["work"])
+        assert signal.getsignal(signal.SIGTERM) is outer
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    assert res.exit_code == 128 + signal.SIGTERM, res.output
+    assert cleaned == [True] and "interrupted (SIGTERM)" in res.output

@@ -13,7 +13,7 @@ import numpy as np
 
 from weathergen.clitypes import CLIGroup, Size
 from weathergen.datasets import DATASETS, default_splits
-from weathergen.interrupt import signal_of, sigterm_interrupts
+from weathergen.interrupt import signal_of
 from weathergen.layerstats import sky_share, streak_visibility
 from weathergen.sampling import PROTOCOLS, SamplingConfig
 from weathergen.shards import (
@@ -312,18 +312,17 @@ def synth(
         dataset_options=options,
         sampling=SamplingConfig(protocol=protocol, n_variants=variants),
     )
-    try:  # library errors: exit 1 with their message (weathergen.clitypes)
-        with sigterm_interrupts():  # SIGTERM as Ctrl-C: the pool and the folder lock close
-            summary = run(
-                cfg,
-                out,
-                workers=workers,
-                progress=not quiet,
-                scheduler=scheduler,
-                num_shards=num_shards,
-                shard_index=shard_index,
-                retries=retries,
-            )
+    try:  # library errors: exit 1 with their message; SIGTERM raises as Ctrl-C (CLIGroup)
+        summary = run(
+            cfg,
+            out,
+            workers=workers,
+            progress=not quiet,
+            scheduler=scheduler,
+            num_shards=num_shards,
+            shard_index=shard_index,
+            retries=retries,
+        )
     except KeyboardInterrupt as e:
         signum = signal_of(e)
         click.echo(

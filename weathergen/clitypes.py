@@ -13,15 +13,21 @@ Conventions (both CLIs):
   Anything else (``TypeError``, ``AttributeError``...) is a bug and keeps its traceback.
 * Sizes are ``WIDTHxHEIGHT`` (:data:`SIZE`, :class:`Size`).
 * Every option has help text and shows its default (:data:`CONTEXT_SETTINGS`).
+* Ctrl-C and SIGTERM stop a command the same way (``weathergen.interrupt``): its clean-up runs
+  (temporary files removed, pools and locks closed) and it exits with 130 / 143.
 """
 
 from __future__ import annotations
 
 import os
 import re
+import signal
+import sys
 from typing import Any
 
 import click
+
+from weathergen.interrupt import signal_of, sigterm_interrupts
 
 EXIT_RUNTIME = 1
 EXIT_USAGE = 2  # click.UsageError.exit_code
@@ -105,7 +111,12 @@ class CLIGroup(click.Group):
 
     def invoke(self, ctx: click.Context) -> Any:
         try:
-            return super().invoke(ctx)
+            with sigterm_interrupts():  # SIGTERM as Ctrl-C: every command cleans up the same
+                return super().invoke(ctx)
+        except KeyboardInterrupt as e:  # not handled by the command itself (synth, train)
+            signum = signal_of(e)
+            click.echo(f"interrupted ({signal.Signals(signum).name})", err=True)
+            sys.exit(128 + signum)
         except Exception as e:
             failure = as_runtime_failure(e)
             if failure is None or os.environ.get(TRACEBACK_ENV, "") not in ("", "0"):
