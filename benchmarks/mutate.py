@@ -275,6 +275,15 @@ MUTATIONS: list[Mutation] = [
         ),
     ),
     Mutation(
+        "side-by-side worker keeps the parent's SIGTERM handler (terminate() deadlocks)",
+        "paper/runner.py",
+        "    signal.signal(signal.SIGTERM, signal.SIG_DFL)\n",
+        "",
+        (
+            "tests/test_runner.py::test_a_forked_worker_dies_on_terminate_not_by_the_parents_handler",
+        ),
+    ),
+    Mutation(
         "SIGTERM handler never installed (synth's pool left writing into a dead pipe)",
         "weathergen/interrupt.py",
         "    previous = signal.signal(signal.SIGTERM, raise_)",

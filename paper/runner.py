@@ -67,6 +67,7 @@ class Budget:
 # how worker processes start: spawn, as a forked child of a process whose OpenMP threads ran
 # can hang in its first parallel region (the stubbed tests fork, to keep their stubs)
 WORKER_START_METHOD = "spawn"
+JOIN_TIMEOUT_S = 30.0  # a terminated side-by-side job's exit, before it is killed
 
 
 def worker_cpus(ctx: Context, n: int) -> list[set[int] | None]:
@@ -98,8 +99,14 @@ def _worker(results, index: int, fn: Callable, cpus, threads: int, args: tuple) 
     """One side-by-side job in its own process: posts ``(index, True, result)``, or ``(index,
     False, (exception, traceback text))`` when ``fn`` raises."""
     import pickle
+    import signal
     import traceback
 
+    # terminate() must end this process whatever it inherited: a forked worker (the tests' start
+    # method) would run the parent's SIGTERM handler, post a SystemExit result into a queue the
+    # parent no longer reads, fill its pipe while holding the queue's write lock, and deadlock
+    # its sibling's exit and the parent's join (seen as a test suite that hung)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         results.put((index, True, _pinned(fn, cpus, threads, args)))
     except BaseException as e:  # noqa: BLE001 - every failure goes back to the parent
@@ -180,7 +187,10 @@ def side_by_side(
                 p.terminate()
         for p in procs:
             if p.pid is not None:
-                p.join()
+                p.join(JOIN_TIMEOUT_S)
+                if p.is_alive():  # stuck in its exit (a queue's feeder thread): no waiting on it
+                    p.kill()
+                    p.join()
         if main:
             signal.signal(signal.SIGTERM, previous)
 

@@ -79,6 +79,37 @@ def _delegate(*args):
     return _fail_soon(*args) if len(args) == 1 else _sleep_then_write(*args)
 
 
+def _sigterm_default() -> bool:
+    return signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+
+
+def _ignore_sigterm_then_sleep(seconds: float, path: str) -> str:
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a job that terminate() cannot end
+    return _sleep_then_write(seconds, path)
+
+
+def _mixed(*args):
+    return _fail_soon(*args) if len(args) == 1 else _ignore_sigterm_then_sleep(*args)
+
+
+def test_a_forked_worker_dies_on_terminate_not_by_the_parents_handler(forked):
+    """A forked worker inherits side_by_side's own SIGTERM handler (raise SystemExit); run there,
+    terminate() made the worker post a result into a queue nobody read any more, and its exit
+    and the parent's join could deadlock (the test suite hung in the test above)."""
+    results, _ = side_by_side(QUIET, "jobs", _sigterm_default, [(), ()], [set(), set()])
+    assert results == [True, True]
+
+
+def test_a_worker_stuck_after_terminate_is_killed_not_waited_for(forked, tmp_path, monkeypatch):
+    monkeypatch.setattr("paper.runner.JOIN_TIMEOUT_S", 1.0)
+    stuck = str(tmp_path / "stuck")
+    t0 = time.monotonic()
+    with pytest.raises(ValueError, match="boom in the worker"):
+        side_by_side(QUIET, "jobs", _mixed, [(0.2,), (60.0, stuck)], [set(), set()])
+    assert time.monotonic() - t0 < 30
+    assert _gone(int(Path(stuck + ".pid").read_text()))
+
+
 def test_a_killed_worker_is_an_error_naming_the_job(forked):
     with pytest.raises(WorkerError, match=r"seeds job 0 \(seeds-0\) died without a result"):
         side_by_side(QUIET, "seeds", _killed, [()], [set()])
