@@ -32,14 +32,9 @@ def measure(name: str, size: tuple[int, int], rows: int) -> dict:
     from torch.profiler import profile
 
     from enhance.fuse import deploy
-    from enhance.models import build
     from enhance.stream import StreamedModel
 
-    torch.manual_seed(0)
-    model = build(name).to(memory_format=torch.channels_last).eval()
-    if name.startswith("ours"):  # the untrained ours nets are the identity (zero head)
-        torch.nn.init.normal_(model.stage.head.weight, std=0.01)
-    net = StreamedModel(deploy(model), rows)
+    net = StreamedModel(deploy(common.bench_model(name).eval()), rows)
     w, h = size
     x = torch.rand(1, 3, h, w).contiguous(memory_format=torch.channels_last)
     net(x)  # warm-up

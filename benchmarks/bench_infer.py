@@ -101,17 +101,13 @@ def child(ns) -> dict:
     import torch
 
     from enhance.cost import count_cost
-    from enhance.models import build
 
     torch.set_num_threads(ns.threads)
     if ns.mode == "gemm":
         return _gemm(ns)
     dev = torch.device(ns.device)
-    torch.manual_seed(0)
     kw = {"grad_checkpoint": True} if ns.grad_checkpoint else {}
-    model = build(ns.model, **kw).to(dev, memory_format=torch.channels_last)
-    if ns.model in OURS:  # the untrained ours nets are the identity (zero head): make it work
-        torch.nn.init.normal_(model.stage.head.weight, std=0.01)
+    model = common.bench_model(ns.model, dev, **kw)
     amp = dict(device_type=dev.type, dtype=torch.bfloat16, enabled=ns.precision == "bf16")
     out = {"model": ns.model, "mode": ns.mode, "precision": ns.precision}
     if ns.mode == "train":

@@ -65,6 +65,21 @@ def run_child(script: str, ns, **kw) -> dict:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
+def bench_model(name: str, device="cpu", **kw):
+    """``build(name, **kw)`` seeded (0) and channels_last on ``device``; the ours nets, which
+    start as the identity (a zero-initialised head), get a small random head so that every
+    layer works as after training."""
+    import torch
+
+    from enhance.models import build
+
+    torch.manual_seed(0)
+    model = build(name, **kw).to(device, memory_format=torch.channels_last)
+    if name in ("ours33", "ours71"):
+        torch.nn.init.normal_(model.stage.head.weight, std=0.01)
+    return model
+
+
 def resolve_precision(precision: str, device: str) -> str:
     """'auto' -> 'bf16' where ``device`` computes bf16 natively
     (:func:`enhance.engine.runtime.native_bf16`), else 'fp32' (emulated bf16 on an AVX2 CPU is

@@ -4,16 +4,14 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
 import sys
 from pathlib import Path
 
 import click
 import numpy as np
 
-from weathergen.clitypes import CLIGroup, Size
+from weathergen.clitypes import CLIGroup, Size, exit_interrupted
 from weathergen.datasets import DATASETS, default_splits
-from weathergen.interrupt import signal_of
 from weathergen.layerstats import sky_share, streak_visibility
 from weathergen.sampling import PROTOCOLS, SamplingConfig
 from weathergen.shards import (
@@ -324,13 +322,9 @@ def synth(
             retries=retries,
         )
     except KeyboardInterrupt as e:
-        signum = signal_of(e)
-        click.echo(
-            f"interrupted ({signal.Signals(signum).name}): the shards finished in {out} are "
-            "kept; run the same command again to resume",
-            err=True,
+        exit_interrupted(
+            e, f"the shards finished in {out} are kept; run the same command again to resume"
         )
-        sys.exit(128 + signum)
     gb = summary["bytes"] / 1e9
     part = ""
     if num_shards > 1:

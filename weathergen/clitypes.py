@@ -23,7 +23,7 @@ import os
 import re
 import signal
 import sys
-from typing import Any
+from typing import Any, NoReturn
 
 import click
 
@@ -101,6 +101,14 @@ def as_runtime_failure(exc: BaseException) -> RuntimeFailure | None:
     return RuntimeFailure(describe(exc))
 
 
+def exit_interrupted(e: KeyboardInterrupt, hint: str = "") -> NoReturn:
+    """Report a command stopped by Ctrl-C / SIGTERM (``interrupted (SIGTERM): <hint>`` on
+    stderr) and exit with 128 + the signal, as a shell reports it."""
+    name = signal.Signals(signal_of(e)).name
+    click.echo(f"interrupted ({name})" + (f": {hint}" if hint else ""), err=True)
+    sys.exit(128 + signal_of(e))
+
+
 class CLIGroup(click.Group):
     """A click group whose commands report library errors as :class:`RuntimeFailure` (exit 1)
     and show every option's default."""
@@ -114,9 +122,7 @@ class CLIGroup(click.Group):
             with sigterm_interrupts():  # SIGTERM as Ctrl-C: every command cleans up the same
                 return super().invoke(ctx)
         except KeyboardInterrupt as e:  # not handled by the command itself (synth, train)
-            signum = signal_of(e)
-            click.echo(f"interrupted ({signal.Signals(signum).name})", err=True)
-            sys.exit(128 + signum)
+            exit_interrupted(e)
         except Exception as e:
             failure = as_runtime_failure(e)
             if failure is None or os.environ.get(TRACEBACK_ENV, "") not in ("", "0"):

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import signal
-import sys
 from pathlib import Path
 
 import click
@@ -26,8 +24,8 @@ from enhance.cli.common import (
     model_args,
 )
 from enhance.threads import set_threads
-from weathergen.clitypes import RuntimeFailure
-from weathergen.interrupt import Interrupted, signal_of
+from weathergen.clitypes import RuntimeFailure, exit_interrupted
+from weathergen.interrupt import Interrupted
 
 POSITIVE = click.FloatRange(min=0.0, min_open=True)
 
@@ -297,15 +295,11 @@ def train(
             )
         else:
             summary = launch(cfg, resume=resume, nproc=nproc, threads=threads)
-    except KeyboardInterrupt as e:  # Ctrl-C, SIGTERM: exit 128 + the signal, as the shell does
-        signum = signal_of(e)
+    except KeyboardInterrupt as e:  # Ctrl-C, SIGTERM
         saved = "holds the last finished step" if isinstance(e, Interrupted) else "stays as saved"
-        click.echo(
-            f"interrupted ({signal.Signals(signum).name}): {Path(out) / 'last.pt'} {saved}; "
-            "continue with the same command and --resume",
-            err=True,
+        exit_interrupted(
+            e, f"{Path(out) / 'last.pt'} {saved}; continue with the same command and --resume"
         )
-        sys.exit(128 + signum)
     if summary.get("rank", 0) != 0:
         return  # under torchrun only rank 0 reports
     click.echo(

@@ -31,10 +31,10 @@ from enhance.engine.runtime import Runtime, autocast_dtype, resolve_device
 from weathergen.interrupt import Interrupted
 
 __all__ = [
-    "Interrupted",
     "AMP_MODES",
     "CKPT_FORMAT",
     "Hook",
+    "Interrupted",
     "NonFiniteLoss",
     "Objective",
     "RunStart",
