@@ -30,8 +30,7 @@ from weathergen.camera import Camera
 from weathergen.datasets.base import DatasetError, Frame
 from weathergen.datasets.calib import read_intrinsics
 from weathergen.depth.ground import DEFAULT_CAMERA_HEIGHT_M
-from weathergen.depth.sky import sky_mask
-from weathergen.depth.stixels import image_prior
+from weathergen.depth.monocular import monocular_depth
 from weathergen.imageio import read_depth_png, read_rgb, resize_rgb
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -165,10 +164,8 @@ class FolderDataset:
             extra["depth_source"] = "file"
         else:
             given = None if self.horizon is None else self.horizon * camera.height
-            depth, horizon_v, source = image_prior(
-                frame_image, camera, self.camera_height_m, given, sky=sky_mask(frame_image)
-            )
-            extra.update(depth_source="prior", horizon_v=horizon_v, horizon_source=source)
+            depth, record = monocular_depth(frame_image, camera, self.camera_height_m, given)
+            extra.update(record)
         return Frame(
             image=frame_image,
             depth=depth,

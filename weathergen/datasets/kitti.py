@@ -47,9 +47,9 @@ from weathergen.depth.lidar import (
     projection_matrix,
     read_calib_file,
 )
+from weathergen.depth.monocular import monocular_depth
 from weathergen.depth.sky import sky_mask
 from weathergen.depth.stereo import densify_stereo, stereo_depth
-from weathergen.depth.stixels import image_prior
 from weathergen.imageio import read_rgb, resize_rgb
 from weathergen.paths import leaves_folder
 
@@ -182,8 +182,7 @@ def combine_depth(
     measured = sparse if z_stereo is None else np.maximum(sparse, z_stereo)
     sky = sky_mask(image, measured)
     if z_stereo is None and not has_scan:
-        dense, horizon_v, source = image_prior(image, camera, CAMERA_HEIGHT_M, sky=sky)
-        return dense, {"depth_source": "prior", "horizon_v": horizon_v, "horizon_source": source}
+        return monocular_depth(image, camera, CAMERA_HEIGHT_M, sky=sky)
     if z_stereo is None:
         return densify(sparse, max_depth_m=MAX_DEPTH_M, sky=sky), {"depth_source": mode}
     stereo_dense = densify_stereo(z_stereo, max_depth_m=MAX_DEPTH_M, sky=sky)

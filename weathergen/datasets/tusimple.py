@@ -37,8 +37,7 @@ from weathergen.depth.ground import (
     horizon_from_image,
     vanishing_point,
 )
-from weathergen.depth.sky import sky_mask
-from weathergen.depth.stixels import obstacle_aware_depth
+from weathergen.depth.monocular import monocular_depth
 from weathergen.imageio import read_rgb, resize_rgb
 from weathergen.paths import leaves_folder
 
@@ -244,16 +243,15 @@ class TusimpleDataset:
         horizon = (horizon0 + 0.5) * h / h0 - 0.5
         lanes, rows = scale_lanes(label.lanes, label.h_samples, self.size, (w0, h0))
         frame_image = resize_rgb(image, self.size)
+        depth, record = monocular_depth(frame_image, camera, height_m, horizon)
         return Frame(
             image=frame_image,
-            depth=obstacle_aware_depth(
-                frame_image, camera, horizon, height_m, sky=sky_mask(frame_image)
-            ),
+            depth=depth,
             camera=camera,
             source=label.raw_file,
             split=self.split,
             lanes=lanes,
             h_samples=rows,
             source_size=(w0, h0),
-            extra={"horizon_v": float(horizon), "depth_source": "prior"},
+            extra=record,
         )

@@ -40,6 +40,8 @@ a car ahead, take that structure's depth, so they keep more contrast in fog than
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
@@ -338,19 +340,29 @@ def obstacle_aware_depth(
     )
 
 
+@dataclass(frozen=True)
+class Prior:
+    """What :func:`image_prior` read from one image (arrays at the image's size)."""
+
+    depth: np.ndarray  # z-depth, float32 metres H x W, +inf = sky
+    road: np.ndarray  # bool H x W: the free road below the horizon (flat-road depth there)
+    horizon_v: float  # horizon row used, pixels
+    horizon_source: str  # "image", "principal point" or "given"
+
+
 def image_prior(
     image: np.ndarray,
     camera: Camera,
     camera_height_m: float,
     horizon_v: float | None = None,
     sky: np.ndarray | None = None,
-) -> tuple[np.ndarray, float, str]:
-    """:func:`obstacle_aware_depth` of ``image``, the horizon row used and where it came from.
+) -> Prior:
+    """:func:`obstacle_aware_depth` of ``image``, its road, the horizon row and its source.
 
     ``horizon_v`` None: the vanishing point of the image's line segments
     (:func:`weathergen.depth.ground.horizon_from_image`, source ``"image"``), else the
     principal point's row, a level camera's horizon (``"principal point"``); a number is used
-    as given (``"given"``). Returns (z-depth float32 metres H x W, horizon row px, source).
+    as given (``"given"``).
     """
     if horizon_v is None:
         horizon_v, found = horizon_from_image(image, camera.cy)
@@ -358,4 +370,7 @@ def image_prior(
     else:
         source = "given"
     depth = obstacle_aware_depth(image, camera, horizon_v, camera_height_m, sky=sky)
-    return depth, float(horizon_v), source
+    rows = np.arange(camera.height)[:, None]
+    z_row = road_depth_rows(camera.fy, camera.height, horizon_v, camera_height_m, np.inf)
+    road = (rows > horizon_v) & np.isclose(depth, z_row[:, None].astype(np.float32), rtol=1e-5)
+    return Prior(depth, road, float(horizon_v), source)
