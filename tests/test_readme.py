@@ -50,6 +50,9 @@ SKIPPED: dict[str, str] = {
     r"^enhance reproduce table4 ": "run as written, in-process, by tests/test_reproduce.py "
     "(test_cli_table4_writes_markdown_json_csv); a fresh process spends ~20 s warming up the "
     "meta-device kernels that `enhance cost --all` (run here) already exercises",
+    r"Depth-Anything-V2|depth_anything_v2": "exports Depth Anything V2 to ONNX on the user's "
+    "machine (its repository and weights are downloaded); tests/test_depth_model.py runs "
+    "synth --depth-model with tiny ONNX networks built in the test",
     r"examples/train_demo\.py": "30 training steps with bf16 autocast and an ONNX export "
     "(minutes on one core); the same path as the enhance commands run here",
 }

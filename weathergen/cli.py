@@ -27,6 +27,7 @@ FRAME_SIZE = Size(minimum=16)  # the synthesised frames
 POSITIVE = click.FloatRange(min=0.0, min_open=True)
 SEED = click.IntRange(min=0, max=2**63 - 1)  # numpy's SeedSequence takes non-negative ints
 FOLDER_CAMERA = ("fx", "fy", "cx", "cy", "calib", "camera_height", "horizon", "depth_dir")
+DEPTH_MODEL_DATASETS = ("tusimple", "folder", "kitti", "kitti-object")  # frames without a scan
 
 
 def _horizon(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
@@ -223,6 +224,22 @@ def main() -> None:
     "ROOT/depth); images without one get the obstacle-aware ground prior",
 )
 @click.option(
+    "--depth-model",
+    type=click.Path(exists=True, dir_okay=False),
+    metavar="FILE.onnx",
+    help="tusimple, folder, kitti, kitti-object: a monocular depth network (ONNX, run with "
+    "onnxruntime) for the frames without a scan or depth map (kitti: --depth lidar frames "
+    "without a velodyne file), put into metres by fitting it to the ground prior's road; "
+    "nothing is downloaded (default: the ground prior alone)",
+)
+@click.option(
+    "--depth-model-kind",
+    type=click.Choice(["relative", "metric"]),
+    default="relative",
+    help="what --depth-model outputs: relative = affine-invariant inverse depth (Depth "
+    "Anything V2, MiDaS; scale and shift fitted), metric = metres (a scale fitted)",
+)
+@click.option(
     "--demo-frames",
     type=click.IntRange(min=1),
     help="frames per demo split (default: the demo dataset's own count)",
@@ -256,6 +273,8 @@ def synth(
     camera_height,
     horizon,
     depth_dir,
+    depth_model,
+    depth_model_kind,
     demo_frames,
     no_refine,
     quiet,
@@ -292,6 +311,19 @@ def synth(
             raise click.UsageError(f"{', '.join(extra)}: for --dataset folder only")
     else:
         options.update(folder_camera_options(camera))
+    if depth_model is not None:
+        if dataset not in DEPTH_MODEL_DATASETS:
+            raise click.UsageError(
+                f"--depth-model applies to --dataset {', '.join(DEPTH_MODEL_DATASETS)} "
+                f"(frames without a scan), not {dataset}"
+            )
+        options["depth_model"] = str(Path(depth_model).resolve())
+        options["depth_model_kind"] = depth_model_kind
+    elif click.get_current_context().get_parameter_source("depth_model_kind") not in (
+        click.core.ParameterSource.DEFAULT,
+        None,
+    ):
+        raise click.UsageError("--depth-model-kind needs --depth-model")
     if demo_frames is not None:
         options["n_frames"] = demo_frames
     if splits == ("all",) or not splits:

@@ -6,9 +6,11 @@ metres * ``depth_scale`` (KITTI convention, 256), 0 = no depth, read as far (+in
 maps should be dense. ``depth_dir`` defaults to ``<root>/depth``, whose files are not frames.
 Frames without a depth map get the obstacle-aware ground prior of
 :mod:`weathergen.depth.stixels` for a camera ``camera_height_m`` above a flat road (default
-1.65 m, KITTI's). ``horizon`` is the horizon row as a fraction of the height, or ``"auto"``:
-the vanishing point of the image's lane-like line segments, falling back to the principal
-point's row (the horizon of a level camera).
+1.65 m, KITTI's), or with ``depth_model`` (an ONNX file, :mod:`weathergen.depth.learned`,
+output of ``depth_model_kind``) that network's depth fitted to the prior's road. ``horizon``
+is the horizon row as a fraction of the height, or ``"auto"``: the vanishing point of the
+image's lane-like line segments, falling back to the principal point's row (the horizon of a
+level camera).
 
 Intrinsics, in pixels at each image's own size: ``fx``, ``fy``, ``cx``, ``cy`` (one focal
 length given stands for both), or ``calib``, a file read by
@@ -30,6 +32,7 @@ from weathergen.camera import Camera
 from weathergen.datasets.base import DatasetError, Frame
 from weathergen.datasets.calib import read_intrinsics
 from weathergen.depth.ground import DEFAULT_CAMERA_HEIGHT_M
+from weathergen.depth.learned import load_depth_model
 from weathergen.depth.monocular import monocular_depth
 from weathergen.imageio import read_depth_png, read_rgb, resize_rgb
 
@@ -72,6 +75,8 @@ class FolderDataset:
         horizon: float | str = "auto",
         depth_dir: str | os.PathLike | None = None,
         depth_scale: float = 256.0,
+        depth_model: str | os.PathLike | None = None,
+        depth_model_kind: str = "relative",
     ):
         if split != "all":
             raise ValueError(
@@ -103,6 +108,9 @@ class FolderDataset:
         self.camera_height_m = float(camera_height_m)
         self.horizon = check_horizon(horizon)
         self.depth_scale = float(depth_scale)
+        self.depth_model = (
+            load_depth_model(depth_model, depth_model_kind) if depth_model is not None else None
+        )
         root_abs, depth_abs = self.root.resolve(), self.depth_dir.resolve()
         rels = [
             p.relative_to(self.root)
@@ -164,7 +172,9 @@ class FolderDataset:
             extra["depth_source"] = "file"
         else:
             given = None if self.horizon is None else self.horizon * camera.height
-            depth, record = monocular_depth(frame_image, camera, self.camera_height_m, given)
+            depth, record = monocular_depth(
+                frame_image, camera, self.camera_height_m, given, model=self.depth_model
+            )
             extra.update(record)
         return Frame(
             image=frame_image,

@@ -38,6 +38,7 @@ import numpy as np
 
 from weathergen.camera import Camera
 from weathergen.datasets.base import DatasetError, Frame, keep_going, resolve_split_path
+from weathergen.depth.learned import DepthModel, load_depth_model
 from weathergen.depth.lidar import (
     densify,
     extrapolate_up,
@@ -167,6 +168,7 @@ def combine_depth(
     sparse: np.ndarray,
     has_scan: bool,
     stereo: Callable[[], np.ndarray],
+    model: DepthModel | None = None,
 ) -> tuple[np.ndarray, dict]:
     """The dense z-depth (metres, +inf = sky) of depth ``mode`` for the output-size ``image``
     (seen by ``camera``) from the sparse LiDAR map (metres, 0 = none) and ``stereo()`` (sparse
@@ -176,13 +178,15 @@ def combine_depth(
     The sky comes from the image (:func:`~weathergen.depth.sky.sky_mask`, never where a LiDAR
     return or a valid disparity lies) and is the only far region; everything else gets a
     finite depth (LiDAR completion, stereo, upward extrapolation). ``lidar`` without a scan
-    falls back to the obstacle-aware ground prior (camera ``CAMERA_HEIGHT_M`` above the road).
+    falls back to the obstacle-aware ground prior (camera ``CAMERA_HEIGHT_M`` above the road),
+    or with ``model`` to that network's depth fitted to the prior's road
+    (:func:`~weathergen.depth.monocular.monocular_depth`).
     """
     z_stereo = stereo() if mode != "lidar" else None
     measured = sparse if z_stereo is None else np.maximum(sparse, z_stereo)
     sky = sky_mask(image, measured)
     if z_stereo is None and not has_scan:
-        return monocular_depth(image, camera, CAMERA_HEIGHT_M, sky=sky)
+        return monocular_depth(image, camera, CAMERA_HEIGHT_M, sky=sky, model=model)
     if z_stereo is None:
         return densify(sparse, max_depth_m=MAX_DEPTH_M, sky=sky), {"depth_source": mode}
     stereo_dense = densify_stereo(z_stereo, max_depth_m=MAX_DEPTH_M, sky=sky)
@@ -205,6 +209,8 @@ class KittiDataset:
         depth: str = "lidar",
         split_dir: str | os.PathLike | None = None,
         on_error: str = "raise",
+        depth_model: str | os.PathLike | None = None,
+        depth_model_kind: str = "relative",
     ):
         if depth not in DEPTH_MODES:
             raise ValueError(f"depth must be one of {', '.join(DEPTH_MODES)}, got {depth!r}")
@@ -219,6 +225,9 @@ class KittiDataset:
         skipped = self.skipped_lines if on_error == "skip" else None
         self.items = parse_split_file(self.split_file, skipped)
         self._calib: dict[tuple[str, str], dict[str, np.ndarray]] = {}
+        self.depth_model = (
+            load_depth_model(depth_model, depth_model_kind) if depth_model is not None else None
+        )
 
     def __len__(self) -> int:
         return len(self.items)
@@ -277,6 +286,7 @@ class KittiDataset:
             sparse,
             has_scan,
             lambda: self.stereo_depth(item, image),
+            self.depth_model,
         )
         return Frame(
             image=frame_image,

@@ -39,6 +39,7 @@ from weathergen.datasets.kitti import (
     pair_depth,
     projection_camera,
 )
+from weathergen.depth.learned import load_depth_model
 from weathergen.depth.lidar import (
     load_velodyne,
     project_to_depth,
@@ -149,6 +150,8 @@ class KittiObjectDataset:
         split: str = "train",
         size: tuple[int, int] = (1024, 512),
         depth: str = "lidar",
+        depth_model: str | os.PathLike | None = None,
+        depth_model_kind: str = "relative",
     ):
         if depth not in DEPTH_MODES:
             raise ValueError(f"depth must be one of {', '.join(DEPTH_MODES)}, got {depth!r}")
@@ -159,6 +162,9 @@ class KittiObjectDataset:
         self.size = (int(size[0]), int(size[1]))
         self.depth = depth
         self.has_labels = (self.root / self.folder / "label_2").is_dir()
+        self.depth_model = (
+            load_depth_model(depth_model, depth_model_kind) if depth_model is not None else None
+        )
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -193,13 +199,14 @@ class KittiObjectDataset:
             sparse = np.zeros(self.size[::-1], dtype=np.float32)
         pair = self.root / self.path("image_3", index)
         resized = resize_rgb(image, self.size)
-        dense, _ = combine_depth(
+        dense, extra = combine_depth(
             self.depth,
             resized,
             camera,
             sparse,
             has_scan,
             lambda: pair_depth(image, pair, 2, (p2, calib["P3"]), self.size),
+            self.depth_model,
         )
         boxes = None
         if self.has_labels:
@@ -214,4 +221,5 @@ class KittiObjectDataset:
             depth_gt=sparse,
             boxes=boxes,
             source_size=(w0, h0),
+            extra=extra,
         )

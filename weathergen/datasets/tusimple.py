@@ -37,6 +37,7 @@ from weathergen.depth.ground import (
     horizon_from_image,
     vanishing_point,
 )
+from weathergen.depth.learned import load_depth_model
 from weathergen.depth.monocular import monocular_depth
 from weathergen.imageio import read_rgb, resize_rgb
 from weathergen.paths import leaves_folder
@@ -196,6 +197,8 @@ class TusimpleDataset:
         size: tuple[int, int] = (1024, 512),
         focal_px: float = TUSIMPLE_FOCAL_PX,
         on_error: str = "raise",
+        depth_model: str | os.PathLike | None = None,
+        depth_model_kind: str = "relative",
     ):
         self.root = Path(root)
         if not self.root.is_dir():
@@ -213,6 +216,9 @@ class TusimpleDataset:
         self.skipped_lines: list[dict] = []  # bad label lines, with on_error="skip"
         skipped = self.skipped_lines if on_error == "skip" else None
         self.labels = [label for f in files for label in parse_label_file(f, skipped)]
+        self.depth_model = (
+            load_depth_model(depth_model, depth_model_kind) if depth_model is not None else None
+        )
 
     def __len__(self) -> int:
         return len(self.labels)
@@ -243,7 +249,9 @@ class TusimpleDataset:
         horizon = (horizon0 + 0.5) * h / h0 - 0.5
         lanes, rows = scale_lanes(label.lanes, label.h_samples, self.size, (w0, h0))
         frame_image = resize_rgb(image, self.size)
-        depth, record = monocular_depth(frame_image, camera, height_m, horizon)
+        depth, record = monocular_depth(
+            frame_image, camera, height_m, horizon, model=self.depth_model
+        )
         return Frame(
             image=frame_image,
             depth=depth,
