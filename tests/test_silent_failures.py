@@ -95,7 +95,7 @@ def test_input_smaller_than_size_warns_once(tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="weathergen"):
         summary = run(cfg, tmp_path / "shards", progress=False)
     warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
-    assert warned == ["input 24 x 12 (all) is smaller than --size 32 x 16: frames are upsampled"]
+    assert warned == ["input 24 x 12 (all) -> --size 32 x 16: frames are upsampled 1.33x"]
     assert summary["shards"] == 3 and summary["upsampled_shards"] == 3
 
 
@@ -112,7 +112,7 @@ def test_cli_shows_the_upsampling_warning(tmp_path):
     args = [*SYNTH, "--dataset", "folder", "--root", str(tmp_path / "small")]
     r = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "shards")])
     assert r.exit_code == 0, r.output
-    assert "warning: input 24 x 12 (all) is smaller than --size 32 x 16" in r.stderr
+    assert "warning: input 24 x 12 (all) -> --size 32 x 16: frames are upsampled" in r.stderr
 
 
 def test_relative_split_is_looked_up_under_root_then_cwd(tmp_path, monkeypatch):

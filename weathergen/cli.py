@@ -12,7 +12,7 @@ import numpy as np
 
 from weathergen.clitypes import CLIGroup, Size, exit_interrupted
 from weathergen.datasets import DATASETS, default_splits
-from weathergen.layerstats import sky_share, streak_visibility
+from weathergen.layerstats import depth_sources, sky_fractions, sky_share, streak_visibility
 from weathergen.sampling import PROTOCOLS, SamplingConfig
 from weathergen.shards import (
     COMPRESSIONS,
@@ -23,7 +23,7 @@ from weathergen.shards import (
     verify,
 )
 
-FRAME_SIZE = Size(minimum=16)  # the synthesised frames
+FRAME_SIZE = Size(minimum=16, keep_aspect=True)  # the synthesised frames; WIDTHx0 keeps the aspect
 POSITIVE = click.FloatRange(min=0.0, min_open=True)
 SEED = click.IntRange(min=0, max=2**63 - 1)  # numpy's SeedSequence takes non-negative ints
 FOLDER_CAMERA = ("fx", "fy", "cx", "cy", "calib", "camera_height", "horizon", "depth_dir")
@@ -144,7 +144,14 @@ def main() -> None:
     default=0,
     help="base seed: each frame's seed is (seed, split, index)",
 )
-@click.option("--size", type=FRAME_SIZE, default="1024x512", help="output WIDTHxHEIGHT")
+@click.option(
+    "--size",
+    type=FRAME_SIZE,
+    default="1024x512",
+    help="output WIDTHxHEIGHT; WIDTHx0 keeps the aspect of the first input frame (the height "
+    "rounded to a multiple of 8, which the networks need; e.g. KITTI's 1242 x 375 at 1024x0 is "
+    "1024 x 312). A warning names each input size that --size stretches or upsamples",
+)
 @click.option("--shard-size", type=click.IntRange(min=1), default=64, help="clean frames per shard")
 @click.option(
     "--protocol",
@@ -282,7 +289,7 @@ def synth(
     """Synthesise paired clean/degraded HDF5 shards.
 
     Exit status 1 when nothing was written (every frame skipped, or no frame planned); a
-    warning when the input is smaller than --size (it is upsampled)."""
+    warning for each input size that --size stretches (another aspect) or upsamples."""
     from weathergen.pipeline import SynthConfig, run
 
     report_library_logs()
@@ -415,9 +422,9 @@ def verify_cmd(directory, no_checksums):
 
 
 def summarise(directory: str, streak_samples: int = 8) -> dict:
-    """Counts per split, the range of every numeric parameter, the sky share of the frames and
-    the visibility of the streak layer per rain preset (``streak_samples`` re-rendered samples
-    per preset; 0 skips it)."""
+    """Counts per split, the range of every numeric parameter, the sky share of the frames, the
+    share of each depth source (with its sky share) and the visibility of the streak layer per
+    rain preset (``streak_samples`` re-rendered samples per preset; 0 skips it)."""
     doc = read_manifest(directory)
     splits: dict[str, dict] = {}
     out = {"dataset": doc.get("dataset"), "splits": splits, "skipped": len(doc.get("skipped", []))}
@@ -432,6 +439,7 @@ def summarise(directory: str, streak_samples: int = 8) -> dict:
             col = col[np.isfinite(col)] if col.dtype.kind == "f" else col
             if col.size:
                 ranges[name] = [float(col.min()), float(col.mean()), float(col.max())]
+        sky = sky_fractions(s)
         presets = {
             k.decode() or "none": int(v)
             for k, v in zip(*np.unique(p["rain_preset"], return_counts=True), strict=True)
@@ -442,7 +450,8 @@ def summarise(directory: str, streak_samples: int = 8) -> dict:
             "shards": len(s.files),
             "rain_presets": presets,
             "ranges": ranges,
-            "sky_fraction": sky_share(s),
+            "sky_fraction": sky_share(s, sky),
+            "depth_sources": depth_sources(s, sky),
             "streaks": streak_visibility(s, streak_samples) if streak_samples else {},
         }
         s.close()
@@ -466,9 +475,11 @@ def summarise(directory: str, streak_samples: int = 8) -> dict:
     help="samples per rain preset whose streak layer is re-rendered for its statistics (0: skip)",
 )
 def inspect(directory, fmt, streak_samples):
-    """Counts per split, parameter ranges (min / mean / max), the share of sky in the frames and
-    how visible the rain streaks are: the fraction of pixels they change by more than 5, 10 and
-    20 DN (8-bit), per preset, re-rendered from the stored parameters."""
+    """Counts per split, parameter ranges (min / mean / max), the share of sky in the frames,
+    where their depth came from (each depth source's share of the clean frames and its sky
+    share; unknown for shards older than format 1.1) and how visible the rain streaks are: the
+    fraction of pixels they change by more than 5, 10 and 20 DN (8-bit), per preset,
+    re-rendered from the stored parameters."""
     info = summarise(directory, streak_samples)
     if fmt == "json":
         click.echo(json.dumps(info, indent=1))
@@ -488,6 +499,16 @@ def inspect(directory, fmt, streak_samples):
                 f"| sky_fraction | {sky['min']:.5g} | {sky['mean']:.5g} | {sky['max']:.5g} |"
             )
         click.echo("")
+        if s["depth_sources"]:
+            click.echo("| depth source | frames | share | sky min | sky mean | sky max |")
+            click.echo("|---|---|---|---|---|---|")
+            for name, d in s["depth_sources"].items():
+                sky = d["sky_fraction"]
+                click.echo(
+                    f"| {name} | {d['frames']} | {d['share']:.1%} | {sky['min']:.5g} "
+                    f"| {sky['mean']:.5g} | {sky['max']:.5g} |"
+                )
+            click.echo("")
         if s["streaks"]:
             click.echo("| rain preset | samples | pixels > 5 DN | > 10 DN | > 20 DN |")
             click.echo("|---|---|---|---|---|")

@@ -132,12 +132,14 @@ class CLIGroup(click.Group):
 
 class Size(click.ParamType):
     """``WIDTHxHEIGHT`` (``512x256``; ``X`` also accepted) -> ``(width, height)`` ints, each at
-    least ``minimum`` pixels."""
+    least ``minimum`` pixels; with ``keep_aspect`` also ``WIDTHx0`` -> ``(width, 0)`` (the
+    command computes the height from its input's aspect)."""
 
     name = "size"
 
-    def __init__(self, minimum: int = 8) -> None:
+    def __init__(self, minimum: int = 8, keep_aspect: bool = False) -> None:
         self.minimum = int(minimum)
+        self.keep_aspect = bool(keep_aspect)
 
     def get_metavar(self, param: click.Parameter, ctx: click.Context | None = None) -> str:
         return "WxH"
@@ -157,16 +159,17 @@ class Size(click.ParamType):
             self.fail(
                 f"expected WIDTHxHEIGHT such as 1024x512, got {value!r}", param=param, ctx=ctx
             )
-        if w < self.minimum or h < self.minimum:
+        if w < self.minimum or (h < self.minimum and not (self.keep_aspect and h == 0)):
+            zero = f" (or a height of 0: keep the aspect, {w}x0)" if self.keep_aspect else ""
             self.fail(
-                f"{w}x{h}: width and height must be at least {self.minimum} px",
+                f"{w}x{h}: width and height must be at least {self.minimum} px{zero}",
                 param=param,
                 ctx=ctx,
             )
         return w, h
 
     def __repr__(self) -> str:
-        return f"Size(minimum={self.minimum})"
+        return f"Size(minimum={self.minimum}, keep_aspect={self.keep_aspect})"
 
 
 SIZE = Size()

@@ -25,7 +25,7 @@ import time
 import warnings
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -34,6 +34,7 @@ import numpy as np
 from weathergen import __version__
 from weathergen.datasets import DatasetError, build, default_splits
 from weathergen.effects.compose import FrameRenderer
+from weathergen.imageio import read_rgb
 from weathergen.runlock import FolderLock
 from weathergen.sampling import SamplingConfig, frame_seed, sample_variants, to_row
 from weathergen.shards import (
@@ -58,9 +59,18 @@ class SynthesisError(RuntimeError):
     """A run that produced nothing: no frame planned, or every frame skipped."""
 
 
+KEEP_ASPECT_MULTIPLE = 8  # px: the height of --size WIDTHx0 is a multiple of this (networks)
+# px: a resize within this of the input's aspect (what rounding a side to a multiple of 8 can
+# give) is not called a stretch
+ASPECT_TOLERANCE_PX = KEEP_ASPECT_MULTIPLE / 2
+
+
 @dataclass(frozen=True)
 class SynthConfig:
-    """Everything that determines a run's output (stored in every shard and the manifest)."""
+    """Everything that determines a run's output (stored in every shard and the manifest).
+
+    ``size``: (W, H) pixels of the frames; H = 0 keeps the aspect of the run's first input
+    frame (:func:`resolve_size`; the shards and the manifest record the height it gave)."""
 
     dataset: str
     root: str | None = None
@@ -171,8 +181,101 @@ def render_frame(frame, cfg: SynthConfig, seed: int) -> tuple[list[np.ndarray], 
     return images, np.stack(rows)
 
 
+def keep_aspect_height(width: int, source: tuple[int, int]) -> int:
+    """The height (px) that keeps the aspect of a ``source`` = (W, H) px image at ``width`` px,
+    rounded to the nearest multiple of :data:`KEEP_ASPECT_MULTIPLE` (at least one multiple)."""
+    exact = width * source[1] / source[0]
+    m = KEEP_ASPECT_MULTIPLE
+    return max(m, int(round(exact / m)) * m)
+
+
+def _input_size(ds, index: int) -> tuple[int, int] | None:
+    """(W, H) px of item ``index``'s image as stored: read from its file where the adapter
+    names one under its root, else from the loaded frame (None: rendered at any size)."""
+    root = getattr(ds, "root", None)
+    if root is not None:
+        path = Path(root) / ds.sources()[index]
+        if path.is_file():
+            h, w = read_rgb(path).shape[:2]
+            return w, h
+    return ds.load(index).source_size
+
+
+def resolve_size(cfg: SynthConfig) -> SynthConfig:
+    """``cfg`` with a fixed ``size``: a height of 0 (``--size WIDTHx0``) becomes the height that
+    keeps the aspect of the first frame of the first split (:func:`keep_aspect_height`; with
+    ``on_error="skip"`` the first readable one). The same inputs give the same size, so a
+    resumed run matches its first part. ValueError for a dataset that renders its frames (demo)."""
+    width, height = cfg.size
+    if height != 0:
+        return cfg
+    split = cfg.resolved_splits()[0]
+    probe = build(cfg.dataset, cfg.root, split, (width, width), cfg.on_error, **cfg.dataset_options)
+    for i in range(len(probe)):
+        try:
+            source = _input_size(probe, i)
+        except DatasetError:
+            if cfg.on_error != "skip":
+                raise
+            continue
+        if source is None:
+            raise ValueError(
+                f"--size {width}x0 keeps the aspect of the input images, but {cfg.dataset} frames "
+                f"are rendered at any size: give the height (e.g. --size {width}x{width // 2})"
+            )
+        size = (width, keep_aspect_height(width, source))
+        log.info(
+            "--size %dx0: %d x %d keeps the aspect of the first frame, %s (%d x %d; height "
+            "rounded to a multiple of %d)",
+            width,
+            *size,
+            probe.sources()[i],
+            *source,
+            KEEP_ASPECT_MULTIPLE,
+        )
+        return replace(cfg, size=size)
+    raise SynthesisError(
+        f"--size {width}x0: no readable frame in split {split!r} to take the aspect from"
+    )
+
+
+def resize_note(source: tuple[int, int], size: tuple[int, int], split: str = "") -> str | None:
+    """What resizing a ``source`` = (W, H) px frame (of ``split``) to ``size`` does, in words:
+    a stretch (the aspect changes by more than :data:`ASPECT_TOLERANCE_PX`) with its factor and
+    the way to keep the aspect, and an upsampling; None when it only shrinks the frame evenly."""
+    (w0, h0), (w, h) = source, size
+    sx, sy = w / w0, h / h0
+    parts = []
+    stretched = min(abs(h - w * h0 / w0), abs(w - h * w0 / h0)) > ASPECT_TOLERANCE_PX
+    if stretched:
+        factor, axis = (sy / sx, "vertically") if sy > sx else (sx / sy, "horizontally")
+        parts.append(
+            f"frames are stretched {factor:.2f}x {axis} (aspect {w0 / h0:.2f} -> {w / h:.2f})"
+        )
+    if sx > 1 or sy > 1:
+        if not stretched:
+            parts.append(f"frames are upsampled {max(sx, sy):.2f}x")
+        elif sx > 1 and sy > 1:
+            parts.append(f"upsampled {sx:.2f}x horizontally, {sy:.2f}x vertically")
+        else:
+            parts.append(
+                f"upsampled {max(sx, sy):.2f}x {'vertically' if sy > 1 else 'horizontally'}"
+            )
+    if not parts:
+        return None
+    note = " and ".join(parts)
+    if stretched:
+        note += (
+            f"; --size {w}x0 keeps the aspect ({w} x {keep_aspect_height(w, source)}, the height "
+            f"rounded to a multiple of {KEEP_ASPECT_MULTIPLE})"
+        )
+    where = f" ({split})" if split else ""
+    return f"input {w0} x {h0}{where} -> --size {w} x {h}: {note}"
+
+
 def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None) -> dict:
-    """Render and write one shard; returns its manifest entry and skipped frames."""
+    """Render and write one shard; returns its manifest entry, skipped frames and the distinct
+    input sizes (W, H) of its frames (``input_sizes``, in the order first seen)."""
     ds = _dataset(cfg, task.source or task.split)
     attrs = {
         "split": task.split,
@@ -185,7 +288,7 @@ def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None)
     }
     writer = None
     skipped = []
-    small: tuple[int, int] | None = None  # the first source image smaller than cfg.size
+    sizes: list[tuple[int, int]] = []  # distinct (W, H) of the images as read
     try:
         for i in range(task.start, task.stop):
             try:
@@ -199,8 +302,8 @@ def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None)
                 if progress is not None:
                     progress(1)
                 continue
-            if small is None and _smaller(frame.source_size, cfg.size):
-                small = frame.source_size
+            if frame.source_size is not None and tuple(frame.source_size) not in sizes:
+                sizes.append((int(frame.source_size[0]), int(frame.source_size[1])))
             seed = frame_seed(cfg.seed, task.split, i)
             images, rows = render_frame(frame, cfg, seed)
             if writer is None:
@@ -224,13 +327,13 @@ def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None)
             writer.abort()
         raise
     if writer is None:
-        return {"task": task, "info": None, "skipped": skipped, "upsampled_from": small}
+        return {"task": task, "info": None, "skipped": skipped, "input_sizes": sizes}
     info, _ = shard_info(out_dir / task.name)
-    return {"task": task, "info": info, "skipped": skipped, "upsampled_from": small}
+    return {"task": task, "info": info, "skipped": skipped, "input_sizes": sizes}
 
 
-def _smaller(source: tuple[int, int] | None, size: tuple[int, int]) -> bool:
-    return source is not None and (source[0] < size[0] or source[1] < size[1])
+def _smaller(source: tuple[int, int], size: tuple[int, int]) -> bool:
+    return source[0] < size[0] or source[1] < size[1]
 
 
 def _recorded_digests(out: Path, names: list[str], cfg: SynthConfig) -> dict[str, str]:
@@ -379,12 +482,18 @@ def run(
     of ``manifest.json``. ``on_shard(result)`` is called in this process after each shard this
     call synthesised.
 
-    Returns a summary dict (counts, seconds, frames per second, skipped frames, manifest path).
+    ``cfg.size`` with a height of 0 keeps the aspect of the first frame (:func:`resolve_size`).
+    Each distinct input size that the resize stretches or upsamples is logged once (a warning,
+    :func:`resize_note`).
+
+    Returns a summary dict (counts, seconds, frames per second, skipped frames, manifest path,
+    the frame size, the distinct input sizes of the frames synthesised).
     """
     from tqdm import tqdm
 
     out = Path(out_dir)
     t0 = time.perf_counter()
+    cfg = resolve_size(cfg)
     tasks = plan(cfg)
     if not tasks:
         raise SynthesisError(
@@ -417,21 +526,21 @@ def run(
             desc=f"synth {cfg.dataset}" + (f" part {shard_index}/{num_shards}" if partial else ""),
         )
 
-        upsampled: list[tuple[int, int]] = []
+        upsampled: list[str] = []  # shards with an input smaller than cfg.size
+        seen: list[tuple[int, int]] = []  # distinct input sizes, each warned about once
 
         def record(r: dict) -> None:
             outcome[r["task"].name] = (r["info"], r["skipped"])
-            small = r.get("upsampled_from")
-            if small is not None and not upsampled:
-                log.warning(
-                    "input %d x %d (%s) is smaller than --size %d x %d: frames are upsampled",
-                    small[0],
-                    small[1],
-                    r["task"].split,
-                    *cfg.size,
-                )
-            if small is not None:
-                upsampled.append(small)
+            sizes = [tuple(s) for s in r.get("input_sizes", [])]
+            for source in sizes:
+                if source in seen:
+                    continue
+                seen.append(source)
+                note = resize_note(source, cfg.size, r["task"].split)
+                if note is not None:
+                    log.warning("%s", note)
+            if any(_smaller(s, cfg.size) for s in sizes):
+                upsampled.append(r["task"].name)
             if on_shard is not None:
                 on_shard(r)
 
@@ -485,4 +594,6 @@ def run(
             "part": (shard_index, num_shards),
             "planned_shards": len(tasks),
             "upsampled_shards": len(upsampled),
+            "size": cfg.size,
+            "input_sizes": sorted(seen),
         }

@@ -18,10 +18,13 @@ One shard holds a run of consecutive frames of one split. Datasets (one image pe
     frame_seed   uint64  N_clean               seed every variant's parameters came from
     params       struct  N                     one row per degraded image (sampling.PARAMS_DTYPE)
     source       str     N_clean               path of the clean image within the dataset root
+    depth_record struct  N_clean               where each frame's depth came from
+                                               (:data:`DEPTH_RECORD_DTYPE`; format 1.1 on)
 
 Attributes: split, dataset, size (W, H), camera (JSON), config (JSON), version (of weathergen),
 format_version (``MAJOR.MINOR`` of this layout), skipped (JSON). Readers refuse a shard or manifest
-of another major format version (:func:`check_format`); a minor version only adds to the layout.
+of another major format version (:func:`check_format`); a minor version only adds to the layout
+(1.1: ``depth_record``; a 1.0 shard reads with every frame's depth source ``"unknown"``).
 Every dataset but ``source`` (variable-length strings, which HDF5 cannot filter) stores a
 Fletcher-32 checksum per chunk: the reader raises ShardError naming the shard and the image for a
 chunk that does not match, where the codec alone would decode damaged bytes to noise.
@@ -58,8 +61,9 @@ from weathergen.sampling import PARAMS_DTYPE
 MANIFEST = "manifest.json"
 PART_GLOB = "manifest-part-*-of-*.json"
 _PART_RE = re.compile(r"manifest-part-(\d+)-of-(\d+)\.json")
-FORMAT_VERSION = "1.0"  # MAJOR.MINOR of the shard and manifest layout (module docstring)
+FORMAT_VERSION = "1.1"  # MAJOR.MINOR of the shard and manifest layout (module docstring)
 FORMAT_MAJOR = 1  # the major version this reader reads
+DEPTH_RECORD_SINCE = (1, 1)  # the format version from which every shard has ``depth_record``
 ENTRY_KEYS = {"file": str, "split": str, "n_clean": int, "n_degraded": int, "sha256": str}
 REQUIRED = ("clean", "degraded", "clean_index", "depth", "params", "source", "intrinsics")
 REQUIRED_ATTRS = ("split", "dataset", "size", "camera", "config", "version")
@@ -67,6 +71,70 @@ COMPRESSIONS = ("zstd", "lz4", "gzip", "none")
 # A Fletcher-32 checksum per chunk, over the bytes as stored (after the codec): a damaged chunk
 # fails to read instead of decoding to garbage. Cost: benchmarks/bench_shards.py.
 CHECKSUM = {"fletcher32": True}
+
+# Where a frame's depth came from, one row per clean frame: the ``Frame.extra`` entries of the
+# adapters under the same names. depth_source: lidar, stereo, lidar+stereo, file, prior, model,
+# scene (the demo's exact geometry) or unknown (the adapter did not say; every frame of a shard
+# older than format 1.1). horizon_v: the horizon row the ground prior used, pixels at the
+# shard's size; horizon_source: how it was found (image, principal point, given).
+# depth_model_*: the learned model's kind and the scale, shift and residual of its fit, as the
+# adapter reports them (weathergen.depth; a kind with a NaN scale on a "prior" frame: the fit
+# failed and the frame kept the prior). NaN / "" where a field does not apply. Fixed-width
+# ASCII text, so that the chunks carry a checksum like every other numeric dataset.
+DEPTH_TEXT_BYTES = 32
+DEPTH_RECORD_DTYPE = np.dtype(
+    [
+        ("depth_source", f"S{DEPTH_TEXT_BYTES}"),
+        ("horizon_v", "<f8"),
+        ("horizon_source", f"S{DEPTH_TEXT_BYTES}"),
+        ("depth_model_kind", f"S{DEPTH_TEXT_BYTES}"),
+        ("depth_model_scale", "<f8"),
+        ("depth_model_shift", "<f8"),
+        ("depth_model_residual", "<f8"),
+    ]
+)
+UNKNOWN_DEPTH_SOURCE = "unknown"
+
+
+def depth_record_row(extra: dict, where: str | os.PathLike = "frame") -> np.ndarray:
+    """One :data:`DEPTH_RECORD_DTYPE` row from a frame's ``extra`` dict (other keys ignored;
+    a missing ``depth_source`` is ``"unknown"``, a missing or None number NaN). ValueError
+    naming ``where`` for text that is not ASCII or longer than :data:`DEPTH_TEXT_BYTES`."""
+    row = np.zeros(1, DEPTH_RECORD_DTYPE)
+    for name in DEPTH_RECORD_DTYPE.names or ():
+        value = extra.get(name)
+        if DEPTH_RECORD_DTYPE[name].kind == "S":
+            if value is None:
+                value = UNKNOWN_DEPTH_SOURCE if name == "depth_source" else ""
+            try:
+                text = str(value).encode("ascii")
+            except UnicodeEncodeError:
+                raise ValueError(f"{where}: {name} {value!r} is not ASCII text") from None
+            if len(text) > DEPTH_TEXT_BYTES:
+                raise ValueError(
+                    f"{where}: {name} {value!r} is longer than {DEPTH_TEXT_BYTES} bytes"
+                )
+            row[name] = text
+        else:
+            row[name] = np.nan if value is None else float(value)
+    return row
+
+
+def depth_record_dict(row: np.void) -> dict:
+    """A :data:`DEPTH_RECORD_DTYPE` row as a dict: text as str, numbers as float (NaN = does
+    not apply)."""
+    out: dict = {}
+    for name in DEPTH_RECORD_DTYPE.names or ():
+        value = row[name]
+        out[name] = value.decode("ascii") if isinstance(value, bytes) else float(value)
+    return out
+
+
+def _version_tuple(value) -> tuple[int, int]:
+    """(major, minor) of a ``format_version`` attribute (None or unparsable: (1, 0))."""
+    text = value.decode() if isinstance(value, bytes) else str(value)
+    m = re.fullmatch(r"(\d+)(?:\.(\d+))?", text.strip()) if value is not None else None
+    return (int(m[1]), int(m[2] or 0)) if m else (1, 0)
 
 
 class ShardError(RuntimeError):
@@ -211,6 +279,7 @@ class ShardWriter:
         f.create_dataset("frame_index", shape=(0,), dtype="<i8", **small, **CHECKSUM)
         f.create_dataset("frame_seed", shape=(0,), dtype="<u8", **small, **CHECKSUM)
         f.create_dataset("source", shape=(0,), dtype=h5py.string_dtype(), **small)
+        f.create_dataset("depth_record", shape=(0,), dtype=DEPTH_RECORD_DTYPE, **small, **CHECKSUM)
         f.create_dataset(
             "intrinsics",
             shape=(0, 4),
@@ -247,15 +316,19 @@ class ShardWriter:
         lanes: np.ndarray | None = None,
         h_samples: np.ndarray | None = None,
         boxes: np.ndarray | None = None,
+        depth_record: dict | None = None,
     ) -> None:
         """Append one clean frame and its degraded variants (params: one row per variant;
-        boxes: BOX_DTYPE rows of its objects, possibly none)."""
+        boxes: BOX_DTYPE rows of its objects, possibly none; depth_record: where its depth came
+        from, the ``Frame.extra`` keys of :data:`DEPTH_RECORD_DTYPE`, None = unknown)."""
         f = self._ds
         ci = self.n_clean
+        record = depth_record_row(depth_record or {}, f"{self.path}: {source}")
         self._append(f["clean"], clean[None])
         self._append(f["depth"], depth[None].astype(np.float32))
         self._append(f["intrinsics"], np.asarray(intrinsics, np.float64)[None])
         self._append(f["source"], np.array([source], dtype=object))
+        self._append(f["depth_record"], record)
         self._append(f["frame_index"], [frame_index])
         self._append(f["frame_seed"], np.array([frame_seed], np.uint64))
         if "depth_gt" in f:
@@ -298,6 +371,7 @@ class ShardWriter:
             lanes=frame.lanes,
             h_samples=frame.h_samples,
             boxes=frame.boxes,
+            depth_record=frame.extra,
         )
 
     def close(self, skipped: list[dict] | None = None) -> None:
@@ -662,9 +736,10 @@ def check_schema(path: Path) -> list[str]:
         ):
             if f[name].shape[0] != n:
                 problems.append(f"{path}: '{name}' has {f[name].shape[0]} rows, expected {n}")
-        for name in ("depth_gt", "lanes", "h_samples"):
+        for name in ("depth_gt", "lanes", "h_samples", "depth_record"):
             if name in f and f[name].shape[0] != n_c:
                 problems.append(f"{path}: '{name}' has {f[name].shape[0]} rows, expected {n_c}")
+        problems += _depth_record_problems(path, f)
         if f["params"].dtype.names is None or set(PARAMS_DTYPE.names or ()) - set(
             f["params"].dtype.names
         ):
@@ -675,6 +750,18 @@ def check_schema(path: Path) -> list[str]:
         if ci.size and (ci.min() < 0 or ci.max() >= n_c):
             problems.append(f"{path}: 'clean_index' points outside 'clean'")
     return problems
+
+
+def _depth_record_problems(path: Path, f: h5py.File) -> list[str]:
+    """Schema problems of a shard's ``depth_record`` table (required from format 1.1)."""
+    if "depth_record" not in f:
+        if _version_tuple(f.attrs.get("format_version")) >= DEPTH_RECORD_SINCE:
+            return [f"{path}: missing dataset 'depth_record' (format {FORMAT_VERSION} has one)"]
+        return []
+    names = f["depth_record"].dtype.names or ()
+    if set(DEPTH_RECORD_DTYPE.names or ()) - set(names):
+        return [f"{path}: 'depth_record' lacks fields of the depth record table"]
+    return []
 
 
 def _box_problems(path: Path, boxes: h5py.Dataset, n_clean: int) -> list[str]:
@@ -898,6 +985,30 @@ class ShardSet:
         """The ``source`` string (dataset path / id) of sample ``index``, without its images."""
         k, row = self.locate(index)
         return self._text(k, int(self._read(k, "clean_index", row, index)), index)
+
+    def depth_record(self, index: int) -> dict:
+        """Where the depth of sample ``index``'s clean frame came from: ``depth_source``
+        (lidar, stereo, lidar+stereo, file, prior, model, scene; unknown for shards older than
+        format 1.1), ``horizon_v`` (pixels at the shard's size) and ``horizon_source`` of the
+        ground prior, ``depth_model_kind`` / ``_scale`` / ``_shift`` / ``_residual`` of a learned
+        model; NaN or "" where a field does not apply (:data:`DEPTH_RECORD_DTYPE`)."""
+        k, row = self.locate(index)
+        if "depth_record" not in self._file(k):
+            return depth_record_dict(depth_record_row({})[0])
+        ci = int(self._read(k, "clean_index", row, index))
+        return depth_record_dict(self._read(k, "depth_record", ci, index))
+
+    def depth_records(self) -> np.ndarray:
+        """The depth record of every clean frame, in clean-id order (:meth:`clean_id`), as
+        :data:`DEPTH_RECORD_DTYPE` rows (read in one pass)."""
+        parts = []
+        for k in range(len(self.files)):
+            f = self._file(k)
+            if "depth_record" in f:
+                parts.append(self._read(k, "depth_record"))
+            else:
+                parts.append(np.repeat(depth_record_row({}), f["clean"].shape[0]))
+        return np.concatenate(parts)
 
     @property
     def has_boxes(self) -> bool:

@@ -196,4 +196,5 @@ class DemoDataset:
             split=self.split,
             lanes=lanes,
             h_samples=rows,
+            extra={"depth_source": "scene"},  # the scene's exact geometry
         )
