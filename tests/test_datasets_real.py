@@ -210,10 +210,13 @@ def test_kitti_malformed_split_line(tmp_path):
 
 def assert_sky_and_scenery(top: np.ndarray, min_sky: float) -> None:
     """The top rows of a prior depth map: the image's sky only is +inf (a share above
-    ``min_sky``), the rest (trees, poles) is scenery behind the road, 8-200 m."""
+    ``min_sky``), the rest (trees, poles) stands behind the road, 5-200 m (over a car 5 m
+    away at the edge of a TuSimple frame the least measured is 6.8 m), at least 10 m at the
+    median (10.7 m the least measured on the six TuSimple frames)."""
     assert min_sky < np.isinf(top).mean() < 0.95
     scenery = top[np.isfinite(top)]
-    assert (scenery >= 8.0).all() and (scenery <= 200.0).all()
+    assert (scenery >= 5.0).all() and (scenery <= 200.0).all()
+    assert np.median(scenery) >= 10.0
 
 
 @pytest.mark.integration

@@ -26,7 +26,7 @@ from weathergen.datasets.calib import read_intrinsics
 from weathergen.datasets.folder import FolderDataset
 from weathergen.datasets.kitti import KittiDataset
 from weathergen.datasets.tusimple import TusimpleDataset
-from weathergen.depth import ground, stixels
+from weathergen.depth import freespace, ground, stixels
 from weathergen.effects.haze import beta_from_visibility, transmission
 from weathergen.shards import open_shards
 
@@ -89,34 +89,47 @@ def test_box_takes_the_depth_of_its_ground_contact(size):
     z = stixels.obstacle_aware_depth(image, cam, cam.cy, cam.height_m)
     assert z.shape == truth.shape and z.dtype == np.float32
     assert np.median(z[box]) == pytest.approx(15.0, rel=0.2)
-    for col in np.flatnonzero(box.any(axis=0))[2:-2]:  # constant up the box's height
+    # one depth up the box's height (to 5 %: the edge-aware smoothing along the rows averages
+    # each row's columns, whose contacts differ by a row or two)
+    for col in np.flatnonzero(box.any(axis=0))[2:-2]:
         values = z[box[:, col], col]
-        assert np.ptp(values) <= 0.02 * values.mean(), col
+        assert np.ptp(values) <= 0.05 * values.mean(), col
     flat = ground.flat_road_depth(cam, cam.cy, cam.height_m)
     assert np.isinf(flat[box]).mean() > 0.3  # the flat prior: the top half is "sky"...
     assert np.median(flat[box & np.isfinite(flat)]) > 25.0  # ... the rest road beyond the box
 
 
 def test_road_paint_and_seams_stay_road():
+    """Lane paint is opened away before the road is read, and a dark tar seam, an edge with
+    road above it, does not end the road: the free space runs through both to the box."""
     image, cam, truth, box = road_scene()
     rows = np.arange(cam.height)[:, None]
-    non_road = stixels.non_road_mask(image, cam, cam.cy, cam.height_m)
-    obstacles = stixels.obstacle_mask(non_road, cam, cam.cy, cam.height_m)
+    cost = freespace.non_road_cost(image, cam, cam.cy, cam.height_m)
     near_box = cv2.dilate(box.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
     below = (rows > cam.cy + 3) & ~near_box
     seam = below & (image.max(axis=2) < 50)
     # paint away from the seam (where the two cross, a small blob survives)
     paint = below & (image.min(axis=2) > 200) & (np.abs(truth - 8.0) > 1.5)
     assert paint.sum() > 200 and seam.sum() > 100
-    assert non_road[paint].mean() > 0.9 and non_road[seam].mean() > 0.9  # unlike asphalt...
-    assert obstacles[paint].mean() < 0.05 and obstacles[seam].mean() < 0.05  # ...but flat
+    # the paint is gone before the road is read, and so is the tar seam, a dark band 0.3 m
+    # deep along the road (a box 0.3 m tall would span z / h = 5 times more rows)...
+    clean = freespace.remove_road_marks(image, cam, cam.cy, cam.height_m)
+    asphalt = below & ~seam & ~paint & (np.abs(truth - 8.0) < 2.0)
+    assert abs(clean[seam].mean() - clean[asphalt].mean()) < 10.0
+    border = cv2.dilate(seam.astype(np.uint8), np.ones((5, 1), np.uint8)).astype(bool)
+    assert cost[paint].mean() < 0.2 and cost[border].mean() < 0.2
+    bound = freespace.free_space(image, cam, cam.cy, cam.height_m)
+    box_cols = box.any(axis=0)
+    box_bottom = np.flatnonzero(box.any(axis=1)).max()
+    assert np.abs(bound[box_cols][2:-2] - box_bottom).max() <= 2  # ...and the road reaches the box
+    assert (bound[~box_cols] <= cam.cy + 2).all()  # elsewhere it reaches the horizon
     z = stixels.obstacle_aware_depth(image, cam, cam.cy, cam.height_m)
     road = np.isfinite(truth) & ~box & (rows > cam.cy + 3)
     rel = np.abs(z[road] - truth[road]) / truth[road]
     assert np.mean(rel < 0.02) > 0.97, np.mean(rel < 0.02)
     halo = cv2.dilate(box.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)  # blur
     sky = ~halo & (rows < cam.cy)
-    assert (z[sky] >= 150.0).all() and np.isinf(z[sky]).mean() > 0.9  # far
+    assert np.isinf(z[sky]).mean() > 0.9  # far: the sky (found in the image)
 
 
 def test_box_keeps_contrast_in_fog():
@@ -133,51 +146,46 @@ def test_box_keeps_contrast_in_fog():
     assert t_flat < 0.5 * t_true
 
 
-def test_tall_structure_is_capped_and_sky_mask_is_far():
+def test_tall_structure_stands_and_only_the_sky_is_far():
+    """A wall 6 m tall 20 m ahead: at its contact's depth up to 1 m, and above that at or
+    behind it (the scenery bound of its columns is the wall itself), never far; a sky band
+    across it is far and the rest of the wall keeps its depth."""
     image, cam, truth, wall = road_scene(box_z_m=20.0, box_size_m=(6.0, 6.0))
     z = stixels.obstacle_aware_depth(image, cam, cam.cy, cam.height_m, max_height_m=4.0)
     rows = np.arange(cam.height)[:, None]
     ground_row = cam.cy + cam.fy * cam.height_m / 20.0
     height_m = (ground_row - rows) * 20.0 / cam.fy
-    low, high = wall & (height_m < 3.8), wall & (height_m > 4.2)
-    assert np.median(z[low]) == pytest.approx(20.0, rel=0.2)
-    # far above 4 m, but where lane paint runs into the wall's foot (a nearer contact)
-    assert np.isinf(z[high]).mean() > 0.8
+    low, high = wall & (height_m < 1.0), wall & (height_m > 4.2)
+    assert np.median(z[low]) == pytest.approx(20.0, rel=0.1)
+    assert np.isfinite(z[wall]).all() and np.median(z[high]) == pytest.approx(20.0, rel=0.2)
     sky = np.zeros_like(wall)
-    sky[50:54] = True  # a sky mask across the wall ~2.6-3 m up: far, and it ends the wall
+    sky[50:54] = True  # a sky mask across the wall ~2.6-3 m up: far there only
     z = stixels.obstacle_aware_depth(image, cam, cam.cy, cam.height_m, sky=sky)
-    assert np.isinf(z[sky]).all() and np.median(z[low & (rows > 54)]) == pytest.approx(
-        20.0, rel=0.2
-    )
-    # above the sky band the wall's run has ended: scenery, behind the wall (its contact at
-    # 20 m is a lower bound), neither sky nor max_depth_m
-    scenery = z[wall & (rows < 50) & (height_m < 3.8)]
-    assert np.isfinite(scenery).all() and (scenery >= 0.8 * 20.0).all()
-    assert np.median(scenery) < 100.0
+    assert np.isinf(z[sky]).all() and np.isfinite(z[wall & ~sky]).all()
+    assert np.median(z[low]) == pytest.approx(20.0, rel=0.1)
 
 
 def test_scenery_stands_behind_the_structure_below_it():
     """A barrier 40 m ahead across the frame, a car 10 m ahead hiding part of it: the scenery
     above the car is behind the barrier, not on the car."""
-    h, w, fx = 40, 200, 500.0
-    contacts = np.full((h, w), np.nan)
-    contacts[30:, :] = 40.0
-    contacts[20:, 90:110] = 10.0  # the car hides the barrier's foot in these columns
+    w, fx = 200, 500.0
+    contacts = np.full(w, 40.0)
+    contacts[90:110] = 10.0  # the car hides the barrier's foot in these columns
     z = stixels.scenery_depth(contacts, fx, max_depth_m=200.0, width_m=2.0)
     assert z.shape == (w,)
     np.testing.assert_allclose(z, 40.0, rtol=0.02)
     # nothing upright in the frame: the far bound; a contact beyond it: capped
-    assert (stixels.scenery_depth(np.full((h, w), np.nan), fx, 200.0) == 200.0).all()
-    assert stixels.scenery_depth(np.full((h, w), 500.0), fx, 200.0) == pytest.approx(200.0)
+    assert (stixels.scenery_depth(np.full(w, np.nan), fx, 200.0) == 200.0).all()
+    assert stixels.scenery_depth(np.full(w, 500.0), fx, 200.0) == pytest.approx(200.0)
 
 
 def test_scenery_depth_has_no_seams():
     """A row of trees behind a barrier 20 m ahead on the left, 80 m on the right, nothing in
     between: the depth passes from one to the other smoothly, no step in the haze."""
-    h, w, fx = 20, 400, 500.0
-    contacts = np.full((h, w), np.nan)
-    contacts[15:, :150] = 20.0
-    contacts[15:, 250:] = 80.0
+    w, fx = 400, 500.0
+    contacts = np.full(w, np.nan)
+    contacts[:150] = 20.0
+    contacts[250:] = 80.0
     z = stixels.scenery_depth(contacts, fx, max_depth_m=200.0, width_m=2.0)
     assert z[:80] == pytest.approx(20.0, rel=0.05) and z[-80:] == pytest.approx(80.0, rel=0.05)
     inv = 1.0 / z
@@ -346,7 +354,7 @@ def test_folder_intrinsics_reach_the_stored_camera(kitti_sized_images, tmp_path)
     assert (cam.cx, cam.cy) == pytest.approx(((600 + 0.5) * sx - 0.5, (170 + 0.5) * sy - 0.5))
     assert cam.height_m == 2.0
     depth = shards.sample(0)["depth"]
-    assert (depth[:16] >= 200).all()  # --horizon 0.5: the upper half is beyond the horizon
+    assert np.isinf(depth[:12]).all()  # --horizon 0.5: the sky above it is far
     assert depth[31].max() == pytest.approx(cam.fy * 2.0 / (31 - 16), rel=1e-4)  # road
     calib = tmp_path / "K.json"
     calib.write_text(json.dumps({"fx": 500, "fy": 500, "cx": 621, "cy": 187}))

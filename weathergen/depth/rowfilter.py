@@ -1,0 +1,53 @@
+"""Edge-aware smoothing along image rows: the recursive domain-transform filter in 1-D.
+
+Normalised convolution (Knutsson & Westin 1993) with the recursive filter of the domain
+transform (Gastal & Oliveira, "Domain Transform for Edge-Aware Image and Video Processing",
+SIGGRAPH 2011), along the rows only: each output is a positive-weight average of the weighted
+inputs of its row, whose weight falls off with the distance measured along the image, where a
+colour step counts as ``sigma_s / sigma_r`` pixels per unit. A value spreads along a row of
+trees or a barrier, hardly across the side of a car whose outline is an edge in the image.
+
+Units: ``sigma_s`` in pixels, ``sigma_r`` in the guide's units (RGB in [0, 1]).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+ITERATIONS = 3
+
+
+def smooth_rows(
+    values: np.ndarray,
+    weight: np.ndarray,
+    guide: np.ndarray,
+    sigma_s: float,
+    sigma_r: float,
+) -> np.ndarray:
+    """Edge-aware, weight-normalised smoothing of ``values`` (H x W) along each row.
+
+    ``weight`` (H x W, >= 0) says how much each input counts (0: not at all, it is filled
+    from its row); ``guide`` is H x W x 3 uint8 RGB or float in [0, 1]. Three passes of a
+    causal and an anti-causal recursive filter with the spatial sigma halved each time (the
+    paper's schedule). Where a row holds no weight in reach, ``values`` is returned as given."""
+    g = np.asarray(guide)
+    g = g.astype(np.float64) / 255.0 if g.dtype == np.uint8 else g.astype(np.float64)
+    if g.ndim == 2:
+        g = g[..., None]
+    steps = 1.0 + (sigma_s / sigma_r) * np.abs(np.diff(g, axis=1)).sum(axis=2)
+    w = np.asarray(weight, dtype=np.float64)
+    signal = np.stack([np.asarray(values, dtype=np.float64) * w, w], axis=-1)
+    n_cols = signal.shape[1]
+    for i in range(ITERATIONS):
+        sigma_i = (
+            sigma_s * np.sqrt(3.0) * 2.0 ** (ITERATIONS - i - 1) / np.sqrt(4.0**ITERATIONS - 1)
+        )
+        decay = np.exp(-np.sqrt(2.0) / sigma_i) ** steps  # H x W-1: feedback to the next pixel
+        for x in range(1, n_cols):
+            signal[:, x] += decay[:, x - 1, None] * (signal[:, x - 1] - signal[:, x])
+        for x in range(n_cols - 2, -1, -1):
+            signal[:, x] += decay[:, x, None] * (signal[:, x + 1] - signal[:, x])
+    num, den = signal[..., 0], signal[..., 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = num / den
+    return np.where(den > 1e-6, out, values)
