@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 SCALE ?= smoke
 
-.PHONY: venv demo test test-fast mutate lint faults bench bench-synth bench-shards bench-memory bench-io bench-dask bench-ddp clean
+.PHONY: venv demo test test-fast mutate lint faults bench bench-synth bench-shards bench-memory bench-io bench-dask bench-ddp bench-depth clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -54,6 +54,13 @@ typecheck: $(STAMP)
 ## in one folder, Ctrl-C, a damaged log, a path-escaping manifest; the table -> benchmarks/FAULTS.md
 faults: $(STAMP)
 	$(BIN)/python benchmarks/faults.py
+
+## Monocular depth against LiDAR (benchmarks/bench_depth.py, ~15 s): the scan-less depth paths
+## (flat road, ground prior, a learned model with DEPTH_ARGS="--depth-model FILE.onnx", the
+## alignment check) on the shared KITTI frames with a scan, scan unused -> benchmarks/bench_depth.md,
+## one PNG per frame in bench_depth_out/. DEPTH_ARGS="--size 1024x512" as synth resizes them.
+bench-depth: $(STAMP)
+	$(BIN)/python benchmarks/bench_depth.py $(DEPTH_ARGS)
 
 bench-synth: $(STAMP)
 	$(BIN)/pip install --quiet "albumentations==2.0.8"

@@ -103,3 +103,25 @@ def test_prior_against_the_lidar_of_the_shared_drive():
         absrel.append(np.mean(np.abs(z[finite] - g[finite]) / g[finite]))
     assert max(bad) < 0.16 and np.mean(bad) < 0.10, bad
     assert np.mean(absrel) < 0.55, absrel
+
+
+TUSIMPLE = DATA / "tusimple"
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(not TUSIMPLE.is_dir(), reason=f"TuSimple sample not found at {TUSIMPLE}")
+def test_no_column_seams_on_tusimple_frames():
+    """Adjacent columns whose depth jumps more than 1.5x over 30 % of the top half's rows (the
+    haze draws a vertical band there): at 512 x 256 0 or 1 per frame measured (0 on all six
+    at 1024 x 512), where the colour-run prior had 4-27 (0-51)."""
+    from weathergen.datasets.tusimple import TusimpleDataset
+
+    ds = TusimpleDataset(TUSIMPLE, split=str(TUSIMPLE / "label_data_sample.json"), size=(512, 256))
+    for i in range(len(ds)):
+        top = ds.load(i).depth[:128].astype(np.float64)
+        left, right = top[:, :-1], top[:, 1:]
+        both = np.isfinite(left) & np.isfinite(right)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            jump = both & (np.maximum(left / right, right / left) > 1.5)
+        seams = (jump.sum(axis=0) >= 0.3 * np.maximum(both.sum(axis=0), 1)) & both.any(axis=0)
+        assert seams.sum() <= 2, (i, np.flatnonzero(seams))

@@ -242,8 +242,11 @@ def free_space(
     ``work_width_px`` columns; the road is below the boundary, and a boundary at or above
     the horizon row means the road reaches the horizon."""
     h, w = image.shape[:2]
-    scale = max(1.0, w / work_width_px)
-    ws, hs = max(1, round(w / scale)), max(1, round(h / scale))
+    # square pixels at the work size (fx = fy there): a frame stretched to another aspect
+    # (KITTI's 1242 x 375 to 1024 x 512) is read as the camera saw it, not with its edges
+    # smeared over more rows
+    ws = min(w, work_width_px)
+    hs = max(1, round(h * ws / w * camera.fx / camera.fy))
     sx, sy = w / ws, h / hs
     small = (
         image if (ws, hs) == (w, h) else cv2.resize(image, (ws, hs), interpolation=cv2.INTER_AREA)
