@@ -10,7 +10,8 @@ is no scan, the scan left unused, and scored against its projected returns (1-80
 - ``model``: ``--depth-model FILE.onnx`` (``--depth-model-kind``), fitted on the prior's road;
 - ``model check``: the alignment alone: the LiDAR completion distorted by a known affine map in
   inverse depth (7 / z + 0.2) fed as a relative model's output, fitted on the prior's road, so
-  what it misses is what the prior's road and horizon cost a perfect relative model.
+  what it misses is what the prior's road and horizon cost a perfect relative model (its
+  ms / frame: the fit alone).
 
 Metrics (Eigen et al.): AbsRel, RMSE (m), delta < 1.25, and the share of returns given more
 than twice their depth or sky (+inf), overall, per image band (top 40 % of the rows, middle,
@@ -106,9 +107,9 @@ def object_samples(root: Path, split: str, size: tuple[int, int], limit: int | N
         boxes = None
         if f.boxes is not None:
             boxes = [
-                (str(b["type"]), *(float(b["bbox"][k]) for k in range(4)))
+                (b["type"].decode(), *(float(b["bbox"][k]) for k in range(4)))
                 for b in f.boxes
-                if str(b["type"]) != "DontCare"
+                if b["type"].decode() != "DontCare"
             ]
         yield Sample(ds.sources()[i], f.image, f.camera, f.depth_gt, boxes)
 
@@ -150,8 +151,10 @@ def scores(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     finite = np.isfinite(pred)
     far = ~finite | (pred > 2.0 * truth)
     p, g = pred[finite], truth[finite]
+    if not len(truth):
+        return {"n": 0}
     if not len(g):
-        return {"n": int(len(truth)), "far": float(far.mean()) if len(truth) else float("nan")}
+        return {"n": int(len(truth)), "far": float(far.mean())}
     ratio = np.maximum(p / g, g / p)
     return {
         "n": int(len(truth)),
@@ -225,9 +228,8 @@ def markdown(summary: dict, size_note: str) -> str:
                 ms = f"{summary['ms'][path]:.0f}"
                 seams = "{} / {}".format(*summary["seams"][path])
             if "absrel" not in s:
-                lines.append(
-                    f"| {path} | {group} | {s['n']} | {s['far']:.1%} | | | | {ms} | {seams} |"
-                )
+                far = f"{s['far']:.1%}" if "far" in s else ""
+                lines.append(f"| {path} | {group} | {s['n']} | {far} | | | | {ms} | {seams} |")
                 continue
             lines.append(
                 f"| {path} | {group} | {s['n']} | {s['far']:.1%} | {s['absrel']:.3f} | "
@@ -241,7 +243,8 @@ def markdown(summary: dict, size_note: str) -> str:
         "|---|---:|---:|",
     ]
     for name, s in summary["per_frame"].items():
-        lines.append(f"| {name} | {s['far']:.1%} | {s['absrel']:.3f} |")
+        absrel = f"{s['absrel']:.3f}" if "absrel" in s else "(all sky)"
+        lines.append(f"| {name} | {s['far']:.1%} | {absrel} |")
     return "\n".join(lines) + "\n"
 
 
@@ -258,7 +261,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kitti-object", type=Path, help="KITTI object root (per-class scores)")
     ap.add_argument("--split", default="val", help="KITTI object split")
     ap.add_argument("--limit", type=int, help="at most this many frames")
-    ap.add_argument("--size", help="WxH to resize to (default: the frames' own size)")
+    ap.add_argument(
+        "--size", help="WxH to resize to (default: raw frames their own size, object 1242x375)"
+    )
     ap.add_argument("--depth-model", type=Path, help="an ONNX monocular depth network")
     ap.add_argument("--depth-model-kind", default="relative", choices=("relative", "metric"))
     ap.add_argument("--png-dir", type=Path, default=Path("bench_depth_out"))
@@ -266,6 +271,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     size = parse_size(args.size)
     if args.kitti_object is not None:
+        if not args.kitti_object.is_dir():
+            print(f"error: {args.kitti_object}: KITTI object root not found", file=sys.stderr)
+            return 1
         samples = object_samples(args.kitti_object, args.split, size or (1242, 375), args.limit)
     else:
         if not args.kitti_raw.is_dir():
@@ -276,14 +284,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.depth_model is not None:
         model = load_depth_model(args.depth_model, args.depth_model_kind)
     args.png_dir.mkdir(parents=True, exist_ok=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     pooled: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(lambda: [[], []]))
     seconds: dict[str, list[float]] = defaultdict(list)
     seams: dict[str, list[int]] = defaultdict(list)
     per_frame: dict[str, dict] = {}
     n = 0
     for sample in tqdm(samples, desc="bench-depth", unit="frame"):
-        if args.limit is not None and n >= args.limit:
-            break
         valid = (sample.lidar >= RANGE_M[0]) & (sample.lidar <= RANGE_M[1])
         if not valid.any():
             continue
@@ -301,6 +308,8 @@ def main(argv: list[str] | None = None) -> int:
         png = sheet(sample, paths["prior"][0], dense, valid)
         name = sample.name.replace("/", "_").replace(".png", "")
         cv2.imwrite(str(args.png_dir / f"{name}.png"), cv2.cvtColor(png, cv2.COLOR_RGB2BGR))
+        if args.limit is not None and n >= args.limit:
+            break
     if n == 0:
         print("error: no frame with a scan found", file=sys.stderr)
         return 1
