@@ -27,6 +27,7 @@ from weathergen.cli import main
 from weathergen.datasets.base import DatasetError
 from weathergen.datasets.demo import DemoDataset
 from weathergen.datasets.folder import FolderDataset
+from weathergen.depth import learned
 from weathergen.depth.ground import road_depth_rows
 from weathergen.depth.learned import (
     AlignmentError,
@@ -193,6 +194,41 @@ def test_model_depth_keeps_the_sky_and_the_road(demo_frame, static_model, dynami
         road[-2:] = False  # the bottom rows: bilinear resizing clamps the ramp there
         assert road.sum() > 1000
         np.testing.assert_allclose(depth[road], prior_depth[road], rtol=1e-3)
+
+
+def test_model_depth_is_far_only_on_the_prior_sky(demo_frame, static_model):
+    """A sky mask that reaches below the horizon (the shiny back of a car) does not make the
+    model's depth far there: the prior keeps the sky above the horizon, and so does the model."""
+    f = demo_frame
+    sky = sky_mask(f.image)
+    horizon = image_prior(f.image, f.camera, f.camera.height_m, sky=sky).horizon_v
+    below = np.zeros_like(sky)
+    below[int(horizon) + 10 : int(horizon) + 20, 40:60] = True
+    depth, rec = monocular_depth(
+        f.image, f.camera, f.camera.height_m, sky=sky | below, model=DepthModel(static_model)
+    )
+    assert rec["depth_source"] == "model"
+    assert np.isfinite(depth[below]).all()
+    rows = np.arange(depth.shape[0])[:, None]
+    assert np.isfinite(depth[np.broadcast_to(rows > horizon, depth.shape)]).all()
+
+
+def test_a_fit_that_explains_nothing_of_the_road_is_refused(monkeypatch):
+    """The share of the road's row-to-row change of log depth a fit explains: 1 for the
+    right depth, ~0 for one that came out flat (on the shared KITTI drive a near car taken for
+    road pulled the robust line level: the whole frame at ~7 m, explaining -7 %); below half,
+    align_to_ground refuses the fit."""
+    z, road, sky = flat_road()
+    rows = np.nonzero(road)[0]
+    logz = np.log(z[road])
+    assert learned.explained_share(logz, logz, rows) == pytest.approx(1.0)
+    flat = np.full_like(logz, np.log(7.0))
+    assert learned.explained_share(flat, logz, rows) < 0.0  # worse than the rows' mean
+    _, fit = align_to_ground(3.0 / z + 0.5, "relative", z, road, sky)
+    assert fit["depth_model_scale"] == pytest.approx(1 / 3, rel=1e-3)
+    monkeypatch.setattr(learned, "explained_share", lambda *a: 0.2)
+    with pytest.raises(AlignmentError, match="explains 20% of the road's change of log depth"):
+        align_to_ground(3.0 / z + 0.5, "relative", z, road, sky)
 
 
 def flat_road(h: int = 120, w: int = 200, fy: float = 150.0, horizon: float = 40.0):

@@ -106,6 +106,17 @@ def test_dataset_frames_boxes_scaled_with_the_image(synthetic_root):
     assert test.load(0).boxes is None and test.sources() == ["testing/image_2/000000.png"]
 
 
+def test_frame_without_a_scan_takes_the_prior(synthetic_root):
+    """The object benchmark without its velodyne download (or one frame's scan missing):
+    under --depth lidar the frame falls back to the ground prior, as a raw drive does."""
+    (synthetic_root / "training" / "velodyne" / "000001.bin").unlink()
+    ds = build("kitti-object", str(synthetic_root), "train", (96, 48))
+    f = ds.load(1)
+    assert f.extra["depth_source"] == "prior" and not f.depth_gt.any()
+    assert np.isfinite(f.depth[np.arange(48) > f.extra["horizon_v"]]).all()
+    assert ds.load(0).extra["depth_source"] == "lidar"
+
+
 def test_boxes_round_trip_into_shards(synthetic_root, tmp_path):
     cfg = SynthConfig(
         dataset="kitti-object",

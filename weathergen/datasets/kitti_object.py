@@ -191,7 +191,7 @@ class KittiObjectDataset:
         camera = projection_camera(p2, w0, h0).resized(*self.size)
         scan = self.root / self.path("velodyne", index)
         has_scan = scan.is_file()
-        if self.depth == "lidar" or has_scan:
+        if has_scan:
             sparse = project_to_depth(
                 load_velodyne(scan), object_projection(calib), (w0, h0), self.size
             )

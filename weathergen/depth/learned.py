@@ -41,6 +41,7 @@ MAX_DEPTH_M = 200.0  # as the ground prior's far cap
 MIN_DEPTH_M = 0.1
 MIN_ROAD_PIXELS = 200
 MIN_ROAD_ROWS = 8
+MIN_EXPLAINED = 0.5  # least share of the road's row-to-row change of log depth a fit explains
 HUBER_K = 1.345  # Huber threshold in robust standard deviations (95 % efficiency)
 TUKEY_C = 4.685  # Tukey biweight threshold, the same
 IRLS_ITERATIONS = 20
@@ -258,6 +259,18 @@ def robust_affine(
     return _irls(x, y, weights, True, start=start)
 
 
+def explained_share(fitted: np.ndarray, target: np.ndarray, rows: np.ndarray) -> float:
+    """R^2 of the row medians of ``fitted`` against those of ``target`` (values on image
+    ``rows``; log depths, so that a ratio counts the same near and far): 1 - sum (t - f)^2 /
+    sum (t - mean t)^2 over the rows. A fit that collapsed to one depth (a near car taken
+    for road pulls a robust line flat) explains ~0, a right one ~1."""
+    f, t = row_medians(fitted, rows), row_medians(target, rows)
+    total = float(np.sum((t - t.mean()) ** 2))
+    if total <= 0.0:
+        return 0.0
+    return 1.0 - float(np.sum((t - f) ** 2)) / total
+
+
 def align_to_ground(
     prediction: np.ndarray,
     kind: str,
@@ -335,6 +348,14 @@ def align_to_ground(
         valid = finite & (pred > 0)
         z = np.where(valid, s * np.where(valid, pred, 1.0), max_depth_m)
     z = np.clip(z, MIN_DEPTH_M, max_depth_m)
+    rows = np.nonzero(use)[0]
+    explained = explained_share(np.log(z[use]), np.log(zg), rows)
+    if not explained >= MIN_EXPLAINED:
+        raise AlignmentError(
+            f"the fitted depth explains {explained:.0%} of the road's change of log depth from "
+            f"row to row (at least {MIN_EXPLAINED:.0%} needed): the road the fit saw is not "
+            "all road, or the model does not see it as one"
+        )
     residual = weighted_median(np.abs(z[use] - zg) / zg, weights)
     depth = np.where(sky, np.inf, z).astype(np.float32)
     fit = {

@@ -55,7 +55,7 @@ def monocular_depth(
     if model is None:
         return prior.depth, extra
     prediction = model.predict(image)
-    far = sky | np.isinf(prior.depth)
+    far = np.isinf(prior.depth)  # the prior's sky: above the horizon only
     try:
         depth, fit = align_to_ground(prediction, model.kind, prior.depth, prior.road, far)
     except AlignmentError as err:
