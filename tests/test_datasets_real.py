@@ -251,6 +251,7 @@ def test_tusimple_sample_frames():
         assert np.isfinite(f.depth[below]).all()
         assert_sky_and_scenery(f.depth[:10], min_sky=0.3)
         assert f.depth[-1, 256] < 10.0 and f.extra["depth_source"] == "prior"
+        assert f.extra["horizon_source"] == "lanes"  # the labelled lanes' vanishing point
         assert f.camera.fx == pytest.approx(1000.0 * 512 / 1280)
         assert f.camera.fy == pytest.approx(1000.0 * 256 / 720)
         assert 1.0 <= f.camera.height_m <= 3.0

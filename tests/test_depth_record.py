@@ -25,7 +25,7 @@ from tests.conftest import shared_data
 from weathergen.cli import FRAME_SIZE, main
 from weathergen.clitypes import SIZE
 from weathergen.datasets.folder import FolderDataset
-from weathergen.pipeline import SynthConfig, run
+from weathergen.pipeline import SynthConfig, keep_aspect_height, run
 from weathergen.shards import (
     DEPTH_RECORD_DTYPE,
     FORMAT_VERSION,
@@ -254,9 +254,10 @@ def test_size_width_x0_keeps_the_first_frames_aspect_and_resumes_bit_identically
     assert summary["size"] == (64, 24)  # 64 * 40 / 120 = 21.3 -> 24
     assert warnings_of(caplog) == [
         "input 60 x 40 (all) -> --size 64 x 24: frames are stretched 1.78x horizontally "
-        "(aspect 1.50 -> 2.67) and upsampled 1.07x horizontally; --size 64x0 keeps the aspect "
-        "(64 x 40, the height rounded to a multiple of 8)"
+        "(aspect 1.50 -> 2.67) and upsampled 1.07x horizontally; --size 64x0 gave 64 x 24 from "
+        "the first frame's aspect, not theirs"
     ]
+    assert keep_aspect_height(16, (512, 256)) == 16  # never below --size's 16 px
     s = open_shards(tmp_path / "whole")
     assert s.pair(0)[1].shape == (24, 64, 3) and s.attrs()["config"]["size"] == [64, 24]
     whole = {p.name: p.read_bytes() for p in sorted((tmp_path / "whole").glob("*.h5"))}
@@ -277,8 +278,10 @@ def test_the_cli_takes_width_x0_only_for_synth(tmp_path):
     assert FRAME_SIZE.convert("1024x0", None, None) == (1024, 0)
     with pytest.raises(click.BadParameter, match="at least 8 px"):
         SIZE.convert("1024x0", None, None)  # enhance's sizes: no aspect to keep
-    with pytest.raises(click.BadParameter, match=r"or a height of 0: keep the aspect, 8x0"):
-        FRAME_SIZE.convert("8x0", None, None)
+    with pytest.raises(click.BadParameter, match=r"or a height of 0: keep the aspect, 16x0"):
+        FRAME_SIZE.convert("16x8", None, None)
+    with pytest.raises(click.BadParameter, match=r"at least 16 px$"):
+        FRAME_SIZE.convert("8x0", None, None)  # no width to keep the aspect at
     root = folder(tmp_path / "img", [(120, 40)])
     out = tmp_path / "out"
     r = CliRunner().invoke(
@@ -290,6 +293,6 @@ def test_the_cli_takes_width_x0_only_for_synth(tmp_path):
     assert "64 x 24 keeps the aspect of the first frame, f0.png (120 x 40" in r.stderr
     assert open_shards(out).pair(0)[1].shape == (24, 64, 3)
     r = CliRunner().invoke(main, ["synth", "--out", str(tmp_path / "d"), "--size", "64x0"])
-    assert r.exit_code == 1 and "demo frames are rendered at any size" in r.stderr
+    assert r.exit_code == 2 and "demo frames are rendered at any size" in r.stderr  # usage
     r = CliRunner().invoke(main, ["synth", "--help"])
     assert "WIDTHx0 keeps the aspect" in " ".join(r.output.split())

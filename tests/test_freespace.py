@@ -4,12 +4,10 @@ with the scan left unused (``integration``, skipped when the sample is absent)."
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import numpy as np
 import pytest
 
+from tests.conftest import shared_data
 from weathergen.datasets.folder import FolderDataset
 from weathergen.depth import freespace
 from weathergen.depth.lidar import (
@@ -20,11 +18,7 @@ from weathergen.depth.lidar import (
 )
 from weathergen.depth.rowfilter import smooth_rows
 
-DATA = Path(
-    os.environ.get(
-        "WEATHERGEN_TEST_DATA", Path(__file__).resolve().parent.parent.parent / "shared" / "data"
-    )
-)
+DATA = shared_data()
 DATE = DATA / "kitti_raw" / "2011_09_26"
 DRIVE = DATE / "2011_09_26_drive_unknownA_sync"
 needs_kitti = pytest.mark.skipif(not DRIVE.is_dir(), reason=f"KITTI sample not found at {DRIVE}")
@@ -48,7 +42,6 @@ def test_boundary_reaches_the_horizon_on_an_empty_road_and_stops_at_a_wall():
     empty = freespace.boundary_dp(np.zeros((h, w), np.float32), 10.0, 1.5)
     assert (empty == 11).all()
     wall = np.zeros((h, w), np.float32)
-    wall[:, :] = 0.0
     wall[11:36] = 1.0  # everything above row 35 stands
     assert (freespace.boundary_dp(wall, 10.0, 1.5) == 35).all()
 

@@ -300,6 +300,11 @@ def synth(
             f"(got --num-shards {num_shards} --shard-index {shard_index})"
         )
 
+    if dataset == "demo" and size[1] == 0:
+        raise click.UsageError(
+            f"--size {size[0]}x0 keeps the aspect of the input images, but demo frames are "
+            f"rendered at any size: give the height (e.g. --size {size[0]}x{size[0] // 2})"
+        )
     if dataset != "demo" and root is None:
         raise click.UsageError(
             f"--dataset {dataset} needs --root: a dataset root folder is required"

@@ -160,7 +160,9 @@ class Size(click.ParamType):
                 f"expected WIDTHxHEIGHT such as 1024x512, got {value!r}", param=param, ctx=ctx
             )
         if w < self.minimum or (h < self.minimum and not (self.keep_aspect and h == 0)):
-            zero = f" (or a height of 0: keep the aspect, {w}x0)" if self.keep_aspect else ""
+            zero = ""
+            if self.keep_aspect and w >= self.minimum:
+                zero = f" (or a height of 0: keep the aspect, {w}x0)"
             self.fail(
                 f"{w}x{h}: width and height must be at least {self.minimum} px{zero}",
                 param=param,

@@ -59,6 +59,7 @@ class SynthesisError(RuntimeError):
     """A run that produced nothing: no frame planned, or every frame skipped."""
 
 
+MIN_FRAME_PX = 16  # the least frame side --size takes
 KEEP_ASPECT_MULTIPLE = 8  # px: the height of --size WIDTHx0 is a multiple of this (networks)
 # px: a resize within this of the input's aspect (what rounding a side to a multiple of 8 can
 # give) is not called a stretch
@@ -183,10 +184,11 @@ def render_frame(frame, cfg: SynthConfig, seed: int) -> tuple[list[np.ndarray], 
 
 def keep_aspect_height(width: int, source: tuple[int, int]) -> int:
     """The height (px) that keeps the aspect of a ``source`` = (W, H) px image at ``width`` px,
-    rounded to the nearest multiple of :data:`KEEP_ASPECT_MULTIPLE` (at least one multiple)."""
+    rounded to the nearest multiple of :data:`KEEP_ASPECT_MULTIPLE`, at least
+    :data:`MIN_FRAME_PX` (the least frame side ``--size`` takes)."""
     exact = width * source[1] / source[0]
     m = KEEP_ASPECT_MULTIPLE
-    return max(m, int(round(exact / m)) * m)
+    return max(-(-MIN_FRAME_PX // m) * m, int(round(exact / m)) * m)
 
 
 def _input_size(ds, index: int) -> tuple[int, int] | None:
@@ -239,10 +241,14 @@ def resolve_size(cfg: SynthConfig) -> SynthConfig:
     )
 
 
-def resize_note(source: tuple[int, int], size: tuple[int, int], split: str = "") -> str | None:
+def resize_note(
+    source: tuple[int, int], size: tuple[int, int], split: str = "", kept_from: str = ""
+) -> str | None:
     """What resizing a ``source`` = (W, H) px frame (of ``split``) to ``size`` does, in words:
     a stretch (the aspect changes by more than :data:`ASPECT_TOLERANCE_PX`) with its factor and
-    the way to keep the aspect, and an upsampling; None when it only shrinks the frame evenly."""
+    the way to keep the aspect, and an upsampling; None when it only shrinks the frame evenly.
+    ``kept_from``: the size came from ``--size WIDTHx0`` and this first frame (then a stretch
+    says that these frames have another aspect than it)."""
     (w0, h0), (w, h) = source, size
     sx, sy = w / w0, h / h0
     parts = []
@@ -264,7 +270,9 @@ def resize_note(source: tuple[int, int], size: tuple[int, int], split: str = "")
     if not parts:
         return None
     note = " and ".join(parts)
-    if stretched:
+    if stretched and kept_from:
+        note += f"; --size {w}x0 gave {kept_from} from the first frame's aspect, not theirs"
+    elif stretched:
         note += (
             f"; --size {w}x0 keeps the aspect ({w} x {keep_aspect_height(w, source)}, the height "
             f"rounded to a multiple of {KEEP_ASPECT_MULTIPLE})"
@@ -493,7 +501,10 @@ def run(
 
     out = Path(out_dir)
     t0 = time.perf_counter()
-    cfg = resolve_size(cfg)
+    kept_from = ""
+    if cfg.size[1] == 0:
+        cfg = resolve_size(cfg)
+        kept_from = f"{cfg.size[0]} x {cfg.size[1]}"
     tasks = plan(cfg)
     if not tasks:
         raise SynthesisError(
@@ -536,7 +547,7 @@ def run(
                 if source in seen:
                     continue
                 seen.append(source)
-                note = resize_note(source, cfg.size, r["task"].split)
+                note = resize_note(source, cfg.size, r["task"].split, kept_from)
                 if note is not None:
                     log.warning("%s", note)
             if any(_smaller(s, cfg.size) for s in sizes):

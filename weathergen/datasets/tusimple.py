@@ -175,14 +175,17 @@ def check_inside(label: LaneLabel, width: int, height: int) -> None:
         )
 
 
-def horizon_row(lanes: np.ndarray, h_samples: np.ndarray, image: np.ndarray) -> float:
-    """Horizon row (pixels) of ``image``: the lanes' vanishing point clamped to 0.2-0.55 H;
-    without one, the image's (:func:`~weathergen.depth.ground.horizon_from_image`), else 0.4 H."""
+def horizon_row(lanes: np.ndarray, h_samples: np.ndarray, image: np.ndarray) -> tuple[float, str]:
+    """Horizon row (pixels) of ``image`` and where it came from: the lanes' vanishing point
+    clamped to 0.2-0.55 H (``"lanes"``); without one, the image's
+    (:func:`~weathergen.depth.ground.horizon_from_image`, ``"image"``), else 0.4 H
+    (``"default"``)."""
     height = image.shape[0]
     vp = vanishing_point(lanes, h_samples)
     if vp is None:
-        return horizon_from_image(image, DEFAULT_HORIZON * height)[0]
-    return float(np.clip(vp[1], HORIZON_BAND[0] * height, HORIZON_BAND[1] * height))
+        row, found = horizon_from_image(image, DEFAULT_HORIZON * height)
+        return row, "image" if found else "default"
+    return float(np.clip(vp[1], HORIZON_BAND[0] * height, HORIZON_BAND[1] * height)), "lanes"
 
 
 class TusimpleDataset:
@@ -234,7 +237,7 @@ class TusimpleDataset:
         h0, w0 = image.shape[:2]
         check_inside(label, w0, h0)
         w, h = self.size
-        horizon0 = horizon_row(label.lanes, label.h_samples, image)
+        horizon0, horizon_source = horizon_row(label.lanes, label.h_samples, image)
         height_m = estimate_camera_height(label.lanes, label.h_samples, horizon0)
         focal = self.focal_px * w0 / TUSIMPLE_SIZE[0]
         camera = Camera(
@@ -252,6 +255,7 @@ class TusimpleDataset:
         depth, record = monocular_depth(
             frame_image, camera, height_m, horizon, model=self.depth_model
         )
+        record["horizon_source"] = horizon_source
         return Frame(
             image=frame_image,
             depth=depth,

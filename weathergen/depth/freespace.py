@@ -25,10 +25,11 @@ above it (they are called upright, so something at least that tall must stand th
 mark, a tar seam or a shadow edge is a thin line with road above it and does not end the
 road; a car's bumper, with the car above it, does. Adjacent columns pay ``smooth`` per row of
 difference between their boundaries, at most ``jump`` (a real object's side). A column whose
-road reaches the horizon has its boundary on the horizon row.
+road reaches the horizon has its boundary on the first row below the horizon.
 
 Units: pixels of the image given, metres for the sizes; the work is done at ``work_width_px``
-columns (the image's own width when smaller) and the rows come back at the image's scale.
+columns (the image's own width when smaller) with square pixels, and the rows come back at
+the image's scale.
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ JUMP = 2.0  # most a boundary jump between adjacent columns costs
 EDGE_WIDTH_M = 0.5  # edges are averaged along their row over this width, metres
 
 
-def rows_to_metres_up(rows: np.ndarray, horizon_v: float, camera_height_m: float) -> np.ndarray:
+def px_per_metre_up(rows: np.ndarray, horizon_v: float, camera_height_m: float) -> np.ndarray:
     """Pixels per metre of an upright thing standing on the road at each of ``rows`` (0 at or
     above the horizon): (v - v_h) / h, which holds for any focal length."""
     return np.maximum(np.asarray(rows, dtype=np.float64) - horizon_v, 0.0) / camera_height_m
@@ -100,7 +101,7 @@ def remove_road_marks(
     that deep on the road spans f_y h d / z^2 rows at depth z, where an upright thing of that
     size spans f_y d / z, z / h times more: what stands is kept."""
     rows = np.arange(image.shape[0], dtype=np.float64)
-    up = rows_to_metres_up(rows, horizon_v, camera_height_m)  # px per metre standing: fy / z
+    up = px_per_metre_up(rows, horizon_v, camera_height_m)  # px per metre standing: fy / z
     across = up * camera.fx / camera.fy
     # f_y h d / z^2 rows, and one more for the blur of a resized image
     along = np.where(up > 0, mark_depth_m * up * up * camera_height_m / camera.fy + 1.0, 0.0)
@@ -172,7 +173,7 @@ def non_road_cost(
     paint narrower than ``paint_width_m``. No road sample (horizon at the bottom): all 1."""
     h, w = image.shape[:2]
     rows = np.arange(h, dtype=np.float64)
-    px_per_m_across = rows_to_metres_up(rows, horizon_v, camera_height_m) * camera.fx / camera.fy
+    px_per_m_across = px_per_metre_up(rows, horizon_v, camera_height_m) * camera.fx / camera.fy
     clean = remove_road_marks(image, camera, horizon_v, camera_height_m, paint_width_m)
     features, edge = road_features(clean)
     edge = filter_rows(edge, edge_width_m * px_per_m_across, "mean")
@@ -211,7 +212,7 @@ def boundary_dp(
     c = np.vstack([np.zeros((1, w)), np.cumsum(cost[v0:], axis=0, dtype=np.float64)])
     i = np.arange(n)
     below = c[n] - c[i + 1]  # rows b+1 .. h-1 called road
-    band = np.maximum(1, np.rint(band_m * rows_to_metres_up(rows, horizon_v, camera_height_m)))
+    band = np.maximum(1, np.rint(band_m * px_per_metre_up(rows, horizon_v, camera_height_m)))
     lo = np.maximum(0, i - band.astype(int) + 1)
     above = (i + 1 - lo)[:, None] - (c[i + 1] - c[lo])  # rows lo .. b called upright
     unary = np.vstack([c[n][None, :], below + above])  # state 0: road up to the horizon

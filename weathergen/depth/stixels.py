@@ -204,10 +204,11 @@ def image_prior(
     ``road`` is the free road the prior is sure of, what a learned depth is fitted on: at least
     ``SURE_ROAD_M`` of upright height below its column's boundary, where a boundary found a
     little too high (a car's bumper read as road) does not reach. Measured on the shared
-    KITTI drive with the LiDAR completion as a perfect relative model: fitted on all of the
-    road below the boundary (30 % of its returns are not ground) the scale came out 0.57 of
-    the true one on average, 0.01 at worst, AbsRel 0.26; on the sure road 0.98 (0.97 at
-    worst), AbsRel 0.03.
+    KITTI drive with the LiDAR completion as a perfect relative model (``make bench-depth``,
+    ``model check``): fitted on all of the road below the boundary (30 % of its returns are
+    not ground) the scale came out 0.57 of the true one on average and 0.01 at worst; on the
+    sure road AbsRel 0.06 over the drive (19 of 20 frames within a few per cent; on the last
+    a near car is half the sure road and the fit is refused).
     """
     if horizon_v is None:
         horizon_v, found = horizon_from_image(image, camera.cy)
