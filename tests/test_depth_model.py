@@ -14,6 +14,7 @@ whose image horizon is ~4 rows off the LiDAR ground's, 4.3 % and 6.5 %.
 from __future__ import annotations
 
 import pickle
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +44,7 @@ from weathergen.depth.monocular import monocular_depth
 from weathergen.depth.sky import sky_mask
 from weathergen.depth.stixels import image_prior
 from weathergen.imageio import write_png
+from weathergen.shards import depth_record_row, open_shards
 
 KITTI = shared_data() / "kitti_raw"
 DRIVE_A = "2011_09_26/2011_09_26_drive_unknownA_sync"
@@ -301,6 +303,8 @@ def test_too_little_road_raises_and_monocular_depth_falls_back(demo_frame, stati
     prior_depth, _ = monocular_depth(f.image, f.camera, f.camera.height_m)
     depth, rec = monocular_depth(f.image, f.camera, f.camera.height_m, model=Upside(static_model))
     assert rec["depth_source"] == "prior" and "not positive" in rec["depth_model_error"]
+    assert rec["depth_model_fallback"] == "scale"  # the word the shards keep
+    assert depth_record_row(rec)["depth_model_fallback"][0] == b"scale"
     assert np.isnan(rec["depth_model_scale"]) and rec["depth_model_kind"] == "relative"
     np.testing.assert_array_equal(depth, prior_depth)
 
@@ -397,10 +401,27 @@ def test_cli_folder_with_a_depth_model(tmp_path, image_folder, dynamic_model):
     r = CliRunner().invoke(main, args)
     assert r.exit_code == 0, r.output
     assert "wrote 1 shards" in r.output
-    ds = FolderDataset(image_folder, size=(160, 96), horizon=0.42, depth_model=dynamic_model)
-    for i in range(2):
-        rec = ds.load(i).extra
-        assert rec["depth_source"] == "model" and rec["depth_model_residual"] < 1e-3
+    records = open_shards(out).depth_records()
+    assert len(records) == 2
+    for rec in records:  # what the shards hold, not what an adapter would say
+        assert rec["depth_source"] == b"model" and rec["depth_model_kind"] == b"relative"
+        assert rec["depth_model_residual"] < 1e-3 and rec["depth_model_scale"] > 0
+
+
+def test_a_swapped_model_file_cannot_resume_a_run(tmp_path, image_folder, dynamic_model):
+    """The model file's SHA-256 is part of the run's configuration: the same command after the
+    file under that name changed refuses to add to shards made with the old network."""
+    model = tmp_path / "depth.onnx"
+    shutil.copyfile(dynamic_model, model)
+    out = tmp_path / "shards"
+    args = ["synth", "--dataset", "folder", "--root", str(image_folder), "--out", str(out)]
+    args += ["--depth-model", str(model), "--size", "160x96", "--quiet"]
+    assert CliRunner().invoke(main, args).exit_code == 0
+    tiny_depth_onnx(model, ("N", 3, 96, 160))  # another network under the same name
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 1 and "written with a different configuration" in r.stderr
+    with pytest.raises(DatasetError, match="depth model file changed"):
+        load_depth_model(model, "relative", sha256="0" * 64)
 
 
 def test_cli_depth_model_errors(tmp_path, image_folder, static_model):

@@ -10,6 +10,7 @@ from pathlib import Path
 import click
 import numpy as np
 
+from weathergen.atomicio import sha256_file
 from weathergen.clitypes import CLIGroup, Size, exit_interrupted
 from weathergen.datasets import DATASETS, default_splits
 from weathergen.layerstats import depth_sources, sky_fractions, sky_share, streak_visibility
@@ -331,6 +332,8 @@ def synth(
             )
         options["depth_model"] = str(Path(depth_model).resolve())
         options["depth_model_kind"] = depth_model_kind
+        # in the run's configuration: a different file under this name cannot resume it
+        options["depth_model_sha256"] = sha256_file(depth_model)
     elif click.get_current_context().get_parameter_source("depth_model_kind") not in (
         click.core.ParameterSource.DEFAULT,
         None,

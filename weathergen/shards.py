@@ -91,6 +91,7 @@ DEPTH_RECORD_DTYPE = np.dtype(
         ("depth_model_scale", "<f8"),
         ("depth_model_shift", "<f8"),
         ("depth_model_residual", "<f8"),
+        ("depth_model_fallback", f"S{DEPTH_TEXT_BYTES}"),  # why a model's fit was refused
     ]
 )
 UNKNOWN_DEPTH_SOURCE = "unknown"

@@ -77,6 +77,7 @@ class FolderDataset:
         depth_scale: float = 256.0,
         depth_model: str | os.PathLike | None = None,
         depth_model_kind: str = "relative",
+        depth_model_sha256: str | None = None,
     ):
         if split != "all":
             raise ValueError(
@@ -109,7 +110,9 @@ class FolderDataset:
         self.horizon = check_horizon(horizon)
         self.depth_scale = float(depth_scale)
         self.depth_model = (
-            load_depth_model(depth_model, depth_model_kind) if depth_model is not None else None
+            load_depth_model(depth_model, depth_model_kind, depth_model_sha256)
+            if depth_model is not None
+            else None
         )
         root_abs, depth_abs = self.root.resolve(), self.depth_dir.resolve()
         rels = [

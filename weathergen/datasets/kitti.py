@@ -211,6 +211,7 @@ class KittiDataset:
         on_error: str = "raise",
         depth_model: str | os.PathLike | None = None,
         depth_model_kind: str = "relative",
+        depth_model_sha256: str | None = None,
     ):
         if depth not in DEPTH_MODES:
             raise ValueError(f"depth must be one of {', '.join(DEPTH_MODES)}, got {depth!r}")
@@ -226,7 +227,9 @@ class KittiDataset:
         self.items = parse_split_file(self.split_file, skipped)
         self._calib: dict[tuple[str, str], dict[str, np.ndarray]] = {}
         self.depth_model = (
-            load_depth_model(depth_model, depth_model_kind) if depth_model is not None else None
+            load_depth_model(depth_model, depth_model_kind, depth_model_sha256)
+            if depth_model is not None
+            else None
         )
 
     def __len__(self) -> int:

@@ -152,6 +152,7 @@ class KittiObjectDataset:
         depth: str = "lidar",
         depth_model: str | os.PathLike | None = None,
         depth_model_kind: str = "relative",
+        depth_model_sha256: str | None = None,
     ):
         if depth not in DEPTH_MODES:
             raise ValueError(f"depth must be one of {', '.join(DEPTH_MODES)}, got {depth!r}")
@@ -163,7 +164,9 @@ class KittiObjectDataset:
         self.depth = depth
         self.has_labels = (self.root / self.folder / "label_2").is_dir()
         self.depth_model = (
-            load_depth_model(depth_model, depth_model_kind) if depth_model is not None else None
+            load_depth_model(depth_model, depth_model_kind, depth_model_sha256)
+            if depth_model is not None
+            else None
         )
 
     def __len__(self) -> int:

@@ -202,6 +202,7 @@ class TusimpleDataset:
         on_error: str = "raise",
         depth_model: str | os.PathLike | None = None,
         depth_model_kind: str = "relative",
+        depth_model_sha256: str | None = None,
     ):
         self.root = Path(root)
         if not self.root.is_dir():
@@ -220,7 +221,9 @@ class TusimpleDataset:
         skipped = self.skipped_lines if on_error == "skip" else None
         self.labels = [label for f in files for label in parse_label_file(f, skipped)]
         self.depth_model = (
-            load_depth_model(depth_model, depth_model_kind) if depth_model is not None else None
+            load_depth_model(depth_model, depth_model_kind, depth_model_sha256)
+            if depth_model is not None
+            else None
         )
 
     def __len__(self) -> int:

@@ -31,6 +31,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from weathergen.atomicio import sha256_file
 from weathergen.datasets.base import DatasetError
 
 KINDS = ("relative", "metric")
@@ -52,7 +53,13 @@ _SESSIONS: dict[str, Any] = {}
 
 
 class AlignmentError(ValueError):
-    """The prediction could not be fitted to the road (too few road pixels, a degenerate fit)."""
+    """The prediction could not be fitted to the road; ``reason`` says why in one word for the
+    frame's record: ``"few-road"``, ``"scale"`` (not positive) or ``"unexplained"`` (the fit
+    explains too little of the road's depth)."""
+
+    def __init__(self, message: str, reason: str):
+        super().__init__(message)
+        self.reason = reason
 
 
 def _first_line(err: BaseException) -> str:
@@ -80,11 +87,12 @@ class DepthModel:
     process (CUDA provider when onnxruntime has it, else the CPU) by :meth:`session`.
     """
 
-    def __init__(self, path: str | os.PathLike, kind: str = "relative"):
+    def __init__(self, path: str | os.PathLike, kind: str = "relative", sha256: str | None = None):
         if kind not in KINDS:
             raise ValueError(f"depth model kind must be one of {', '.join(KINDS)}, got {kind!r}")
         self.path = str(Path(path).resolve())
         self.kind = kind
+        self.sha256 = sha256  # the file's digest when the run began (None: not checked)
 
     def __repr__(self) -> str:
         return f"DepthModel({self.path!r}, kind={self.kind!r})"
@@ -138,10 +146,22 @@ class DepthModel:
             raise DatasetError(self.path, str(err)) from None
 
 
-def load_depth_model(path: str | os.PathLike, kind: str = "relative") -> DepthModel:
+def load_depth_model(
+    path: str | os.PathLike, kind: str = "relative", sha256: str | None = None
+) -> DepthModel:
     """A :class:`DepthModel` whose file has been opened and checked in this process (so that a
-    bad file fails before any frame is read: DatasetError naming it)."""
-    model = DepthModel(path, kind)
+    bad file fails before any frame is read: DatasetError naming it). ``sha256``: the digest the
+    file must still have (``synth`` records it in its configuration, so a file swapped under
+    the same name is an error, never a run that mixes two networks)."""
+    model = DepthModel(path, kind, sha256)
+    if sha256 is not None and Path(model.path).is_file():
+        found = sha256_file(model.path)
+        if found != sha256:
+            raise DatasetError(
+                model.path,
+                f"depth model file changed (SHA-256 {found[:12]}..., the run's is "
+                f"{sha256[:12]}...)",
+            )
     model.session()
     return model
 
@@ -320,7 +340,8 @@ def align_to_ground(
     if use.sum() < MIN_ROAD_PIXELS or n_rows < MIN_ROAD_ROWS:
         raise AlignmentError(
             f"too few road pixels to fit the depth model ({int(use.sum())} on {n_rows} rows; "
-            f"at least {MIN_ROAD_PIXELS} on {MIN_ROAD_ROWS} rows needed)"
+            f"at least {MIN_ROAD_PIXELS} on {MIN_ROAD_ROWS} rows needed)",
+            "few-road",
         )
     weights = row_weights(use)
     p, zg = pred[use], z_ground[use]
@@ -330,7 +351,8 @@ def align_to_ground(
         if not s > 0:
             raise AlignmentError(
                 f"fitted scale {s:.3g} is not positive: the output does not grow with "
-                "nearness as inverse depth does (a metric model? --depth-model-kind metric)"
+                "nearness as inverse depth does (a metric model? --depth-model-kind metric)",
+                "scale",
             )
         inv = s * np.where(finite, pred, 0.0) + t
         inv = np.where(finite, inv, 0.0)
@@ -339,12 +361,13 @@ def align_to_ground(
         ratio_ok = p > 0
         if ratio_ok.sum() < MIN_ROAD_PIXELS:
             raise AlignmentError(
-                f"too few road pixels with a positive metric prediction ({int(ratio_ok.sum())})"
+                f"too few road pixels with a positive metric prediction ({int(ratio_ok.sum())})",
+                "few-road",
             )
         s = weighted_median(zg[ratio_ok] / p[ratio_ok], weights[ratio_ok])
         t = 0.0
         if not s > 0:
-            raise AlignmentError(f"fitted scale {s:.3g} is not positive")
+            raise AlignmentError(f"fitted scale {s:.3g} is not positive", "scale")
         valid = finite & (pred > 0)
         z = np.where(valid, s * np.where(valid, pred, 1.0), max_depth_m)
     z = np.clip(z, MIN_DEPTH_M, max_depth_m)
@@ -354,7 +377,8 @@ def align_to_ground(
         raise AlignmentError(
             f"the fitted depth explains {explained:.0%} of the road's change of log depth from "
             f"row to row (at least {MIN_EXPLAINED:.0%} needed): the road the fit saw is not "
-            "all road, or the model does not see it as one"
+            "all road, or the model does not see it as one",
+            "unexplained",
         )
     residual = weighted_median(np.abs(z[use] - zg) / zg, weights)
     depth = np.where(sky, np.inf, z).astype(np.float32)

@@ -39,10 +39,11 @@ def monocular_depth(
     ``horizon_v`` None: found in the image (see :func:`image_prior`); ``sky`` None: the
     image's :func:`~weathergen.depth.sky.sky_mask`. ``model``: the network's depth in metres,
     fitted on the prior's road (``depth_source`` ``"model"`` and the fit's record); the
-    prior's sky (its +inf and ``sky``) stays +inf. Where the fit fails (too little road in
-    view, a non-positive scale) the frame keeps the prior's depth, with a warning:
-    ``depth_source`` ``"prior"``, ``depth_model_error`` the reason, and the scale, shift and
-    residual NaN.
+    prior's sky (its +inf, above the horizon) stays +inf. Where the fit fails (too little
+    road in view, a non-positive scale, a fit that explains too little of the road) the frame
+    keeps the prior's depth, with a warning: ``depth_source`` ``"prior"``,
+    ``depth_model_error`` the message, ``depth_model_fallback`` its one-word reason (kept in
+    the shards), and the scale, shift and residual NaN.
     """
     if sky is None:
         sky = sky_mask(image)
@@ -66,6 +67,7 @@ def monocular_depth(
             depth_model_shift=math.nan,
             depth_model_residual=math.nan,
             depth_model_error=str(err),
+            depth_model_fallback=err.reason,
         )
         return prior.depth, extra
     extra["depth_source"] = "model"
