@@ -14,11 +14,12 @@ is no scan, the scan left unused, and scored against its projected returns (1-80
   ms / frame: the fit alone).
 
 Metrics (Eigen et al.): AbsRel, RMSE (m), delta < 1.25, and the share of returns given more
-than twice their depth or sky (+inf), overall, per image band (top 40 % of the rows, middle,
-bottom third: the road) and, for KITTI object frames (``--kitti-object ROOT``), per labelled
+than twice their depth or sky (+inf) and under half of it, overall, per image band (top 40 % of the rows, middle,
+bottom third: the road), per true distance (1-10-20-40-80 m) and, for KITTI object frames (``--kitti-object ROOT``), per labelled
 class (returns inside the 2D boxes). Writes ``benchmarks/bench_depth.md`` and ``.json``, and a
 PNG per frame (image | prior | LiDAR completion | error at the returns) into ``--png-dir``
-(outside the repository by default: the KITTI licence does not allow its images there).
+(``bench_depth_out/``, git-ignored: the KITTI licence does not allow its images in the
+repository).
 
     python benchmarks/bench_depth.py                      # the shared KITTI drive(s)
     python benchmarks/bench_depth.py --size 1024x512      # as synth resizes them
@@ -63,6 +64,7 @@ HERE = Path(__file__).resolve().parent
 DEFAULT_RAW = HERE.parent.parent / "shared" / "data" / "kitti_raw"
 BANDS = (("top", 0.0, 0.4), ("middle", 0.4, 2 / 3), ("road", 2 / 3, 1.0))
 RANGE_M = (1.0, 80.0)
+DISTANCES_M = ((1.0, 10.0), (10.0, 20.0), (20.0, 40.0), (40.0, 80.01))
 CHECK_AFFINE = (7.0, 0.2)  # pred = a / z + b for the alignment check
 
 
@@ -146,8 +148,9 @@ def depth_paths(sample: Sample, model) -> dict[str, tuple[np.ndarray, float]]:
 
 
 def scores(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
-    """AbsRel, RMSE (m) and delta < 1.25 over the finite predictions, and the share of all
-    returns predicted more than twice their depth or +inf (``far``)."""
+    """AbsRel, RMSE (m) and delta < 1.25 over the finite predictions, and the shares of all
+    returns predicted more than twice their depth or +inf (``far``) and under half of it
+    (``near``)."""
     finite = np.isfinite(pred)
     far = ~finite | (pred > 2.0 * truth)
     p, g = pred[finite], truth[finite]
@@ -159,6 +162,7 @@ def scores(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     return {
         "n": int(len(truth)),
         "far": float(far.mean()),
+        "near": float(np.mean(finite & (pred < 0.5 * truth))),
         "absrel": float(np.mean(np.abs(p - g) / g)),
         "rmse": float(np.sqrt(np.mean((p - g) ** 2))),
         "delta1": float(np.mean(ratio < 1.25)),
@@ -185,6 +189,8 @@ def groups(sample: Sample, valid: np.ndarray) -> dict[str, np.ndarray]:
     out = {"all": valid}
     for name, lo, hi in BANDS:
         out[f"band {name}"] = valid & (rows >= lo * h) & (rows < hi * h)
+    for lo, hi in DISTANCES_M:
+        out[f"range {lo:g}-{hi:g} m"] = valid & (sample.lidar >= lo) & (sample.lidar < hi)
     for label, x0, y0, x1, y1 in sample.boxes or []:
         box = np.zeros_like(valid)
         box[int(y0) : int(np.ceil(y1)) + 1, int(x0) : int(np.ceil(x1)) + 1] = True
@@ -212,14 +218,16 @@ def markdown(summary: dict, size_note: str) -> str:
         "",
         f"`python benchmarks/bench_depth.py {summary['args']}`: {summary['frames']} frames "
         f"({size_note}), the scan left unused; returns {RANGE_M[0]:g}-{RANGE_M[1]:g} m. "
-        "far = share of the returns given more than twice their depth or sky. "
+        "far = share of the returns given more than twice their depth or sky, near = under "
+        "half of it. "
         f"{cpu_name()}, one process.",
         "",
         "seams = adjacent column pairs whose depth jumps > 1.5x on >= 30 % of the top half's "
         "rows (median / most per frame).",
         "",
-        "| path | group | returns | far | AbsRel | RMSE m | delta<1.25 | ms / frame | seams |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| path | group | returns | far | near | AbsRel | RMSE m | delta<1.25 | ms / frame "
+        "| seams |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for path, by_group in summary["paths"].items():
         for group, s in by_group.items():
@@ -229,10 +237,11 @@ def markdown(summary: dict, size_note: str) -> str:
                 seams = "{} / {}".format(*summary["seams"][path])
             if "absrel" not in s:
                 far = f"{s['far']:.1%}" if "far" in s else ""
-                lines.append(f"| {path} | {group} | {s['n']} | {far} | | | | {ms} | {seams} |")
+                lines.append(f"| {path} | {group} | {s['n']} | {far} | | | | | {ms} | {seams} |")
                 continue
             lines.append(
-                f"| {path} | {group} | {s['n']} | {s['far']:.1%} | {s['absrel']:.3f} | "
+                f"| {path} | {group} | {s['n']} | {s['far']:.1%} | {s['near']:.1%} | "
+                f"{s['absrel']:.3f} | "
                 f"{s['rmse']:.2f} | {s['delta1']:.3f} | {ms} | {seams} |"
             )
     lines += [
@@ -246,6 +255,11 @@ def markdown(summary: dict, size_note: str) -> str:
         absrel = f"{s['absrel']:.3f}" if "absrel" in s else "(all sky)"
         lines.append(f"| {name} | {s['far']:.1%} | {absrel} |")
     return "\n".join(lines) + "\n"
+
+
+def group_key(group: str, order: tuple[str, ...]) -> tuple[int, str]:
+    """Sort key: the groups of ``order`` in that order, then the classes by name."""
+    return (order.index(group) if group in order else len(order), group)
 
 
 def parse_size(text: str | None) -> tuple[int, int] | None:
@@ -313,14 +327,18 @@ def main(argv: list[str] | None = None) -> int:
     if n == 0:
         print("error: no frame with a scan found", file=sys.stderr)
         return 1
-    order = ("all", *(f"band {b[0]}" for b in BANDS))
+    order = (
+        "all",
+        *(f"band {b[0]}" for b in BANDS),
+        *(f"range {lo:g}-{hi:g} m" for lo, hi in DISTANCES_M),
+    )
     summary = {
         "args": " ".join(argv if argv is not None else sys.argv[1:]),
         "frames": n,
         "paths": {
             path: {
                 g: scores(np.concatenate(v[0]), np.concatenate(v[1]))
-                for g, v in sorted(by.items(), key=lambda kv: (kv[0] not in order, kv[0]))
+                for g, v in sorted(by.items(), key=lambda kv: group_key(kv[0], order))
             }
             for path, by in pooled.items()
         },

@@ -41,6 +41,12 @@ needs_kitti = pytest.mark.skipif(
 )
 PATHS = ("flat", "prior", "model check")
 BANDS = {"band top": (0.0, 0.4), "band middle": (0.4, 2 / 3), "band road": (2 / 3, 1.0)}
+RANGES = {
+    "range 1-10 m": (1.0, 10.0),
+    "range 10-20 m": (10.0, 20.0),
+    "range 20-40 m": (20.0, 40.0),
+    "range 40-80.01 m": (40.0, 80.01),
+}
 
 
 def lidar(frame: int) -> np.ndarray:
@@ -60,7 +66,7 @@ def table_rows(md: str) -> dict[tuple[str, str], list[str]]:
     rows = {}
     for line in md.splitlines():
         cells = [c.strip() for c in line.strip("|").split("|")]
-        if len(cells) == 9 and cells[0] in PATHS:
+        if len(cells) == 10 and cells[0] in PATHS:
             rows[(cells[0], cells[1])] = cells
     return rows
 
@@ -72,7 +78,7 @@ def test_scores_by_hand():
     pred = np.array([2.2, 5.0, np.inf, 25.0, 16.0])
     s = bench_depth.scores(pred, truth)
     assert s["n"] == 5
-    assert s["far"] == pytest.approx(2 / 5)
+    assert s["far"] == pytest.approx(2 / 5) and s["near"] == 0.0
     assert s["absrel"] == pytest.approx((0.1 + 0.25 + 1.5 + 1.0) / 4)
     assert s["rmse"] == pytest.approx(np.sqrt((0.2**2 + 1.0**2 + 15.0**2 + 8.0**2) / 4))
     assert s["delta1"] == pytest.approx(1 / 4)  # only 2.2
@@ -157,7 +163,7 @@ def test_main_on_the_raw_drive(tmp_path):
     assert list(summary["paths"]) == list(PATHS)  # no --depth-model: no "model"
     rows = table_rows(out.read_text())
     for path in PATHS:
-        assert list(summary["paths"][path]) == ["all", "band middle", "band road", "band top"]
+        assert list(summary["paths"][path]) == ["all", *BANDS, *RANGES]
         for group, s in summary["paths"][path].items():
             assert rows[(path, group)][2] == str(s["n"])
 
@@ -187,11 +193,15 @@ def test_main_on_the_raw_drive(tmp_path):
     assert flat_all["absrel"] == pytest.approx(np.mean(np.abs(p - g) / g), rel=1e-4)
     assert flat_all["rmse"] == pytest.approx(np.sqrt(np.mean((p - g) ** 2)), rel=1e-4)
     assert flat_all["delta1"] == pytest.approx(np.mean(np.maximum(p / g, g / p) < 1.25), rel=1e-6)
+    assert flat_all["near"] == pytest.approx(np.mean(finite & (pred < 0.5 * truth)), rel=1e-6)
     assert 0 < flat_all["far"] < 1 and flat_all["absrel"] > 0
     for path in PATHS:
         assert summary["paths"][path]["all"]["n"] == len(truth)
         for band, n in bands.items():
             assert summary["paths"][path][band]["n"] == n > 0
+        for group, (lo, hi) in RANGES.items():
+            n = int(((truth >= lo) & (truth < hi)).sum())
+            assert summary["paths"][path][group]["n"] == n
 
     sheets = sorted(png.glob("*.png"))
     assert [p.name for p in sheets] == [n.replace("/", "_") + ".png" for n in names]
