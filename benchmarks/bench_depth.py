@@ -13,10 +13,11 @@ is no scan, the scan left unused, and scored against its projected returns (1-80
   what it misses is what the prior's road and horizon cost a perfect relative model (its
   ms / frame: the fit alone).
 
-Metrics (Eigen et al.): AbsRel, RMSE (m), delta < 1.25, and the share of returns given more
-than twice their depth or sky (+inf) and under half of it, overall, per image band (top 40 % of the rows, middle,
-bottom third: the road), per true distance (1-10-20-40-80 m) and, for KITTI object frames (``--kitti-object ROOT``), per labelled
-class (returns inside the 2D boxes). Writes ``benchmarks/bench_depth.md`` and ``.json``, and a
+Metrics (Eigen et al.): AbsRel, RMSE (m), delta < 1.25, and the shares of returns given more
+than twice their depth or sky (+inf) and under half of it, overall, per image band (top 40 %
+of the rows, middle, bottom third: the road), per true distance (1-10-20-40-80 m) and, for
+KITTI object frames (``--kitti-object ROOT``), per labelled class (returns inside the 2D
+boxes). Writes ``benchmarks/bench_depth.md`` and ``.json``, and a
 PNG per frame (image | prior | LiDAR completion | error at the returns) into ``--png-dir``
 (``bench_depth_out/``, git-ignored: the KITTI licence does not allow its images in the
 repository).
