@@ -96,6 +96,7 @@ class RecoveryObjective(Objective):
     The forward pass runs under the run's autocast, the loss in float32."""
 
     kind = "recovery"
+    plannable = True
 
     def __init__(self, enhancer: nn.Module, loss_name: str):
         super().__init__()

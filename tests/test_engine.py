@@ -242,6 +242,8 @@ def _noisy_objective():
     from enhance.train import RecoveryObjective
 
     class Noisy(RecoveryObjective):
+        plannable = False  # the memory probe's loads and passes would shift the counted points
+
         def training_loss(self, batch, runtime):
             degraded, clean = batch
             noisy = degraded + 0.05 * torch.randn_like(degraded)

@@ -70,7 +70,12 @@ def _task_options(kw: dict, resume: bool, out: str):
 
 
 # train's parameters that set a TrainConfig field of another name
-FIELD_OF_PARAM = {"model_args_": "model_kwargs", "no_flip": "flip", "quiet": "progress"}
+FIELD_OF_PARAM = {
+    "model_args_": "model_kwargs",
+    "no_flip": "flip",
+    "quiet": "progress",
+    "no_auto_fit": "auto_fit",
+}
 
 
 def typed_fields(ctx: click.Context) -> tuple[str, ...]:
@@ -205,6 +210,19 @@ def parse_milestones(text: str) -> tuple[tuple[int, ...], str]:
     default=None,
     help="clip the gradient norm to this (default: no clipping)",
 )
+@click.option(
+    "--memory-budget",
+    type=POSITIVE,
+    default=None,
+    help="GB (GiB) the process's peak memory may reach (default: what it holds + 90% of the "
+    "memory available); a step over it trains in micro-batches / checkpointed",
+)
+@click.option(
+    "--no-auto-fit",
+    is_flag=True,
+    help="a step over the memory budget is an error naming the options that fit, instead of "
+    "micro-batches / checkpointing",
+)
 @THREADS
 @click.option("--resume", is_flag=True, help="continue the run in --out from its last.pt")
 @click.option("--quiet", is_flag=True, help="no progress bar")
@@ -254,7 +272,18 @@ def parse_milestones(text: str) -> tuple[tuple[int, ...], str]:
     help="task-driven: start the enhancer from this checkpoint's weights",
 )
 def train(
-    shards, model, model_args_, out, milestones, no_flip, threads, resume, quiet, nproc, **kw
+    shards,
+    model,
+    model_args_,
+    out,
+    milestones,
+    no_flip,
+    no_auto_fit,
+    threads,
+    resume,
+    quiet,
+    nproc,
+    **kw,
 ):
     """Train a model on the train split of a shard folder (the paper's recipe by default).
 
@@ -280,6 +309,7 @@ def train(
         milestones=ms,
         milestone_unit=unit,
         flip=not no_flip,
+        auto_fit=not no_auto_fit,
         crop=kw.pop("crop") or None,
         progress=not quiet,
         explicit=typed_fields(click.get_current_context()),

@@ -7,6 +7,8 @@ Layers (each imports only those above it)::
     checkpoint  writing / verifying / reading checkpoints; the one enhancer-weights reader
     logging     log.csv, log.json, loss.png
     ddp         process group, global BatchNorm, agreeing across ranks
+    memplan     the memory plan of a step: probe, estimate, budget, micro-batches / checkpointing
+    microbatch  one step's gradient accumulated over micro-batches (BatchNorm statistics combined)
     loop        fit(cfg, objective, data, validate=..., hooks=...), Objective, Hook, Validation
     launch      N local DDP processes
 
@@ -27,6 +29,7 @@ from enhance.engine.checkpoint import (
 from enhance.engine.config import AMP_MODES, NonFiniteLoss, TrainConfig, lr_at
 from enhance.engine.launch import free_port, launch
 from enhance.engine.loop import Hook, Objective, RunStart, RunState, Validation, fit, prepare_run
+from enhance.engine.memplan import MemoryPlan, StepDoesNotFit
 from enhance.engine.runtime import Runtime, autocast_dtype, resolve_device
 from weathergen.interrupt import Interrupted
 
@@ -35,11 +38,13 @@ __all__ = [
     "CKPT_FORMAT",
     "Hook",
     "Interrupted",
+    "MemoryPlan",
     "NonFiniteLoss",
     "Objective",
     "RunStart",
     "RunState",
     "Runtime",
+    "StepDoesNotFit",
     "TrainConfig",
     "Validation",
     "atomic_torch_save",

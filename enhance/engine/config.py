@@ -17,6 +17,8 @@ RESUME_OVERRIDES = (
     "save_every",
     "progress",
     "device",
+    "memory_budget",
+    "auto_fit",
 )
 
 
@@ -27,6 +29,7 @@ OPTION_NAMES = {
     "flip": "--no-flip",
     "train_split": "--split",
     "progress": "--quiet",
+    "auto_fit": "--no-auto-fit",
 }
 
 
@@ -77,6 +80,9 @@ class TrainConfig:
     grad_clip: float | None = None
     progress: bool = True
     sync_bn: bool = True  # under DDP: BatchNorm statistics over the global batch
+    # GiB one process's peak may reach (None: what it holds + 90 % of the memory available)
+    memory_budget: float | None = None
+    auto_fit: bool = True  # a step over the budget trains in micro-batches / checkpointed
     # fields the caller set on purpose (the CLI: the options typed); not stored.  A --resume
     # refuses those outside RESUME_OVERRIDES that differ from the stored run (resume_conflicts)
     explicit: tuple[str, ...] = ()

@@ -114,6 +114,17 @@ def any_rank(ctx: DistContext, flags: Sequence[bool], device) -> list[bool]:
     return [bool(v) for v in t.tolist()]
 
 
+def min_over_ranks(ctx: DistContext, value: int, device) -> int:
+    """The smallest of the ranks' ``value`` (one small all-reduce)."""
+    if not ctx.distributed:
+        return value
+    import torch.distributed as dist
+
+    t = torch.tensor([float(value)], device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MIN)
+    return int(t.item())
+
+
 def _sum_over_ranks(t: torch.Tensor, group) -> torch.Tensor:
     import torch.distributed as dist
 

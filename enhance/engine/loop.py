@@ -3,9 +3,11 @@
 One loop serves every kind of training (plain recovery, task-driven): what differs is the
 :class:`Objective` (what a batch's loss is, which parameters train, what else a checkpoint holds)
 and the data.  Written once here: the run folder (config.json, logs, loss curve, rotated
-SHA-256 checkpoints), exact resume, DDP, the learning-rate schedule, gradient clipping, the NaN
-stop, ``max_steps`` / ``max_time`` (agreed across ranks), the progress bar, validation and
-``best.pt``, and the interrupt.
+SHA-256 checkpoints), exact resume, DDP, the memory plan before the first step (a
+``plannable`` objective's step in micro-batches and / or checkpointed when it would not fit the
+memory: ``enhance.engine.memplan``; every resume plans again), the learning-rate schedule,
+gradient clipping, the NaN stop, ``max_steps`` / ``max_time`` (agreed across ranks), the
+progress bar, validation and ``best.pt``, and the interrupt.
 
 Interrupt (Ctrl-C / SIGINT, and SIGTERM, what a batch scheduler or ``kill`` sends): the step in
 flight finishes, ``last.pt`` is written with the state after that step (weights, optimizer,
@@ -56,6 +58,8 @@ from enhance.engine.config import (
     resume_conflicts,
 )
 from enhance.engine.logging import PLOT_EVERY_S, Logger, NullLogger
+from enhance.engine.memplan import MemoryPlan, StepDoesNotFit, local_processes, plan_training_step
+from enhance.engine.microbatch import accumulate, split_batch
 from enhance.engine.runtime import Runtime
 from enhance.models import pin_kwargs, stored_kwargs
 from weathergen.atomicio import atomic_write_text
@@ -71,6 +75,9 @@ class Objective(nn.Module):
 
     kind = "recovery"
     loss_name = "?"
+    # whether fit plans the step's memory (enhance.engine.memplan): the batch is a tuple of
+    # image tensors (samples along dim 0) and the loss a mean over its samples
+    plannable = False
     nonfinite_hint = "Try a lower --lr, --amp none, or --grad-clip."
     enhancer: nn.Module
 
@@ -87,6 +94,19 @@ class Objective(nn.Module):
 
     def batch_len(self, batch) -> int:
         return int(batch[0].shape[0])
+
+    def sample_size(self, batch) -> tuple[int, int]:
+        """(height, width) of one sample of a plannable batch, px."""
+        h, w = batch[0].shape[-2:]
+        return int(h), int(w)
+
+    def probe_batch(self, batch, height: int, width: int):
+        """The first sample of a plannable batch, cropped to its top-left height x width."""
+        return type(batch)(x[:1, ..., :height, :width] for x in batch)
+
+    def split_batch(self, batch, size: int) -> list:
+        """A plannable batch in micro-batches of at most ``size`` samples."""
+        return split_batch(batch, size)
 
     def extra_state(self) -> dict:
         """Entries checkpoints hold besides the enhancer (tensors and primitives only)."""
@@ -269,6 +289,60 @@ class _Interrupt:
                 signal.signal(sig, previous)
 
 
+def _memory_plan(cfg, objective, data, collate_fn, rt, ctx, ckpt) -> MemoryPlan | None:
+    """Plan the memory of the run's next step (``enhance.engine.memplan``) on its first batch,
+    agree on it across ranks, apply its checkpointing and print its line (main rank); None for
+    an objective that is not ``plannable`` or a run with no step left."""
+    if not objective.plannable:
+        return None
+    epoch, start, step = (
+        (ckpt["epoch"], ckpt["batch_in_epoch"], ckpt["step"]) if ckpt is not None else (0, 0, 0)
+    )
+    if epoch >= cfg.epochs or step >= (cfg.max_steps or math.inf):
+        return None
+    loader = train_loader(
+        data,
+        cfg.batch_size,
+        epoch,
+        cfg.seed,
+        start_batch=start,
+        workers=0,
+        rank=ctx.rank,
+        world=ctx.world,
+        collate_fn=collate_fn,
+    )
+    first = next(iter(loader), None)
+    if first is None:
+        return None
+    batch = objective.batch_to(first, rt)
+    error: StepDoesNotFit | None = None
+    try:
+        plan = plan_training_step(
+            objective, batch, rt, cfg.memory_budget, cfg.auto_fit, local_processes()
+        )
+    except StepDoesNotFit as e:
+        error = e
+    if ctx.distributed:
+        failed, ckpt_any = ddp.any_rank(
+            ctx, [error is not None, error is None and plan.checkpoint], rt.device
+        )
+        if failed:
+            raise error or StepDoesNotFit("the step does not fit on another rank (see its error)")
+        micro = ddp.min_over_ranks(ctx, plan.micro_batch, rt.device)
+        plan = dataclasses.replace(plan, micro_batch=micro, checkpoint=ckpt_any)
+    elif error is not None:
+        raise error
+    if plan.checkpoint:
+        objective.enhancer.grad_checkpoint = True
+    if ctx.is_main:
+        h, w = objective.sample_size(batch)
+        amp = str(rt.amp_dtype).replace("torch.", "") if rt.amp_dtype else "fp32"
+        each = " per process" if ctx.distributed else ""
+        what = f"{plan.batch} x {w}x{h}{each} ({cfg.model}, {amp} on {rt.device.type})"
+        print(plan.line(what), file=sys.stderr, flush=True)
+    return plan
+
+
 def fit(
     cfg: TrainConfig | RunStart,
     objective: Objective,
@@ -326,6 +400,7 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
         net.load_state_dict(ckpt["model"])
         objective.load_extra_state(ckpt)
     objective.to(device=device, memory_format=rt.memory_format)
+    plan = _memory_plan(cfg, objective, data, collate_fn, rt, ctx, ckpt)
     step_module: nn.Module = _Step(objective)
     if ctx.distributed:
         import inspect
@@ -386,6 +461,8 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
     )
     if resumed_from is not None:
         resolved["resumed_from"] = resumed_from.name
+    if plan is not None:
+        resolved["memory_plan"] = plan.to_json()
     if main_rank:
         text = json.dumps(resolved, indent=1, sort_keys=True) + "\n"
         atomic_write_text(run_dir / "config.json", text)
@@ -456,8 +533,18 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
                     for g in opt.param_groups:
                         g["lr"] = lr
                     batch = objective.batch_to(batch, rt)
-                    loss, parts = step_module(batch, rt)
-                    value = float(loss.detach())
+                    chunks = [batch]
+                    if plan is not None and plan.micro_batches > 1:
+                        chunks = objective.split_batch(batch, plan.micro_batch)
+                    opt.zero_grad(set_to_none=True)
+                    value, parts = accumulate(
+                        chunks,
+                        lambda b: step_module(b, rt),
+                        lambda loss: scaler.scale(loss).backward(),
+                        objective.batch_len,
+                        objective,
+                        getattr(step_module, "no_sync", None),
+                    )
                     if ctx.distributed:
                         # the global batch's loss (and parts): the mean of the ranks' slices
                         names = list(parts)
@@ -477,8 +564,6 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
                             f"saving this state. Last checkpoint: {where}. "
                             + objective.nonfinite_hint
                         )
-                    opt.zero_grad(set_to_none=True)
-                    scaler.scale(loss).backward()
                     if cfg.grad_clip:
                         scaler.unscale_(opt)
                         nn.utils.clip_grad_norm_(params, cfg.grad_clip)

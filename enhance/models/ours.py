@@ -142,7 +142,7 @@ def apply_to_parts(module: nn.Module, parts: list[Tensor]) -> Tensor:
     return module(parts[0] if len(parts) == 1 else torch.cat(parts, 1))
 
 
-def checkpoint_segment(fn, x: Tensor, bns: list[nn.BatchNorm2d]) -> Tensor:
+def checkpoint_segment(fn, x: Tensor, bns: list[nn.modules.batchnorm._BatchNorm]) -> Tensor:
     """``fn(x)`` under activation checkpointing (non-reentrant): its activations are freed and
     recomputed in backward.  The recomputation runs ``bns`` with momentum 0 and restores their
     ``num_batches_tracked``, so BatchNorm running statistics are updated once per step, exactly
@@ -341,7 +341,7 @@ class EnhanceStage(nn.Module):
                     m
                     for part in self._block_parts(i)
                     for m in part.modules()
-                    if isinstance(m, nn.BatchNorm2d)
+                    if isinstance(m, nn.modules.batchnorm._BatchNorm)
                 ]
                 h = checkpoint_segment(partial(self._block_step, i), h, bns)
             else:
@@ -366,8 +366,9 @@ class OursNet(nn.Module):
     from a zero-initialised Conv11, so the untrained net is the identity; "input": the
     correction is added to the bad image (PReNet's form); "none" (= False): Table 1's strict
     reading (Conv11 emits the image).  See the module docstring for why.
-    ``grad_checkpoint=True`` trades ~1/3 more compute per training step for keeping only block
-    inputs (``EnhanceStage``); outputs, gradients and BatchNorm statistics are unchanged.
+    ``grad_checkpoint`` (on by default: the low-memory form) keeps only each block's input in a
+    training step and recomputes the block in backward (``EnhanceStage``); outputs, gradients and
+    BatchNorm statistics are unchanged.  ``grad_checkpoint=False`` trades that memory for speed.
     """
 
     paper_cost_kwargs = MappingProxyType({"stages": 1})  # read-only
@@ -385,7 +386,7 @@ class OursNet(nn.Module):
         transition: bool = False,
         residual: bool | str = "previous",
         head_scale: float = 0.1,
-        grad_checkpoint: bool = False,
+        grad_checkpoint: bool = True,
         dw_relu: bool = False,
     ):
         super().__init__()
@@ -408,6 +409,15 @@ class OursNet(nn.Module):
             head_scale=head_scale if self.residual != "none" else 1.0,
             grad_checkpoint=grad_checkpoint,
         )
+
+    @property
+    def grad_checkpoint(self) -> bool:
+        """Activation checkpointing per block in training (``EnhanceStage``); settable."""
+        return self.stage.grad_checkpoint
+
+    @grad_checkpoint.setter
+    def grad_checkpoint(self, on: bool) -> None:
+        self.stage.grad_checkpoint = bool(on)
 
     def forward_features(self, bad: Tensor, stages: int | None = None) -> EnhanceOutput:
         x = bad

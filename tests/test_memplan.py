@@ -1,0 +1,162 @@
+"""The memory plan of a training step (enhance.engine.memplan) and micro-batched steps
+(enhance.engine.microbatch): what the planner picks, the error of --no-auto-fit, and that an
+accumulated / checkpointed step computes the unconstrained step's loss, gradients and BatchNorm
+running statistics (to 1e-5 relative; with BatchNorm exactly so only where every micro-batch has
+the whole batch's statistics: micro-batches normalise by their own)."""
+
+import json
+
+import pytest
+import torch
+
+from enhance.engine import memplan
+from enhance.engine.memplan import LinearPeak, MemoryPlan, StepDoesNotFit, choose_plan
+from enhance.engine.microbatch import accumulate, split_batch
+from enhance.losses import get_loss
+from enhance.models import build
+from enhance.train import RecoveryObjective, TrainConfig, train
+from tests.conftest import TINY, tiny_config
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+GIB = 2**30
+PEAKS = {False: LinearPeak(0.0, 1000.0), True: LinearPeak(0.0, 250.0)}  # bytes per sample px
+
+
+def _choose(budget_gib: float, checkpoint: bool | None = False) -> MemoryPlan:
+    """The plan for 8 samples of 1 Mpx with PEAKS (8 GB whole, 2 GB checkpointed)."""
+    return choose_plan(PEAKS.__getitem__, 8, 2**20, 0.0, (budget_gib * GIB, "test"), checkpoint)
+
+
+def test_choose_plan_prefers_the_step_as_configured_then_checkpointing_then_micro_batches():
+    assert (_choose(10).micro_batches, _choose(10).checkpoint) == (1, False)
+    assert (_choose(4).micro_batches, _choose(4).checkpoint) == (1, True)
+    plan = _choose(1.2)  # checkpointed: 0.29 GB a sample with the margin, 4 fit
+    assert (plan.micro_batch, plan.micro_batches, plan.checkpoint) == (4, 2, True)
+    no_ckpt = _choose(4, checkpoint=None)  # a model without checkpointing: micro-batches only
+    assert (no_ckpt.micro_batch, no_ckpt.micro_batches, no_ckpt.checkpoint) == (3, 3, False)
+    with pytest.raises(StepDoesNotFit, match="even alone"):
+        _choose(0.2)
+
+
+def _sums(model: torch.nn.Module, chunks: list, loss_fn):
+    """(loss, gradients, buffers) of one step over ``chunks`` (accumulated when several)."""
+    for p in model.parameters():
+        p.grad = None
+
+    def forward(batch):
+        x, y = batch
+        return loss_fn(model.forward_features(x), x, y)
+
+    value, _ = accumulate(chunks, forward, lambda loss: loss.backward(), lambda b: len(b[0]), model)
+    grads = [p.grad.clone() for p in model.parameters()]
+    return value, grads, [b.clone() for b in model.buffers()]
+
+
+def _assert_same(a, b, tol: float = 1e-5):
+    (la, ga, ba), (lb, gb, bb) = a, b
+    assert abs(la - lb) <= tol * abs(la)
+    for x, y in zip(ga + ba, gb + bb, strict=True):
+        scale = x.float().abs().max().clamp_min(1e-12)
+        assert (x.float() - y.float()).abs().max() <= tol * scale
+
+
+def _step_results(name: str, kw: dict, batch, micro: int, whole_kw: dict | None = None):
+    """The step on the whole batch (model built with ``whole_kw`` or ``kw``) and in
+    micro-batches of ``micro`` (model built with ``kw``), from the same initial weights."""
+    out = []
+    for args, size in ((whole_kw or kw, len(batch[0])), (kw, micro)):
+        torch.manual_seed(0)
+        model = build(name, **args).train()
+        if hasattr(model, "stage"):
+            torch.nn.init.normal_(model.stage.head.weight, std=0.05)  # a non-zero gradient
+        loss_fn = get_loss("charbonnier")
+        out.append(_sums(model, split_batch(batch, size), loss_fn))
+    return out
+
+
+def test_micro_batches_give_the_whole_batch_gradient_without_batchnorm():
+    """PReNet (no BatchNorm): 3 unequal micro-batches (2, 2, 1) = the batch of 5."""
+    torch.manual_seed(1)
+    batch = (torch.rand(5, 3, 16, 16), torch.rand(5, 3, 16, 16))
+    whole, micro = _step_results("prenet", {"iterations": 2}, batch, 2)
+    _assert_same(whole, micro)
+
+
+def test_checkpointed_micro_batches_give_the_whole_batch_step_with_batchnorm():
+    """ours33 with BatchNorm, checkpointed in 2 micro-batches against the plain unsplit step:
+    the batch is (a, b, a, b), so each micro-batch (a, b) has the whole batch's statistics and
+    the step must match in loss, gradients and running statistics (these combine the
+    micro-batches' counts: averaging their running values would be off by ~1 / (2 x 16^2))."""
+    torch.manual_seed(1)
+    half = (torch.rand(2, 3, 16, 16), torch.rand(2, 3, 16, 16))
+    batch = tuple(torch.cat([t, t]) for t in half)
+    whole, micro = _step_results(
+        "ours33",
+        {**TINY, "grad_checkpoint": True},
+        batch,
+        2,
+        whole_kw={**TINY, "grad_checkpoint": False},
+    )
+    _assert_same(whole, micro)
+
+
+def _fixed_plan(monkeypatch, micro_batch: int):
+    """Make every run's plan ``micro_batch`` samples a micro-batch, without a probe."""
+
+    def plan(objective, batch, runtime, budget_gb, auto_fit, share=1):
+        n = objective.batch_len(batch)
+        return MemoryPlan(n, min(micro_batch, n), False, 1.0, 2.0, "test")
+
+    monkeypatch.setattr("enhance.engine.loop.plan_training_step", plan)
+
+
+def _params(run_dir) -> list[torch.Tensor]:
+    return list(torch.load(run_dir / "last.pt", weights_only=True)["model"].values())
+
+
+def test_resumed_run_replans_and_continues_the_same_training(shards, tmp_path, monkeypatch):
+    """Step 1 whole, step 2 resumed in micro-batches of 1 = two whole steps (PReNet: no
+    BatchNorm, so to float rounding); config.json records each invocation's plan."""
+    kw = dict(model="prenet", model_kwargs={"iterations": 2}, crop=16, batch_size=3)
+    ref = train(tiny_config(shards, tmp_path / "ref", max_steps=2, **kw))
+    first = train(tiny_config(shards, tmp_path / "run", max_steps=1, **kw))
+    _fixed_plan(monkeypatch, 1)
+    sizes = []
+    loss = RecoveryObjective.training_loss
+
+    def recorded(self, batch, runtime):
+        sizes.append(len(batch[0]))
+        return loss(self, batch, runtime)
+
+    monkeypatch.setattr(RecoveryObjective, "training_loss", recorded)
+    resumed = train(tiny_config(shards, tmp_path / "run", max_steps=2, **kw), resume=True)
+    assert (first["steps"], resumed["steps"], ref["steps"]) == (1, 2, 2)
+    assert sizes == [1, 1, 1]  # the resumed step ran in the plan's micro-batches
+    for a, b in zip(_params(tmp_path / "ref"), _params(tmp_path / "run"), strict=True):
+        assert (a - b).abs().max() <= 1e-5 * a.abs().max().clamp_min(1e-12)
+    plan = json.loads((tmp_path / "run" / "config.json").read_text())["memory_plan"]
+    assert (plan["micro_batch"], plan["micro_batches"]) == (1, 3)
+
+
+def test_no_auto_fit_names_the_estimate_and_the_options_that_fit(shards, tmp_path, monkeypatch):
+    """A step over --memory-budget with auto fit off is an error before any step."""
+    monkeypatch.setattr(memplan, "probe_peak", lambda *a: LinearPeak(0.0, 2**20))  # 1 MiB a px
+    monkeypatch.setattr(memplan, "rss_bytes", lambda: 0)
+    cfg = tiny_config(shards, tmp_path / "r", memory_budget=3.0, auto_fit=False)  # 4 x 32^2 px
+    with pytest.raises(StepDoesNotFit) as err:
+        train(cfg)
+    text = str(err.value)
+    for part in ("~4.6 GiB", "budget of 3.0 GiB", "--batch-size 2", "--crop 16", "--memory-budget"):
+        assert part in text
+    assert not (tmp_path / "r" / "last.pt").exists()
+    auto = train(tiny_config(shards, tmp_path / "auto", memory_budget=3.0, max_steps=1))
+    plan = json.loads((tmp_path / "auto" / "config.json").read_text())["memory_plan"]
+    assert (auto["steps"], plan["micro_batch"], plan["micro_batches"]) == (1, 2, 2)
+
+
+def test_memory_options_may_change_on_resume():
+    from enhance.engine.config import RESUME_OVERRIDES
+
+    assert {"memory_budget", "auto_fit"} <= set(RESUME_OVERRIDES)
+    assert TrainConfig(shards="s").auto_fit
