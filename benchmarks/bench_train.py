@@ -3,11 +3,15 @@
 One run prints, side by side: training samples/s at 256 x 256 crops (bf16 autocast +
 channels_last, and fp32), inference latency and peak memory at 1024 x 512 (batch 1), the Table 4
 MACs, and the ratio ours71 / PReNet for each column (the paper's claim: the 71-layer net needs a
-fraction of PReNet's compute and memory).
+fraction of PReNet's compute and memory).  The ours nets train at their defaults (activation
+checkpointing per block) and as ``-plain`` (``grad_checkpoint=False``, the unconstrained form);
+the targets are checked: training peak of each ours net at most PReNet's, time per sample
+within 1.3x of its plain form.
 
 Every measurement runs in its own subprocess so peak memory is per model: on CPU the peak is the
 rise of the process's maximum resident set size during the timed work (activations and
-workspace, not the weights); on CUDA ``torch.cuda.max_memory_allocated``.  Timings: one warm-up
+workspace, not the weights; for training from before the warm-up step, the first step being
+a training step like the others); on CUDA ``torch.cuda.max_memory_allocated``.  Timings: one warm-up
 step / forward, then the mean of ``--steps`` timed ones.  fp32 uses channels_last too (NCHW
 depthwise convs make the ours nets ~10x slower on CPU, which would measure a PyTorch path, not
 the network).
@@ -26,7 +30,17 @@ import time
 import common
 from common import device_name, fmt, has_cuda, rss_mb
 
-MODELS = ("ours71", "ours33", "prenet", "rescan", "deraindrop")
+MODELS = ("ours71", "ours71-plain", "ours33", "ours33-plain", "prenet", "rescan", "deraindrop")
+# NAME-plain: the ours net without activation checkpointing (its unconstrained form)
+PLAIN = "-plain"
+TIME_TARGET = 1.3  # time per sample at the default / plain, at most
+
+
+def model_spec(name: str) -> tuple[str, dict]:
+    """(registry name, keywords) of a benchmarked model name."""
+    if name.endswith(PLAIN):
+        return name[: -len(PLAIN)], {"grad_checkpoint": False}
+    return name, {}
 
 
 def child(args) -> dict:
@@ -34,15 +48,14 @@ def child(args) -> dict:
 
     from enhance.cost import count_cost
     from enhance.losses import get_loss, resolve_loss
-    from enhance.models import build
 
     if args.threads:
         torch.set_num_threads(args.threads)
     dev = torch.device(args.device)
     amp = args.precision == "bf16"
     cuda = dev.type == "cuda"
-    torch.manual_seed(0)
-    model = build(args.model).to(dev, memory_format=torch.channels_last)
+    name, kw = model_spec(args.model)
+    model = common.bench_model(name, dev, **kw)
     ac = dict(device_type=dev.type, dtype=torch.bfloat16, enabled=amp)
 
     def sync():
@@ -53,12 +66,13 @@ def child(args) -> dict:
     if args.mode == "train":
         model.train()
         opt = torch.optim.Adam(model.parameters(), 1e-4)
-        loss_fn = get_loss(resolve_loss("auto", args.model))
+        loss_fn = get_loss(resolve_loss("auto", name))
         c = args.crop
         x = torch.rand(args.batch, 3, c, c, device=dev).contiguous(
             memory_format=torch.channels_last
         )
         y = torch.rand_like(x)
+        base = rss_mb()
 
         def step():
             with torch.autocast(**ac):
@@ -68,11 +82,10 @@ def child(args) -> dict:
             loss.backward()
             opt.step()
 
-        step()
-        sync()
-        base = rss_mb()
         if cuda:
             torch.cuda.reset_peak_memory_stats()
+        step()
+        sync()
         t = time.perf_counter()
         for _ in range(args.steps):
             step()
@@ -100,6 +113,29 @@ def child(args) -> dict:
     else:
         out["peak_mb"] = rss_mb() - base
     out["params"] = sum(p.numel() for p in model.parameters())
+    return out
+
+
+def target_lines(rows: dict, precisions: list[str]) -> list[str]:
+    """The part-2 targets of each ours net at its defaults: training peak at most PReNet's,
+    time per sample within TIME_TARGET x its plain form's."""
+    out = []
+    for m in rows:
+        plain = rows.get(m + PLAIN)
+        if not m.startswith("ours") or m.endswith(PLAIN) or plain is None or "prenet" not in rows:
+            continue
+        for p in precisions:
+            r, q, pr = rows[m][f"train_{p}"], plain[f"train_{p}"], rows["prenet"][f"train_{p}"]
+            if not all("samples_per_s" in x for x in (r, q, pr)):
+                continue
+            slow = q["samples_per_s"] / r["samples_per_s"]
+            fast = "met" if slow <= TIME_TARGET else "MISSED"
+            out.append(
+                f"\ntarget {m} train {p}: peak {r['peak_mb']:.0f} MB "
+                f"(plain {q['peak_mb']:.0f}, PReNet {pr['peak_mb']:.0f}): "
+                f"{'met' if r['peak_mb'] <= pr['peak_mb'] else 'MISSED'}; time per sample "
+                f"{slow:.2f}x plain (<= {TIME_TARGET}x): {fast}"
+            )
     return out
 
 
@@ -186,6 +222,8 @@ def main() -> None:
         a, b = values("ours71"), values("prenet")
         ratio = [(x / y if x is not None and y else None) for x, y in zip(a, b, strict=True)]
         print("| ours71 / prenet | " + " | ".join(fmt(v, ".2f") for v in ratio) + " |")
+    for line in target_lines(rows, tps):
+        print(line)
     print(
         f"\n(total {time.perf_counter() - t0:.0f} s; training samples/s: higher is better; "
         "latency, memory, MACs: lower is better)"

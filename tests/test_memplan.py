@@ -23,9 +23,10 @@ GIB = 2**30
 PEAKS = {False: LinearPeak(0.0, 1000.0), True: LinearPeak(0.0, 250.0)}  # bytes per sample px
 
 
-def _choose(budget_gib: float, checkpoint: bool | None = False) -> MemoryPlan:
+def _choose(budget_gib: float, checkpoint: bool | None = False, keep=None) -> MemoryPlan:
     """The plan for 8 samples of 1 Mpx with PEAKS (8 GB whole, 2 GB checkpointed)."""
-    return choose_plan(PEAKS.__getitem__, 8, 2**20, 0.0, (budget_gib * GIB, "test"), checkpoint)
+    budget = (budget_gib * GIB, "test")
+    return choose_plan(PEAKS.__getitem__, 8, 2**20, 0.0, budget, checkpoint, keep)
 
 
 def test_choose_plan_prefers_the_step_as_configured_then_checkpointing_then_micro_batches():
@@ -37,6 +38,14 @@ def test_choose_plan_prefers_the_step_as_configured_then_checkpointing_then_micr
     assert (no_ckpt.micro_batch, no_ckpt.micro_batches, no_ckpt.checkpoint) == (3, 3, False)
     with pytest.raises(StepDoesNotFit, match="even alone"):
         _choose(0.2)
+
+
+def test_a_resume_keeps_the_micro_batches_it_trained_with_where_they_fit():
+    """The same computation as before the resume (BatchNorm groups included), not the fastest."""
+    kept = _choose(10, keep=4)
+    assert (kept.micro_batch, kept.checkpoint) == (4, False)
+    assert (_choose(1.2, keep=4).micro_batch, _choose(1.2, keep=4).checkpoint) == (4, True)
+    assert _choose(0.6, keep=4).micro_batch == 2  # no longer fits: planned again
 
 
 def _sums(model: torch.nn.Module, chunks: list, loss_fn):
@@ -104,7 +113,7 @@ def test_checkpointed_micro_batches_give_the_whole_batch_step_with_batchnorm():
 def _fixed_plan(monkeypatch, micro_batch: int):
     """Make every run's plan ``micro_batch`` samples a micro-batch, without a probe."""
 
-    def plan(objective, batch, runtime, budget_gb, auto_fit, share=1):
+    def plan(objective, batch, runtime, budget_gb, auto_fit, share=1, keep=None):
         n = objective.batch_len(batch)
         return MemoryPlan(n, min(micro_batch, n), False, 1.0, 2.0, "test")
 
@@ -137,6 +146,8 @@ def test_resumed_run_replans_and_continues_the_same_training(shards, tmp_path, m
         assert (a - b).abs().max() <= 1e-5 * a.abs().max().clamp_min(1e-12)
     plan = json.loads((tmp_path / "run" / "config.json").read_text())["memory_plan"]
     assert (plan["micro_batch"], plan["micro_batches"]) == (1, 3)
+    # what the next resume keeps where it fits
+    assert torch.load(tmp_path / "run" / "last.pt", weights_only=True)["micro_batch"] == 1
 
 
 def test_no_auto_fit_names_the_estimate_and_the_options_that_fit(shards, tmp_path, monkeypatch):
@@ -160,3 +171,10 @@ def test_memory_options_may_change_on_resume():
 
     assert {"memory_budget", "auto_fit"} <= set(RESUME_OVERRIDES)
     assert TrainConfig(shards="s").auto_fit
+
+
+def test_the_ours_nets_train_checkpointed_by_default():
+    """The low-memory form is the default; grad_checkpoint=False is the stored (fast) one."""
+    assert build("ours33", **TINY).grad_checkpoint
+    assert build("ours71").grad_checkpoint
+    assert not build("ours33", **TINY, grad_checkpoint=False).grad_checkpoint

@@ -69,6 +69,8 @@ enhance train        --crop N -> 32 (the frames are 64x32); added when absent (f
                      except with --task (task-driven training takes full frames)
 enhance train        --batch-size N -> 2 (added when absent: the default is 8)
 enhance train        --val-samples N -> 2
+enhance train        --memory-budget N -> N + 16 (later commands run in the test's process,
+                     which holds more than a fresh one; tests/test_memplan.py tests the budget)
 enhance eval         --save-images N -> 1
 enhance apply        --tile N -> 32
 enhance export       --size 64x32 and --exporter legacy added when absent (the default dynamo
@@ -152,6 +154,7 @@ def tiny(cmd: Command) -> list[str]:
             a = _set(a, "--crop", 32, add="--task" not in a)
             a = _set(a, "--batch-size", 2, add=True)
             a = _set(a, "--val-samples", 2)
+            a = _set(a, "--memory-budget", lambda v: float(v) + 16)
         if sub == "pretrain-task":
             a = _set(a, "--steps", _hundredth)
         if sub == "eval":

@@ -67,6 +67,7 @@ from weathergen.interrupt import Interrupted
 from weathergen.runlock import FolderLock
 
 OBJECTIVE_KEY = "objective"  # checkpoint entry: the Objective.kind that wrote it
+MICRO_BATCH_KEY = "micro_batch"  # checkpoint entry: the memory plan's micro-batch size
 
 
 class Objective(nn.Module):
@@ -317,8 +318,15 @@ def _memory_plan(cfg, objective, data, collate_fn, rt, ctx, ckpt) -> MemoryPlan 
     batch = objective.batch_to(first, rt)
     error: StepDoesNotFit | None = None
     try:
+        keep = ckpt.get(MICRO_BATCH_KEY) if ckpt is not None else None
         plan = plan_training_step(
-            objective, batch, rt, cfg.memory_budget, cfg.auto_fit, local_processes()
+            objective,
+            batch,
+            rt,
+            cfg.memory_budget,
+            cfg.auto_fit,
+            local_processes(),
+            int(keep) if keep is not None else None,
         )
     except StepDoesNotFit as e:
         error = e
@@ -478,6 +486,8 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
 
     def state() -> dict:
         extra = {OBJECTIVE_KEY: objective.kind, "world_size": ctx.world}
+        if plan is not None:
+            extra[MICRO_BATCH_KEY] = plan.micro_batch
         extra.update(objective.extra_state())
         return training_state(net, opt, scaler, cfg, pos, extra)
 

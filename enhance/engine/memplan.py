@@ -208,12 +208,15 @@ def choose_plan(
     base: float,
     budget: tuple[float, str],
     checkpoint: bool | None,
+    keep: int | None = None,
 ) -> MemoryPlan:
     """The fastest plan whose estimate ``base + MARGIN x peak(ckpt).bytes(m, pixels)`` fits.
 
     ``checkpoint``: the model's activation checkpointing now (None: it has none).  Tried in this
     order: as configured; checkpointing on (if off); micro-batches of the largest size that fits.
-    Raises :class:`StepDoesNotFit` when one sample at a time does not fit either."""
+    ``keep``: the micro-batch size the run trained with so far (a resume), taken first where it
+    fits, so the run goes on computing the same steps.  Raises :class:`StepDoesNotFit` when one
+    sample at a time does not fit either."""
     limit, source = budget
 
     def estimate(ckpt: bool, m: int) -> float:
@@ -223,6 +226,10 @@ def choose_plan(
         return MemoryPlan(batch, m, ckpt, estimate(ckpt, m), limit, source, reason)
 
     now = bool(checkpoint)
+    if keep is not None and keep < batch:
+        for ckpt in dict.fromkeys((now, checkpoint is not None)):
+            if estimate(ckpt, keep) <= limit:
+                return plan(ckpt, keep, "the micro-batches the run trained with")
     if estimate(now, batch) <= limit:
         return plan(now, batch)
     ckpt = now
@@ -279,13 +286,20 @@ def _probe_step(objective, batch, runtime) -> Callable[[int, int], None]:
 
 
 def plan_training_step(
-    objective, batch, runtime, budget_gb: float | None, auto_fit: bool, share: int = 1
+    objective,
+    batch,
+    runtime,
+    budget_gb: float | None,
+    auto_fit: bool,
+    share: int = 1,
+    keep: int | None = None,
 ) -> MemoryPlan:
     """Probe, estimate and plan the step of ``batch`` (module docstring) for ``objective`` (an
     :class:`enhance.engine.loop.Objective` whose ``plannable`` is true).  Leaves the objective as
     it found it (weights, BatchNorm buffers, RNG, gradients, its checkpointing); the caller
-    applies the plan.  Raises :class:`StepDoesNotFit` when the configured step does not fit and
-    ``auto_fit`` is off, naming the estimate and the options that would fit."""
+    applies the plan.  ``keep`` as in :func:`choose_plan` (ignored without ``auto_fit``).  Raises
+    :class:`StepDoesNotFit` when the configured step does not fit and ``auto_fit`` is off, naming
+    the estimate and the options that would fit."""
     net = objective.enhancer
     device = runtime.device
     ckpt0 = getattr(net, "grad_checkpoint", None)
@@ -310,7 +324,7 @@ def plan_training_step(
             held = torch.cuda.memory_allocated(device) if device.type == "cuda" else rss_bytes()
             base = held + 3 * params  # + gradients and Adam's two moments
             budget = memory_budget(device, budget_gb, share)
-            plan = choose_plan(peak, n, h * w, base, budget, ckpt0)
+            plan = choose_plan(peak, n, h * w, base, budget, ckpt0, keep if auto_fit else None)
     finally:
         objective.load_state_dict(state)
         objective.train(training)
