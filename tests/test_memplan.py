@@ -146,8 +146,9 @@ def test_resumed_run_replans_and_continues_the_same_training(shards, tmp_path, m
         assert (a - b).abs().max() <= 1e-5 * a.abs().max().clamp_min(1e-12)
     plan = json.loads((tmp_path / "run" / "config.json").read_text())["memory_plan"]
     assert (plan["micro_batch"], plan["micro_batches"]) == (1, 3)
-    # what the next resume keeps where it fits
+    # what the next resume keeps where it fits; a whole-batch plan stores none
     assert torch.load(tmp_path / "run" / "last.pt", weights_only=True)["micro_batch"] == 1
+    assert "micro_batch" not in torch.load(tmp_path / "ref" / "last.pt", weights_only=True)
 
 
 def test_no_auto_fit_names_the_estimate_and_the_options_that_fit(shards, tmp_path, monkeypatch):

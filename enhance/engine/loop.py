@@ -67,7 +67,9 @@ from weathergen.interrupt import Interrupted
 from weathergen.runlock import FolderLock
 
 OBJECTIVE_KEY = "objective"  # checkpoint entry: the Objective.kind that wrote it
-MICRO_BATCH_KEY = "micro_batch"  # checkpoint entry: the memory plan's micro-batch size
+# checkpoint entry: the samples of one BatchNorm group of a micro-batched plan (the micro-batch
+# of all ranks with synced statistics, of one rank without)
+MICRO_BATCH_KEY = "micro_batch"
 
 
 class Objective(nn.Module):
@@ -307,7 +309,7 @@ def _memory_plan(cfg, objective, data, collate_fn, rt, ctx, ckpt) -> MemoryPlan 
         epoch,
         cfg.seed,
         start_batch=start,
-        workers=0,
+        workers=rt.workers,
         rank=ctx.rank,
         world=ctx.world,
         collate_fn=collate_fn,
@@ -318,7 +320,9 @@ def _memory_plan(cfg, objective, data, collate_fn, rt, ctx, ckpt) -> MemoryPlan 
     batch = objective.batch_to(first, rt)
     error: StepDoesNotFit | None = None
     try:
-        keep = ckpt.get(MICRO_BATCH_KEY) if ckpt is not None else None
+        group = int(ckpt.get(MICRO_BATCH_KEY) or 0) if ckpt is not None else 0
+        ranks = ctx.world if cfg.sync_bn else 1
+        keep = group // ranks if group and group % ranks == 0 else None
         plan = plan_training_step(
             objective,
             batch,
@@ -326,7 +330,7 @@ def _memory_plan(cfg, objective, data, collate_fn, rt, ctx, ckpt) -> MemoryPlan 
             cfg.memory_budget,
             cfg.auto_fit,
             local_processes(),
-            int(keep) if keep is not None else None,
+            keep,
         )
     except StepDoesNotFit as e:
         error = e
@@ -347,7 +351,7 @@ def _memory_plan(cfg, objective, data, collate_fn, rt, ctx, ckpt) -> MemoryPlan 
         amp = str(rt.amp_dtype).replace("torch.", "") if rt.amp_dtype else "fp32"
         each = " per process" if ctx.distributed else ""
         what = f"{plan.batch} x {w}x{h}{each} ({cfg.model}, {amp} on {rt.device.type})"
-        print(plan.line(what), file=sys.stderr, flush=True)
+        print(plan.line(what), flush=True)  # stdout: stderr is for progress and errors
     return plan
 
 
@@ -408,6 +412,7 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
         net.load_state_dict(ckpt["model"])
         objective.load_extra_state(ckpt)
     objective.to(device=device, memory_format=rt.memory_format)
+    bn_ranks = ctx.world if cfg.sync_bn else 1  # ranks whose samples one BatchNorm sees
     plan = _memory_plan(cfg, objective, data, collate_fn, rt, ctx, ckpt)
     step_module: nn.Module = _Step(objective)
     if ctx.distributed:
@@ -486,8 +491,8 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
 
     def state() -> dict:
         extra = {OBJECTIVE_KEY: objective.kind, "world_size": ctx.world}
-        if plan is not None:
-            extra[MICRO_BATCH_KEY] = plan.micro_batch
+        if plan is not None and plan.micro_batches > 1:
+            extra[MICRO_BATCH_KEY] = plan.micro_batch * bn_ranks
         extra.update(objective.extra_state())
         return training_state(net, opt, scaler, cfg, pos, extra)
 
