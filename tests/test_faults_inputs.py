@@ -85,7 +85,9 @@ def test_resume_with_allowed_overrides_names_the_stored_model(trained, shards, t
         enhance_main, ["train", str(shards), "--resume", "--max-steps", "2", "--out", str(run_dir)]
     )
     assert res.exit_code == 0, res.output
-    assert res.stdout.startswith("trained ours33: 2 steps")
+    plan, *_, summary = res.stdout.splitlines()
+    assert plan.startswith("memory plan: one step of 4 x 16x16 (ours33,")  # planned for it
+    assert summary.startswith("trained ours33: 2 steps")
     retyped = ["train", str(shards), *TRAIN, "--resume", "--max-steps", "3", "--quiet"]
     res = CliRunner().invoke(enhance_main, [*retyped, "--out", str(run_dir)])
     assert res.exit_code == 0, res.output  # the stored values typed again are no conflict
