@@ -148,6 +148,22 @@ def test_predict_resizes_to_the_model_and_back(which, dynamic_model, static_mode
     assert np.ptp(out, axis=1).max() < 1e-4  # the same in every column
 
 
+def test_pool_workers_open_sessions_with_one_thread(static_model, tmp_path):
+    """synth's pool workers set one intra-op thread (as for OpenCV): N workers with a model do
+    not each run onnxruntime on every core."""
+    import weathergen.pipeline as pipeline
+
+    fresh = tmp_path / "fresh.onnx"  # not yet opened in this process
+    shutil.copyfile(static_model, fresh)
+    saved = list(learned._THREADS)
+    try:
+        pipeline._init_worker(None)
+        session = DepthModel(fresh).session()
+        assert session.get_session_options().intra_op_num_threads == 1
+    finally:
+        learned._THREADS[:] = saved
+
+
 def test_broken_files_name_the_file(tmp_path, static_model):
     bad = tmp_path / "broken.onnx"
     bad.write_bytes(b"this is not a protobuf")

@@ -401,7 +401,10 @@ def _init_worker(counter) -> None:
     _COUNTER = counter
     import cv2
 
+    from weathergen.depth.learned import set_threads
+
     cv2.setNumThreads(1)
+    set_threads(1)  # a --depth-model's onnxruntime session, opened in the worker
 
 
 def _count(n: int) -> None:

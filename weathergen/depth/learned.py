@@ -67,6 +67,15 @@ def _first_line(err: BaseException) -> str:
     return text[0] if text else type(err).__name__
 
 
+_THREADS: list[int] = []  # this process's onnxruntime intra-op threads, once set
+
+
+def set_threads(n: int) -> None:
+    """Sessions opened from now on in this process use ``n`` intra-op threads (synth's pool
+    workers: 1 each, as for OpenCV, so N workers do not run N x all cores)."""
+    _THREADS[:] = [max(1, int(n))]
+
+
 def _open_session(path: str) -> Any:
     import onnxruntime as ort  # type: ignore[import-untyped]
 
@@ -74,8 +83,11 @@ def _open_session(path: str) -> Any:
     providers = ["CPUExecutionProvider"]
     if "CUDAExecutionProvider" in available:
         providers.insert(0, "CUDAExecutionProvider")
+    options = ort.SessionOptions()
+    if _THREADS:
+        options.intra_op_num_threads = _THREADS[0]
     try:
-        return ort.InferenceSession(path, providers=providers)
+        return ort.InferenceSession(path, sess_options=options, providers=providers)
     except Exception as err:  # onnxruntime's own exception types (InvalidProtobuf, Fail...)
         raise DatasetError(path, f"not a loadable ONNX model ({_first_line(err)})") from None
 
