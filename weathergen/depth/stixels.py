@@ -142,17 +142,14 @@ def stand_up(
         contact = camera.fy * camera_height_m / np.maximum(boundary - horizon_v, 1e-9)
     contact = np.where(reaches, np.nan, np.minimum(contact, max_depth_m))
     road = (rows > boundary[None, :]) & ~above_horizon
-    with np.errstate(invalid="ignore"):  # no contact: nothing of the column is upright
-        rise_m = (
-            (boundary[None, :] - rows) * np.nan_to_num(contact, nan=np.inf)[None, :] / camera.fy
-        )
-    rise_m = np.nan_to_num(rise_m, nan=np.inf)
     scenery = scenery_depth(contact, camera.fx, max_depth_m)
     # its own contact up to known_height_m, the scenery bound from max_height_m up, and
-    # between the two a blend in inverse depth
+    # between the two a blend in inverse depth; a column with no contact is all scenery
+    own_z = np.where(reaches, max_depth_m, contact)
+    rise_m = (boundary[None, :] - rows) * own_z[None, :] / camera.fy
     own = np.clip((max_height_m - rise_m) / (max_height_m - known_height_m), 0.0, 1.0)
-    inv_own = 1.0 / np.nan_to_num(contact, nan=max_depth_m)
-    inv = own * inv_own[None, :] + (1.0 - own) / scenery[None, :]
+    own[:, reaches] = 0.0
+    inv = own / own_z[None, :] + (1.0 - own) / scenery[None, :]
     # along the rows, edge-aware: the column-wise depth of what stands on the road spreads
     # along a barrier or a row of trees and stops at the side of a car (its image outline)
     standing = ~road & ~sky
