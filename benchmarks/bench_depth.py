@@ -126,15 +126,13 @@ def depth_paths(sample: Sample, model) -> dict[str, tuple[np.ndarray, float]]:
     flat = flat_road_depth(cam, horizon, CAMERA_HEIGHT_M)
     out["flat"] = (flat, time.perf_counter() - t)
     t = time.perf_counter()
-    prior, _ = monocular_depth(image, cam, CAMERA_HEIGHT_M)
-    out["prior"] = (prior, time.perf_counter() - t)
+    p = image_prior(image, cam, CAMERA_HEIGHT_M, sky=sky_mask(image))  # as monocular_depth
+    out["prior"] = (p.depth, time.perf_counter() - t)
     if model is not None:
         t = time.perf_counter()
         z, _ = monocular_depth(image, cam, CAMERA_HEIGHT_M, model=model)
         out["model"] = (z, time.perf_counter() - t)
     dense = densify(sample.lidar, max_depth_m=200.0)
-    sky = sky_mask(image, sample.lidar)
-    p = image_prior(image, cam, CAMERA_HEIGHT_M, sky=sky)
     a, b = CHECK_AFFINE
     z_check = np.where(sample.lidar > 0, sample.lidar, np.where(np.isfinite(dense), dense, np.inf))
     pred = a / np.maximum(z_check, 0.1) + b  # the returns themselves where there are some
