@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import shared_data
+from tests.test_kitti_object import object_calib
 from weathergen.camera import Camera
 from weathergen.datasets.kitti import CAMERA_HEIGHT_M
 from weathergen.depth.ground import horizon_from_image
@@ -221,22 +222,9 @@ def label(kind: str, x0: int, y0: int, x1: int, y1: int) -> str:
 
 def raw_as_object(root: Path, frames: dict[str, tuple[int, list[tuple]]], split: str) -> None:
     """Raw frames of drive A as object frames (id -> (raw frame, boxes)), with the per-frame
-    calib the object benchmark ships (P2 = P_rect_02, R0_rect = R_rect_00, Tr_velo_to_cam =
-    [R|T]: the raw files' numbers), as in tests/test_kitti_object.py; ``split`` lists them."""
-
-    def values(path):
-        return {
-            k.strip(): v.split()
-            for k, _, v in (ln.partition(":") for ln in path.read_text().splitlines())
-        }
-
-    cam, velo = values(DATE / "calib_cam_to_cam.txt"), values(DATE / "calib_velo_to_cam.txt")
-    r, t = velo["R"], velo["T"]
-    tr = [*r[0:3], t[0], *r[3:6], t[1], *r[6:9], t[2]]
-    calib = (
-        f"P2: {' '.join(cam['P_rect_02'])}\nR0_rect: {' '.join(cam['R_rect_00'])}\n"
-        f"Tr_velo_to_cam: {' '.join(tr)}\n"
-    )
+    calib the object benchmark ships (:func:`tests.test_kitti_object.object_calib`); ``split``
+    lists them."""
+    calib = object_calib()
     training = root / "training"
     for sub in ("image_2", "calib", "velodyne", "label_2"):
         (training / sub).mkdir(parents=True)

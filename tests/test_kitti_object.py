@@ -212,10 +212,10 @@ def test_split_files_where_looked(synthetic_root, tmp_path, monkeypatch):
         KittiObjectDataset(synthetic_root, "val")
 
 
-def raw_as_object(root, drive, frame, with_pair=False):
-    """Frame ``frame`` of a raw drive as frame 000000 of an object layout at ``root``, with a
-    per-frame calib: P2 = P_rect_02, P3 = P_rect_03, R0_rect = R_rect_00, Tr_velo_to_cam =
-    [R|T] (the raw files' numbers, as written there)."""
+def object_calib() -> str:
+    """The per-frame calib file the object benchmark ships, from the shared date's raw files:
+    P2 = P_rect_02, P3 = P_rect_03, R0_rect = R_rect_00, Tr_velo_to_cam = [R|T] (their
+    numbers, as written there)."""
 
     def values(path):
         return {
@@ -226,7 +226,7 @@ def raw_as_object(root, drive, frame, with_pair=False):
     cam, velo = values(DATE / "calib_cam_to_cam.txt"), values(DATE / "calib_velo_to_cam.txt")
     r, t = velo["R"], velo["T"]
     tr = [*r[0:3], t[0], *r[3:6], t[1], *r[6:9], t[2]]
-    calib = "".join(
+    return "".join(
         f"{key}: {' '.join(vals)}\n"
         for key, vals in (
             ("P2", cam["P_rect_02"]),
@@ -235,6 +235,12 @@ def raw_as_object(root, drive, frame, with_pair=False):
             ("Tr_velo_to_cam", tr),
         )
     )
+
+
+def raw_as_object(root, drive, frame, with_pair=False):
+    """Frame ``frame`` of a raw drive as frame 000000 of an object layout at ``root``, with the
+    per-frame calib of :func:`object_calib`."""
+    calib = object_calib()
     training = root / "training"
     image = cv2.imread(str(KITTI / drive / f"image_02/data/{frame:010d}.png"))[..., ::-1]
     scan = KITTI / drive / f"velodyne_points/data/{frame:010d}.bin"
