@@ -117,8 +117,9 @@ def object_samples(root: Path, split: str, size: tuple[int, int], limit: int | N
         yield Sample(ds.sources()[i], f.image, f.camera, f.depth_gt, boxes)
 
 
-def depth_paths(sample: Sample, model) -> dict[str, tuple[np.ndarray, float]]:
-    """Depth (metres, +inf sky) and seconds of each path for ``sample``'s image."""
+def depth_paths(sample: Sample, model) -> tuple[dict[str, tuple[np.ndarray, float]], np.ndarray]:
+    """Depth (metres, +inf sky) and seconds of each path for ``sample``'s image, and the
+    prior's free road (bool H x W)."""
     image, cam = sample.image, sample.camera
     out: dict[str, tuple[np.ndarray, float]] = {}
     t = time.perf_counter()
@@ -143,7 +144,7 @@ def depth_paths(sample: Sample, model) -> dict[str, tuple[np.ndarray, float]]:
         print(f"{sample.name}: model check: {err}", file=sys.stderr)
         z = p.depth
     out["model check"] = (z, time.perf_counter() - t)
-    return out
+    return out, p.free
 
 
 def scores(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
@@ -166,6 +167,55 @@ def scores(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
         "rmse": float(np.sqrt(np.mean((p - g) ** 2))),
         "delta1": float(np.mean(ratio < 1.25)),
     }
+
+
+GROUND_TOLERANCE_M = 0.2  # a return at most this high above the road plane is the road
+
+
+def error_budget(
+    pred: np.ndarray, truth: np.ndarray, free: np.ndarray, camera: Camera
+) -> dict[str, np.ndarray]:
+    """Where the prior's AbsRel comes from, per kind of return: what the prior read it as
+    (``free``: the road below its free-space boundary, else standing) against what the
+    LiDAR says it is (on the road plane, the camera ``CAMERA_HEIGHT_M`` above it, within
+    ``GROUND_TOLERANCE_M``; else standing), for the finite predictions among the returns
+    (``truth`` > 0). Per kind: [returns, sum of |pred - truth| / truth where pred > truth,
+    the same where pred <= truth], to be summed over frames."""
+    rows = np.arange(truth.shape[0], dtype=np.float64)[:, None]
+    height = CAMERA_HEIGHT_M - (rows - camera.cy) * truth / camera.fy
+    valid = (truth > 0) & np.isfinite(pred)
+    ground = height <= GROUND_TOLERANCE_M
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where(valid, np.abs(pred - truth) / truth, 0.0)
+    over = pred > truth
+    out = {}
+    for said, m_said in (("road", free), ("standing", ~free)):
+        for truly, m_truly in (("road", ground), ("standing", ~ground)):
+            m = valid & m_said & m_truly
+            out[f"{said} / {truly}"] = np.array(
+                [m.sum(), rel[m & over].sum(), rel[m & ~over].sum()], dtype=np.float64
+            )
+    return out
+
+
+def budget_markdown(budget: dict[str, np.ndarray]) -> list[str]:
+    """The error budget as a Markdown table: each kind's share of the returns and of the
+    AbsRel (too far / too near), and its own mean relative error."""
+    n = sum(v[0] for v in budget.values())
+    lines = [
+        "",
+        "Where the prior's AbsRel comes from: each return by what the prior read it as "
+        "against what the LiDAR says it is (road = within "
+        f"{GROUND_TOLERANCE_M:g} m of the road plane). AbsRel = the sum of the last two "
+        "columns over the rows.",
+        "",
+        "| prior says / LiDAR says | returns | own AbsRel | AbsRel, too far | AbsRel, too near |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for kind, (count, over, under) in budget.items():
+        own = (over + under) / count if count else float("nan")
+        lines.append(f"| {kind} | {count / n:.1%} | {own:.3f} | {over / n:.3f} | {under / n:.3f} |")
+    return lines
 
 
 def column_seams(depth: np.ndarray, ratio: float = 1.5, share: float = 0.3) -> int:
@@ -253,6 +303,7 @@ def markdown(summary: dict, size_note: str) -> str:
     for name, s in summary["per_frame"].items():
         absrel = f"{s['absrel']:.3f}" if "absrel" in s else "(all sky)"
         lines.append(f"| {name} | {s['far']:.1%} | {absrel} |")
+    lines += budget_markdown({k: np.array(v) for k, v in summary["budget"].items()})
     return "\n".join(lines) + "\n"
 
 
@@ -302,13 +353,18 @@ def main(argv: list[str] | None = None) -> int:
     seconds: dict[str, list[float]] = defaultdict(list)
     seams: dict[str, list[int]] = defaultdict(list)
     per_frame: dict[str, dict] = {}
+    budget: dict[str, np.ndarray] = {}
     n = 0
     for sample in tqdm(samples, desc="bench-depth", unit="frame"):
         valid = (sample.lidar >= RANGE_M[0]) & (sample.lidar <= RANGE_M[1])
         if not valid.any():
             continue
         n += 1
-        paths = depth_paths(sample, model)
+        paths, free = depth_paths(sample, model)
+        for kind, v in error_budget(
+            paths["prior"][0], np.where(valid, sample.lidar, 0.0), free, sample.camera
+        ).items():
+            budget[kind] = budget.get(kind, 0.0) + v
         masks = groups(sample, valid)
         for path, (z, dt) in paths.items():
             seconds[path].append(dt)
@@ -344,6 +400,7 @@ def main(argv: list[str] | None = None) -> int:
         "ms": {path: 1000 * float(np.median(s)) for path, s in seconds.items()},
         "seams": {path: [int(np.median(v)), int(np.max(v))] for path, v in seams.items()},
         "per_frame": per_frame,
+        "budget": {k: v.tolist() for k, v in budget.items()},
     }
     size_note = f"size {args.size or 'as recorded'}, {next(iter(per_frame))} first"
     atomic_write_text(args.out, markdown(summary, size_note))

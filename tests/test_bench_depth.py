@@ -87,6 +87,30 @@ def test_scores_by_hand():
     assert sky == {"n": 3, "far": 1.0}  # no finite prediction: no AbsRel, RMSE, delta
 
 
+def test_error_budget_by_hand():
+    """A level camera (fy 100, cy 50) CAMERA_HEIGHT_M above the road: at row 60 the road is
+    16.5 m away, so a return of 16.5 m there is road and one of 10 m stands 0.65 m high. Each
+    kind's count and its too-far / too-near relative errors are the ones written here."""
+    cam = Camera(fx=100.0, fy=100.0, cx=50.0, cy=50.0, width=100, height=100)
+    truth = np.zeros((100, 100))
+    pred = np.full((100, 100), np.inf)
+    free = np.zeros((100, 100), bool)
+    z_road = 100.0 * CAMERA_HEIGHT_M / 10.0
+    truth[60, 0], pred[60, 0], free[60, 0] = z_road, 1.1 * z_road, True  # road read as road
+    truth[60, 1], pred[60, 1], free[60, 1] = 10.0, z_road, True  # a car's sill read as road
+    truth[60, 2], pred[60, 2] = z_road, 0.5 * z_road  # road read as standing, too near
+    truth[20, 3], pred[20, 3] = 8.0, 12.0  # a tree, too far
+    truth[20, 4], pred[20, 4] = 8.0, 6.0  # a tree, too near
+    truth[20, 5] = 30.0  # sky: out of the budget
+    b = bench_depth.error_budget(pred, truth, free, cam)
+    assert b["road / road"] == pytest.approx([1, 0.1, 0.0])
+    assert b["road / standing"] == pytest.approx([1, (z_road - 10.0) / 10.0, 0.0])
+    assert b["standing / road"] == pytest.approx([1, 0.0, 0.5])
+    assert b["standing / standing"] == pytest.approx([2, 0.5, 0.25])
+    md = "\n".join(bench_depth.budget_markdown(b))
+    assert "| standing / standing | 40.0% | 0.375 | 0.100 | 0.050 |" in md
+
+
 def test_column_seams_counts_a_2x_step_across_the_top_half():
     depth = np.full((40, 20), 10.0, np.float32)
     depth[:20, 10:] = 20.0  # 2x between columns 9 and 10 on every row of the top half

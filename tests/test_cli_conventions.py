@@ -452,3 +452,29 @@ def test_pretrain_task_defaults(shards, tmp_path, monkeypatch, one_thread):
     assert r.exit_code == 0, r.output
     run = tmp_path / "runs" / "task-lane"
     assert (run / "task.pt").is_file() and (run / "metrics.json").is_file()
+
+
+def test_library_warnings_get_a_line_of_their_own_under_a_progress_bar(monkeypatch):
+    """A warning logged (or warnings.warn-ed) while synth's tqdm bar is drawn starts its own
+    line: the bar is cleared and redrawn below it, not glued to its end."""
+    import io
+    import logging
+    import sys
+    import warnings
+
+    from tqdm import tqdm
+
+    from weathergen.cli import report_library_logs
+
+    err = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", err)
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
+    report_library_logs()
+    with tqdm(total=4, file=sys.stderr, desc="synth", mininterval=0) as bar:
+        bar.update(1)
+        logging.getLogger("weathergen.test").warning("first problem")
+        warnings.warn("second problem", RuntimeWarning, stacklevel=1)
+        bar.update(1)
+    pieces = [p.strip() for p in err.getvalue().replace("\r", "\n").split("\n")]
+    assert "warning: first problem" in pieces and "warning: second problem" in pieces
+    assert not any("synth" in p and "problem" in p for p in pieces)

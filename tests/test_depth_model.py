@@ -454,6 +454,11 @@ def test_cli_depth_model_errors(tmp_path, image_folder, static_model):
     assert r.exit_code == 2 and "--depth-model applies to --dataset" in r.output
     r = CliRunner().invoke(main, [*base, "--dataset", "folder", "--depth-model-kind", "metric"])
     assert r.exit_code == 2 and "--depth-model-kind needs --depth-model" in r.output
+    for mode in ("stereo", "lidar+stereo"):  # every frame has the pair's depth there
+        r = CliRunner().invoke(
+            main, [*base, "--dataset", "kitti", "--depth", mode, "--depth-model", static_model]
+        )
+        assert r.exit_code == 2 and f"--depth {mode} gives every frame" in r.output
     r = CliRunner().invoke(
         main, [*base, "--dataset", "folder", "--depth-model", str(tmp_path / "no.onnx")]
     )

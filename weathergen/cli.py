@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
+import warnings
 from pathlib import Path
 
 import click
@@ -59,7 +60,20 @@ class EchoHandler(logging.Handler):
 
     def emit(self, record: logging.LogRecord) -> None:
         prefix = f"{record.levelname.lower()}: " if record.levelno >= logging.WARNING else ""
-        click.echo(prefix + record.getMessage(), err=True)
+        echo_line(prefix + record.getMessage())
+
+
+def echo_line(text: str) -> None:
+    """One stderr line, on a line of its own under a running progress bar (``tqdm.write``
+    clears the bar, writes, and draws the bar again below it)."""
+    from tqdm import tqdm
+
+    tqdm.write(text, file=sys.stderr)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """``warnings.showwarning`` for the CLI: ``warning: <message>`` on a line of its own."""
+    echo_line(f"warning: {message}")
 
 
 def report_library_logs() -> None:
@@ -68,6 +82,7 @@ def report_library_logs() -> None:
     if not any(isinstance(h, EchoHandler) for h in logger.handlers):
         logger.addHandler(EchoHandler())
     logger.setLevel(logging.INFO)
+    warnings.showwarning = _show_warning
 
 
 @click.group(cls=CLIGroup)
@@ -329,6 +344,12 @@ def synth(
             raise click.UsageError(
                 f"--depth-model applies to --dataset {', '.join(DEPTH_MODEL_DATASETS)} "
                 f"(frames without a scan), not {dataset}"
+            )
+        if depth_mode not in (None, "lidar"):
+            raise click.UsageError(
+                f"--depth-model is for frames without a scan under --depth lidar; "
+                f"--depth {depth_mode} gives every frame the stereo pair's depth, so the "
+                "model would never run"
             )
         options["depth_model"] = str(Path(depth_model).resolve())
         options["depth_model_kind"] = depth_model_kind

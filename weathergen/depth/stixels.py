@@ -182,6 +182,7 @@ class Prior:
     road: np.ndarray  # bool H x W: the road the prior is sure of (see image_prior)
     horizon_v: float  # horizon row used, pixels
     horizon_source: str  # "image", "principal point" or "given"
+    free: np.ndarray  # bool H x W: all the road below the free-space boundary
 
 
 def image_prior(
@@ -216,4 +217,4 @@ def image_prior(
     rows = np.arange(camera.height, dtype=np.float64)[:, None]
     gap = SURE_ROAD_M * np.maximum(stood.boundary - horizon_v, 0.0) / camera_height_m
     sure = stood.road & (rows > (stood.boundary + gap)[None, :])
-    return Prior(stood.depth, sure, float(horizon_v), source)
+    return Prior(stood.depth, sure, float(horizon_v), source, stood.road)
