@@ -132,6 +132,52 @@ class TaskDrivenObjective(Objective):
     def batch_len(self, batch: dict) -> int:
         return int(batch["degraded"].shape[0])
 
+    # the memory plan (enhance.engine.memplan): every term is a mean over the batch's images
+    # (lane: cross-entropy over equally many rows and lanes per image; detection and depth: per
+    # image, then averaged; FIE: per image), so micro-batches weighted by their share of the
+    # images give the whole batch's loss and gradient, BatchNorm aside (per micro-batch)
+    plannable = True
+
+    def sample_size(self, batch: dict) -> tuple[int, int]:
+        h, w = batch["degraded"].shape[-2:]
+        return int(h), int(w)
+
+    def probe_batch(self, batch: dict, height: int, width: int) -> dict:
+        """The first frame's images cropped to height x width, without labels (the task's
+        labels live on the whole frame; :meth:`probe_loss` needs none)."""
+        return {k: batch[k][:1, ..., :height, :width] for k in ("degraded", "clean")}
+
+    def probe_loss(self, batch: dict, runtime: Runtime) -> Tensor:
+        """The step's computation on a label-free probe: the enhancer, its recovery loss, the
+        frozen task network on the enhanced image (every output it returns summed, in place of
+        the task loss) and the FIE term, forward and backward."""
+        with runtime.autocast():
+            degraded, clean = batch["degraded"], batch["clean"]
+            out = self.enhancer.forward_features(degraded)
+            rec = self.recovery_loss(out, degraded, clean)
+            rec = rec[0] if isinstance(rec, tuple) else rec
+            task_out, f_ht = self.task.last_features(out.image)
+            stand_in = sum(t.float().mean() for t in _tensors(task_out))
+            total = rec + self.alpha * stand_in
+            if self.fie is not None:
+                total = total + self.beta * self.fie(out.features, f_ht)
+        return total
+
+    def split_batch(self, batch: dict, size: int) -> list[dict]:
+        """The batch in micro-batches of at most ``size`` frames: each tensor and list of one
+        entry per frame is cut along the frames, anything else (constants of the batch) kept."""
+        n = self.batch_len(batch)
+        out = []
+        for i in range(0, n, size):
+            chunk = {}
+            for k, v in batch.items():
+                per_frame = (isinstance(v, Tensor) and v.dim() > 0 and v.shape[0] == n) or (
+                    isinstance(v, list) and len(v) == n
+                )
+                chunk[k] = v[i : i + size] if per_frame else v
+            out.append(chunk)
+        return out
+
     def extra_state(self) -> dict:
         extra = {TASK_CONFIG_KEY: self.task_config} if self.task_config is not None else {}
         if self.fie is not None:
@@ -165,6 +211,17 @@ class TaskDrivenObjective(Objective):
             recovery=float(rec.detach()), task=float(l_ht.detach()), fi=float(l_fi.detach())
         )
         return {"total": total, "recovery": rec, "task": l_ht, "fi": l_fi, "parts": parts}
+
+
+def _tensors(value) -> list[Tensor]:
+    """The floating-point tensors inside a network's output (dicts, lists, tuples)."""
+    if isinstance(value, Tensor):
+        return [value] if value.is_floating_point() else []
+    if isinstance(value, dict):
+        value = list(value.values())
+    if isinstance(value, list | tuple):
+        return [t for v in value for t in _tensors(v)]
+    return []
 
 
 # --------------------------------------------------------------------------------------------

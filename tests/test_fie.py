@@ -157,3 +157,58 @@ def test_task_driven_steps_bring_the_task_metric_toward_clean(shards, tmp_path):
     for k, v in obj.fie.state_dict().items():
         if "proj_" in k:
             assert torch.equal(v, fie_proj[k])
+
+
+def _boxes(shards, root) -> dict:
+    """VOC boxes (one car) for the first train frames of ``shards``, by source path."""
+    from enhance.tasks import BoxLabelIndex
+    from enhance.tasks.boxes import write_voc_xml
+
+    plain = TaskShardDataset(shards, build_task("lane", hidden=32), "train")
+    for i in plain.indices[:4]:
+        src = plain.source(i)
+        (root / src).parent.mkdir(parents=True, exist_ok=True)
+        write_voc_xml(
+            (root / src).with_suffix(".xml"), src, (64, 32), [("car", (10, 8, 40, 30), False)]
+        )
+    return {"boxes": BoxLabelIndex(root)}
+
+
+@pytest.mark.parametrize("name", ["lane", "depth", "detection"])
+def test_task_driven_micro_batches_give_the_whole_batch_step(shards, tmp_path, name):
+    """The memory plan's micro-batches of a task-driven step: 3 frames as (2, 1), weighted by
+    their share of the frames, give the whole batch's loss and gradients (PReNet: no
+    BatchNorm, whose statistics are per micro-batch by design; FIE on), every label cut
+    along the frames; the label-free probe computes through the task network too."""
+    from enhance.engine.microbatch import accumulate
+    from enhance.engine.runtime import Runtime
+
+    torch.manual_seed(0)
+    task = build_task(name, **({"fpn_channels": 32} if name == "detection" else {}))
+    labels = _boxes(shards, tmp_path) if name == "detection" else {}
+    ds = TaskShardDataset(shards, task, "train", limit=3, **labels)
+    batch = collate([ds[i] for i in range(3)])
+    results = []
+    for size in (3, 2):
+        torch.manual_seed(1)
+        obj = TaskDrivenObjective(build("prenet", iterations=2), task, beta=0.1).train()
+        chunks = obj.split_batch(batch, size)
+        assert [obj.batch_len(c) for c in chunks] == ([3] if size == 3 else [2, 1])
+        value, _ = accumulate(
+            chunks,
+            lambda b, o=obj: (o(b)["total"], {}),
+            lambda loss: loss.backward(),
+            obj.batch_len,
+            obj,
+        )
+        results.append((value, [p.grad.clone() for p in obj.trainable_parameters()]))
+    (whole, g_whole), (micro, g_micro) = results
+    assert micro == pytest.approx(whole, rel=1e-5)
+    for a, b in zip(g_whole, g_micro, strict=True):
+        assert (a - b).abs().max() <= 1e-3 * a.abs().max().clamp_min(1e-12)
+    probe = obj.probe_batch(batch, 32, 32)
+    assert set(probe) == {"degraded", "clean"} and probe["degraded"].shape == (1, 3, 32, 32)
+    obj.zero_grad()
+    obj.probe_loss(probe, Runtime(torch.device("cpu"), None, False, 0)).backward()
+    assert all(p.grad is not None for p in obj.enhancer.parameters())
+    assert all(p.grad is None for p in task.network.parameters())  # frozen

@@ -20,11 +20,16 @@ from tests.conftest import TINY, tiny_config
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 GIB = 2**30
-PEAKS = {False: LinearPeak(0.0, 1000.0), True: LinearPeak(0.0, 250.0)}  # bytes per sample px
+PEAKS = {  # bytes per sample px
+    False: LinearPeak(0.0, 1000.0),
+    True: LinearPeak(0.0, 250.0),
+    "layer": LinearPeak(0.0, 150.0),
+}
 
 
-def _choose(budget_gib: float, checkpoint: bool | None = False, keep=None) -> MemoryPlan:
-    """The plan for 8 samples of 1 Mpx with PEAKS (8 GB whole, 2 GB checkpointed)."""
+def _choose(budget_gib: float, checkpoint: bool | str | None = False, keep=None) -> MemoryPlan:
+    """The plan for 8 samples of 1 Mpx with PEAKS (8 GB whole, 2 GB checkpointed per block,
+    1.2 GB per layer)."""
     budget = (budget_gib * GIB, "test")
     return choose_plan(PEAKS.__getitem__, 8, 2**20, 0.0, budget, checkpoint, keep)
 
@@ -36,8 +41,14 @@ def test_choose_plan_prefers_the_step_as_configured_then_checkpointing_then_micr
     assert (plan.micro_batch, plan.micro_batches, plan.checkpoint) == (4, 2, True)
     no_ckpt = _choose(4, checkpoint=None)  # a model without checkpointing: micro-batches only
     assert (no_ckpt.micro_batch, no_ckpt.micro_batches, no_ckpt.checkpoint) == (3, 3, False)
+    layer = _choose(1.6)  # per block 2.3 GB, per layer 1.45 GB: the whole batch, exact
+    assert (layer.micro_batches, layer.level, layer.per_layer) == (1, "layer", True)
+    assert "per block and per layer" in layer.line("8 x 1024x1024")
+    assert _choose(1.6, checkpoint=True).level == "layer"  # from per block, finer still
+    alone = _choose(0.2)  # per block one sample is 0.29 GB, per layer 0.17 GB
+    assert (alone.micro_batch, alone.micro_batches, alone.level) == (1, 8, "layer")
     with pytest.raises(StepDoesNotFit, match="even alone"):
-        _choose(0.2)
+        _choose(0.1)
 
 
 def test_a_resume_keeps_the_micro_batches_it_trained_with_where_they_fit():
@@ -108,6 +119,46 @@ def test_checkpointed_micro_batches_give_the_whole_batch_step_with_batchnorm():
         whole_kw={**TINY, "grad_checkpoint": False},
     )
     _assert_same(whole, micro)
+
+
+@pytest.mark.parametrize("level", [True, "layer"])
+def test_checkpointing_per_block_or_layer_gives_the_plain_step(level):
+    """ours33 checkpointed per block, or per block and per harmonic layer (nested), on the
+    whole batch: the plain step's loss, gradients and BatchNorm running statistics (each
+    recomputation runs its BatchNorms with momentum 0, so they are updated once)."""
+    torch.manual_seed(2)
+    batch = (torch.rand(3, 3, 16, 16), torch.rand(3, 3, 16, 16))
+    whole, ckpt = _step_results(
+        "ours33",
+        {**TINY, "grad_checkpoint": level},
+        batch,
+        3,
+        whole_kw={**TINY, "grad_checkpoint": False},
+    )
+    _assert_same(whole, ckpt)
+
+
+def test_checkpointing_per_layer_recomputes_the_layers():
+    """The per-layer form really recomputes each layer inside the block's recomputation: the
+    backward starts every harmonic layer once more than per block does (counted as each
+    layer's forward starts: a recomputation stops once it has what backward needs)."""
+    net = build("ours33", **TINY).train()
+    calls = []
+    for block in net.stage.blocks:
+        for layer in block.layers:
+            layer.register_forward_pre_hook(lambda *a: calls.append(1))
+    x = torch.rand(1, 3, 16, 16)
+    counts = {}
+    for level in (True, "layer"):
+        net.grad_checkpoint = level
+        calls.clear()
+        net(x).mean().backward()
+        counts[level] = len(calls)
+    n_layers = sum(len(b.layers) for b in net.stage.blocks) * net.stages
+    assert counts[True] == 2 * n_layers  # forward + the block's recomputation
+    assert counts["layer"] == 3 * n_layers  # + each layer's own recomputation
+    with pytest.raises(ValueError, match="grad_checkpoint must be"):
+        net.grad_checkpoint = "stage"
 
 
 def _fixed_plan(monkeypatch, micro_batch: int):

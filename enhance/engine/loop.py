@@ -111,6 +111,11 @@ class Objective(nn.Module):
         """A plannable batch in micro-batches of at most ``size`` samples."""
         return split_batch(batch, size)
 
+    def probe_loss(self, batch, runtime: Runtime) -> Tensor:
+        """The loss of a :meth:`probe_batch`, whose memory the plan measures (by default the
+        training loss itself)."""
+        return self.training_loss(batch, runtime)[0]
+
     def extra_state(self) -> dict:
         """Entries checkpoints hold besides the enhancer (tensors and primitives only)."""
         return {}
@@ -335,17 +340,20 @@ def _memory_plan(cfg, objective, data, collate_fn, rt, ctx, ckpt) -> MemoryPlan 
     except StepDoesNotFit as e:
         error = e
     if ctx.distributed:
-        failed, ckpt_any = ddp.any_rank(
-            ctx, [error is not None, error is None and plan.checkpoint], rt.device
+        ok = error is None
+        failed, ckpt_any, layer_any = ddp.any_rank(
+            ctx, [not ok, ok and plan.checkpoint, ok and plan.per_layer], rt.device
         )
         if failed:
             raise error or StepDoesNotFit("the step does not fit on another rank (see its error)")
         micro = ddp.min_over_ranks(ctx, plan.micro_batch, rt.device)
-        plan = dataclasses.replace(plan, micro_batch=micro, checkpoint=ckpt_any)
+        plan = dataclasses.replace(
+            plan, micro_batch=micro, checkpoint=ckpt_any, per_layer=layer_any
+        )
     elif error is not None:
         raise error
     if plan.checkpoint:
-        objective.enhancer.grad_checkpoint = True
+        objective.enhancer.grad_checkpoint = plan.level
     if ctx.is_main:
         h, w = objective.sample_size(batch)
         amp = str(rt.amp_dtype).replace("torch.", "") if rt.amp_dtype else "fp32"

@@ -59,6 +59,12 @@ class MemoryPlan:
     budget: float
     budget_source: str
     reason: str = ""
+    per_layer: bool = False  # checkpointing per harmonic layer too (``grad_checkpoint="layer"``)
+
+    @property
+    def level(self) -> bool | str:
+        """The model's ``grad_checkpoint`` setting this plan runs with."""
+        return "layer" if self.per_layer else self.checkpoint
 
     @property
     def micro_batches(self) -> int:
@@ -75,6 +81,8 @@ class MemoryPlan:
             else f"{self.micro_batches} micro-batches of <= {self.micro_batch} with gradient "
             "accumulation (BatchNorm statistics per micro-batch)"
         )
+        if self.per_layer:
+            return how + ", activation checkpointing per block and per layer"
         return how + (", activation checkpointing per block" if self.checkpoint else "")
 
     def line(self, what: str) -> str:
@@ -202,48 +210,54 @@ def probe_peak(step: Callable[[int, int], None], height: int, width: int, device
 
 
 def choose_plan(
-    peak: Callable[[bool], LinearPeak],
+    peak: Callable[[bool | str], LinearPeak],
     batch: int,
     pixels: int,
     base: float,
     budget: tuple[float, str],
-    checkpoint: bool | None,
+    checkpoint: bool | str | None,
     keep: int | None = None,
 ) -> MemoryPlan:
-    """The fastest plan whose estimate ``base + MARGIN x peak(ckpt).bytes(m, pixels)`` fits.
+    """The fastest exact plan whose estimate ``base + MARGIN x peak(level).bytes(m, pixels)``
+    fits; ``level`` is a ``grad_checkpoint`` setting (False, True = per block, ``"layer"``).
 
     ``checkpoint``: the model's activation checkpointing now (None: it has none).  Tried in this
-    order: as configured; checkpointing on (if off); micro-batches of the largest size that fits.
-    ``keep``: the micro-batch size the run trained with so far (a resume), taken first where it
-    fits, so the run goes on computing the same steps.  Raises :class:`StepDoesNotFit` when one
-    sample at a time does not fit either."""
+    order: as configured; per block (if off); per block and layer, the whole batch (exact, ~18 %
+    slower than per block); micro-batches of the largest size that fits per block, then per
+    layer.  ``keep``: the micro-batch size the run trained with so far (a resume), taken first
+    where it fits, so the run goes on computing the same steps.  Raises :class:`StepDoesNotFit`
+    when one sample at a time does not fit either."""
     limit, source = budget
 
-    def estimate(ckpt: bool, m: int) -> float:
-        return base + MARGIN * peak(ckpt).bytes(m, pixels)
+    def estimate(level: bool | str, m: int) -> float:
+        return base + MARGIN * peak(level).bytes(m, pixels)
 
-    def plan(ckpt: bool, m: int, reason: str = "") -> MemoryPlan:
-        return MemoryPlan(batch, m, ckpt, estimate(ckpt, m), limit, source, reason)
+    def plan(level: bool | str, m: int, reason: str = "") -> MemoryPlan:
+        est = estimate(level, m)
+        return MemoryPlan(batch, m, bool(level), est, limit, source, reason, level == "layer")
 
-    now = bool(checkpoint)
+    now: bool | str = checkpoint if checkpoint is not None else False
+    finer: list[bool | str] = [now]
+    if checkpoint is not None:
+        finer += [lv for lv in (True, "layer") if lv == "layer" or now is False]
+    finer = list(dict.fromkeys(finer))
     if keep is not None and keep < batch:
-        for ckpt in dict.fromkeys((now, checkpoint is not None)):
-            if estimate(ckpt, keep) <= limit:
-                return plan(ckpt, keep, "the micro-batches the run trained with")
-    if estimate(now, batch) <= limit:
-        return plan(now, batch)
-    ckpt = now
-    if checkpoint is False:
-        ckpt = True
-        if estimate(True, batch) <= limit:
-            return plan(True, batch, "checkpointing turned on: the step does not fit without")
-    for k in range(2, batch + 1):
-        m = math.ceil(batch / k)
-        if estimate(ckpt, m) <= limit:
-            return plan(ckpt, m, f"the whole batch needs ~{estimate(ckpt, batch) / GIB:.1f} GiB")
+        for level in finer:
+            if estimate(level, keep) <= limit:
+                return plan(level, keep, "the micro-batches the run trained with")
+    for level in finer:
+        if estimate(level, batch) <= limit:
+            why = "" if level == now else "checkpointing turned on: the step does not fit without"
+            return plan(level, batch, why)
+    whole = f"the whole batch needs ~{estimate(finer[0], batch) / GIB:.1f} GiB"
+    for level in [lv for lv in finer if lv] or finer:
+        for k in range(2, batch + 1):
+            m = math.ceil(batch / k)
+            if estimate(level, m) <= limit:
+                return plan(level, m, whole)
     raise StepDoesNotFit(
-        f"one sample of {pixels} px needs ~{estimate(ckpt, 1) / GIB:.1f} GiB even alone, over the "
-        f"budget of {limit / GIB:.1f} GiB ({source}): use a smaller --crop or a larger "
+        f"one sample of {pixels} px needs ~{estimate(finer[-1], 1) / GIB:.1f} GiB even alone, "
+        f"over the budget of {limit / GIB:.1f} GiB ({source}): use a smaller --crop or a larger "
         "--memory-budget"
     )
 
@@ -276,7 +290,7 @@ def _probe_step(objective, batch, runtime) -> Callable[[int, int], None]:
     gradients dropped."""
 
     def step(h: int, w: int) -> None:
-        loss, _ = objective.training_loss(objective.probe_batch(batch, h, w), runtime)
+        loss = objective.probe_loss(objective.probe_batch(batch, h, w), runtime)
         loss.backward()
         del loss
         for p in objective.parameters():
@@ -296,20 +310,20 @@ def plan_training_step(
 ) -> MemoryPlan:
     """Probe, estimate and plan the step of ``batch`` (module docstring) for ``objective`` (an
     :class:`enhance.engine.loop.Objective` whose ``plannable`` is true).  Leaves the objective as
-    it found it (weights, BatchNorm buffers, RNG, gradients, its checkpointing); the caller
+    it found it (weights, buffers, none added, RNG, gradients, its checkpointing); the caller
     applies the plan.  ``keep`` as in :func:`choose_plan` (ignored without ``auto_fit``).  Raises
     :class:`StepDoesNotFit` when the configured step does not fit and ``auto_fit`` is off, naming
     the estimate and the options that would fit."""
     net = objective.enhancer
     device = runtime.device
-    ckpt0 = getattr(net, "grad_checkpoint", None)
+    ckpt0: bool | str | None = getattr(net, "grad_checkpoint", None)
     n = objective.batch_len(batch)
     h, w = objective.sample_size(batch)
     state = {k: v.clone() for k, v in objective.state_dict().items()}
     training = objective.training
-    peaks: dict[bool, LinearPeak] = {}
+    peaks: dict[bool | str, LinearPeak] = {}
 
-    def peak(ckpt: bool) -> LinearPeak:
+    def peak(ckpt: bool | str) -> LinearPeak:
         if ckpt not in peaks:
             if ckpt0 is not None:
                 net.grad_checkpoint = ckpt
@@ -326,16 +340,20 @@ def plan_training_step(
             budget = memory_budget(device, budget_gb, share)
             plan = choose_plan(peak, n, h * w, base, budget, ckpt0, keep if auto_fit else None)
     finally:
+        for name in set(objective.state_dict()) - set(state):  # made by the probe's sizes
+            owner, _, buffer = name.rpartition(".")  # (FIE's per-size projections)
+            delattr(objective.get_submodule(owner), buffer)
         objective.load_state_dict(state)
         objective.train(training)
         if ckpt0 is not None:
             net.grad_checkpoint = ckpt0
-    if not auto_fit and (plan.micro_batches > 1 or plan.checkpoint != bool(ckpt0)):
-        cur = peaks[bool(ckpt0)]
+    if not auto_fit and (plan.micro_batches > 1 or plan.level != (ckpt0 or False)):
+        cur = peaks[ckpt0 or False]
         need = base + MARGIN * cur.bytes(n, h * w)
         options = fitting_options(cur, n, h, w, base, budget[0])
-        if plan.checkpoint != bool(ckpt0) and plan.micro_batches == 1:
-            options.insert(0, "--model-arg grad_checkpoint=true")
+        if plan.level != (ckpt0 or False) and plan.micro_batches == 1:
+            value = "layer" if plan.per_layer else "true"
+            options.insert(0, f"--model-arg grad_checkpoint={value}")
         raise StepDoesNotFit(
             f"one step of {n} x {w}x{h} needs ~{need / GIB:.1f} GiB, over the budget of "
             f"{budget[0] / GIB:.1f} GiB ({budget[1]}), and --no-auto-fit keeps it as configured; "

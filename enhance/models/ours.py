@@ -142,28 +142,39 @@ def apply_to_parts(module: nn.Module, parts: list[Tensor]) -> Tensor:
     return module(parts[0] if len(parts) == 1 else torch.cat(parts, 1))
 
 
-def checkpoint_segment(fn, x: Tensor, bns: list[nn.modules.batchnorm._BatchNorm]) -> Tensor:
-    """``fn(x)`` under activation checkpointing (non-reentrant): its activations are freed and
+def batchnorms(*modules: nn.Module) -> list[nn.modules.batchnorm._BatchNorm]:
+    """Every BatchNorm inside ``modules``."""
+    return [
+        m
+        for part in modules
+        for m in part.modules()
+        if isinstance(m, nn.modules.batchnorm._BatchNorm)
+    ]
+
+
+def checkpoint_segment(fn, *xs: Tensor, bns: list[nn.modules.batchnorm._BatchNorm]) -> Tensor:
+    """``fn(*xs)`` under activation checkpointing (non-reentrant): its activations are freed and
     recomputed in backward.  The recomputation runs ``bns`` with momentum 0 and restores their
     ``num_batches_tracked``, so BatchNorm running statistics are updated once per step, exactly
-    as without checkpointing (momentum 0 leaves them bit-identical: r (1 - 0) + 0 s = r)."""
+    as without checkpointing (momentum 0 leaves them bit-identical: r (1 - 0) + 0 s = r).
+    Segments nest: a segment recomputed inside another's recomputation runs with momentum 0."""
     calls = [0]
 
-    def run(inp: Tensor) -> Tensor:
+    def run(*inp: Tensor) -> Tensor:
         calls[0] += 1
         if calls[0] == 1:
-            return fn(inp)
+            return fn(*inp)
         saved = [(bn, bn.momentum, bn.num_batches_tracked.clone()) for bn in bns]
         for bn in bns:
             bn.momentum = 0.0
         try:
-            return fn(inp)
+            return fn(*inp)
         finally:
             for bn, momentum, tracked in saved:
                 bn.momentum = momentum
                 bn.num_batches_tracked.copy_(tracked)
 
-    return torch.utils.checkpoint.checkpoint(run, x, use_reentrant=False)
+    return torch.utils.checkpoint.checkpoint(run, *xs, use_reentrant=False)
 
 
 class _DenseGrad(torch.autograd.Function):
@@ -264,12 +275,20 @@ class HBlock(nn.Module):
             for j in self.links[i]:
                 last_use[j] = i
         self._last_use = last_use
+        self.checkpoint_layers = False  # set by EnhanceStage: recompute each layer in backward
 
     def forward(self, x: Tensor) -> Tensor:
         n = len(self.layers)
         feats: list[Tensor | None] = [x] + [None] * n
+        per_layer = self.checkpoint_layers and torch.is_grad_enabled() and self.training
         for i, layer in enumerate(self.layers, start=1):
-            feats[i] = apply_to_parts(layer, [feats[j] for j in self.links[i]])
+            parts = [feats[j] for j in self.links[i]]
+            if per_layer:
+                feats[i] = checkpoint_segment(
+                    lambda *p, f=layer: apply_to_parts(f, list(p)), *parts, bns=batchnorms(layer)
+                )
+            else:
+                feats[i] = apply_to_parts(layer, parts)
             for j in self.links[i]:
                 if self._last_use[j] == i and j not in self.keep:
                     feats[j] = None
@@ -337,13 +356,8 @@ class EnhanceStage(nn.Module):
         h = self.conv1(x)
         for i in range(len(self.blocks)):
             if self.grad_checkpoint and torch.is_grad_enabled() and self.training:
-                bns = [
-                    m
-                    for part in self._block_parts(i)
-                    for m in part.modules()
-                    if isinstance(m, nn.modules.batchnorm._BatchNorm)
-                ]
-                h = checkpoint_segment(partial(self._block_step, i), h, bns)
+                bns = batchnorms(*self._block_parts(i))
+                h = checkpoint_segment(partial(self._block_step, i), h, bns=bns)
             else:
                 h = self._block_step(i, h)
         y = self.head(h)
@@ -368,7 +382,9 @@ class OursNet(nn.Module):
     reading (Conv11 emits the image).  See the module docstring for why.
     ``grad_checkpoint`` (on by default: the low-memory form) keeps only each block's input in a
     training step and recomputes the block in backward (``EnhanceStage``); outputs, gradients and
-    BatchNorm statistics are unchanged.  ``grad_checkpoint=False`` trades that memory for speed.
+    BatchNorm statistics are unchanged.  ``grad_checkpoint=False`` trades that memory for speed;
+    ``"layer"`` also recomputes each harmonic layer inside the block's recomputation (the
+    least memory, the slowest).
     """
 
     paper_cost_kwargs = MappingProxyType({"stages": 1})  # read-only
@@ -386,7 +402,7 @@ class OursNet(nn.Module):
         transition: bool = False,
         residual: bool | str = "previous",
         head_scale: float = 0.1,
-        grad_checkpoint: bool = True,
+        grad_checkpoint: bool | str = True,
         dw_relu: bool = False,
     ):
         super().__init__()
@@ -407,17 +423,26 @@ class OursNet(nn.Module):
             dw_relu=dw_relu,
             zero_head=self.residual != "none",
             head_scale=head_scale if self.residual != "none" else 1.0,
-            grad_checkpoint=grad_checkpoint,
         )
+        self.grad_checkpoint = grad_checkpoint
 
     @property
-    def grad_checkpoint(self) -> bool:
-        """Activation checkpointing per block in training (``EnhanceStage``); settable."""
-        return self.stage.grad_checkpoint
+    def grad_checkpoint(self) -> bool | str:
+        """Activation checkpointing in training; settable: False, True (per block,
+        ``EnhanceStage``) or ``"layer"`` (per block, and inside each block's recomputation per
+        harmonic layer: ~26 % less peak memory than per block for ~18 % more time, ours71 at
+        128 x 256 on one thread)."""
+        if not self.stage.grad_checkpoint:
+            return False
+        return "layer" if self.stage.blocks[0].checkpoint_layers else True
 
     @grad_checkpoint.setter
-    def grad_checkpoint(self, on: bool) -> None:
+    def grad_checkpoint(self, on: bool | str) -> None:
+        if on not in (False, True, "block", "layer"):
+            raise ValueError(f"grad_checkpoint must be false, true, block or layer; got {on!r}")
         self.stage.grad_checkpoint = bool(on)
+        for block in self.stage.blocks:
+            block.checkpoint_layers = on == "layer"
 
     def forward_features(self, bad: Tensor, stages: int | None = None) -> EnhanceOutput:
         x = bad
