@@ -185,6 +185,20 @@ def format_markdown(results: list[dict], title: str | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
+def inference_form(model: torch.nn.Module, device: torch.device | str) -> torch.nn.Module:
+    """The form ``enhance eval`` and ``eval-task`` run an enhancer in: channels_last (NCHW
+    depthwise convs are ~10x slower on the CPU), BatchNorm folded and activations fused (the
+    eval-mode model to ~1e-6, 2-3x faster on the CPU), and row-streamed where the net allows
+    (``enhance.stream``, the automatic rule of ``enhance apply``: exact, memory bounded by the
+    frame width; ours71 at 1024 x 512: 390 MB instead of 1.3 GB, and 1.9x faster).  A copy:
+    ``model`` itself is left as it is."""
+    from enhance.fuse import deploy
+    from enhance.stream import stream_for
+
+    model = deploy(model).to(memory_format=torch.channels_last)
+    return stream_for(model, torch.device(device))[0]
+
+
 def evaluate_checkpoint(
     shards: list[str] | str,
     checkpoint: str | os.PathLike,
@@ -199,8 +213,6 @@ def evaluate_checkpoint(
     """Evaluate a checkpoint on one or more shard folders; write eval.json / eval.md to ``out``."""
     from enhance.engine.checkpoint import model_from_checkpoint
     from enhance.engine.runtime import autocast_dtype, resolve_device
-    from enhance.fuse import deploy
-    from enhance.stream import stream_for
 
     if isinstance(shards, (str, os.PathLike)):
         shards = [shards]
@@ -208,11 +220,7 @@ def evaluate_checkpoint(
     amp_dtype = autocast_dtype(amp, dev)
     model, ckpt = model_from_checkpoint(checkpoint, dev)
     channels_last = True  # NCHW depthwise convs (ours) are ~10x slower on CPU
-    # BatchNorm folded, activations fused: the eval-mode model to ~1e-6, 2-3x faster on the CPU;
-    # there also row-streamed where the net allows (enhance.stream: exact, memory bounded by the
-    # frame width; ours71 at 1024 x 512: 390 MB instead of 1.3 GB, and 1.9x faster)
-    model = deploy(model.to(memory_format=torch.channels_last))
-    model = stream_for(model, dev)[0]  # the automatic rule of enhance apply
+    model = inference_form(model, dev)
     out_dir = Path(out) if out else Path(checkpoint).resolve().parent / f"eval-{split}"
     out_dir.mkdir(parents=True, exist_ok=True)
     name = ckpt["model_name"]

@@ -347,6 +347,49 @@ def test_eval_task_rows_and_default_output_folder(shards, tmp_path, monkeypatch,
     assert list(cwd.iterdir()) == []  # nothing written into the working directory
 
 
+def test_eval_task_runs_the_enhancer_as_enhance_eval_does(
+    shards, tmp_path, monkeypatch, one_thread
+):
+    """eval-task runs each --enhancer in enhance eval's inference form (fused, streamed where
+    the net allows: enhance.evaluate.inference_form), which enhances the frames as the plain
+    model does (the row's metrics are not compared: an untrained lane net's near-equal logits
+    flip with float rounding)."""
+    import torch
+
+    import enhance.evaluate
+    from enhance.models import build
+    from enhance.taskdriven import load_enhancer
+    from enhance.tasks import TaskShardDataset, build_task, collate, save_task
+
+    task_ck, enh = tmp_path / "lane.pt", tmp_path / "enh.pt"
+    task = build_task("lane", hidden=32)
+    save_task(task, task_ck)
+    torch.manual_seed(0)
+    net = build("ours33", stages=1)
+    torch.nn.init.normal_(net.stage.head.weight, std=0.05)  # not the identity
+    torch.save(
+        {"model": "ours33", "model_kwargs": {"stages": 1}, "state_dict": net.state_dict()}, enh
+    )
+    forms = []
+    real = enhance.evaluate.inference_form
+    monkeypatch.setattr(
+        enhance.evaluate, "inference_form", lambda m, d: forms.append(real(m, d)) or forms[-1]
+    )
+    args = ["eval-task", str(shards), "--task", "lane", "--task-checkpoint", str(task_ck)]
+    args += ["--limit", "2", "--input", "degraded", "--enhancer", str(enh)]
+    r = CliRunner().invoke(enhance_main, [*args, "--out", str(tmp_path / "ev.json")])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "ev.json").read_text())["rows"]["ours33 (enh.pt)"]["n"] == 2
+    (used,) = forms
+    plain, _ = load_enhancer(enh)  # what eval-task ran before
+    x = collate([TaskShardDataset(shards, task, "test", limit=2)[i] for i in range(2)])
+    with torch.no_grad():
+        want = plain(x["degraded"])
+        got = used(x["degraded"])
+    assert (got - want).abs().max() < 1e-5 and (want - x["degraded"]).abs().max() > 1e-3
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in used.modules()) == 0  # folded
+
+
 # --- plugins -----------------------------------------------------------------------------------
 
 

@@ -321,6 +321,7 @@ def eval_task_cmd(
     Writes JSON + Markdown to --out, by default beside the checkpoint it evaluates (never the
     working directory): DIR/eval-<task>-<split>.json, DIR = the first --enhancer's folder, else
     the --task-checkpoint's folder."""
+    from enhance.evaluate import inference_form
     from enhance.taskdriven import evaluate_task, load_enhancer
     from enhance.tasks import base as tbase
 
@@ -361,6 +362,7 @@ def eval_task_cmd(
         click.echo(f"{name}: {json.dumps(res)}", err=True)
     for path in enhancers:
         model, mname = load_enhancer(path, device)
+        model = inference_form(model, device)  # as enhance eval runs it: fused, streamed
         label = f"{mname} ({Path(path).name})"
         if label in rows:  # two runs' best.pt: name the run folder too, so both rows stay
             label = f"{mname} ({Path(path).parent.name}/{Path(path).name})"
