@@ -308,14 +308,35 @@ def pretrain_task(
     seed: int = 0,
     log_every: int = 10,
     progress: Callable[[dict], None] | None = None,
+    report: Callable[[str], None] | None = None,
 ) -> list[dict]:
     """Train ``task.network`` on the CLEAN images of ``dataset`` (Adam, cosine decay to 0).
 
-    The dataset's ``epoch`` attribute advances each pass (new flips).  Returns the logged steps.
+    The dataset's ``epoch`` attribute advances each pass (new flips).  Before the first step
+    the step's memory is checked (:func:`enhance.engine.memplan.check_step_fits`: a probe on
+    small crops of the first frame, scaled to the batch): a step over the memory available
+    raises :class:`~enhance.engine.memplan.StepDoesNotFit` naming the need and a
+    ``--batch-size`` that fits; ``report`` gets the plan's line.  Returns the logged steps.
     """
+    from enhance.engine.memplan import check_step_fits
+
     gen = torch.Generator().manual_seed(seed)
     task.to(device).train()
     net = task.network
+    device = torch.device(device)
+    first = batch_to(collate([dataset[0]]), device)["clean"]
+    h, w = first.shape[-2:]
+
+    def probe(ph: int, pw: int) -> None:
+        out = task(first[..., :ph, :pw])
+        sum(t.float().mean() for t in _tensors(out)).backward()  # the labels need whole frames
+        net.zero_grad(set_to_none=True)
+
+    bs = min(batch_size, len(dataset))
+    what = f"{bs} x {w}x{h} ({task.name} task network, fp32 on {device.type})"
+    plan = check_step_fits(net, probe, bs, (int(h), int(w)), device, what, flags=("--batch-size",))
+    if report is not None:
+        report(plan.line(what))
     opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=lr)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, steps) / max(steps, 1)))

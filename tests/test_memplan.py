@@ -230,3 +230,32 @@ def test_the_ours_nets_train_checkpointed_by_default():
     assert build("ours33", **TINY).grad_checkpoint
     assert build("ours71").grad_checkpoint
     assert not build("ours33", **TINY, grad_checkpoint=False).grad_checkpoint
+
+
+def test_pretrain_task_checks_its_step_against_the_memory(shards, monkeypatch):
+    """pretrain-task probes its step before the first one: within the memory it reports the
+    plan's line and trains; over it (a budget of a few bytes more than the process holds)
+    it stops before any step with the need, the budget and a --batch-size (only: it has no
+    micro-batches), leaving the network's weights as they were."""
+    from enhance.taskdriven import pretrain_task
+    from enhance.tasks import TaskShardDataset, build_task
+
+    task = build_task("lane", hidden=32)
+    ds = TaskShardDataset(shards, task, "train", clean_only=True, limit=4)
+    lines = []
+    log = pretrain_task(task, ds, steps=1, batch_size=2, report=lines.append)
+    assert len(log) == 1 and len(lines) == 1
+    assert lines[0].startswith("memory plan: one step of 2 x 64x32 (lane task network")
+    assert lines[0].endswith("the whole batch at once")
+    before = {k: v.clone() for k, v in task.network.state_dict().items()}
+    per_sample = 64 * 32 * 500_000  # bytes: a probe reading 500 kB a pixel, 1 GB a frame
+    monkeypatch.setattr(memplan, "probe_peak", lambda *a: LinearPeak(0.0, 500_000.0))
+    room = memplan.rss_bytes() + memplan.MARGIN * 1.5 * per_sample  # one frame fits, not two
+    monkeypatch.setattr(memplan, "memory_budget", lambda device, gb, share=1: (room, "test"))
+    with pytest.raises(StepDoesNotFit) as err:
+        pretrain_task(task, ds, steps=1, batch_size=2)
+    msg = str(err.value)
+    assert "one step of 2 x 64x32 (lane task network" in msg and "(test)" in msg
+    assert msg.endswith("it fits with --batch-size 1")  # not --crop / --memory-budget
+    after = task.network.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)

@@ -192,7 +192,9 @@ def pretrain_task_cmd(
                 err=True,
             )
 
-    log = pretrain_task(task, ds, steps, batch_size, lr, device, seed, progress=show)
+    log = pretrain_task(
+        task, ds, steps, batch_size, lr, device, seed, progress=show, report=click.echo
+    )
     tbase.save_task(task, run / "task.pt")
     doc = {
         "task": task_name,

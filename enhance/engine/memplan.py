@@ -15,11 +15,12 @@ the resident set (the kernel's high-water mark, reset before each probe) on the 
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import gc
 import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -299,6 +300,63 @@ def _probe_step(objective, batch, runtime) -> Callable[[int, int], None]:
     return step
 
 
+@contextlib.contextmanager
+def probing(module: torch.nn.Module, device: torch.device) -> Iterator[None]:
+    """While probing ``module`` in training mode: afterwards its state (weights, buffers, none
+    added: FIE's per-size projections), its mode and the RNG are as they were before."""
+    state = {k: v.clone() for k, v in module.state_dict().items()}
+    training = module.training
+    module.train()
+    try:
+        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+            _release_cpu_memory()
+            yield
+    finally:
+        for name in set(module.state_dict()) - set(state):  # made by the probe's sizes
+            owner, _, buffer = name.rpartition(".")
+            delattr(module.get_submodule(owner), buffer)
+        module.load_state_dict(state)
+        module.train(training)
+
+
+def _base_bytes(module: torch.nn.Module, device: torch.device) -> float:
+    """What the process holds now plus the gradients and Adam's two moments of ``module``."""
+    params = sum(p.numel() * p.element_size() for p in module.parameters() if p.requires_grad)
+    held = torch.cuda.memory_allocated(device) if device.type == "cuda" else rss_bytes()
+    return held + 3 * params
+
+
+def check_step_fits(
+    module: torch.nn.Module,
+    step: Callable[[int, int], None],
+    batch: int,
+    size: tuple[int, int],
+    device: torch.device,
+    what: str,
+    budget_gb: float | None = None,
+    flags: tuple[str, ...] = ("--batch-size", "--crop", "--memory-budget"),
+) -> MemoryPlan:
+    """For a loop without micro-batches (``pretrain-task``): probe ``step(h, w)`` (forward and
+    backward of one sample of ``module`` cropped to h x w), estimate the step of ``batch``
+    samples of ``size`` (h, w) and return its plan (the whole batch); raises
+    :class:`StepDoesNotFit` naming the need, the budget and the options among ``flags`` that
+    fit when it does not.  ``module`` is left as it was (:func:`probing`)."""
+    h, w = size
+    with probing(module, device):
+        peak = probe_peak(step, h, w, device)
+        base = _base_bytes(module, device)
+    limit, source = memory_budget(device, budget_gb)
+    need = base + MARGIN * peak.bytes(batch, h * w)
+    if need > limit:
+        fits = fitting_options(peak, batch, h, w, base, limit)
+        options = " or ".join(o for o in fits if o.split()[0] in flags) or "a smaller input"
+        raise StepDoesNotFit(
+            f"one step of {what} needs ~{need / GIB:.1f} GiB, over the budget of "
+            f"{limit / GIB:.1f} GiB ({source}); it fits with {options}"
+        )
+    return MemoryPlan(batch, batch, False, need, limit, source)
+
+
 def plan_training_step(
     objective,
     batch,
@@ -319,8 +377,6 @@ def plan_training_step(
     ckpt0: bool | str | None = getattr(net, "grad_checkpoint", None)
     n = objective.batch_len(batch)
     h, w = objective.sample_size(batch)
-    state = {k: v.clone() for k, v in objective.state_dict().items()}
-    training = objective.training
     peaks: dict[bool | str, LinearPeak] = {}
 
     def peak(ckpt: bool | str) -> LinearPeak:
@@ -330,21 +386,12 @@ def plan_training_step(
             peaks[ckpt] = probe_peak(_probe_step(objective, batch, runtime), h, w, device)
         return peaks[ckpt]
 
-    objective.train()
     try:
-        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
-            _release_cpu_memory()
-            params = sum(p.numel() * p.element_size() for p in objective.parameters())
-            held = torch.cuda.memory_allocated(device) if device.type == "cuda" else rss_bytes()
-            base = held + 3 * params  # + gradients and Adam's two moments
+        with probing(objective, device):
+            base = _base_bytes(objective, device)
             budget = memory_budget(device, budget_gb, share)
             plan = choose_plan(peak, n, h * w, base, budget, ckpt0, keep if auto_fit else None)
     finally:
-        for name in set(objective.state_dict()) - set(state):  # made by the probe's sizes
-            owner, _, buffer = name.rpartition(".")  # (FIE's per-size projections)
-            delattr(objective.get_submodule(owner), buffer)
-        objective.load_state_dict(state)
-        objective.train(training)
         if ckpt0 is not None:
             net.grad_checkpoint = ckpt0
     if not auto_fit and (plan.micro_batches > 1 or plan.level != (ckpt0 or False)):
