@@ -259,3 +259,13 @@ def test_pretrain_task_checks_its_step_against_the_memory(shards, monkeypatch):
     assert msg.endswith("it fits with --batch-size 1")  # not --crop / --memory-budget
     after = task.network.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_the_progress_bar_counts_the_micro_batches_of_a_step(shards, tmp_path, monkeypatch, capsys):
+    """A step in micro-batches can take minutes (ours71, full frames on a CPU: ~4 min a
+    frame): the bar says which micro-batch of the step is running."""
+    _fixed_plan(monkeypatch, 1)
+    kw = dict(model="prenet", model_kwargs={"iterations": 1}, crop=16, batch_size=3)
+    train(tiny_config(shards, tmp_path / "run", max_steps=1, progress=True, **kw))
+    err = capsys.readouterr().err
+    assert all(f"micro-batch {i}/3 of this step" in err for i in (1, 2, 3))

@@ -567,6 +567,7 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
                         objective.batch_len,
                         objective,
                         getattr(step_module, "no_sync", None),
+                        lambda i, n: bar.set_postfix_str(f"micro-batch {i}/{n} of this step"),
                     )
                     if ctx.distributed:
                         # the global batch's loss (and parts): the mean of the ranks' slices

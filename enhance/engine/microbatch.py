@@ -108,11 +108,13 @@ def accumulate(
     batch_len: Callable[[object], int],
     module: nn.Module,
     no_sync: Callable[[], contextlib.AbstractContextManager] | None = None,
+    done: Callable[[int, int], None] | None = None,
 ) -> tuple[float, dict[str, float]]:
     """Forward and backward of each chunk of one batch, the gradients summed; returns the whole
     batch's loss and parts (each the chunks' values weighted by their share of the samples).
-    ``no_sync`` (DDP's): held for every chunk but the last, so gradients all-reduce once.  One
-    chunk runs exactly as an unsplit step."""
+    ``no_sync`` (DDP's): held for every chunk but the last, so gradients all-reduce once.
+    ``done(i, n)`` after chunk i of n (1-based; a progress display).  One chunk runs exactly
+    as an unsplit step."""
     if len(chunks) == 1:
         loss, parts = forward(chunks[0])
         backward(loss)
@@ -128,6 +130,8 @@ def accumulate(
                 loss, parts = forward(chunk)
                 backward(loss * share)
             stats.collect()
+            if done is not None:
+                done(i + 1, len(chunks))
             value += share * float(loss.detach())
             for k, v in parts.items():
                 summed[k] = summed.get(k, 0.0) + share * float(v)
