@@ -1,20 +1,25 @@
-"""``enhance export``: a trained checkpoint as ONNX or TorchScript, checked against PyTorch.
+"""``enhance export``: a checkpoint as ONNX, OpenVINO IR or TorchScript, checked against PyTorch.
 
 The exported graph maps ``degraded`` (N x 3 x H x W float32 in [0, 1]) to ``enhanced`` (same
 shape, the final stage's estimate, not clamped); the model is in eval mode (BatchNorm uses its
 running statistics).  ONNX: opset 18 via ``torch.onnx.export`` (the TorchDynamo exporter), batch,
 height and width dynamic (H, W multiples of 4, for deraindrop); ``--static`` fixes the shape
 (several times faster to export), ``--exporter legacy`` uses the deprecated TorchScript-based
-exporter (opset 17).
+exporter (opset 17).  OpenVINO IR (``--format openvino``, the optional ``openvino`` extra): that
+ONNX export converted by ``openvino.convert_model`` and saved by ``openvino.save_model`` with
+float32 weights (``compress_to_fp16=False``; OpenVINO's default would halve them to float16), as
+``NAME.xml`` (the graph) and ``NAME.bin`` (the weights) side by side, with the ONNX file's
+dynamic axes (``?, 3, ?, ?``) or, ``--static``, its fixed shape.
 
 The check.  The file is written under a temporary name and run on seeded random inputs in [0, 1]
-(for ONNX also on a second size, to exercise the dynamic axes) with onnxruntime's CPU provider /
-``torch.jit.load``.  Its output is compared with three runs of the model given to the check:
-PyTorch float32 in the contiguous layout (``max_abs_diff``, the runtime vs PyTorch) and in
-channels_last, and a float64 copy of the model, the ground truth (the exact function up to
-float64 rounding).  Numbers (largest absolute differences over all inputs and pixels):
-``runtime_vs_fp64``; ``torch_vs_fp64``, PyTorch's own float32 error (the larger of its two
-layouts), i.e. how much float32 rounding alone moves this model's output;
+(for ONNX and OpenVINO IR also on a second size, to exercise the dynamic axes) with onnxruntime's
+CPU provider / OpenVINO's CPU plugin (float32 inference precision: on CPUs with bf16 units its
+default would be bf16) / ``torch.jit.load``.  Its output is compared with three runs of the
+model given to the check: PyTorch float32 in the contiguous layout (``max_abs_diff``, the
+runtime vs PyTorch) and in channels_last, and a float64 copy of the model, the ground truth (the
+exact function up to float64 rounding).  Numbers (largest absolute differences over all inputs
+and pixels): ``runtime_vs_fp64``; ``torch_vs_fp64``, PyTorch's own float32 error (the larger of
+its two layouts), i.e. how much float32 rounding alone moves this model's output;
 ``torch_channels_last_vs_contiguous``.  An output of the wrong shape or a non-finite one is an
 infinite difference, so a file of another model, or one that is never run, cannot pass.
 
@@ -26,7 +31,8 @@ PyTorch's own float32 run is; then "OK-FP32-LIMITED" (passes) while ``torch_vs_f
 float32 output is off by more than that in any float32 runtime, PyTorch included) beyond it.  An
 unfaithful runtime is "MISMATCH" (fails).  A file that passes is renamed to the requested name;
 one that fails is kept as ``<stem>.mismatch<suffix>`` beside it (the requested name is not
-written; a file already there is left untouched); ``--no-check`` writes it unchecked.
+written; a file already there is left untouched); ``--no-check`` writes it unchecked.  An IR is
+the pair ``.xml`` + ``.bin``, renamed ``.bin`` first, then ``.xml``, the file a reader opens.
 
 Why 1e-4 holds, and when it cannot.  A float32 operation rounds by up to 2^-24 ~ 6e-8 of its
 result and the network passes each rounding on multiplied by its gain from there to the output.
@@ -61,7 +67,8 @@ from torch import nn
 
 from weathergen.atomicio import atomic_open
 
-FORMATS = ("onnx", "torchscript")
+FORMATS = ("onnx", "openvino", "torchscript")
+SUFFIX = {"onnx": ".onnx", "openvino": ".xml", "torchscript": ".ts"}
 ATOL = 1e-4
 ILL_FACTOR = 4.0  # a runtime this many times PyTorch's own float32 error from float64 is faithful
 FP32_LIMIT = 1e-3  # PyTorch's own float32 error above this (1/4 of an 8-bit level): unusable
@@ -137,6 +144,72 @@ def export_onnx(
         )
     prog.save(str(tmp))
     os.replace(tmp, path)
+
+
+OPENVINO_HINT = "pip install 'weathergen-enhance[openvino]' (or: pip install openvino)"
+
+
+def import_openvino(what: str = "--format openvino"):
+    """The ``openvino`` module, or a ValueError telling how to install the optional extra."""
+    try:
+        import openvino
+    except ImportError as e:
+        raise ValueError(f"{what} needs OpenVINO, an optional extra: {OPENVINO_HINT}") from e
+    return openvino
+
+
+def ir_files(xml: str | os.PathLike) -> tuple[Path, Path]:
+    """An OpenVINO IR's two files: (``NAME.xml``, ``NAME.bin``)."""
+    xml = Path(xml)
+    return xml, xml.with_suffix(".bin")
+
+
+def export_openvino(
+    model: nn.Module,
+    path: Path,
+    size: tuple[int, int],
+    dynamic: bool = True,
+    exporter: str = "dynamo",
+) -> None:
+    """Write ``model`` as OpenVINO IR ``path`` (.xml) + its .bin: the ONNX export (module
+    docstring) converted with ``openvino.convert_model``, float32 weights."""
+    import tempfile
+
+    ov = import_openvino()
+    with tempfile.TemporaryDirectory(prefix="enhance-export-") as tmp:
+        onnx = Path(tmp) / "model.onnx"
+        export_onnx(model, onnx, size, dynamic=dynamic, exporter=exporter)
+        converted = ov.convert_model(str(onnx))
+    xml, bin_ = ir_files(path)
+    tmp_xml = xml.with_name(f".{xml.stem}.tmp-{os.getpid()}.xml")
+    try:
+        ov.save_model(converted, str(tmp_xml), compress_to_fp16=False)
+        _replace_ir(tmp_xml, xml)
+    finally:
+        for f in ir_files(tmp_xml):
+            f.unlink(missing_ok=True)
+
+
+def _replace_ir(src: Path, dst: Path) -> None:
+    """Rename the IR ``src`` (.xml + .bin) to ``dst``: the weights first, the graph last."""
+    os.replace(ir_files(src)[1], ir_files(dst)[1])
+    os.replace(src, dst)
+
+
+def openvino_compiled(path: str | os.PathLike, threads: int | None = None):
+    """An OpenVINO model file (IR .xml or ONNX) compiled for the CPU plugin in float32 with
+    ``threads`` inference threads (None: OpenVINO's own choice), latency mode (one stream),
+    threads not pinned to cores (on a shared machine a pinned thread waits for its core)."""
+    ov = import_openvino("--backend openvino")
+    config: dict = {
+        "INFERENCE_PRECISION_HINT": "f32",
+        "PERFORMANCE_HINT": "LATENCY",
+        "ENABLE_CPU_PINNING": False,
+    }
+    if threads:
+        config["INFERENCE_NUM_THREADS"] = int(threads)
+    core = ov.Core()
+    return core.compile_model(core.read_model(str(path)), "CPU", config)
 
 
 def export_torchscript(model: nn.Module, path: Path, size: tuple[int, int]) -> None:
@@ -225,6 +298,22 @@ def check_onnx(
     return compare(model, lambda x: sess.run(["enhanced"], {"degraded": x.numpy()})[0], inputs)
 
 
+def check_openvino(
+    model: nn.Module, path: Path, size: tuple[int, int], seed: int = 0, dynamic: bool = True
+) -> dict:
+    """Run the OpenVINO IR at ``path`` (CPU plugin, float32) on the inputs :func:`check_onnx`
+    uses and :func:`compare` it with ``model``."""
+    compiled = openvino_compiled(path)
+    request = compiled.create_infer_request()
+    g = torch.Generator().manual_seed(seed)
+    inputs = [torch.rand(1, 3, h, w, generator=g) for w, h in _sizes(size)[: 2 if dynamic else 1]]
+
+    def run(x):
+        return np.array(request.infer({0: x.numpy()})[0], copy=True)
+
+    return compare(model, run, inputs)
+
+
 def check_torchscript(model: nn.Module, path: Path, size: tuple[int, int], seed: int = 0) -> dict:
     """Run the TorchScript file at ``path`` on a seeded random input and :func:`compare` it."""
     loaded = torch.jit.load(str(path))
@@ -239,7 +328,8 @@ def check_torchscript(model: nn.Module, path: Path, size: tuple[int, int], seed:
 
 
 def mismatch_path(path: str | os.PathLike) -> Path:
-    """Where a file that failed the check is kept: ``<stem>.mismatch<suffix>`` beside it."""
+    """Where a file that failed the check is kept: ``<stem>.mismatch<suffix>`` beside it (an
+    IR's .bin beside its .xml likewise)."""
     path = Path(path)
     return path.with_name(f"{path.stem}.mismatch{path.suffix}")
 
@@ -260,13 +350,20 @@ def export_model(
     ``out`` but kept at :func:`mismatch_path` (``path`` says so)."""
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
-    model = model.float().cpu().eval()
     out = Path(out)
+    if fmt == "openvino":
+        import_openvino()  # before the export: a missing extra is one line, not a traceback
+        if out.suffix.lower() != ".xml":
+            raise ValueError(f"{out}: an OpenVINO IR is NAME.xml (with NAME.bin beside it)")
+    model = model.float().cpu().eval()
     out.parent.mkdir(parents=True, exist_ok=True)
-    target = out.with_name(f".{out.name}.unchecked-{os.getpid()}") if check else out
+    target = out.with_name(f".{out.stem}.unchecked-{os.getpid()}{out.suffix}") if check else out
+    files = ir_files if fmt == "openvino" else (lambda p: (Path(p),))
     try:
         if fmt == "onnx":
             export_onnx(model, target, size, dynamic=dynamic, exporter=exporter)
+        elif fmt == "openvino":
+            export_openvino(model, target, size, dynamic=dynamic, exporter=exporter)
         else:
             export_torchscript(model, target, size)
         res = {"path": str(out), "requested_path": str(out), "format": fmt, "size": list(size)}
@@ -274,14 +371,20 @@ def export_model(
         if check:
             if fmt == "onnx":
                 res.update(check_onnx(model, target, size, dynamic=dynamic))
+            elif fmt == "openvino":
+                res.update(check_openvino(model, target, size, dynamic=dynamic))
             else:
                 res.update(check_torchscript(model, target, size))
             final = out if res["ok"] else mismatch_path(out)
-            os.replace(target, final)
+            if fmt == "openvino":
+                _replace_ir(target, final)
+            else:
+                os.replace(target, final)
             res["path"] = str(final)
     finally:
-        if check and target.exists():
-            target.unlink()
+        if check:
+            for f in files(target):
+                f.unlink(missing_ok=True)
     return res
 
 
@@ -298,8 +401,7 @@ def export_checkpoint(
 
     model, ckpt = model_from_checkpoint(checkpoint, "cpu")
     if out is None:
-        ext = ".onnx" if fmt == "onnx" else ".ts"
-        out = Path(checkpoint).with_suffix(ext)
+        out = Path(checkpoint).with_suffix(SUFFIX.get(fmt, ".onnx"))
     res = export_model(model, out, fmt, size, check, dynamic, exporter)
     res["model"] = ckpt["model_name"]
     return res

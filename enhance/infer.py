@@ -1,4 +1,4 @@
-"""Inference helpers for real frames: padding, tiling, and torch / onnxruntime runners.
+"""Inference helpers for real frames: padding, tiling, and torch / onnxruntime / OpenVINO runners.
 
 Conventions: an image is float32 H x W x 3 RGB in [0, 1] (``enhance_image``); a network input is
 float32 N x 3 x H x W in [0, 1] with H, W multiples of ``MULTIPLE`` = 4 (deraindrop downsamples
@@ -179,6 +179,37 @@ class OnnxRunner:
         return torch.from_numpy(self.session.run([self.output], feed)[0])
 
 
+class OpenVinoRunner:
+    """An OpenVINO model file (IR .xml as ``enhance export --format openvino`` writes it, or an
+    ONNX file) as a :data:`Runner`: OpenVINO's CPU plugin, float32 inference precision, one
+    stream, ``threads`` inference threads (None = OpenVINO's choice); see
+    ``enhance.export.openvino_compiled``.  The graph's first input and output.  device: 'cpu'
+    or 'auto' (both the CPU plugin); CUDA is an error.  A missing ``openvino`` module is a
+    ValueError telling how to install the extra."""
+
+    def __init__(self, path: str | os.PathLike, device: str = "cpu", threads: int | None = None):
+        from enhance.export import openvino_compiled
+
+        if device not in ("cpu", "auto"):
+            raise ValueError(f"--device {device}: --backend openvino runs on the CPU here")
+        try:
+            self.compiled = openvino_compiled(path, threads)
+        except ValueError:
+            raise
+        except Exception as e:  # OpenVINO raises RuntimeError with a long C++ trace
+            first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+            raise ValueError(
+                f"{path}: not a model OpenVINO can load ({type(e).__name__}: {first})"
+            ) from e
+        self.request = self.compiled.create_infer_request()
+        self.threads = self.compiled.get_property("INFERENCE_NUM_THREADS")
+        self.providers = [f"OpenVINO CPU, {self.threads} thread(s)"]
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        out = self.request.infer({0: np.ascontiguousarray(x.numpy(), dtype=np.float32)})[0]
+        return torch.from_numpy(np.array(out, dtype=np.float32, copy=True))  # own the memory
+
+
 def enhance_image(
     model: nn.Module | Runner,
     image: np.ndarray,
@@ -209,30 +240,40 @@ def load_runner(
     export_size: tuple[int, int] = (64, 64),
     stream_rows: int | None = None,
 ) -> tuple[Runner, dict]:
-    """(runner, description) for an enhance checkpoint (.pt) or an exported ``.onnx`` file.
+    """(runner, description) for an enhance checkpoint (.pt), an exported ``.onnx`` file or an
+    OpenVINO IR (``.xml`` beside its ``.bin``).
 
-    backend: 'torch', 'onnxruntime' or 'auto' (onnxruntime for .onnx, else torch).  A checkpoint
-    run with onnxruntime is first exported (legacy exporter, dynamic H / W, WIDTH x HEIGHT
-    ``export_size`` example) to a temporary file.  ``stream_rows``: see :class:`TorchRunner`
-    (torch only).  Raises ValueError / OSError with a message naming the file for a missing,
-    unreadable or incompatible checkpoint."""
+    backend: 'torch', 'onnxruntime', 'openvino' or 'auto' (onnxruntime for .onnx, openvino for
+    .xml, else torch).  A checkpoint run with onnxruntime or openvino is first exported (legacy
+    exporter, dynamic H / W, WIDTH x HEIGHT ``export_size`` example) to a temporary ONNX file,
+    which OpenVINO reads directly (as it reads an ``.onnx`` given with --backend openvino).
+    ``stream_rows``: see :class:`TorchRunner` (torch only).  Raises ValueError / OSError with a
+    message naming the file for a missing, unreadable or incompatible checkpoint."""
     path = Path(checkpoint)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint file")
-    is_onnx = path.suffix.lower() == ".onnx"
+    suffix = path.suffix.lower()
+    is_onnx, is_ir = suffix == ".onnx", suffix == ".xml"
     if backend == "auto":
-        backend = "onnxruntime" if is_onnx else "torch"
-    if backend not in ("torch", "onnxruntime"):
-        raise ValueError(f"--backend must be torch or onnxruntime, got {backend!r}")
+        backend = "onnxruntime" if is_onnx else "openvino" if is_ir else "torch"
+    if backend not in ("torch", "onnxruntime", "openvino"):
+        raise ValueError(f"--backend must be torch, onnxruntime or openvino, got {backend!r}")
     if is_onnx and backend == "torch":
         raise ValueError(f"{path}: an ONNX file runs with --backend onnxruntime, not torch")
-    if backend == "onnxruntime" and amp != "none":
-        raise ValueError("--amp applies to --backend torch only (the ONNX graph is float32)")
-    if backend == "onnxruntime" and stream_rows:
+    if is_ir and backend != "openvino":
+        raise ValueError(f"{path}: an OpenVINO IR runs with --backend openvino, not {backend}")
+    if backend != "torch" and amp != "none":
+        raise ValueError("--amp applies to --backend torch only (the exported graph is float32)")
+    if backend != "torch" and stream_rows:
         raise ValueError("--stream-rows applies to --backend torch only (use --tile)")
+    make: Callable[..., Runner] = OpenVinoRunner if backend == "openvino" else OnnxRunner
+    if backend == "openvino":
+        from enhance.export import import_openvino
+
+        import_openvino("--backend openvino")  # before any export: one line when it is missing
     info = {"checkpoint": str(path), "backend": backend, "model": path.name}
-    if is_onnx:
-        runner = OnnxRunner(path, device, threads)
+    if is_onnx or is_ir:
+        runner = make(path, device, threads)
         info["device"] = runner.providers[0]
         return runner, info
 
@@ -244,7 +285,7 @@ def load_runner(
     if not zipfile.is_zipfile(path):  # torch.save's format; torch.load's own message is long
         raise ValueError(
             f"{path}: not an enhance checkpoint (not a PyTorch archive); expected a .pt from "
-            "enhance train or an .onnx from enhance export"
+            "enhance train or an .onnx / .xml from enhance export"
         )
     dev = resolve_device(device) if backend == "torch" else torch.device("cpu")
     try:
@@ -271,6 +312,6 @@ def load_runner(
         export_model(
             model, onnx_path, "onnx", size=export_size, check=False, dynamic=True, exporter="legacy"
         )
-        runner = OnnxRunner(onnx_path, device, threads)  # the session holds the graph in memory
+        runner = make(onnx_path, device, threads)  # the session holds the graph in memory
     info["device"] = runner.providers[0]
     return runner, info

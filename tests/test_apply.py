@@ -360,3 +360,62 @@ def test_torch_backend_streams_rows_by_default_on_the_cpu(tmp_path):
     assert not runner.streamed and info["stream_rows"] == 0
     with pytest.raises(ValueError, match="--stream-rows applies to --backend torch"):
         load_runner(ck, backend="onnxruntime", stream_rows=8)
+
+
+OV_SKIP = "OpenVINO is the optional [openvino] extra: pip install 'weathergen-enhance[openvino]'"
+
+
+def test_openvino_backend_matches_torch(tmp_path):
+    """--backend openvino on a checkpoint, and an exported IR as --checkpoint (auto ->
+    openvino): the same PNGs as the torch backend to one 8-bit level; one inference thread
+    with --threads 1."""
+    pytest.importorskip("openvino", reason=OV_SKIP)
+    from enhance.infer import load_runner
+
+    ck = tmp_path / "m.pt"
+    _checkpoint(ck)
+    src = tmp_path / "frames"
+    src.mkdir()
+    for i in range(2):
+        cv2.imwrite(str(src / f"f{i}.png"), _image(30 + i))
+    res, text = _run(src, "--checkpoint", ck, "--out", tmp_path / "pt", "--threads", 1)
+    assert res.exit_code == 0, text
+    args = ("--out", tmp_path / "ov", "--backend", "openvino", "--threads", 1)
+    res, text = _run(src, "--checkpoint", ck, *args)
+    assert res.exit_code == 0, text
+    src_rgb = _rgb(src / "f0.png")
+    for i in range(2):
+        a, b = _rgb(tmp_path / "pt" / f"f{i}.png"), _rgb(tmp_path / "ov" / f"f{i}.png")
+        assert a.shape == b.shape == (H, W, 3)
+        assert np.abs(a.astype(int) - b).max() <= 1  # within one 8-bit level
+    assert np.abs(_rgb(tmp_path / "pt" / "f0.png").astype(int) - src_rgb).max() > 10
+    from enhance.export import export_model
+
+    xml = tmp_path / "m.xml"
+    export_model(_model(), xml, "openvino", size=(32, 32), exporter="legacy")
+    res, text = _run(src / "f0.png", "--checkpoint", xml, "--out", tmp_path / "ir", "--threads", 1)
+    assert res.exit_code == 0, text
+    got = _rgb(tmp_path / "ir" / "f0.png")
+    assert np.abs(got.astype(int) - _rgb(tmp_path / "pt" / "f0.png")).max() <= 1
+    runner, info = load_runner(xml, threads=1)
+    assert info["backend"] == "openvino" and runner.threads == 1
+    res, text = _run(
+        src / "f0.png", "--checkpoint", xml, "--out", tmp_path / "x", "--backend", "torch"
+    )
+    assert res.exit_code == 1 and "runs with --backend openvino" in text, text
+
+
+def test_openvino_backend_missing_is_one_line(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "openvino", None)  # import openvino -> ImportError
+    ck = tmp_path / "m.pt"
+    _checkpoint(ck)
+    img = tmp_path / "cam.png"
+    cv2.imwrite(str(img), _image(5))
+    res, text = _run(img, "--checkpoint", ck, "--out", tmp_path / "out", "--backend", "openvino")
+    assert res.exit_code == 1, text
+    lines = text.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: --backend openvino needs OpenVINO")
+    assert "pip install 'weathergen-enhance[openvino]'" in lines[0]
+    assert not (tmp_path / "out").exists()

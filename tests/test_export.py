@@ -302,3 +302,117 @@ def test_fold_batchnorm_all_models(name, kwargs):
         ref = model(x)
         assert (ref - x).abs().max() > 1e-2  # the output depends on the layers
         assert (folded(x) - ref).abs().max() <= 1e-9
+
+
+# -- OpenVINO IR (the optional [openvino] extra; in the test extra, so CI runs these) ----------
+
+OV_SKIP = "OpenVINO is the optional [openvino] extra: pip install 'weathergen-enhance[openvino]'"
+
+
+def _openvino():
+    return pytest.importorskip("openvino", reason=OV_SKIP)
+
+
+def _run_ir(xml, x: torch.Tensor):
+    compiled = ex.openvino_compiled(xml, threads=1)
+    return compiled.create_infer_request().infer({0: x.numpy()})[0]
+
+
+def test_openvino_round_trip_dynamic(trained, tmp_path):
+    """enhance export --format openvino: the IR (converted from the dynamic-axes ONNX export)
+    matches PyTorch float32 and float64 to ATOL on the check's two sizes, and on another batch
+    and size run here; only NAME.xml + NAME.bin are left."""
+    _openvino()
+    import numpy as np
+
+    model, ck = trained
+    out = tmp_path / "trained.xml"
+    res = export_checkpoint(ck, "openvino", out, size=(64, 32), exporter="legacy")
+    assert res["verdict"] == "OK" and res["ok"], res
+    for key in ("max_abs_diff", "runtime_vs_fp64", "torch_vs_fp64"):
+        assert res[key] <= ATOL, (key, res)
+    assert res["path"] == str(out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["trained.bin", "trained.xml"]
+    x = torch.rand(2, 3, 48, 80, generator=torch.Generator().manual_seed(4))
+    got = _run_ir(out, x)
+    with torch.no_grad():
+        ref = model(x).numpy()
+    assert got.shape == ref.shape and np.abs(got - ref).max() <= ATOL
+    assert np.abs(ref - x.numpy()).max() > 0.1  # the model is not the identity
+    # float32 weights in the .bin (save_model's default would store float16)
+    n_params = sum(p.numel() for p in model.parameters())
+    assert (tmp_path / "trained.bin").stat().st_size >= 4 * n_params * 0.9
+
+
+def test_openvino_static_and_default_name(trained, tmp_path):
+    """--static: a fixed-shape IR, checked on its one size; no --out: beside the checkpoint."""
+    _openvino()
+    _, ck = trained
+    local = tmp_path / "ck.pt"
+    local.write_bytes(ck.read_bytes())
+    res = export_checkpoint(local, "openvino", size=(64, 32), dynamic=False, exporter="legacy")
+    assert res["ok"] and res["path"] == str(tmp_path / "ck.xml"), res
+    compiled = ex.openvino_compiled(tmp_path / "ck.xml", threads=1)
+    assert list(compiled.inputs[0].partial_shape.to_shape()) == [1, 3, 32, 64]
+    assert (tmp_path / "ck.bin").is_file()
+
+
+def test_check_openvino_flags_a_different_model(trained, tmp_path):
+    """check_openvino must compare the IR with the model it is given: an IR of a perturbed
+    model fails against the model and passes against the perturbed one."""
+    _openvino()
+    model, _ = trained
+    path = tmp_path / "other.xml"
+    ex.export_openvino(_perturbed(model), path, (64, 32), dynamic=False, exporter="legacy")
+    res = ex.check_openvino(model, path, (64, 32), dynamic=False)
+    assert res["max_abs_diff"] > 0.04 and res["runtime_vs_fp64"] > 0.04, res
+    assert res["torch_vs_fp64"] <= ATOL
+    assert res["verdict"] == "MISMATCH" and not res["ok"]
+    assert ex.check_openvino(_perturbed(model), path, (64, 32), dynamic=False)["verdict"] == "OK"
+
+
+def test_export_cli_openvino_mismatch_keeps_both_files_aside(trained, tmp_path, monkeypatch):
+    _openvino()
+    from click.testing import CliRunner
+
+    from enhance.cli import main
+
+    real = ex.export_openvino
+
+    def wrong_export(model, path, size, **kw):  # a conversion bug: writes another model
+        real(_perturbed(model), path, size, **kw)
+
+    monkeypatch.setattr(ex, "export_openvino", wrong_export)
+    _, ck = trained
+    out = tmp_path / "model.xml"
+    args = ["export", "--checkpoint", str(ck), "--format", "openvino", "--out", str(out)]
+    r = CliRunner().invoke(main, [*args, "--size", "64x32", "--static", "--exporter", "legacy"])
+    assert r.exit_code == 1, r.output
+    assert "OpenVINO vs PyTorch" in r.output and "MISMATCH" in r.output, r.output
+    assert "not written" in r.output and not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "model.mismatch.bin",
+        "model.mismatch.xml",
+    ]
+
+
+def test_openvino_missing_is_one_line_naming_the_extra(trained, tmp_path, monkeypatch):
+    """Without the openvino module: exit 1, one error line telling how to install the extra,
+    nothing written (also where openvino is installed: the import is made to fail)."""
+    import sys
+
+    from click.testing import CliRunner
+
+    from enhance.cli import main
+
+    monkeypatch.setitem(sys.modules, "openvino", None)  # import openvino -> ImportError
+    _, ck = trained
+    out = tmp_path / "model.xml"
+    r = CliRunner().invoke(
+        main, ["export", "--checkpoint", str(ck), "--format", "openvino", "--out", str(out)]
+    )
+    assert r.exit_code == 1, r.output
+    lines = r.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: --format openvino needs OpenVINO")
+    assert "pip install 'weathergen-enhance[openvino]'" in lines[0]
+    assert list(tmp_path.iterdir()) == []

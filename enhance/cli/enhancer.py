@@ -432,24 +432,26 @@ def cost(models, all_models, size, fmt):
 @click.option(
     "--format",
     "fmt",
-    type=click.Choice(["onnx", "torchscript"]),
+    type=click.Choice(["onnx", "openvino", "torchscript"]),
     default="onnx",
-    help="file format",
+    help="file format (openvino: OpenVINO IR NAME.xml + NAME.bin, the optional [openvino] extra)",
 )
 @click.option(
-    "--out", default=None, help="output file (default: the checkpoint's name, .onnx / .ts)"
+    "--out",
+    default=None,
+    help="output file (default: the checkpoint's name, .onnx / .xml / .ts)",
 )
 @click.option("--size", type=SIZE, default="256x128", help="example input WIDTHxHEIGHT")
 @click.option("--no-check", is_flag=True, help="skip the comparison with PyTorch")
-@click.option("--static", is_flag=True, help="ONNX: fixed input shape (faster export)")
+@click.option("--static", is_flag=True, help="ONNX / OpenVINO: fixed input shape (faster export)")
 @click.option(
     "--exporter",
     type=click.Choice(["dynamo", "legacy"]),
     default="dynamo",
-    help="ONNX exporter of torch.onnx",
+    help="ONNX exporter of torch.onnx (OpenVINO IR: of the ONNX file it is converted from)",
 )
 def export(checkpoint, fmt, out, size, no_check, static, exporter):
-    """Export a checkpoint to ONNX or TorchScript and compare its outputs with PyTorch.
+    """Export a checkpoint to ONNX, OpenVINO IR or TorchScript and compare it with PyTorch.
 
     The export runs on the CPU.  The file is run on random inputs and compared with PyTorch
     float32 (contiguous and channels_last) and a float64 copy of the model; on a failed check
@@ -462,7 +464,7 @@ def export(checkpoint, fmt, out, size, no_check, static, exporter):
     if "verdict" not in res:
         click.echo(f"wrote {res['path']} ({res['model']}, {fmt}; not checked)")
         return
-    runtime = "onnxruntime" if fmt == "onnx" else "torch.jit"
+    runtime = {"onnx": "onnxruntime", "openvino": "OpenVINO"}.get(fmt, "torch.jit")
     numbers = (
         f"{runtime} vs PyTorch max |diff| {res['max_abs_diff']:.2e}, vs float64 "
         f"{res['runtime_vs_fp64']:.2e}; PyTorch float32 vs float64 {res['torch_vs_fp64']:.2e} "
@@ -501,7 +503,7 @@ def export(checkpoint, fmt, out, size, no_check, static, exporter):
     "--checkpoint",
     required=True,
     type=click.Path(exists=True, dir_okay=False),
-    help="enhancer checkpoint, or an exported .onnx file",
+    help="enhancer checkpoint, or an exported .onnx / OpenVINO .xml file",
 )
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="output folder")
 @click.option(
@@ -520,9 +522,10 @@ def export(checkpoint, fmt, out, size, no_check, static, exporter):
 )
 @click.option(
     "--backend",
-    type=click.Choice(["auto", "torch", "onnxruntime"]),
+    type=click.Choice(["auto", "torch", "onnxruntime", "openvino"]),
     default="auto",
-    help="auto = onnxruntime for a .onnx file, else torch",
+    help="auto = onnxruntime for a .onnx file, openvino for an OpenVINO IR .xml, else torch "
+    "(openvino: CPU, the optional [openvino] extra)",
 )
 @device_option()
 @amp_option("torch autocast precision (fp16 needs CUDA)")
@@ -551,8 +554,10 @@ def apply_cmd(
     receptive field is wider than the halo).  --stream-rows: the torch backend runs each frame
     in strips of rows, every layer keeping only the rows the next still reads (exact, bounded
     memory at any frame size; see enhance/stream.py).  --backend auto:
-    onnxruntime for a .onnx file, else torch.  --on-error skip: unreadable inputs are listed in
-    OUT/skipped.json and the run goes on.  See enhance/apply.py."""
+    onnxruntime for a .onnx file, openvino for a .xml IR, else torch; --backend openvino runs a
+    checkpoint, an .onnx or an IR with OpenVINO's CPU plugin (float32, --threads threads).
+    --on-error skip: unreadable inputs are listed in OUT/skipped.json and the run goes on.  See
+    enhance/apply.py."""
 
     from enhance.apply import ApplyOptions, apply, format_summary
     from enhance.infer import load_runner
