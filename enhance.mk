@@ -8,7 +8,7 @@
 RESULTS ?= results
 REPRODUCE := $(BIN)/python -m paper
 
-.PHONY: reproduce-table2 reproduce-table4 figure1 bench-train bench-infer bench-bounds enhance-test
+.PHONY: reproduce-table2 reproduce-table4 figure1 bench-train bench-infer bench-backends bench-bounds enhance-test
 .PHONY: reproduce-table3 reproduce-table5 tasks-test
 
 reproduce-table2: $(STAMP)
@@ -42,6 +42,15 @@ bench-train: $(STAMP)
 bench-infer: $(STAMP)
 	$(BIN)/python benchmarks/bench_infer.py --md benchmarks/bench_infer.md \
 		--json benchmarks/bench_infer.json $(BENCH_INFER_ARGS)
+
+# The CPU backends side by side (~25-40 min on a 2-core CPU): eager, fused, fused + streamed
+# PyTorch, onnxruntime and OpenVINO (the [openvino] extra) for ours33, ours71 and PReNet at
+# 1024x512, one thread and all threads, in one run; writes benchmarks/bench_infer_backends.md
+bench-backends: $(STAMP)
+	$(BIN)/python benchmarks/bench_infer.py --models ours33,ours71,prenet --no-train \
+		--threads 1,all --forms eager,deploy,stream,onnxruntime,openvino --steps 1 \
+		--md benchmarks/bench_infer_backends.md --json benchmarks/bench_infer_backends.json \
+		$(BENCH_BACKENDS_ARGS)
 
 # Streamed inference against its own kernels (~3 min): each model's kernel-time floor and line
 # buffers beside PReNet's; writes benchmarks/bench_bounds.md
