@@ -102,6 +102,20 @@ MUTATIONS: list[Mutation] = [
         ("tests/test_export.py",),
     ),
     Mutation(
+        "OpenVINO check never runs the IR",
+        "enhance/export.py",
+        "return np.array(request.infer({0: x.numpy()})[0], copy=True)",
+        "return model(x).detach()",
+        ("tests/test_export.py",),
+    ),
+    Mutation(
+        "OpenVINO IR saved with float16 weights",
+        "enhance/export.py",
+        "ov.save_model(converted, str(tmp_xml), compress_to_fp16=False)",
+        "ov.save_model(converted, str(tmp_xml), compress_to_fp16=True)",
+        ("tests/test_export.py",),
+    ),
+    Mutation(
         "RNG state not restored on resume",
         "enhance/engine/loop.py",
         'set_rng_state(ckpt["rng"])',
