@@ -18,6 +18,11 @@ Every output has its input's size (padding and tiling: ``enhance.infer``) and is
 inputs are replicated to RGB, an alpha channel is dropped, 16-bit inputs are scaled by 1/65535,
 float TIFFs clipped to [0, 1].  The network output is clamped to [0, 1] and rounded.
 
+Memory: a frame over a megapixel (every frame with ``memory_budget``) is checked against the
+budget before it runs (``enhance.inferplan``); one that does not fit whole, or in the ``tile``
+asked for, runs in the largest tiles that do (one line says so), and one that fits in no tile
+stops with an error naming the need and the budget, so a huge frame never ends in an OOM kill.
+
 Files are written to a hidden temporary name in the output folder and renamed into place, so an
 interrupted run never leaves a partial output (atomic against a kill, not fsync'd against power
 loss).  An existing output is kept (and counted as "existing") unless ``overwrite``, so rerunning
@@ -42,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from enhance.infer import DEFAULT_OVERLAP, Runner, enhance_image
+from enhance.inferplan import FrameDoesNotFit, FramePlan, Planner
 from weathergen.atomicio import atomic_write_bytes, atomic_write_text
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -73,6 +79,7 @@ class ApplyOptions:
     recursive: bool = False
     video_out: bool = False
     progress: bool = True
+    memory_budget: float | None = None  # GiB; None = what is available (enhance.inferplan)
 
 
 @dataclass
@@ -272,9 +279,26 @@ def apply(
         note(f"warning: skipped {err.file}: {err.reason}")
         stats.skipped.append({"file": err.file, "reason": err.reason})
 
-    def enhance(image: np.ndarray, name: str | os.PathLike) -> np.ndarray:
+    planner = Planner(runner, opts.memory_budget)
+    announced: set[FramePlan] = set()
+
+    def tile_for(image: np.ndarray, name: str | os.PathLike) -> int:
+        h, w = image.shape[:2]
         try:
-            y = enhance_image(runner, image, opts.tile, opts.overlap)
+            plan = planner.plan(w, h, opts.tile, opts.overlap)
+        except FrameDoesNotFit as e:
+            raise FrameDoesNotFit(f"{name}: {e}") from None
+        if plan is None or plan.tile == opts.tile:
+            return opts.tile
+        if plan not in announced:
+            announced.add(plan)
+            note(plan.line(str(name)))
+        return plan.tile
+
+    def enhance(image: np.ndarray, name: str | os.PathLike) -> np.ndarray:
+        tile = tile_for(image, name)
+        try:
+            y = enhance_image(runner, image, tile, opts.overlap)
         except RuntimeError as e:  # torch's CUDA / CPU allocation failures
             text = str(e).lower()
             if "out of memory" not in text and "can't allocate memory" not in text:
@@ -283,7 +307,7 @@ def apply(
             streamed = getattr(runner, "streamed", False)
             hint = (
                 "a smaller --tile"
-                if opts.tile
+                if tile
                 else ("--tile 512" if streamed else "--tile 512 or --stream-rows 16")
             )
             raise MemoryError(f"{name}: out of memory at {w}x{h}; try {hint}") from e

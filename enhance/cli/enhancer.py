@@ -541,6 +541,14 @@ def export(checkpoint, fmt, out, size, no_check, static, exporter):
     default="error",
     help="skip = list unreadable inputs in OUT/skipped.json and go on",
 )
+@click.option(
+    "--memory-budget",
+    type=POSITIVE,
+    default=None,
+    help="GB (GiB) a frame's peak may reach (default: what the process holds + 90% of the "
+    "memory available, checked for frames over 1 megapixel); a frame over it runs in the "
+    "largest tiles that fit",
+)
 @THREADS
 @click.option("--quiet", is_flag=True, help="no progress bar")
 def apply_cmd(

@@ -1,0 +1,146 @@
+"""``enhance.inferplan``: a frame is checked against the memory budget before it runs, tiled
+when it does not fit whole, refused (naming the need and the budget) when no tile fits."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+import enhance.inferplan as inferplan
+from enhance.apply import ApplyOptions, apply
+from enhance.cli import main
+from enhance.engine.memplan import measure_peak
+from enhance.infer import TorchRunner, enhance_image
+from enhance.inferplan import FrameDoesNotFit, FramePeak, plan_frame, probe
+from tests.test_apply import _checkpoint, _image, _model, _rgb
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+GIB = 2**30
+
+
+def expected_need(peak: dict, w: int, h: int, tile: int, overlap: int = 32) -> float:
+    """The model written out here: margin x (workspace + per column x W + per pixel x W x H) of
+    the frame, or of one window (tile + 2 halo, clipped) plus the frame's copies."""
+    m = 1.15
+    if tile == 0:
+        return m * (peak["ws"] + peak["col"] * w + peak["px"] * w * h)
+    side = tile + 2 * overlap
+    tw, th = min(w, side), min(h, side)
+    window = m * (peak["ws"] + peak["col"] * tw + peak["px"] * tw * th)
+    return window + m * peak["frame"] * w * h
+
+
+PEAK = {"ws": 1e8, "col": 0.0, "px": 2000.0, "frame": 50.0}
+FRAME_PEAK = FramePeak(PEAK["ws"], PEAK["col"], PEAK["px"], PEAK["frame"])
+
+
+def test_a_frame_that_fits_runs_whole_else_in_the_largest_tile_that_fits():
+    w, h = 4000, 3000
+    assert plan_frame(FRAME_PEAK, w, h, (1e12, "test")).tile == 0
+    for budget in (4e9, 8e9, 2e9):
+        fits = [t for t in (2048, 1536, 1024, 768, 512, 384, 256, 128)
+                if expected_need(PEAK, w, h, t) <= budget]  # fmt: skip
+        plan = plan_frame(FRAME_PEAK, w, h, (budget, "test"))
+        assert plan.tile == fits[0], budget
+        assert plan.estimate == pytest.approx(expected_need(PEAK, w, h, fits[0]))
+        assert plan.estimate <= budget < expected_need(PEAK, w, h, 0)
+    # a --tile that fits is kept; one that does not is made smaller
+    assert plan_frame(FRAME_PEAK, w, h, (4e9, "test"), tile=512).tile == 512
+    assert plan_frame(FRAME_PEAK, w, h, (4e9, "test"), tile=2048).tile == 1024
+
+
+def test_a_frame_that_fits_in_no_tile_is_refused_naming_need_and_budget():
+    # the frame's own copies (50 B/px x 48 MP = 2.6 GiB with the margin) are over 2 GiB
+    with pytest.raises(FrameDoesNotFit) as e:
+        plan_frame(FRAME_PEAK, 8000, 6000, (2 * GIB, "available memory"))
+    text = str(e.value)
+    assert text.startswith("8000x6000 needs ~")
+    assert "in tiles of 128 px" in text and "copies ~2.6 GiB" in text
+    assert "over the budget of 2.0 GiB (available memory)" in text
+
+
+def test_a_row_streamed_runner_is_never_tiled_below_the_width_it_streams_at():
+    """Tiles under 768 px would run whole, holding more than the streamed strips."""
+    streamed = FramePeak(1e8, 1.5e5, 55.0, 55.0, min_tile=768)
+    peak = {"ws": 1e8, "col": 1.5e5, "px": 55.0, "frame": 55.0}
+    w, h = 8000, 6000
+    budget = (expected_need(peak, w, h, 768) + expected_need(peak, w, h, 1024)) / 2
+    assert plan_frame(streamed, w, h, (budget, "test")).tile == 768
+    with pytest.raises(FrameDoesNotFit, match="in tiles of 768 px"):
+        plan_frame(streamed, w, h, (expected_need(peak, w, h, 768) * 0.99, "test"))
+
+
+def _big_image(tmp_path, w=300, h=200):
+    path = tmp_path / "in" / "big.png"
+    path.parent.mkdir()
+    cv2.imwrite(str(path), _image(3, w, h))
+    return path
+
+
+def test_apply_tiles_a_frame_over_the_budget_and_says_so(tmp_path, monkeypatch):
+    """300 x 200 with 1e5 B/px: whole ~6.4 GiB, 128 px tiles (192 px windows) ~4 GiB."""
+    monkeypatch.setattr(inferplan, "probe", lambda runner, device: FramePeak(0, 0, 1e5, 50.0))
+    model = _model()
+    src = _big_image(tmp_path)
+    runner = TorchRunner(model, "cpu", stream_rows=0)
+    shapes = []
+
+    def recording(x: torch.Tensor) -> torch.Tensor:
+        shapes.append(tuple(x.shape[-2:]))
+        return runner(x)
+
+    notes = []
+    opts = ApplyOptions(progress=False, memory_budget=5.0)
+    apply(recording, src, tmp_path / "out", opts, warn=notes.append)
+    assert len(notes) == 1 and notes[0].startswith("memory plan: ")
+    assert "(300x200) does not fit whole in the budget of 5.0 GiB (--memory-budget)" in notes[0]
+    assert "tiles of 128 px" in notes[0]
+    assert max(h * w for h, w in shapes) <= 192 * 192 and len(shapes) == 6
+    # the tiny net's receptive field (radius 9 px) is inside the 32 px halo: as the whole frame
+    whole = enhance_image(runner, _rgb(src).astype(np.float32) / 255)
+    out = _rgb(tmp_path / "out" / "big.png").astype(np.float32) / 255
+    assert np.abs(out - whole).max() <= 1 / 255 + 1e-6
+
+
+def test_apply_refuses_a_frame_that_fits_in_no_tile_before_running_it(tmp_path, monkeypatch):
+    monkeypatch.setattr(inferplan, "probe", lambda runner, device: FramePeak(0, 0, 1e5, 1e5))
+    ck = tmp_path / "m.pt"
+    _checkpoint(ck)
+    src = _big_image(tmp_path)
+    args = ["apply", str(src.parent), "--checkpoint", str(ck), "--out", str(tmp_path / "out")]
+    res = CliRunner().invoke(main, [*args, "--memory-budget", "1", "--quiet"])
+    assert res.exit_code == 1, res.output
+    line = res.output.strip().splitlines()[-1]
+    assert line.startswith(f"error: {src}: 300x200 needs ~6.4 GiB whole"), line
+    assert "over the budget of 1.0 GiB (--memory-budget)" in line
+    assert not (tmp_path / "out" / "big.png").exists()
+
+
+def test_small_frames_without_a_budget_are_not_probed(tmp_path, monkeypatch):
+    def no_probe(runner, device):
+        raise AssertionError("probed a 70 x 45 frame")
+
+    monkeypatch.setattr(inferplan, "probe", no_probe)
+    src = tmp_path / "a.png"
+    cv2.imwrite(str(src), _image(1))
+    apply(TorchRunner(_model(), "cpu"), src, tmp_path / "out", ApplyOptions(progress=False))
+    assert (tmp_path / "out" / "a.png").is_file()
+
+
+@pytest.mark.parametrize("stream_rows", [None, 0], ids=["streamed", "whole"])
+def test_the_probe_bounds_a_larger_frame_s_measured_peak(stream_rows):
+    """The estimate from the probe's small frames against the measured peak of a frame four
+    times the largest probe: above it (the plan errs safe), and within 4x of it."""
+    runner = TorchRunner(_model(), "cpu", stream_rows=stream_rows)
+    peak = probe(runner, torch.device("cpu"))
+    assert peak.frame_per_px > 20  # float32 RGB in, padded, out: at least 12 B/px each
+    assert (peak.per_column > 0) == (stream_rows is None)
+    # streamed: one frame its line buffers dominate, one its own copies dominate
+    sizes = [(3072, 256), (768, 2048)] if stream_rows is None else [(1024, 512)]
+    for w, h in sizes:
+        image = np.full((h, w, 3), 0.5, np.float32)
+        measured = measure_peak(lambda im=image: enhance_image(runner, im), torch.device("cpu"))
+        assert measured <= peak.whole(w, h) <= 4 * measured, (w, h, measured, peak)
