@@ -1,6 +1,6 @@
 """Train, evaluate and export an enhancer on demo shards, through the Python API.
 
-    .venv/bin/python examples/train_demo.py [OUT_DIR]   # ~1-2 minutes on a 2-core CPU
+    .venv/bin/python examples/train_demo.py [OUT_DIR] [--steps 30] [--amp auto]   # ~1-2 minutes
 
 The same with the command line:
 
@@ -13,16 +13,20 @@ The same with the command line:
 
 from __future__ import annotations
 
-import sys
+import argparse
 from pathlib import Path
 
+from enhance.engine.config import AMP_MODES
 from enhance.evaluate import evaluate_checkpoint, format_markdown
 from enhance.export import export_checkpoint
 from enhance.train import TrainConfig, train
 from weathergen.pipeline import SynthConfig, run
 
 
-def main(out: str = "demo_out/enhance") -> None:
+def main(out: str = "demo_out/enhance", steps: int = 30, amp: str = "auto") -> None:
+    """Synthesise 8 demo frames at 256 x 128 into OUT/shards, train ours33 for ``steps`` steps
+    (64 px crops, batch 4) into OUT/run (resumed when OUT/run/last.pt exists), evaluate it on the
+    test split and export it to ONNX."""
     out_dir = Path(out)
     shards = out_dir / "shards"
     run(
@@ -37,9 +41,9 @@ def main(out: str = "demo_out/enhance") -> None:
         out=str(run_dir),
         crop=64,
         batch_size=4,
-        max_steps=30,
+        max_steps=steps,
         lr=1e-3,
-        amp="auto",  # bf16 where the hardware has it (CUDA, AVX512-BF16 / AMX CPUs), else fp32
+        amp=amp,  # auto: bf16 where the hardware has it (CUDA, AVX512-BF16 / AMX CPUs), else fp32
     )
     resume = (run_dir / "last.pt").is_file()
     summary = train(cfg, resume=resume)
@@ -54,4 +58,15 @@ def main(out: str = "demo_out/enhance") -> None:
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("out", nargs="?", default="demo_out/enhance", help="output folder")
+    ap.add_argument("--steps", type=int, default=30, help="training steps (default 30)")
+    ap.add_argument(
+        "--amp",
+        choices=AMP_MODES,
+        default="auto",
+        help="autocast: auto = bf16 where the hardware has it (CUDA, AVX512-BF16 / AMX CPUs), "
+        "else fp32 (default auto)",
+    )
+    args = ap.parse_args()
+    main(args.out, args.steps, args.amp)

@@ -322,3 +322,18 @@ def test_readme_runs(tmp_path, monkeypatch):
         "and file name in enhance/cli/task.py, so two best.pt of one model collide)"
     )
     assert (tmp_path / "runs/ours33/eval-lane-test.md").is_file()
+
+
+@pytest.mark.parametrize("example", sorted(p.name for p in (REPO / "examples").glob("*.py")))
+def test_each_example_takes_help_and_writes_nothing(example, tmp_path):
+    """``examples/train_demo.py --help`` trained into a folder named ``--help``."""
+    res = subprocess.run(
+        [sys.executable, str(REPO / "examples" / example), "--help"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.startswith("usage: "), res.stdout
+    assert not list(tmp_path.iterdir()), list(tmp_path.iterdir())
