@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import torch
 from click.testing import CliRunner
 
 from enhance.cli import main
@@ -20,6 +21,9 @@ def test_train_eval_export(demo_shards, tmp_path):
     res = r.invoke(main, args)
     assert res.exit_code == 0, res.output
     assert "trained ours33: 3 steps" in res.output
+    # which checkpoint holds which step, as the files say
+    best = torch.load(run / "best.pt", weights_only=True)["step"]
+    assert f"last.pt step 3, best.pt step {best} (mean training loss " in res.output, res.output
     res = r.invoke(main, args)  # same folder again without --resume: a runtime failure
     assert res.exit_code == 1 and res.stderr.startswith("error: ") and "--resume" in res.output
     assert "Traceback" not in res.output

@@ -174,3 +174,24 @@ def test_trained_ours_enhances_its_input(demo_shards, tmp_path):
     train(_cfg(demo_shards, tmp_path / "strict", **kw))
     strict, _ = _scores(demo_shards, tmp_path / "strict")
     assert strict["psnr"] < identity["psnr"] - 3, (strict, identity)
+
+
+def test_best_pt_scores_the_steps_after_the_last_epoch_end(shards, tmp_path):
+    """A run (or --resume) that stops between epoch ends left best.pt at the last epoch end's
+    step while last.pt went on: the summary and best.pt now name the same step, the run's end
+    scored once like an epoch end (4 batches an epoch here; lr 1e-2 makes the loss fall)."""
+    from tests.conftest import tiny_config
+
+    cfg = tiny_config(shards, tmp_path / "run", lr=1e-2, max_steps=2)
+    first = train_mod.train(cfg)
+    best = torch.load(tmp_path / "run" / "best.pt", weights_only=True)
+    assert first["best_step"] == best["step"] == 2 and first["epochs_done"] == 0
+    cfg = tiny_config(shards, tmp_path / "run", lr=1e-2, max_steps=6)
+    later = train_mod.train(cfg, resume=True)
+    best = torch.load(tmp_path / "run" / "best.pt", weights_only=True)
+    last = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
+    assert later["epochs_done"] == 1 and last["step"] == 6
+    # epoch 0 (steps 1-4) ended at step 4; steps 5-6, of lower loss, were scored at the end
+    assert later["best_step"] == best["step"] == 6, (later["best_step"], best["step"])
+    assert later["best_by"] == "mean training loss"
+    assert later["best_metric"] == pytest.approx(best["best_metric"])

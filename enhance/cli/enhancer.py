@@ -336,7 +336,8 @@ def train(
         f"trained {summary['model']}: {summary['steps']} steps, {summary['epochs_done']} epochs, "
         f"stopped on {summary['stopped']}, loss {summary['first_loss']:.4f} -> "
         f"{summary['final_loss']:.4f} ({summary['loss']}), {summary['seconds']:.1f} s; "
-        f"run folder {summary['run_dir']}"
+        f"run folder {summary['run_dir']}: last.pt step {summary['steps']}, best.pt step "
+        f"{summary['best_step']} ({summary['best_by']} {summary['best_metric']:.4g})"
     )
 
 

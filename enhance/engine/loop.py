@@ -454,6 +454,7 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
         "epoch_loss_n": 0,
         "best_metric": float("nan"),
         "best_epoch": -1,
+        "best_step": -1,  # the step best.pt holds (-1: none yet)
         "elapsed_s": 0.0,
     }
     if ckpt is not None:
@@ -461,7 +462,7 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
         scaler.load_state_dict(ckpt["scaler"])
         set_rng_state(ckpt["rng"])
         for k in pos:
-            pos[k] = ckpt[k]
+            pos[k] = ckpt.get(k, pos[k]) if k == "best_step" else ckpt[k]  # older runs: none
     described = objective.describe()
     resolved = json.loads(cfg.to_json())
     resolved.update(described.get("config", {}))
@@ -653,6 +654,7 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
                     improved = better(metric)
                     if improved:
                         pos["best_metric"], pos["best_epoch"] = float(metric), epoch
+                        pos["best_step"] = pos["step"]
                     save_last()
                     if improved and main_rank:
                         atomic_torch_save(state(), best_path)
@@ -672,9 +674,20 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
         log.close()
         raise
     bar.close()
+    if pos["epoch_loss_n"] > 0 or pos["best_step"] < 0:
+        # steps since the last epoch end, never scored: score them once, as an epoch end would
+        # (validation, else their mean loss), so best.pt is never older than a better last.pt
+        metric = pos["epoch_loss_sum"] / max(pos["epoch_loss_n"], 1)
+        if validate is not None and main_rank:
+            objective.eval()
+            metric = float(validate.fn(net, rt)[validate.metric])
+            objective.train()
+        if better(metric) or not best_path.is_file():
+            pos["best_metric"], pos["best_epoch"] = float(metric), pos["epoch"]
+            pos["best_step"] = pos["step"]
+            if main_rank:
+                atomic_torch_save(state(), best_path)
     save_last()
-    if main_rank and not best_path.is_file():
-        atomic_torch_save(state(), best_path)
     log.dump({"config": resolved, "stopped": stop_reason})
     log.plot(run_dir / "loss.png", title)
     log.close()
@@ -688,6 +701,9 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
         "model": cfg.model,
         "steps": pos["step"],
         "epochs_done": pos["epoch"],
+        "best_step": pos["best_step"],
+        "best_metric": pos["best_metric"],
+        "best_by": validate.metric if validate is not None else "mean training loss",
         "stopped": stop_reason,
         "final_loss": recent[-1] if recent else float("nan"),
         "first_loss": log.steps[0]["loss"] if log.steps else float("nan"),
