@@ -152,7 +152,32 @@ def test_lane_eval_files_and_cli(tmp_path):
         task_commands, ["lane-eval", str(tmp_path / "pred.json"), str(tmp_path / "gt.json")]
     )
     assert out.exit_code == 0, out.output
-    assert out.output.split() == ["Accuracy", "0.750000", "FP", "0.000000", "FN", "0.250000"]
+    assert out.stdout.split() == ["Accuracy", "0.750000", "FP", "0.000000", "FN", "0.250000"]
+    assert "lanes at 1280 px wide: threshold 20 px" in out.stderr  # official files: no width
+    # files that record their width must agree with each other, row by row
+    for name, rows in (("w64.json", pred_rows), ("w32.json", pred_rows), ("mixed.json", pred_rows)):
+        width = {"w64.json": [64, 64], "w32.json": [32, 32], "mixed.json": [64, None]}[name]
+        _write(
+            tmp_path / name,
+            [
+                dict(r, **({"image_width": w} if w else {}))
+                for r, w in zip(rows, width, strict=True)
+            ],
+        )
+    _write(tmp_path / "gt64.json", [dict(r, image_width=64) for r in gt_rows])
+    cases = {
+        ("w32.json", "gt64.json"): "holds lanes at 32 px wide",
+        ("mixed.json", "gt.json"): "written at different image widths (64, none)",
+    }
+    for (pred, gt), message in cases.items():
+        out = CliRunner().invoke(
+            task_commands, ["lane-eval", str(tmp_path / pred), str(tmp_path / gt)]
+        )
+        assert out.exit_code == 1 and message in out.output, out.output
+    out = CliRunner().invoke(
+        task_commands, ["lane-eval", str(tmp_path / "w64.json"), str(tmp_path / "gt.json")]
+    )
+    assert out.exit_code == 0 and "lanes at 64 px wide: threshold 1 px" in out.stderr
     # a missing image is an error, as in the official script
     _write(tmp_path / "short.json", pred_rows[:1])
     out = CliRunner().invoke(

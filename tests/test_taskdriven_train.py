@@ -165,6 +165,6 @@ def test_task_commands_on_main_cli(tmp_path):
         main, ["lane-eval", str(tmp_path / "pred.json"), str(tmp_path / "gt.json")]
     )
     assert res.exit_code == 0, res.output
-    assert res.output.split() == ["Accuracy", "0.750000", "FP", "0.000000", "FN", "0.250000"]
+    assert res.stdout.split() == ["Accuracy", "0.750000", "FP", "0.000000", "FN", "0.250000"]
     for cmd in ("pretrain-task", "eval-task", "lane-eval"):
         assert cmd in main.commands

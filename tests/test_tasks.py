@@ -440,20 +440,19 @@ def test_eval_task_cli_with_plain_state_dict_and_enhancer(shards, tmp_path):
     assert list(doc["rows"]) == ["degraded", "clean", "ours33 (enh.pt)"]
     assert all(row["n"] == 2 for row in doc["rows"].values())
     assert "| clean |" in out.with_suffix(".md").read_text()
-    # the official-format files re-score to the same numbers (threshold scaled to 64 px)
-    r = CliRunner().invoke(
-        task_commands,
-        [
-            "lane-eval",
-            str(tmp_path / "lj" / "pred_clean.json"),
-            str(tmp_path / "lj" / "gt.json"),
-            "--image-width",
-            "64",
-        ],
-    )
-    assert r.exit_code == 0, r.output
-    acc = float(r.output.split()[1])
-    assert acc == pytest.approx(doc["rows"]["clean"]["accuracy"], abs=1e-6)
+    # the official-format files re-score to the same numbers, at the width they record (64 px:
+    # lane-eval scored them at 1280 px unless told, 0.7498 against eval-task's 0.7057)
+    files = [str(tmp_path / "lj" / "pred_clean.json"), str(tmp_path / "lj" / "gt.json")]
+    for extra in ([], ["--image-width", "64"]):
+        r = CliRunner().invoke(task_commands, ["lane-eval", *files, *extra])
+        assert r.exit_code == 0, r.output
+        assert "lanes at 64 px wide: threshold 1 px" in r.stderr
+        scores = dict(line.split() for line in r.stdout.splitlines())
+        for key, metric in (("Accuracy", "accuracy"), ("FP", "fp"), ("FN", "fn")):
+            assert float(scores[key]) == pytest.approx(doc["rows"]["clean"][metric], abs=1e-6)
+    r = CliRunner().invoke(task_commands, ["lane-eval", *files, "--image-width", "1280"])
+    assert r.exit_code == 1
+    assert "--image-width 1280:" in r.output and "records its lanes at 64 px wide" in r.output
 
 
 def test_detection_needs_boxes_and_rid_folder(shards, tmp_path, monkeypatch):

@@ -412,9 +412,16 @@ def write_lane_files(folder: Path, raw: dict) -> None:
                 key = f"{lab['source'][j]}#{int(lab['index'][j])}"
                 gt = tlane.gt_lane_list(lab["lanes"][j].numpy())
                 hs = lab["h_samples"][j].tolist()
-                rows_g.append({"lanes": gt, "h_samples": hs, "raw_file": key})
+                width = int(lab["image_width"][j])  # px: the x of both files are at this width
+                rows_g.append({"lanes": gt, "h_samples": hs, "raw_file": key, "image_width": width})
                 rows_p.append(
-                    {"lanes": p["lanes"], "h_samples": hs, "raw_file": key, "run_time": 0}
+                    {
+                        "lanes": p["lanes"],
+                        "h_samples": hs,
+                        "raw_file": key,
+                        "run_time": 0,
+                        "image_width": width,
+                    }
                 )
         safe = "".join(c if c.isalnum() else "_" for c in name)
         tlane.write_tusimple_json(folder / f"pred_{safe}.json", rows_p)
@@ -437,7 +444,8 @@ def write_lane_files(folder: Path, raw: dict) -> None:
     "--image-width",
     type=click.IntRange(min=1),
     default=None,
-    help="scale the threshold by WIDTH / 1280 (lanes at a resized width; default: 1280)",
+    help="scale the threshold by WIDTH / 1280 (lanes at a resized width; default: the width "
+    "the files record, as eval-task --lane-json writes them, else 1280)",
 )
 @click.option("--json", "as_json", is_flag=True, help="print the official JSON list")
 def lane_eval_cmd(pred, gt, pixel_thresh, image_width, as_json):
@@ -446,7 +454,9 @@ def lane_eval_cmd(pred, gt, pixel_thresh, image_width, as_json):
 
     if pixel_thresh is None:
         pixel_thresh = tlane.PIXEL_THRESH
-    thresh = pixel_thresh * (image_width / tlane.REFERENCE_WIDTH if image_width else 1.0)
+    width = tlane.scoring_width(pred, gt, image_width)  # ValueError: exit 1
+    thresh = pixel_thresh * width / tlane.REFERENCE_WIDTH
+    click.echo(f"lanes at {width} px wide: threshold {thresh:.3g} px", err=True)
     res = tlane.bench_one_submit(pred, gt, thresh)  # ValueError / KeyError: exit 1
     if as_json:
         click.echo(

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -162,10 +163,43 @@ def lane_metrics(
 
 
 def write_tusimple_json(path: str | os.PathLike, rows: list[dict]) -> None:
-    """One JSON object per line (``lanes``, ``h_samples``, ``raw_file``, ``run_time``)."""
-    with open(path, "w") as f:
-        for r in rows:
-            f.write(json.dumps(r) + "\n")
+    """One JSON object per line (``lanes``, ``h_samples``, ``raw_file``, ``run_time``; this
+    project adds ``image_width``, px, the width the lanes' x are at), written atomically."""
+    from weathergen.atomicio import atomic_write_text
+
+    atomic_write_text(Path(path), "".join(json.dumps(r) + "\n" for r in rows))
+
+
+def recorded_width(path: str | os.PathLike) -> int | None:
+    """The ``image_width`` (px) a TuSimple-format file's rows record, or None where they record
+    none (the official files: lanes at 1280 px).  ValueError naming the file where its rows
+    disagree or only some record one."""
+    widths = {r.get("image_width") for r in read_json_lines(path)}
+    if widths == {None} or not widths:
+        return None
+    if None in widths or len(widths) > 1:
+        shown = ", ".join(sorted("none" if w is None else str(w) for w in widths))
+        raise ValueError(f"{path}: its rows were written at different image widths ({shown})")
+    return int(widths.pop())
+
+
+def scoring_width(pred: str | os.PathLike, gt: str | os.PathLike, given: int | None) -> int:
+    """The image width (px) lanes of ``pred`` / ``gt`` are scored at: the one the files record
+    (they must agree with each other and with ``given``, the ``--image-width``), else ``given``,
+    else :data:`REFERENCE_WIDTH` (TuSimple's 1280)."""
+    w_pred, w_gt = recorded_width(pred), recorded_width(gt)
+    if w_pred is not None and w_gt is not None and w_pred != w_gt:
+        raise ValueError(
+            f"{pred} holds lanes at {w_pred} px wide, {gt} at {w_gt} px: not one image size"
+        )
+    recorded = w_gt if w_gt is not None else w_pred
+    if given is not None and recorded is not None and given != recorded:
+        source = gt if w_gt is not None else pred
+        raise ValueError(
+            f"--image-width {given}: {source} records its lanes at {recorded} px wide; "
+            "leave --image-width out to score them at their own width"
+        )
+    return recorded or given or REFERENCE_WIDTH
 
 
 # --------------------------------------------------------------------------------------------
