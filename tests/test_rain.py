@@ -151,3 +151,20 @@ def test_heavy_rain_is_visible_over_a_dark_road_under_a_bright_sky():
         assert 0.25 * predicted < seen[rate] < 1.2 * predicted, (rate, seen[rate], predicted)
     assert seen[75.0] > 0.01  # ~4.6 % (the bound: 10 %); 8-bit blending gave 0.7 %
     assert seen[75.0] > 3 * seen[15.0]
+
+
+def test_the_sky_keeps_its_own_radiance_under_rain_alone():
+    """The veil toward one airlight flattened the sky to one colour (std 0 where the clean
+    sky spans R 120-186); a sky ray's airlight is what it shows, so only streaks change it."""
+    img = np.full((192, 256, 3), 60, np.uint8)
+    cols = np.linspace(120, 186, 256).astype(np.uint8)
+    img[:40] = cols[None, :, None]  # a sky with a gradient, as a real one has clouds
+    dist = np.full((192, 256), 30.0, np.float32)
+    dist[:40] = np.inf
+    out = rain_streaks(img, dist, CAM, 20.0, 10.0, np.random.default_rng(5))
+    alpha, _ = rain_layer(CAM, dist, 20.0, 10.0, np.random.default_rng(5))
+    clear = (alpha[:40] < 1e-4)[..., None].repeat(3, axis=2)
+    assert clear.mean() > 0.5
+    np.testing.assert_array_equal(out[:40][clear], img[:40][clear])
+    assert out[:40, :, 0].std() > 0.9 * img[:40, :, 0].std()
+    assert np.abs(out[60:].astype(int) - 60).max() > 0  # the scene below is veiled / streaked

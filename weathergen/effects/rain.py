@@ -255,11 +255,15 @@ def rain_streaks(
     metres (+inf = sky). ``airlight`` is the sky's radiance (fraction of full scale); without it
     it is estimated from the image (:func:`weathergen.effects.haze.estimate_airlight`). The
     rain's extinction veil toward that light is applied first, then the streaks are blended in
-    linear light (:func:`composite_streaks`).
+    linear light (:func:`composite_streaks`). Sky pixels keep their own radiance under the veil
+    (along a sky ray the airlight is what the ray shows, as ``synth`` composes it), so a real
+    sky keeps its clouds; the streaks in front of it are blended in as anywhere else.
     """
     sky = estimate_airlight(image, distance_m) if airlight is None else airlight
     sky3 = np.broadcast_to(np.asarray(sky, np.float32), (3,))
-    image = haze(image, distance_m, rain_extinction(rate_mm_h), sky3)
+    veiled = haze(image, distance_m, rain_extinction(rate_mm_h), sky3)
+    np.copyto(veiled, image, where=np.isposinf(distance_m)[..., None])
+    image = veiled
     alpha, _ = rain_layer(
         camera, distance_m, rate_mm_h, angle_deg, rng, exposure_s, min_width_px=min_width_px
     )
