@@ -221,6 +221,7 @@ def test_corrupt_frame_fails_with_its_name(tmp_path):
     res, text = _run(src, "--checkpoint", ck, "--out", out)
     assert res.exit_code != 0
     assert text.startswith("error:") and "broken.jpg" in text and "corrupt" in text, text
+    assert "--on-error skip lists such inputs in skipped.json" in text
     assert (out / "a.png").is_file() and _no_temp_files(out)  # sorted: a.png came first
     assert not (out / "broken.png").exists() and not (out / "c.png").exists()
     assert not (out / "skipped.json").exists()

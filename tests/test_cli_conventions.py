@@ -521,3 +521,16 @@ def test_library_warnings_get_a_line_of_their_own_under_a_progress_bar(monkeypat
     pieces = [p.strip() for p in err.getvalue().replace("\r", "\n").split("\n")]
     assert "warning: first problem" in pieces and "warning: second problem" in pieces
     assert not any("synth" in p and "problem" in p for p in pieces)
+
+
+def test_the_alpha_help_states_each_task_s_default_as_the_tasks_hold_it(no_plugins):
+    """`--alpha`'s help said only "the task's paper value"; its values must stay the tasks'."""
+    import re
+
+    from enhance.tasks import build_task, list_tasks
+
+    (path, cmd, ctx) = next(c for c in all_commands() if c[0] == "enhance train")
+    alpha = next(o for o in options(cmd) if o.opts[0] == "--alpha")
+    stated = dict(re.findall(r"(\w+) ([\d.]+)", alpha.help.split("paper value:")[1]))
+    held = {name: build_task(name).default_alpha for name in list_tasks()}
+    assert {k: float(v) for k, v in stated.items()} == held

@@ -248,7 +248,10 @@ def parse_milestones(text: str) -> tuple[tuple[int, ...], str]:
 )
 @click.option("--task-kwargs", default=None, help="JSON object of keyword arguments of the task")
 @click.option(
-    "--alpha", type=float, default=None, help="L_HT weight (default: the task's paper value)"
+    "--alpha",
+    type=float,
+    default=None,
+    help="L_HT weight (default: the task's paper value: depth 0.05, lane 0.01, detection 0.002)",
 )
 @click.option("--beta", type=float, default=None, help="L_FI weight (default 0.01)")
 @click.option("--no-fie", is_flag=True, help="task-driven without the FIE / L_FI")
@@ -568,7 +571,7 @@ def apply_cmd(
     --on-error skip: unreadable inputs are listed in OUT/skipped.json and the run goes on.  See
     enhance/apply.py."""
 
-    from enhance.apply import ApplyOptions, apply, format_summary
+    from enhance.apply import SKIPPED_JSON, ApplyOptions, FrameError, apply, format_summary
     from enhance.infer import load_runner
 
     threads = set_threads(threads)
@@ -577,7 +580,12 @@ def apply_cmd(
     runner, info = load_runner(checkpoint, backend, device, amp, threads, stream_rows=stream_rows)
     if stream_rows and info.get("stream_note"):
         click.echo(f"warning: --stream-rows {stream_rows}: {info['stream_note']}", err=True)
-    summary = apply(runner, source, out, opts, warn=lambda m: click.echo(m, err=True))
+    try:
+        summary = apply(runner, source, out, opts, warn=lambda m: click.echo(m, err=True))
+    except FrameError as e:
+        raise FrameError(
+            e.file, f"{e.reason} (--on-error skip lists such inputs in {SKIPPED_JSON} and goes on)"
+        ) from None
     click.echo(format_summary(summary))
 
 
