@@ -55,17 +55,20 @@ def enhance_images(
 
 
 def _label(img: np.ndarray, text: str) -> np.ndarray:
+    """``text`` in white on a dark band at the top left (legible on a white fog sky)."""
     import cv2
 
     out = img.copy()
     scale = max(0.4, img.shape[1] / 900)
-    cv2.putText(
-        out, text, (6, int(22 * scale)), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA
-    )
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    pad = max(3, int(4 * scale))
+    x1, y1 = min(out.shape[1], tw + 2 * pad + 6), min(out.shape[0], th + base + 2 * pad)
+    band = out[:y1, :x1].astype(np.float32)
+    out[:y1, :x1] = (band * 0.25).astype(out.dtype)  # the band: the image darkened to a quarter
     cv2.putText(
         out,
         text,
-        (6, int(22 * scale)),
+        (6 + pad, pad + th),
         cv2.FONT_HERSHEY_SIMPLEX,
         scale,
         (255, 255, 255),

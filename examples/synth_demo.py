@@ -8,6 +8,7 @@ Writes DIR/shards (HDF5 + manifest) and DIR/pairs.png.
 from __future__ import annotations
 
 import argparse
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -38,7 +39,8 @@ def main() -> None:
         axes[row, 0].imshow(s["clean"])
         axes[row, 0].set_title(f"clean {s['source']}", fontsize=8)
         axes[row, 1].imshow(s["degraded"])
-        axes[row, 1].set_title("; ".join(describe(s["params"])), fontsize=7)
+        title = textwrap.fill("; ".join(describe(s["params"])), 70)  # wrapped: never clipped
+        axes[row, 1].set_title(title, fontsize=7)
     for ax in axes.flat:
         ax.axis("off")
     fig.tight_layout()

@@ -801,7 +801,7 @@ def figure1_plot(doc: dict):
             fontsize=7,
             ha="center",
             va="bottom",
-            xytext=(0, 8),
+            xytext=(0, area**0.5 / 2 + 3),  # above the bubble (area in points^2)
             textcoords="offset points",
         )
     ax.set_xlabel("GMACs per image at 1024 x 512 (Table 4 convention)")
@@ -811,7 +811,10 @@ def figure1_plot(doc: dict):
         title += "\nsmoke numbers: not comparable with the paper"
     ax.set_title(title, fontsize=8)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=3, markerscale=0.5)
+    ax.margins(0.18)  # scatter's autoscale sees the centres only: room for the largest bubble
+    legend = ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=3)
+    for handle in legend.legend_handles:  # one marker size in the legend, not the bubble's
+        handle.set_sizes([30])  # type: ignore[union-attr]
     fig.tight_layout()
     return fig
 
