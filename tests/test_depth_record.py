@@ -34,6 +34,7 @@ from weathergen.shards import (
     check_schema,
     depth_record_row,
     open_shards,
+    seal_file,
     verify,
 )
 
@@ -162,7 +163,8 @@ def test_a_flipped_byte_in_the_record_is_caught_by_verify_and_the_reader(tmp_pat
     assert any("checksum mismatch" in p for p in verify(tmp_path / "out"))
     assert [p for p in check_chunks(shard) if "'depth_record' rows 0..0 are corrupt" in p]
     s = open_shards(tmp_path / "out")
-    with pytest.raises(ShardError, match=r"all-00000\.h5: depth_record row 0 \(sample 0\)"):
+    # the shard's content digest reads the record when the shard is opened
+    with pytest.raises(ShardError, match=r"all-00000\.h5: 'depth_record' is corrupt"):
         s.depth_record(0)
     with pytest.raises(ShardError, match=r"all-00000\.h5: 'depth_record' is corrupt"):
         s.depth_records()
@@ -178,6 +180,11 @@ def test_an_old_shard_reads_as_unknown_and_a_new_one_must_have_the_record(tmp_pa
         with h5py.File(path, "r+") as f:
             del f["depth_record"]
             f.attrs["format_version"] = "1.0"
+            del f.attrs["content_sha256"], f.attrs["content_digests"]  # 1.0 had no digest
+    doc = json.loads((out / "manifest.json").read_text())
+    for entry in doc["shards"]:
+        del entry["content_sha256"]  # nor had its manifest
+    (out / "manifest.json").write_text(json.dumps(doc))
     old = out / "test-00000.h5"
     assert check_schema(old) == []
     s = open_shards(out, "test")
@@ -189,7 +196,10 @@ def test_an_old_shard_reads_as_unknown_and_a_new_one_must_have_the_record(tmp_pa
     s.close()
     with h5py.File(old, "r+") as f:
         f.attrs["format_version"] = FORMAT_VERSION
-    assert check_schema(old) == [f"{old}: missing dataset 'depth_record' (format 1.1 has one)"]
+    seal_file(old)
+    assert check_schema(old) == [
+        f"{old}: missing dataset 'depth_record' (every shard of format 1.1 on has one)"
+    ]
 
 
 # -- inspect ------------------------------------------------------------------------------------

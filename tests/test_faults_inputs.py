@@ -21,7 +21,14 @@ from weathergen.cli import main as weathergen_main
 from weathergen.datasets import DatasetError
 from weathergen.paths import leaves_folder
 from weathergen.pipeline import SynthConfig, run
-from weathergen.shards import FORMAT_VERSION, ShardError, merge, open_shards, verify
+from weathergen.shards import (
+    FORMAT_VERSION,
+    ShardError,
+    merge,
+    open_shards,
+    seal_file,
+    verify,
+)
 
 TRAIN = ["--model", "ours33", *TINY_ARGS, "--crop", "16", "--batch-size", "4", "--workers", "0"]
 
@@ -403,8 +410,8 @@ def test_eval_task_on_an_enhancer_or_foreign_checkpoint_is_one_error_line(traine
 
 def test_shards_carry_the_format_version_and_readers_refuse_another_major(shards, tmp_path):
     with h5py.File(shards / "train-00000.h5") as f:
-        assert f.attrs["format_version"] == FORMAT_VERSION == "1.1"
-    assert json.loads((shards / "manifest.json").read_text())["format_version"] == "1.1"
+        assert f.attrs["format_version"] == FORMAT_VERSION == "1.2"
+    assert json.loads((shards / "manifest.json").read_text())["format_version"] == "1.2"
     v99 = copy(shards, tmp_path / "v99")
     with h5py.File(v99 / "train-00000.h5", "a") as f:
         f.attrs["format_version"] = "99.0"
@@ -414,6 +421,7 @@ def test_shards_carry_the_format_version_and_readers_refuse_another_major(shards
     assert any("format version 99.0" in p for p in verify(v99, checksums=False))
     with h5py.File(v99 / "train-00000.h5", "a") as f:
         f.attrs["format_version"] = "1.7"  # a later minor version only adds
+    seal_file(v99 / "train-00000.h5")  # as that version would have written it
     open_shards(v99, "train").pair(0)
     edit_manifest(v99, lambda d: d.update(format_version=99))
     with pytest.raises(ShardError, match=r"manifest\.json: format version 99 is not one"):

@@ -21,7 +21,7 @@ from weathergen.datasets.base import DatasetError
 from weathergen.datasets.kitti import KittiDataset
 from weathergen.datasets.kitti_object import KittiObjectDataset, parse_label_file
 from weathergen.pipeline import SynthConfig, run
-from weathergen.shards import open_shards, verify
+from weathergen.shards import open_shards, seal_file, verify
 
 KITTI = shared_data() / "kitti_raw"
 DATE = KITTI / "2011_09_26"
@@ -147,6 +147,8 @@ def test_boxes_round_trip_into_shards(synthetic_root, tmp_path):
         rows = f["boxes"][:]
         rows["clean_index"][0] = 1  # frame 0's objects: 1, 0, 0 (not ascending)
         f["boxes"][:] = rows
+    assert any("content digest mismatch in dataset boxes" in p for p in verify(tmp_path / "shards"))
+    seal_file(tmp_path / "shards" / "train-00000.h5")  # as a writer with this bug would have
     assert verify(tmp_path / "shards", checksums=False) == [
         f"{tmp_path / 'shards' / 'train-00000.h5'}: 'boxes' clean_index is not ascending "
         "within 'clean'"

@@ -17,6 +17,7 @@ writes a part manifest instead of ``manifest.json``; ``weathergen merge`` joins 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import multiprocessing as mp
@@ -32,18 +33,24 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from weathergen import __version__
+from weathergen.atomicio import sha256_file
 from weathergen.datasets import DatasetError, build, default_splits
 from weathergen.effects.compose import FrameRenderer
 from weathergen.imageio import read_rgb
 from weathergen.runlock import FolderLock
 from weathergen.sampling import SamplingConfig, frame_seed, sample_variants, to_row
 from weathergen.shards import (
+    DIGEST_ATTR,
     MANIFEST,
+    REDO,
     ShardError,
     ShardInfo,
     ShardWriter,
     check_chunks,
+    identity_problems,
+    open_shard,
     part_manifest_name,
+    shard_identity,
     shard_info,
     write_manifest,
     write_part_manifest,
@@ -358,39 +365,57 @@ def _recorded_digests(out: Path, names: list[str], cfg: SynthConfig) -> dict[str
 
 
 def _existing(
-    path: Path, cfg: SynthConfig, digest: str | None
+    path: Path, cfg: SynthConfig, digest: str | None, task: ShardTask | None = None
 ) -> tuple[ShardInfo, list[dict]] | None:
     """A finished, intact shard from an earlier run of the same configuration, or None.
 
-    Intact: its SHA-256 is ``digest`` (what the earlier run's manifest recorded) or, when no
-    manifest lists it, every chunk passes its checksum. A damaged shard is deleted (with a
-    warning) so the run writes it again.
+    Intact: its SHA-256 is ``digest`` (what the earlier run's manifest recorded), its metadata
+    parses, its content digest holds (:func:`~weathergen.shards.check_digest`), and, when no
+    manifest lists it, every chunk passes its checksum. A damaged shard, one of an older format
+    (no content digest) and one that is not the shard ``task`` plans under that name (a file
+    renamed or copied there) is deleted, with a warning, so the run writes it again. An intact
+    shard of another configuration is an error: the folder holds another run's output.
     """
     if not path.is_file():
         return None
-    import h5py
-
-    try:
-        with h5py.File(path, "r") as f:
-            stored = f.attrs.get("config")
-    except OSError:
-        path.unlink()
-        return None
-    if stored != cfg.to_json():
+    damage: list[str] = []
+    if digest is not None and sha256_file(path) != digest:
+        damage = [f"{path}: its SHA-256 differs from the manifest's"]
+    stored = ident = None
+    if not damage:
+        try:
+            with contextlib.closing(open_shard(path)) as f:
+                stored = f.attrs.get("config")
+                ident = shard_identity(f)
+                if f.attrs.get(DIGEST_ATTR) is None:
+                    damage = [
+                        f"{path}: written in format {f.attrs.get('format_version')}, "
+                        "without a content digest"
+                    ]
+        except ShardError as e:
+            damage = [str(e)]
+    if not damage and digest is None:
+        damage = check_chunks(path)
+    if not damage and stored != cfg.to_json():
         raise ShardError(
             f"{path}: written with a different configuration; use another --out folder or "
             "delete the old shards"
         )
-    found = shard_info(path)
-    if digest is not None:
-        damage = [] if found[0].sha256 == digest else ["its SHA-256 differs from the manifest's"]
-    else:
-        damage = check_chunks(path)
+    if not damage and task is not None and ident is not None:
+        planned = {
+            "split": task.split,
+            "shard_index": task.index,
+            "frame_range": [task.start, task.stop],
+        }
+        damage = identity_problems(path, ident, planned)
     if damage:
-        warnings.warn(f"{path}: {damage[0]}; synthesising it again", RuntimeWarning, stacklevel=2)
+        first = (
+            damage[0].removeprefix(f"{path}: ").replace(f"; {REDO}", "").replace(f": {REDO}", "")
+        )
+        warnings.warn(f"{path}: {first}; synthesising it again", RuntimeWarning, stacklevel=2)
         path.unlink()
         return None
-    return found
+    return shard_info(path)
 
 
 _COUNTER: Synchronized[int] | None = None  # the pool's frame counter, in each worker
@@ -525,7 +550,7 @@ def run(
         outcome: dict[str, tuple[ShardInfo | None, list[dict]]] = {}
         todo = []
         for t in mine:
-            prev = _existing(out / t.name, cfg, digests.get(t.name))
+            prev = _existing(out / t.name, cfg, digests.get(t.name), t)
             if prev is None:
                 todo.append(t)
             else:

@@ -40,11 +40,12 @@ the shard files into one folder and writes the ``manifest.json`` a single run wo
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import re
 import shutil
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,9 +62,21 @@ from weathergen.sampling import PARAMS_DTYPE
 MANIFEST = "manifest.json"
 PART_GLOB = "manifest-part-*-of-*.json"
 _PART_RE = re.compile(r"manifest-part-(\d+)-of-(\d+)\.json")
-FORMAT_VERSION = "1.1"  # MAJOR.MINOR of the shard and manifest layout (module docstring)
+FORMAT_VERSION = "1.2"  # MAJOR.MINOR of the shard and manifest layout (module docstring)
 FORMAT_MAJOR = 1  # the major version this reader reads
 DEPTH_RECORD_SINCE = (1, 1)  # the format version from which every shard has ``depth_record``
+DIGEST_SINCE = (1, 2)  # the format version from which every shard carries its content digest
+# The content digest (format 1.2 on): ``content_digests`` is a JSON table, one SHA-256 per
+# attribute and per dataset (:func:`content_digests`), ``content_sha256`` the SHA-256 of that
+# table's text; the manifest lists ``content_sha256`` too. Checked whenever a shard is opened.
+DIGEST_ATTR = "content_sha256"
+DIGEST_TABLE_ATTR = "content_digests"
+# The image-sized datasets: their digest covers each chunk's place, stored size, filter mask and
+# Fletcher-32 value (read from the file, 4 bytes a chunk), not its decoded pixels, so opening a
+# shard stays cheap; the pixels are covered by that Fletcher-32, which HDF5 checks on every read.
+BULK = ("clean", "degraded", "depth", "depth_gt")
+REDO = "rerun the synth that wrote it to redo the shard"  # how every damaged shard is mended
+_SHARD_NAME = re.compile(r"(.+)-(\d{5,})\.h5")
 ENTRY_KEYS = {"file": str, "split": str, "n_clean": int, "n_degraded": int, "sha256": str}
 REQUIRED = ("clean", "degraded", "clean_index", "depth", "params", "source", "intrinsics")
 REQUIRED_ATTRS = ("split", "dataset", "size", "camera", "config", "version")
@@ -140,6 +153,282 @@ def _version_tuple(value) -> tuple[int, int]:
 
 class ShardError(RuntimeError):
     """A shard or manifest that is missing, corrupt or does not follow the schema."""
+
+
+# what h5py raises for a file whose metadata (superblock, object headers, B-trees, heaps) does
+# not parse, or whose chunk fails its checksum: never shown as such, always as a ShardError
+H5_ERRORS: tuple[type[BaseException], ...] = (
+    OSError,
+    KeyError,
+    ValueError,
+    RuntimeError,
+    TypeError,
+    IndexError,
+    AttributeError,
+    UnicodeDecodeError,
+    OverflowError,
+)
+
+
+def _hash_value(h, value) -> None:
+    """Feed ``value`` (an attribute's or a dataset's decoded content) to hash ``h``,
+    unambiguously: type, dtype, shape and bytes; strings as UTF-8 with their length."""
+    if isinstance(value, str):
+        b = value.encode("utf-8", "surrogateescape")
+        h.update(b"s%d:" % len(b) + b)
+    elif isinstance(value, bytes):
+        h.update(b"b%d:" % len(value) + value)
+    else:
+        a = np.asarray(value)
+        if a.dtype.kind == "O":
+            h.update(b"o%d:" % a.size)
+            for x in a.reshape(-1):
+                _hash_value(h, x)
+        else:
+            names = repr(a.dtype.descr) if a.dtype.names else ""
+            h.update(f"a{a.dtype.str}{names}{a.shape}:".encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+
+
+def _chunk_table(ds: h5py.Dataset) -> list[tuple[tuple[int, ...], int, int, int]]:
+    """(chunk offset, filter mask, stored size, file address) of every stored chunk of ``ds``,
+    in chunk-offset order (walks the dataset's chunk B-tree)."""
+    rows: list[tuple[tuple[int, ...], int, int, int]] = []
+    if hasattr(ds.id, "chunk_iter"):
+        ds.id.chunk_iter(
+            lambda c: rows.append(
+                (tuple(int(x) for x in c.chunk_offset), c.filter_mask, c.size, c.byte_offset)
+            )
+        )
+    else:  # pragma: no cover  (HDF5 before 1.14)
+        for i in range(ds.id.get_num_chunks()):
+            c = ds.id.get_chunk_info(i)
+            rows.append(
+                (tuple(int(x) for x in c.chunk_offset), c.filter_mask, c.size, c.byte_offset)
+            )
+    return sorted(rows)
+
+
+def _dataset_digest(ds: h5py.Dataset, raw: int) -> str:
+    """SHA-256 of one dataset: dtype, shape, chunking, filters and content (decoded; for the
+    :data:`BULK` datasets each chunk's place, size, filter mask and stored Fletcher-32 value,
+    read from the file descriptor ``raw``)."""
+    h = hashlib.sha256()
+    names = repr(ds.dtype.descr) if ds.dtype.names else ""
+    h.update(f"{ds.dtype.str}{names}|{ds.shape}|{ds.chunks}".encode())
+    dcpl = ds.id.get_create_plist()
+    for i in range(dcpl.get_nfilters()):
+        code, flags, values, _ = dcpl.get_filter(i)
+        h.update(f"|f{code},{flags},{tuple(values)}".encode())
+    if ds.name.lstrip("/") in BULK and ds.chunks and ds.fletcher32:
+        chunks = _chunk_table(ds)
+        h.update(b"|n%d" % len(chunks))
+        for offset, mask, size, address in chunks:
+            tail = os.pread(raw, 4, address + size - 4) if size >= 4 else b""
+            h.update(f"|c{offset},{mask},{size}:".encode() + tail)
+    else:
+        _hash_value(h, ds[()])
+    return h.hexdigest()
+
+
+def content_digests(f: h5py.File, path: str | os.PathLike) -> dict[str, str]:
+    """One SHA-256 per attribute (``attribute NAME``) and per dataset (``dataset NAME``) of the
+    open shard ``f`` at ``path``, the digest's own two attributes left out. Reading it parses
+    every piece of the file's metadata (object headers, B-trees, heaps) and decodes every
+    dataset but the image-sized ones (:data:`BULK`). ShardError naming the dataset whose
+    chunks fail their checksum; other h5py errors (unparseable metadata) propagate."""
+    table: dict[str, str] = {}
+    for name in sorted(f.attrs):
+        if name in (DIGEST_ATTR, DIGEST_TABLE_ATTR):
+            continue
+        h = hashlib.sha256()
+        _hash_value(h, f.attrs[name])
+        table[f"attribute {name}"] = h.hexdigest()
+    raw = os.open(path, os.O_RDONLY)
+    try:
+        for name in sorted(f):
+            obj = f[name]
+            if not isinstance(obj, h5py.Dataset):
+                table[f"object {name}"] = type(obj).__name__
+                continue
+            try:
+                table[f"dataset {name}"] = _dataset_digest(obj, raw)
+            except OSError as e:
+                raise ShardError(
+                    f"{path}: '{name}' is corrupt: a chunk fails its checksum or does not "
+                    f"decode ({describe_h5(e)})"
+                ) from e
+    finally:
+        os.close(raw)
+    return table
+
+
+def table_digest(table: dict[str, str]) -> str:
+    """``content_sha256``: the SHA-256 of a :func:`content_digests` table's JSON text."""
+    return hashlib.sha256(_table_text(table).encode()).hexdigest()
+
+
+def _table_text(table: dict[str, str]) -> str:
+    return json.dumps(table, sort_keys=True, separators=(",", ":"))
+
+
+def seal(f: h5py.File, path: str | os.PathLike) -> str:
+    """Store the content digest of the shard ``f`` (open for writing, at ``path``) in its
+    attributes; returns ``content_sha256``. The writer's last step; a tool that edits a shard
+    on purpose calls it again."""
+    f.flush()
+    table = content_digests(f, path)
+    f.attrs[DIGEST_TABLE_ATTR] = _table_text(table)
+    f.attrs[DIGEST_ATTR] = table_digest(table)
+    return table_digest(table)
+
+
+def seal_file(path: str | os.PathLike, update_manifest: bool = True) -> str:
+    """:func:`seal` a shard file on disk, for tools (and tests) that edit a shard on purpose;
+    ``update_manifest``: also bring the entry of the ``manifest.json`` beside it that lists it
+    up to date (its SHA-256, size and content digest; written atomically)."""
+    path = Path(path)
+    with h5py.File(path, "r+") as f:
+        digest = seal(f, path)
+    manifest = path.parent / MANIFEST
+    if update_manifest and manifest.is_file():
+        doc = json.loads(manifest.read_text())
+        for e in doc.get("shards", []):
+            if e.get("file") == path.name:
+                e.update(sha256=sha256_file(path), bytes=path.stat().st_size)
+                e[DIGEST_ATTR] = digest
+        atomic_write_text(manifest, json.dumps(doc, indent=1, sort_keys=True) + "\n")
+    return digest
+
+
+def _text_attr(value) -> str | None:
+    if value is None:
+        return None
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def check_digest(f: h5py.File, path: str | os.PathLike, listed: bool = False) -> None:
+    """Check the content digest of the open shard ``f``; ShardError naming ``path`` and what
+    differs (the attributes and datasets whose digest changed), or a shard of format 1.2 on
+    without its digest (or ``listed`` with a digest in its manifest). A shard older than
+    format 1.2 carries no digest: only its chunk checksums protect it."""
+    stored = _text_attr(f.attrs.get(DIGEST_ATTR))
+    text = _text_attr(f.attrs.get(DIGEST_TABLE_ATTR))
+    table = content_digests(f, path)  # parses every piece of metadata, whatever the version
+    if stored is None or text is None:
+        if _version_tuple(f.attrs.get("format_version")) >= DIGEST_SINCE or listed:
+            raise ShardError(
+                f"{path}: lacks its content digest ({DIGEST_ATTR}), which every shard of format "
+                f"{FORMAT_VERSION} carries: the file is damaged; {REDO}"
+            )
+        return
+    redo = f"the file changed or is corrupt; {REDO}"
+    if hashlib.sha256(text.encode()).hexdigest() != stored:
+        raise ShardError(f"{path}: its content digest table is damaged: {redo}")
+    try:
+        written = json.loads(text)
+    except ValueError:
+        raise ShardError(f"{path}: its content digest table is damaged: {redo}") from None
+    if not isinstance(written, dict):
+        raise ShardError(f"{path}: its content digest table is damaged: {redo}")
+    differ = [k for k in sorted(set(written) | set(table)) if written.get(k) != table.get(k)]
+    if differ:
+        what = ", ".join(
+            k if k in table and k in written else f"{k} ({'missing' if k in written else 'added'})"
+            for k in differ[:6]
+        )
+        more = f" and {len(differ) - 6} more" if len(differ) > 6 else ""
+        raise ShardError(
+            f"{path}: content digest mismatch in {what}{more}, not what was written: {redo}"
+        )
+
+
+def _check_listed_digest(f: h5py.File, path: Path, entry: dict | None) -> None:
+    """ShardError unless the shard's ``content_sha256`` is the one its manifest ``entry``
+    lists (when it lists one)."""
+    expected = None if entry is None else entry.get(DIGEST_ATTR)
+    stored = _text_attr(f.attrs.get(DIGEST_ATTR))
+    if expected is not None and expected != stored:
+        raise ShardError(
+            f"{path}: its content digest {str(stored)[:12]}... is not the {expected[:12]}... the "
+            "manifest lists for it (another shard's file, or changed since)"
+        )
+
+
+def shard_identity(f: h5py.File) -> dict:
+    """What a shard says it is: split, shard_index and frame_range (None where a shard written
+    before they were recorded lacks them), n_clean, n_degraded."""
+    fr = f.attrs.get("frame_range")
+    idx = f.attrs.get("shard_index")
+    return {
+        "split": _text_attr(f.attrs.get("split")),
+        "shard_index": None if idx is None else int(idx),
+        "frame_range": None if fr is None else [int(x) for x in np.asarray(fr).reshape(-1)],
+        "n_clean": int(f["clean"].shape[0]),
+        "n_degraded": int(f["degraded"].shape[0]),
+    }
+
+
+def _describe_identity(d: dict) -> str:
+    parts = [f"split {d.get('split')!r}"]
+    if d.get("shard_index") is not None:
+        parts.append(f"shard {d['shard_index']}")
+    fr = d.get("frame_range")
+    if fr is not None:
+        parts.append(f"(frames {fr[0]}..{fr[1] - 1})")
+    return " ".join(parts)
+
+
+def identity_problems(
+    path: Path,
+    ident: dict,
+    entry: dict | None = None,
+    config: str | None = None,
+    manifest_config: dict | None = None,
+) -> list[str]:
+    """Why the shard at ``path`` that says it is ``ident`` (:func:`shard_identity`) is not the
+    shard its file name, its manifest ``entry`` and the manifest's configuration
+    (``manifest_config``; ``config``: the shard's own ``config`` attribute) say it is."""
+    problems = []
+    m = _SHARD_NAME.fullmatch(path.name)
+    if m is not None:
+        named = {"split": m[1], "shard_index": int(m[2])}
+        if ident["split"] != named["split"] or (
+            ident["shard_index"] is not None and ident["shard_index"] != named["shard_index"]
+        ):
+            problems.append(
+                f"{path}: holds {_describe_identity(ident)}, but its name says "
+                f"{_describe_identity(named)} (renamed or copied from another shard's file?)"
+            )
+    if entry is not None:
+        wrong = []
+        for key in ("split", "shard_index", "frame_range", "n_clean", "n_degraded"):
+            listed = entry.get(key)
+            if listed is None or ident.get(key) is None:
+                continue
+            if (list(listed) if key == "frame_range" else listed) != ident[key]:
+                wrong.append(key)
+        if wrong:
+            listed = _describe_identity(entry)
+            counts = f", {entry.get('n_clean')} clean / {entry.get('n_degraded')} degraded"
+            has = f", {ident['n_clean']} clean / {ident['n_degraded']} degraded"
+            problems.append(
+                f"{path}: holds {_describe_identity(ident)}{has}, but the manifest lists it as "
+                f"{listed}{counts} ({', '.join(wrong)} differ)"
+            )
+    if manifest_config is not None and config is not None:
+        try:
+            own = json.loads(config)
+        except ValueError:
+            own = None
+        if own != manifest_config:
+            diff = (
+                _config_difference(own, manifest_config) if isinstance(own, dict) else "unparseable"
+            )
+            problems.append(
+                f"{path}: written with another configuration than the manifest's ({diff})"
+            )
+    return problems
 
 
 def check_format(value, where: str | os.PathLike) -> None:
@@ -375,14 +664,21 @@ class ShardWriter:
             depth_record=frame.extra,
         )
 
-    def close(self, skipped: list[dict] | None = None) -> None:
-        """Finish the file and atomically move it to its final name."""
+    def close(
+        self, skipped: list[dict] | None = None, guard: Callable[[Path], None] | None = None
+    ) -> None:
+        """Finish the file, seal it with its content digest (:func:`seal`) and atomically move
+        it to its final name. ``guard(path)``: called just before the rename; it raises to
+        stop it (a pool worker whose run is gone must not put a shard into the folder)."""
         with space_errors(self.path):
             self.f.attrs["skipped"] = json.dumps(skipped or [])
+            seal(self.f, self.tmp)
             self.f.close()
             self._fd = None
             with open(self.tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
+            if guard is not None:
+                guard(self.path)
             os.replace(self.tmp, self.path)
 
     def abort(self) -> None:
@@ -414,18 +710,27 @@ class ShardInfo:
     n_degraded: int
     sha256: str
     bytes: int
+    # what the shard says it is (checked against the file when it is opened); None in the
+    # entries of manifests written before format 1.2
+    shard_index: int | None = None
+    frame_range: list[int] | None = None
+    content_sha256: str | None = None
 
 
 def shard_info(path: Path) -> tuple[ShardInfo, list[dict]]:
-    """Counts, checksum and skipped frames of a finished shard file."""
+    """Counts, checksums, identity and skipped frames of a finished shard file."""
     with h5py.File(path, "r") as f:
+        ident = shard_identity(f)
         info = ShardInfo(
             file=path.name,
-            split=str(f.attrs["split"]),
-            n_clean=int(f["clean"].shape[0]),
-            n_degraded=int(f["degraded"].shape[0]),
+            split=str(ident["split"]),
+            n_clean=ident["n_clean"],
+            n_degraded=ident["n_degraded"],
             sha256=sha256_file(path),
             bytes=path.stat().st_size,
+            shard_index=ident["shard_index"],
+            frame_range=ident["frame_range"],
+            content_sha256=_text_attr(f.attrs.get(DIGEST_ATTR)),
         )
         skipped = json.loads(f.attrs.get("skipped", "[]"))
     return info, skipped
@@ -704,52 +1009,63 @@ def merge(
 
 def check_schema(path: Path) -> list[str]:
     """Schema problems of one shard file (empty list = fine)."""
-    problems = []
     try:
         f = h5py.File(path, "r")
-    except OSError as e:
-        return [f"{path}: not a readable HDF5 file ({e})"]
+    except H5_ERRORS as e:
+        return [f"{path}: not a readable HDF5 file ({describe_h5(e)})"]
     with f:
-        for name in REQUIRED:
-            if name not in f:
-                problems.append(f"{path}: missing dataset '{name}'")
-        for name in REQUIRED_ATTRS:
-            if name not in f.attrs:
-                problems.append(f"{path}: missing attribute '{name}'")
         try:
-            check_format(f.attrs.get("format_version"), path)
-        except ShardError as e:
-            problems.append(str(e))
-        if problems:
-            return problems
-        n_c, n_d = f["clean"].shape[0], f["degraded"].shape[0]
-        w, h = (int(x) for x in f.attrs["size"])
-        if f["clean"].dtype != np.uint8 or f["clean"].shape[1:] != (h, w, 3):
-            problems.append(f"{path}: 'clean' is {f['clean'].dtype} {f['clean'].shape}")
-        if f["degraded"].dtype != np.uint8 or f["degraded"].shape[1:] != (h, w, 3):
-            problems.append(f"{path}: 'degraded' is {f['degraded'].dtype} {f['degraded'].shape}")
-        for name, n in (
-            ("depth", n_c),
-            ("source", n_c),
-            ("intrinsics", n_c),
-            ("clean_index", n_d),
-            ("params", n_d),
-        ):
-            if f[name].shape[0] != n:
-                problems.append(f"{path}: '{name}' has {f[name].shape[0]} rows, expected {n}")
-        for name in ("depth_gt", "lanes", "h_samples", "depth_record"):
-            if name in f and f[name].shape[0] != n_c:
-                problems.append(f"{path}: '{name}' has {f[name].shape[0]} rows, expected {n_c}")
-        problems += _depth_record_problems(path, f)
-        if f["params"].dtype.names is None or set(PARAMS_DTYPE.names or ()) - set(
-            f["params"].dtype.names
-        ):
-            problems.append(f"{path}: 'params' lacks fields of the parameter table")
-        if "boxes" in f:
-            problems += _box_problems(path, f["boxes"], n_c)
-        ci = f["clean_index"][:]
-        if ci.size and (ci.min() < 0 or ci.max() >= n_c):
-            problems.append(f"{path}: 'clean_index' points outside 'clean'")
+            return _schema_problems(path, f)
+        except H5_ERRORS as e:
+            return [f"{path}: {_unparseable(e)}"]
+
+
+def _unparseable(e: BaseException) -> str:
+    return f"damaged: its HDF5 metadata cannot be parsed ({describe_h5(e)}); {REDO}"
+
+
+def _schema_problems(path: Path, f: h5py.File) -> list[str]:
+    problems: list[str] = []
+    for name in REQUIRED:
+        if name not in f:
+            problems.append(f"{path}: missing dataset '{name}'")
+    for name in REQUIRED_ATTRS:
+        if name not in f.attrs:
+            problems.append(f"{path}: missing attribute '{name}'")
+    try:
+        check_format(f.attrs.get("format_version"), path)
+    except ShardError as e:
+        problems.append(str(e))
+    if problems:
+        return problems
+    n_c, n_d = f["clean"].shape[0], f["degraded"].shape[0]
+    w, h = (int(x) for x in f.attrs["size"])
+    if f["clean"].dtype != np.uint8 or f["clean"].shape[1:] != (h, w, 3):
+        problems.append(f"{path}: 'clean' is {f['clean'].dtype} {f['clean'].shape}")
+    if f["degraded"].dtype != np.uint8 or f["degraded"].shape[1:] != (h, w, 3):
+        problems.append(f"{path}: 'degraded' is {f['degraded'].dtype} {f['degraded'].shape}")
+    for name, n in (
+        ("depth", n_c),
+        ("source", n_c),
+        ("intrinsics", n_c),
+        ("clean_index", n_d),
+        ("params", n_d),
+    ):
+        if f[name].shape[0] != n:
+            problems.append(f"{path}: '{name}' has {f[name].shape[0]} rows, expected {n}")
+    for name in ("depth_gt", "lanes", "h_samples", "depth_record"):
+        if name in f and f[name].shape[0] != n_c:
+            problems.append(f"{path}: '{name}' has {f[name].shape[0]} rows, expected {n_c}")
+    problems += _depth_record_problems(path, f)
+    if f["params"].dtype.names is None or set(PARAMS_DTYPE.names or ()) - set(
+        f["params"].dtype.names
+    ):
+        problems.append(f"{path}: 'params' lacks fields of the parameter table")
+    if "boxes" in f:
+        problems += _box_problems(path, f["boxes"], n_c)
+    ci = f["clean_index"][:]
+    if ci.size and (ci.min() < 0 or ci.max() >= n_c):
+        problems.append(f"{path}: 'clean_index' points outside 'clean'")
     return problems
 
 
@@ -757,7 +1073,10 @@ def _depth_record_problems(path: Path, f: h5py.File) -> list[str]:
     """Schema problems of a shard's ``depth_record`` table (required from format 1.1)."""
     if "depth_record" not in f:
         if _version_tuple(f.attrs.get("format_version")) >= DEPTH_RECORD_SINCE:
-            return [f"{path}: missing dataset 'depth_record' (format {FORMAT_VERSION} has one)"]
+            since = ".".join(map(str, DEPTH_RECORD_SINCE))
+            return [
+                f"{path}: missing dataset 'depth_record' (every shard of format {since} on has one)"
+            ]
         return []
     names = f["depth_record"].dtype.names or ()
     if set(DEPTH_RECORD_DTYPE.names or ()) - set(names):
@@ -784,20 +1103,25 @@ def describe_h5(e: BaseException) -> str:
 def check_chunks(path: str | os.PathLike) -> list[str]:
     """Chunks of a shard file that fail their checksum or do not decode (empty list = fine).
 
-    Reads every chunk of every dataset: for shards that a manifest does not vouch for.
-    """
+    Reads every chunk of every dataset: for shards that a manifest does not vouch for."""
     problems = []
     try:
         f = h5py.File(path, "r")
-    except OSError as e:
+    except H5_ERRORS as e:
         return [f"{path}: not a readable HDF5 file ({describe_h5(e)})"]
     with f:
-        for name, ds in f.items():
+        try:
+            items = [(name, f[name]) for name in f]
+        except H5_ERRORS as e:
+            return [f"{path}: {_unparseable(e)}"]
+        for name, ds in items:
+            if not isinstance(ds, h5py.Dataset):
+                continue
             step = ds.chunks[0] if ds.chunks else max(ds.shape[0], 1)
             for start in range(0, ds.shape[0], step):
                 try:
                     ds[start : start + step]
-                except OSError as e:
+                except H5_ERRORS as e:
                     problems.append(
                         f"{path}: '{name}' rows {start}..{min(start + step, ds.shape[0]) - 1} "
                         f"are corrupt ({describe_h5(e)})"
@@ -805,8 +1129,45 @@ def check_chunks(path: str | os.PathLike) -> list[str]:
     return problems
 
 
+def check_shard(
+    path: str | os.PathLike,
+    entry: dict | None = None,
+    manifest_config: dict | None = None,
+    chunks: bool = False,
+) -> list[str]:
+    """Every problem :func:`open_shard` finds in the shard at ``path`` (metadata, content
+    digest, identity against its name, its manifest ``entry`` and ``manifest_config``; empty =
+    fine), all of them for the identity, and with ``chunks`` every chunk read as well
+    (:func:`check_chunks`)."""
+    path = Path(path)
+    try:
+        f = _open_checked(path, entry, manifest_config, identity=False)
+    except ShardError as e:
+        problems = [str(e)]
+    else:
+        with f:
+            try:
+                problems = identity_problems(
+                    path,
+                    shard_identity(f),
+                    entry,
+                    _text_attr(f.attrs.get("config")),
+                    manifest_config,
+                )
+                _check_listed_digest(f, path, entry)
+            except ShardError as e:
+                problems.append(str(e))
+            except H5_ERRORS as e:
+                problems = [f"{path}: {_unparseable(e)}"]
+    if chunks:
+        problems += [p for p in check_chunks(path) if p not in problems]
+    return problems
+
+
 def verify(directory: str | os.PathLike, checksums: bool = True) -> list[str]:
-    """Every problem with a shard folder: manifest, files, checksums, schema. Empty = valid.
+    """Every problem with a shard folder: manifest, files, checksums, content digests, identity
+    (split, shard index, frame range, counts, configuration against the file's name and its
+    manifest entry), schema. Empty = valid.
 
     A manifest that lists no shard is a problem: nothing was written (every frame skipped, or
     no frame planned)."""
@@ -820,52 +1181,79 @@ def verify(directory: str | os.PathLike, checksums: bool = True) -> list[str]:
         why = f"; {len(skipped)} frames were skipped, listed under 'skipped'" if skipped else ""
         return [f"{directory / MANIFEST}: lists no shards (the run wrote nothing{why})"]
     problems = []
+    config = doc.get("config") if isinstance(doc.get("config"), dict) else None
     for entry in doc["shards"]:
         path = directory / entry["file"]
         if not path.is_file():
             problems.append(f"{path}: listed in the manifest but missing")
             continue
-        if checksums and sha256_file(path) != entry["sha256"]:
+        changed = checksums and sha256_file(path) != entry["sha256"]
+        if changed:
             problems.append(f"{path}: checksum mismatch (file changed or corrupt)")
-            continue
-        schema = check_schema(path)
-        problems += schema
-        if not schema:
-            with h5py.File(path, "r") as f:
-                if f["clean"].shape[0] != entry["n_clean"]:
-                    problems.append(
-                        f"{path}: {f['clean'].shape[0]} clean images, manifest says "
-                        f"{entry['n_clean']}"
-                    )
+        # what changed: the digest, the identity, and for changed bytes every chunk
+        found = check_shard(path, entry, config, chunks=changed)
+        problems += found
+        if not found:
+            problems += check_schema(path)
     return problems
 
 
-def open_shard(path: Path) -> h5py.File:
-    """One shard file open for reading, checked: readable HDF5 (not truncated), of this
-    reader's major format version, with every dataset and attribute of the schema; else a
-    ShardError naming the file."""
+def _open_checked(
+    path: Path, entry: dict | None, manifest_config: dict | None, identity: bool = True
+) -> h5py.File:
     if not path.is_file():
         raise ShardError(f"{path}: listed in the manifest but missing")
     try:
         f = h5py.File(path, "r")
-    except OSError as e:
+    except H5_ERRORS as e:
         raise ShardError(
-            f"{path}: not a readable HDF5 file ({describe_h5(e)}); truncated or not a shard, "
-            "rerun the synth that wrote it"
+            f"{path}: not a readable HDF5 file ({describe_h5(e)}); truncated, damaged or not a "
+            f"shard: {REDO}"
         ) from e
     try:
-        check_format(f.attrs.get("format_version"), path)
-        missing = [n for n in REQUIRED if n not in f]
-        missing += [f"attribute {n}" for n in REQUIRED_ATTRS if n not in f.attrs]
-        if missing:
-            raise ShardError(
-                f"{path}: lacks {', '.join(missing)} (an older or foreign shard layout); "
-                "synthesise it again with this weathergen"
-            )
+        try:
+            check_format(f.attrs.get("format_version"), path)
+            missing = [n for n in REQUIRED if n not in f]
+            missing += [f"attribute {n}" for n in REQUIRED_ATTRS if n not in f.attrs]
+            if missing:
+                raise ShardError(
+                    f"{path}: lacks {', '.join(missing)} (an older or foreign shard layout); "
+                    "synthesise it again with this weathergen"
+                )
+            check_digest(f, path, listed=entry is not None and DIGEST_ATTR in entry)
+            if identity:
+                problems = identity_problems(
+                    path,
+                    shard_identity(f),
+                    entry,
+                    _text_attr(f.attrs.get("config")),
+                    manifest_config,
+                )
+                if problems:
+                    first, *more = problems
+                    raise ShardError(
+                        "; ".join([first] + [p.removeprefix(f"{path}: ") for p in more])
+                    )
+                _check_listed_digest(f, path, entry)
+        except ShardError:
+            raise
+        except H5_ERRORS as e:
+            raise ShardError(f"{path}: {_unparseable(e)}") from e
     except BaseException:
         f.close()
         raise
     return f
+
+
+def open_shard(
+    path: Path, entry: dict | None = None, manifest_config: dict | None = None
+) -> h5py.File:
+    """One shard file open for reading, checked: readable HDF5 (not truncated) whose metadata
+    all parses, of this reader's major format version, with every dataset and attribute of the
+    schema, its content digest intact (:func:`check_digest`), and the shard its name says (and,
+    given them, its manifest ``entry`` and the manifest's configuration): else a ShardError
+    naming the file and what failed."""
+    return _open_checked(Path(path), entry, manifest_config)
 
 
 class ShardSet:
@@ -909,7 +1297,10 @@ class ShardSet:
         if self._pid != os.getpid():
             self._handles, self._box_rows, self._pid = {}, {}, os.getpid()
         if k not in self._handles:
-            self._handles[k] = open_shard(self.files[k])
+            config = self.manifest.get("config")
+            self._handles[k] = open_shard(
+                self.files[k], self.entries[k], config if isinstance(config, dict) else None
+            )
         return self._handles[k]
 
     def locate(self, index: int) -> tuple[int, int]:
@@ -922,10 +1313,10 @@ class ShardSet:
     def _read(self, k: int, name: str, sel=slice(None), index: int | None = None):
         """``dataset[sel]`` of shard ``k``; a chunk that fails its checksum or does not decode
         is a ShardError naming the shard, the image (or row) and the sample."""
-        ds = self._file(k)[name]
+        f = self._file(k)
         try:
-            return ds[sel]
-        except OSError as e:
+            return f[name][sel]
+        except H5_ERRORS as e:
             what = "image" if name in ("clean", "degraded") else "row"
             where = f"{name} {what} {sel}" if isinstance(sel, int) else f"'{name}'"
             sample = f" (sample {index})" if index is not None else ""
@@ -944,6 +1335,8 @@ class ShardSet:
         f = self._file(k)
         out = {}
         for key, v in f.attrs.items():
+            if key == DIGEST_TABLE_ATTR:
+                continue
             if key in ("camera", "config", "skipped"):
                 v = json.loads(v)
             out[key] = v.tolist() if isinstance(v, np.ndarray) else v

@@ -1,0 +1,261 @@
+"""Issue 26: every byte of a shard is checked, a damaged shard is always redone, and no file is
+used under another's name.
+
+Each failure as the issue's trials found it: one byte flipped in a ``source`` string (the global
+heap), in a digit of the ``camera`` or ``config`` attribute, in the superblock (offset 17), a
+B-tree node, the symbol-table node (SNOD) or the file's last byte; with and without a manifest;
+a shard under another shard's name; train and eval over such folders.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import warnings
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from weathergen.pipeline import SynthConfig, run
+from weathergen.shards import ShardError, open_shards, verify
+
+
+def cfg(**kw) -> SynthConfig:
+    base = dict(
+        dataset="demo", size=(64, 32), shard_size=2, limit=2, dataset_options={"n_frames": 2}
+    )
+    base.update(kw)
+    return SynthConfig(**base)
+
+
+def files_bytes(d: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(d.glob("*.h5"))}
+
+
+@pytest.fixture(scope="module")
+def good(tmp_path_factory) -> Path:
+    """One train and one test shard of 2 demo frames at 64 x 32; never written into."""
+    out = tmp_path_factory.mktemp("good")
+    run(cfg(), out, progress=False)
+    return out
+
+
+def copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def flip(path: Path, offset: int, mask: int = 0xFF) -> None:
+    data = bytearray(path.read_bytes())
+    data[offset] ^= mask
+    path.write_bytes(bytes(data))
+
+
+def digit_after(data: bytes, key: bytes) -> int:
+    """Offset of the first digit of the JSON value of ``key`` (``"fx": 91.4...``)."""
+    m = re.compile(re.escape(key) + rb'": ?-?(\d)').search(data)
+    assert m is not None, key
+    return m.start(1)
+
+
+def place(path: Path, where: str) -> tuple[int, int]:
+    """(offset, xor mask) of the byte the issue flipped at ``where``."""
+    data = path.read_bytes()
+    if where == "superblock":
+        return 17, 0xFF  # the high byte of the group leaf node K
+    if where == "btree":
+        return data.index(b"TREE") + 32, 0xFF  # the root group B-tree's first child address
+    if where == "snod":
+        return data.index(b"SNOD") + 8 + 8, 0xFF  # its first entry's object header address
+    if where == "last-byte":
+        return len(data) - 1, 0xFF
+    if where == "source":
+        split = path.name.split("-")[0].encode()  # 'demo/train/000001' -> 'demo/tRain/000001'
+        return data.index(b"demo/" + split + b"/000001") + 6, 0x20
+    if where == "camera":
+        return digit_after(data, b'"fx'), 0x01  # fx 91.4 -> 81.4 (one bit)
+    if where == "config":
+        return digit_after(data, b'"n_frames'), 0x03  # n_frames 2 -> 1
+    raise AssertionError(where)
+
+
+PLACES = ["superblock", "btree", "snod", "last-byte", "source", "camera", "config"]
+
+
+def read_everything(shards) -> list:
+    """What a reader returns for every sample, strings and attributes included."""
+    out = []
+    for k in range(len(shards.files)):
+        out.append(shards.attrs(k))
+    for i in range(len(shards)):
+        s = shards.sample(i)
+        out.append((s["source"], s["intrinsics"].tolist(), shards.depth_record(i)))
+    return out
+
+
+@pytest.mark.parametrize("where", PLACES)
+def test_a_flipped_byte_fails_the_reader_naming_the_shard(good, tmp_path, where):
+    out = copy(good, tmp_path / "s")
+    shard = out / "train-00000.h5"
+    flip(shard, *place(shard, where))
+    with pytest.raises(ShardError, match=re.escape(str(shard)) + ": ") as err:
+        read_everything(open_shards(out, "train"))
+    assert "Unable to" not in str(err.value).split("(")[0]  # a message of ours, then HDF5's
+    problems = verify(out)
+    assert problems and all(str(shard) in p for p in problems), problems
+    # the other shard still reads
+    read_everything(open_shards(out, "test"))
+
+
+@pytest.mark.parametrize("manifest", [True, False], ids=["manifest", "no-manifest"])
+@pytest.mark.parametrize("where", PLACES)
+def test_a_rerun_redoes_a_shard_flipped_anywhere(good, tmp_path, where, manifest):
+    """With no manifest (a run killed between its last shard and the manifest) the shard was
+    kept and blessed (strings, attributes) or the rerun failed with a raw h5py message
+    (metadata), or a flipped config digit said 'written with a different configuration'."""
+    out = copy(good, tmp_path / "s")
+    if not manifest:
+        (out / "manifest.json").unlink()
+    shard = out / "train-00000.h5"
+    flip(shard, *place(shard, where))
+    with pytest.warns(RuntimeWarning, match=re.escape(str(shard)) + ": .*synthesising it again"):
+        summary = run(cfg(), out, progress=False)
+    assert summary["resumed_frames"] == 2  # the test shard kept, the train shard redone
+    assert files_bytes(out) == files_bytes(good)
+    assert verify(out) == []
+
+
+def test_a_flipped_attribute_names_what_differs(good, tmp_path):
+    out = copy(good, tmp_path / "s")
+    shard = out / "train-00000.h5"
+    flip(shard, *place(shard, "camera"))
+    with pytest.raises(ShardError, match=r"content digest mismatch in attribute camera"):
+        open_shards(out, "train").attrs(0)
+    out2 = copy(good, tmp_path / "s2")
+    shard2 = out2 / "train-00000.h5"
+    flip(shard2, *place(shard2, "source"))
+    with pytest.raises(ShardError, match=r"content digest mismatch in dataset source"):
+        open_shards(out2, "train").source(1)
+
+
+def test_the_digest_is_in_the_file_and_the_manifest(good):
+    import h5py
+
+    doc = json.loads((good / "manifest.json").read_text())
+    for entry in doc["shards"]:
+        with h5py.File(good / entry["file"]) as f:
+            assert f.attrs["content_sha256"] == entry["content_sha256"]
+            assert [int(x) for x in f.attrs["frame_range"]] == entry["frame_range"] == [0, 2]
+            assert int(f.attrs["shard_index"]) == entry["shard_index"] == 0
+
+
+# -- train and eval over a damaged folder --------------------------------------------------------
+
+
+def one_error_line(result) -> str:
+    lines = [ln for ln in result.stderr.splitlines() if ln.strip()]
+    assert result.exit_code == 1, (result.exit_code, result.output)
+    assert len(lines) == 1 and lines[0].startswith("error: "), lines
+    return lines[0]
+
+
+@pytest.mark.parametrize("where", ["superblock", "snod", "source", "config"])
+def test_train_and_eval_over_a_damaged_shard_are_one_error_line_naming_it(
+    good, checkpoint, tmp_path, where
+):
+    from enhance.cli import main as enhance_main
+    from tests.conftest import TINY_ARGS
+
+    out = copy(good, tmp_path / "s")
+    for name in ("train-00000.h5", "test-00000.h5"):
+        flip(out / name, *place(out / name, where))
+    args = ["train", str(out), "--model", "ours33", *TINY_ARGS, "--crop", "16"]
+    args += ["--batch-size", "2", "--workers", "0", "--max-steps", "1", "--quiet"]
+    run_dir = tmp_path / "run"
+    line = one_error_line(CliRunner().invoke(enhance_main, [*args, "--out", str(run_dir)]))
+    assert str(out / "train-00000.h5") in line, line
+    ckpt = checkpoint
+    res = CliRunner().invoke(
+        enhance_main,
+        ["eval", str(out), "--checkpoint", str(ckpt), "--out", str(tmp_path / "e"), "--quiet"],
+    )
+    assert str(out / "test-00000.h5") in one_error_line(res)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(good, tmp_path_factory) -> Path:
+    """A tiny ours33 trained one step on ``good``: its best / last checkpoint."""
+    from enhance.cli import main as enhance_main
+    from tests.conftest import TINY_ARGS
+
+    run_dir = tmp_path_factory.mktemp("run") / "r"
+    args = ["train", str(good), "--model", "ours33", *TINY_ARGS, "--crop", "16", "--quiet"]
+    args += ["--batch-size", "2", "--workers", "0", "--max-steps", "1", "--out", str(run_dir)]
+    res = CliRunner().invoke(enhance_main, args)
+    assert res.exit_code == 0, res.output
+    return run_dir / "last.pt"
+
+
+# -- 2. a shard under another shard's name -------------------------------------------------------
+
+
+def test_a_shard_copied_under_another_name_is_refused_by_the_reader_verify_and_eval(
+    good, checkpoint, tmp_path
+):
+    """``cp S/train-00000.h5 S/test-00000.h5``: eval scored training frames as test images."""
+    from enhance.cli import main as enhance_main
+
+    out = copy(good, tmp_path / "s")
+    shutil.copyfile(out / "train-00000.h5", out / "test-00000.h5")
+    test = out / "test-00000.h5"
+    expected = re.escape(
+        f"{test}: holds split 'train' shard 0 (frames 0..1), but its name says split 'test' shard 0"
+    )
+    with pytest.raises(ShardError, match=expected):
+        open_shards(out, "test").pair(0)
+    problems = verify(out)
+    assert any(re.match(expected, p) for p in problems), problems
+    assert any("the manifest lists it as split 'test' shard 0" in p for p in problems), problems
+    ckpt = checkpoint
+    res = CliRunner().invoke(
+        enhance_main,
+        ["eval", str(out), "--checkpoint", str(ckpt), "--out", str(tmp_path / "e"), "--quiet"],
+    )
+    line = one_error_line(res)
+    assert str(test) in line and "holds split 'train'" in line
+
+
+def test_two_swapped_train_shards_are_refused_and_redone(tmp_path):
+    out = tmp_path / "s"
+    two = cfg(shard_size=1)
+    run(two, out, progress=False)
+    good_bytes = files_bytes(out)
+    a, b = out / "train-00000.h5", out / "train-00001.h5"
+    tmp = out / "swap"
+    a.rename(tmp)
+    b.rename(a)
+    tmp.rename(b)
+    with pytest.raises(ShardError, match=re.escape(f"{a}: holds split 'train' shard 1")):
+        open_shards(out, "train").pair(0)
+    assert any("its name says split 'train' shard 0" in p for p in verify(out))
+    (out / "manifest.json").unlink()  # no manifest to compare with: the names still tell
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        run(two, out, progress=False)
+    said = [str(w.message) for w in caught]
+    assert any(f"{a}: holds split 'train' shard 1" in m for m in said), said
+    assert files_bytes(out) == good_bytes and verify(out) == []
+
+
+def test_a_manifest_entry_that_disagrees_with_its_shard_is_named(good, tmp_path):
+    out = copy(good, tmp_path / "s")
+    path = out / "manifest.json"
+    doc = json.loads(path.read_text())
+    doc["shards"][0]["frame_range"] = [2, 4]
+    path.write_text(json.dumps(doc))
+    shard = out / doc["shards"][0]["file"]
+    with pytest.raises(ShardError, match=re.escape(f"{shard}: holds split")):
+        open_shards(out, doc["shards"][0]["split"]).pair(0)
+    assert any("(frame_range differ)" in p for p in verify(out))
