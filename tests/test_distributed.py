@@ -170,11 +170,11 @@ def test_a_task_that_raises_is_retried(ref, tmp_path, cluster):
 
         real = p.synth_shard
 
-        def synth_shard(task, cfg, out_dir, progress=None):
+        def synth_shard(task, cfg, out_dir, progress=None, guard=None):
             try:
                 fd = os.open(marker, os.O_CREAT | os.O_EXCL)  # the first attempt in the cluster
             except FileExistsError:
-                return real(task, cfg, out_dir, progress)
+                return real(task, cfg, out_dir, progress, guard)
             os.close(fd)
             raise OSError("transient: stale NFS handle")
 

@@ -259,3 +259,139 @@ def test_a_manifest_entry_that_disagrees_with_its_shard_is_named(good, tmp_path)
     with pytest.raises(ShardError, match=re.escape(f"{shard}: holds split")):
         open_shards(out, doc["shards"][0]["split"]).pair(0)
     assert any("(frame_range differ)" in p for p in verify(out))
+
+
+# -- 3. workers die with their run ----------------------------------------------------------------
+
+KILL_SIZE = (192, 96)
+KILL_FLAGS = ["--size", "192x96", "--demo-frames", "6", "--shard-size", "1", "--quiet"]
+
+
+def kill_cfg() -> SynthConfig:
+    return SynthConfig(
+        dataset="demo", size=KILL_SIZE, shard_size=1, dataset_options={"n_frames": 6}
+    )
+
+
+@pytest.fixture(scope="module")
+def kill_ref(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("kill_ref")
+    run(kill_cfg(), out, progress=False)
+    return out
+
+
+def _start_synth(out: Path, *extra: str):
+    import os
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO
+
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    err = open(out.parent / f"{out.name}.stderr", "w")  # noqa: SIM115  (closed by the caller)
+    cmd = [sys.executable, "-m", "weathergen.cli", "synth", *KILL_FLAGS, "--out", str(out)]
+    return subprocess.Popen([*cmd, *extra], env=env, stderr=err), err
+
+
+def _kill_after_first_shard(proc, out: Path) -> list[str]:
+    """SIGKILL ``proc`` as soon as its first shard is in ``out``; the shards there just after."""
+    import signal
+    import time
+
+    deadline = time.monotonic() + 120
+    while not list(out.glob("*.h5")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert proc.poll() is None, "synth ended before the kill"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    return sorted(p.name for p in out.glob("*.h5"))
+
+
+def test_pool_workers_die_with_the_killed_parent_and_rename_nothing(kill_ref, tmp_path):
+    """kill -9 of ``synth --workers 2``: its workers ran on for ~0.5-2 s, renamed their shards
+    into the folder without its lock and printed BrokenPipeError tracebacks."""
+    import time
+
+    import psutil
+
+    out = tmp_path / "out"
+    proc, err = _start_synth(out, "--workers", "2")
+    deadline = time.monotonic() + 60
+    workers: list = []
+    while len(workers) < 2 and time.monotonic() < deadline:
+        kids = psutil.Process(proc.pid).children()
+        workers = [k for k in kids if "resource_tracker" not in " ".join(k.cmdline())]
+        time.sleep(0.01)
+    assert len(workers) == 2
+    at_kill = _kill_after_first_shard(proc, out)
+
+    def running(p) -> bool:  # an exited worker may stay a zombie: nobody reaps it here
+        try:
+            return p.status() != psutil.STATUS_ZOMBIE
+        except psutil.NoSuchProcess:
+            return False
+
+    deadline = time.monotonic() + 1.0
+    while any(running(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not any(running(p) for p in workers), "pool workers outlived their parent"
+    time.sleep(1.0)  # what a worker left running would have finished by now
+    err.close()
+    assert sorted(p.name for p in out.glob("*.h5")) == at_kill
+    stderr = (tmp_path / "out.stderr").read_text()
+    assert "Traceback" not in stderr, stderr
+    run(kill_cfg(), out, progress=False)  # at once: the folder is free
+    assert files_bytes(out) == files_bytes(kill_ref) and verify(out) == []
+
+
+def test_a_dask_task_whose_client_died_renames_nothing(kill_ref, tmp_path):
+    pytest.importorskip("distributed")
+    import time
+
+    from dask.distributed import LocalCluster
+
+    out = tmp_path / "out"
+    with LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        proc, err = _start_synth(out, "--scheduler", cluster.scheduler_address)
+        at_kill = _kill_after_first_shard(proc, out)
+        time.sleep(2.0)  # the tasks in flight have finished or stopped by now
+        err.close()
+        assert sorted(p.name for p in out.glob("*.h5")) == at_kill
+        assert not list(out.glob(".*.tmp-*"))  # a stopped task drops its temporary file
+    run(kill_cfg(), out, progress=False)
+    assert files_bytes(out) == files_bytes(kill_ref) and verify(out) == []
+
+
+def test_a_rerun_waits_for_the_workers_of_a_dead_run_instead_of_refusing(tmp_path):
+    """The lock of a run killed here is held on by its workers until they exit (ms): a rerun
+    started at once waits for them; a live holder is still refused."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    from tests.conftest import REPO
+    from weathergen.runlock import FolderBusy, FolderLock
+
+    script = (
+        "import os, signal, sys, time; from weathergen.runlock import FolderLock; "
+        "lock = FolderLock(sys.argv[1]).acquire()\n"
+        "if os.fork() == 0:\n    time.sleep(0.6); os._exit(0)\n"  # a worker holding the lock
+        "print('held', flush=True); os.kill(os.getpid(), signal.SIGKILL)"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script, str(tmp_path)],
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout is not None and proc.stdout.readline() == "held\n"
+    proc.wait()
+    t0 = time.monotonic()
+    with FolderLock(tmp_path):
+        waited = time.monotonic() - t0
+    assert 0.1 < waited < 5, waited
+    with FolderLock(tmp_path), pytest.raises(FolderBusy, match="in use by another run"):
+        FolderLock(tmp_path).acquire()  # a live holder: refused at once

@@ -21,6 +21,11 @@ Faults:
   stops with :class:`DistributedError`; finished shards stay and a rerun resumes). The dead
   worker's half-written shard exists only under its temporary name (``.NAME.tmp-PID``): the
   manifest never lists it and the run deletes it at the end.
+- A client that dies (killed, its machine lost) releases the folder lock; the scheduler drops
+  its queued tasks, and a task still running checks the lock (the run's
+  :class:`~weathergen.runlock.LockGuard`: held, with the run's token in its record) before each
+  frame and before it renames its shard into the folder: it stops, drops its temporary file and
+  renames nothing. A rerun resumes.
 
 Workers need the package installed, the dataset root and the output folder at the same paths
 (a shared file system). The output folder is passed as an absolute path; ``--root`` and split
@@ -108,18 +113,23 @@ def connect(scheduler: str, workers: int = 1) -> Iterator:
         yield client
 
 
-def shard_task(work: Callable, task, cfg, out_dir: str) -> dict:
+def shard_task(work: Callable, task, cfg, out_dir: str, guard: Callable | None = None) -> dict:
     """What a worker runs: ``work(task, cfg, out_dir)``, one whole shard (the pipeline passes
     :func:`weathergen.pipeline.synth_shard`, pickled by reference).
 
     A :class:`DatasetError` comes back as a value (it names a bad input file: retrying cannot
-    help, and the exception class does not survive pickling).
+    help, and the exception class does not survive pickling). ``guard``: the run's
+    :class:`~weathergen.runlock.LockGuard`, passed on to ``work``: a task whose client died (or
+    whose folder another run holds now) stops before the next frame and never renames its
+    shard into the folder.
     """
     import cv2
 
     cv2.setNumThreads(1)
     try:
-        return work(task, cfg, Path(out_dir))
+        if guard is None:
+            return work(task, cfg, Path(out_dir))
+        return work(task, cfg, Path(out_dir), guard=guard)
     except DatasetError as e:
         return {"task": task, "dataset_error": (e.path, e.problem)}
 
@@ -133,6 +143,7 @@ def run_tasks(
     workers: int = 1,
     retries: int = 2,
     on_result: Callable[[dict], None] | None = None,
+    guard: Callable | None = None,
 ) -> list[dict]:
     """Run ``work(task, cfg, out_dir)`` for each shard of ``tasks`` on the Dask cluster
     ``scheduler``; results in completion order.
@@ -154,6 +165,7 @@ def run_tasks(
                 t,
                 cfg,
                 out,
+                guard,
                 key=f"weathergen-{t.name}-{run_id}",
                 retries=retries,
                 priority=-k,  # plan order, so a stopped run leaves a prefix done

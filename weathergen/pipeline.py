@@ -37,7 +37,7 @@ from weathergen.atomicio import sha256_file
 from weathergen.datasets import DatasetError, build, default_splits
 from weathergen.effects.compose import FrameRenderer
 from weathergen.imageio import read_rgb
-from weathergen.runlock import FolderLock
+from weathergen.runlock import FolderLock, ParentWatch
 from weathergen.sampling import SamplingConfig, frame_seed, sample_variants, to_row
 from weathergen.shards import (
     DIGEST_ATTR,
@@ -288,9 +288,19 @@ def resize_note(
     return f"input {w0} x {h0}{where} -> --size {w} x {h}: {note}"
 
 
-def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None) -> dict:
+def synth_shard(
+    task: ShardTask,
+    cfg: SynthConfig,
+    out_dir: Path,
+    progress=None,
+    guard: Callable[[Path], None] | None = None,
+) -> dict:
     """Render and write one shard; returns its manifest entry, skipped frames and the distinct
-    input sizes (W, H) of its frames (``input_sizes``, in the order first seen)."""
+    input sizes (W, H) of its frames (``input_sizes``, in the order first seen).
+
+    ``guard(path)``: called before each frame and before the finished shard is renamed into
+    place; it raises (:class:`~weathergen.runlock.RunGone`) when the run this worker writes for
+    is over, and the shard's temporary file is dropped (:mod:`weathergen.runlock`)."""
     ds = _dataset(cfg, task.source or task.split)
     attrs = {
         "split": task.split,
@@ -306,6 +316,8 @@ def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None)
     sizes: list[tuple[int, int]] = []  # distinct (W, H) of the images as read
     try:
         for i in range(task.start, task.stop):
+            if guard is not None:
+                guard(out_dir / task.name)
             try:
                 frame = ds.load(i)
             except DatasetError as e:
@@ -336,7 +348,7 @@ def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None)
             if progress is not None:
                 progress(1)
         if writer is not None:
-            writer.close(skipped)
+            writer.close(skipped, guard=guard)
     except BaseException:
         if writer is not None:
             writer.abort()
@@ -419,11 +431,15 @@ def _existing(
 
 
 _COUNTER: Synchronized[int] | None = None  # the pool's frame counter, in each worker
+_WATCH: ParentWatch | None = None  # the worker's tie to the run's process
 
 
-def _init_worker(counter) -> None:
-    global _COUNTER
+def _init_worker(counter, watch: ParentWatch | None = None) -> None:
+    global _COUNTER, _WATCH
     _COUNTER = counter
+    _WATCH = watch
+    if watch is not None:
+        watch.start()  # the worker ends the moment the run's process dies
     import cv2
 
     from weathergen.depth.learned import set_threads
@@ -440,7 +456,7 @@ def _count(n: int) -> None:
 
 def _run_task(args) -> dict:
     task, cfg, out_dir = args
-    return synth_shard(task, cfg, out_dir, progress=_count)
+    return synth_shard(task, cfg, out_dir, progress=_count, guard=_WATCH)
 
 
 def _remove_temps(out: Path, names: list[str]) -> int:
@@ -460,8 +476,13 @@ def _remove_temps(out: Path, names: list[str]) -> int:
     return n
 
 
-def _execute(todo, cfg, out, workers, scheduler, retries, bar, on_result):
-    """Run ``todo`` with the chosen backend, calling ``on_result`` for each finished task."""
+def _execute(todo, cfg, out, workers, scheduler, retries, bar, on_result, lock: FolderLock):
+    """Run ``todo`` with the chosen backend, calling ``on_result`` for each finished task.
+
+    Workers write for this run only while it holds ``lock``: a Dask task checks the lock
+    (:class:`~weathergen.runlock.LockGuard`); a pool worker holds the lock files open and
+    watches a pipe to this process (:class:`~weathergen.runlock.ParentWatch`), so it exits the
+    moment this process dies, however it dies, and renames nothing into ``out`` after that."""
     if not todo:
         return
     if scheduler is not None:
@@ -472,30 +493,44 @@ def _execute(todo, cfg, out, workers, scheduler, retries, bar, on_result):
             on_result(r)
 
         run_tasks(
-            synth_shard, todo, cfg, out, scheduler, workers=workers, retries=retries, on_result=done
+            synth_shard,
+            todo,
+            cfg,
+            out,
+            scheduler,
+            workers=workers,
+            retries=retries,
+            on_result=done,
+            guard=lock.guard(),
         )
         return
     if workers <= 1 or len(todo) <= 1:
         for t in todo:
             on_result(synth_shard(t, cfg, out, progress=bar.update))
         return
-    ctx = mp.get_context("spawn")
+    ctx = mp.get_context("spawn")  # spawned: a worker inherits only the descriptors given it
     counter = ctx.Value("q", 0)
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(counter,)) as pool:
-        pending = pool.imap_unordered(_run_task, [(t, cfg, out) for t in todo])
-        seen = 0
-        it = iter(pending)
-        while True:
-            try:
-                on_result(it.next(timeout=0.25))
-            except mp.TimeoutError:
-                pass
-            except StopIteration:
-                break
-            with counter.get_lock():
-                now = counter.value
-            bar.update(now - seen)
-            seen = now
+    alive_r, alive_w = os.pipe()  # the write end stays here: end of file = this process died
+    watch = ParentWatch(alive_r, lock.fds())
+    try:
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(counter, watch)) as pool:
+            pending = pool.imap_unordered(_run_task, [(t, cfg, out) for t in todo])
+            seen = 0
+            it = iter(pending)
+            while True:
+                try:
+                    on_result(it.next(timeout=0.25))
+                except mp.TimeoutError:
+                    pass
+                except StopIteration:
+                    break
+                with counter.get_lock():
+                    now = counter.value
+                bar.update(now - seen)
+                seen = now
+    finally:
+        os.close(alive_w)
+        os.close(alive_r)
 
 
 def run(
@@ -542,7 +577,7 @@ def run(
     mine = select(tasks, num_shards, shard_index)
     partial = num_shards > 1
     manifest_name = part_manifest_name(shard_index, num_shards) if partial else MANIFEST
-    with FolderLock(out, (shard_index, num_shards) if partial else None):
+    with FolderLock(out, (shard_index, num_shards) if partial else None) as lock:
         # Held to the end: temporary files left here are from runs that are gone, and no other run
         # writes into the folder meanwhile.
         _remove_temps(out, [t.name for t in mine] + [manifest_name])
@@ -584,7 +619,7 @@ def run(
                 on_shard(r)
 
         try:
-            _execute(todo, cfg, out, workers, scheduler, retries, bar, record)
+            _execute(todo, cfg, out, workers, scheduler, retries, bar, record, lock)
         finally:
             bar.close()
         # Everything in plan order, whatever order the shards finished in.
