@@ -395,3 +395,91 @@ def test_a_rerun_waits_for_the_workers_of_a_dead_run_instead_of_refusing(tmp_pat
     assert 0.1 < waited < 5, waited
     with FolderLock(tmp_path), pytest.raises(FolderBusy, match="in use by another run"):
         FolderLock(tmp_path).acquire()  # a live holder: refused at once
+
+
+# -- 4. the smaller ones --------------------------------------------------------------------------
+
+
+def test_a_huge_size_is_refused_before_any_allocation_naming_size_and_memory(tmp_path):
+    """``--size 100000x50000`` tried an 18.6 GiB allocation with no estimate."""
+    from weathergen.cli import main
+
+    res = CliRunner().invoke(main, ["synth", "--size", "100000x50000", "--out", str(tmp_path)])
+    line = one_error_line(res)
+    assert line.startswith("error: --size 100000x50000: rendering needs about 1117.6 GiB")
+    assert re.search(r"only [\d.]+ GiB of memory is available", line), line
+    assert not list(tmp_path.glob("*.h5"))
+    res = CliRunner().invoke(
+        main, ["synth", "--size", "100000x50000", "--workers", "2", "--out", str(tmp_path)]
+    )
+    assert "2235.2 GiB (2 workers at once)" in one_error_line(res)
+
+
+@pytest.mark.parametrize("saved", [False, True], ids=["before-first-checkpoint", "after"])
+def test_the_interrupt_hint_says_what_is_on_disk(good, tmp_path, monkeypatch, saved):
+    """A Ctrl-C before the first step said 'last.pt stays as saved; continue ... --resume'."""
+    import enhance.train
+    from enhance.cli import main as enhance_main
+    from tests.conftest import TINY_ARGS
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(enhance.train, "launch", interrupted)
+    out = tmp_path / "run"
+    out.mkdir()
+    if saved:
+        (out / "last.pt").write_bytes(b"a checkpoint")
+    args = ["train", "--model", "ours33", *TINY_ARGS, "--out", str(out), "--quiet"]
+    res = CliRunner().invoke(enhance_main, [args[0], str(good), *args[1:]])
+    assert res.exit_code == 130, res.output
+    last = res.stderr.strip().splitlines()[-1]
+    if saved:
+        assert last.endswith("last.pt stays as saved; continue with the same command and --resume")
+    else:
+        assert "last.pt" in last and "stays as saved" not in last and "--resume" not in last
+        assert "no " + str(out / "last.pt") + " was saved" in last
+    from enhance.cli.enhancer import interrupt_hint
+
+    # --resume with no checkpoint is an error, so the hint for it drops --resume
+    again = interrupt_hint(out, resume=True, finished_step=False)
+    assert again.endswith(
+        "continue with the same command" if saved else "without --resume to start afresh"
+    )
+
+
+def test_a_file_that_is_no_checkpoint_is_one_clear_error_line(good, tmp_path):
+    """A text file given to eval said 'IndexError: pop from empty list'; a pickled object
+    passed on torch's advice to load it with weights_only=False, the unsafe thing."""
+    import datetime
+
+    import torch
+
+    from enhance.cli import main as enhance_main
+
+    text = tmp_path / "notes.txt"
+    text.write_text("IndexError\nnot a checkpoint\n")
+    pickled = tmp_path / "pickled.pt"
+    torch.save({"when": datetime.datetime(2026, 1, 1)}, str(pickled))
+    noise = tmp_path / "noise.pt"
+    noise.write_bytes(bytes(range(256)) * 4)
+    expected = {
+        text: "not a checkpoint of this project (a text file, not a PyTorch archive)",
+        pickled: "not a checkpoint of this project: it holds pickled Python objects "
+        "(datetime.datetime)",
+        noise: "not a checkpoint of this project (1024 bytes of another format",
+    }
+    for path, message in expected.items():
+        args = ["eval", str(good), "--checkpoint", str(path), "--out", str(tmp_path / "e")]
+        line = one_error_line(CliRunner().invoke(enhance_main, [*args, "--quiet"]))
+        assert line.startswith(f"error: {path}: {message}"), line
+        assert "weights_only" not in line and "Error:" not in line, line
+    # the task networks' reader (enhance.tasks.base.read_checkpoint, under --task-checkpoint)
+    # says the same, not torch's advice
+    from enhance.tasks.base import load_task
+
+    for path, message in expected.items():
+        with pytest.raises(ValueError) as e:
+            load_task(path, "depth")
+        assert str(e.value).startswith(f"{path}: {message}"), e.value
+        assert "weights_only" not in str(e.value)

@@ -71,6 +71,60 @@ KEEP_ASPECT_MULTIPLE = 8  # px: the height of --size WIDTHx0 is a multiple of th
 # px: a resize within this of the input's aspect (what rounding a side to a multiple of 8 can
 # give) is not called a stretch
 ASPECT_TOLERANCE_PX = KEEP_ASPECT_MULTIPLE / 2
+# Peak memory of rendering one frame, per output pixel: the rise of peak RSS of a demo frame's
+# synthesis (4 variants) from 1024 x 512 to 2048 x 1024 was 227 bytes a pixel; with margin.
+FRAME_BYTES_PER_PX = 240
+MEMORY_SHARE = 0.9  # of the memory available now, what the frames in flight may take
+GIB = 1024**3
+
+
+class InsufficientMemory(SynthesisError, MemoryError):
+    """The frames of ``--size`` would not fit in the memory available (checked before any)."""
+
+
+def memory_available() -> tuple[float, str]:
+    """(bytes this machine can give a run now, where that came from): psutil's available
+    memory, or the cgroup's limit less its usage where that is less."""
+    import psutil  # type: ignore[import-untyped]
+
+    free = float(psutil.virtual_memory().available)
+    source = "available memory"
+    for limit, usage in (
+        ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+        (
+            "/sys/fs/cgroup/memory/memory.limit_in_bytes",
+            "/sys/fs/cgroup/memory/memory.usage_in_bytes",
+        ),
+    ):
+        try:
+            text = Path(limit).read_text().strip()
+            if text != "max" and int(text) < 2**60:
+                left = float(int(text) - int(Path(usage).read_text()))
+                if left < free:
+                    free, source = left, "cgroup limit"
+            break
+        except (OSError, ValueError):
+            continue
+    return free, source
+
+
+def check_memory(size: tuple[int, int], frames_in_flight: int = 1) -> float:
+    """The estimated peak (bytes) of rendering ``frames_in_flight`` frames of ``size`` at once
+    (:data:`FRAME_BYTES_PER_PX`); :class:`InsufficientMemory` naming the size, the estimate and
+    the memory available when it exceeds :data:`MEMORY_SHARE` of it. Checked before a frame is
+    loaded, so a huge ``--size`` stops at once instead of inside an allocation."""
+    w, h = size
+    need = float(w) * float(h) * FRAME_BYTES_PER_PX * max(1, frames_in_flight)
+    free, source = memory_available()
+    if need > MEMORY_SHARE * free:
+        per = f" ({frames_in_flight} workers at once)" if frames_in_flight > 1 else ""
+        raise InsufficientMemory(
+            f"--size {w}x{h}: rendering needs about {need / GIB:.1f} GiB{per} "
+            f"({FRAME_BYTES_PER_PX} bytes a pixel), but only {free / GIB:.1f} GiB of memory is "
+            f"available ({source}); choose a smaller --size"
+            + (" or fewer --workers" if frames_in_flight > 1 else "")
+        )
+    return need
 
 
 @dataclass(frozen=True)
@@ -568,6 +622,8 @@ def run(
     if cfg.size[1] == 0:
         cfg = resolve_size(cfg)
         kept_from = f"{cfg.size[0]} x {cfg.size[1]}"
+    if scheduler is None or scheduler == "local":  # remote Dask workers have their own memory
+        check_memory(cfg.size, workers)
     tasks = plan(cfg)
     if not tasks:
         raise SynthesisError(

@@ -326,10 +326,7 @@ def train(
         else:
             summary = launch(cfg, resume=resume, nproc=nproc, threads=threads)
     except KeyboardInterrupt as e:  # Ctrl-C, SIGTERM
-        saved = "holds the last finished step" if isinstance(e, Interrupted) else "stays as saved"
-        exit_interrupted(
-            e, f"{Path(out) / 'last.pt'} {saved}; continue with the same command and --resume"
-        )
+        exit_interrupted(e, interrupt_hint(Path(out), resume, isinstance(e, Interrupted)))
     if summary.get("rank", 0) != 0:
         return  # under torchrun only rank 0 reports
     click.echo(
@@ -338,6 +335,22 @@ def train(
         f"{summary['final_loss']:.4f} ({summary['loss']}), {summary['seconds']:.1f} s; "
         f"run folder {summary['run_dir']}"
     )
+
+
+def interrupt_hint(out: Path, resume: bool, finished_step: bool) -> str:
+    """What an interrupted ``enhance train`` tells the user, true to what is on disk now: the
+    checkpoint to continue from, or that none was saved (stopped before its first step ended,
+    so the same command, without ``--resume``, starts the run afresh: ``--resume`` with no
+    checkpoint is an error)."""
+    from enhance.engine.checkpoint import previous_path
+
+    last = out / "last.pt"
+    if last.is_file() or previous_path(last).is_file():
+        saved = "holds the last finished step" if finished_step else "stays as saved"
+        again = "the same command" if resume else "the same command and --resume"
+        return f"{last} {saved}; continue with {again}"
+    again = "the same command without --resume" if resume else "the same command again"
+    return f"stopped before the first checkpoint, no {last} was saved; run {again} to start afresh"
 
 
 def default_eval_out(checkpoint: str, split: str) -> Path:

@@ -14,7 +14,10 @@ import contextlib
 import hashlib
 import json
 import os
+import pickle
+import re
 import warnings
+import zipfile
 from pathlib import Path
 
 import torch
@@ -78,14 +81,55 @@ def checkpoint_digest(ckpt: dict) -> str:
 REQUIRED_KEYS = ("model", "optimizer", "scaler", "rng", "config", "step", "epoch")
 
 
+NOT_OURS = "not a checkpoint of this project"
+_GLOBAL = re.compile(r"Unsupported global: GLOBAL ([\w.]+)")
+
+
+def load_failure(path: str | os.PathLike, e: BaseException) -> ValueError:
+    """The one-line ValueError for a file ``torch.load(..., weights_only=True)`` refused.
+
+    A file that is not a PyTorch archive (text, another format) or holds pickled Python objects
+    (which this project's checkpoints never do: they hold tensors and JSON text only) is "not a
+    checkpoint of this project". torch's advice to load such a file with ``weights_only=False``
+    is left out: that runs code from the file."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(512)
+    except OSError:
+        size, head = -1, b""
+    archive = zipfile.is_zipfile(path)
+    if not archive and not head.startswith(b"\x80"):  # neither torch.save's zip nor a pickle
+        if size == 0:
+            kind = "an empty file"
+        elif all(32 <= b < 127 or b in b"\t\r\n" for b in head):
+            kind = "a text file"
+        else:
+            kind = f"{size} bytes of another format"
+        return ValueError(f"{path}: {NOT_OURS} ({kind}, not a PyTorch archive)")
+    if isinstance(e, pickle.UnpicklingError) and "weights only" in str(e).lower():
+        m = _GLOBAL.search(str(e))
+        what = f" ({m[1]})" if m else ""
+        return ValueError(
+            f"{path}: {NOT_OURS}: it holds pickled Python objects{what}, which checkpoints of "
+            "enhance never do (tensors and JSON text only); it was not loaded"
+        )
+    first = str(e).splitlines()[0] if str(e) else ""
+    return ValueError(
+        f"{path}: unreadable checkpoint, truncated or damaged ({type(e).__name__}: {first})"
+    )
+
+
 def _read(path: str | os.PathLike, map_location="cpu"):
-    """``torch.load(path, weights_only=True)``; anything unreadable is a ValueError naming it."""
+    """``torch.load(path, weights_only=True)``; anything unreadable is a ValueError naming it
+    (:func:`load_failure`)."""
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except FileNotFoundError:
         raise
-    except Exception as e:  # a truncated zip, a broken pickle, a pickled object, ...
-        raise ValueError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e})") from e
+    except Exception as e:  # a truncated zip, a broken pickle, a pickled object, text, ...
+        raise load_failure(path, e) from e
 
 
 def _verify(ckpt: dict, path: str | os.PathLike) -> dict:

@@ -388,11 +388,16 @@ def save_task(task: Task, path: str | os.PathLike, extra: dict | None = None) ->
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict:
-    """``torch.load(path, map_location='cpu', weights_only=True)`` with a clear error."""
+    """``torch.load(path, map_location='cpu', weights_only=True)`` with a clear error
+    (:func:`enhance.engine.checkpoint.load_failure`)."""
+    from enhance.engine.checkpoint import load_failure
+
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
     except Exception as e:  # noqa: BLE001 - re-raised with the file name
-        raise ValueError(f"{path}: not a readable weights-only checkpoint ({e})") from e
+        raise load_failure(path, e) from e
 
 
 def load_task(
