@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from enhance.infer import DEFAULT_OVERLAP, Runner, enhance_image
+from enhance.infer import DEFAULT_OVERLAP, Progress, Runner, enhance_image, within_frame
 from weathergen.atomicio import atomic_write_bytes, atomic_write_text
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -50,6 +50,11 @@ VIDEO_FOURCC = "FFV1"  # lossless, in Matroska
 VIDEO_SUFFIX = ".mkv"
 DEFAULT_FPS = 30.0
 SKIPPED_JSON = "skipped.json"
+# frames of at least this many megapixels show their own progress (tiles or rows done, time
+# left) on the progress bar, where the frame counter alone would sit still for minutes: streamed
+# on one CPU thread ours33 takes 10.1 s at 1024 x 512 (benchmarks/bench_infer.md), so about
+# 15 min for an 8000 x 6000 frame (ours71 about 50 min)
+FRAME_PROGRESS_MEGAPIXELS = 4.0
 
 
 class FrameError(ValueError):
@@ -274,7 +279,7 @@ def apply(
 
     def enhance(image: np.ndarray, name: str | os.PathLike) -> np.ndarray:
         try:
-            y = enhance_image(runner, image, opts.tile, opts.overlap)
+            y = enhance_image(runner, image, opts.tile, opts.overlap, progress=inside(image, name))
         except RuntimeError as e:  # torch's CUDA / CPU allocation failures
             text = str(e).lower()
             if "out of memory" not in text and "can't allocate memory" not in text:
@@ -289,20 +294,46 @@ def apply(
             raise MemoryError(f"{name}: out of memory at {w}x{h}; try {hint}") from e
         return to_bgr(y, opts.bit_depth)
 
+    noted: set[tuple[int, int]] = set()
+
+    def inside(image: np.ndarray, name: str | os.PathLike) -> Progress | None:
+        """For a frame of FRAME_PROGRESS_MEGAPIXELS or more: a callback showing its progress
+        on the bar, or (once per size) a note that it runs in one pass with no progress."""
+        h, w = image.shape[:2]
+        if not opts.progress or h * w < FRAME_PROGRESS_MEGAPIXELS * 1e6:
+            return None
+        unit = within_frame(runner, h, w, opts.tile)
+        if not unit:
+            if (w, h) not in noted:
+                noted.add((w, h))
+                note(
+                    f"note: {name}: {w}x{h} ({h * w / 1e6:.1f} MP) runs as one pass with no "
+                    "progress within the frame; --tile 1024 reports each tile"
+                )
+            return None
+        start = time.perf_counter()
+
+        def show(done: int, total: int) -> None:
+            spent = time.perf_counter() - start
+            left = f", ~{spent * (total - done) / done:.0f} s left" if done else ""
+            bar.set_postfix_str(f"frame {100 * done // total}% ({unit} {done}/{total}{left})")
+
+        return show
+
     t0 = time.perf_counter()
     try:
         for src, dst in images:
-            bar.update(1)
             if dst.exists() and not opts.overwrite:
                 stats.existing += 1
-                continue
-            try:
-                image = read_image(src)
-            except FrameError as e:
-                fail(e)
-                continue
-            write_png(dst, enhance(image, src))
-            stats.written += 1
+            else:
+                try:
+                    image = read_image(src)
+                except FrameError as e:
+                    fail(e)
+                else:
+                    write_png(dst, enhance(image, src))
+                    stats.written += 1
+            bar.update(1)  # after the frame: the bar says frames done, not frames begun
         if is_video:
             _apply_video(cap, source, out, opts, stats, enhance, bar, fail, note)
     finally:

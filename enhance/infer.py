@@ -37,6 +37,8 @@ DEFAULT_OVERLAP = 32
 
 # N x 3 x h x w float32 CPU tensor in [0, 1] -> same shape, float32 CPU, not clamped
 Runner = Callable[[torch.Tensor], torch.Tensor]
+# progress within one frame: (units done, units in all), units = tiles or output rows
+Progress = Callable[[int, int], None]
 
 
 def round_up(n: int, multiple: int) -> int:
@@ -76,10 +78,13 @@ def run_tiled(
     tile: int = 0,
     overlap: int = DEFAULT_OVERLAP,
     multiple: int = MULTIPLE,
+    progress: Progress | None = None,
 ) -> torch.Tensor:
     """``runner`` on N x 3 x H x W (CPU float32, any H, W), whole or in tiles; same-shape output,
     float32 on the CPU, not clamped.  ``tile`` / ``overlap`` in pixels (rounded up to
-    multiples of ``multiple``); ``tile`` = 0: the whole frame in one call."""
+    multiples of ``multiple``); ``tile`` = 0: the whole frame in one call.  ``progress`` is
+    called after each tile with (tiles done, tiles); a whole frame reports the rows of a
+    streamed :class:`TorchRunner` (:func:`within_frame`), else nothing."""
     if tile < 0 or overlap < 0:
         raise ValueError(f"tile and overlap must be >= 0, got {tile}, {overlap}")
     xp, h, w = pad_to_multiple(x, multiple)
@@ -87,13 +92,44 @@ def run_tiled(
     rows = tile_windows(hp, round_up(tile, multiple), round_up(overlap, multiple))
     cols = tile_windows(wp, round_up(tile, multiple), round_up(overlap, multiple))
     if len(rows) == 1 and len(cols) == 1:
-        return runner(xp)[..., :h, :w]
+        stream = _streamed(runner)
+        if stream is None or progress is None:
+            return runner(xp)[..., :h, :w]
+        stream.on_rows = progress
+        try:
+            return runner(xp)[..., :h, :w]
+        finally:
+            stream.on_rows = None
     out = torch.empty_like(xp)
+    done, total = 0, len(rows) * len(cols)
     for r0, r1, wr0, wr1 in rows:
         for c0, c1, wc0, wc1 in cols:
             y = runner(xp[..., wr0:wr1, wc0:wc1].contiguous())
             out[..., r0:r1, c0:c1] = y[..., r0 - wr0 : r1 - wr0, c0 - wc0 : c1 - wc0]
+            done += 1
+            if progress is not None:
+                progress(done, total)
     return out[..., :h, :w]
+
+
+def _streamed(runner: Runner):
+    """The :class:`enhance.stream.StreamedModel` a runner runs, or None."""
+    from enhance.stream import StreamedModel
+
+    model = getattr(runner, "model", None)
+    return model if isinstance(model, StreamedModel) else None
+
+
+def within_frame(runner: Runner, height: int, width: int, tile: int = 0) -> str:
+    """What a frame of ``height`` x ``width`` px reports while it runs: "tiles" (``tile`` cuts
+    it into more than one), "rows" (a streamed runner, frame at least its ``min_width``) or ""
+    (one pass with no progress inside: onnxruntime, a network that does not stream, a GPU)."""
+    hp, wp = round_up(height, MULTIPLE), round_up(width, MULTIPLE)
+    t = round_up(tile, MULTIPLE)
+    if tile > 0 and (t < hp or t < wp):
+        return "tiles"
+    stream = _streamed(runner)
+    return "rows" if stream is not None and wp >= stream.min_width else ""
 
 
 class TorchRunner:
@@ -186,17 +222,19 @@ def enhance_image(
     overlap: int = DEFAULT_OVERLAP,
     amp: str = "none",
     device: str | torch.device = "cpu",
+    progress: Progress | None = None,
 ) -> np.ndarray:
     """Enhance one float32 H x W x 3 RGB image in [0, 1]; float32 H x W x 3 in [0, 1] (clamped).
 
     ``model``: an ``nn.Module`` (run on ``device`` under ``amp``) or a :data:`Runner` (then
     ``amp`` / ``device`` are the runner's business and ignored).  ``tile`` / ``overlap``: see the
-    module docstring (pixels; ``tile`` = 0 is one forward pass of the whole padded frame)."""
+    module docstring (pixels; ``tile`` = 0 is one forward pass of the whole padded frame).
+    ``progress``: called with (tiles or rows done, in all) as the frame runs (:func:`run_tiled`)."""
     if image.ndim != 3 or image.shape[2] != 3:
         raise ValueError(f"expected an H x W x 3 image, got shape {image.shape}")
     runner = TorchRunner(model, device, amp) if isinstance(model, nn.Module) else model
     x = torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32).transpose(2, 0, 1))
-    y = run_tiled(runner, x[None], tile=tile, overlap=overlap)
+    y = run_tiled(runner, x[None], tile=tile, overlap=overlap, progress=progress)
     return np.ascontiguousarray(y[0].clamp(0, 1).numpy().transpose(1, 2, 0))
 
 

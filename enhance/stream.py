@@ -42,6 +42,7 @@ from __future__ import annotations
 import copy
 import inspect
 import operator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -315,6 +316,9 @@ class StreamedModel(nn.Module):
         # at most, in the last forward: the stream's own working set, without the input and
         # output frames and a strip's temporaries
         self.peak_bytes = 0
+        # called after each strip with (rows of the output done, rows in all): progress within a
+        # frame (enhance.infer.enhance_image's ``progress``); None = nobody asks
+        self.on_rows: Callable[[int, int], None] | None = None
         self.model = model.eval()
         try:
             graph = _Tracer().trace(self.model, concrete_args=_defaults(self.model.forward))
@@ -471,6 +475,8 @@ class StreamedModel(nn.Module):
                 held = sum(t.shape[2] for n in nodes for _, t in n.chunks)
                 self.peak_rows = max(self.peak_rows, held)
                 self.peak_bytes = max(self.peak_bytes, _buffer_bytes(nodes, pool, x))
+                if self.on_rows is not None:
+                    self.on_rows(min(height, sink.hi), height)
         finally:  # the nodes reference each other (users / inputs): break the cycles, so that
             # their rows and the pool's buffers are freed now, not whenever the cyclic garbage
             # collector next runs.  Left to it, ours71's ~45 MB per 1024 x 256 frame piled up:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import cv2
 import numpy as np
@@ -360,3 +361,48 @@ def test_torch_backend_streams_rows_by_default_on_the_cpu(tmp_path):
     assert not runner.streamed and info["stream_rows"] == 0
     with pytest.raises(ValueError, match="--stream-rows applies to --backend torch"):
         load_runner(ck, backend="onnxruntime", stream_rows=8)
+
+
+def test_a_big_frame_shows_its_progress_within_the_frame(tmp_path, monkeypatch, capsys):
+    """``enhance apply`` on an 8000x6000 image ran for minutes with no progress within the
+    frame (issue 26): strips and tiles report as they finish, and a frame at or above
+    FRAME_PROGRESS_MEGAPIXELS shows them on the bar; one that runs in one opaque pass says so."""
+    import enhance.apply
+    from enhance.infer import load_runner
+
+    ck = tmp_path / "m.pt"
+    _checkpoint(ck)
+    runner, _ = load_runner(ck, device="cpu", stream_rows=16)
+    image = _image(3).astype(np.float32) / 255.0  # 70 x 45: padded to 72 x 48
+    whole = enhance_image(runner, image)
+    calls: list[tuple[int, int]] = []
+    assert np.array_equal(enhance_image(runner, image, progress=lambda *a: calls.append(a)), whole)
+    done = [d for d, _ in calls]
+    assert len(calls) >= 3 and done == sorted(done) and calls[-1] == (48, 48), calls
+    calls.clear()
+    enhance_image(runner, image, tile=16, progress=lambda *a: calls.append(a))
+    assert calls == [(k, 15) for k in range(1, 16)]  # 3 x 5 tiles of 16 px
+
+    img = tmp_path / "big.png"
+    cv2.imwrite(str(img), _image(3))
+    monkeypatch.setattr(enhance.apply, "FRAME_PROGRESS_MEGAPIXELS", 0.003)  # 70 x 45 = 0.00315
+    apply(runner, img, tmp_path / "out", ApplyOptions())
+    # the frame counter says frames done (0 of 1 while the frame runs), the postfix its rows
+    assert re.search(
+        r" 0/1 \[[^]]*, frame 100% \(rows 48/48, ~0 s left\)]", capsys.readouterr().err
+    )
+    notes: list[str] = []
+    plain = lambda x: x  # noqa: E731 - a runner with no progress inside: one opaque pass
+    apply(plain, img, tmp_path / "plain", ApplyOptions(), warn=notes.append)
+    apply(plain, img, tmp_path / "plain", ApplyOptions(overwrite=True), warn=notes.append)
+    assert (
+        notes
+        == [
+            f"note: {img}: 70x45 (0.0 MP) runs as one pass with no progress within the frame; "
+            "--tile 1024 reports each tile"
+        ]
+        * 2
+    )  # once per run and size
+    monkeypatch.setattr(enhance.apply, "FRAME_PROGRESS_MEGAPIXELS", 0.004)  # under it: quiet
+    apply(plain, img, tmp_path / "small", ApplyOptions(), warn=notes.append)
+    assert len(notes) == 2 and "frame " not in capsys.readouterr().err
