@@ -51,7 +51,8 @@ typecheck: $(STAMP)
 	$(BIN)/mypy weathergen
 
 ## Fault injection (benchmarks/faults.py, ~1-2 min): kill -9, flipped bytes, a full disk, two runs
-## in one folder, Ctrl-C, a damaged log, a path-escaping manifest; the table -> benchmarks/FAULTS.md
+## in one folder, Ctrl-C, a damaged log, a path-escaping manifest, then a byte-flip sweep over every
+## region of a shard (benchmarks/flipsweep.py, ~2 min); the tables -> benchmarks/FAULTS.md
 faults: $(STAMP)
 	$(BIN)/python benchmarks/faults.py
 

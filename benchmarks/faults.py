@@ -6,7 +6,9 @@ user sees (the ``error:`` / ``warning:`` line, or ``ok``) and what the fault cos
 against an undisturbed reference run (bytes of the shards, weights of the checkpoint). The table
 is printed and written as Markdown to ``benchmarks/FAULTS.md`` (``--out`` to change).
 
-    make faults            # or: python benchmarks/faults.py [--out FILE] [--keep]
+    make faults            # or: python benchmarks/faults.py [--out FILE] [--keep] [--no-sweep]
+
+With the byte-flip sweep over every region of a shard (benchmarks/flipsweep.py) after the cases.
 
 A few minutes on a 2-core CPU; not part of the test suite (tests/test_faults*.py test each
 fault alone, fast).
@@ -370,6 +372,39 @@ def resume_conflict(work: Path, shards: Path, finished: Path) -> Row:
     return Row(f"--resume with another --model / --crop (exit {code})", said(stderr), "none")
 
 
+def flip_sweep(work: Path) -> str:
+    """The byte-flip sweep (benchmarks/flipsweep.py) as a Markdown section."""
+    sys.path.insert(0, str(REPO))  # this tree's weathergen in this process too
+    from benchmarks import flipsweep
+
+    work.mkdir()
+    t0 = time.perf_counter()
+    results, size = flipsweep.sweep(work, log=lambda line: print(line, file=sys.stderr))
+    flips = sum(len(r.trials) for r in results)
+    w, h = flipsweep.SIZE
+    return "\n".join(
+        [
+            "",
+            "## Byte-flip sweep over every region of a shard",
+            "",
+            f"benchmarks/flipsweep.py (`make faults`, or alone `python benchmarks/flipsweep.py`), "
+            f"{time.perf_counter() - t0:.0f} s: {flips} flips of one bit (bit i % 8 of the i-th "
+            f"offset), {flipsweep.PER_REGION} a region spread evenly over its bytes, each in a "
+            f"fresh copy of a folder of {flipsweep.FRAMES} + {flipsweep.FRAMES} demo frames at "
+            f"{w} x {h} (one shard a split). Regions are byte ranges of the HDF5 file found with "
+            "h5py's low-level API (object header addresses, chunk offsets) and the format's "
+            "signatures (TREE, HEAP, SNOD, GCOL); slack is every byte no region covers. Reader: "
+            "`open_shards` reading every value raises an error naming the file (`unchanged`: it "
+            "returned exactly the undisturbed values); verify: `weathergen verify`'s check names "
+            "the file; rerun: `synth` into the folder rewrites the shard byte-identical to the "
+            "undisturbed one, with the manifest and with it deleted (a run killed before writing "
+            "it).",
+            "",
+            flipsweep.sweep_table(results, size, flipsweep.SIZE),
+        ]
+    )
+
+
 def table(rows: list[Row], seconds: float, work: Path) -> str:
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     head = [
@@ -392,6 +427,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "FAULTS.md"))
     ap.add_argument("--keep", action="store_true", help="keep the temporary folder")
+    ap.add_argument("--no-sweep", action="store_true", help="leave out the byte-flip sweep")
     ns = ap.parse_args()
     t0 = time.perf_counter()
     work = Path(tempfile.mkdtemp(prefix="weathergen-faults-"))
@@ -418,6 +454,8 @@ def main() -> None:
         rows.append(damaged_log(work, ref, finished))
         rows.append(resume_conflict(work, ref, finished))
         text = table(rows, time.perf_counter() - t0, work)
+        if not ns.no_sweep:
+            text += flip_sweep(work / "sweep")
     finally:
         if ns.keep:
             print(f"kept {work}", file=sys.stderr)

@@ -483,3 +483,39 @@ def test_a_file_that_is_no_checkpoint_is_one_clear_error_line(good, tmp_path):
             load_task(path, "depth")
         assert str(e.value).startswith(f"{path}: {message}"), e.value
         assert "weights_only" not in str(e.value)
+
+
+# -- 5. the byte-flip sweep ----------------------------------------------------------------------
+
+
+def test_a_flip_in_every_region_of_a_shard_is_caught_by_reader_verify_and_rerun(tmp_path):
+    """benchmarks/flipsweep.py on a tiny shard, one flip a region (one bit of its middle byte),
+    in this process (~8 s): every region is detected by the reader and by verify and redone by
+    the rerun, with and without the manifest; a flip in slack (bytes HDF5 never reads) changes
+    nothing the reader returns, verify still names the file and a rerun with the manifest
+    redoes it."""
+    from benchmarks import flipsweep
+
+    results, _ = flipsweep.sweep(tmp_path, size=(64, 32), per_region=1, in_process=True)
+    names = [r.region.name for r in results]
+    for expected in [
+        "superblock",
+        "group B-tree (TREE)",
+        "local heap (HEAP)",
+        "symbol-table nodes (SNOD)",
+        "attribute messages (root object header)",
+        "global heap (GCOL): source strings",
+        "global heap (GCOL): attribute strings",
+        "chunk B-trees (TREE)",
+        "chunks: degraded",
+        "chunks: source",
+    ]:
+        assert expected in names, names
+    assert any(n.startswith("the file's last byte") for n in names), names
+    for r in results:
+        (t,) = r.trials
+        got = (t["reader"], t["verify"], t["rerun"], t["rerun_no_manifest"])
+        if r.region.name.startswith("slack"):
+            assert got == ("unchanged", "detected", "redone", "kept, content intact"), t
+        else:
+            assert got == ("detected", "detected", "redone", "redone"), (r.region.name, t)
