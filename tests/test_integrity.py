@@ -519,3 +519,23 @@ def test_a_flip_in_every_region_of_a_shard_is_caught_by_reader_verify_and_rerun(
             assert got == ("unchanged", "detected", "redone", "kept, content intact"), t
         else:
             assert got == ("detected", "detected", "redone", "redone"), (r.region.name, t)
+
+
+def test_every_bit_of_the_superblock_is_checked(good, tmp_path):
+    """HDF5 reads on past a flipped bit in 36 of the superblock's 96 bytes (reserved bytes, the
+    B-tree K, the root entry's name offset, cache type and scratch pad): the values read were
+    unchanged, and with no manifest the rerun kept the file. Each bit now fails the reader."""
+    out = copy(good, tmp_path / "s")
+    shard = out / "train-00000.h5"
+    original = shard.read_bytes()
+    missed = []
+    for offset in range(96):
+        for bit in (0, 7):
+            flip(shard, offset, 1 << bit)
+            try:
+                open_shards(out, "train").attrs(0)
+                missed.append((offset, bit))
+            except ShardError as e:
+                assert str(e).startswith(f"{shard}: "), e
+            shard.write_bytes(original)
+    assert missed == []

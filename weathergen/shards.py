@@ -1198,6 +1198,42 @@ def verify(directory: str | os.PathLike, checksums: bool = True) -> list[str]:
     return problems
 
 
+# The version-0 superblock of every shard (``libver="earliest"``, h5py's defaults), byte by byte:
+# signature; versions (superblock, free space, root group table, reserved, shared header
+# messages), sizes of offsets and lengths (8, 8), reserved; group leaf and internal node K (4,
+# 16); consistency flags. HDF5 itself ignores some of these on reading, so a flipped bit there
+# read silently.
+SUPERBLOCK_HEAD = b"\x89HDF\r\n\x1a\n" + bytes([0, 0, 0, 0, 0, 8, 8, 0, 4, 0, 16, 0, 0, 0, 0, 0])
+SUPERBLOCK_SIZE = 96  # bytes: the 56 above and the root group's 40-byte symbol table entry
+_UNDEF = b"\xff" * 8  # HDF5's undefined address
+
+
+def superblock_problem(path: Path) -> str | None:
+    """What is wrong with the superblock of the shard file at ``path`` (None: nothing), every
+    field checked, those HDF5 ignores on reading too: the constants of
+    :data:`SUPERBLOCK_HEAD`, base address 0, no free-space or driver block, the end-of-file
+    address equal to the file's size, and the root group's entry (name offset 0, a cached
+    group whose B-tree and local heap addresses point at a ``TREE`` and a ``HEAP``)."""
+    with open(path, "rb") as fh:
+        head = fh.read(SUPERBLOCK_SIZE)
+        u = [int.from_bytes(head[i : i + 8], "little") for i in range(24, SUPERBLOCK_SIZE, 8)]
+        base, _, eof, _, name, _, cache, btree, heap = u
+        signatures = []
+        for addr in (btree, heap):
+            fh.seek(min(addr, 2**62))
+            signatures.append(fh.read(4))
+    size = path.stat().st_size
+    if len(head) < SUPERBLOCK_SIZE or head[:24] != SUPERBLOCK_HEAD:
+        return "its superblock's header is damaged (versions, sizes or B-tree K)"
+    if base != 0 or head[32:40] != _UNDEF or head[48:56] != _UNDEF:
+        return "its superblock's addresses are damaged (base, free space or driver block)"
+    if eof != size:
+        return f"its superblock's end-of-file address is {eof}, the file has {size} bytes"
+    if name != 0 or cache != 1 or signatures != [b"TREE", b"HEAP"]:
+        return "its superblock's root group entry is damaged"
+    return None
+
+
 def _open_checked(
     path: Path, entry: dict | None, manifest_config: dict | None, identity: bool = True
 ) -> h5py.File:
@@ -1212,6 +1248,9 @@ def _open_checked(
         ) from e
     try:
         try:
+            problem = superblock_problem(path)
+            if problem:
+                raise ShardError(f"{path}: damaged: {problem}; {REDO}")
             check_format(f.attrs.get("format_version"), path)
             missing = [n for n in REQUIRED if n not in f]
             missing += [f"attribute {n}" for n in REQUIRED_ATTRS if n not in f.attrs]
