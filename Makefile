@@ -50,9 +50,9 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy weathergen
 
-## Fault injection (benchmarks/faults.py, ~1-2 min): kill -9, flipped bytes, a full disk, two runs
-## in one folder, Ctrl-C, a damaged log, a path-escaping manifest, then a byte-flip sweep over every
-## region of a shard (benchmarks/flipsweep.py, ~2 min); the tables -> benchmarks/FAULTS.md
+## Fault injection (benchmarks/faults.py, ~5 min on 2 cores): kill -9, flipped bytes, a full disk,
+## two runs in one folder, Ctrl-C, a damaged log, a path-escaping manifest (~1 min), then a byte-flip
+## sweep over every region of a shard (benchmarks/flipsweep.py, ~4 min); tables -> benchmarks/FAULTS.md
 faults: $(STAMP)
 	$(BIN)/python benchmarks/faults.py
 

@@ -401,6 +401,7 @@ def flip_sweep(work: Path) -> str:
             "it).",
             "",
             flipsweep.sweep_table(results, size, flipsweep.SIZE),
+            flipsweep.sweep_summary(results),
         ]
     )
 

@@ -406,6 +406,33 @@ def sweep_table(results: list[RegionResult], shard_bytes: int, size: tuple[int, 
     return "\n".join(lines) + "\n"
 
 
+def sweep_summary(results: list[RegionResult]) -> str:
+    """One paragraph: the flips each check caught, and what the others did."""
+    trials = [t for r in results for t in r.trials]
+    n = len(trials)
+
+    def hit(key: str, good: str) -> int:
+        return sum(t[key] == good for t in trials)
+
+    missed = [t for t in trials if t["reader"] != "detected"]
+    harmless = sum(t["reader"] == "unchanged" for t in missed)
+    bad_words = ("WRONG", "raw ", "crashed", "failed", "unnamed", "redone, DIFFERS")
+    bad = [t for t in trials if any(str(v).startswith(bad_words) for v in t.values())]
+    tail = (
+        "No flip gave a wrong value, a raw h5py message, a failed rerun or a crash."
+        if not bad
+        else f"{len(bad)} flips went wrong: " + "; ".join(json.dumps(t) for t in bad) + "."
+    )
+    return (
+        f"Of {n} flips the reader names the file for {hit('reader', 'detected')}; of the other "
+        f"{len(missed)}, {harmless} returned exactly the undisturbed values (bytes HDF5 does not "
+        "interpret on reading). verify names the file "
+        f"for {hit('verify', 'detected')}, the rerun redoes {hit('rerun', 'redone')} with the "
+        f"manifest and {hit('rerun_no_manifest', 'redone')} without it (it keeps the "
+        f"{hit('rerun_no_manifest', 'kept, content intact')} whose content is intact). {tail}\n"
+    )
+
+
 def main() -> None:
     sys.path.insert(0, str(REPO))  # this tree's weathergen, not an installed one
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -415,6 +442,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="weathergen-flipsweep-") as tmp:
         results, n = sweep(Path(tmp), per_region=ns.per_region, jobs=ns.jobs, log=print)
     print(sweep_table(results, n, SIZE))
+    print(sweep_summary(results))
 
 
 if __name__ == "__main__":
