@@ -17,6 +17,7 @@ writes a part manifest instead of ``manifest.json``; ``weathergen merge`` joins 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import multiprocessing as mp
@@ -32,18 +33,24 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from weathergen import __version__
+from weathergen.atomicio import sha256_file
 from weathergen.datasets import DatasetError, build, default_splits
 from weathergen.effects.compose import FrameRenderer
 from weathergen.imageio import read_rgb
-from weathergen.runlock import FolderLock
+from weathergen.runlock import FolderLock, ParentWatch
 from weathergen.sampling import SamplingConfig, frame_seed, sample_variants, to_row
 from weathergen.shards import (
+    DIGEST_ATTR,
     MANIFEST,
+    REDO,
     ShardError,
     ShardInfo,
     ShardWriter,
     check_chunks,
+    identity_problems,
+    open_shard,
     part_manifest_name,
+    shard_identity,
     shard_info,
     write_manifest,
     write_part_manifest,
@@ -64,6 +71,60 @@ KEEP_ASPECT_MULTIPLE = 8  # px: the height of --size WIDTHx0 is a multiple of th
 # px: a resize within this of the input's aspect (what rounding a side to a multiple of 8 can
 # give) is not called a stretch
 ASPECT_TOLERANCE_PX = KEEP_ASPECT_MULTIPLE / 2
+# Peak memory of rendering one frame, per output pixel: the rise of peak RSS of a demo frame's
+# synthesis (4 variants) from 1024 x 512 to 2048 x 1024 was 227 bytes a pixel; with margin.
+FRAME_BYTES_PER_PX = 240
+MEMORY_SHARE = 0.9  # of the memory available now, what the frames in flight may take
+GIB = 1024**3
+
+
+class InsufficientMemory(SynthesisError, MemoryError):
+    """The frames of ``--size`` would not fit in the memory available (checked before any)."""
+
+
+def memory_available() -> tuple[float, str]:
+    """(bytes this machine can give a run now, where that came from): psutil's available
+    memory, or the cgroup's limit less its usage where that is less."""
+    import psutil  # type: ignore[import-untyped]
+
+    free = float(psutil.virtual_memory().available)
+    source = "available memory"
+    for limit, usage in (
+        ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+        (
+            "/sys/fs/cgroup/memory/memory.limit_in_bytes",
+            "/sys/fs/cgroup/memory/memory.usage_in_bytes",
+        ),
+    ):
+        try:
+            text = Path(limit).read_text().strip()
+            if text != "max" and int(text) < 2**60:
+                left = float(int(text) - int(Path(usage).read_text()))
+                if left < free:
+                    free, source = left, "cgroup limit"
+            break
+        except (OSError, ValueError):
+            continue
+    return free, source
+
+
+def check_memory(size: tuple[int, int], frames_in_flight: int = 1) -> float:
+    """The estimated peak (bytes) of rendering ``frames_in_flight`` frames of ``size`` at once
+    (:data:`FRAME_BYTES_PER_PX`); :class:`InsufficientMemory` naming the size, the estimate and
+    the memory available when it exceeds :data:`MEMORY_SHARE` of it. Checked before a frame is
+    loaded, so a huge ``--size`` stops at once instead of inside an allocation."""
+    w, h = size
+    need = float(w) * float(h) * FRAME_BYTES_PER_PX * max(1, frames_in_flight)
+    free, source = memory_available()
+    if need > MEMORY_SHARE * free:
+        per = f" ({frames_in_flight} workers at once)" if frames_in_flight > 1 else ""
+        raise InsufficientMemory(
+            f"--size {w}x{h}: rendering needs about {need / GIB:.1f} GiB{per} "
+            f"({FRAME_BYTES_PER_PX} bytes a pixel), but only {free / GIB:.1f} GiB of memory is "
+            f"available ({source}); choose a smaller --size"
+            + (" or fewer --workers" if frames_in_flight > 1 else "")
+        )
+    return need
 
 
 @dataclass(frozen=True)
@@ -281,9 +342,19 @@ def resize_note(
     return f"input {w0} x {h0}{where} -> --size {w} x {h}: {note}"
 
 
-def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None) -> dict:
+def synth_shard(
+    task: ShardTask,
+    cfg: SynthConfig,
+    out_dir: Path,
+    progress=None,
+    guard: Callable[[Path], None] | None = None,
+) -> dict:
     """Render and write one shard; returns its manifest entry, skipped frames and the distinct
-    input sizes (W, H) of its frames (``input_sizes``, in the order first seen)."""
+    input sizes (W, H) of its frames (``input_sizes``, in the order first seen).
+
+    ``guard(path)``: called before each frame and before the finished shard is renamed into
+    place; it raises (:class:`~weathergen.runlock.RunGone`) when the run this worker writes for
+    is over, and the shard's temporary file is dropped (:mod:`weathergen.runlock`)."""
     ds = _dataset(cfg, task.source or task.split)
     attrs = {
         "split": task.split,
@@ -299,6 +370,8 @@ def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None)
     sizes: list[tuple[int, int]] = []  # distinct (W, H) of the images as read
     try:
         for i in range(task.start, task.stop):
+            if guard is not None:
+                guard(out_dir / task.name)
             try:
                 frame = ds.load(i)
             except DatasetError as e:
@@ -329,7 +402,7 @@ def synth_shard(task: ShardTask, cfg: SynthConfig, out_dir: Path, progress=None)
             if progress is not None:
                 progress(1)
         if writer is not None:
-            writer.close(skipped)
+            writer.close(skipped, guard=guard)
     except BaseException:
         if writer is not None:
             writer.abort()
@@ -358,47 +431,69 @@ def _recorded_digests(out: Path, names: list[str], cfg: SynthConfig) -> dict[str
 
 
 def _existing(
-    path: Path, cfg: SynthConfig, digest: str | None
+    path: Path, cfg: SynthConfig, digest: str | None, task: ShardTask | None = None
 ) -> tuple[ShardInfo, list[dict]] | None:
     """A finished, intact shard from an earlier run of the same configuration, or None.
 
-    Intact: its SHA-256 is ``digest`` (what the earlier run's manifest recorded) or, when no
-    manifest lists it, every chunk passes its checksum. A damaged shard is deleted (with a
-    warning) so the run writes it again.
+    Intact: its SHA-256 is ``digest`` (what the earlier run's manifest recorded), its metadata
+    parses, its content digest holds (:func:`~weathergen.shards.check_digest`), and, when no
+    manifest lists it, every chunk passes its checksum. A damaged shard, one of an older format
+    (no content digest) and one that is not the shard ``task`` plans under that name (a file
+    renamed or copied there) is deleted, with a warning, so the run writes it again. An intact
+    shard of another configuration is an error: the folder holds another run's output.
     """
     if not path.is_file():
         return None
-    import h5py
-
-    try:
-        with h5py.File(path, "r") as f:
-            stored = f.attrs.get("config")
-    except OSError:
-        path.unlink()
-        return None
-    if stored != cfg.to_json():
+    damage: list[str] = []
+    if digest is not None and sha256_file(path) != digest:
+        damage = [f"{path}: its SHA-256 differs from the manifest's"]
+    stored = ident = None
+    if not damage:
+        try:
+            with contextlib.closing(open_shard(path)) as f:
+                stored = f.attrs.get("config")
+                ident = shard_identity(f)
+                if f.attrs.get(DIGEST_ATTR) is None:
+                    damage = [
+                        f"{path}: written in format {f.attrs.get('format_version')}, "
+                        "without a content digest"
+                    ]
+        except ShardError as e:
+            damage = [str(e)]
+    if not damage and digest is None:
+        damage = check_chunks(path)
+    if not damage and stored != cfg.to_json():
         raise ShardError(
             f"{path}: written with a different configuration; use another --out folder or "
             "delete the old shards"
         )
-    found = shard_info(path)
-    if digest is not None:
-        damage = [] if found[0].sha256 == digest else ["its SHA-256 differs from the manifest's"]
-    else:
-        damage = check_chunks(path)
+    if not damage and task is not None and ident is not None:
+        planned = {
+            "split": task.split,
+            "shard_index": task.index,
+            "frame_range": [task.start, task.stop],
+        }
+        damage = identity_problems(path, ident, planned)
     if damage:
-        warnings.warn(f"{path}: {damage[0]}; synthesising it again", RuntimeWarning, stacklevel=2)
+        first = (
+            damage[0].removeprefix(f"{path}: ").replace(f"; {REDO}", "").replace(f": {REDO}", "")
+        )
+        warnings.warn(f"{path}: {first}; synthesising it again", RuntimeWarning, stacklevel=2)
         path.unlink()
         return None
-    return found
+    return shard_info(path)
 
 
 _COUNTER: Synchronized[int] | None = None  # the pool's frame counter, in each worker
+_WATCH: ParentWatch | None = None  # the worker's tie to the run's process
 
 
-def _init_worker(counter) -> None:
-    global _COUNTER
+def _init_worker(counter, watch: ParentWatch | None = None) -> None:
+    global _COUNTER, _WATCH
     _COUNTER = counter
+    _WATCH = watch
+    if watch is not None:
+        watch.start()  # the worker ends the moment the run's process dies
     import cv2
 
     from weathergen.depth.learned import set_threads
@@ -415,7 +510,7 @@ def _count(n: int) -> None:
 
 def _run_task(args) -> dict:
     task, cfg, out_dir = args
-    return synth_shard(task, cfg, out_dir, progress=_count)
+    return synth_shard(task, cfg, out_dir, progress=_count, guard=_WATCH)
 
 
 def _remove_temps(out: Path, names: list[str]) -> int:
@@ -435,8 +530,13 @@ def _remove_temps(out: Path, names: list[str]) -> int:
     return n
 
 
-def _execute(todo, cfg, out, workers, scheduler, retries, bar, on_result):
-    """Run ``todo`` with the chosen backend, calling ``on_result`` for each finished task."""
+def _execute(todo, cfg, out, workers, scheduler, retries, bar, on_result, lock: FolderLock):
+    """Run ``todo`` with the chosen backend, calling ``on_result`` for each finished task.
+
+    Workers write for this run only while it holds ``lock``: a Dask task checks the lock
+    (:class:`~weathergen.runlock.LockGuard`); a pool worker holds the lock files open and
+    watches a pipe to this process (:class:`~weathergen.runlock.ParentWatch`), so it exits the
+    moment this process dies, however it dies, and renames nothing into ``out`` after that."""
     if not todo:
         return
     if scheduler is not None:
@@ -447,30 +547,44 @@ def _execute(todo, cfg, out, workers, scheduler, retries, bar, on_result):
             on_result(r)
 
         run_tasks(
-            synth_shard, todo, cfg, out, scheduler, workers=workers, retries=retries, on_result=done
+            synth_shard,
+            todo,
+            cfg,
+            out,
+            scheduler,
+            workers=workers,
+            retries=retries,
+            on_result=done,
+            guard=lock.guard(),
         )
         return
     if workers <= 1 or len(todo) <= 1:
         for t in todo:
             on_result(synth_shard(t, cfg, out, progress=bar.update))
         return
-    ctx = mp.get_context("spawn")
+    ctx = mp.get_context("spawn")  # spawned: a worker inherits only the descriptors given it
     counter = ctx.Value("q", 0)
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(counter,)) as pool:
-        pending = pool.imap_unordered(_run_task, [(t, cfg, out) for t in todo])
-        seen = 0
-        it = iter(pending)
-        while True:
-            try:
-                on_result(it.next(timeout=0.25))
-            except mp.TimeoutError:
-                pass
-            except StopIteration:
-                break
-            with counter.get_lock():
-                now = counter.value
-            bar.update(now - seen)
-            seen = now
+    alive_r, alive_w = os.pipe()  # the write end stays here: end of file = this process died
+    watch = ParentWatch(alive_r, lock.fds())
+    try:
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(counter, watch)) as pool:
+            pending = pool.imap_unordered(_run_task, [(t, cfg, out) for t in todo])
+            seen = 0
+            it = iter(pending)
+            while True:
+                try:
+                    on_result(it.next(timeout=0.25))
+                except mp.TimeoutError:
+                    pass
+                except StopIteration:
+                    break
+                with counter.get_lock():
+                    now = counter.value
+                bar.update(now - seen)
+                seen = now
+    finally:
+        os.close(alive_w)
+        os.close(alive_r)
 
 
 def run(
@@ -508,6 +622,8 @@ def run(
     if cfg.size[1] == 0:
         cfg = resolve_size(cfg)
         kept_from = f"{cfg.size[0]} x {cfg.size[1]}"
+    if scheduler is None or scheduler == "local":  # remote Dask workers have their own memory
+        check_memory(cfg.size, workers)
     tasks = plan(cfg)
     if not tasks:
         raise SynthesisError(
@@ -517,7 +633,7 @@ def run(
     mine = select(tasks, num_shards, shard_index)
     partial = num_shards > 1
     manifest_name = part_manifest_name(shard_index, num_shards) if partial else MANIFEST
-    with FolderLock(out, (shard_index, num_shards) if partial else None):
+    with FolderLock(out, (shard_index, num_shards) if partial else None) as lock:
         # Held to the end: temporary files left here are from runs that are gone, and no other run
         # writes into the folder meanwhile.
         _remove_temps(out, [t.name for t in mine] + [manifest_name])
@@ -525,7 +641,7 @@ def run(
         outcome: dict[str, tuple[ShardInfo | None, list[dict]]] = {}
         todo = []
         for t in mine:
-            prev = _existing(out / t.name, cfg, digests.get(t.name))
+            prev = _existing(out / t.name, cfg, digests.get(t.name), t)
             if prev is None:
                 todo.append(t)
             else:
@@ -559,7 +675,7 @@ def run(
                 on_shard(r)
 
         try:
-            _execute(todo, cfg, out, workers, scheduler, retries, bar, record)
+            _execute(todo, cfg, out, workers, scheduler, retries, bar, record, lock)
         finally:
             bar.close()
         # Everything in plan order, whatever order the shards finished in.
