@@ -65,6 +65,13 @@ def test_projection_lands_on_expected_pixel(tmp_path):
     assert big[49:51, 99:101].max() == pytest.approx(10.0)
     assert big[int(np.floor((v + 0.5) * 2)), int(np.floor((u + 0.5) * 2))] == pytest.approx(20.0)
 
+    # different x and y scales (3 across, 2 down): the column scales by W / w, the row by H / h
+    wide = lidar.project_to_depth(points, proj, (100, 50), out_size=(300, 100))
+    assert wide.shape == (100, 300) and np.count_nonzero(wide) == 2
+    assert wide[int(np.floor((v + 0.5) * 2)), int(np.floor((u + 0.5) * 3))] == pytest.approx(20.0)
+    # the principal point (49.5, 24.5): column floor(50 * 3) = 150, row floor(25 * 2) = 50
+    assert wide[50, 150] == pytest.approx(10.0)
+
     right = lidar.projection_matrix(cam, velo, cam=3)
     shifted = lidar.project_to_depth(points[:1], right, (100, 50))
     # P_rect_03 has -f*B = -25 px m: a 0.5 m baseline moves the point f B / z = 2.5 px left.
@@ -258,6 +265,23 @@ def test_sky_mask_from_image_evidence():
     assert not sky[40:].any()
 
 
+def test_sky_mask_keeps_a_detached_patch_only_in_the_upper_half():
+    """A smooth patch of the sky's colour, not open to the top, large enough to be smooth inside:
+    sky when it lies wholly in the upper half (sky under a wire or an overpass), not when it
+    reaches below mid-height (a bright wall or a truck's side)."""
+    from weathergen.depth.sky import sky_mask
+
+    img = np.full((64, 128, 3), 90, np.uint8)
+    img[:12] = (200, 220, 250)  # sky open to the top
+    img[14:30, 8:40] = (200, 220, 250)  # detached, bottom row 29 < 32: sky
+    img[22:46, 70:110] = (200, 220, 250)  # detached, straddles row 32: not sky
+    sky = sky_mask(img)
+    assert sky[:10].all()
+    assert sky[17:27, 11:37].all()
+    assert not sky[20:, 60:].any()
+    assert not sky[30:].any()
+
+
 def test_densify_with_sky_mask_extrapolates_structure_upward():
     sparse = np.zeros((60, 80), np.float32)
     sparse[30:, ::3] = 5.0  # a wall 5 m away, measured from row 30 down
@@ -271,6 +295,26 @@ def test_densify_with_sky_mask_extrapolates_structure_upward():
     assert np.median(dense[15:40, 50:75]) == pytest.approx(20.0, rel=0.1)
     no_mask = lidar.densify(sparse)
     assert np.isinf(no_mask[:25, :35]).all()  # without a mask: far above the top return
+
+
+def test_extrapolate_up_carries_each_column_up_not_the_nearest_pixel():
+    """A 3 m pole measured up to row 8 in front of a 30 m background measured from row 40 down:
+    above the background's top return each background column carries its own 30 m up (upright
+    scenery), though the pole is the nearest finite pixel for much of it; the pole's columns
+    carry 3 m; the sky stays far."""
+    h, w = 60, 96
+    dense = np.full((h, w), np.inf, np.float32)
+    dense[40:] = 30.0
+    dense[8:, 46:50] = 3.0
+    sky = np.zeros((h, w), bool)
+    sky[:4] = True
+    out = lidar.extrapolate_up(dense, sky)
+    assert np.isinf(out[sky]).all() and np.isfinite(out[~sky]).all()
+    assert np.median(out[4:40, 20:44]) == 30.0 and np.median(out[4:40, 52:76]) == 30.0
+    assert (out[4:40, 20:44] == 30.0).mean() > 0.99
+    assert (out[4:8, 47:49] == 3.0).all()
+    known = np.isfinite(dense)
+    np.testing.assert_array_equal(out[known], dense[known])  # finite depth is kept
 
 
 def test_densify_stereo_with_sky_fills_the_invalid_border():

@@ -379,6 +379,25 @@ def test_merge_modes_link_and_move(ref, tmp_path):
     same_as(ref, moved)
 
 
+def test_a_second_merge_replaces_a_destination_shard_damaged_in_place(ref, tmp_path):
+    """A merged shard changed on disk without changing its size (a flipped block): merging
+    again must not take it for already in place (its SHA-256 differs from the part's entry),
+    but copy it again, so the folder verifies and equals the single run."""
+    dirs = parts(tmp_path, 2)
+    out = tmp_path / "merged"
+    merge(dirs, out)
+    shard = out / "train-00000.h5"
+    size = shard.stat().st_size
+    with shard.open("r+b") as f:
+        f.seek(size // 2)
+        block = f.read(64)
+        f.seek(size // 2)
+        f.write(bytes(b ^ 0xFF for b in block))
+    assert shard.stat().st_size == size and verify(out) != []
+    merge(dirs, out)
+    same_as(ref, out)
+
+
 def test_part_manifest_records_the_plan(tmp_path):
     (d,) = parts(tmp_path, 1, shared=True)  # one part = an ordinary run
     assert (d / "manifest.json").is_file() and not list(d.glob("manifest-part-*"))

@@ -167,3 +167,56 @@ def test_meniscus_darkens_the_rim_by_the_given_fraction():
     ratio = with_rim.shade[v, u] / without.shade[v, u]
     np.testing.assert_allclose(ratio, 1.0 - 0.6 * m**2, atol=1e-5)
     assert ratio[rho > 0.95].mean() < 0.6 and (ratio[rho < 0.75] == 1.0).all()
+
+
+def _fresnel_by_angles(theta_i: float, n1: float, n2: float) -> float:
+    """Unpolarised Fresnel power transmittance written with the angles (Hecht, eqs. 4.42-4.43):
+    R_s = sin^2(ti - tt) / sin^2(ti + tt), R_p = tan^2(ti - tt) / tan^2(ti + tt), T = 1 - the mean;
+    at normal incidence both reflectances are ((n1 - n2) / (n1 + n2))^2."""
+    s = n1 / n2 * np.sin(theta_i)
+    if s >= 1.0:
+        return 0.0
+    theta_t = np.arcsin(s)
+    if theta_i < 1e-6:
+        r = ((n1 - n2) / (n1 + n2)) ** 2
+        return 1.0 - r
+    r_s = np.sin(theta_i - theta_t) ** 2 / np.sin(theta_i + theta_t) ** 2
+    r_p = np.tan(theta_i - theta_t) ** 2 / np.tan(theta_i + theta_t) ** 2
+    return 1.0 - 0.5 * (r_s + r_p)
+
+
+def test_drop_shade_is_the_fresnel_transmittance_of_both_surfaces():
+    """Without the meniscus a drop passes exactly T_glass(air -> water) x T_cap(water -> air) of
+    the light, with each T the unpolarised Fresnel transmittance at that surface's incidence
+    angle (traced here by hand).  At the centre of an on-axis drop both are normal incidence:
+    (1 - ((1.333 - 1) / 2.333)^2)^2 = 0.9597 (a sum of the two reflectances instead of their
+    mean gives 0.920, ~10 DN darker)."""
+    cam = Camera(fx=400.0, fy=400.0, cx=160.0, cy=120.0, width=320, height=240)
+    glass, r_g, tau_deg = 0.2, 3e-3, 40.0
+    layer = trace_drops(cam, one_drop(3.0, tau_deg), glass, 6.0, rim_darkening=0.0)
+    t_normal = 1.0 - ((1.333 - 1.0) / (1.333 + 1.0)) ** 2
+    assert layer.shade[120, 160] == pytest.approx(t_normal**2, abs=1e-6)
+    assert t_normal**2 == pytest.approx(0.9597, abs=1e-4)
+    tau = np.radians(tau_deg)
+    radius = r_g / np.sin(tau)
+    centre_s = np.array([0.0, 0.0, glass - radius * np.cos(tau)])
+    v, u = np.nonzero(layer.mask)
+    checked = 0
+    for vi, ui in zip(v, u, strict=True):
+        d = np.array([(ui - cam.cx) / cam.fx, (vi - cam.cy) / cam.fy, 1.0])
+        d /= np.linalg.norm(d)
+        p = d * glass / d[2]
+        if np.hypot(p[0], p[1]) >= 0.97 * r_g:
+            continue  # the footprint's edge: left to the rim tests
+        theta_in = np.arccos(d[2])
+        d_w = _refract(d, np.array([0.0, 0.0, 1.0]), 1.0, 1.333)
+        oc = p - centre_s
+        b = d_w @ oc
+        q = p + (-b + np.sqrt(b * b - (oc @ oc - radius * radius))) * d_w
+        m = (q - centre_s) / radius
+        theta_out = np.arccos(np.clip(d_w @ m, -1.0, 1.0))
+        t_out = _fresnel_by_angles(theta_out, 1.333, 1.0)
+        want = _fresnel_by_angles(theta_in, 1.0, 1.333) * t_out
+        assert layer.shade[vi, ui] == pytest.approx(want, abs=1e-5), (vi, ui)
+        checked += 1
+    assert checked > 80

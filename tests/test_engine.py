@@ -427,3 +427,35 @@ def test_amp_bf16_runs_the_forward_in_bfloat16(shards, tmp_path, no_plot):
         assert summary["steps"] == 2 and summary["final_loss"] == summary["final_loss"]
         ck = load_checkpoint(tmp_path / amp / "last.pt")
         assert all(v.dtype == torch.float32 for v in ck["model"].values() if v.is_floating_point())
+
+
+def test_training_mode_is_restored_after_each_validation(shards, tmp_path, no_plot):
+    """The epoch-end validation runs the net in eval mode; the steps after it train in training
+    mode again (BatchNorm on batch statistics, running statistics updated).  6 steps of 4
+    batches an epoch: steps 5 and 6 come after the first validation."""
+    from enhance.data import PairDataset
+    from enhance.engine import Validation, fit
+    from enhance.train import RecoveryObjective
+
+    modes: list[tuple[str, bool]] = []
+    where = ["train"]
+    cfg = tiny_config(shards, tmp_path / "run", max_steps=6)
+    torch.manual_seed(0)
+    objective = RecoveryObjective(build("ours33", **TINY), "charbonnier")
+    bn = next(m for m in objective.enhancer.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    bn.register_forward_pre_hook(lambda m, a: modes.append((where[0], m.training)))
+
+    def validation(net, rt):
+        where[0] = "validation"
+        net(torch.rand(1, 3, 32, 32))
+        where[0] = "train"
+        return {"score": 0.0}
+
+    data = PairDataset(cfg.shards, "train", crop=32, flip=True, seed=0)
+    summary = fit(cfg, objective, data, validate=Validation(validation, "score"))
+    assert summary["steps"] == 6
+    assert [m for w, m in modes if w == "validation"] == [False]  # one validation, in eval mode
+    after = modes.index(("validation", False))
+    trained_after = [m for w, m in modes[after:] if w == "train"]
+    assert len(trained_after) >= 2 and all(trained_after), modes
+    assert all(m for w, m in modes if w == "train")

@@ -184,6 +184,19 @@ def test_check_onnx_flags_a_different_model(trained, tmp_path):
     assert check_onnx(_perturbed(model), path, (64, 32), dynamic=False)["verdict"] == "OK"
 
 
+def test_a_fixed_size_file_fails_the_dynamic_check(tmp_path):
+    """check_onnx(dynamic=True) runs the file at a second size too: a file exported with a fixed
+    shape passes its own size but is refused there (onnxruntime rejects the input)."""
+    ort = pytest.importorskip("onnxruntime")
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Conv2d(3, 3, 3, padding=1)).eval()
+    path = tmp_path / "fixed.onnx"
+    ex.export_onnx(model, path, (32, 16), dynamic=False, exporter="legacy")
+    assert check_onnx(model, path, (32, 16), dynamic=False)["ok"]
+    with pytest.raises(ort.capi.onnxruntime_pybind11_state.InvalidArgument, match="dimensions"):
+        check_onnx(model, path, (32, 16), dynamic=True)
+
+
 def test_export_cli_mismatch_exits_nonzero_and_keeps_no_file(trained, tmp_path, monkeypatch):
     pytest.importorskip("onnxruntime")
     from click.testing import CliRunner
@@ -355,6 +368,19 @@ def test_openvino_static_and_default_name(trained, tmp_path):
     compiled = ex.openvino_compiled(tmp_path / "ck.xml", threads=1)
     assert list(compiled.inputs[0].partial_shape.to_shape()) == [1, 3, 32, 64]
     assert (tmp_path / "ck.bin").is_file()
+
+
+def test_a_fixed_size_ir_fails_the_dynamic_openvino_check(tmp_path):
+    """As for ONNX: check_openvino(dynamic=True) runs the IR at a second size, where a
+    fixed-shape IR is refused by the CPU plugin."""
+    _openvino()
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Conv2d(3, 3, 3, padding=1)).eval()
+    path = tmp_path / "fixed.xml"
+    ex.export_openvino(model, path, (32, 16), dynamic=False, exporter="legacy")
+    assert ex.check_openvino(model, path, (32, 16), dynamic=False)["ok"]
+    with pytest.raises(RuntimeError, match="input tensor size is not equal"):
+        ex.check_openvino(model, path, (32, 16), dynamic=True)
 
 
 def test_check_openvino_flags_a_different_model(trained, tmp_path):

@@ -176,6 +176,23 @@ def test_a_lock_left_by_a_killed_run_is_taken_over(tmp_path):
     assert verify(tmp_path) == []
 
 
+def test_after_taking_over_a_stale_lock_the_refusal_names_the_new_holder(tmp_path):
+    """A lock file a dead run left behind (its record still in it, longer than ours): the run
+    that takes it over replaces the record, so the next run's refusal names the new holder's pid,
+    not "holder unknown" (two records in one file parse as neither)."""
+    stale = {"pid": 999999, "host": "elsewhere", "command": "weathergen synth " + "x" * 200}
+    stale["since"] = "2020-01-01 00:00:00 UTC"
+    (tmp_path / LOCK_NAME).write_text(json.dumps(stale))
+    with FolderLock(tmp_path):
+        record = json.loads((tmp_path / LOCK_NAME).read_text())
+        assert record["pid"] == os.getpid() and record["host"] == socket.gethostname()
+        with pytest.raises(FolderBusy) as busy:
+            FolderLock(tmp_path).acquire()
+    message = str(busy.value)
+    assert f"pid {os.getpid()} on host {socket.gethostname()}" in message, message
+    assert "holder unknown" not in message and "999999" not in message
+
+
 def test_array_parts_share_a_folder_but_nothing_else_does(tmp_path):
     run(cfg(), tmp_path, progress=False, num_shards=2, shard_index=0)
     with FolderLock(tmp_path, part=(0, 2)):  # part 0 running again
@@ -242,6 +259,32 @@ def test_a_manifest_that_does_not_fit_is_one_error_line(tmp_path):
     assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
     assert res.stderr.startswith("error: out/manifest.json: no space left on device (")
     assert temps(tmp_path / "out") == []
+
+
+def test_a_manifest_write_that_fails_halfway_leaves_the_old_manifest(tmp_path):
+    """The manifest is replaced atomically: a rewrite that runs out of room halfway (a file size
+    limit below the new manifest's size) fails naming the file and leaves the previous manifest
+    whole and readable, with no temporary file beside it.  A plain write would leave a torn one."""
+    from weathergen.shards import read_manifest, write_manifest
+
+    meta = {"dataset": "demo", "version": "1", "config": {"note": "old"}}
+    old = write_manifest(tmp_path, [], meta).read_bytes()
+    script = (
+        "import resource, signal, sys; from weathergen.shards import write_manifest; "
+        "signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+        f"resource.setrlimit(resource.RLIMIT_FSIZE, ({len(old) + 40}, {len(old) + 40})); "
+        "write_manifest(sys.argv[1], [], {'dataset': 'demo', 'version': '1', "
+        "'config': {'note': 'new ' * 500}})"
+    )
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    res = subprocess.run(
+        [sys.executable, "-c", script, str(tmp_path)], env=env, capture_output=True, text=True
+    )
+    assert res.returncode == 1 and "OutOfSpace" in res.stderr, res.stderr
+    assert "no space left on device" in res.stderr and "manifest.json" in res.stderr
+    assert (tmp_path / "manifest.json").read_bytes() == old
+    assert read_manifest(tmp_path)["config"] == {"note": "old"}
+    assert temps(tmp_path) == []
 
 
 def test_a_checkpoint_that_does_not_fit_is_one_error_line(shards, tmp_path):

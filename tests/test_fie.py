@@ -80,7 +80,8 @@ def test_gradients_reach_enhancer_and_fie_not_task(shards):
     assert feature_channels(enh) == 32
     task = build_task("lane", hidden=32)
     obj = TaskDrivenObjective(enh, task)
-    assert obj.alpha == 0.01 and obj.beta > 0  # the paper's lane alpha
+    assert obj.alpha == 0.01  # the paper's lane alpha
+    assert obj.beta == 0.01  # the documented default (the paper gives none)
     assert TaskDrivenObjective(enh, build_task("lane", hidden=32), use_fie=False).fie is None
     obj.train()
     assert enh.training and not task.network.training  # frozen net stays in eval mode

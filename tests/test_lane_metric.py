@@ -95,6 +95,11 @@ def test_more_than_four_gt_lanes_drop_the_worst():
     pred = gt[:3]  # two missed: one forgiven, accuracy (3 + 0) / 4
     acc, fp, fn = bench(pred, gt, Y)
     assert acc == pytest.approx(3 / 4) and fp == 0.0 and fn == pytest.approx(1 / 4)
+    # all five matched: no FN to forgive, so FN stays 0 (LaneEval: fn -= 1 only when fn > 0);
+    # the worst of five perfect lanes dropped, (5 - 1) / 4 = 1
+    assert bench(gt, gt, Y) == (1.0, 0.0, 0.0)
+    res = lane_metrics([gt, GT2], [gt, GT2], [Y, Y], [1280, 1280])
+    assert (res["accuracy"], res["fp"], res["fn"]) == (1.0, 0.0, 0.0)
 
 
 def test_angle_dependent_threshold():

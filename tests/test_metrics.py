@@ -68,17 +68,55 @@ class Halfway(nn.Module):
 def test_evaluate_scores_against_skimage(demo_shards, tmp_path):
     res = evaluate_model(Halfway(), demo_shards, "test", save_images=2, image_dir=tmp_path)
     data = PairDataset(demo_shards, "test")
-    sk_model, sk_id = [], []
+    sk_model, sk_id, sk_psnr, sk_id_psnr, hand_psnr = [], [], [], [], []
     for i in range(len(data)):
         deg, clean = data.shards.pair(i)
         out = np.clip(np.round((0.5 * deg / 255.0 + 0.25) * 255), 0, 255).astype(np.uint8)
         sk_model.append(_sk_ssim(out, clean))
         sk_id.append(_sk_ssim(deg, clean))
+        sk_psnr.append(peak_signal_noise_ratio(clean, out, data_range=255))
+        sk_id_psnr.append(peak_signal_noise_ratio(clean, deg, data_range=255))
+        mse = np.mean((out.astype(np.float64) - clean.astype(np.float64)) ** 2)
+        hand_psnr.append(10 * np.log10(255.0**2 / mse))
     assert res["images"] == len(data)
     assert res["model"]["ssim"] == pytest.approx(np.mean(sk_model), abs=1e-4)
     assert res["identity"]["ssim"] == pytest.approx(np.mean(sk_id), abs=1e-4)
+    # PSNR of the output against the clean image (not the degraded one), per image and on average
+    assert res["model"]["psnr"] == pytest.approx(np.mean(sk_psnr), abs=1e-6)
+    assert res["model"]["psnr"] == pytest.approx(np.mean(hand_psnr), abs=1e-6)
+    assert res["identity"]["psnr"] == pytest.approx(np.mean(sk_id_psnr), abs=1e-6)
+    assert [r["psnr"] for r in res["per_image"]] == pytest.approx(sk_psnr, abs=1e-6)
+    assert abs(np.mean(sk_psnr) - np.mean(sk_id_psnr)) > 0.5  # the two are told apart
     assert res["size"] == [128, 64]
     assert len(list(tmp_path.glob("*.png"))) == 2
     md = format_markdown([res])
     assert "bad weather input" in md and "| demo | test |" in md
     json.dumps(res)  # serialisable
+
+
+def test_psnr_of_a_known_pair_by_hand():
+    """MSE by hand: 0 vs 10 everywhere is an MSE of 100; a quarter of the pixels off by 20 in one
+    channel of three is an MSE of 400 / 12."""
+    a = np.zeros((16, 16, 3), np.uint8)
+    assert float(psnr(a, a + 10)[0]) == pytest.approx(10 * np.log10(255**2 / 100), abs=1e-9)
+    b = a.copy()
+    b[:8, :8, 1] = 20
+    assert float(psnr(a, b)[0]) == pytest.approx(10 * np.log10(255**2 * 12 / 400), abs=1e-9)
+    assert float(psnr(a, a + 10)[0]) == pytest.approx(28.1308, abs=1e-4)
+
+
+def test_evaluate_leaves_a_training_model_in_training_mode(demo_shards):
+    """The evaluation runs in eval mode and hands the model back in the mode it was given."""
+    seen = []
+
+    class Recorder(Halfway):
+        def forward(self, x):
+            seen.append(self.training)
+            return super().forward(x)
+
+    model = Recorder().train()
+    evaluate_model(model, demo_shards, "test", limit=1, progress=False)
+    assert seen == [False] and model.training
+    model.eval()
+    evaluate_model(model, demo_shards, "test", limit=1, progress=False)
+    assert not model.training

@@ -61,6 +61,8 @@ def test_train_task_depth_checkpoint_eval_resume(shards, depth_ckpt, tmp_path, m
         assert (run / name).is_file(), name
     conf = json.loads((run / "config.json").read_text())
     assert conf["task"]["task"] == "depth" and conf["task"]["resolved_alpha"] == 0.05
+    assert conf["task"]["beta"] == 0.01 and conf["task"]["use_fie"] is True  # no --beta: 0.01
+    assert "+ 0.01 L_FI" in res.output
 
     # the frozen task network did not move (weights and BatchNorm buffers), nor its file
     (task,) = loaded
