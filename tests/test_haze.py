@@ -22,6 +22,17 @@ def test_haze_is_exact_scattering_model_on_float_input(square_camera, rng):
     np.testing.assert_allclose(haze(j32, dist, beta, a), j * t + a * (1 - t), atol=2e-6)
 
 
+def test_haze_by_hand_values():
+    """Numbers worked out by hand: beta 0.02 over 50 m is one optical depth, t = 1 / e =
+    0.367879; a pixel of 0.2 under airlight 0.9 becomes 0.2 t + 0.9 (1 - t) = 0.642485.  At zero
+    distance the image is untouched; over 200 m (t = e^-4 = 0.018316) it is 0.887179."""
+    j = np.full((1, 3, 3), 0.2)
+    dist = np.array([[50.0, 0.0, 200.0]])
+    out = haze(j, dist, 0.02, 0.9)
+    np.testing.assert_allclose(out[0, :, 0], [0.642485, 0.2, 0.887179], atol=1e-6)
+    assert (out == out[..., :1]).all()  # the same in every channel
+
+
 def test_transmission_matches_exponential_law_and_falls_with_distance():
     d = np.linspace(0, 500, 101)
     t = transmission(d, 0.01)

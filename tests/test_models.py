@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from torch import nn
@@ -196,3 +198,117 @@ def test_ours_checkpoints_pin_their_output_form():
     assert pin_kwargs("prenet", {"iterations": 2}) == {"iterations": 2}
     net = build("ours33", **legacy, n_layers=[4, 2], growth=[8, 16])
     assert net.residual == "input" and net.stage.head_scale == 1.0
+
+
+# -- outputs pinned by hand: a known input through a network whose weights are set by hand ----
+
+TINY_OURS = {"n_layers": [4, 2], "growth": [8, 16]}
+
+
+def _zero_(module: nn.Module) -> None:
+    with torch.no_grad():
+        for p in module.parameters():
+            p.zero_()
+
+
+def _lstm_by_hand(bi, bf, bg, bo, steps):
+    """h_t of a conv-LSTM whose gate convolutions have zero weights and biases b: the gates are
+    i = s(bi), f = s(bf), g = tanh(bg), o = s(bo); c_t = f c_(t-1) + i g, h_t = o tanh(c_t)."""
+    s = lambda v: 1.0 / (1.0 + math.exp(-v))  # noqa: E731
+    i, f, g, o = s(bi), s(bf), math.tanh(bg), s(bo)
+    c, hs = 0.0, []
+    for _ in range(steps):
+        c = f * c + i * g
+        hs.append(o * math.tanh(c))
+    return hs
+
+
+@pytest.mark.parametrize("residual", ["previous", "input"])
+def test_untrained_ours_is_exactly_the_identity(residual):
+    """The design: a zero-initialised output conv, so every stage of the untrained net returns
+    its input bit for bit (in training and eval mode)."""
+    torch.manual_seed(0)
+    m = build("ours33", residual=residual, **TINY_OURS)
+    x = torch.rand(2, 3, 16, 24)
+    for mode in (True, False):
+        m.train(mode)
+        with torch.no_grad():
+            for y in m(x, return_all=True):
+                assert torch.equal(y, x)
+
+
+@pytest.mark.parametrize("residual", ["previous", "input", "none"])
+def test_ours_output_form_with_a_constant_head(residual):
+    """Output conv with zero weights and bias b: the correction of each stage is head_scale x b
+    (0.1 b), so stage t returns x + 0.1 t b ("previous": each stage corrects the last), x + 0.1 b
+    ("input": each corrects the input) or b itself ("none": no skip, no scale)."""
+    torch.manual_seed(0)
+    m = build("ours33", residual=residual, **TINY_OURS).eval()
+    b = torch.tensor([0.2, -0.3, 0.5])
+    with torch.no_grad():
+        m.stage.head.weight.zero_()
+        m.stage.head.bias.copy_(b)
+        x = torch.rand(1, 3, 16, 24)
+        outs = m(x, return_all=True)
+    assert len(outs) == 3
+    b4 = b.view(1, 3, 1, 1)
+    for t, y in enumerate(outs, 1):
+        want = {"previous": x + 0.1 * t * b4, "input": x + 0.1 * b4, "none": b4.expand_as(x)}
+        torch.testing.assert_close(y, want[residual], rtol=0, atol=1e-6)
+
+
+def test_prenet_lstm_and_skip_by_hand():
+    """PReNet with every weight zero but the gate biases and one centre tap of the output conv:
+    iteration t returns input + w h_t + b, h_t the conv-LSTM recursion computed by hand (the
+    forget gate carries c from one iteration to the next; the input is added back each time)."""
+    m = build("prenet", iterations=3).eval()
+    _zero_(m)
+    bi, bf, bg, bo = 0.3, -0.4, 0.8, 0.5
+    w, b = torch.tensor([1.0, -2.0, 0.5]), torch.tensor([0.1, 0.0, -0.2])
+    with torch.no_grad():
+        for conv, bias in ((m.conv_i, bi), (m.conv_f, bf), (m.conv_g, bg), (m.conv_o, bo)):
+            conv[0].bias.fill_(bias)
+        m.conv[0].weight[:, 0, 1, 1] = w
+        m.conv[0].bias.copy_(b)
+        x = torch.rand(1, 3, 12, 16)
+        outs = m(x, return_all=True)
+    hs = _lstm_by_hand(bi, bf, bg, bo, 3)
+    assert len(outs) == 3 and hs[1] != pytest.approx(hs[0], abs=1e-3)
+    for y, h in zip(outs, hs, strict=True):
+        want = x + (w * h + b).view(1, 3, 1, 1)
+        torch.testing.assert_close(y, want, rtol=0, atol=1e-6)
+
+
+def test_rescan_accumulates_the_rain_layers_by_hand():
+    """RESCAN with a zero last decoder conv of bias b: stage i predicts b, accumulated over the
+    stages (R_i = R_(i-1) + b), so stage i's image is x - i b."""
+    m = build("rescan", stages=3).eval()
+    b = torch.tensor([0.05, -0.1, 0.2])
+    with torch.no_grad():
+        m.dec[3].weight.zero_()
+        m.dec[3].bias.copy_(b)
+        x = torch.rand(1, 3, 12, 16)
+        out = m.forward_features(x)
+    assert len(out.stage_outputs) == 3
+    for i, (img, rain) in enumerate(zip(out.stage_outputs, out.rain_layers, strict=True), 1):
+        torch.testing.assert_close(rain, (i * b).view(1, 3, 1, 1).expand_as(x), rtol=0, atol=1e-6)
+        torch.testing.assert_close(img, x - i * b.view(1, 3, 1, 1), rtol=0, atol=1e-6)
+
+
+def test_deraindrop_attention_maps_by_hand():
+    """DeRaindrop's attentive-recurrent net with every weight zero but the gate biases and the
+    mask conv's centre tap w and bias b: A_t = w h_t + b, h_t the conv-LSTM by hand (4 steps)."""
+    m = build("deraindrop").eval()
+    _zero_(m)
+    bi, bf, bg, bo = 0.2, 0.6, 0.9, -0.1
+    w, b = 1.5, 0.05
+    with torch.no_grad():
+        for conv, bias in ((m.conv_i, bi), (m.conv_f, bf), (m.conv_g, bg), (m.conv_o, bo)):
+            conv[0].bias.fill_(bias)
+        m.det_conv_mask[0].weight[0, 0, 1, 1] = w
+        m.det_conv_mask[0].bias.fill_(b)
+        maps = m.attention(torch.rand(1, 3, 8, 12))
+    hs = _lstm_by_hand(bi, bf, bg, bo, 4)
+    assert len(maps) == 4
+    for a, h in zip(maps, hs, strict=True):
+        torch.testing.assert_close(a, torch.full((1, 1, 8, 12), w * h + b), rtol=0, atol=1e-6)

@@ -146,7 +146,7 @@ def test_lane_task_targets_and_predictions(shards):
     perfect = {"logits": torch.nn.functional.one_hot(tgt, 65).float() * 50, "features": f}
     xs = task.predict(perfect, batch)
     res = task.metric([xs], [task.labels_only(batch)])
-    assert res["accuracy"] > 0.97 and res["fp"] == 0 and res["fn"] == 0
+    assert res == {"accuracy": 1.0, "fp": 0.0, "fn": 0.0, "n_images": 2}
 
 
 def test_flip_keeps_labels_consistent(shards):

@@ -81,6 +81,78 @@ def test_charbonnier_formula():
     assert float(charbonnier(x, x)) == pytest.approx(5e-3, rel=1e-6)
 
 
+def _by_hand_ssim(a, b):
+    from skimage.metrics import structural_similarity
+
+    return np.mean(
+        [
+            structural_similarity(
+                x.transpose(1, 2, 0),
+                y.transpose(1, 2, 0),
+                channel_axis=-1,
+                gaussian_weights=True,
+                sigma=1.5,
+                use_sample_covariance=False,
+                data_range=1.0,
+            )
+            for x, y in zip(a, b, strict=True)
+        ]
+    )
+
+
+def test_losses_against_formulas_on_tiny_tensors():
+    """Each loss on a hand-made output against its formula computed here with numpy (and
+    scikit-image's SSIM for PReNet's -SSIM)."""
+    from types import SimpleNamespace
+
+    g = torch.Generator().manual_seed(3)
+    clean = torch.rand(2, 3, 16, 16, generator=g)
+    deg = (clean + 0.15 * torch.rand(2, 3, 16, 16, generator=g)).clamp(0, 1)
+    stages = [(clean + k * 0.05 * torch.randn(2, 3, 16, 16, generator=g)) for k in (3, 2, 1)]
+    c, s = clean.double().numpy(), [x.double().numpy() for x in stages]
+    out = SimpleNamespace(image=stages[-1], stage_outputs=stages)
+    eps = 5e-3
+
+    def charb(x):
+        return np.mean(np.sqrt((x - c) ** 2 + eps**2))
+
+    def value(name):
+        return float(get_loss(name)(out, deg, clean)[0])
+
+    assert value("charbonnier") == pytest.approx(charb(s[-1]), rel=1e-5)
+    assert value("charbonnier_stages") == pytest.approx(np.mean([charb(x) for x in s]), rel=1e-5)
+    assert value("mse") == pytest.approx(np.mean((s[-1] - c) ** 2), rel=1e-5)
+    rescan = sum(np.mean((x - c) ** 2) for x in s)  # summed over the stages, not averaged
+    assert value("rescan_mse") == pytest.approx(rescan, rel=1e-5)
+    sk = _by_hand_ssim(np.clip(s[-1], 0, 1), c)
+    clipped = SimpleNamespace(image=stages[-1].clamp(0, 1), stage_outputs=stages)
+    assert float(get_loss("neg_ssim")(clipped, deg, clean)[0]) == pytest.approx(-sk, abs=1e-4)
+    assert -1 < -sk < -0.2
+
+    # DeRaindrop: L_ATT = sum_t 0.8^(T - t) MSE(A_t, M), M = max_c |deg - clean| > 30 / 255;
+    # L_M = 0.6 MSE(S_1/4, T_1/4) + 0.8 MSE(S_1/2, T_1/2) + 1.0 MSE(O, T), T area-averaged
+    maps = [torch.rand(2, 1, 16, 16, generator=g) for _ in range(4)]
+    f1, f2 = torch.rand(2, 3, 4, 4, generator=g), torch.rand(2, 3, 8, 8, generator=g)
+    dd = SimpleNamespace(image=stages[-1], attention_maps=maps, frame1=f1, frame2=f2)
+    mask = (np.abs(deg.double().numpy() - c).max(1, keepdims=True) > 30 / 255).astype(float)
+    assert 0.1 < mask.mean() < 0.9
+    att = sum(
+        0.8 ** (3 - t) * np.mean((a.double().numpy() - mask) ** 2) for t, a in enumerate(maps)
+    )
+
+    def area(x, k):
+        n, ch, h, w = x.shape
+        return x.reshape(n, ch, h // k, k, w // k, k).mean((3, 5))
+
+    ms = 0.6 * np.mean((f1.double().numpy() - area(c, 4)) ** 2)
+    ms += 0.8 * np.mean((f2.double().numpy() - area(c, 2)) ** 2)
+    ms += np.mean((s[-1] - c) ** 2)
+    total, parts = get_loss("deraindrop")(dd, deg, clean)
+    assert parts["att"] == pytest.approx(att, rel=1e-5)
+    assert parts["multiscale"] == pytest.approx(ms, rel=1e-5)
+    assert float(total) == pytest.approx(att + ms, rel=1e-5)
+
+
 def test_model_losses_run_and_backprop():
     torch.manual_seed(0)
     x = torch.rand(2, 3, 16, 16)
@@ -97,6 +169,12 @@ def test_model_losses_run_and_backprop():
         value, parts = fn(out, x, y)
         value.backward()
         assert torch.isfinite(value) and parts
+        stages = [o.detach().double().numpy() for o in out.stage_outputs]
+        if name == "prenet":  # -SSIM of the final output (scikit-image)
+            assert value.item() == pytest.approx(-_by_hand_ssim(stages[-1], y.numpy()), abs=1e-4)
+        elif name == "rescan":  # MSE summed over the stage images
+            want = sum(np.mean((s - y.double().numpy()) ** 2) for s in stages)
+            assert value.item() == pytest.approx(want, rel=1e-5)
         assert any(p.grad is not None for p in m.parameters())
 
 
