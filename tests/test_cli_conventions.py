@@ -388,6 +388,9 @@ def test_eval_task_runs_the_enhancer_as_enhance_eval_does(
         got = used(x["degraded"])
     assert (got - want).abs().max() < 1e-5 and (want - x["degraded"]).abs().max() > 1e-3
     assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in used.modules()) == 0  # folded
+    from enhance.stream import StreamedModel
+
+    assert isinstance(used, StreamedModel)  # row-streamed on the CPU (ours streams)
 
 
 # --- plugins -----------------------------------------------------------------------------------

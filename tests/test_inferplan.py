@@ -73,6 +73,71 @@ def test_a_row_streamed_runner_is_never_tiled_below_the_width_it_streams_at():
         plan_frame(streamed, w, h, (expected_need(peak, w, h, 768) * 0.99, "test"))
 
 
+def test_a_wide_short_frame_is_tiled_in_windows_clipped_to_the_frame():
+    """A 6000 x 200 panorama: a 2048 px tile's window is 2112 x 200 (clipped to the frame, not
+    2112 x 2112), and tiles up to the longer side are tried, so it runs in 2048 px tiles where
+    the clipped windows fit (and 128 px tiles are not the only choice below its height)."""
+    w, h = 6000, 200
+    assert expected_need(PEAK, w, h, 2048) < 1.2e9 < expected_need(PEAK, w, h, 0)
+    for budget in (1.2e9, 1.0e9, 6e8):
+        fits = [t for t in (2048, 1536, 1024, 768, 512, 384, 256, 128)
+                if expected_need(PEAK, w, h, t) <= budget]  # fmt: skip
+        plan = plan_frame(FRAME_PEAK, w, h, (budget, "test"))
+        assert plan.tile == fits[0] and fits[0] > 200, (budget, plan)
+        assert plan.estimate == pytest.approx(expected_need(PEAK, w, h, fits[0]))
+
+
+def test_the_planner_keeps_one_plan_per_size_tile_and_overlap(monkeypatch):
+    """Two requests for the same frame size with another --tile / overlap get their own plans
+    (one probe for the run)."""
+    probes = []
+
+    def fake_probe(runner, device):
+        probes.append(1)
+        return FRAME_PEAK
+
+    monkeypatch.setattr(inferplan, "probe", fake_probe)
+    planner = inferplan.Planner(lambda x: x, budget_gb=1000.0)
+    whole = planner.plan(4000, 3000, 0, 32)
+    tiled = planner.plan(4000, 3000, 512, 32)
+    halo = planner.plan(4000, 3000, 512, 64)
+    assert (whole.tile, whole.asked_tile) == (0, 0)
+    assert (tiled.tile, tiled.asked_tile) == (512, 512)
+    assert tiled.estimate == pytest.approx(expected_need(PEAK, 4000, 3000, 512))
+    assert halo.estimate == pytest.approx(expected_need(PEAK, 4000, 3000, 512, overlap=64))
+    assert planner.plan(4000, 3000, 512, 32) is tiled and len(probes) == 1
+
+
+@pytest.mark.parametrize("streamed", [False, True], ids=["whole", "streamed"])
+def test_the_probe_fits_its_model_to_the_measured_peaks(monkeypatch, streamed):
+    """The probe's arithmetic on given peaks (bytes): the identity frame's copies C over
+    1024 x 512 give the per-pixel copies; then the two probe frames.  Whole frames: per pixel
+    = the rise over the added area, never below the frame's copies; streamed: per pixel = the
+    copies, per column = the rise the copies leave over the added width."""
+    copies, p1 = 50.0 * 1024 * 512, 2.0e8
+    p2 = p1 + (5.0e7 if streamed else 1.0e6)
+    peaks = iter([copies, p1, p2])
+    monkeypatch.setattr(inferplan, "measure_peak", lambda fn, device: next(peaks))
+
+    class Identity:
+        def __call__(self, x):
+            return x
+
+    runner = Identity()
+    runner.streamed = streamed
+    peak = probe(runner, torch.device("cpu"))
+    assert peak.frame_per_px == pytest.approx(50.0)
+    if streamed:  # probes 768 x 128 and 1536 x 128
+        col = (p2 - p1 - 50.0 * 768 * 128) / 768
+        assert col > 0 and peak.per_column == pytest.approx(col)
+        assert peak.per_px == pytest.approx(50.0) and peak.min_tile == 768
+        assert peak.workspace == pytest.approx(p1 - col * 768 - 50.0 * 768 * 128)
+    else:  # probes 256 x 128 and 512 x 256: a rise of 1e6 over 98304 px is under 50 B/px
+        assert 1.0e6 / (512 * 256 - 256 * 128) < 50.0
+        assert peak.per_column == 0.0 and peak.per_px == pytest.approx(50.0)
+        assert peak.workspace == pytest.approx(p1 - 50.0 * 256 * 128) and peak.min_tile == 0
+
+
 def _big_image(tmp_path, w=300, h=200):
     path = tmp_path / "in" / "big.png"
     path.parent.mkdir()

@@ -247,6 +247,9 @@ def test_pretrain_task_checks_its_step_against_the_memory(shards, monkeypatch):
     assert len(log) == 1 and len(lines) == 1
     assert lines[0].startswith("memory plan: one step of 2 x 64x32 (lane task network")
     assert lines[0].endswith("the whole batch at once")
+    # a --batch-size over the dataset's frames trains (and is checked) on the frames there are
+    pretrain_task(task, ds, steps=1, batch_size=8, report=lines.append)
+    assert lines[1].startswith("memory plan: one step of 4 x 64x32 (lane task network")
     before = {k: v.clone() for k, v in task.network.state_dict().items()}
     per_sample = 64 * 32 * 500_000  # bytes: a probe reading 500 kB a pixel, 1 GB a frame
     monkeypatch.setattr(memplan, "probe_peak", lambda *a: LinearPeak(0.0, 500_000.0))
@@ -259,6 +262,35 @@ def test_pretrain_task_checks_its_step_against_the_memory(shards, monkeypatch):
     assert msg.endswith("it fits with --batch-size 1")  # not --crop / --memory-budget
     after = task.network.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_probing_puts_the_module_back_as_it_was():
+    """memplan.probing: the probe runs in training mode; afterwards the module's weights and
+    BatchNorm statistics, its mode and torch's RNG are those from before (a training run whose
+    plan drew random numbers or moved the statistics would differ from one without a plan)."""
+    torch.manual_seed(5)
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.BatchNorm2d(4)).eval()
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    state = torch.get_rng_state()
+    with memplan.probing(net, torch.device("cpu")):
+        assert net.training
+        net(torch.rand(2, 3, 8, 8)).sum().backward()
+        with torch.no_grad():
+            net[0].weight.add_(1.0)
+    assert not net.training
+    after = net.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    assert torch.equal(torch.get_rng_state(), state)
+
+
+def test_base_bytes_are_what_the_process_holds_plus_gradients_and_adam_moments(monkeypatch):
+    """The step's base: the process's resident set now plus, per trainable parameter byte, its
+    gradient and Adam's two moments (3 x); frozen parameters add nothing."""
+    monkeypatch.setattr(memplan, "rss_bytes", lambda: 1_000_000)
+    net = torch.nn.Sequential(torch.nn.Linear(10, 20), torch.nn.Linear(20, 5))
+    net[1].weight.requires_grad_(False)
+    trainable = (10 * 20 + 20 + 5) * 4  # float32 bytes; the frozen 20 x 5 weight left out
+    assert memplan._base_bytes(net, torch.device("cpu")) == 1_000_000 + 3 * trainable
 
 
 def test_the_progress_bar_counts_the_micro_batches_of_a_step(shards, tmp_path, monkeypatch, capsys):
