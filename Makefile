@@ -34,8 +34,8 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m "not slow"
 
-## Mutation check (benchmarks/mutate.py): 35 deliberate bugs, each run against the tests that
-## should catch it in a scratch copy of the tree; prints a killed/survived table (~15 min, one
+## Mutation check (benchmarks/mutate.py): 70 deliberate bugs, each run against the tests that
+## should catch it in a scratch copy of the tree; prints a killed/survived table (~17 min, one
 ## process).  MUTATE_ARGS="--only drops,onnx" for a subset, "--list" to see them.
 mutate: $(STAMP)
 	$(BIN)/python benchmarks/mutate.py $(MUTATE_ARGS)

@@ -49,6 +49,13 @@ T_ENGINE = "tests/test_engine.py"
 STREAM = "enhance/stream.py"
 T_STREAM = "tests/test_stream.py"
 T_GBN = "tests/test_ddp.py::test_global_batchnorm_equals_batchnorm_over_the_whole_batch"
+T_DEPTH = "tests/test_depth.py"
+INFERPLAN = "enhance/inferplan.py"
+MEMPLAN = "enhance/engine/memplan.py"
+T_MEMPLAN = "tests/test_memplan.py"
+T_INFERPLAN = "tests/test_inferplan.py"
+T_MODELS = "tests/test_models.py"
+T_LOSSES = ("tests/test_train.py::test_losses_against_formulas_on_tiny_tensors",)
 
 MUTATIONS: list[Mutation] = [
     Mutation(
@@ -303,6 +310,283 @@ MUTATIONS: list[Mutation] = [
         "    previous = signal.signal(signal.SIGTERM, raise_)",
         "    previous = signal.getsignal(signal.SIGTERM)",
         ("tests/test_interrupt.py",),
+    ),
+    # issue 27: an independent set of plausible single-line bugs the suite let through, and
+    # others like them in the code they sit in
+    Mutation(
+        "eval PSNR against the degraded image, not the clean one",
+        "enhance/evaluate.py",
+        "p, s = float(psnr(o8, c8)[0]), float(ssim(o8, c8)[0])",
+        "p, s = float(psnr(o8, d8)[0]), float(ssim(o8, c8)[0])",
+        ("tests/test_metrics.py::test_evaluate_scores_against_skimage",),
+    ),
+    Mutation(
+        "eval leaves the model in eval mode",
+        "enhance/evaluate.py",
+        "    model.train(was_training)\n",
+        "",
+        ("tests/test_metrics.py::test_evaluate_leaves_a_training_model_in_training_mode",),
+    ),
+    Mutation(
+        "training not put back in training mode after validation",
+        "enhance/engine/loop.py",
+        "                        row.update(validate.fn(net, rt))\n"
+        "                        objective.train()\n",
+        "                        row.update(validate.fn(net, rt))\n",
+        (f"{T_ENGINE}::test_training_mode_is_restored_after_each_validation",),
+    ),
+    Mutation(
+        "sky: a detached patch below mid-height kept",
+        "weathergen/depth/sky.py",
+        "detached_ok = (area >= 0.25 * min_area * h * w) & (bottom <= h // 2)",
+        "detached_ok = area >= 0.25 * min_area * h * w",
+        ("tests/test_depth.py::test_sky_mask_keeps_a_detached_patch_only_in_the_upper_half",),
+    ),
+    Mutation(
+        "depth above the top beam filled from the nearest pixel, not carried up the column",
+        "weathergen/depth/lidar.py",
+        "fill = todo & above",
+        "fill = todo & ~above",
+        (f"{T_DEPTH}::test_extrapolate_up_carries_each_column_up_not_the_nearest_pixel",),
+    ),
+    Mutation(
+        "LiDAR raster: column scaled by the height ratio",
+        "weathergen/depth/lidar.py",
+        "col = np.floor((u + 0.5) * (out_w / w)).astype(np.int64)",
+        "col = np.floor((u + 0.5) * (out_h / h)).astype(np.int64)",
+        (f"{T_DEPTH}::test_projection_lands_on_expected_pixel",),
+    ),
+    Mutation(
+        "Fresnel: sum of the two reflectances instead of their mean",
+        DROPS,
+        "1.0 - 0.5 * (rs + rp))",
+        "1.0 - (rs + rp))",
+        (f"{T_DROPS}::test_drop_shade_is_the_fresnel_transmittance_of_both_surfaces",),
+    ),
+    Mutation(
+        "merge keeps a same-size destination shard without checking its SHA-256",
+        "weathergen/shards.py",
+        '                and sha256_file(dst) == e["sha256"]\n',
+        "",
+        (
+            "tests/test_distributed.py::"
+            "test_a_second_merge_replaces_a_destination_shard_damaged_in_place",
+        ),
+    ),
+    Mutation(
+        "manifest written in place (torn by a failure halfway)",
+        "weathergen/shards.py",
+        "    path = directory / MANIFEST\n"
+        '    atomic_write_text(path, json.dumps(doc, indent=1, sort_keys=True) + "\\n")',
+        "    path = directory / MANIFEST\n"
+        "    with space_errors(path):\n"
+        '        path.write_text(json.dumps(doc, indent=1, sort_keys=True) + "\\n")',
+        ("tests/test_faults.py::test_a_manifest_write_that_fails_halfway_leaves_the_old_manifest",),
+    ),
+    Mutation(
+        "stale lock record not truncated on takeover",
+        "weathergen/runlock.py",
+        "        f.truncate(0)\n        if exclusive:",
+        "        if exclusive:",
+        (
+            "tests/test_faults.py::"
+            "test_after_taking_over_a_stale_lock_the_refusal_names_the_new_holder",
+        ),
+    ),
+    Mutation(
+        "ONNX check runs only the first size (dynamic axes unchecked)",
+        "enhance/export.py",
+        '    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])\n'
+        "    g = torch.Generator().manual_seed(seed)\n"
+        "    inputs = [torch.rand(1, 3, h, w, generator=g) for w, h in "
+        "_sizes(size)[: 2 if dynamic else 1]]",
+        '    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])\n'
+        "    g = torch.Generator().manual_seed(seed)\n"
+        "    inputs = [torch.rand(1, 3, h, w, generator=g) for w, h in _sizes(size)[:1]]",
+        ("tests/test_export.py::test_a_fixed_size_file_fails_the_dynamic_check",),
+    ),
+    Mutation(
+        "OpenVINO check runs only the first size (dynamic shape unchecked)",
+        "enhance/export.py",
+        "    request = compiled.create_infer_request()\n"
+        "    g = torch.Generator().manual_seed(seed)\n"
+        "    inputs = [torch.rand(1, 3, h, w, generator=g) for w, h in "
+        "_sizes(size)[: 2 if dynamic else 1]]",
+        "    request = compiled.create_infer_request()\n"
+        "    g = torch.Generator().manual_seed(seed)\n"
+        "    inputs = [torch.rand(1, 3, h, w, generator=g) for w, h in _sizes(size)[:1]]",
+        ("tests/test_export.py::test_a_fixed_size_ir_fails_the_dynamic_openvino_check",),
+    ),
+    Mutation(
+        "task-driven beta default 0.1",
+        "enhance/taskdriven.py",
+        "DEFAULT_BETA = 0.01",
+        "DEFAULT_BETA = 0.1",
+        (
+            "tests/test_fie.py::test_gradients_reach_enhancer_and_fie_not_task",
+            "tests/test_taskdriven_train.py::test_train_task_depth_checkpoint_eval_resume",
+        ),
+    ),
+    Mutation(
+        "lane FN forgiven with more than 4 gt lanes even when none was missed",
+        "enhance/tasks/lane.py",
+        "    if len(gt) > 4 and fn > 0:\n",
+        "    if len(gt) > 4:\n",
+        ("tests/test_lane_metric.py::test_more_than_four_gt_lanes_drop_the_worst",),
+    ),
+    Mutation(
+        "RESCAN loss: stage MSEs averaged, not summed",
+        "enhance/losses.py",
+        "    loss = torch.stack(terms).sum()",
+        "    loss = torch.stack(terms).mean()",
+        T_LOSSES,
+    ),
+    Mutation(
+        "-SSIM loss with data range 255 on [0, 1] images",
+        "enhance/losses.py",
+        "    return -ssim(pred.float(), target.float(), data_range=1.0, size_average=True)",
+        "    return -ssim(pred.float(), target.float(), data_range=255.0, size_average=True)",
+        T_LOSSES,
+    ),
+    Mutation(
+        "stage-wise Charbonnier on the last stage only",
+        "enhance/losses.py",
+        "    loss = torch.stack(terms).mean()",
+        "    loss = terms[-1]",
+        T_LOSSES,
+    ),
+    Mutation(
+        "DeRaindrop attention weights 0.8^t (first map weighted most)",
+        "enhance/losses.py",
+        "DERAINDROP_THETA ** (n - 1 - t)",
+        "DERAINDROP_THETA**t",
+        T_LOSSES,
+    ),
+    Mutation(
+        "ours: output conv not zero-initialised (untrained net not the identity)",
+        "enhance/models/ours.py",
+        'zero_head=self.residual != "none",',
+        "zero_head=False,",
+        (f"{T_MODELS}::test_untrained_ours_is_exactly_the_identity",),
+    ),
+    Mutation(
+        "ours: residual forms swapped (previous <-> input)",
+        "enhance/models/ours.py",
+        'x = {"input": bad, "previous": x, "none": 0}[self.residual] + y',
+        'x = {"input": x, "previous": bad, "none": 0}[self.residual] + y',
+        (f"{T_MODELS}::test_ours_output_form_with_a_constant_head",),
+    ),
+    Mutation(
+        "ours: head_scale never applied",
+        "enhance/models/ours.py",
+        "return (y if self.head_scale == 1.0 else y * self.head_scale), h",
+        "return y, h",
+        (f"{T_MODELS}::test_ours_output_form_with_a_constant_head",),
+    ),
+    Mutation(
+        "PReNet LSTM forgets its cell state",
+        "enhance/models/prenet.py",
+        "            c = gf * c + gi * gg",
+        "            c = gi * gg",
+        (f"{T_MODELS}::test_prenet_lstm_and_skip_by_hand",),
+    ),
+    Mutation(
+        "PReNet without the input skip",
+        "enhance/models/prenet.py",
+        "            x = self.conv(x) + inp",
+        "            x = self.conv(x)",
+        (f"{T_MODELS}::test_prenet_lstm_and_skip_by_hand",),
+    ),
+    Mutation(
+        "RESCAN rain layers not accumulated over the stages",
+        "enhance/models/rescan.py",
+        "                r = r + prev",
+        "                r = r + 0 * prev",
+        (f"{T_MODELS}::test_rescan_accumulates_the_rain_layers_by_hand",),
+    ),
+    Mutation(
+        "DeRaindrop attention LSTM forgets its cell state",
+        "enhance/models/deraindrop.py",
+        "            c = gf * c + gi * gg",
+        "            c = gi * gg",
+        (f"{T_MODELS}::test_deraindrop_attention_maps_by_hand",),
+    ),
+    # the inference memory plan (enhance/inferplan.py, the newest code): survivors of the
+    # existing tests, each killed by a test added for it
+    Mutation(
+        "inference plan: window not clipped to the frame",
+        INFERPLAN,
+        "tw, th = min(width, side), min(height, side)",
+        "tw, th = side, side",
+        (f"{T_INFERPLAN}::test_a_wide_short_frame_is_tiled_in_windows_clipped_to_the_frame",),
+    ),
+    Mutation(
+        "inference plan: tiles tried only below the frame's shorter side",
+        INFERPLAN,
+        "peak.min_tile <= t < max(width, height)",
+        "peak.min_tile <= t < min(width, height)",
+        (f"{T_INFERPLAN}::test_a_wide_short_frame_is_tiled_in_windows_clipped_to_the_frame",),
+    ),
+    Mutation(
+        "inference plan: one plan per frame size whatever the tile and overlap",
+        INFERPLAN,
+        "key = (width, height, tile, overlap)",
+        "key = (width, height, 0, 0)",
+        (f"{T_INFERPLAN}::test_the_planner_keeps_one_plan_per_size_tile_and_overlap",),
+    ),
+    Mutation(
+        "inference probe: whole-frame bytes per pixel below the frame's own copies",
+        INFERPLAN,
+        "per_px = max(max(p2 - p1, 0.0) / (w2 * h2 - w1 * h1), frame_per_px)",
+        "per_px = max(p2 - p1, 0.0) / (w2 * h2 - w1 * h1)",
+        (f"{T_INFERPLAN}::test_the_probe_fits_its_model_to_the_measured_peaks",),
+    ),
+    Mutation(
+        "inference probe: streamed per-column bytes include the frame's copies",
+        INFERPLAN,
+        "per_column = max(p2 - p1 - per_px * (w2 * h2 - w1 * h1), 0.0) / (w2 - w1)",
+        "per_column = max(p2 - p1, 0.0) / (w2 - w1)",
+        (f"{T_INFERPLAN}::test_the_probe_fits_its_model_to_the_measured_peaks",),
+    ),
+    # the step's memory check of pretrain-task and the eval inference form (recent commits)
+    Mutation(
+        "memory probe leaves the module in training mode",
+        MEMPLAN,
+        "        module.train(training)\n\n\ndef _base_bytes",
+        "        pass\n\n\ndef _base_bytes",
+        (f"{T_MEMPLAN}::test_probing_puts_the_module_back_as_it_was",),
+    ),
+    Mutation(
+        "memory probe draws from the training run's RNG",
+        MEMPLAN,
+        '        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):\n'
+        "            _release_cpu_memory()\n            yield",
+        "        if True:\n            _release_cpu_memory()\n            yield",
+        (f"{T_MEMPLAN}::test_probing_puts_the_module_back_as_it_was",),
+    ),
+    Mutation(
+        "step base without the gradients and Adam's moments",
+        MEMPLAN,
+        "    return held + 3 * params",
+        "    return held + params",
+        (
+            f"{T_MEMPLAN}::"
+            "test_base_bytes_are_what_the_process_holds_plus_gradients_and_adam_moments",
+        ),
+    ),
+    Mutation(
+        "pretrain-task checks a batch larger than its dataset",
+        "enhance/taskdriven.py",
+        "    bs = min(batch_size, len(dataset))",
+        "    bs = batch_size",
+        (f"{T_MEMPLAN}::test_pretrain_task_checks_its_step_against_the_memory",),
+    ),
+    Mutation(
+        "eval inference form not row-streamed",
+        "enhance/evaluate.py",
+        "    return stream_for(model, torch.device(device))[0]",
+        "    return model",
+        ("tests/test_cli_conventions.py::test_eval_task_runs_the_enhancer_as_enhance_eval_does",),
     ),
 ]
 
