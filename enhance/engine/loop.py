@@ -682,12 +682,15 @@ def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, dev
             objective.eval()
             metric = float(validate.fn(net, rt)[validate.metric])
             objective.train()
-        if better(metric) or not best_path.is_file():
+        improved = better(metric) or not best_path.is_file()
+        if improved:
             pos["best_metric"], pos["best_epoch"] = float(metric), pos["epoch"]
             pos["best_step"] = pos["step"]
-            if main_rank:
-                atomic_torch_save(state(), best_path)
-    save_last()
+        save_last()  # the resume point first, as at an epoch end
+        if improved and main_rank:
+            atomic_torch_save(state(), best_path)
+    else:
+        save_last()
     log.dump({"config": resolved, "stopped": stop_reason})
     log.plot(run_dir / "loss.png", title)
     log.close()
