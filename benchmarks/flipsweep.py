@@ -45,6 +45,7 @@ FRAMES = 2  # demo frames per split, one shard each
 PER_REGION = 8  # offsets flipped per region (fewer where the region is smaller)
 OH_PREFIX = 16  # bytes of a version-1 object header's prefix (with its alignment padding)
 NIL, LAYOUT, ATTRIBUTE, CONTINUATION = 0x0000, 0x0008, 0x000C, 0x0010
+USERBLOCK, HEADER = 512, 72  # format 1.3: the userblock and its checksum header's fields
 
 
 def synth_config(size: tuple[int, int] = SIZE, frames: int = FRAMES):
@@ -93,9 +94,10 @@ def _u(data: bytes, at: int, n: int) -> int:
     return int.from_bytes(data[at : at + n], "little")
 
 
-def _messages(data: bytes, addr: int) -> list[tuple[int, int, int]]:
+def _messages(data: bytes, addr: int, base: int = 0) -> list[tuple[int, int, int]]:
     """(type, start, stop) of each message of the version-1 object header at ``addr``, over its
-    continuation blocks; start..stop covers the message's 8-byte header and its data."""
+    continuation blocks (their addresses relative to the HDF5 ``base``, the userblock's size);
+    start..stop covers the message's 8-byte header and its data."""
     assert data[addr] == 1, f"object header at {addr}: version {data[addr]}, not 1"
     count = _u(data, addr + 2, 2)
     blocks = [(addr + OH_PREFIX, _u(data, addr + 8, 4))]
@@ -107,15 +109,15 @@ def _messages(data: bytes, addr: int) -> list[tuple[int, int, int]]:
             kind, length = _u(data, at, 2), _u(data, at + 2, 2)
             out.append((kind, at, at + 8 + length))
             if kind == CONTINUATION:
-                blocks.append((_u(data, at + 8, 8), _u(data, at + 16, 8)))
+                blocks.append((base + _u(data, at + 8, 8), _u(data, at + 16, 8)))
             at += 8 + length
     return out
 
 
-def _object_header(data: bytes, addr: int) -> tuple[list[tuple[int, int]], list]:
+def _object_header(data: bytes, addr: int, base: int = 0) -> tuple[list[tuple[int, int]], list]:
     """(byte ranges of the header's prefix and live messages, its messages); reserved bytes,
     alignment and NIL messages' bodies (padding) are left to slack."""
-    messages = _messages(data, addr)
+    messages = _messages(data, addr, base)
     ranges = [(addr, addr + 1), (addr + 2, addr + 12)]  # version, count, references, size
     for kind, a, b in messages:  # type, size, flags; 3 reserved bytes; the data
         ranges += [(a, a + 5)] + ([] if kind == NIL else [(a + 8, b)])
@@ -129,8 +131,9 @@ def _tree_node(data: bytes, at: int, key: int) -> tuple[int, int]:
     return at, at + 24 + used * (key + 8) + key
 
 
-def _tree_nodes(data: bytes, root: int, key: int) -> list[tuple[int, int]]:
-    """The live ranges of every node of the B-tree at ``root`` (children followed down)."""
+def _tree_nodes(data: bytes, root: int, key: int, base: int = 0) -> list[tuple[int, int]]:
+    """The live ranges of every node of the B-tree at ``root`` (children followed down; their
+    addresses relative to ``base``)."""
     out, todo = [], [root]
     while todo:
         at = todo.pop()
@@ -139,24 +142,32 @@ def _tree_nodes(data: bytes, root: int, key: int) -> list[tuple[int, int]]:
         if data[at + 5] > 0:  # an inner node: its children are nodes too
             first = at + 24 + key
             used = _u(data, at + 6, 2)
-            todo += [_u(data, first + i * (key + 8), 8) for i in range(used)]
+            todo += [base + _u(data, first + i * (key + 8), 8) for i in range(used)]
     return out
 
 
 def shard_regions(path: str | Path) -> list[Region]:
     """The regions of the shard file at ``path``, in file order of their first byte, then
-    ``last byte`` and ``slack`` (the bytes no region covers)."""
+    ``last byte`` and ``slack`` (the bytes no region covers). HDF5 addresses are relative to
+    the superblock's place: 0, or the userblock's size (format 1.3: the checksum header)."""
     path = Path(path)
     data = path.read_bytes()
-    assert data[:8] == b"\x89HDF\r\n\x1a\n" and data[8] == 0, f"{path}: not a version-0 superblock"
+    signature = b"\x89HDF\r\n\x1a\n"
+    base = 0 if data[:8] == signature else USERBLOCK
+    assert data[base : base + 8] == signature and data[base + 8] == 0, (
+        f"{path}: not a version-0 superblock"
+    )
     regions: dict[str, Region] = {}
 
     def add(name: str, a: int, b: int) -> None:
         regions.setdefault(name, Region(name)).ranges.append((a, b))
 
-    add("superblock", 0, 96)  # 56 bytes + the root group's 40-byte symbol table entry
-    root_oh, root_tree, root_heap = _u(data, 64, 8), _u(data, 80, 8), _u(data, 88, 8)
-    ranges, messages = _object_header(data, root_oh)
+    if base:  # magic, format, algorithm, length, SHA-256; then zeros
+        add("userblock: checksum header", 0, HEADER)
+        add("userblock: zero padding", HEADER, base)
+    add("superblock", base, base + 96)  # 56 bytes + the root group's 40-byte symbol table entry
+    root_oh, root_tree, root_heap = (base + _u(data, base + k, 8) for k in (64, 80, 88))
+    ranges, messages = _object_header(data, root_oh, base)
     attrs = [(a, b) for kind, a, b in messages if kind == ATTRIBUTE]
     for a, b in ranges:
         inside = any(lo <= a < hi for lo, hi in attrs)
@@ -165,12 +176,12 @@ def shard_regions(path: str | Path) -> list[Region]:
             a,
             b,
         )
-    for a, b in _tree_nodes(data, root_tree, 8):
+    for a, b in _tree_nodes(data, root_tree, 8, base):
         add("group B-tree (TREE)", a, b)
     # the local heap: header, then its data segment less the free blocks (link names live here)
     assert data[root_heap : root_heap + 4] == b"HEAP"
     add("local heap (HEAP)", root_heap, root_heap + 32)
-    seg, seg_size, free = _u(data, root_heap + 24, 8), _u(data, root_heap + 8, 8), []
+    seg, seg_size, free = base + _u(data, root_heap + 24, 8), _u(data, root_heap + 8, 8), []
     head = _u(data, root_heap + 16, 8)
     while head not in (1, 2**64 - 1) and head < seg_size:  # a free block: next (1: none), size
         free.append((seg + head, seg + head + _u(data, seg + head + 8, 8)))
@@ -186,14 +197,15 @@ def shard_regions(path: str | Path) -> list[Region]:
         names = sorted(f)
         for name in names:
             ds = f[name]
-            oh = h5py.h5o.get_info(ds.id).addr
-            ranges, messages = _object_header(data, oh)
+            oh = base + h5py.h5o.get_info(ds.id).addr
+            ranges, messages = _object_header(data, oh, base)
             for a, b in ranges:
                 add("dataset object headers", a, b)
             for kind, a, _ in messages:
                 if kind == LAYOUT and data[a + 8] == 3 and data[a + 9] == 2:  # v3, chunked
                     rank = data[a + 10]  # the dataset's rank + 1
-                    for lo, hi in _tree_nodes(data, _u(data, a + 11, 8), 8 + 8 * rank):
+                    root = base + _u(data, a + 11, 8)
+                    for lo, hi in _tree_nodes(data, root, 8 + 8 * rank, base):
                         add("chunk B-trees (TREE)", lo, hi)
             filtered = ds.id.get_create_plist().get_nfilters() > 0
             for i in range(ds.id.get_num_chunks() if ds.chunks else 0):
@@ -423,13 +435,19 @@ def sweep_summary(results: list[RegionResult]) -> str:
         if not bad
         else f"{len(bad)} flips went wrong: " + "; ".join(json.dumps(t) for t in bad) + "."
     )
+    intact = hit("rerun_no_manifest", "kept, content intact")
+    kept = f" (it keeps the {intact} whose content is intact)" if intact else ""
+    others = (
+        f"of the other {len(missed)}, {harmless} returned exactly the undisturbed values (bytes "
+        "HDF5 does not interpret on reading)"
+        if missed
+        else "it misses none"
+    )
     return (
-        f"Of {n} flips the reader names the file for {hit('reader', 'detected')}; of the other "
-        f"{len(missed)}, {harmless} returned exactly the undisturbed values (bytes HDF5 does not "
-        "interpret on reading). verify names the file "
+        f"Of {n} flips the reader names the file for {hit('reader', 'detected')}; {others}. "
+        "verify names the file "
         f"for {hit('verify', 'detected')}, the rerun redoes {hit('rerun', 'redone')} with the "
-        f"manifest and {hit('rerun_no_manifest', 'redone')} without it (it keeps the "
-        f"{hit('rerun_no_manifest', 'kept, content intact')} whose content is intact). {tail}\n"
+        f"manifest and {hit('rerun_no_manifest', 'redone')} without it{kept}. {tail}\n"
     )
 
 

@@ -186,6 +186,15 @@ def _worker_init(worker_id: int) -> None:
         pass
 
 
+def _check_before_workers(dataset: Dataset, workers: int) -> None:
+    """With workers, check the whole-file checksum of every shard of ``dataset`` here, once per
+    run (:meth:`ShardSet.check_files`): the workers, started afresh every epoch, are handed the
+    result with the dataset and do not hash the files again."""
+    shards = getattr(dataset, "shards", None)
+    if workers > 0 and isinstance(shards, ShardSet):
+        shards.check_files()
+
+
 def train_loader(
     dataset: Dataset,
     batch_size: int,
@@ -206,6 +215,7 @@ def train_loader(
     the split is smaller than one batch.
     """
     sampler = EpochSampler(len(dataset), seed, epoch, batch_size, start_batch, rank, world)
+    _check_before_workers(dataset, workers)
     gen = torch.Generator()
     gen.manual_seed(int(seed) * 1_000_003 + int(epoch))
     return DataLoader(
@@ -229,6 +239,7 @@ def batches_per_epoch(n: int, batch_size: int) -> int:
 
 def eval_loader(dataset: PairDataset, workers: int = 0) -> DataLoader:
     """Full frames, one at a time, in index order."""
+    _check_before_workers(dataset, workers)
     return DataLoader(
         dataset,
         batch_size=1,

@@ -36,6 +36,7 @@ from weathergen.shards import (
     open_shards,
     seal_file,
     verify,
+    write_file_checksum,
 )
 
 KITTI = shared_data() / "kitti_raw"
@@ -181,6 +182,7 @@ def test_an_old_shard_reads_as_unknown_and_a_new_one_must_have_the_record(tmp_pa
             del f["depth_record"]
             f.attrs["format_version"] = "1.0"
             del f.attrs["content_sha256"], f.attrs["content_digests"]  # 1.0 had no digest
+        write_file_checksum(path, "1.0")  # nor a checksum: this one's header matches the edit
     doc = json.loads((out / "manifest.json").read_text())
     for entry in doc["shards"]:
         del entry["content_sha256"]  # nor had its manifest

@@ -278,6 +278,10 @@ def test_array_parts_merge_into_the_single_run(ref, tmp_path):
     assert r.exit_code == 0, r.output
     assert r.output.startswith("merged 4 shards")
     same_as(ref, out)
+    from weathergen.shards import check_file_checksum
+
+    # format 1.3 shards, their whole-file checksum intact (False: a shard without one)
+    assert all(check_file_checksum(p) for p in sorted(out.glob("*.h5")))
     r = CliRunner().invoke(main, ["verify", str(out)])
     assert r.exit_code == 0 and r.output.startswith("ok: 4 shards")
 

@@ -74,16 +74,32 @@ def limited(limit: int, *cmd: str, cwd: Path) -> subprocess.CompletedProcess:
 # -- 1. damaged shards --------------------------------------------------------------------------
 
 
-def test_a_damaged_chunk_fails_to_read_naming_the_shard_and_the_image(tmp_path):
-    run(cfg(), tmp_path, progress=False)
-    shard = tmp_path / "train-00000.h5"
+def test_a_damaged_chunk_fails_to_read_naming_the_shard_and_the_image(tmp_path, monkeypatch):
+    """Format 1.3: the whole-file checksum refuses the shard at open, naming the damaged rows;
+    a shard of format 1.2 (no whole-file checksum) fails at the image read, naming the sample,
+    while its other chunks still read."""
+    from weathergen import shards as shards_module
+
+    run(cfg(), tmp_path / "new", progress=False)
+    shard = tmp_path / "new" / "train-00000.h5"
     flip_chunk(shard, "degraded", 5)
-    s = open_shards(tmp_path, "train")
+    s = open_shards(tmp_path / "new", "train")
+    differ = r"train-00000\.h5: its bytes differ from the checksum it was written with: "
+    for read in (s.pair, s.sample, s.pair):  # 4: the file as a whole is refused
+        with pytest.raises(ShardError, match=differ + r"'degraded' rows 5\.\.5 are corrupt"):
+            read(5 if read is not s.pair else 4)
+    assert any("checksum mismatch" in p for p in verify(tmp_path / "new"))
+    with monkeypatch.context() as m:
+        m.setattr(shards_module, "FORMAT_VERSION", "1.2")
+        run(cfg(), tmp_path / "old", progress=False)
+    shard = tmp_path / "old" / "train-00000.h5"
+    flip_chunk(shard, "degraded", 5)
+    s = open_shards(tmp_path / "old", "train")
     for read in (s.pair, s.sample):
         with pytest.raises(ShardError, match=r"train-00000\.h5: degraded image 5 \(sample 5\)"):
             read(5)
     s.pair(4)  # the other chunks still read
-    assert any("checksum mismatch" in p for p in verify(tmp_path))
+    assert any("checksum mismatch" in p for p in verify(tmp_path / "old"))
 
 
 def test_a_rerun_redoes_a_shard_whose_bytes_differ_from_the_manifest(tmp_path):
@@ -100,12 +116,14 @@ def test_a_rerun_redoes_a_shard_whose_bytes_differ_from_the_manifest(tmp_path):
 
 
 def test_a_rerun_redoes_a_damaged_shard_no_manifest_lists(tmp_path):
-    """An interrupted first run has no manifest yet: the chunk checksums decide."""
+    """An interrupted first run has no manifest yet: the whole-file checksum decides (and the
+    chunk checksums name the damaged rows)."""
     run(cfg(), tmp_path, progress=False)
     good = files_bytes(tmp_path)
     (tmp_path / "manifest.json").unlink()
     flip_chunk(tmp_path / "test-00000.h5", "clean", 1)
-    with pytest.warns(RuntimeWarning, match=r"test-00000\.h5: 'clean' rows 1\.\.1 are corrupt"):
+    differ = r"its bytes differ from the checksum it was written with: "
+    with pytest.warns(RuntimeWarning, match=rf"test-00000\.h5: {differ}'clean' rows 1\.\.1 are"):
         run(cfg(), tmp_path, progress=False)
     assert files_bytes(tmp_path) == good and verify(tmp_path) == []
 
@@ -125,9 +143,10 @@ def test_training_and_eval_on_a_damaged_shard_name_the_shard_and_the_image(tmp_p
     res = CliRunner().invoke(main, args)
     assert res.exit_code == 1, res.output
     assert res.stderr.startswith("error: ") and "Traceback" not in res.stderr
-    assert "train-00000.h5: degraded image 2 (sample 2) is corrupt" in res.stderr
-    assert "(in DataLoader worker process 0)" in res.stderr
-    with pytest.raises(ShardError, match=r"test-00000\.h5: clean image 0 \(sample 0\)"):
+    # the loader checks every shard's whole-file checksum before its worker starts
+    differ = "its bytes differ from the checksum it was written with: "
+    assert f"train-00000.h5: {differ}'degraded' rows 2..2 are corrupt" in res.stderr
+    with pytest.raises(ShardError, match=rf"test-00000\.h5: {differ}'clean' rows 0\.\.0"):
         evaluate_model(build("ours33", **TINY), data, "test", progress=False)
 
 

@@ -60,11 +60,16 @@ def digit_after(data: bytes, key: bytes) -> int:
     return m.start(1)
 
 
+def superblock_at(data: bytes) -> int:
+    """Where a shard's HDF5 superblock starts: after the 512-byte userblock from format 1.3."""
+    return data.index(b"\x89HDF\r\n\x1a\n")
+
+
 def place(path: Path, where: str) -> tuple[int, int]:
     """(offset, xor mask) of the byte the issue flipped at ``where``."""
     data = path.read_bytes()
     if where == "superblock":
-        return 17, 0xFF  # the high byte of the group leaf node K
+        return superblock_at(data) + 17, 0xFF  # the high byte of the group leaf node K
     if where == "btree":
         return data.index(b"TREE") + 32, 0xFF  # the root group B-tree's first child address
     if where == "snod":
@@ -491,14 +496,15 @@ def test_a_file_that_is_no_checkpoint_is_one_clear_error_line(good, tmp_path):
 def test_a_flip_in_every_region_of_a_shard_is_caught_by_reader_verify_and_rerun(tmp_path):
     """benchmarks/flipsweep.py on a tiny shard, one flip a region (one bit of its middle byte),
     in this process (~8 s): every region is detected by the reader and by verify and redone by
-    the rerun, with and without the manifest; a flip in slack (bytes HDF5 never reads) changes
-    nothing the reader returns, verify still names the file and a rerun with the manifest
-    redoes it."""
+    the rerun, with and without the manifest, slack (bytes HDF5 never reads) and the userblock
+    holding the whole-file checksum (format 1.3) included."""
     from benchmarks import flipsweep
 
     results, _ = flipsweep.sweep(tmp_path, size=(64, 32), per_region=1, in_process=True)
     names = [r.region.name for r in results]
     for expected in [
+        "userblock: checksum header",
+        "userblock: zero padding",
         "superblock",
         "group B-tree (TREE)",
         "local heap (HEAP)",
@@ -515,10 +521,8 @@ def test_a_flip_in_every_region_of_a_shard_is_caught_by_reader_verify_and_rerun(
     for r in results:
         (t,) = r.trials
         got = (t["reader"], t["verify"], t["rerun"], t["rerun_no_manifest"])
-        if r.region.name.startswith("slack"):
-            assert got == ("unchanged", "detected", "redone", "kept, content intact"), t
-        else:
-            assert got == ("detected", "detected", "redone", "redone"), (r.region.name, t)
+        assert got == ("detected", "detected", "redone", "redone"), (r.region.name, t)
+    assert names[-1].startswith("slack"), names
 
 
 def test_every_bit_of_the_superblock_is_checked(good, tmp_path):
@@ -529,7 +533,7 @@ def test_every_bit_of_the_superblock_is_checked(good, tmp_path):
     shard = out / "train-00000.h5"
     original = shard.read_bytes()
     missed = []
-    for offset in range(96):
+    for offset in range(superblock_at(original), superblock_at(original) + 96):
         for bit in (0, 7):
             flip(shard, offset, 1 << bit)
             try:
@@ -539,3 +543,158 @@ def test_every_bit_of_the_superblock_is_checked(good, tmp_path):
                 assert str(e).startswith(f"{shard}: "), e
             shard.write_bytes(original)
     assert missed == []
+
+
+# -- 6. the whole-file checksum (format 1.3) -----------------------------------------------------
+
+
+def ignored_offsets(shard: Path) -> dict[str, int]:
+    """Bytes HDF5 does not interpret on reading, where a flip read on silently through every
+    check of format 1.2: the root object header's reference count, and the first, a middle and
+    the last slack byte of the sweep's map (unused slots, free space, padding, gaps)."""
+    from benchmarks.flipsweep import shard_regions
+
+    data = shard.read_bytes()
+    base = superblock_at(data)
+    (slack,) = [r for r in shard_regions(shard) if r.name.startswith("slack")]
+    mid = slack.ranges[len(slack.ranges) // 2][0]
+    return {
+        "root reference count": base + int.from_bytes(data[base + 64 : base + 72], "little") + 4,
+        "first slack byte": slack.ranges[0][0],
+        "middle slack byte": mid,
+        "last slack byte": slack.ranges[-1][1] - 1,
+    }
+
+
+CHECKSUM_MESSAGE = "its bytes differ from the checksum it was written with"
+
+
+@pytest.mark.parametrize(
+    "what", ["root reference count", "first slack byte", "middle slack byte", "last slack byte"]
+)
+def test_a_flip_in_bytes_hdf5_ignores_fails_the_reader_and_a_rerun_without_manifest_redoes_it(
+    good, tmp_path, monkeypatch, what
+):
+    """The sweep's 32 of 193 flips that format 1.2 read on (values unchanged) and that a rerun
+    with no manifest kept, its bytes changed: the reader, verify and that rerun now see them."""
+    from weathergen import shards as shards_module
+
+    out = copy(good, tmp_path / "s")
+    shard = out / "train-00000.h5"
+    flip(shard, ignored_offsets(shard)[what], 0x01)
+    with monkeypatch.context() as m:  # the checks of format 1.2 alone: nothing read differs
+        m.setattr(shards_module, "_check_file_checksum", lambda f, path: None)
+        assert repr(read_everything(open_shards(out, "train"))) == repr(
+            read_everything(open_shards(good, "train"))
+        )
+    with pytest.raises(ShardError) as err:
+        read_everything(open_shards(out, "train"))
+    assert str(err.value).startswith(f"{shard}: {CHECKSUM_MESSAGE}"), err.value
+    assert "\n" not in str(err.value)
+    assert any(str(shard) in p and CHECKSUM_MESSAGE in p for p in verify(out)), verify(out)
+    (out / "manifest.json").unlink()
+    with pytest.warns(RuntimeWarning, match=re.escape(f"{shard}: {CHECKSUM_MESSAGE}")):
+        summary = run(cfg(), out, progress=False)
+    assert summary["resumed_frames"] == 2  # the test shard kept, the train shard redone
+    assert files_bytes(out) == files_bytes(good)
+    assert verify(out) == []
+
+
+@pytest.mark.parametrize(
+    "offset, part",
+    [
+        (0, "magic"),
+        (17, "format"),
+        (26, "algorithm"),
+        (33, "length"),
+        (40, "checksum"),
+        (71, "checksum"),
+        (72, "padding"),
+        (300, "padding"),
+        (511, "padding"),
+    ],
+)
+def test_every_part_of_the_checksum_header_is_checked(good, tmp_path, offset, part):
+    """The userblock (the first 512 bytes): its fields and its zero padding, each byte read."""
+    out = copy(good, tmp_path / "s")
+    shard = out / "train-00000.h5"
+    assert superblock_at(shard.read_bytes()) == 512
+    flip(shard, offset, 0x10)
+    with pytest.raises(ShardError, match="^" + re.escape(f"{shard}: ")) as err:
+        open_shards(out, "train").attrs(0)
+    assert "checksum" in str(err.value), err.value
+    assert any(str(shard) in p for p in verify(out))
+    (out / "manifest.json").unlink()
+    with pytest.warns(RuntimeWarning, match=re.escape(str(shard)) + ": .*synthesising it again"):
+        run(cfg(), out, progress=False)
+    assert files_bytes(out) == files_bytes(good)
+
+
+def test_shards_of_format_1_2_still_read_and_a_rerun_brings_them_to_1_3(
+    good, tmp_path, monkeypatch
+):
+    """A shard written before the checksum (format 1.2: no userblock) opens, checked as before
+    (content digest, chunk checksums), and verify passes; one that says 1.3 but has no
+    checksum is damaged. A rerun rewrites 1.2 shards as 1.3."""
+    import h5py
+
+    from weathergen import shards as shards_module
+
+    old = tmp_path / "old"
+    with monkeypatch.context() as m:
+        m.setattr(shards_module, "FORMAT_VERSION", "1.2")
+        run(cfg(), old, progress=False)
+    shard = old / "train-00000.h5"
+    assert superblock_at(shard.read_bytes()) == 0
+    with h5py.File(shard) as f:
+        assert f.attrs["format_version"] == "1.2" and f.userblock_size == 0
+    samples = read_everything(open_shards(old, "train"))[1:]  # after the one shard's attrs
+    assert repr(samples) == repr(read_everything(open_shards(good, "train"))[1:])
+    assert verify(old) == []
+    lied = copy(old, tmp_path / "lied")
+    with h5py.File(lied / "train-00000.h5", "a") as f:
+        f.attrs["format_version"] = "1.3"
+    shards_module.seal_file(lied / "train-00000.h5")
+    with pytest.raises(ShardError, match=r"train-00000\.h5: lacks its whole-file checksum"):
+        open_shards(lied, "train").attrs(0)
+    with pytest.warns(RuntimeWarning, match="without a whole-file checksum; synthesising it"):
+        run(cfg(), old, progress=False)
+    assert files_bytes(old) == files_bytes(good)
+
+
+def test_a_shard_is_hashed_once_per_process_and_workers_are_handed_the_result(
+    good, tmp_path, monkeypatch
+):
+    """Reopening an unchanged shard (a DataLoader worker, every epoch) does not hash its bytes
+    again; a changed one is hashed and fails; a pickled ShardSet carries what was checked."""
+    import os
+    import pickle
+    import time
+
+    from weathergen import shards as shards_module
+
+    out = copy(good, tmp_path / "s")
+    past = time.time() - 60
+    for p in out.glob("*.h5"):
+        os.utime(p, (past, past))
+    monkeypatch.setattr(shards_module, "_CHECKED", {})
+    hashed = []
+    real = shards_module._body_digest
+    monkeypatch.setattr(
+        shards_module, "_body_digest", lambda fh, fields: hashed.append(fh.name) or real(fh, fields)
+    )
+    s = open_shards(out, "train")
+    s.check_files()
+    s.pair(0)
+    open_shards(out, "train").pair(1)
+    assert len(hashed) == 1, hashed
+    state = pickle.dumps(s)
+    shards_module._CHECKED.clear()
+    pickle.loads(state).pair(0)  # a worker: handed the result, no hashing
+    assert len(hashed) == 1, hashed
+    shard = out / "train-00000.h5"
+    flip(shard, ignored_offsets(shard)["middle slack byte"], 0x01)
+    os.utime(shard, (past, past))  # even with its old time stamps (its ctime changed)
+    with pytest.raises(ShardError, match=CHECKSUM_MESSAGE):
+        open_shards(out, "train").pair(0)
+    assert len(hashed) == 2, hashed

@@ -1,5 +1,6 @@
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -153,14 +154,13 @@ def test_protocol_option_changes_variant_count(tmp_path):
 
 @pytest.mark.parametrize("compression", ["none", "zstd"])
 def test_a_corrupt_image_chunk_fails_on_read_naming_the_shard(tmp_path, compression):
-    """One byte flipped inside one stored degraded image: reading that sample through the
-    public reader is an error that names the shard file (not silently wrong pixels, and not a
-    bare HDF5 filter error), while the other samples of the shard still read."""
+    """One byte flipped inside one stored degraded image: reading through the public reader
+    is an error that names the shard file and the image's rows (not silently wrong pixels, and
+    not a bare HDF5 filter error): the whole-file checksum (format 1.3) refuses the shard."""
     run(cfg(compression=compression), tmp_path, progress=False)
     shards = open_shards(tmp_path, "train")
     k, row = shards.locate(1)
     path = shards.files[k]
-    good = shards.pair(0)[0].copy()
     shards.close()
     with h5py.File(path, "r") as f:
         chunk = f["degraded"].id.get_chunk_info_by_coord((row, 0, 0, 0))
@@ -168,6 +168,7 @@ def test_a_corrupt_image_chunk_fails_on_read_naming_the_shard(tmp_path, compress
     data[chunk.byte_offset + chunk.size // 2] ^= 0x5A
     path.write_bytes(bytes(data))
     shards = open_shards(tmp_path, "train")
-    np.testing.assert_array_equal(shards.pair(0)[0], good)
-    with pytest.raises(Exception, match=path.name):
-        shards.pair(1)
+    rows = rf"'degraded' rows {row}\.\.{row} are corrupt"
+    for index in (0, 1):
+        with pytest.raises(ShardError, match=re.escape(f"{path}: its bytes differ") + ".*" + rows):
+            shards.pair(index)

@@ -436,9 +436,10 @@ def _existing(
     """A finished, intact shard from an earlier run of the same configuration, or None.
 
     Intact: its SHA-256 is ``digest`` (what the earlier run's manifest recorded), its metadata
-    parses, its content digest holds (:func:`~weathergen.shards.check_digest`), and, when no
-    manifest lists it, every chunk passes its checksum. A damaged shard, one of an older format
-    (no content digest) and one that is not the shard ``task`` plans under that name (a file
+    parses, its content digest holds (:func:`~weathergen.shards.check_digest`) and so does its
+    whole-file checksum (format 1.3), and, when no manifest lists it, every chunk passes its
+    checksum. A damaged shard, one of an older format (no content digest or whole-file
+    checksum: before 1.3) and one that is not the shard ``task`` plans under that name (a file
     renamed or copied there) is deleted, with a warning, so the run writes it again. An intact
     shard of another configuration is an error: the folder holds another run's output.
     """
@@ -457,6 +458,11 @@ def _existing(
                     damage = [
                         f"{path}: written in format {f.attrs.get('format_version')}, "
                         "without a content digest"
+                    ]
+                elif not f.userblock_size:
+                    damage = [
+                        f"{path}: written in format {f.attrs.get('format_version')}, "
+                        "without a whole-file checksum"
                     ]
         except ShardError as e:
             damage = [str(e)]

@@ -24,10 +24,14 @@ One shard holds a run of consecutive frames of one split. Datasets (one image pe
 Attributes: split, dataset, size (W, H), camera (JSON), config (JSON), version (of weathergen),
 format_version (``MAJOR.MINOR`` of this layout), skipped (JSON). Readers refuse a shard or manifest
 of another major format version (:func:`check_format`); a minor version only adds to the layout
-(1.1: ``depth_record``; a 1.0 shard reads with every frame's depth source ``"unknown"``).
+(1.1: ``depth_record``; a 1.0 shard reads with every frame's depth source ``"unknown"``; 1.2:
+the content digest; 1.3: the whole-file checksum).
 Every dataset but ``source`` (variable-length strings, which HDF5 cannot filter) stores a
 Fletcher-32 checksum per chunk: the reader raises ShardError naming the shard and the image for a
 chunk that does not match, where the codec alone would decode damaged bytes to noise.
+From format 1.2 a content digest (``content_sha256``) covers every attribute and dataset as
+read; from format 1.3 the file starts with a 512-byte userblock holding a whole-file checksum
+(:data:`USERBLOCK`), so that every byte is checked at open, those HDF5 ignores on reading too.
 A ``manifest.json`` beside the shards lists them with counts and SHA-256 checksums; it is written
 last, atomically. Nothing here imports torch: :func:`open_shards` is the reader ``enhance`` uses.
 
@@ -45,6 +49,7 @@ import json
 import os
 import re
 import shutil
+import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,10 +67,24 @@ from weathergen.sampling import PARAMS_DTYPE
 MANIFEST = "manifest.json"
 PART_GLOB = "manifest-part-*-of-*.json"
 _PART_RE = re.compile(r"manifest-part-(\d+)-of-(\d+)\.json")
-FORMAT_VERSION = "1.2"  # MAJOR.MINOR of the shard and manifest layout (module docstring)
+FORMAT_VERSION = "1.3"  # MAJOR.MINOR of the shard and manifest layout (module docstring)
 FORMAT_MAJOR = 1  # the major version this reader reads
 DEPTH_RECORD_SINCE = (1, 1)  # the format version from which every shard has ``depth_record``
 DIGEST_SINCE = (1, 2)  # the format version from which every shard carries its content digest
+CHECKSUM_SINCE = (1, 3)  # the format version from which every shard carries a file checksum
+# The whole-file checksum (format 1.3 on): the HDF5 file starts after a userblock of
+# ``USERBLOCK`` bytes, which holds a fixed header, written after HDF5 closed the file and
+# before it is renamed into place: ``FILE_MAGIC`` (16 bytes), the format version (ASCII,
+# NUL-padded to 8), ``b"sha256"`` (NUL-padded to 8), the number of bytes after the userblock
+# (uint64, little-endian) and the SHA-256 (32 bytes) of the header's first 40 bytes followed by
+# every byte after the userblock; the rest of the userblock is zero. Checked whenever a shard
+# is opened: with the content digest it means every byte of a shard is checked, those HDF5
+# ignores on reading too (reference counts, sibling addresses, padding, free space).
+USERBLOCK = 512
+FILE_MAGIC = b"weathergen shard"
+_HEAD_FIELDS = 40  # magic, format, algorithm, length: what the checksum covers of the header
+_HEAD = _HEAD_FIELDS + 32  # and the SHA-256
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 # The content digest (format 1.2 on): ``content_digests`` is a JSON table, one SHA-256 per
 # attribute and per dataset (:func:`content_digests`), ``content_sha256`` the SHA-256 of that
 # table's text; the manifest lists ``content_sha256`` too. Checked whenever a shard is opened.
@@ -284,12 +303,18 @@ def seal(f: h5py.File, path: str | os.PathLike) -> str:
 
 
 def seal_file(path: str | os.PathLike, update_manifest: bool = True) -> str:
-    """:func:`seal` a shard file on disk, for tools (and tests) that edit a shard on purpose;
-    ``update_manifest``: also bring the entry of the ``manifest.json`` beside it that lists it
-    up to date (its SHA-256, size and content digest; written atomically)."""
+    """:func:`seal` a shard file on disk, for tools (and tests) that edit a shard on purpose,
+    and write its whole-file checksum again (:func:`write_file_checksum`; a shard older than
+    format 1.3 has none); ``update_manifest``: also bring the entry of the ``manifest.json``
+    beside it that lists it up to date (its SHA-256, size and content digest; written
+    atomically)."""
     path = Path(path)
     with h5py.File(path, "r+") as f:
         digest = seal(f, path)
+        userblock = f.userblock_size
+        fmt = _text_attr(f.attrs.get("format_version")) or FORMAT_VERSION
+    if userblock:
+        write_file_checksum(path, fmt)
     manifest = path.parent / MANIFEST
     if update_manifest and manifest.is_file():
         doc = json.loads(manifest.read_text())
@@ -299,6 +324,130 @@ def seal_file(path: str | os.PathLike, update_manifest: bool = True) -> str:
                 e[DIGEST_ATTR] = digest
         atomic_write_text(manifest, json.dumps(doc, indent=1, sort_keys=True) + "\n")
     return digest
+
+
+def _header_fields(fmt: str, covered: int) -> bytes:
+    """The first :data:`_HEAD_FIELDS` bytes of a checksum header (see :data:`USERBLOCK`)."""
+    text = fmt.encode("ascii")
+    if len(text) > 8:
+        raise ValueError(f"format version {fmt!r} does not fit the checksum header")
+    return (
+        FILE_MAGIC
+        + text.ljust(8, b"\0")
+        + b"sha256".ljust(8, b"\0")
+        + covered.to_bytes(8, "little")
+    )
+
+
+def _body_digest(fh, fields: bytes, block: int = 1 << 22) -> tuple[bytes, int]:
+    """(SHA-256 of ``fields`` and every byte of the open file ``fh`` after the userblock, the
+    number of those bytes)."""
+    h = hashlib.sha256(fields)
+    fh.seek(USERBLOCK)
+    buf = bytearray(block)
+    view = memoryview(buf)
+    n = 0
+    while k := fh.readinto(buf):
+        h.update(view[:k])
+        n += k
+    return h.digest(), n
+
+
+def write_file_checksum(path: str | os.PathLike, fmt: str = FORMAT_VERSION) -> None:
+    """Write the whole-file checksum header into the userblock of the shard file at ``path``,
+    closed by HDF5 (the writer's step between closing the file and renaming it into place;
+    :func:`seal_file` after an edit). ValueError for a file without the userblock."""
+    with open(path, "r+b") as fh:
+        head = fh.read(USERBLOCK + len(HDF5_SIGNATURE))
+        if head[USERBLOCK:] != HDF5_SIGNATURE:
+            raise ValueError(f"{path}: no {USERBLOCK}-byte userblock before its HDF5 superblock")
+        covered = os.fstat(fh.fileno()).st_size - USERBLOCK
+        fields = _header_fields(fmt, covered)
+        digest, _ = _body_digest(fh, fields)
+        fh.seek(0)
+        fh.write((fields + digest).ljust(USERBLOCK, b"\0"))
+
+
+# resolved path -> (device, inode, size, mtime, ctime) of a file whose checksum held, in this
+# process (and in DataLoader workers, handed over with a ShardSet): a file is hashed once per
+# process while it stays as it was. A file changed within the last _RACY_S seconds is not
+# remembered: a change in the same timestamp tick would keep its stat.
+_CHECKED: dict[str, tuple[int, ...]] = {}
+_RACY_S = 2.0
+
+
+def _stat_key(st: os.stat_result) -> tuple[int, ...]:
+    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+
+
+def check_file_checksum(path: str | os.PathLike, fmt: str | None = None) -> bool:
+    """Check the whole-file checksum of the shard at ``path`` (format 1.3 on): True when it
+    holds, False for a file without one (its HDF5 superblock at byte 0: a shard older than
+    format 1.3). ShardError naming ``path`` for bytes that differ from the checksum they were
+    written with, a damaged header (every byte of the userblock is checked) or, given ``fmt``
+    (the file's ``format_version``), a header of another format. Remembered per process
+    (:data:`_CHECKED`) while the file's stat stays the same."""
+    path = Path(path)
+    key = str(path.resolve())
+    with open(path, "rb") as fh:
+        before = _stat_key(os.fstat(fh.fileno()))
+        if _CHECKED.get(key) == before:
+            return True
+        head = fh.read(USERBLOCK + len(HDF5_SIGNATURE))
+        if head[: len(HDF5_SIGNATURE)] == HDF5_SIGNATURE:
+            return False
+        redo = f"the file changed or is corrupt; {REDO}"
+        if head[USERBLOCK:] != HDF5_SIGNATURE and head[: len(FILE_MAGIC)] != FILE_MAGIC:
+            raise ShardError(
+                f"{path}: neither a shard's checksum header nor HDF5 at its start: {redo}"
+            )
+        fields, stored = head[:_HEAD_FIELDS], head[_HEAD_FIELDS:_HEAD]
+        covered = int.from_bytes(fields[32:40], "little")
+        written = fields[16:24].rstrip(b"\0").decode("ascii", "replace")
+        if (
+            fields[:16] != FILE_MAGIC
+            or fields[24:32] != b"sha256".ljust(8, b"\0")
+            or any(head[_HEAD:USERBLOCK])
+        ):
+            raise ShardError(
+                f"{path}: its checksum header (the first {USERBLOCK} bytes) is damaged: {redo}"
+            )
+        digest, n = _body_digest(fh, fields)
+        after = os.fstat(fh.fileno())
+    if n != covered:
+        raise ShardError(
+            f"{path}: holds {n} bytes after its checksum header, written with {covered} "
+            f"(truncated, extended or damaged): {redo}"
+        )
+    if digest != stored:
+        # where, when it is inside a chunk: read every chunk (the failure path only)
+        rows = [p.removeprefix(f"{path}: ") for p in check_chunks(path) if "' rows " in p]
+        where = f": {rows[0]}" if rows else ""
+        raise ShardError(
+            f"{path}: its bytes differ from the checksum it was written with{where}: {redo}"
+        )
+    if fmt is not None and written != fmt:
+        raise ShardError(
+            f"{path}: its checksum header says format {written}, its attributes {fmt}: {redo}"
+        )
+    if _stat_key(after) == before and time.time() - after.st_mtime > _RACY_S:
+        _CHECKED[key] = before
+    return True
+
+
+def _check_file_checksum(f: h5py.File, path: Path) -> None:
+    """The whole-file checksum of the open shard ``f`` (:func:`check_file_checksum`), required
+    from format 1.3; a shard older than that has none and is checked as before."""
+    fmt = _text_attr(f.attrs.get("format_version"))
+    ub = f.userblock_size
+    if ub == 0 and _version_tuple(fmt) < CHECKSUM_SINCE:
+        return
+    if ub != USERBLOCK or not check_file_checksum(path, fmt):
+        what = "none" if ub == 0 else f"a userblock of {ub} bytes"
+        raise ShardError(
+            f"{path}: lacks its whole-file checksum ({what}), which every shard of format "
+            f"{'.'.join(map(str, CHECKSUM_SINCE))} on carries: the file is damaged; {REDO}"
+        )
 
 
 def _text_attr(value) -> str | None:
@@ -501,7 +650,11 @@ class ShardWriter:
     ):
         self.path = Path(path)
         self.tmp = temp_path(self.path)
-        self.f = h5py.File(self.tmp, "w", libver="earliest", track_order=False)
+        # the userblock that will hold the whole-file checksum (none before format 1.3)
+        userblock = USERBLOCK if _version_tuple(FORMAT_VERSION) >= CHECKSUM_SINCE else 0
+        self.f = h5py.File(
+            self.tmp, "w", libver="earliest", track_order=False, userblock_size=userblock
+        )
         self._fd: int | None = self.f.id.get_vfd_handle()  # None once closed cleanly
         try:
             with space_errors(self.path):
@@ -667,14 +820,18 @@ class ShardWriter:
     def close(
         self, skipped: list[dict] | None = None, guard: Callable[[Path], None] | None = None
     ) -> None:
-        """Finish the file, seal it with its content digest (:func:`seal`) and atomically move
-        it to its final name. ``guard(path)``: called just before the rename; it raises to
+        """Finish the file, seal it with its content digest (:func:`seal`), close it, write its
+        whole-file checksum (:func:`write_file_checksum`) and atomically move it to its final
+        name. ``guard(path)``: called just before the rename; it raises to
         stop it (a pool worker whose run is gone must not put a shard into the folder)."""
         with space_errors(self.path):
             self.f.attrs["skipped"] = json.dumps(skipped or [])
             seal(self.f, self.tmp)
+            userblock = self.f.userblock_size
             self.f.close()
             self._fd = None
+            if userblock:
+                write_file_checksum(self.tmp)
             with open(self.tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
             if guard is not None:
@@ -1208,24 +1365,26 @@ SUPERBLOCK_SIZE = 96  # bytes: the 56 above and the root group's 40-byte symbol 
 _UNDEF = b"\xff" * 8  # HDF5's undefined address
 
 
-def superblock_problem(path: Path) -> str | None:
+def superblock_problem(path: Path, userblock: int = 0) -> str | None:
     """What is wrong with the superblock of the shard file at ``path`` (None: nothing), every
     field checked, those HDF5 ignores on reading too: the constants of
-    :data:`SUPERBLOCK_HEAD`, base address 0, no free-space or driver block, the end-of-file
+    :data:`SUPERBLOCK_HEAD`, base address ``userblock`` (where the superblock is: 0, or
+    :data:`USERBLOCK` from format 1.3), no free-space or driver block, the end-of-file
     address equal to the file's size, and the root group's entry (name offset 0, a cached
     group whose B-tree and local heap addresses point at a ``TREE`` and a ``HEAP``)."""
     with open(path, "rb") as fh:
+        fh.seek(userblock)
         head = fh.read(SUPERBLOCK_SIZE)
         u = [int.from_bytes(head[i : i + 8], "little") for i in range(24, SUPERBLOCK_SIZE, 8)]
         base, _, eof, _, name, _, cache, btree, heap = u
         signatures = []
         for addr in (btree, heap):
-            fh.seek(min(addr, 2**62))
+            fh.seek(min(userblock + addr, 2**62))
             signatures.append(fh.read(4))
     size = path.stat().st_size
     if len(head) < SUPERBLOCK_SIZE or head[:24] != SUPERBLOCK_HEAD:
         return "its superblock's header is damaged (versions, sizes or B-tree K)"
-    if base != 0 or head[32:40] != _UNDEF or head[48:56] != _UNDEF:
+    if base != userblock or head[32:40] != _UNDEF or head[48:56] != _UNDEF:
         return "its superblock's addresses are damaged (base, free space or driver block)"
     if eof != size:
         return f"its superblock's end-of-file address is {eof}, the file has {size} bytes"
@@ -1248,7 +1407,7 @@ def _open_checked(
         ) from e
     try:
         try:
-            problem = superblock_problem(path)
+            problem = superblock_problem(path, f.userblock_size)
             if problem:
                 raise ShardError(f"{path}: damaged: {problem}; {REDO}")
             check_format(f.attrs.get("format_version"), path)
@@ -1260,6 +1419,7 @@ def _open_checked(
                     "synthesise it again with this weathergen"
                 )
             check_digest(f, path, listed=entry is not None and DIGEST_ATTR in entry)
+            _check_file_checksum(f, path)
             if identity:
                 problems = identity_problems(
                     path,
@@ -1289,7 +1449,8 @@ def open_shard(
 ) -> h5py.File:
     """One shard file open for reading, checked: readable HDF5 (not truncated) whose metadata
     all parses, of this reader's major format version, with every dataset and attribute of the
-    schema, its content digest intact (:func:`check_digest`), and the shard its name says (and,
+    schema, its content digest intact (:func:`check_digest`), its whole-file checksum too
+    (format 1.3 on: every byte, :func:`check_file_checksum`), and the shard its name says (and,
     given them, its manifest ``entry`` and the manifest's configuration): else a ShardError
     naming the file and what failed."""
     return _open_checked(Path(path), entry, manifest_config)
@@ -1330,7 +1491,24 @@ class ShardSet:
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["_handles"], state["_box_rows"], state["_pid"] = {}, {}, None
+        # the files whose checksum held here: a DataLoader worker does not hash them again
+        # (it still compares each file's stat with the one they were checked under)
+        keys = [str(p.resolve()) for p in self.files]
+        state["_checked"] = {k: _CHECKED[k] for k in keys if k in _CHECKED}
         return state
+
+    def __setstate__(self, state: dict) -> None:
+        for k, v in state.pop("_checked", {}).items():
+            _CHECKED.setdefault(k, v)
+        self.__dict__.update(state)
+
+    def check_files(self) -> None:
+        """Check the whole-file checksum of every shard of the view now
+        (:func:`check_file_checksum`; ShardError naming the first that fails), once per
+        process: a loader calls it before it hands the view to its workers, which then reopen
+        the files without hashing them again."""
+        for path in self.files:
+            check_file_checksum(path)
 
     def _file(self, k: int) -> h5py.File:
         if self._pid != os.getpid():
