@@ -146,6 +146,7 @@ def test_training_and_eval_on_a_damaged_shard_name_the_shard_and_the_image(tmp_p
     # the loader checks every shard's whole-file checksum before its worker starts
     differ = "its bytes differ from the checksum it was written with: "
     assert f"train-00000.h5: {differ}'degraded' rows 2..2 are corrupt" in res.stderr
+    assert "DataLoader worker" not in res.stderr  # found in the parent, before any worker
     with pytest.raises(ShardError, match=rf"test-00000\.h5: {differ}'clean' rows 0\.\.0"):
         evaluate_model(build("ours33", **TINY), data, "test", progress=False)
 
