@@ -278,6 +278,13 @@ def lens_drops(
     """Place ``n_drops`` drops on glass ``glass_distance_m`` metres from the lens and render them.
 
     Footprint radii in mm, contact angles in degrees, background plane at ``background_m``.
+
+    >>> cam = Camera(fx=500.0, fy=500.0, cx=127.5, cy=63.5, width=256, height=128)
+    >>> scene = np.full((128, 256, 3), 60, np.uint8)
+    >>> scene[:40] = 200  # bright sky over a dark road
+    >>> wet = lens_drops(scene, cam, np.random.default_rng(1), n_drops=5)
+    >>> round(float((wet != scene).any(axis=2).mean()), 3)  # 5 drops of 1.5-4 mm at 0.25 m
+    0.022
     """
     geometry = sample_geometry(
         camera, rng, n_drops, glass_distance_m, radius_mm, contact_angle_deg, tilt_deg

@@ -20,17 +20,29 @@ MOR_CONTRAST = 0.05  # the 5 % contrast threshold of the meteorological optical 
 
 
 def visibility_m(beta: float) -> float:
-    """Meteorological optical range (metres) for extinction ``beta`` (1/m): ln(20) / beta."""
+    """Meteorological optical range (metres) for extinction ``beta`` (1/m): ln(20) / beta.
+
+    >>> round(visibility_m(0.01), 1)  # beta 0.01 / m: 5 % contrast left at ~300 m
+    299.6
+    """
     return float(np.log(1.0 / MOR_CONTRAST) / beta) if beta > 0 else float("inf")
 
 
 def beta_from_visibility(mor_m: float) -> float:
-    """Extinction coefficient (1/m) that gives a meteorological optical range of ``mor_m``."""
+    """Extinction coefficient (1/m) that gives a meteorological optical range of ``mor_m``.
+
+    >>> round(beta_from_visibility(300.0), 5)  # MOR 300 m
+    0.00999
+    """
     return float(np.log(1.0 / MOR_CONTRAST) / mor_m)
 
 
 def transmission(distance_m: np.ndarray, beta: float) -> np.ndarray:
-    """t = exp(-beta * l) for ray distances ``distance_m`` (metres, +inf = far -> t = 0)."""
+    """t = exp(-beta * l) for ray distances ``distance_m`` (metres, +inf = far -> t = 0).
+
+    >>> transmission(np.array([0.0, 100.0, np.inf]), beta=0.01).round(4)  # 0 m, 100 m, sky
+    array([1.    , 0.3679, 0.    ])
+    """
     d = np.asarray(distance_m)
     dtype = np.float64 if d.dtype == np.float64 else np.float32
     return np.exp(dtype(-beta) * d.astype(dtype, copy=False))
@@ -102,6 +114,11 @@ def haze(
     rounded back to uint8. ``distance_m``: H x W ray distance in metres (+inf = far).
     ``beta``: extinction in 1/m. ``airlight``: scalar or RGB triple (fraction of full scale).
     ``refine``: optional :class:`GuidedFilter` applied to t (edge-aware transmission).
+
+    >>> grey = np.full((1, 3, 3), 0.2, np.float32)  # J = 0.2 at 0 m, 100 m and the sky
+    >>> distance = np.array([[0.0, 100.0, np.inf]])
+    >>> haze(grey, distance, beta=0.01, airlight=0.9)[0, :, 0].round(4)  # 0.2 t + 0.9 (1 - t)
+    array([0.2   , 0.6425, 0.9   ], dtype=float32)
     """
     if image.dtype == np.uint8:
         return to_uint8(haze(to_float(image), distance_m, beta, airlight, refine))
@@ -117,7 +134,11 @@ def haze(
 
 
 def rain_extinction(rain_rate_mm_h: float) -> float:
-    """Extinction coefficient of rain in 1/m (Weber 2015): beta = 0.312 R^0.67 per km."""
+    """Extinction coefficient of rain in 1/m (Weber 2015): beta = 0.312 R^0.67 per km.
+
+    >>> round(rain_extinction(25.0) * 1000, 3)  # heavy rain, 25 mm/h: per km
+    2.696
+    """
     return 0.312e-3 * float(rain_rate_mm_h) ** 0.67 if rain_rate_mm_h > 0 else 0.0
 
 

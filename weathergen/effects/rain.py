@@ -37,18 +37,30 @@ _BLUR_EDGES = np.array([0.0, 0.7, 1.4, 2.8, 5.6, np.inf])
 
 
 def mp_lambda(rate_mm_h: float) -> float:
-    """Marshall-Palmer slope Lambda (1/mm) for rain rate R (mm/h): 4.1 R^-0.21."""
+    """Marshall-Palmer slope Lambda (1/mm) for rain rate R (mm/h): 4.1 R^-0.21.
+
+    >>> round(mp_lambda(10.0), 3)  # 10 mm/h
+    2.528
+    """
     return 4.1 * float(rate_mm_h) ** -0.21
 
 
 def terminal_speed(diameter_mm: np.ndarray) -> np.ndarray:
-    """Atlas et al. (1973) terminal fall speed (m/s) of drops of diameter D (mm)."""
+    """Atlas et al. (1973) terminal fall speed (m/s) of drops of diameter D (mm).
+
+    >>> terminal_speed([1.0, 2.0, 5.0]).round(2)  # 1, 2, 5 mm drops, m/s
+    array([4.  , 6.55, 9.14])
+    """
     d = np.asarray(diameter_mm, dtype=np.float64)
     return np.maximum(9.65 - 10.3 * np.exp(-0.6 * d), 0.05)
 
 
 def number_density(rate_mm_h: float, d_min_mm: float = 0.0, d_max_mm: float = D_MAX_MM) -> float:
-    """Drops per m^3 with diameter in [d_min, d_max] mm under Marshall-Palmer at R mm/h."""
+    """Drops per m^3 with diameter in [d_min, d_max] mm under Marshall-Palmer at R mm/h.
+
+    >>> round(number_density(10.0))  # all drops up to 6 mm at 10 mm/h, per m^3
+    3165
+    """
     lam = mp_lambda(rate_mm_h)
     return MP_N0 / lam * (np.exp(-lam * d_min_mm) - np.exp(-lam * d_max_mm))
 
@@ -112,6 +124,13 @@ def streak_image_angle_deg(camera: Camera, angle_deg: float) -> float:
 
     ``angle_deg`` is the physical fall direction from vertical in the camera's x-y plane
     (wind pushes drops toward +x for positive angles); with fx != fy the image angle differs.
+
+    >>> square = Camera(fx=500.0, fy=500.0, cx=127.5, cy=63.5, width=256, height=128)
+    >>> streak_image_angle_deg(square, 20.0)  # square pixels: the image shows the fall angle
+    20.0
+    >>> kitti_stretched = Camera(fx=595.0, fy=985.0, cx=511.5, cy=255.5, width=1024, height=512)
+    >>> round(streak_image_angle_deg(kitti_stretched, 20.0), 1)  # 1242x375 -> 1024x512
+    12.4
     """
     t = np.tan(np.radians(angle_deg))
     return float(np.degrees(np.arctan2(camera.fx * t, camera.fy)))
@@ -258,6 +277,18 @@ def rain_streaks(
     linear light (:func:`composite_streaks`). Sky pixels keep their own radiance under the veil
     (along a sky ray the airlight is what the ray shows, as ``synth`` composes it), so a real
     sky keeps its clouds; the streaks in front of it are blended in as anywhere else.
+
+    >>> cam = Camera(fx=500.0, fy=500.0, cx=127.5, cy=63.5, width=256, height=128)
+    >>> clean = np.full((128, 256, 3), 60, np.uint8)  # a dark road 20 m away ...
+    >>> clean[:40] = 200  # ... under a bright sky
+    >>> distance = np.full((128, 256), 20.0)
+    >>> distance[:40] = np.inf
+    >>> rainy = rain_streaks(clean, distance, cam, 25.0, 10.0, np.random.default_rng(0))
+    >>> bool((rainy[40:] > 60).all()), bool((rainy[:40] == 200).all())  # road veiled, sky kept
+    (True, True)
+    >>> again = rain_streaks(clean, distance, cam, 25.0, 10.0, np.random.default_rng(0))
+    >>> bool((again == rainy).all())  # the generator decides every streak
+    True
     """
     sky = estimate_airlight(image, distance_m) if airlight is None else airlight
     sky3 = np.broadcast_to(np.asarray(sky, np.float32), (3,))

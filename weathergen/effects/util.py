@@ -66,6 +66,9 @@ def srgb_to_linear(image: np.ndarray) -> np.ndarray:
     The power segment of the sRGB curve (IEC 61966-2-1), ((x + 0.055) / 1.055)^2.4, over the
     whole range: below its 0.04045 junction it differs from the standard's linear toe by less
     than 0.001 in linear value, and :func:`linear_to_srgb` inverts it exactly.
+
+    >>> srgb_to_linear(np.float32([0.5, 1.0])).round(3)  # mid-grey code: 21 % of the light
+    array([0.214, 1.   ], dtype=float32)
     """
     x = np.maximum(np.asarray(image, dtype=np.float32), np.float32(0.0))
     x += np.float32(0.055)
