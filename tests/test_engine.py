@@ -432,7 +432,8 @@ def test_amp_bf16_runs_the_forward_in_bfloat16(shards, tmp_path, no_plot):
 def test_training_mode_is_restored_after_each_validation(shards, tmp_path, no_plot):
     """The epoch-end validation runs the net in eval mode; the steps after it train in training
     mode again (BatchNorm on batch statistics, running statistics updated).  6 steps of 4
-    batches an epoch: steps 5 and 6 come after the first validation."""
+    batches an epoch: steps 5 and 6 come after the first validation, and the end of the run
+    scores them with a second one (best.pt is never older than a better last.pt)."""
     from enhance.data import PairDataset
     from enhance.engine import Validation, fit
     from enhance.train import RecoveryObjective
@@ -454,7 +455,8 @@ def test_training_mode_is_restored_after_each_validation(shards, tmp_path, no_pl
     data = PairDataset(cfg.shards, "train", crop=32, flip=True, seed=0)
     summary = fit(cfg, objective, data, validate=Validation(validation, "score"))
     assert summary["steps"] == 6
-    assert [m for w, m in modes if w == "validation"] == [False]  # one validation, in eval mode
+    # the epoch end's validation and the end of the run's, both in eval mode
+    assert [m for w, m in modes if w == "validation"] == [False, False]
     after = modes.index(("validation", False))
     trained_after = [m for w, m in modes[after:] if w == "train"]
     assert len(trained_after) >= 2 and all(trained_after), modes

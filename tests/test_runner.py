@@ -18,7 +18,12 @@ REPO = Path(__file__).resolve().parents[1]
 QUIET = SimpleNamespace(log=lambda msg: None)
 
 
-def _fail_soon(delay: float) -> None:
+def _fail_soon(delay: float, after: str | None = None) -> None:
+    """Fail ``delay`` s after the job writing ``after``.pid has started (so that, on a loaded
+    machine, the other worker is surely running when this one fails)."""
+    end = time.monotonic() + 60.0
+    while after is not None and not Path(after + ".pid").exists() and time.monotonic() < end:
+        time.sleep(0.05)
     time.sleep(delay)
     raise ValueError("boom in the worker")
 
@@ -60,14 +65,14 @@ def test_side_by_side_returns_the_results_in_job_order(forked, tmp_path):
 
 
 def test_the_first_failure_stops_the_other_jobs_at_once(forked, tmp_path):
-    """A job that fails after 0.2 s beside one of 60 s: its exception comes back within seconds
-    (with the worker's traceback as its cause) and the long job's process is gone, without
-    finishing (it used to run on to its end, and the error waited for it)."""
+    """A job that fails 0.2 s after a job of 120 s has started: its exception comes back long
+    before that job's end (with the worker's traceback as its cause) and the long job's process
+    is gone, without finishing (it used to run on to its end, and the error waited for it)."""
     slow = str(tmp_path / "slow")
     t0 = time.monotonic()
     with pytest.raises(ValueError, match="boom in the worker") as e:
-        side_by_side(QUIET, "jobs", _delegate, [(0.2,), (60.0, slow)], [set(), set()])
-    assert time.monotonic() - t0 < 30
+        side_by_side(QUIET, "jobs", _delegate, [(0.2, slow), (120.0, slow)], [set(), set()])
+    assert time.monotonic() - t0 < 60
     assert isinstance(e.value.__cause__, WorkerError)
     assert "_fail_soon" in str(e.value.__cause__)  # the worker's traceback
     assert _gone(int(Path(slow + ".pid").read_text()))
@@ -75,8 +80,9 @@ def test_the_first_failure_stops_the_other_jobs_at_once(forked, tmp_path):
 
 
 def _delegate(*args):
-    """One picklable job function for mixed jobs: (delay,) fails, (seconds, path) sleeps."""
-    return _fail_soon(*args) if len(args) == 1 else _sleep_then_write(*args)
+    """One picklable job function for mixed jobs: (delay, path) fails once the job of ``path``
+    has started, (seconds, path) sleeps."""
+    return _fail_soon(*args) if args[0] < 1 else _sleep_then_write(*args)
 
 
 def _sigterm_default() -> bool:
@@ -89,7 +95,7 @@ def _ignore_sigterm_then_sleep(seconds: float, path: str) -> str:
 
 
 def _mixed(*args):
-    return _fail_soon(*args) if len(args) == 1 else _ignore_sigterm_then_sleep(*args)
+    return _fail_soon(*args) if args[0] < 1 else _ignore_sigterm_then_sleep(*args)
 
 
 def test_a_forked_worker_dies_on_terminate_not_by_the_parents_handler(forked):
@@ -105,8 +111,8 @@ def test_a_worker_stuck_after_terminate_is_killed_not_waited_for(forked, tmp_pat
     stuck = str(tmp_path / "stuck")
     t0 = time.monotonic()
     with pytest.raises(ValueError, match="boom in the worker"):
-        side_by_side(QUIET, "jobs", _mixed, [(0.2,), (60.0, stuck)], [set(), set()])
-    assert time.monotonic() - t0 < 30
+        side_by_side(QUIET, "jobs", _mixed, [(0.2, stuck), (120.0, stuck)], [set(), set()])
+    assert time.monotonic() - t0 < 60
     assert _gone(int(Path(stuck + ".pid").read_text()))
 
 
