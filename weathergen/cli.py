@@ -54,6 +54,150 @@ def folder_camera_options(given: dict) -> dict:
     return opts
 
 
+SYNTH_DEPTH_MODEL_HELP = (
+    "tusimple, folder, kitti, kitti-object: a monocular depth network (ONNX, run with "
+    "onnxruntime) for the frames without a scan or depth map (kitti: --depth lidar frames "
+    "without a velodyne file), put into metres by fitting it to the ground prior's road; "
+    "nothing is downloaded (default: the ground prior alone)"
+)
+
+
+def camera_options(scope: str = "folder: ", depth_model_help: str = SYNTH_DEPTH_MODEL_HELP):
+    """The camera and depth options of a command that reads images of its own (``synth
+    --dataset folder``, ``render``): --fx --fy --cx --cy --calib --camera-height --horizon
+    --depth-dir --depth-model --depth-model-kind, each help text starting with ``scope``; the
+    command gets them as keyword arguments of the same names (:func:`folder_camera_options`
+    turns the camera ones into dataset options)."""
+    options = [
+        click.option(
+            "--fx",
+            type=POSITIVE,
+            metavar="PX",
+            help=f"{scope}focal length in x, pixels at the images' own size (default 0.8 x the "
+            "width, a 64 deg field of view, a typical dash camera; KITTI's is 0.58 x); --fy "
+            "defaults to it",
+        ),
+        click.option(
+            "--fy", type=POSITIVE, metavar="PX", help=f"{scope}focal length in y (default --fx)"
+        ),
+        click.option(
+            "--cx",
+            type=click.FloatRange(min=0.0),
+            metavar="PX",
+            help=f"{scope}principal point x (default the image centre)",
+        ),
+        click.option(
+            "--cy",
+            type=click.FloatRange(min=0.0),
+            metavar="PX",
+            help=f"{scope}principal point y (default the image centre)",
+        ),
+        click.option(
+            "--calib",
+            type=click.Path(exists=True, dir_okay=False),
+            help=f"{scope}intrinsics from a file instead of --fx/--fy/--cx/--cy: a KITTI "
+            'calib_cam_to_cam.txt (its P_rect_02 line), or K as JSON ({"K": 3x3}, or fx/fy/cx/cy '
+            "keys) or as 9 numbers of text",
+        ),
+        click.option(
+            "--camera-height",
+            type=POSITIVE,
+            metavar="M",
+            help=f"{scope}camera height above the road in metres for the ground prior "
+            "(default 1.65)",
+        ),
+        click.option(
+            "--horizon",
+            callback=_horizon,
+            metavar="FRACTION|auto",
+            help=f"{scope}horizon row as a fraction of the height for the ground prior; auto "
+            "(default) = vanishing point of the image's lane-like lines, else the principal "
+            "point's row",
+        ),
+        click.option(
+            "--depth-dir",
+            type=click.Path(exists=True, file_okay=False),
+            help=f"{scope}16-bit depth PNGs (metres x 256) mirroring the image paths (default "
+            "ROOT/depth); images without one get the obstacle-aware ground prior",
+        ),
+        click.option(
+            "--depth-model",
+            type=click.Path(exists=True, dir_okay=False),
+            metavar="FILE.onnx",
+            help=depth_model_help,
+        ),
+        click.option(
+            "--depth-model-kind",
+            type=click.Choice(["relative", "metric"]),
+            default="relative",
+            help="what --depth-model outputs: relative = affine-invariant inverse depth (Depth "
+            "Anything V2, MiDaS; scale and shift fitted), metric = metres (a scale fitted)",
+        ),
+    ]
+
+    def apply(f):
+        for option in reversed(options):
+            f = option(f)
+        return f
+
+    return apply
+
+
+DEMO_DRIVE_FRAMES = 50  # frames of a demo drive under --sequences (5 s at 10 Hz)
+NONNEGATIVE = click.FloatRange(min=0.0)
+
+
+def weather_time_options(f):
+    """The options of weather that evolves in time (``synth --sequences``, ``render``):
+    --haze-drift, --haze-drift-sd, --wiper-period, --glass-exposure
+    (:class:`~weathergen.sequences.SequenceConfig`; :func:`sequence_config` builds it)."""
+    options = [
+        click.option(
+            "--haze-drift",
+            type=NONNEGATIVE,
+            default=0.0,
+            metavar="S",
+            help="correlation time (s) of a slow drift of the haze (ln beta an "
+            "Ornstein-Uhlenbeck process); 0 (default) = beta and A constant",
+        ),
+        click.option(
+            "--haze-drift-sd",
+            type=NONNEGATIVE,
+            default=0.3,
+            help="stationary standard deviation of ln beta under --haze-drift",
+        ),
+        click.option(
+            "--wiper-period",
+            type=NONNEGATIVE,
+            default=0.0,
+            metavar="S",
+            help="a wiper stroke clears the lens drops every S seconds (0: no wiper)",
+        ),
+        click.option(
+            "--glass-exposure",
+            type=NONNEGATIVE,
+            default=0.02,
+            help="share of the rain's drop flux (impacts per m^2 per s through a surface facing "
+            "the rain) that reaches the glass: its orientation, speed and any hood",
+        ),
+    ]
+    for option in reversed(options):
+        f = option(f)
+    return f
+
+
+def sequence_config(haze_drift, haze_drift_sd, wiper_period, glass_exposure):
+    """The :class:`~weathergen.sequences.SequenceConfig` of :func:`weather_time_options`."""
+    from weathergen.sequences import SequenceConfig
+
+    return SequenceConfig(
+        haze_drift_s=haze_drift,
+        haze_drift_sd=haze_drift_sd,
+        glass_exposure=glass_exposure,
+        wiper_period_s=wiper_period,
+    )
+
+
 class EchoHandler(logging.Handler):
     """The library's log records as stderr lines: ``warning: ...`` from WARNING up, the bare
     message below (which split file was used, ...)."""
@@ -200,73 +344,35 @@ def main() -> None:
     default=None,
     help="KITTI / KITTI object depth source (default lidar)",
 )
-@click.option(
-    "--fx",
-    type=POSITIVE,
-    metavar="PX",
-    help="folder: focal length in x, pixels at the images' own size (default 0.8 x the width, "
-    "a 64 deg field of view, a typical dash camera; KITTI's is 0.58 x); --fy defaults to it",
-)
-@click.option("--fy", type=POSITIVE, metavar="PX", help="folder: focal length in y (default --fx)")
-@click.option(
-    "--cx",
-    type=click.FloatRange(min=0.0),
-    metavar="PX",
-    help="folder: principal point x (default the image centre)",
-)
-@click.option(
-    "--cy",
-    type=click.FloatRange(min=0.0),
-    metavar="PX",
-    help="folder: principal point y (default the image centre)",
-)
-@click.option(
-    "--calib",
-    type=click.Path(exists=True, dir_okay=False),
-    help="folder: intrinsics from a file instead of --fx/--fy/--cx/--cy: a KITTI "
-    'calib_cam_to_cam.txt (its P_rect_02 line), or K as JSON ({"K": 3x3}, or fx/fy/cx/cy '
-    "keys) or as 9 numbers of text",
-)
-@click.option(
-    "--camera-height",
-    type=POSITIVE,
-    metavar="M",
-    help="folder: camera height above the road in metres for the ground prior (default 1.65)",
-)
-@click.option(
-    "--horizon",
-    callback=_horizon,
-    metavar="FRACTION|auto",
-    help="folder: horizon row as a fraction of the height for the ground prior; auto (default) "
-    "= vanishing point of the image's lane-like lines, else the principal point's row",
-)
-@click.option(
-    "--depth-dir",
-    type=click.Path(exists=True, file_okay=False),
-    help="folder: 16-bit depth PNGs (metres x 256) mirroring the image paths (default "
-    "ROOT/depth); images without one get the obstacle-aware ground prior",
-)
-@click.option(
-    "--depth-model",
-    type=click.Path(exists=True, dir_okay=False),
-    metavar="FILE.onnx",
-    help="tusimple, folder, kitti, kitti-object: a monocular depth network (ONNX, run with "
-    "onnxruntime) for the frames without a scan or depth map (kitti: --depth lidar frames "
-    "without a velodyne file), put into metres by fitting it to the ground prior's road; "
-    "nothing is downloaded (default: the ground prior alone)",
-)
-@click.option(
-    "--depth-model-kind",
-    type=click.Choice(["relative", "metric"]),
-    default="relative",
-    help="what --depth-model outputs: relative = affine-invariant inverse depth (Depth "
-    "Anything V2, MiDaS; scale and shift fitted), metric = metres (a scale fitted)",
-)
+@camera_options()
 @click.option(
     "--demo-frames",
     type=click.IntRange(min=1),
     help="frames per demo split (default: the demo dataset's own count)",
 )
+@click.option(
+    "--sequences",
+    is_flag=True,
+    help="sequence-coherent weather: the frames of a sequence (kitti: a drive; tusimple: a "
+    "clip; folder: a sub-folder; demo: a procedural drive) share one weather state per variant, "
+    "evolving in time from the frame rate (haze fixed or drifting, rain fixed with new "
+    "streaks each frame, lens drops that persist, arrive, merge, slide and are wiped); not for "
+    "kitti-object (single images)",
+)
+@click.option(
+    "--fps",
+    type=POSITIVE,
+    help="folder: frames per second of the sequences (default 10; kitti raw is 10, tusimple "
+    "clips 20, demo drives 10)",
+)
+@click.option(
+    "--demo-drive",
+    type=click.IntRange(min=1),
+    metavar="N",
+    help="demo: consecutive frames form procedural drives of N frames at 10 Hz instead of "
+    f"independent scenes (default with --sequences: {DEMO_DRIVE_FRAMES})",
+)
+@weather_time_options
 @click.option("--no-refine", is_flag=True, help="skip the guided-filter haze refinement")
 @click.option("--quiet", is_flag=True, help="no progress bar")
 def synth(
@@ -299,6 +405,13 @@ def synth(
     depth_model,
     depth_model_kind,
     demo_frames,
+    sequences,
+    fps,
+    demo_drive,
+    haze_drift,
+    haze_drift_sd,
+    wiper_period,
+    glass_exposure,
     no_refine,
     quiet,
 ):
@@ -362,6 +475,32 @@ def synth(
         raise click.UsageError("--depth-model-kind needs --depth-model")
     if demo_frames is not None:
         options["n_frames"] = demo_frames
+    ctx = click.get_current_context()
+    timed = [
+        f"--{name.replace('_', '-')}"
+        for name in ("haze_drift", "haze_drift_sd", "wiper_period", "glass_exposure")
+        if ctx.get_parameter_source(name) not in (click.core.ParameterSource.DEFAULT, None)
+    ]
+    if not sequences and timed:
+        raise click.UsageError(f"{', '.join(timed)}: weather over time needs --sequences")
+    if sequences and dataset == "kitti-object":
+        raise click.UsageError(
+            "--sequences: kitti-object frames are single images that belong to no sequence "
+            "(no drive, clip or sub-folder); use --dataset kitti for KITTI raw drives"
+        )
+    if fps is not None:
+        if dataset != "folder":
+            raise click.UsageError(
+                "--fps is for --dataset folder (kitti raw runs at 10 Hz, tusimple clips at 20, "
+                "demo drives at 10)"
+            )
+        if not sequences:
+            raise click.UsageError("--fps: the frame rate of sequences needs --sequences")
+        options["fps"] = fps
+    if demo_drive is not None and dataset != "demo":
+        raise click.UsageError("--demo-drive is for --dataset demo")
+    if dataset == "demo" and (demo_drive is not None or sequences):
+        options["drive_frames"] = demo_drive or DEMO_DRIVE_FRAMES
     if splits == ("all",) or not splits:
         splits = default_splits(dataset)
     cfg = SynthConfig(
@@ -377,6 +516,11 @@ def synth(
         refine_haze=not no_refine,
         dataset_options=options,
         sampling=SamplingConfig(protocol=protocol, n_variants=variants),
+        sequences=(
+            sequence_config(haze_drift, haze_drift_sd, wiper_period, glass_exposure)
+            if sequences
+            else None
+        ),
     )
     try:  # library errors: exit 1 with their message; SIGTERM raises as Ctrl-C (CLIGroup)
         summary = run(

@@ -35,10 +35,12 @@ import numpy as np
 from weathergen import __version__
 from weathergen.atomicio import sha256_file
 from weathergen.datasets import DatasetError, build, default_splits
+from weathergen.datasets.base import sequence_of
 from weathergen.effects.compose import FrameRenderer
 from weathergen.imageio import read_rgb
 from weathergen.runlock import FolderLock, ParentWatch
 from weathergen.sampling import SamplingConfig, frame_seed, sample_variants, to_row
+from weathergen.sequences import SequenceConfig
 from weathergen.shards import (
     DIGEST_ATTR,
     MANIFEST,
@@ -132,7 +134,9 @@ class SynthConfig:
     """Everything that determines a run's output (stored in every shard and the manifest).
 
     ``size``: (W, H) pixels of the frames; H = 0 keeps the aspect of the run's first input
-    frame (:func:`resolve_size`; the shards and the manifest record the height it gave)."""
+    frame (:func:`resolve_size`; the shards and the manifest record the height it gave).
+    ``sequences``: sequence-coherent weather (:mod:`weathergen.sequences`), None = every frame
+    drawn on its own (and then absent from :meth:`to_json`, as before it existed)."""
 
     dataset: str
     root: str | None = None
@@ -146,6 +150,7 @@ class SynthConfig:
     refine_haze: bool = True
     dataset_options: dict = field(default_factory=dict)
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    sequences: SequenceConfig | None = None
 
     def resolved_splits(self) -> tuple[str, ...]:
         return self.splits if self.splits else default_splits(self.dataset)
@@ -154,6 +159,8 @@ class SynthConfig:
         d = asdict(self)
         d["root"] = str(Path(self.root).resolve()) if self.root else None
         d["splits"] = list(self.resolved_splits())
+        if d["sequences"] is None:
+            del d["sequences"]
         return json.dumps(d, sort_keys=True)
 
 
@@ -203,6 +210,8 @@ def plan(cfg: SynthConfig) -> list[ShardTask]:
             )
         names[ds.split] = split
         n = len(ds) if cfg.limit is None else min(len(ds), cfg.limit)
+        if cfg.sequences is not None and n:
+            sequence_of(ds, 0)  # NoSequences for a dataset of single images, before any work
         for k, start in enumerate(range(0, n, cfg.shard_size)):
             tasks.append(ShardTask(ds.split, k, start, min(n, start + cfg.shard_size), split))
     return tasks
@@ -233,6 +242,8 @@ def select(tasks: list[ShardTask], num_shards: int = 1, shard_index: int = 0) ->
 
 def render_frame(frame, cfg: SynthConfig, seed: int) -> tuple[list[np.ndarray], np.ndarray]:
     """All degraded variants of one frame and their parameter rows."""
+    if cfg.sequences is not None:
+        raise ValueError("a run with sequences renders with render_sequence_frame")
     variants = sample_variants(cfg.sampling, seed)
     renderer = FrameRenderer(frame.image, frame.depth, frame.camera, cfg.refine_haze)
     images, rows = [], []
@@ -241,6 +252,26 @@ def render_frame(frame, cfg: SynthConfig, seed: int) -> tuple[list[np.ndarray], 
         images.append(img)
         rows.append(to_row(vp, 0, stats["n_streaks"]))
     return images, np.stack(rows)
+
+
+def render_sequence_frame(
+    frame, cfg: SynthConfig, ref
+) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, int]:
+    """All degraded variants of frame ``ref.frame`` of sequence ``ref``
+    (:class:`~weathergen.datasets.base.SequenceRef`) under ``cfg.sequences``: the images, their
+    parameter rows, their sequence rows and the sequence seed."""
+    from weathergen.sequences import sequence_weather
+
+    assert cfg.sequences is not None
+    weather = sequence_weather(cfg.sampling, cfg.sequences, cfg.seed, ref, frame.camera)
+    renderer = FrameRenderer(frame.image, frame.depth, frame.camera, cfg.refine_haze)
+    images, rows, seq_rows = [], [], []
+    for fw in weather.frame(ref.frame):
+        img, stats = renderer.render(fw.params, fw.drops)
+        images.append(img)
+        rows.append(to_row(fw.params, 0, stats["n_streaks"]))
+        seq_rows.append(fw.row)
+    return images, np.stack(rows), np.stack(seq_rows), weather.seed
 
 
 def keep_aspect_height(width: int, source: tuple[int, int]) -> int:
@@ -385,8 +416,14 @@ def synth_shard(
                 continue
             if frame.source_size is not None and tuple(frame.source_size) not in sizes:
                 sizes.append((int(frame.source_size[0]), int(frame.source_size[1])))
-            seed = frame_seed(cfg.seed, task.split, i)
-            images, rows = render_frame(frame, cfg, seed)
+            sequence = None
+            if cfg.sequences is None:
+                seed = frame_seed(cfg.seed, task.split, i)
+                images, rows = render_frame(frame, cfg, seed)
+            else:
+                ref = sequence_of(ds, i)
+                images, rows, seq_rows, seed = render_sequence_frame(frame, cfg, ref)
+                sequence = (ref.id, seq_rows)
             if writer is None:
                 attrs["camera"] = frame.camera.to_json()
                 writer = ShardWriter(
@@ -397,8 +434,9 @@ def synth_shard(
                     with_depth_gt=frame.depth_gt is not None,
                     compression=cfg.compression,
                     with_boxes=frame.boxes is not None,
+                    with_sequences=cfg.sequences is not None,
                 )
-            writer.add(frame, i, seed, images, rows)
+            writer.add(frame, i, seed, images, rows, sequence)
             if progress is not None:
                 progress(1)
         if writer is not None:

@@ -20,12 +20,19 @@ One shard holds a run of consecutive frames of one split. Datasets (one image pe
     source       str     N_clean               path of the clean image within the dataset root
     depth_record struct  N_clean               where each frame's depth came from
                                                (:data:`DEPTH_RECORD_DTYPE`; format 1.1 on)
+    sequence_id  bytes   N_clean               the frame's sequence (drive, clip, sub-folder;
+                                               UTF-8, fixed width)   (format 1.4, --sequences)
+    sequence     struct  N                     per degraded image: sequence seed, frame number and
+                                               time, the weather dynamics' parameters
+                                               (sequences.SEQUENCE_DTYPE) (format 1.4, --sequences)
 
 Attributes: split, dataset, size (W, H), camera (JSON), config (JSON), version (of weathergen),
 format_version (``MAJOR.MINOR`` of this layout), skipped (JSON). Readers refuse a shard or manifest
 of another major format version (:func:`check_format`); a minor version only adds to the layout
 (1.1: ``depth_record``; a 1.0 shard reads with every frame's depth source ``"unknown"``; 1.2:
-the content digest; 1.3: the whole-file checksum).
+the content digest; 1.3: the whole-file checksum; 1.4: ``sequence_id`` and ``sequence``, written
+only by a run with sequence-coherent weather, whose shards are the only ones that say 1.4: a
+shard without sequences keeps the 1.3 layout and says so, byte for byte as before).
 Every dataset but ``source`` (variable-length strings, which HDF5 cannot filter) stores a
 Fletcher-32 checksum per chunk: the reader raises ShardError naming the shard and the image for a
 chunk that does not match, where the codec alone would decode damaged bytes to noise.
@@ -63,11 +70,14 @@ from weathergen.datasets.boxes import BOX_DTYPE
 from weathergen.paths import leaves_folder
 from weathergen.runlock import FolderLock
 from weathergen.sampling import PARAMS_DTYPE
+from weathergen.sequences import SEQUENCE_DTYPE, SEQUENCE_ID_BYTES
 
 MANIFEST = "manifest.json"
 PART_GLOB = "manifest-part-*-of-*.json"
 _PART_RE = re.compile(r"manifest-part-(\d+)-of-(\d+)\.json")
 FORMAT_VERSION = "1.3"  # MAJOR.MINOR of the shard and manifest layout (module docstring)
+SEQUENCE_FORMAT_VERSION = "1.4"  # a shard with ``sequence_id`` and ``sequence`` (1.3 plus those)
+SEQUENCES_SINCE = (1, 4)
 FORMAT_MAJOR = 1  # the major version this reader reads
 DEPTH_RECORD_SINCE = (1, 1)  # the format version from which every shard has ``depth_record``
 DIGEST_SINCE = (1, 2)  # the format version from which every shard carries its content digest
@@ -647,9 +657,11 @@ class ShardWriter:
         with_depth_gt: bool = False,
         compression: str = "zstd",
         with_boxes: bool = False,
+        with_sequences: bool = False,
     ):
         self.path = Path(path)
         self.tmp = temp_path(self.path)
+        self.format_version = SEQUENCE_FORMAT_VERSION if with_sequences else FORMAT_VERSION
         # the userblock that will hold the whole-file checksum (none before format 1.3)
         userblock = USERBLOCK if _version_tuple(FORMAT_VERSION) >= CHECKSUM_SINCE else 0
         self.f = h5py.File(
@@ -658,7 +670,9 @@ class ShardWriter:
         self._fd: int | None = self.f.id.get_vfd_handle()  # None once closed cleanly
         try:
             with space_errors(self.path):
-                self._create(size, attrs, lanes_shape, with_depth_gt, compression, with_boxes)
+                self._create(
+                    size, attrs, lanes_shape, with_depth_gt, compression, with_boxes, with_sequences
+                )
         except BaseException:
             self.abort()
             raise
@@ -679,6 +693,7 @@ class ShardWriter:
         with_depth_gt: bool,
         compression: str,
         with_boxes: bool,
+        with_sequences: bool = False,
     ) -> None:
         w, h = size
         # every numeric dataset's chunks carry a checksum (CHECKSUM); ``source`` holds
@@ -732,9 +747,13 @@ class ShardWriter:
             track_times=False,
             **CHECKSUM,
         )
+        if with_sequences:
+            text = f"S{SEQUENCE_ID_BYTES}"
+            f.create_dataset("sequence_id", shape=(0,), dtype=text, **small, **CHECKSUM)
+            f.create_dataset("sequence", shape=(0,), dtype=SEQUENCE_DTYPE, **small, **CHECKSUM)
         for k, v in attrs.items():
             f.attrs[k] = v
-        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["format_version"] = self.format_version
 
     def _append(self, ds: h5py.Dataset, value) -> None:
         n = ds.shape[0]
@@ -760,12 +779,34 @@ class ShardWriter:
         h_samples: np.ndarray | None = None,
         boxes: np.ndarray | None = None,
         depth_record: dict | None = None,
+        sequence: tuple[str, np.ndarray] | None = None,
     ) -> None:
         """Append one clean frame and its degraded variants (params: one row per variant;
         boxes: BOX_DTYPE rows of its objects, possibly none; depth_record: where its depth came
-        from, the ``Frame.extra`` keys of :data:`DEPTH_RECORD_DTYPE`, None = unknown)."""
+        from, the ``Frame.extra`` keys of :data:`DEPTH_RECORD_DTYPE`, None = unknown;
+        sequence: (sequence id, one ``SEQUENCE_DTYPE`` row per variant), required by and only
+        taken by a writer ``with_sequences``)."""
         f = self._ds
         ci = self.n_clean
+        if ("sequence" in f) != (sequence is not None):
+            raise ValueError(
+                f"{self.path}: this shard "
+                + (
+                    "stores sequences; the frame has none"
+                    if sequence is None
+                    else "has no sequences"
+                )
+            )
+        seq_id = b""
+        if sequence is not None:
+            seq_id = sequence[0].encode("utf-8", "surrogateescape")
+            if len(seq_id) > SEQUENCE_ID_BYTES:
+                raise ValueError(
+                    f"{self.path}: sequence id {sequence[0]!r} is longer than "
+                    f"{SEQUENCE_ID_BYTES} bytes"
+                )
+            if len(sequence[1]) != len(degraded):
+                raise ValueError(f"{self.path}: one sequence row per degraded image expected")
         record = depth_record_row(depth_record or {}, f"{self.path}: {source}")
         self._append(f["clean"], clean[None])
         self._append(f["depth"], depth[None].astype(np.float32))
@@ -795,10 +836,21 @@ class ShardWriter:
         self._append(f["degraded"], np.stack(degraded))
         self._append(f["clean_index"], np.full(len(degraded), ci, np.int64))
         self._append(f["params"], rows)
+        if sequence is not None:
+            self._append(f["sequence_id"], np.array([seq_id], f"S{SEQUENCE_ID_BYTES}"))
+            self._append(f["sequence"], np.asarray(sequence[1], SEQUENCE_DTYPE))
         self.n_clean += 1
         self.n_degraded += len(degraded)
 
-    def add(self, frame, frame_index: int, frame_seed: int, degraded, params) -> None:
+    def add(
+        self,
+        frame,
+        frame_index: int,
+        frame_seed: int,
+        degraded,
+        params,
+        sequence: tuple[str, np.ndarray] | None = None,
+    ) -> None:
         """:meth:`add_frame` for a dataset :class:`~weathergen.datasets.base.Frame`."""
         c = frame.camera
         self.add_frame(
@@ -815,6 +867,7 @@ class ShardWriter:
             h_samples=frame.h_samples,
             boxes=frame.boxes,
             depth_record=frame.extra,
+            sequence=sequence,
         )
 
     def close(
@@ -831,7 +884,7 @@ class ShardWriter:
             self.f.close()
             self._fd = None
             if userblock:
-                write_file_checksum(self.tmp)
+                write_file_checksum(self.tmp, self.format_version)
             with open(self.tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
             if guard is not None:
@@ -1214,6 +1267,7 @@ def _schema_problems(path: Path, f: h5py.File) -> list[str]:
         if name in f and f[name].shape[0] != n_c:
             problems.append(f"{path}: '{name}' has {f[name].shape[0]} rows, expected {n_c}")
     problems += _depth_record_problems(path, f)
+    problems += _sequence_problems(path, f, n_c, n_d)
     if f["params"].dtype.names is None or set(PARAMS_DTYPE.names or ()) - set(
         f["params"].dtype.names
     ):
@@ -1223,6 +1277,21 @@ def _schema_problems(path: Path, f: h5py.File) -> list[str]:
     ci = f["clean_index"][:]
     if ci.size and (ci.min() < 0 or ci.max() >= n_c):
         problems.append(f"{path}: 'clean_index' points outside 'clean'")
+    return problems
+
+
+def _sequence_problems(path: Path, f: h5py.File, n_clean: int, n_degraded: int) -> list[str]:
+    """Schema problems of a shard's sequence tables (both required in a format 1.4 shard)."""
+    if _version_tuple(f.attrs.get("format_version")) < SEQUENCES_SINCE and "sequence" not in f:
+        return []
+    problems = []
+    for name, n in (("sequence_id", n_clean), ("sequence", n_degraded)):
+        if name not in f:
+            problems.append(f"{path}: missing dataset '{name}' (format 1.4 carries sequences)")
+        elif f[name].shape[0] != n:
+            problems.append(f"{path}: '{name}' has {f[name].shape[0]} rows, expected {n}")
+    if "sequence" in f and set(SEQUENCE_DTYPE.names or ()) - set(f["sequence"].dtype.names or ()):
+        problems.append(f"{path}: 'sequence' lacks fields of the sequence table")
     return problems
 
 
@@ -1679,6 +1748,36 @@ class ShardSet:
         return out
 
     __getitem__ = sample
+
+    @property
+    def has_sequences(self) -> bool:
+        """Whether the shards carry sequences (format 1.4, ``synth --sequences``)."""
+        return "sequence" in self._file(0)
+
+    def sequence(self, index: int) -> dict | None:
+        """Sample ``index``'s place in its sequence: ``id``, ``frame``, ``time_s`` and its
+        ``row`` (:data:`~weathergen.sequences.SEQUENCE_DTYPE`, what
+        :func:`weathergen.sequences.replay` takes); None for shards without sequences (older
+        than format 1.4, or written without ``--sequences``)."""
+        k, row = self.locate(index)
+        if "sequence" not in self._file(k):
+            return None
+        ci = int(self._read(k, "clean_index", row, index))
+        seq = self._read(k, "sequence", row, index)
+        text = bytes(self._read(k, "sequence_id", ci, index))
+        return {
+            "id": text.decode("utf-8", "surrogateescape"),
+            "frame": int(seq["sequence_frame"]),
+            "time_s": float(seq["time_s"]),
+            "row": seq,
+        }
+
+    def sequence_rows(self) -> np.ndarray | None:
+        """The :data:`~weathergen.sequences.SEQUENCE_DTYPE` row of every sample, concatenated
+        (None without sequences)."""
+        if not self.has_sequences:
+            return None
+        return np.concatenate([self._read(k, "sequence") for k in range(len(self.files))])
 
     def params(self) -> np.ndarray:
         """The parameter rows of every sample, concatenated."""

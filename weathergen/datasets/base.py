@@ -60,6 +60,38 @@ class Frame:
     extra: dict = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class SequenceRef:
+    """Where a frame sits in time: sequence ``id`` (a KITTI drive, a TuSimple clip, a folder's
+    sub-folder, a demo drive), its frame number ``frame`` counted from the sequence's first
+    frame (0) and the sequence's frame rate ``fps``, so the frame's time is frame / fps s."""
+
+    id: str
+    frame: int
+    fps: float
+
+    @property
+    def time_s(self) -> float:
+        return self.frame / self.fps
+
+
+class NoSequences(DatasetError):
+    """A dataset whose frames belong to no sequence (kitti-object: single images)."""
+
+
+def sequence_of(dataset, index: int) -> SequenceRef:
+    """The :class:`SequenceRef` of item ``index`` (the adapter's ``sequence(index)``);
+    :class:`NoSequences` for an adapter without sequences."""
+    method = getattr(dataset, "sequence", None)
+    if method is None:
+        raise NoSequences(
+            f"--dataset {dataset.name}",
+            "its frames are single images that belong to no sequence (no drive, clip or "
+            "sub-folder), so --sequences does not apply; synthesise it without --sequences",
+        )
+    return method(index)
+
+
 class Dataset(Protocol):
     """A dataset adapter: an indexable list of frame references for one split.
 

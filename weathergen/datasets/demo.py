@@ -6,6 +6,13 @@ parallel to the road, vehicles as fronto-parallel boxes, and the sky at infinity
 are painted 3.7 m apart with a gentle curvature x(z) = x_k + c z^2 and labelled the TuSimple way
 (x per h_sample row, -2 = no point) at the output scale. Nothing is downloaded: the whole
 pipeline, tests and examples run on these scenes.
+
+With ``drive_frames`` set, consecutive frames form procedural drives instead of independent
+scenes: frame i is frame i mod ``drive_frames`` of drive i // ``drive_frames``, one scene per
+drive seen from a camera that has travelled ``speed_m_s`` x t metres down the road at
+t = frame / ``fps`` s (facades, windows and lane dashes pass by; the other vehicles drive a
+little slower than the camera, so they come closer). These are the sequences of
+``weathergen synth --sequences`` on the demo data.
 """
 
 from __future__ import annotations
@@ -16,12 +23,15 @@ import cv2
 import numpy as np
 
 from weathergen.camera import Camera
-from weathergen.datasets.base import DatasetError, Frame
+from weathergen.datasets.base import DatasetError, Frame, SequenceRef
 
 LANE_WIDTH_M = 3.7
 DEFAULT_FRAMES = {"train": 200, "test": 50}
 TUSIMPLE_ROWS = np.arange(160, 720, 10)  # TuSimple h_samples at 720 rows
 MAX_LANES = 6
+DRIVE_FPS = 10.0  # frames per second of a demo drive (KITTI raw's rate)
+DRIVE_SPEED_M_S = 10.0  # the camera's speed along a demo drive (36 km/h)
+TRAFFIC_SHARE = 0.7  # the other vehicles' speed as a share of the camera's
 
 
 def demo_camera(width: int, height: int, height_m: float = 1.5, horizon: float = 0.42) -> Camera:
@@ -46,9 +56,13 @@ def _noise(rng: np.random.Generator, shape: tuple[int, int], scale: int) -> np.n
 
 
 def render_scene(
-    camera: Camera, rng: np.random.Generator
+    camera: Camera, rng: np.random.Generator, travel_m: float = 0.0, extent_m: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Render one scene: (RGB uint8, z-depth float32 m with +inf sky, lanes, h_samples)."""
+    """Render one scene: (RGB uint8, z-depth float32 m with +inf sky, lanes, h_samples).
+
+    ``travel_m``: how far the camera has driven down the road into the scene; ``extent_m``:
+    how much further than a still scene the facades reach (the drive's length; the same for
+    every frame of a drive, so each frame draws the same scene). Both 0: a still scene."""
     h, w = camera.height, camera.width
     xn, yn = (r.astype(np.float32) for r in camera.rays())  # 1 x W and H x 1
     hc = camera.height_m
@@ -82,7 +96,7 @@ def render_scene(
     bounds = left + LANE_WIDTH_M * np.arange(n_lanes + 1)
     z_fin = np.where(np.isfinite(z_col) & (z_col < 400), z_col, np.float32(1e6))
     lane_x = xn * z_fin - np.float32(curve) * z_fin**2
-    dash = np.broadcast_to(np.fmod(z_fin, np.float32(12.0)) < 4.0, (h, w))
+    dash = np.broadcast_to(np.fmod(z_fin + np.float32(travel_m), np.float32(12.0)) < 4.0, (h, w))
     shoulder = (lane_x < bounds[0] - 1.0) | (lane_x > bounds[-1] + 1.0)
     road_col[shoulder] = np.array([0.33, 0.36, 0.25]) + 0.08 * tex[shoulder][:, None] * 4
     for k, xb in enumerate(bounds):
@@ -103,7 +117,7 @@ def render_scene(
         seg_top: list[float] = []
         seg_col: list[np.ndarray] = []
         z0 = rng.uniform(2.0, 10.0)
-        while z0 < 160:
+        while z0 < 160 + extent_m:
             length = rng.uniform(8.0, 30.0)
             seg_start.append(z0)
             seg_end.append(z0 + length)
@@ -112,10 +126,10 @@ def render_scene(
             z0 += length + rng.uniform(0.0, 12.0)
         starts, ends, tops = np.array(seg_start), np.array(seg_end), np.array(seg_top)
         cols = np.array(seg_col, np.float32)
-        zw = np.where(np.isfinite(z_row), z_row, np.float32(1e9))
+        zw = np.where(np.isfinite(z_row), z_row, np.float32(1e9)) + np.float32(travel_m)
         which = np.clip(np.searchsorted(starts, zw, side="right") - 1, 0, len(starts) - 1)
         top = tops[which].astype(np.float32)
-        y_at = yn * zw
+        y_at = yn * (zw - np.float32(travel_m))
         seg = (zw >= starts[which]) & (zw < ends[which]) & (y_at >= top) & (y_at <= hc)
         above = y_at - top
         win = ((zw - 3.0 * np.floor(zw / 3.0)) < 1.6) & (
@@ -130,7 +144,7 @@ def render_scene(
     # Vehicles: fronto-parallel boxes in the lanes.
     for _ in range(int(rng.integers(1, 6))):
         lane = int(rng.integers(0, n_lanes))
-        zc = float(rng.uniform(6.0, 70.0))
+        zc = float(rng.uniform(6.0, 70.0)) - (1.0 - TRAFFIC_SHARE) * travel_m
         xc = bounds[lane] + LANE_WIDTH_M / 2 + curve * zc**2 + rng.uniform(-0.3, 0.3)
         wid, hei = rng.uniform(1.6, 2.5), rng.uniform(1.3, 3.2)
         body = np.array(rng.uniform(0.05, 0.9, 3), np.float32)
@@ -138,7 +152,7 @@ def render_scene(
         u1 = int(np.clip(np.ceil(camera.cx + camera.fx * (xc + wid / 2) / zc) + 1, 0, w))
         v0 = int(np.clip(np.floor(camera.cy + camera.fy * (hc - hei) / zc), 0, h))
         v1 = int(np.clip(np.ceil(camera.cy + camera.fy * hc / zc) + 1, 0, h))
-        if u1 <= u0 or v1 <= v0:
+        if u1 <= u0 or v1 <= v0 or zc < 2.0:
             continue
         x_at, y_at = xn[:, u0:u1] * zc, yn[v0:v1] * zc
         box = (np.abs(x_at - xc) < wid / 2) & (y_at > hc - hei) & (y_at < hc - 0.15)
@@ -171,13 +185,22 @@ class DemoDataset:
 
     name = "demo"
 
-    def __init__(self, split: str = "train", size: tuple[int, int] = (1024, 512), n_frames=None):
+    def __init__(
+        self,
+        split: str = "train",
+        size: tuple[int, int] = (1024, 512),
+        n_frames=None,
+        drive_frames: int | None = None,
+    ):
         if split not in DEFAULT_FRAMES:
             raise DatasetError(f"demo split {split!r}", "demo splits are 'train' and 'test'")
         self.split = split
         self.size = (int(size[0]), int(size[1]))
         self.n = int(n_frames) if n_frames is not None else DEFAULT_FRAMES[split]
         self.camera = demo_camera(*self.size)
+        if drive_frames is not None and int(drive_frames) < 1:
+            raise ValueError(f"drive_frames must be at least 1, got {drive_frames}")
+        self.drive_frames = None if drive_frames is None else int(drive_frames)
 
     def __len__(self) -> int:
         return self.n
@@ -185,9 +208,27 @@ class DemoDataset:
     def sources(self) -> list[str]:
         return [f"demo/{self.split}/{i:06d}" for i in range(self.n)]
 
+    def sequence(self, index: int) -> SequenceRef:
+        """Item ``index``'s drive and frame in it (``drive_frames`` frames a drive, 10 Hz);
+        without ``drive_frames`` every frame is a still scene of its own, a sequence of one."""
+        if self.drive_frames is None:
+            return SequenceRef(f"demo/{self.split}/{index:06d}", 0, DRIVE_FPS)
+        drive, frame = divmod(index, self.drive_frames)
+        return SequenceRef(f"demo/{self.split}/drive{drive:04d}", frame, DRIVE_FPS)
+
     def load(self, index: int) -> Frame:
-        seed = zlib.crc32(f"demo/{self.split}".encode()) * 1_000_003 + index
-        image, depth, lanes, rows = render_scene(self.camera, np.random.default_rng(seed))
+        if self.drive_frames is None:
+            seed = zlib.crc32(f"demo/{self.split}".encode()) * 1_000_003 + index
+            travel = extent = 0.0
+        else:
+            ref = self.sequence(index)
+            drive = index // self.drive_frames
+            seed = zlib.crc32(f"demo/{self.split}/drive".encode()) * 1_000_003 + drive
+            travel = DRIVE_SPEED_M_S * ref.time_s
+            extent = DRIVE_SPEED_M_S * self.drive_frames / DRIVE_FPS
+        image, depth, lanes, rows = render_scene(
+            self.camera, np.random.default_rng(seed), travel, extent
+        )
         return Frame(
             image=image,
             depth=depth,

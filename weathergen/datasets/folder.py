@@ -18,6 +18,9 @@ length given stands for both), or ``calib``, a file read by
 them the principal point is the image centre and the focal length 0.8 x the width (a 64
 degree horizontal field of view, a typical dash camera; KITTI's is 0.58 x, TuSimple's about
 0.78 x). The camera is resized with the image.
+
+As sequences (``weathergen synth --sequences``), each sub-folder is one sequence, its files in
+sorted order at ``fps`` frames per second (default 10).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ import cv2
 import numpy as np
 
 from weathergen.camera import Camera
-from weathergen.datasets.base import DatasetError, Frame
+from weathergen.datasets.base import DatasetError, Frame, SequenceRef
 from weathergen.datasets.calib import read_intrinsics
 from weathergen.depth.ground import DEFAULT_CAMERA_HEIGHT_M
 from weathergen.depth.learned import load_depth_model
@@ -38,6 +41,7 @@ from weathergen.imageio import read_depth_png, read_rgb, resize_rgb
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 DEFAULT_FOCAL_FRACTION = 0.8
+DEFAULT_FPS = 10.0  # frames per second of a folder's sequences (--fps), KITTI raw's rate
 INTRINSICS = ("fx", "fy", "cx", "cy")
 
 
@@ -78,6 +82,7 @@ class FolderDataset:
         depth_model: str | os.PathLike | None = None,
         depth_model_kind: str = "relative",
         depth_model_sha256: str | None = None,
+        fps: float = DEFAULT_FPS,
     ):
         if split != "all":
             raise ValueError(
@@ -109,6 +114,10 @@ class FolderDataset:
         self.camera_height_m = float(camera_height_m)
         self.horizon = check_horizon(horizon)
         self.depth_scale = float(depth_scale)
+        if not fps > 0:
+            raise ValueError(f"fps must be positive (frames per second), got {fps}")
+        self.fps = float(fps)
+        self._sequences: list[SequenceRef] | None = None
         self.depth_model = (
             load_depth_model(depth_model, depth_model_kind, depth_model_sha256)
             if depth_model is not None
@@ -132,6 +141,20 @@ class FolderDataset:
     def sources(self) -> list[str]:
         """Image paths relative to the root, one per item."""
         return list(self.files)
+
+    def sequence(self, index: int) -> SequenceRef:
+        """Item ``index``'s sequence: the sub-folder holding it (``.`` for the root), its place
+        in that sub-folder's sorted files (a numbered run of files is a sequence in order) and
+        the folder's ``fps``."""
+        if self._sequences is None:
+            counts: dict[str, int] = {}
+            refs = []
+            for rel in self.files:
+                folder = Path(rel).parent.as_posix()
+                refs.append(SequenceRef(folder, counts.get(folder, 0), self.fps))
+                counts[folder] = counts.get(folder, 0) + 1
+            self._sequences = refs
+        return self._sequences[index]
 
     def depth_path(self, index: int) -> Path:
         """Where the depth map of item ``index`` would be."""

@@ -37,7 +37,13 @@ import cv2
 import numpy as np
 
 from weathergen.camera import Camera
-from weathergen.datasets.base import DatasetError, Frame, keep_going, resolve_split_path
+from weathergen.datasets.base import (
+    DatasetError,
+    Frame,
+    SequenceRef,
+    keep_going,
+    resolve_split_path,
+)
 from weathergen.depth.learned import DepthModel, load_depth_model
 from weathergen.depth.lidar import (
     densify,
@@ -58,6 +64,7 @@ SPLITS_ENV = "WEATHERGEN_KITTI_SPLITS"
 SPLIT_FILES = {"train": "train_files.txt", "test": "val_files.txt"}
 DEPTH_MODES = ("lidar", "stereo", "lidar+stereo")
 MAX_DEPTH_M = 120.0
+KITTI_RAW_FPS = 10.0  # the raw recordings' camera rate (Geiger et al. 2013)
 CAMERA_HEIGHT_M = 1.65  # the KITTI recording platform's colour cameras above the road
 
 
@@ -238,6 +245,13 @@ class KittiDataset:
     def sources(self) -> list[str]:
         """Image paths relative to the root, one per item."""
         return [item.image() for item in self.items]
+
+    def sequence(self, index: int) -> SequenceRef:
+        """Item ``index``'s drive, its frame number in the drive and KITTI raw's 10 Hz. Both
+        colour cameras of a drive share its weather state (the same drops on both lenses:
+        a simplification)."""
+        item = self.items[index]
+        return SequenceRef(item.folder, item.frame, KITTI_RAW_FPS)
 
     def _calib_file(self, date: str, name: str) -> dict[str, np.ndarray]:
         key = (date, name)

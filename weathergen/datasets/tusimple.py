@@ -24,12 +24,18 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
 from weathergen.camera import Camera
-from weathergen.datasets.base import DatasetError, Frame, keep_going, resolve_split_path
+from weathergen.datasets.base import (
+    DatasetError,
+    Frame,
+    SequenceRef,
+    keep_going,
+    resolve_split_path,
+)
 from weathergen.depth.ground import (
     TUSIMPLE_FOCAL_PX,
     TUSIMPLE_SIZE,
@@ -45,6 +51,7 @@ from weathergen.paths import leaves_folder
 TRAIN_PARTS = ("label_data_0313", "label_data_0531", "label_data_0601")
 TEST_LABELS = "test_label.json"
 MAX_LANES = 6
+TUSIMPLE_FPS = 20.0  # a clip is 20 frames over one second (1.jpg ... 20.jpg)
 MAX_ROWS = 56
 MISSING = -2
 HORIZON_BAND = (0.2, 0.55)
@@ -232,6 +239,16 @@ class TusimpleDataset:
     def sources(self) -> list[str]:
         """Image paths relative to the root, one per item."""
         return [label.raw_file for label in self.labels]
+
+    def sequence(self, index: int) -> SequenceRef:
+        """Item ``index``'s clip (``clips/<date>/<clip>``), its frame number in the clip (the
+        labelled ``20.jpg`` is frame 19: files 1-20.jpg) and the clips' 20 frames per second."""
+        path = PurePosixPath(self.labels[index].raw_file)
+        try:
+            frame = int(path.stem) - 1
+        except ValueError:
+            frame = 0
+        return SequenceRef(path.parent.as_posix(), max(frame, 0), TUSIMPLE_FPS)
 
     def load(self, index: int) -> Frame:
         """Read and resize item ``index`` with its lanes and flat-road depth at the output size."""

@@ -14,7 +14,13 @@ from __future__ import annotations
 import numpy as np
 
 from weathergen.camera import Camera
-from weathergen.effects.drops import DropLayer, apply_drops, sample_geometry, trace_drops
+from weathergen.effects.drops import (
+    DropGeometry,
+    DropLayer,
+    apply_drops,
+    sample_geometry,
+    trace_drops,
+)
 from weathergen.effects.haze import GuidedFilter, estimate_airlight, haze, rain_extinction
 from weathergen.effects.rain import composite_streaks, rain_layer
 from weathergen.effects.util import expand3, to_float, to_uint8
@@ -83,6 +89,17 @@ class FrameRenderer:
             )
         return self._layers[p]
 
+    def traced(self, p, geometry: DropGeometry) -> DropLayer:
+        """The traced layer of an explicit drop ``geometry`` (a sequence's drop state) on the
+        glass of drop parameters ``p`` (cached: variants sharing a state trace it once)."""
+        key = (p, *(a.tobytes() for a in (geometry.x, geometry.y, geometry.radius_m)))
+        key += (geometry.contact_angle_rad.tobytes(),)
+        if key not in self._layers:
+            self._layers[key] = trace_drops(
+                self.camera, geometry, p.glass_distance_m, p.background_m, p.tilt_deg
+            )
+        return self._layers[key]
+
     def rain(self, p) -> tuple[np.ndarray, int]:
         """Streak opacity (H x W x 3) and visible streak count for rain parameters ``p``.
 
@@ -131,14 +148,21 @@ class FrameRenderer:
         streaked = composite_streaks(img, self.rain(vp.rain)[0], airlight)
         return np.abs(streaked - img).max(axis=2) * np.float32(255.0)
 
-    def render(self, vp: VariantParams) -> tuple[np.ndarray, dict]:
-        """Render one variant; returns uint8 RGB and statistics (``n_streaks``)."""
+    def render(
+        self, vp: VariantParams, drops: DropGeometry | None = None
+    ) -> tuple[np.ndarray, dict]:
+        """Render one variant; returns uint8 RGB and statistics (``n_streaks``). ``drops``: the
+        drop geometry to render on ``vp.drops``' glass instead of the one its seed draws (the
+        state of a sequence, :mod:`weathergen.sequences`)."""
         img, airlight = self.veiled(vp)
         stats = {"n_streaks": 0}
         if vp.rain is not None:
             alpha3, stats["n_streaks"] = self.rain(vp.rain)
             img = composite_streaks(img, alpha3, airlight)
-        if vp.drops is not None and vp.drops.n_drops > 0:
+        if vp.drops is not None and drops is not None:
+            if len(drops):
+                img = apply_drops(img, self.traced(vp.drops, drops))
+        elif vp.drops is not None and vp.drops.n_drops > 0:
             img = apply_drops(img, self.drop_layer(vp.drops))
         return to_uint8(img), stats
 

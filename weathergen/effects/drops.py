@@ -78,6 +78,19 @@ def sample_geometry(
     tilt_deg: float = 0.0,
 ) -> DropGeometry:
     """Place ``n_drops`` drops uniformly over the part of the glass the camera sees."""
+    x0, x1, y0, y1 = visible_glass(camera, glass_distance_m, tilt_deg)
+    x = rng.uniform(x0, x1, n_drops)
+    y = rng.uniform(y0, y1, n_drops)
+    r = rng.uniform(radius_mm[0], radius_mm[1], n_drops) * 1e-3
+    tau = np.radians(rng.uniform(contact_angle_deg[0], contact_angle_deg[1], n_drops))
+    return DropGeometry(x=x, y=y, radius_m=r, contact_angle_rad=tau)
+
+
+def visible_glass(
+    camera: Camera, glass_distance_m: float, tilt_deg: float = 0.0
+) -> tuple[float, float, float, float]:
+    """(x_min, x_max, y_min, y_max), metres in the glass plane's frame: the rectangle of the
+    glass that the image corners see (where :func:`sample_geometry` places drops)."""
     n, e_x, e_y = _plane(glass_distance_m, tilt_deg)
     corners = np.array(
         [
@@ -97,11 +110,7 @@ def sample_geometry(
     )
     p = d * (glass_distance_m * n[2] / (d @ n))[:, None]
     gx, gy = p @ e_x, (p - np.array([0, 0, glass_distance_m])) @ e_y
-    x = rng.uniform(gx.min(), gx.max(), n_drops)
-    y = rng.uniform(gy.min(), gy.max(), n_drops)
-    r = rng.uniform(radius_mm[0], radius_mm[1], n_drops) * 1e-3
-    tau = np.radians(rng.uniform(contact_angle_deg[0], contact_angle_deg[1], n_drops))
-    return DropGeometry(x=x, y=y, radius_m=r, contact_angle_rad=tau)
+    return float(gx.min()), float(gx.max()), float(gy.min()), float(gy.max())
 
 
 def _refract(d: np.ndarray, normal: np.ndarray, eta: float) -> tuple[np.ndarray, np.ndarray]:
