@@ -1,4 +1,4 @@
-"""Command line: ``weathergen synth | merge | verify | inspect | preview``."""
+"""Command line: ``weathergen synth | render | merge | verify | inspect | preview``."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ from weathergen.atomicio import sha256_file
 from weathergen.clitypes import CLIGroup, Size, exit_interrupted
 from weathergen.datasets import DATASETS, default_splits
 from weathergen.layerstats import depth_sources, sky_fractions, sky_share, streak_visibility
+from weathergen.render import PRESETS
 from weathergen.sampling import PROTOCOLS, SamplingConfig
 from weathergen.shards import (
     COMPRESSIONS,
@@ -196,6 +197,17 @@ def sequence_config(haze_drift, haze_drift_sd, wiper_period, glass_exposure):
         glass_exposure=glass_exposure,
         wiper_period_s=wiper_period,
     )
+
+
+def depth_model_options(path: str, kind: str) -> dict:
+    """Dataset options of ``--depth-model PATH --depth-model-kind KIND``: the resolved path,
+    the kind and the file's SHA-256 (in the run's configuration: a different file under this
+    name cannot resume it)."""
+    return {
+        "depth_model": str(Path(path).resolve()),
+        "depth_model_kind": kind,
+        "depth_model_sha256": sha256_file(path),
+    }
 
 
 class EchoHandler(logging.Handler):
@@ -464,10 +476,7 @@ def synth(
                 f"--depth {depth_mode} gives every frame the stereo pair's depth, so the "
                 "model would never run"
             )
-        options["depth_model"] = str(Path(depth_model).resolve())
-        options["depth_model_kind"] = depth_model_kind
-        # in the run's configuration: a different file under this name cannot resume it
-        options["depth_model_sha256"] = sha256_file(depth_model)
+        options.update(depth_model_options(depth_model, depth_model_kind))
     elif click.get_current_context().get_parameter_source("depth_model_kind") not in (
         click.core.ParameterSource.DEFAULT,
         None,
@@ -548,6 +557,148 @@ def synth(
         f"{part}wrote {summary['shards']} shards to {out}: {summary['clean']} clean, "
         f"{summary['degraded']} degraded images, {gb:.2f} GB; {summary['skipped']} skipped; "
         f"{summary['resumed_frames']} frames resumed; {summary['seconds']:.1f} s "
+        f"({summary['frames_per_s']:.2f} frames/s)"
+    )
+
+
+RENDER_DEPTH_MODEL_HELP = (
+    "a monocular depth network (ONNX, run with onnxruntime) for the frames without a "
+    "--depth-dir map, put into metres by fitting it to the ground prior's road; nothing is "
+    "downloaded (default: the obstacle-aware ground prior alone)"
+)
+
+
+@main.command(name="render")
+@click.argument("source", metavar="INPUT", type=click.Path(exists=True))
+@click.option(
+    "--out",
+    required=True,
+    type=click.Path(),
+    help="OUT.mkv: a lossless FFV1 video; any other path: a folder of PNG frames",
+)
+@click.option(
+    "--preset",
+    type=click.Choice(sorted(PRESETS)),
+    default="rain",
+    help="the weather to start from; the flags below override its values",
+)
+@click.option("--rain-rate", type=NONNEGATIVE, metavar="MM_H", help="rain rate, mm/h (0: none)")
+@click.option(
+    "--rain-angle",
+    type=click.FloatRange(-60.0, 60.0),
+    metavar="DEG",
+    help="fall angle from vertical (wind), degrees",
+)
+@click.option("--exposure", type=POSITIVE, metavar="S", help="the camera's exposure, seconds")
+@click.option(
+    "--mor",
+    type=NONNEGATIVE,
+    metavar="M",
+    help="haze: meteorological optical range in metres, ln(20)/beta (0: no haze)",
+)
+@click.option("--airlight", type=click.FloatRange(0.0, 1.0), help="haze: atmospheric light (0-1)")
+@click.option(
+    "--drops",
+    type=click.IntRange(min=0),
+    help="lens drops on the glass at the start (more arrive with the rain)",
+)
+@click.option(
+    "--glass-distance", type=POSITIVE, metavar="M", help="glass in front of the lens, metres"
+)
+@click.option("--seed", type=SEED, default=0, help="the weather's seed")
+@click.option(
+    "--size",
+    type=FRAME_SIZE,
+    default=None,
+    help="output WIDTHxHEIGHT (default: the input's size; WIDTHx0 keeps its aspect)",
+)
+@click.option(
+    "--fps",
+    type=POSITIVE,
+    help="frames per second (default: the video's own; 10 for a folder of frames)",
+)
+@camera_options(scope="", depth_model_help=RENDER_DEPTH_MODEL_HELP)
+@weather_time_options
+@click.option("--limit", type=click.IntRange(min=1), help="only the first N frames")
+@click.option(
+    "--keep-frames", is_flag=True, help="with OUT.mkv: keep the PNG frames folder it was made from"
+)
+@click.option("--no-refine", is_flag=True, help="skip the guided-filter haze refinement")
+@click.option("--quiet", is_flag=True, help="no progress bar")
+def render_cmd(
+    source,
+    out,
+    preset,
+    rain_rate,
+    rain_angle,
+    exposure,
+    mor,
+    airlight,
+    drops,
+    glass_distance,
+    seed,
+    size,
+    fps,
+    haze_drift,
+    haze_drift_sd,
+    wiper_period,
+    glass_exposure,
+    limit,
+    keep_frames,
+    no_refine,
+    quiet,
+    **camera_given,
+):
+    """Put coherent weather on a video file or a folder of frames.
+
+    One weather state for the whole input, evolving at its frame rate: the haze holds (or
+    drifts with --haze-drift), the rain keeps its rate and direction with new streaks every
+    frame, and lens drops stay where they are, new ones arrive with the rain, merge, slide
+    down and are wiped (--wiper-period). Depth from --depth-dir (16-bit PNGs, metres x 256,
+    named as the frames, frame_NNNNNN.png for a video) or the monocular ground prior. Resumes
+    an interrupted render (finished frames are kept); Ctrl-C stops it cleanly."""
+    from dataclasses import replace
+
+    from weathergen.render import RenderSettings, render
+
+    report_library_logs()
+    given = {
+        "rain_rate_mm_h": rain_rate,
+        "rain_angle_deg": rain_angle,
+        "exposure_s": exposure,
+        "mor_m": mor,
+        "airlight": airlight,
+        "drops": drops,
+        "glass_distance_m": glass_distance,
+    }
+    weather = replace(PRESETS[preset], **{k: v for k, v in given.items() if v is not None})
+    options = folder_camera_options({k: camera_given[k] for k in FOLDER_CAMERA})
+    for key in ("calib", "depth_dir"):
+        if key in options:
+            options[key] = str(Path(options[key]).resolve())
+    if camera_given["depth_model"] is not None:
+        options.update(
+            depth_model_options(camera_given["depth_model"], camera_given["depth_model_kind"])
+        )
+    settings = RenderSettings(
+        input=str(Path(source).resolve()),
+        weather=weather,
+        sequence=sequence_config(haze_drift, haze_drift_sd, wiper_period, glass_exposure),
+        seed=seed,
+        size=size,
+        fps=fps,
+        refine_haze=not no_refine,
+        camera=options,
+    )
+    try:
+        summary = render(settings, out, progress=not quiet, limit=limit, keep_frames=keep_frames)
+    except KeyboardInterrupt as e:
+        exit_interrupted(
+            e, f"the frames finished in {out} are kept; run the same command again to resume"
+        )
+    click.echo(
+        f"wrote {summary['frames']} frames to {out} ({summary['rendered']} rendered, "
+        f"{summary['resumed']} resumed) at {summary['fps']:g} fps; {summary['seconds']:.1f} s "
         f"({summary['frames_per_s']:.2f} frames/s)"
     )
 

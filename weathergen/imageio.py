@@ -51,10 +51,12 @@ def resize_rgb(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(image, (w, h), interpolation=interp)
 
 
-def write_png(path: str | os.PathLike, image_rgb: np.ndarray) -> None:
-    """Write an RGB uint8 image as PNG atomically (temporary name, then rename)."""
+def write_png(path: str | os.PathLike, image_rgb: np.ndarray, level: int | None = None) -> None:
+    """Write an RGB uint8 image as PNG atomically (temporary name, then rename); ``level``:
+    the zlib compression level 0-9 (None: OpenCV's default, 1: ~3x faster, files ~10 % larger)."""
     path = Path(path)
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR))
+    params = [] if level is None else [cv2.IMWRITE_PNG_COMPRESSION, int(level)]
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR), params)
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
     atomic_write_bytes(path, buf.tobytes())

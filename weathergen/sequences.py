@@ -36,13 +36,21 @@ import numpy as np
 
 from weathergen.camera import Camera
 from weathergen.datasets.base import SequenceRef
-from weathergen.effects.drop_dynamics import DropDynamics, DropState, Glass, initial_state, step
+from weathergen.effects.drop_dynamics import (
+    DropDynamics,
+    DropState,
+    Glass,
+    critical_radius,
+    initial_state,
+    step,
+)
 from weathergen.effects.drops import DropGeometry, sample_geometry, visible_glass
 from weathergen.effects.haze import visibility_m
 from weathergen.sampling import DropParams, SamplingConfig, VariantParams, sample_variants
 
 _HAZE, _RAIN, _DROPS, _IMPACT = 1, 2, 3, 4  # stream tags under a sequence seed
 CHECKPOINT_EVERY = 32  # steps between the drop states a simulation keeps (fast replay)
+MAX_CHECKPOINTS = 256  # beyond that the spacing doubles: memory stays flat over a long video
 
 
 @dataclass(frozen=True)
@@ -112,14 +120,20 @@ def glass_of(camera: Camera, p: DropParams) -> Glass:
     return Glass((x0, x1), (y0, y1), p.tilt_deg)
 
 
-def initial_geometry(camera: Camera, p: DropParams) -> DropGeometry:
-    """The drop layer at t = 0: exactly the layer one frame with ``p`` renders."""
+def initial_geometry(camera: Camera, p: DropParams, dyn: DropDynamics) -> DropGeometry:
+    """The drop layer at t = 0: the layer one frame with ``p`` draws (same seed and place),
+    its radii drawn up to the critical radius of the steepest contact angle, so that it starts
+    settled (a drop above that would already have run off the glass)."""
+    lo, hi = p.radius_mm
+    glass = glass_of(camera, p)
+    r_crit_mm = 1e3 * critical_radius(np.radians(p.contact_angle_deg[1]), dyn, glass)
+    hi = max(lo, min(hi, 0.98 * r_crit_mm))
     return sample_geometry(
         camera,
         np.random.default_rng(p.seed),
         p.n_drops,
         p.glass_distance_m,
-        p.radius_mm,
+        (lo, hi),
         p.contact_angle_deg,
         p.tilt_deg,
     )
@@ -128,13 +142,15 @@ def initial_geometry(camera: Camera, p: DropParams) -> DropGeometry:
 class DropRun:
     """One drop layer's simulation from its sequence's start, with a state kept every
     :data:`CHECKPOINT_EVERY` steps, so frames asked in any order cost at most that many steps
-    beyond the furthest one reached."""
+    beyond the furthest one reached (the spacing doubles whenever more than
+    :data:`MAX_CHECKPOINTS` would be kept)."""
 
     def __init__(self, camera: Camera, p: DropParams, dyn: DropDynamics, dt: float, key: int):
         self.camera, self.p, self.dyn, self.dt, self.key = camera, p, dyn, float(dt), int(key)
         self.glass = glass_of(camera, p)
-        self.checkpoints: dict[int, DropState] = {0: initial_state(initial_geometry(camera, p))}
+        self.checkpoints = {0: initial_state(initial_geometry(camera, p, dyn))}
         self.state = self.checkpoints[0]
+        self.spacing = CHECKPOINT_EVERY
 
     def at(self, frame: int) -> DropState:
         """The state at frame ``frame`` (``frame`` steps of dt after the start)."""
@@ -146,8 +162,13 @@ class DropRun:
         while state.steps < frame:
             rng = np.random.default_rng([self.p.seed, self.key, state.steps])
             state = step(state, self.dyn, self.glass, self.dt, rng)
-            if state.steps % CHECKPOINT_EVERY == 0:
+            if state.steps % self.spacing == 0:
                 self.checkpoints[state.steps] = state
+                if len(self.checkpoints) > MAX_CHECKPOINTS:
+                    self.spacing *= 2
+                    self.checkpoints = {
+                        k: s for k, s in self.checkpoints.items() if k % self.spacing == 0
+                    }
         self.state = state
         return state
 
@@ -205,16 +226,21 @@ class SequenceWeather:
         seq_seed: int,
         camera: Camera,
         fps: float,
+        base: list[VariantParams] | None = None,
     ):
         self.sampling, self.cfg, self.seed, self.camera = sampling, cfg, int(seq_seed), camera
         self.fps = float(fps)
-        self.base = sample_variants(sampling, self.seed)
+        self.explicit = base is not None
+        self.base = base if base is not None else sample_variants(sampling, self.seed)
 
     def impact_rate_mm_h(self, vp: VariantParams) -> float:
         """The rain rate that puts drops on the glass: the variant's, or without rain in the
-        variant (protocol 'drops') a light-rain rate drawn from the sequence seed."""
+        variant (protocol 'drops') a light-rain rate drawn from the sequence seed (none for
+        ``base`` variants given explicitly: drops without rain only persist)."""
         if vp.rain is not None:
             return vp.rain.rate_mm_h
+        if self.explicit:
+            return 0.0
         rng = np.random.default_rng(_seed(self.seed, _IMPACT, vp.variant))
         return float(rng.uniform(*self.sampling.light_rain_mm_h))
 

@@ -83,6 +83,7 @@ class FolderDataset:
         depth_model_kind: str = "relative",
         depth_model_sha256: str | None = None,
         fps: float = DEFAULT_FPS,
+        scan: bool = True,
     ):
         if split != "all":
             raise ValueError(
@@ -123,6 +124,9 @@ class FolderDataset:
             if depth_model is not None
             else None
         )
+        self.files: list[str] = []
+        if not scan:  # frames come from elsewhere (a video): make_frame only
+            return
         root_abs, depth_abs = self.root.resolve(), self.depth_dir.resolve()
         rels = [
             p.relative_to(self.root)
@@ -185,13 +189,18 @@ class FolderDataset:
     def load(self, index: int) -> Frame:
         """Read and resize item ``index``; depth from its depth map or the ground prior."""
         rel = self.files[index]
-        image = read_rgb(self.root / rel)
+        return self.make_frame(read_rgb(self.root / rel), rel, self.depth_path(index))
+
+    def make_frame(self, image: np.ndarray, rel: str, depth_file: Path | None) -> Frame:
+        """The :class:`Frame` of an RGB ``image`` named ``rel`` (its source), resized to the
+        size, with its camera and its depth: the 16-bit map ``depth_file`` where that is a file,
+        else the ground prior (or ``depth_model`` fitted to it). ``load`` reads a file of the
+        folder with it; ``weathergen render`` the frames of a video."""
         h0, w0 = image.shape[:2]
         camera = self.camera(w0, h0, str(self.root / rel)).resized(*self.size)
         frame_image = resize_rgb(image, self.size)
         extra: dict = {}
-        depth_file = self.depth_path(index)
-        if depth_file.is_file():
+        if depth_file is not None and depth_file.is_file():
             depth = read_depth_png(depth_file, self.depth_scale)
             depth = cv2.resize(depth, self.size, interpolation=cv2.INTER_NEAREST)
             depth[~(depth > 0)] = np.inf

@@ -201,6 +201,18 @@ def sliding_speed(state: DropState, dyn: DropDynamics, glass: Glass) -> np.ndarr
     return np.maximum(weight - hold, 0.0) / friction
 
 
+def critical_radius(theta: float, dyn: DropDynamics, glass: Glass) -> float:
+    """The footprint radius (m) above which a drop of contact angle ``theta`` (rad) slides:
+    rho g pi r^3 f(theta) sin(phi) = gamma 2 r delta_cos (inf on a horizontal glass)."""
+    s = np.sin(glass.incline_rad)
+    if s <= 1e-12:
+        return float("inf")
+    f = float(cap_shape(np.asarray(theta)))
+    return float(
+        np.sqrt(2.0 * SURFACE_TENSION * dyn.hysteresis / (DENSITY * GRAVITY * np.pi * f * s))
+    )
+
+
 def _take(state: DropState, keep: np.ndarray) -> DropState:
     return replace(
         state,
