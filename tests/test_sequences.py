@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -258,6 +259,21 @@ def test_demo_drive_frames_move_and_still_scenes_are_unchanged():
     assert still.sequence(1).frame == 0  # still scenes: each a sequence of its own
 
 
+def test_a_rerun_resumes_and_array_job_parts_merge_to_the_same_shards(seq_run, tmp_path):
+    from weathergen.shards import merge
+
+    again = tmp_path / "again"
+    run(seq_cfg(), again, progress=False, num_shards=1)
+    summary = run(seq_cfg(), again, progress=False)  # everything finished: nothing redone
+    assert summary["resumed_frames"] == 8 and digests(again) == digests(seq_run)
+    parts = [tmp_path / f"part{k}" for k in range(2)]
+    for k, part in enumerate(parts):
+        run(seq_cfg(), part, progress=False, num_shards=2, shard_index=k)
+    merge([str(p) for p in parts], str(tmp_path / "merged"))
+    assert digests(tmp_path / "merged") == digests(seq_run)
+    assert verify(tmp_path / "merged") == []
+
+
 def test_dask_local_cluster_gives_the_same_sequence_shards(seq_run, tmp_path):
     pytest.importorskip("distributed")
     from click.testing import CliRunner
@@ -296,3 +312,53 @@ def test_cli_sequences_refuses_kitti_object_and_timed_options_without_it(tmp_pat
     assert r.exit_code == 2 and "single images" in r.output
     r = CliRunner().invoke(main, ["synth", "--out", str(tmp_path / "o"), "--wiper-period", "2"])
     assert r.exit_code == 2 and "needs --sequences" in r.output
+
+
+# --- the shared real samples (skipped where absent) --------------------------------------
+
+DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
+DRIVE_A = "2011_09_26/2011_09_26_drive_unknownA_sync"
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(not (DATA / "kitti_raw").is_dir(), reason="KITTI sample not found")
+def test_a_kitti_drive_is_one_sequence_at_10_hz_and_replays(tmp_path):
+    split = tmp_path / "drive.txt"
+    split.write_text("".join(f"{DRIVE_A} {i} l\n" for i in (3, 4, 5, 9)))
+    cfg = seq_cfg(
+        dataset="kitti",
+        root=str(DATA / "kitti_raw"),
+        splits=(str(split),),
+        size=(128, 40),
+        dataset_options={},
+        shard_size=2,
+    )
+    run(cfg, tmp_path / "out", progress=False)
+    s = open_shards(tmp_path / "out")
+    rows = s.sequence_rows()
+    assert rows is not None
+    assert list(rows["sequence_frame"][::4]) == [3, 4, 5, 9]  # the drive's own frame numbers
+    assert np.allclose(rows["time_s"][::4], [0.3, 0.4, 0.5, 0.9])
+    assert {s.sequence(i)["id"] for i in range(len(s))} == {DRIVE_A}
+    seqmod._RUNS.clear()
+    i = 3 * 4 + 2  # frame 9, in the second shard
+    sample, info, camera = s.sample(i), s.sequence(i), s.camera(i)
+    fw = replay(sample["params"], info["row"], camera)
+    img, _ = FrameRenderer(sample["clean"], sample["depth"], camera, False).render(
+        fw.params, fw.drops
+    )
+    assert np.array_equal(img, sample["degraded"])
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(not (DATA / "tusimple").is_dir(), reason="TuSimple sample not found")
+def test_a_tusimple_clip_is_a_sequence_at_20_hz():
+    from weathergen.datasets.tusimple import TusimpleDataset
+
+    ds = TusimpleDataset(
+        DATA / "tusimple", split=str(DATA / "tusimple" / "label_data_sample.json"), size=(64, 32)
+    )
+    ref = ds.sequence(0)
+    assert ref.frame == 19 and ref.fps == 20.0 and ref.time_s == pytest.approx(0.95)
+    assert ref.id == str(Path(ds.sources()[0]).parent)
+    assert len({ds.sequence(i).id for i in range(len(ds))}) == len(ds)  # one frame per clip
