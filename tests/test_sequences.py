@@ -362,3 +362,26 @@ def test_a_tusimple_clip_is_a_sequence_at_20_hz():
     assert ref.frame == 19 and ref.fps == 20.0 and ref.time_s == pytest.approx(0.95)
     assert ref.id == str(Path(ds.sources()[0]).parent)
     assert len({ds.sequence(i).id for i in range(len(ds))}) == len(ds)  # one frame per clip
+
+
+def test_a_folder_sequence_is_a_sub_folder_in_sorted_order(tmp_path):
+    import cv2
+
+    from weathergen.datasets.folder import FolderDataset
+
+    for sub, n in (("run_a", 3), ("run_b", 2)):
+        (tmp_path / sub).mkdir()
+        for i in range(n):
+            cv2.imwrite(str(tmp_path / sub / f"{i:03d}.png"), np.full((16, 32, 3), 9 * i, np.uint8))
+    cv2.imwrite(str(tmp_path / "top.png"), np.zeros((16, 32, 3), np.uint8))
+    ds = FolderDataset(tmp_path, size=(32, 16), fps=25.0)
+    refs = [ds.sequence(i) for i in range(len(ds))]
+    assert [(r.id, r.frame) for r in refs] == [
+        ("run_a", 0),
+        ("run_a", 1),
+        ("run_a", 2),
+        ("run_b", 0),
+        ("run_b", 1),
+        (".", 0),
+    ]
+    assert refs[2].time_s == pytest.approx(0.08)
