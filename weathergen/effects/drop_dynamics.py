@@ -147,13 +147,21 @@ def cap_volume(radius_m: np.ndarray, theta: np.ndarray) -> np.ndarray:
 
 
 def footprint_radius(volume_m3: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """Footprint radius (m) of a cap of volume ``volume_m3`` at contact angle theta."""
+    """Footprint radius (m) of a cap of volume ``volume_m3`` at contact angle theta.
+
+    >>> round(1e3 * float(footprint_radius(np.pi / 6 * 0.002**3, np.radians(35.0))), 2)
+    2.02
+    """
     return np.cbrt(np.asarray(volume_m3) / (np.pi * cap_shape(np.asarray(theta))))
 
 
 def impact_flux(rate_mm_h: float, d_min_mm: float = 0.5, d_max_mm: float = D_MAX_MM) -> float:
     """Drops per m^2 per s through a surface facing the rain: the integral of
-    N(D) v(D) dD over [d_min, d_max] mm, Marshall-Palmer N and Atlas v, in closed form."""
+    N(D) v(D) dD over [d_min, d_max] mm, Marshall-Palmer N and Atlas v, in closed form.
+
+    >>> round(impact_flux(10.0)), round(impact_flux(75.0))  # drops >= 0.5 mm, per m^2 per s
+    (3114, 8546)
+    """
     if rate_mm_h <= 0:
         return 0.0
     lam = mp_lambda(rate_mm_h)
@@ -166,7 +174,12 @@ def impact_flux(rate_mm_h: float, d_min_mm: float = 0.5, d_max_mm: float = D_MAX
 
 
 def impact_rate(dyn: DropDynamics, glass: Glass) -> float:
-    """Expected impacts per second on the visible glass: flux x exposure x area."""
+    """Expected impacts per second on the visible glass: flux x exposure x area.
+
+    >>> glass = Glass((-0.1, 0.1), (-0.05, 0.05))  # 0.02 m^2 of glass
+    >>> round(impact_rate(DropDynamics(rain_rate_mm_h=10.0), glass), 2)  # exposure 0.02
+    1.25
+    """
     return impact_flux(dyn.rain_rate_mm_h, dyn.d_min_mm) * dyn.exposure * glass.area_m2
 
 
@@ -203,7 +216,12 @@ def sliding_speed(state: DropState, dyn: DropDynamics, glass: Glass) -> np.ndarr
 
 def critical_radius(theta: float, dyn: DropDynamics, glass: Glass) -> float:
     """The footprint radius (m) above which a drop of contact angle ``theta`` (rad) slides:
-    rho g pi r^3 f(theta) sin(phi) = gamma 2 r delta_cos (inf on a horizontal glass)."""
+    rho g pi r^3 f(theta) sin(phi) = gamma 2 r delta_cos (inf on a horizontal glass).
+
+    >>> vertical = Glass((-0.1, 0.1), (-0.05, 0.05))
+    >>> round(1e3 * critical_radius(np.radians(35.0), DropDynamics(10.0), vertical), 2)  # mm
+    2.4
+    """
     s = np.sin(glass.incline_rad)
     if s <= 1e-12:
         return float("inf")
