@@ -176,7 +176,7 @@ class DropRun:
 # Simulations kept per process, most recently used last (a shard holds frames of a few
 # sequences; a shuffled split visits many).
 _RUNS: OrderedDict = OrderedDict()
-_RUNS_MAX = 64
+_RUNS_MAX = 128  # a shuffled KITTI split visits ~30 drives x 2 rain draws
 
 
 def drop_run(camera: Camera, p: DropParams, dyn: DropDynamics, dt: float, key: int) -> DropRun:
