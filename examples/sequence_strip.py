@@ -24,12 +24,12 @@ from weathergen.sampling import SamplingConfig, frame_seed, sample_variants
 from weathergen.sequences import SequenceConfig, SequenceWeather, sequence_seed
 
 VARIANT = 3  # paper protocol: heavy rain x haze draw 2, with the lens drops
-SIZE = (384, 192)
+SIZE = (320, 160)
 
 
 def label(img: np.ndarray, text: str) -> np.ndarray:
     bar = np.full((22, img.shape[1], 3), 255, np.uint8)
-    cv2.putText(bar, text, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.36, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(bar, text, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (0, 0, 0), 1, cv2.LINE_AA)
     return np.concatenate([img, bar], 0)
 
 
@@ -75,7 +75,7 @@ def main() -> None:
     sheet = np.concatenate(strip, 0)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(out), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9])
     print(f"wrote {out} ({sheet.shape[1]} x {sheet.shape[0]})")
 
 
