@@ -1,4 +1,4 @@
-"""Command line: ``weathergen synth | merge | verify | inspect | preview``."""
+"""Command line: ``weathergen synth | render | merge | verify | inspect | preview``."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ from weathergen.atomicio import sha256_file
 from weathergen.clitypes import CLIGroup, Size, exit_interrupted
 from weathergen.datasets import DATASETS, default_splits
 from weathergen.layerstats import depth_sources, sky_fractions, sky_share, streak_visibility
+from weathergen.render import PRESETS
 from weathergen.sampling import PROTOCOLS, SamplingConfig
 from weathergen.shards import (
     COMPRESSIONS,
@@ -52,6 +53,161 @@ def folder_camera_options(given: dict) -> dict:
     if "calib" in opts and pinned:
         raise click.UsageError(f"--calib gives the intrinsics; drop {', '.join(pinned)}")
     return opts
+
+
+SYNTH_DEPTH_MODEL_HELP = (
+    "tusimple, folder, kitti, kitti-object: a monocular depth network (ONNX, run with "
+    "onnxruntime) for the frames without a scan or depth map (kitti: --depth lidar frames "
+    "without a velodyne file), put into metres by fitting it to the ground prior's road; "
+    "nothing is downloaded (default: the ground prior alone)"
+)
+
+
+def camera_options(scope: str = "folder: ", depth_model_help: str = SYNTH_DEPTH_MODEL_HELP):
+    """The camera and depth options of a command that reads images of its own (``synth
+    --dataset folder``, ``render``): --fx --fy --cx --cy --calib --camera-height --horizon
+    --depth-dir --depth-model --depth-model-kind, each help text starting with ``scope``; the
+    command gets them as keyword arguments of the same names (:func:`folder_camera_options`
+    turns the camera ones into dataset options)."""
+    options = [
+        click.option(
+            "--fx",
+            type=POSITIVE,
+            metavar="PX",
+            help=f"{scope}focal length in x, pixels at the images' own size (default 0.8 x the "
+            "width, a 64 deg field of view, a typical dash camera; KITTI's is 0.58 x); --fy "
+            "defaults to it",
+        ),
+        click.option(
+            "--fy", type=POSITIVE, metavar="PX", help=f"{scope}focal length in y (default --fx)"
+        ),
+        click.option(
+            "--cx",
+            type=click.FloatRange(min=0.0),
+            metavar="PX",
+            help=f"{scope}principal point x (default the image centre)",
+        ),
+        click.option(
+            "--cy",
+            type=click.FloatRange(min=0.0),
+            metavar="PX",
+            help=f"{scope}principal point y (default the image centre)",
+        ),
+        click.option(
+            "--calib",
+            type=click.Path(exists=True, dir_okay=False),
+            help=f"{scope}intrinsics from a file instead of --fx/--fy/--cx/--cy: a KITTI "
+            'calib_cam_to_cam.txt (its P_rect_02 line), or K as JSON ({"K": 3x3}, or fx/fy/cx/cy '
+            "keys) or as 9 numbers of text",
+        ),
+        click.option(
+            "--camera-height",
+            type=POSITIVE,
+            metavar="M",
+            help=f"{scope}camera height above the road in metres for the ground prior "
+            "(default 1.65)",
+        ),
+        click.option(
+            "--horizon",
+            callback=_horizon,
+            metavar="FRACTION|auto",
+            help=f"{scope}horizon row as a fraction of the height for the ground prior; auto "
+            "(default) = vanishing point of the image's lane-like lines, else the principal "
+            "point's row",
+        ),
+        click.option(
+            "--depth-dir",
+            type=click.Path(exists=True, file_okay=False),
+            help=f"{scope}16-bit depth PNGs (metres x 256) mirroring the image paths (default "
+            "ROOT/depth); images without one get the obstacle-aware ground prior",
+        ),
+        click.option(
+            "--depth-model",
+            type=click.Path(exists=True, dir_okay=False),
+            metavar="FILE.onnx",
+            help=depth_model_help,
+        ),
+        click.option(
+            "--depth-model-kind",
+            type=click.Choice(["relative", "metric"]),
+            default="relative",
+            help="what --depth-model outputs: relative = affine-invariant inverse depth (Depth "
+            "Anything V2, MiDaS; scale and shift fitted), metric = metres (a scale fitted)",
+        ),
+    ]
+
+    def apply(f):
+        for option in reversed(options):
+            f = option(f)
+        return f
+
+    return apply
+
+
+DEMO_DRIVE_FRAMES = 50  # frames of a demo drive under --sequences (5 s at 10 Hz)
+NONNEGATIVE = click.FloatRange(min=0.0)
+
+
+def weather_time_options(f):
+    """The options of weather that evolves in time (``synth --sequences``, ``render``):
+    --haze-drift, --haze-drift-sd, --wiper-period, --glass-exposure
+    (:class:`~weathergen.sequences.SequenceConfig`; :func:`sequence_config` builds it)."""
+    options = [
+        click.option(
+            "--haze-drift",
+            type=NONNEGATIVE,
+            default=0.0,
+            metavar="S",
+            help="correlation time (s) of a slow drift of the haze (ln beta an "
+            "Ornstein-Uhlenbeck process); 0 (default) = beta and A constant",
+        ),
+        click.option(
+            "--haze-drift-sd",
+            type=NONNEGATIVE,
+            default=0.3,
+            help="stationary standard deviation of ln beta under --haze-drift",
+        ),
+        click.option(
+            "--wiper-period",
+            type=NONNEGATIVE,
+            default=0.0,
+            metavar="S",
+            help="a wiper stroke clears the lens drops every S seconds (0: no wiper)",
+        ),
+        click.option(
+            "--glass-exposure",
+            type=NONNEGATIVE,
+            default=0.02,
+            help="share of the rain's drop flux (impacts per m^2 per s through a surface facing "
+            "the rain) that reaches the glass: its orientation, speed and any hood",
+        ),
+    ]
+    for option in reversed(options):
+        f = option(f)
+    return f
+
+
+def sequence_config(haze_drift, haze_drift_sd, wiper_period, glass_exposure):
+    """The :class:`~weathergen.sequences.SequenceConfig` of :func:`weather_time_options`."""
+    from weathergen.sequences import SequenceConfig
+
+    return SequenceConfig(
+        haze_drift_s=haze_drift,
+        haze_drift_sd=haze_drift_sd,
+        glass_exposure=glass_exposure,
+        wiper_period_s=wiper_period,
+    )
+
+
+def depth_model_options(path: str, kind: str) -> dict:
+    """Dataset options of ``--depth-model PATH --depth-model-kind KIND``: the resolved path,
+    the kind and the file's SHA-256 (in the run's configuration: a different file under this
+    name cannot resume it)."""
+    return {
+        "depth_model": str(Path(path).resolve()),
+        "depth_model_kind": kind,
+        "depth_model_sha256": sha256_file(path),
+    }
 
 
 class EchoHandler(logging.Handler):
@@ -200,73 +356,35 @@ def main() -> None:
     default=None,
     help="KITTI / KITTI object depth source (default lidar)",
 )
-@click.option(
-    "--fx",
-    type=POSITIVE,
-    metavar="PX",
-    help="folder: focal length in x, pixels at the images' own size (default 0.8 x the width, "
-    "a 64 deg field of view, a typical dash camera; KITTI's is 0.58 x); --fy defaults to it",
-)
-@click.option("--fy", type=POSITIVE, metavar="PX", help="folder: focal length in y (default --fx)")
-@click.option(
-    "--cx",
-    type=click.FloatRange(min=0.0),
-    metavar="PX",
-    help="folder: principal point x (default the image centre)",
-)
-@click.option(
-    "--cy",
-    type=click.FloatRange(min=0.0),
-    metavar="PX",
-    help="folder: principal point y (default the image centre)",
-)
-@click.option(
-    "--calib",
-    type=click.Path(exists=True, dir_okay=False),
-    help="folder: intrinsics from a file instead of --fx/--fy/--cx/--cy: a KITTI "
-    'calib_cam_to_cam.txt (its P_rect_02 line), or K as JSON ({"K": 3x3}, or fx/fy/cx/cy '
-    "keys) or as 9 numbers of text",
-)
-@click.option(
-    "--camera-height",
-    type=POSITIVE,
-    metavar="M",
-    help="folder: camera height above the road in metres for the ground prior (default 1.65)",
-)
-@click.option(
-    "--horizon",
-    callback=_horizon,
-    metavar="FRACTION|auto",
-    help="folder: horizon row as a fraction of the height for the ground prior; auto (default) "
-    "= vanishing point of the image's lane-like lines, else the principal point's row",
-)
-@click.option(
-    "--depth-dir",
-    type=click.Path(exists=True, file_okay=False),
-    help="folder: 16-bit depth PNGs (metres x 256) mirroring the image paths (default "
-    "ROOT/depth); images without one get the obstacle-aware ground prior",
-)
-@click.option(
-    "--depth-model",
-    type=click.Path(exists=True, dir_okay=False),
-    metavar="FILE.onnx",
-    help="tusimple, folder, kitti, kitti-object: a monocular depth network (ONNX, run with "
-    "onnxruntime) for the frames without a scan or depth map (kitti: --depth lidar frames "
-    "without a velodyne file), put into metres by fitting it to the ground prior's road; "
-    "nothing is downloaded (default: the ground prior alone)",
-)
-@click.option(
-    "--depth-model-kind",
-    type=click.Choice(["relative", "metric"]),
-    default="relative",
-    help="what --depth-model outputs: relative = affine-invariant inverse depth (Depth "
-    "Anything V2, MiDaS; scale and shift fitted), metric = metres (a scale fitted)",
-)
+@camera_options()
 @click.option(
     "--demo-frames",
     type=click.IntRange(min=1),
     help="frames per demo split (default: the demo dataset's own count)",
 )
+@click.option(
+    "--sequences",
+    is_flag=True,
+    help="sequence-coherent weather: the frames of a sequence (kitti: a drive; tusimple: a "
+    "clip; folder: a sub-folder; demo: a procedural drive) share one weather state per variant, "
+    "evolving in time from the frame rate (haze fixed or drifting, rain fixed with new "
+    "streaks each frame, lens drops that persist, arrive, merge, slide and are wiped); not for "
+    "kitti-object (single images)",
+)
+@click.option(
+    "--fps",
+    type=POSITIVE,
+    help="folder: frames per second of the sequences (default 10; kitti raw is 10, tusimple "
+    "clips 20, demo drives 10)",
+)
+@click.option(
+    "--demo-drive",
+    type=click.IntRange(min=1),
+    metavar="N",
+    help="demo: consecutive frames form procedural drives of N frames at 10 Hz instead of "
+    f"independent scenes (default with --sequences: {DEMO_DRIVE_FRAMES})",
+)
+@weather_time_options
 @click.option("--no-refine", is_flag=True, help="skip the guided-filter haze refinement")
 @click.option("--quiet", is_flag=True, help="no progress bar")
 def synth(
@@ -299,6 +417,13 @@ def synth(
     depth_model,
     depth_model_kind,
     demo_frames,
+    sequences,
+    fps,
+    demo_drive,
+    haze_drift,
+    haze_drift_sd,
+    wiper_period,
+    glass_exposure,
     no_refine,
     quiet,
 ):
@@ -351,10 +476,7 @@ def synth(
                 f"--depth {depth_mode} gives every frame the stereo pair's depth, so the "
                 "model would never run"
             )
-        options["depth_model"] = str(Path(depth_model).resolve())
-        options["depth_model_kind"] = depth_model_kind
-        # in the run's configuration: a different file under this name cannot resume it
-        options["depth_model_sha256"] = sha256_file(depth_model)
+        options.update(depth_model_options(depth_model, depth_model_kind))
     elif click.get_current_context().get_parameter_source("depth_model_kind") not in (
         click.core.ParameterSource.DEFAULT,
         None,
@@ -362,6 +484,32 @@ def synth(
         raise click.UsageError("--depth-model-kind needs --depth-model")
     if demo_frames is not None:
         options["n_frames"] = demo_frames
+    ctx = click.get_current_context()
+    timed = [
+        f"--{name.replace('_', '-')}"
+        for name in ("haze_drift", "haze_drift_sd", "wiper_period", "glass_exposure")
+        if ctx.get_parameter_source(name) not in (click.core.ParameterSource.DEFAULT, None)
+    ]
+    if not sequences and timed:
+        raise click.UsageError(f"{', '.join(timed)}: weather over time needs --sequences")
+    if sequences and dataset == "kitti-object":
+        raise click.UsageError(
+            "--sequences: kitti-object frames are single images that belong to no sequence "
+            "(no drive, clip or sub-folder); use --dataset kitti for KITTI raw drives"
+        )
+    if fps is not None:
+        if dataset != "folder":
+            raise click.UsageError(
+                "--fps is for --dataset folder (kitti raw runs at 10 Hz, tusimple clips at 20, "
+                "demo drives at 10)"
+            )
+        if not sequences:
+            raise click.UsageError("--fps: the frame rate of sequences needs --sequences")
+        options["fps"] = fps
+    if demo_drive is not None and dataset != "demo":
+        raise click.UsageError("--demo-drive is for --dataset demo")
+    if dataset == "demo" and (demo_drive is not None or sequences):
+        options["drive_frames"] = demo_drive or DEMO_DRIVE_FRAMES
     if splits == ("all",) or not splits:
         splits = default_splits(dataset)
     cfg = SynthConfig(
@@ -377,6 +525,11 @@ def synth(
         refine_haze=not no_refine,
         dataset_options=options,
         sampling=SamplingConfig(protocol=protocol, n_variants=variants),
+        sequences=(
+            sequence_config(haze_drift, haze_drift_sd, wiper_period, glass_exposure)
+            if sequences
+            else None
+        ),
     )
     try:  # library errors: exit 1 with their message; SIGTERM raises as Ctrl-C (CLIGroup)
         summary = run(
@@ -404,6 +557,148 @@ def synth(
         f"{part}wrote {summary['shards']} shards to {out}: {summary['clean']} clean, "
         f"{summary['degraded']} degraded images, {gb:.2f} GB; {summary['skipped']} skipped; "
         f"{summary['resumed_frames']} frames resumed; {summary['seconds']:.1f} s "
+        f"({summary['frames_per_s']:.2f} frames/s)"
+    )
+
+
+RENDER_DEPTH_MODEL_HELP = (
+    "a monocular depth network (ONNX, run with onnxruntime) for the frames without a "
+    "--depth-dir map, put into metres by fitting it to the ground prior's road; nothing is "
+    "downloaded (default: the obstacle-aware ground prior alone)"
+)
+
+
+@main.command(name="render")
+@click.argument("source", metavar="INPUT", type=click.Path(exists=True))
+@click.option(
+    "--out",
+    required=True,
+    type=click.Path(),
+    help="OUT.mkv: a lossless FFV1 video; any other path: a folder of PNG frames",
+)
+@click.option(
+    "--preset",
+    type=click.Choice(sorted(PRESETS)),
+    default="rain",
+    help="the weather to start from; the flags below override its values",
+)
+@click.option("--rain-rate", type=NONNEGATIVE, metavar="MM_H", help="rain rate, mm/h (0: none)")
+@click.option(
+    "--rain-angle",
+    type=click.FloatRange(-60.0, 60.0),
+    metavar="DEG",
+    help="fall angle from vertical (wind), degrees",
+)
+@click.option("--exposure", type=POSITIVE, metavar="S", help="the camera's exposure, seconds")
+@click.option(
+    "--mor",
+    type=NONNEGATIVE,
+    metavar="M",
+    help="haze: meteorological optical range in metres, ln(20)/beta (0: no haze)",
+)
+@click.option("--airlight", type=click.FloatRange(0.0, 1.0), help="haze: atmospheric light (0-1)")
+@click.option(
+    "--drops",
+    type=click.IntRange(min=0),
+    help="lens drops on the glass at the start (more arrive with the rain)",
+)
+@click.option(
+    "--glass-distance", type=POSITIVE, metavar="M", help="glass in front of the lens, metres"
+)
+@click.option("--seed", type=SEED, default=0, help="the weather's seed")
+@click.option(
+    "--size",
+    type=FRAME_SIZE,
+    default=None,
+    help="output WIDTHxHEIGHT (default: the input's size; WIDTHx0 keeps its aspect)",
+)
+@click.option(
+    "--fps",
+    type=POSITIVE,
+    help="frames per second (default: the video's own; 10 for a folder of frames)",
+)
+@camera_options(scope="", depth_model_help=RENDER_DEPTH_MODEL_HELP)
+@weather_time_options
+@click.option("--limit", type=click.IntRange(min=1), help="only the first N frames")
+@click.option(
+    "--keep-frames", is_flag=True, help="with OUT.mkv: keep the PNG frames folder it was made from"
+)
+@click.option("--no-refine", is_flag=True, help="skip the guided-filter haze refinement")
+@click.option("--quiet", is_flag=True, help="no progress bar")
+def render_cmd(
+    source,
+    out,
+    preset,
+    rain_rate,
+    rain_angle,
+    exposure,
+    mor,
+    airlight,
+    drops,
+    glass_distance,
+    seed,
+    size,
+    fps,
+    haze_drift,
+    haze_drift_sd,
+    wiper_period,
+    glass_exposure,
+    limit,
+    keep_frames,
+    no_refine,
+    quiet,
+    **camera_given,
+):
+    """Put coherent weather on a video file or a folder of frames.
+
+    One weather state for the whole input, evolving at its frame rate: the haze holds (or
+    drifts with --haze-drift), the rain keeps its rate and direction with new streaks every
+    frame, and lens drops stay where they are, new ones arrive with the rain, merge, slide
+    down and are wiped (--wiper-period). Depth from --depth-dir (16-bit PNGs, metres x 256,
+    named as the frames, frame_NNNNNN.png for a video) or the monocular ground prior. Resumes
+    an interrupted render (finished frames are kept); Ctrl-C stops it cleanly."""
+    from dataclasses import replace
+
+    from weathergen.render import RenderSettings, render
+
+    report_library_logs()
+    given = {
+        "rain_rate_mm_h": rain_rate,
+        "rain_angle_deg": rain_angle,
+        "exposure_s": exposure,
+        "mor_m": mor,
+        "airlight": airlight,
+        "drops": drops,
+        "glass_distance_m": glass_distance,
+    }
+    weather = replace(PRESETS[preset], **{k: v for k, v in given.items() if v is not None})
+    options = folder_camera_options({k: camera_given[k] for k in FOLDER_CAMERA})
+    for key in ("calib", "depth_dir"):
+        if key in options:
+            options[key] = str(Path(options[key]).resolve())
+    if camera_given["depth_model"] is not None:
+        options.update(
+            depth_model_options(camera_given["depth_model"], camera_given["depth_model_kind"])
+        )
+    settings = RenderSettings(
+        input=str(Path(source).resolve()),
+        weather=weather,
+        sequence=sequence_config(haze_drift, haze_drift_sd, wiper_period, glass_exposure),
+        seed=seed,
+        size=size,
+        fps=fps,
+        refine_haze=not no_refine,
+        camera=options,
+    )
+    try:
+        summary = render(settings, out, progress=not quiet, limit=limit, keep_frames=keep_frames)
+    except KeyboardInterrupt as e:
+        exit_interrupted(
+            e, f"the frames finished in {out} are kept; run the same command again to resume"
+        )
+    click.echo(
+        f"wrote {summary['frames']} frames to {out} ({summary['rendered']} rendered, "
+        f"{summary['resumed']} resumed) at {summary['fps']:g} fps; {summary['seconds']:.1f} s "
         f"({summary['frames_per_s']:.2f} frames/s)"
     )
 
