@@ -9,6 +9,10 @@ resumed from step k sees exactly the batches an uninterrupted run would, whateve
 DataLoader workers.  The sampler yields ``(epoch, index)`` keys; :class:`PairDataset` accepts such
 keys (or a plain index, then epoch 0).  Every DataLoader worker opens its own HDF5 handles (the
 reader opens them lazily per process).
+
+:class:`OnlinePairDataset` (``enhance train --online``) renders the degraded image of each sample
+on the fly instead (``weathergen.transforms``): its weather is a function of (seed, epoch, index)
+too, so the same holds for it.
 """
 
 from __future__ import annotations
@@ -82,6 +86,10 @@ class PairDataset(Dataset):
         w, h = self.shards.attrs(0)["size"]
         return int(w), int(h)
 
+    def raw_pair(self, epoch: int, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """Sample ``(epoch, index)`` before its crop and flips: the stored pair."""
+        return self.shards.pair(index)
+
     def augment(self, epoch: int, index: int, deg: np.ndarray, clean: np.ndarray):
         rng = np.random.default_rng([self.seed, epoch, index])
         if self.crop is not None:
@@ -104,10 +112,44 @@ class PairDataset(Dataset):
         index = int(index)
         if not 0 <= index < self.n:
             raise IndexError(index)
-        deg, clean = self.shards.pair(index)
+        deg, clean = self.raw_pair(int(epoch), index)
         if self.crop is not None or self.flip:
             deg, clean = self.augment(int(epoch), index, deg, clean)
         return to_tensor(deg), to_tensor(clean)
+
+
+class OnlinePairDataset(PairDataset):
+    """(degraded, clean) float tensor pairs with weather rendered on the fly from the clean
+    frames and depth of one split of a shard folder (``enhance train --online``): no degraded
+    image of the shards is read, none is written.
+
+    :class:`PairDataset` (same crops and flips) over :class:`weathergen.transforms.OnlineWeather`
+    instead of the stored pairs: the shards' own sampling ranges and protocol,
+    ``draws_per_frame`` samples of each clean frame per epoch (default the protocol's variants
+    per frame, so an epoch is as long as the stored split's). Sample ``(epoch, index)``'s
+    weather comes from (seed, epoch, index) and its crop / flips from the same triple, so every
+    epoch has new weather and a resumed run sees the very pairs an uninterrupted one would.
+    """
+
+    def __init__(
+        self,
+        directory: str | os.PathLike,
+        split: str | None = "train",
+        crop: int | tuple[int, int] | None = None,
+        flip: bool = False,
+        seed: int = 0,
+        draws_per_frame: int | None = None,
+    ):
+        from weathergen.transforms import OnlineWeather, ShardFrames
+
+        super().__init__(directory, split, crop, flip, seed)
+        self.weather = OnlineWeather(
+            ShardFrames(self.shards), seed=seed, draws_per_frame=draws_per_frame
+        )
+        self.n = len(self.weather)
+
+    def raw_pair(self, epoch: int, index: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.weather[(epoch, index)]
 
 
 def epoch_order(n: int, seed: int, epoch: int, shuffle: bool = True) -> np.ndarray:

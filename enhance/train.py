@@ -28,6 +28,12 @@ checkpoint stores the step, so ``--resume`` continues a killed run with the very
 optimizer state it would have seen: the parameters after resuming from step k to step n equal
 those of an uninterrupted run to step n (tests/test_train.py).
 
+Online weather (``--online``, :class:`enhance.data.OnlinePairDataset`): the training pairs are
+rendered on the fly from the train split's clean frames and depth with the shards' own sampling
+ranges (``weathergen.transforms``), new weather each epoch, none written; sample (epoch, index)
+draws its weather from (seed, epoch, index) like its crop, so resume stays exact. Validation
+still scores the stored pairs of ``--val-split``.
+
 Ctrl-C finishes the step in flight, saves ``last.pt`` and stops (exact to resume); a second
 Ctrl-C stops at once.
 
@@ -135,7 +141,7 @@ def psnr_validation(cfg: TrainConfig) -> Validation:
 def train(cfg: TrainConfig, resume: bool = False) -> dict:
     """Run (or resume) plain training; returns a summary dict.  Raises NonFiniteLoss on NaN /
     inf.  Under a distributed launcher this is one rank of a DDP run (module docstring)."""
-    from enhance.data import PairDataset
+    from enhance.data import OnlinePairDataset, PairDataset
 
     start: RunStart = prepare_run(cfg, resume, RecoveryObjective.kind)
     with start:  # the run folder's lock, released however this ends
@@ -147,7 +153,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict:
         objective = RecoveryObjective(
             build(cfg.model, **cfg.model_kwargs), resolve_loss(cfg.loss, cfg.model)
         )
-        data = PairDataset(cfg.shards, cfg.train_split, crop=crop, flip=cfg.flip, seed=cfg.seed)
+        pairs = OnlinePairDataset if cfg.online else PairDataset
+        data = pairs(cfg.shards, cfg.train_split, crop=crop, flip=cfg.flip, seed=cfg.seed)
         validate = psnr_validation(cfg) if cfg.val_samples > 0 else None
         return fit(start, objective, data, validate=validate)
 

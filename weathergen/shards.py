@@ -1651,6 +1651,29 @@ class ShardSet:
         ci = int(self._read(k, "clean_index", row, index))
         return self._read(k, "depth", ci, index)
 
+    def clean_frame(self, clean_id: int) -> dict:
+        """Clean frame ``clean_id`` (0 .. :attr:`n_clean` - 1, as :meth:`clean_id` numbers
+        them) without reading any degraded image: ``clean`` (uint8 RGB), ``depth`` (float32
+        z-depth in metres, +inf = sky), ``camera`` (at the shard's size), ``source`` and the
+        shard's ``frame_seed``. What :mod:`weathergen.transforms` renders new weather on."""
+        from dataclasses import replace
+
+        from weathergen.camera import Camera
+
+        if not 0 <= clean_id < self.n_clean:
+            raise IndexError(f"clean frame {clean_id} out of range for {self.n_clean} frames")
+        k = int(np.searchsorted(self._clean_offsets, clean_id, side="right") - 1)
+        ci = int(clean_id - self._clean_offsets[k])
+        fx, fy, cx, cy = (float(x) for x in self._read(k, "intrinsics", ci))
+        camera = Camera(**json.loads(self._file(k).attrs["camera"]))
+        return {
+            "clean": self._read(k, "clean", ci),
+            "depth": self._read(k, "depth", ci),
+            "camera": replace(camera, fx=fx, fy=fy, cx=cx, cy=cy),
+            "source": self._text(k, ci),
+            "frame_seed": int(self._read(k, "frame_seed", ci)),
+        }
+
     def pair(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """(degraded, clean) uint8 RGB images of sample ``index``."""
         k, row = self.locate(index)

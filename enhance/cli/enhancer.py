@@ -40,6 +40,11 @@ def _task_options(kw: dict, resume: bool, out: str):
     boxes_size = kw.pop("boxes_image_size")
     from enhance.taskdriven import DEFAULT_BETA, TaskOptions, is_task_driven_run
 
+    if t["task"] is not None and kw.get("online"):
+        raise click.UsageError(
+            "--online renders weather for plain training; task-driven training (--task) reads "
+            "the stored pairs with their labels"
+        )
     if t["task"] is None:
         if resume and is_task_driven_run(out):
             return TaskOptions(task="", task_checkpoint="")  # replaced by the stored options
@@ -222,6 +227,12 @@ def parse_milestones(text: str) -> tuple[tuple[int, ...], str]:
     is_flag=True,
     help="a step over the memory budget is an error naming the options that fit, instead of "
     "micro-batches / checkpointing",
+)
+@click.option(
+    "--online",
+    is_flag=True,
+    help="render new weather on the fly from the split's clean frames + depth (the shards' "
+    "sampling ranges; new draws every epoch, nothing written) instead of its stored pairs",
 )
 @THREADS
 @click.option("--resume", is_flag=True, help="continue the run in --out from its last.pt")

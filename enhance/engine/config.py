@@ -83,6 +83,9 @@ class TrainConfig:
     # GiB one process's peak may reach (None: what it holds + 90 % of the memory available)
     memory_budget: float | None = None
     auto_fit: bool = True  # a step over the budget trains in micro-batches / checkpointed
+    # new weather rendered on the fly from the shards' clean frames + depth (weathergen.transforms)
+    # instead of their stored degraded images: every epoch other draws, none written
+    online: bool = False
     # fields the caller set on purpose (the CLI: the options typed); not stored.  A --resume
     # refuses those outside RESUME_OVERRIDES that differ from the stored run (resume_conflicts)
     explicit: tuple[str, ...] = ()
