@@ -165,6 +165,11 @@ def test_albumentations_adapter_in_a_compose(frame):
     assert name == "AlbumentationsWeather"
     expected = weather.apply(frame.image, frame.depth, frame.camera, applied["weather"])
     np.testing.assert_array_equal(out["image"], expected[:, ::-1])
+    # a DataLoader worker started by spawn / forkserver gets it pickled
+    copy = pickle.loads(pickle.dumps(pipeline(4)))
+    np.testing.assert_array_equal(
+        copy(image=frame.image, depth=frame.depth, camera=frame.camera)["image"], out["image"]
+    )
     # p = 0: untouched
     off = A.Compose([AlbumentationsWeather(weather, p=0.0)])(image=frame.image)
     np.testing.assert_array_equal(off["image"], frame.image)

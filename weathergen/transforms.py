@@ -407,6 +407,9 @@ def _albumentations_class():
         def get_transform_init_args_names(self) -> tuple[str, ...]:
             return ("transform", "camera")
 
+    # pickled by name (DataLoader workers under spawn / forkserver): the module's __getattr__
+    # gives this class back
+    AlbumentationsWeather.__qualname__ = "AlbumentationsWeather"
     _ALBUMENTATIONS_CLASS = AlbumentationsWeather
     return AlbumentationsWeather
 
