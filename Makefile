@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 SCALE ?= smoke
 
-.PHONY: venv demo test test-fast mutate lint faults bench bench-synth bench-shards bench-memory bench-io bench-dask bench-ddp bench-depth clean
+.PHONY: venv demo test test-fast mutate lint faults bench bench-synth bench-online bench-shards bench-memory bench-io bench-dask bench-ddp bench-depth clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -66,6 +66,14 @@ bench-depth: $(STAMP)
 bench-synth: $(STAMP)
 	$(BIN)/pip install --quiet "albumentations==2.0.8"
 	$(BIN)/python benchmarks/bench_synth.py
+
+## Weather on the fly (benchmarks/bench_online.py, ~3 min): images/s per DataLoader worker of the
+## transform and of `enhance train --online`'s dataset beside the ours33 training step (crop 128,
+## batch 8) and albumentations' rain+fog+spatter chain -> benchmarks/bench_online.md.
+## ONLINE_ARGS="--frames 2 --repeat 1" for a shorter run.
+bench-online: $(STAMP)
+	$(BIN)/pip install --quiet "albumentations==2.0.8"
+	$(BIN)/python benchmarks/bench_online.py $(ONLINE_ARGS)
 
 bench-shards: $(STAMP)
 	$(BIN)/python benchmarks/bench_shards.py
