@@ -53,6 +53,9 @@ SKIPPED: dict[str, str] = {
     r"Depth-Anything-V2|depth_anything_v2": "exports Depth Anything V2 to ONNX on the user's "
     "machine (its repository and weights are downloaded); tests/test_depth_model.py runs "
     "synth --depth-model with tiny ONNX networks built in the test",
+    r"examples/train_online\.py": "40 training steps of ours33 on weather rendered on the fly "
+    "(minutes on one core); its --help runs below, and tests/test_transforms.py / "
+    "tests/test_train_online.py run the same transform, dataset and training paths",
     r"examples/train_demo\.py": "30 training steps with bf16 autocast and an ONNX export "
     "(minutes on one core); the same path as the enhance commands run here",
 }
