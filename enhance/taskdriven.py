@@ -261,15 +261,19 @@ def evaluate_task(
     batch_size: int = 1,
     device: str | torch.device = "cpu",
     limit: int | None = None,
-    pad_multiple: int = 32,
     keep_predictions: bool = False,
 ) -> dict:
     """Task metrics over ``dataset`` for ``input`` ('degraded' | 'clean'), optionally passed
-    through ``enhancer`` first (outputs clamped to [0, 1]; inputs padded to a multiple of
-    ``pad_multiple`` by edge replication and cropped back).  Streaming: per batch only the
+    through ``enhancer`` first, by the call ``enhance eval`` makes per frame
+    (:func:`enhance.evaluate.enhance_images`: padded by reflection to a multiple of 4,
+    channels_last, cropped back, clamped to [0, 1]; give it ``enhance.evaluate.inference_form``
+    of the net to run it as eval does, fused and streamed).  Streaming: per batch only the
     task's compact records are kept (``Task.records``).  Adds ``n``, ``seconds`` and, with
     ``keep_predictions``, the per-batch predictions and labels under ``_predictions`` /
     ``_labels``."""
+    from enhance import evaluate
+
+    device = torch.device(device)
     task.to(device).eval()
     if enhancer is not None:
         enhancer.to(device).eval()
@@ -282,9 +286,8 @@ def evaluate_task(
             raise ValueError(f"the dataset has no {input!r} images")
         batch = batch_to(batch, device)
         x = batch[input]
-        if enhancer is not None:
-            xp, (h, w) = pad_to(x, pad_multiple)
-            x = enhancer(xp)[..., :h, :w].clamp(0, 1)
+        if enhancer is not None:  # the module attribute: one call for both commands
+            x = evaluate.enhance_images(enhancer, x, device, channels_last=True).to(device)
         p = task.predict(task(x), batch)
         lab = batch_to(task.labels_only(batch), "cpu")
         records += task.batch_records(p, lab)

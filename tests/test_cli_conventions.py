@@ -350,47 +350,65 @@ def test_eval_task_rows_and_default_output_folder(shards, tmp_path, monkeypatch,
 def test_eval_task_runs_the_enhancer_as_enhance_eval_does(
     shards, tmp_path, monkeypatch, one_thread
 ):
-    """eval-task runs each --enhancer in enhance eval's inference form (fused, streamed where
-    the net allows: enhance.evaluate.inference_form), which enhances the frames as the plain
-    model does (the row's metrics are not compared: an untrained lane net's near-equal logits
-    flip with float rounding)."""
+    """eval-task runs each --enhancer through the very calls enhance eval makes: the model in
+    ``enhance.evaluate.inference_form`` (BatchNorm folded, fused, streamed where the net
+    allows), each frame through ``enhance.evaluate.enhance_images``.  Both commands on one
+    checkpoint and the same test frames: eval-task's enhanced frames equal eval's within the
+    1e-6 of fused inference (the same calls: bit for bit here), and the plain eval-mode model's
+    within 1e-5.  Fails if eval-task goes back to calling the module itself (issue 31: 50-75 s
+    per image against eval's 16 s).  The row's metrics are not compared: an untrained lane
+    net's near-equal logits flip with float rounding."""
     import torch
 
     import enhance.evaluate
-    from enhance.models import build
     from enhance.taskdriven import load_enhancer
-    from enhance.tasks import TaskShardDataset, build_task, collate, save_task
+    from enhance.tasks import build_task, save_task
 
-    task_ck, enh = tmp_path / "lane.pt", tmp_path / "enh.pt"
-    task = build_task("lane", hidden=32)
-    save_task(task, task_ck)
-    torch.manual_seed(0)
-    net = build("ours33", stages=1)
-    torch.nn.init.normal_(net.stage.head.weight, std=0.05)  # not the identity
-    torch.save(
-        {"model": "ours33", "model_kwargs": {"stages": 1}, "state_dict": net.state_dict()}, enh
+    run, task_ck = tmp_path / "run", tmp_path / "lane.pt"
+    save_task(build_task("lane", hidden=32), task_ck)
+    args = ["train", str(shards), "--model", "ours33", *TINY, "--model-arg", "residual=none"]
+    args += ["--crop", "32", "--batch-size", "2", "--max-steps", "1", "--quiet"]
+    r = CliRunner().invoke(enhance_main, [*args, "--val-samples", "0", "--out", str(run)])
+    assert r.exit_code == 0, r.output
+    ck = run / "last.pt"
+    forms, calls = [], {"eval": [], "eval-task": []}
+    real_form, real_images = enhance.evaluate.inference_form, enhance.evaluate.enhance_images
+
+    def form(model, device):
+        forms.append(real_form(model, device))
+        return forms[-1]
+
+    def images(model, x, *a, **kw):
+        y = real_images(model, x, *a, **kw)
+        calls[command].append((model, x.detach().cpu().clone(), y.clone()))
+        return y
+
+    monkeypatch.setattr(enhance.evaluate, "inference_form", form)
+    monkeypatch.setattr(enhance.evaluate, "enhance_images", images)
+    command = "eval"
+    r = CliRunner().invoke(
+        enhance_main, ["eval", str(shards), "--checkpoint", str(ck), "--limit", "4", "--quiet"]
     )
-    forms = []
-    real = enhance.evaluate.inference_form
-    monkeypatch.setattr(
-        enhance.evaluate, "inference_form", lambda m, d: forms.append(real(m, d)) or forms[-1]
-    )
+    assert r.exit_code == 0, r.output
+    command = "eval-task"
     args = ["eval-task", str(shards), "--task", "lane", "--task-checkpoint", str(task_ck)]
-    args += ["--limit", "2", "--input", "degraded", "--enhancer", str(enh)]
+    args += ["--limit", "2", "--input", "degraded", "--enhancer", str(ck)]
     r = CliRunner().invoke(enhance_main, [*args, "--out", str(tmp_path / "ev.json")])
     assert r.exit_code == 0, r.output
-    assert json.loads((tmp_path / "ev.json").read_text())["rows"]["ours33 (enh.pt)"]["n"] == 2
-    (used,) = forms
-    plain, _ = load_enhancer(enh)  # what eval-task ran before
-    x = collate([TaskShardDataset(shards, task, "test", limit=2)[i] for i in range(2)])
-    with torch.no_grad():
-        want = plain(x["degraded"])
-        got = used(x["degraded"])
-    assert (got - want).abs().max() < 1e-5 and (want - x["degraded"]).abs().max() > 1e-3
-    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in used.modules()) == 0  # folded
-    from enhance.stream import StreamedModel
+    assert json.loads((tmp_path / "ev.json").read_text())["rows"]["ours33 (last.pt)"]["n"] == 2
 
-    assert isinstance(used, StreamedModel)  # row-streamed on the CPU (ours streams)
+    assert len(forms) == 2 and len(calls["eval-task"]) == 2, (len(forms), calls.keys())
+    assert all(m is forms[1] for m, _, _ in calls["eval-task"])  # the inference form, not a copy
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in forms[1].modules()) == 0  # folded
+    assert type(forms[1]) is type(forms[0])  # the same form as eval's
+    plain, _ = load_enhancer(ck)  # what eval-task ran before
+    for _, x, got in calls["eval-task"]:
+        same = [y for _, x_eval, y in calls["eval"] if torch.equal(x_eval, x)]
+        assert same, "eval-task enhanced a frame eval did not"
+        assert (got - same[0]).abs().max() <= 1e-6
+        with torch.no_grad():
+            want = plain(x).clamp(0, 1)
+        assert (got - want).abs().max() < 1e-5 and (want - x).abs().max() > 1e-2
 
 
 # --- plugins -----------------------------------------------------------------------------------
