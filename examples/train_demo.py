@@ -1,6 +1,7 @@
 """Train, evaluate and export an enhancer on demo shards, through the Python API.
 
-    .venv/bin/python examples/train_demo.py [OUT_DIR] [--steps 30] [--amp auto]   # ~1-2 minutes
+    .venv/bin/python examples/train_demo.py [OUT_DIR] [--steps 30] [--amp auto] [--threads N]
+        [--exporter dynamo]
 
 The same with the command line:
 
@@ -16,17 +17,23 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from enhance.engine.config import AMP_MODES
-from enhance.evaluate import evaluate_checkpoint, format_markdown
-from enhance.export import export_checkpoint
-from enhance.train import TrainConfig, train
-from weathergen.pipeline import SynthConfig, run
+from enhance.threads import passive_wait_policy, set_threads
+
+passive_wait_policy()  # before torch is imported, as the enhance CLI: idle OpenMP threads sleep
+
+from enhance.engine.config import AMP_MODES  # noqa: E402
+from enhance.evaluate import evaluate_checkpoint, format_markdown  # noqa: E402
+from enhance.export import export_checkpoint  # noqa: E402
+from enhance.train import TrainConfig, train  # noqa: E402
+from weathergen.pipeline import SynthConfig, run  # noqa: E402
 
 
-def main(out: str = "demo_out/enhance", steps: int = 30, amp: str = "auto") -> None:
+def main(
+    out: str = "demo_out/enhance", steps: int = 30, amp: str = "auto", exporter: str = "dynamo"
+) -> None:
     """Synthesise 8 demo frames at 256 x 128 into OUT/shards, train ours33 for ``steps`` steps
     (64 px crops, batch 4) into OUT/run (resumed when OUT/run/last.pt exists), evaluate it on the
-    test split and export it to ONNX."""
+    test split and export it to ONNX with ``exporter`` (as ``enhance export --exporter``)."""
     out_dir = Path(out)
     shards = out_dir / "shards"
     run(
@@ -53,7 +60,8 @@ def main(out: str = "demo_out/enhance", steps: int = 30, amp: str = "auto") -> N
     )
     doc = evaluate_checkpoint(shards, run_dir / "last.pt", save_images=2, progress=False)
     print(format_markdown(doc["results"]), end="")
-    res = export_checkpoint(run_dir / "last.pt", "onnx", run_dir / "ours33.onnx", dynamic=False)
+    onnx = run_dir / "ours33.onnx"
+    res = export_checkpoint(run_dir / "last.pt", "onnx", onnx, dynamic=False, exporter=exporter)
     print(f"ONNX: {res['path']}, max |onnxruntime - torch| = {res['max_abs_diff']:.1e}")
 
 
@@ -68,5 +76,19 @@ if __name__ == "__main__":
         help="autocast: auto = bf16 where the hardware has it (CUDA, AVX512-BF16 / AMX CPUs), "
         "else fp32 (default auto)",
     )
+    ap.add_argument(
+        "--exporter",
+        choices=("dynamo", "legacy"),
+        default="dynamo",
+        help="ONNX exporter, as enhance export --exporter (default dynamo)",
+    )
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads (default: the idle cores now, as the enhance CLI; on a busy "
+        "2-core machine 2 spin-waiting threads ran a step 30x slower than 1)",
+    )
     args = ap.parse_args()
-    main(args.out, args.steps, args.amp)
+    set_threads(args.threads)
+    main(args.out, args.steps, args.amp, args.exporter)
