@@ -50,11 +50,13 @@ SKIPPED: dict[str, str] = {
     r"^enhance reproduce table4 ": "run as written, in-process, by tests/test_reproduce.py "
     "(test_cli_table4_writes_markdown_json_csv); a fresh process spends ~20 s warming up the "
     "meta-device kernels that `enhance cost --all` (run here) already exercises",
+    r"examples/train_demo\.py": "synthesises 8 + 8 frames at 256 x 128, trains, scores all 32 "
+    "test pairs and exports to ONNX: 409 s with --steps 1 on a 2-core CPU at load ~15, over the "
+    "test's share; test_each_example_takes_help_and_writes_nothing runs it with --help, and its "
+    "API calls are the ones the enhance commands run here make",
     r"Depth-Anything-V2|depth_anything_v2": "exports Depth Anything V2 to ONNX on the user's "
     "machine (its repository and weights are downloaded); tests/test_depth_model.py runs "
     "synth --depth-model with tiny ONNX networks built in the test",
-    r"examples/train_demo\.py": "30 training steps with bf16 autocast and an ONNX export "
-    "(minutes on one core); the same path as the enhance commands run here",
 }
 
 # What the test changes in a README command before running it (and why it stays the same run).
@@ -62,8 +64,8 @@ SUBSTITUTIONS = """
 weathergen synth     --size WxH -> 64x32 (added when absent: the default is 1024x512)
 weathergen synth     --demo-frames N -> 2 (added for --dataset demo when absent)
 weathergen synth     --workers N -> 1 (one core)
-enhance train        --max-steps N -> ceil(N / 100) (added as 2 when absent; 200 / 400 keep
-                     the resume example's first run / continuation relation as 2 / 4)
+enhance train        --max-steps N -> ceil(N / 20) (added as 2 when absent; the CPU-sized
+                     40 / 60 keep the resume example's first run / continuation as 2 / 3)
 enhance pretrain-task --steps N -> ceil(N / 100)
 enhance train        --crop N -> 32 (the frames are 64x32); added when absent (full frames),
                      except with --task (task-driven training takes full frames)
@@ -88,6 +90,7 @@ class Command:
     line: str  # as written (continuations joined, comment removed)
     env: dict[str, str]
     argv: list[str]
+    comment: str = ""  # the line's comment, after its `#`
 
 
 def readme_blocks(text: str | None = None) -> list[tuple[str, str]]:
@@ -109,7 +112,8 @@ def bash_commands(body: str) -> list[Command]:
             k, v = words.pop(0).split("=", 1)
             env[k] = v
         text = " ".join(f"{k}={v}" for k, v in env.items()) + (" " if env else "")
-        out.append(Command(text + shlex.join(words), env, words))
+        comment = re.search(r"(?:^|\s)#\s*(.*)$", line)
+        out.append(Command(text + shlex.join(words), env, words, comment[1] if comment else ""))
     return out
 
 
@@ -135,6 +139,10 @@ def _hundredth(n: str | None) -> int:
     return 2 if n is None else max(1, math.ceil(int(n) / 100))
 
 
+def _twentieth(n: str | None) -> int:
+    return 2 if n is None else max(1, math.ceil(int(n) / 20))
+
+
 def tiny(cmd: Command) -> list[str]:
     """The argv the test runs: ``SUBSTITUTIONS`` applied."""
     a = list(cmd.argv)
@@ -150,7 +158,7 @@ def tiny(cmd: Command) -> list[str]:
     if a[0] == "enhance":
         sub = a[1]
         if sub == "train":
-            a = _set(a, "--max-steps", _hundredth, add=True)
+            a = _set(a, "--max-steps", _twentieth, add=True)
             a = _set(a, "--crop", 32, add="--task" not in a)
             a = _set(a, "--batch-size", 2, add=True)
             a = _set(a, "--val-samples", 2)
@@ -241,6 +249,97 @@ def test_every_readme_command_is_run_or_skipped():
     assert not bf16, f"--amp bf16 is emulated (slow) on most CPUs; use --amp auto: {bf16}"
 
 
+def click_command(argv: list[str]):
+    """(the click command a ``weathergen`` / ``enhance`` argv names, or None; the index of its
+    first argument), through nested groups (``enhance reproduce table4``)."""
+    import click
+
+    from enhance.cli import main as enhance_main
+    from weathergen.cli import main as weathergen_main
+
+    sub, k = {"weathergen": weathergen_main, "enhance": enhance_main}[Path(argv[0]).name], 1
+    while isinstance(sub, click.Group):
+        sub, k = sub.get_command(click.Context(sub), argv[k]), k + 1
+    return sub, k
+
+
+def parse_only(cmd: Command) -> None:
+    """Parse a README command as its program would, here (paths it reads must exist), without
+    running it: unknown options, bad values and missing files fail."""
+    import click
+
+    sub, k = click_command(cmd.argv)
+    assert sub is not None, f"no such command: {cmd.line}"
+    try:
+        sub.make_context(cmd.argv[k - 1], list(cmd.argv[k:]))
+    except click.ClickException as e:
+        pytest.fail(f"README command does not parse: {cmd.line}\n{e.format_message()}")
+
+
+def _out(cmd: Command) -> str | None:
+    return cmd.argv[cmd.argv.index("--out") + 1] if "--out" in cmd.argv else None
+
+
+# the README's training and evaluation examples: each states its time (issue 31 item 1)
+TIMED = (("enhance", "train"), ("enhance", "eval"), ("enhance", "eval-task"))
+TIMED += (("enhance", "pretrain-task"), (".venv/bin/python", "examples/train_demo.py"))
+MEASURED = re.compile(r"\b\d+(\.\d+)? (s|min|h)\b.*peak RSS [\d.]+ [MG]iB.*load ~[\d.]+")
+ESTIMATE = re.compile(r"\bestimate\b.*?~[\d.]+ (s|min|h)\b")
+
+
+def timed(cmd: Command) -> bool:
+    return tuple(cmd.argv[:2]) in TIMED
+
+
+def test_each_training_and_eval_example_states_its_time_and_has_a_cpu_sized_variant():
+    """Every README training / evaluation command says how long it runs: measured (wall time,
+    peak RSS and the load of the machine it ran on: "2 min 10 s, peak RSS 1.2 GiB (2-core CPU,
+    load ~4)"), or, where that is hours, an estimate (per step measured x steps) followed at
+    once by its CPU-sized variant (comment "CPU-sized: ..."), the same program and sub-command,
+    measured.  A new long example without its time or its CPU-sized variant fails here."""
+    blocks = [bash_commands(b) for lang, b in readme_blocks() if lang == "bash"]
+    n = 0
+    for cmds in blocks:
+        for i, cmd in enumerate(cmds):
+            if not timed(cmd):
+                continue
+            n += 1
+            if ESTIMATE.search(cmd.comment):
+                nxt = cmds[i + 1] if i + 1 < len(cmds) else None
+                assert nxt is not None and nxt.argv[:2] == cmd.argv[:2], (
+                    f"an estimated (long) README command needs its CPU-sized variant on the next "
+                    f"line: {cmd.line}"
+                )
+                assert nxt.comment.startswith("CPU-sized"), (cmd.line, nxt.line, nxt.comment)
+            else:
+                assert MEASURED.search(cmd.comment), (
+                    f"README command states no measured time / peak RSS / load, nor an "
+                    f"estimate: {cmd.line}  # {cmd.comment}"
+                )
+    assert n >= 15, n
+
+
+def test_readme_options_exist():
+    """Every ``--option`` a README ``weathergen`` / ``enhance`` command types is an option of
+    that sub-command (no command is run: a renamed option fails `make test-fast` too)."""
+    bad = []
+    for lang, body in readme_blocks():
+        for cmd in bash_commands(body) if lang == "bash" else []:
+            if cmd.argv[0] not in ("weathergen", "enhance"):
+                continue
+            sub, k = click_command(cmd.argv)
+            if sub is None:
+                bad.append(f"{cmd.line}: no sub-command {cmd.argv[k - 1]!r}")
+                continue
+            names = {o for p in sub.params for o in (*p.opts, *p.secondary_opts)}
+            bad += [
+                f"{cmd.line}: {w.split('=')[0]}"
+                for w in cmd.argv[k:]
+                if w.startswith("--") and w.split("=")[0] not in names
+            ]
+    assert not bad, f"README options the commands do not have: {bad}"
+
+
 def test_parser_handles_env_continuations_and_comments():
     body = "SCALE=cpu make reproduce-table2   # a comment\n\n# only a comment\n"
     body += "enhance train shards/ --model ours33 \\\n    --max-steps 400 --out 'runs/a b'\n"
@@ -248,8 +347,23 @@ def test_parser_handles_env_continuations_and_comments():
     assert [c.env for c in cmds] == [{"SCALE": "cpu"}, {}]
     assert cmds[0].line == "SCALE=cpu make reproduce-table2" and skip_reason(cmds[0])
     argv = tiny(cmds[1])
-    assert argv[argv.index("--max-steps") + 1] == "4" and "runs/a b" in argv
+    assert argv[argv.index("--max-steps") + 1] == "20" and "runs/a b" in argv
     assert argv[argv.index("--threads") + 1] == "1" and argv[0] == str(BIN / "enhance")
+
+
+def test_parse_only_fails_on_what_the_program_would_refuse(tmp_path, monkeypatch):
+    """The long commands are parsed, not run: an unknown option, a value out of range and a
+    missing input each fail, as the program itself would refuse them."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "shards").mkdir()
+    parse_only(bash_commands("enhance train shards/ --model ours33 --max-steps 200\n")[0])
+    for line in (
+        "enhance train shards/ --model ours33 --max-step 200",
+        "enhance train shards/ --model ours33 --max-steps 0",
+        "enhance eval shards/ --checkpoint runs/none/best.pt",
+    ):
+        with pytest.raises(pytest.fail.Exception, match="does not parse"):
+            parse_only(bash_commands(line + "\n")[0])
 
 
 @pytest.mark.slow
@@ -263,6 +377,7 @@ def test_readme_runs(tmp_path, monkeypatch):
     made: set[str] = set()
     started: set[str] = set()  # programs whose console script already ran once
     ran: list[Command | str] = []
+    parsed: list[Command] = []  # long commands, run as their CPU-sized variants
     skipped = 0
     for n, (lang, body) in enumerate(readme_blocks()):
         if lang == "python":
@@ -271,7 +386,19 @@ def test_readme_runs(tmp_path, monkeypatch):
             _run([sys.executable, str(script)], tmp_path, env, f"```python block {n}")
             ran.append(f"python block {n}")
             continue
-        for cmd in bash_commands(body):
+        cmds = bash_commands(body)
+        for i, cmd in enumerate(cmds):
+            variant = cmds[i + 1] if i + 1 < len(cmds) else None
+            if variant is not None and variant.comment.startswith("CPU-sized"):
+                # a long command: parsed here (its inputs exist: the CPU-sized commands before
+                # it made them), run as its CPU-sized variant, next, into the same --out
+                assert variant.argv[:2] == cmd.argv[:2] and _out(variant) == _out(cmd), (
+                    cmd.line,
+                    variant.line,
+                )
+                parse_only(cmd)
+                parsed.append(cmd)
+                continue
             if skip_reason(cmd):
                 skipped += 1
                 if cmd.argv[0] == "make":  # the target exists and its recipe expands
@@ -289,13 +416,13 @@ def test_readme_runs(tmp_path, monkeypatch):
                 _run(argv, tmp_path, {**env, **cmd.env}, cmd.line)
                 started.add(cmd.argv[0])
             ran.append(cmd)
-    assert len(ran) > 20 and skipped > 0
+    assert len(ran) > 20 and skipped > 0 and len(parsed) >= 8, (len(ran), skipped, len(parsed))
     # what the README says these commands write
     assert (tmp_path / "runs/ours33/eval-test/eval.json").is_file()
     assert (tmp_path / "runs/ours33/eval-test/eval.md").is_file()
     assert (tmp_path / "runs/ours33/eval-test/images/test-00000.png").is_file()
     log = json.loads((tmp_path / "runs/ours33/log.json").read_text())
-    assert [s["step"] for s in log["steps"]] == [1, 2, 3, 4]  # trained 2, resumed to 4
+    assert [s["step"] for s in log["steps"]] == [1, 2, 3]  # trained 2, resumed to 3
     assert (tmp_path / "runs/ours33/best.onnx").is_file()
     assert (tmp_path / "runs/task-lane/task.pt").is_file()
     # "the output is the same bytes whichever way it was run" (workers, parts + merge, Dask)
