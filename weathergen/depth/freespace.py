@@ -220,10 +220,15 @@ def boundary_dp(
     pair = np.minimum(smooth * np.abs(states[:, None] - states[None, :]), jump)
     total = unary[:, 0].copy()
     back = np.zeros((w, n + 1), np.int64)
+    # one (n + 1) x (n + 1) work array for all columns and the unary terms column by column in
+    # contiguous rows: the same operations as a fresh array per column, without the allocation
+    unary_cols = np.ascontiguousarray(unary.T)
+    step = np.empty_like(pair)
     for col in range(1, w):
-        step = total[None, :] + pair
-        back[col] = np.argmin(step, axis=1)
-        total = step[states, back[col]] + unary[:, col]
+        np.add(total[None, :], pair, out=step)
+        np.argmin(step, axis=1, out=back[col])
+        total = step[states, back[col]]
+        total += unary_cols[col]
     state = np.empty(w, np.int64)
     state[-1] = int(np.argmin(total))
     for col in range(w - 1, 0, -1):

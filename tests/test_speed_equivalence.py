@@ -1,0 +1,107 @@
+"""The speed-ups of issue 30 compute the same bits as the code they replaced.
+
+Each test keeps the replaced computation (as it was in weathergen before issue 30) and checks
+that the new one gives exactly the same array, bit for bit, on small random inputs of several
+shapes (odd widths and heights included, so no vector-width or strip boundary hides a
+difference). Equality, not closeness: synthesis promises the same bytes for the same seed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from weathergen.depth.rowfilter import ITERATIONS, smooth_rows
+
+SHAPES = [(1, 2), (3, 17), (8, 64), (13, 101), (40, 257)]
+
+
+def _smooth_rows_before(values, weight, guide, sigma_s, sigma_r):
+    """weathergen.depth.rowfilter.smooth_rows before issue 30 (stepping the H x W x 2 signal
+    column by column in place)."""
+    g = np.asarray(guide)
+    g = g.astype(np.float64) / 255.0 if g.dtype == np.uint8 else g.astype(np.float64)
+    if g.ndim == 2:
+        g = g[..., None]
+    steps = 1.0 + (sigma_s / sigma_r) * np.abs(np.diff(g, axis=1)).sum(axis=2)
+    w = np.asarray(weight, dtype=np.float64)
+    signal = np.stack([np.asarray(values, dtype=np.float64) * w, w], axis=-1)
+    n_cols = signal.shape[1]
+    for i in range(ITERATIONS):
+        sigma_i = (
+            sigma_s * np.sqrt(3.0) * 2.0 ** (ITERATIONS - i - 1) / np.sqrt(4.0**ITERATIONS - 1)
+        )
+        decay = np.exp(-np.sqrt(2.0) / sigma_i) ** steps
+        for x in range(1, n_cols):
+            signal[:, x] += decay[:, x - 1, None] * (signal[:, x - 1] - signal[:, x])
+        for x in range(n_cols - 2, -1, -1):
+            signal[:, x] += decay[:, x, None] * (signal[:, x + 1] - signal[:, x])
+    num, den = signal[..., 0], signal[..., 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = num / den
+    return np.where(den > 1e-6, out, values)
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+@pytest.mark.parametrize("guide_dtype", [np.uint8, np.float32])
+def test_row_filter_is_bit_identical_to_the_column_stepping_loop(shape, guide_dtype):
+    rng = np.random.default_rng(sum(shape))
+    h, w = shape
+    values = rng.random((h, w)) * 0.2
+    weight = (rng.random((h, w)) > 0.6) * rng.random((h, w))
+    guide = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    if guide_dtype is np.float32:
+        guide = guide.astype(np.float32) / 255.0
+    for sigma_s, sigma_r in ((7.5, 0.3), (60.0, 0.1)):
+        new = smooth_rows(values, weight, guide, sigma_s, sigma_r)
+        old = _smooth_rows_before(values, weight, guide, sigma_s, sigma_r)
+        assert new.dtype == old.dtype and new.shape == old.shape
+        assert np.array_equal(new, old, equal_nan=True)
+
+
+def _boundary_dp_before(cost, horizon_v, camera_height_m, band_m, smooth, jump):
+    """weathergen.depth.freespace.boundary_dp before issue 30 (a new step array per column)."""
+    from weathergen.depth.freespace import px_per_metre_up
+
+    h, w = cost.shape
+    v0 = max(0, int(np.floor(horizon_v)) + 1)
+    if v0 >= h:
+        return np.full(w, h - 1, np.int64)
+    rows = np.arange(v0, h)
+    n = len(rows)
+    c = np.vstack([np.zeros((1, w)), np.cumsum(cost[v0:], axis=0, dtype=np.float64)])
+    i = np.arange(n)
+    below = c[n] - c[i + 1]
+    band = np.maximum(1, np.rint(band_m * px_per_metre_up(rows, horizon_v, camera_height_m)))
+    lo = np.maximum(0, i - band.astype(int) + 1)
+    above = (i + 1 - lo)[:, None] - (c[i + 1] - c[lo])
+    unary = np.vstack([c[n][None, :], below + above])
+    states = np.arange(n + 1)
+    pair = np.minimum(smooth * np.abs(states[:, None] - states[None, :]), jump)
+    total = unary[:, 0].copy()
+    back = np.zeros((w, n + 1), np.int64)
+    for col in range(1, w):
+        step = total[None, :] + pair
+        back[col] = np.argmin(step, axis=1)
+        total = step[states, back[col]] + unary[:, col]
+    state = np.empty(w, np.int64)
+    state[-1] = int(np.argmin(total))
+    for col in range(w - 1, 0, -1):
+        state[col - 1] = back[col, state[col]]
+    return np.where(state == 0, v0, rows[np.maximum(state - 1, 0)]).astype(np.int64)
+
+
+@pytest.mark.parametrize("shape", [(5, 3), (30, 41), (64, 128), (97, 203)])
+def test_free_space_dp_is_bit_identical_to_a_new_array_per_column(shape):
+    from weathergen.depth.freespace import boundary_dp
+
+    rng = np.random.default_rng(shape[1])
+    h, w = shape
+    # blocks on the road and noise: ties and near-ties between states are common
+    cost = (rng.random((h, w)) < 0.1).astype(np.float32) * rng.random((h, w), np.float32)
+    cost[h // 2 :, w // 3 : w // 2] = 1.0
+    for horizon in (h * 0.3, h * 0.3 + 0.5, -3.0, h + 1.0):
+        for smooth, jump in ((0.05, 2.0), (0.5, 0.5)):
+            new = boundary_dp(cost, horizon, 1.5, smooth=smooth, jump=jump)
+            old = _boundary_dp_before(cost, horizon, 1.5, 0.5, smooth, jump)
+            assert np.array_equal(new, old)
