@@ -58,9 +58,10 @@ KITTI_DRIVE = "2011_09_26/2011_09_26_drive_unknownA_sync"
 
 
 def kitti_split(n: int) -> Path:
-    """A split file of the shared KITTI drive's first ``n`` frames (left camera)."""
+    """A split file of ``n`` frames of the shared KITTI drive (left camera): its 20 frames in
+    order, over again when ``n`` is larger."""
     split = Path(tempfile.mkdtemp()) / "bench_split.txt"
-    split.write_text("".join(f"{KITTI_DRIVE} {i} l\n" for i in range(n)))
+    split.write_text("".join(f"{KITTI_DRIVE} {i % 20} l\n" for i in range(n)))
     return split
 
 
@@ -175,27 +176,30 @@ ORDER = [
 
 class StageTimer:
     """Wraps the functions of :data:`STAGES` where the pipeline looks them up; ``seconds``
-    holds each stage's exclusive total (a stage called inside another is taken out of the
-    outer one's time)."""
+    (wall) and ``cpu`` (this thread's CPU time) hold each stage's exclusive totals (a stage
+    called inside another is taken out of the outer one's time)."""
 
     def __init__(self):
         self.seconds: dict[str, float] = defaultdict(float)
+        self.cpu: dict[str, float] = defaultdict(float)
         self.calls: dict[str, int] = defaultdict(int)
-        self._inner: list[float] = []  # time spent in wrapped callees, per open call
+        self._inner: list[list[float]] = []  # wall, cpu spent in wrapped callees, per open call
 
     def wrap(self, fn, stage: str):
         def timed(*a, **kw):
-            self._inner.append(0.0)
-            t = time.perf_counter()
+            self._inner.append([0.0, 0.0])
+            t, c = time.perf_counter(), time.thread_time()
             try:
                 return fn(*a, **kw)
             finally:
-                spent = time.perf_counter() - t
-                inner = self._inner.pop()
+                spent, spent_cpu = time.perf_counter() - t, time.thread_time() - c
+                inner, inner_cpu = self._inner.pop()
                 self.seconds[stage] += spent - inner
+                self.cpu[stage] += spent_cpu - inner_cpu
                 self.calls[stage] += 1
                 if self._inner:
-                    self._inner[-1] += spent
+                    self._inner[-1][0] += spent
+                    self._inner[-1][1] += spent_cpu
 
         return timed
 
@@ -218,18 +222,33 @@ class StageTimer:
                 setattr(owner, attr, fn)
 
 
+class Clock:
+    """Wall and CPU (this thread) seconds of what runs inside ``with clock:``, summed."""
+
+    def __init__(self):
+        self.wall = self.cpu = 0.0
+
+    def __enter__(self):
+        self._t, self._c = time.perf_counter(), time.thread_time()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall += time.perf_counter() - self._t
+        self.cpu += time.thread_time() - self._c
+
+
 def profile_stages(ds, n: int, label: str, repeat: int = 1) -> dict:
     """The real pipeline over ``n`` frames of ``ds`` (``repeat`` passes), stage by stage.
 
-    Returns {"frames", "wall_ms_per_frame", "stages": {stage: ms per frame}, "bytes"}: the
-    wall covers load + depth, render_frame's 4 variants and the Zstd-1 shard write (add and
-    close); compression = the Zstd-1 writer's add() less a codec-free writer's add() of the
-    same rows (that one's time is not in the wall, its add() is the "HDF5 write" stage)."""
+    Returns per-frame milliseconds, CPU time of this thread (``cpu``: what one free core would
+    take, the machine's other load left out) and wall (``wall``), for the whole and for each
+    stage. The whole covers load + depth, render_frame's 4 variants and the Zstd-1 shard write
+    (add and close); compression = the Zstd-1 writer's add() less a codec-free writer's add()
+    of the same rows (that one's time is not in the whole; its add() is the "HDF5 write")."""
     n = min(n, len(ds))
     cfg = SynthConfig(dataset="demo")
     timer = StageTimer()
-    wall = zstd_add = plain_add = close_s = 0.0
-    nbytes = 0
+    whole, zstd_add, plain_add, close = Clock(), Clock(), Clock(), Clock()
     ds.load(0)  # warm-up: imports, calibration caches
     tmp = Path(tempfile.mkdtemp(prefix="bench_synth_"))
     try:
@@ -237,78 +256,81 @@ def profile_stages(ds, n: int, label: str, repeat: int = 1) -> dict:
             for r in range(repeat):
                 writers = {}
                 for i in range(n):
-                    t0 = time.perf_counter()
-                    frame = ds.load(i)
-                    seed = frame_seed(0, label, i)
-                    images, rows = render_frame(frame, cfg, seed)
-                    if not writers:
-                        for codec in ("zstd", "none"):
-                            writers[codec] = ShardWriter(
-                                tmp / f"{label}-{r}-{codec}.h5",
-                                SIZE,
-                                {"split": label},
-                                lanes_shape=None if frame.lanes is None else frame.lanes.shape,
-                                with_depth_gt=frame.depth_gt is not None,
-                                compression=codec,
-                            )
-                    t1 = time.perf_counter()
-                    writers["zstd"].add(frame, i, seed, images, rows)
-                    t2 = time.perf_counter()
-                    wall += t2 - t0
-                    zstd_add += t2 - t1
-                    writers["none"].add(frame, i, seed, images, rows)
-                    plain_add += time.perf_counter() - t2
-                t = time.perf_counter()
-                writers["zstd"].close()
-                close_s += time.perf_counter() - t
-                wall += time.perf_counter() - t
+                    with whole:
+                        frame = ds.load(i)
+                        seed = frame_seed(0, label, i)
+                        images, rows = render_frame(frame, cfg, seed)
+                        if not writers:
+                            for codec in ("zstd", "none"):
+                                writers[codec] = ShardWriter(
+                                    tmp / f"{label}-{r}-{codec}.h5",
+                                    SIZE,
+                                    {"split": label},
+                                    lanes_shape=None if frame.lanes is None else frame.lanes.shape,
+                                    with_depth_gt=frame.depth_gt is not None,
+                                    compression=codec,
+                                )
+                        with zstd_add:
+                            writers["zstd"].add(frame, i, seed, images, rows)
+                    with plain_add:
+                        writers["none"].add(frame, i, seed, images, rows)
+                with whole, close:
+                    writers["zstd"].close()
                 writers["none"].close()
                 nbytes = (tmp / f"{label}-{r}-zstd.h5").stat().st_size
                 plain_bytes = (tmp / f"{label}-{r}-none.h5").stat().st_size
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     count = n * repeat
-    stages = {k: 1e3 * v / count for k, v in timer.seconds.items()}
-    stages["HDF5 write (no codec, Fletcher-32)"] = 1e3 * plain_add / count
-    stages["compression (Zstd-1)"] = max(0.0, 1e3 * (zstd_add - plain_add) / count)
-    stages["shard close (digest, checksum, fsync)"] = 1e3 * close_s / count
-    wall_ms = 1e3 * wall / count
-    stages["other (glue, sampling, copies)"] = max(0.0, wall_ms - sum(stages.values()))
-    return {
+    out: dict = {
         "frames": n,
         "repeat": repeat,
-        "wall_ms_per_frame": wall_ms,
-        "stages": stages,
         "shard_bytes_per_frame": nbytes / n,
         "uncompressed_bytes_per_frame": plain_bytes / n,
     }
+    for key, stage_totals in (("wall", timer.seconds), ("cpu", timer.cpu)):
+        stages = {k: 1e3 * v / count for k, v in stage_totals.items()}
+        write = 1e3 * getattr(plain_add, key) / count
+        stages["HDF5 write (no codec, Fletcher-32)"] = write
+        stages["compression (Zstd-1)"] = max(0.0, 1e3 * getattr(zstd_add, key) / count - write)
+        stages["shard close (digest, checksum, fsync)"] = 1e3 * getattr(close, key) / count
+        total = 1e3 * getattr(whole, key) / count
+        stages["other (glue, sampling, copies)"] = max(0.0, total - sum(stages.values()))
+        out[key] = {"ms_per_frame": total, "stages": stages}
+    return out
 
 
 def profile_table(profiles: dict[str, dict]) -> list[str]:
-    """Markdown: one row per stage, ms per frame / per degraded image / share, per source."""
+    """Markdown: one row per stage; per source CPU ms per frame and per degraded image, share
+    of the frame's CPU time, and wall ms per frame."""
     names = list(profiles)
-    head = "| stage | " + " | ".join(f"{k} ms/frame | {k} ms/image | {k} share" for k in names)
-    lines = [head + " |", "|---|" + "---:|---:|---:|" * len(names)]
+    head = "| stage | " + " | ".join(
+        f"{k} CPU ms/frame | {k} CPU ms/image | {k} share | {k} wall ms/frame" for k in names
+    )
+    lines = [head + " |", "|---|" + "---:|---:|---:|---:|" * len(names)]
     for stage in ORDER:
-        if not any(stage in p["stages"] for p in profiles.values()):
+        if not any(stage in p["cpu"]["stages"] for p in profiles.values()):
             continue
         cells = []
         for p in profiles.values():
-            ms = p["stages"].get(stage)
-            if ms is None or ms == 0:
-                cells += ["-", "-", "-"]
+            ms = p["cpu"]["stages"].get(stage)
+            wall = p["wall"]["stages"].get(stage)
+            if not ms and not wall:
+                cells += ["-", "-", "-", "-"]
             else:
+                ms = ms or 0.0
                 cells += [
                     f"{ms:.1f}",
                     f"{ms / VARIANTS:.1f}",
-                    f"{100 * ms / p['wall_ms_per_frame']:.0f} %",
+                    f"{100 * ms / p['cpu']['ms_per_frame']:.0f} %",
+                    f"{wall or 0.0:.1f}",
                 ]
         lines.append(f"| {stage} | " + " | ".join(cells) + " |")
     total = []
     for p in profiles.values():
-        w = p["wall_ms_per_frame"]
-        total += [f"**{w:.1f}**", f"**{w / VARIANTS:.1f}**", "100 %"]
-    lines.append("| **whole (measured wall)** | " + " | ".join(total) + " |")
+        c, w = p["cpu"]["ms_per_frame"], p["wall"]["ms_per_frame"]
+        total += [f"**{c:.1f}**", f"**{c / VARIANTS:.1f}**", "100 %", f"**{w:.1f}**"]
+    lines.append("| **whole (measured)** | " + " | ".join(total) + " |")
     return lines
 
 
@@ -316,29 +338,41 @@ def profile_table(profiles: dict[str, dict]) -> list[str]:
 
 
 def workers_scaling(n: int, counts=(1, 2)) -> dict | None:
-    """frames/s of ``pipeline.run`` on the shared KITTI drive's first ``n`` frames with
-    ``--workers`` 1 and 2 (a spawned pool; shards of n / 4 frames), one after the other in
-    this run, and whether the outputs are byte-identical."""
+    """Throughput of ``pipeline.run`` (``--workers`` 1 and 2, a spawned pool) on KITTI frames
+    of the shared drive, one worker count after the other in this run.
+
+    Each count runs ``n`` and ``2 n`` frames (shards of 4): frames/s = n / (T(2n) - T(n)), the
+    rate of a long run with the pool's start-up (spawn, imports, first shard) taken out; the
+    plain n / T(n) is given beside it. Also whether the outputs are byte-identical across the
+    counts."""
     from weathergen.pipeline import run
 
     root = data_root() / "kitti_raw"
     if not (root / KITTI_DRIVE).is_dir():
         return None
-    split = kitti_split(n)
-    cfg = SynthConfig(
-        dataset="kitti", root=str(root), splits=(str(split),), shard_size=max(1, n // 4)
-    )
-    out: dict = {"frames": n, "shard_size": cfg.shard_size, "rows": {}}
-    sums = []
+    out: dict = {"frames": n, "shard_size": 4, "rows": {}, "load_average": load_average()}
+    sums: dict[int, list] = {}
+    splits = {m: str(kitti_split(m)) for m in (n, 2 * n)}  # one config per size: same bytes
     with tempfile.TemporaryDirectory() as tmp:
         for w in counts:
-            t = time.perf_counter()
-            summary = run(cfg, Path(tmp) / f"w{w}", workers=w, progress=False)
-            s = time.perf_counter() - t
-            out["rows"][w] = {"seconds": s, "frames_per_s": summary["clean"] / s}
-            doc = json.loads((Path(tmp) / f"w{w}" / "manifest.json").read_text())
-            sums.append(sorted((e["file"], e["sha256"]) for e in doc["shards"]))
-    out["identical"] = all(x == sums[0] for x in sums)
+            secs = {}
+            for m in (n, 2 * n):
+                cfg = SynthConfig(
+                    dataset="kitti", root=str(root), splits=(splits[m],), shard_size=4
+                )
+                t = time.perf_counter()
+                run(cfg, Path(tmp) / f"w{w}-{m}", workers=w, progress=False)
+                secs[m] = time.perf_counter() - t
+            doc = json.loads((Path(tmp) / f"w{w}-{n}" / "manifest.json").read_text())
+            sums[w] = sorted((e["file"], e["sha256"]) for e in doc["shards"])
+            out["rows"][w] = {
+                "seconds_n": secs[n],
+                "seconds_2n": secs[2 * n],
+                "frames_per_s": n / max(1e-9, secs[2 * n] - secs[n]),
+                "frames_per_s_with_startup": n / secs[n],
+            }
+    out["identical"] = all(x == sums[counts[0]] for x in sums.values())
+    out["load_average_after"] = load_average()
     return out
 
 
@@ -438,12 +472,17 @@ def main() -> None:
         alpha_only = lambda: rain_layer(f.camera, dist, 60.0, 10.0, np.random.default_rng(0))  # noqa: E731
         add("rain layer only (60 mm/h)", timeit(alpha_only, args.repeat))
 
+    peer_cpu: list[float] = []
+
     def bench_peer(f) -> None:
         if chain is not None:
+            fn = lambda: chain(image=f.image)["image"]  # noqa: E731
+            c = time.thread_time()
             add(
                 f"albumentations {alb_version} RandomRain+RandomFog+Spatter",
-                timeit(lambda: chain(image=f.image)["image"], args.repeat),
+                timeit(fn, args.repeat),
             )
+            peer_cpu.append(1e3 * (time.thread_time() - c) / (args.repeat + 1))
 
     for i, f in enumerate(frames):
         if not args.no_steps:
@@ -486,8 +525,8 @@ def main() -> None:
     say(
         f"{kp['frames']} KITTI frames (LiDAR depth)"
         + (f", {profiles['TuSimple']['frames']} TuSimple frames (monocular prior)" if tus else "")
-        + f", {SIZE[0]}x{SIZE[1]}, 1 thread; ms per clean frame, per degraded image "
-        "(frame / 4) and share of the measured wall.\n"
+        + f", {SIZE[0]}x{SIZE[1]}, 1 thread; CPU ms per clean frame, per degraded image "
+        "(frame / 4), share of the frame's CPU time, and wall ms per frame under this load.\n"
     )
     for line in profile_table(profiles):
         say(line)
@@ -502,54 +541,71 @@ def main() -> None:
         ratio = f"{np.mean(v) / peer:.2f}" if peer else "-"
         say(f"| {k} | {np.mean(v):.1f} | {ratio} |")
 
-    # The targets of issue 30.
-    per_image = kp["wall_ms_per_frame"] / VARIANTS
+    # The targets of issue 30: CPU time (what a free core takes), the wall under this load
+    # beside it.
+    kc, kw = kp["cpu"]["ms_per_frame"], kp["wall"]["ms_per_frame"]
+    per_image = kc / VARIANTS
     say("\n## Targets (issue 30)\n")
+    say(
+        "CPU ms: this thread's CPU time (the work one free core does; the machine's other load "
+        "left out); wall ms: elapsed under this run's load.\n"
+    )
     say("| measure | target | measured | met |\n|---|---|---:|---|")
     say(
         f"| end to end per degraded 1024x512 KITTI image, 1 core, depth amortised over 4 | "
-        f"<= 40 ms | {per_image:.1f} ms | {'yes' if per_image <= 40 else 'no'} |"
+        f"<= 40 ms | {per_image:.1f} ms CPU ({kw / VARIANTS:.1f} wall) | "
+        f"{'yes' if per_image <= 40 else 'no'} |"
     )
-    if peer:
-        r = per_image / peer
+    peer_c = float(np.mean(peer_cpu)) if peer_cpu else None
+    if peer and peer_c:
+        r = per_image / peer_c
         say(
             f"| whole process vs the albumentations chain, same frames, same run | <= 0.30x | "
-            f"{r:.2f}x ({per_image:.0f} vs {peer:.0f} ms) | {'yes' if r <= 0.30 else 'no'} |"
+            f"{r:.2f}x CPU ({per_image:.0f} vs {peer_c:.0f} ms; wall {kw / VARIANTS:.0f} vs "
+            f"{peer:.0f} ms = {kw / VARIANTS / peer:.2f}x) | {'yes' if r <= 0.30 else 'no'} |"
         )
-    projected = None
+    projected = s21 = None
     if scaling is not None:
         fps1 = scaling["rows"][1]["frames_per_s"]
         fps2 = scaling["rows"][2]["frames_per_s"]
         s21 = fps2 / fps1
-        # measured 1-worker pipeline cost per frame, divided by the measured 2-worker scaling
-        projected = EIGEN_ZHOU_FRAMES * kp["wall_ms_per_frame"] / 1e3 / s21 / 3600
+        # one worker's measured cost per frame on a free core, over the measured 2-worker scaling
+        projected = EIGEN_ZHOU_FRAMES * kc / 1e3 / s21 / 3600
         say(
             f"| projected eigen_zhou x 4 with --workers 2 | <= 1 h | {projected:.2f} h | "
             f"{'yes' if projected <= 1 else 'no'} |"
         )
     if tus is not None:
-        tp = profiles["TuSimple"]
-        rt = tp["wall_ms_per_frame"] / kp["wall_ms_per_frame"]
+        tc = profiles["TuSimple"]["cpu"]["ms_per_frame"]
+        rt = tc / kc
         say(
             f"| TuSimple frame (monocular prior) / KITTI LiDAR frame, whole pipeline | <= 1.5x | "
-            f"{rt:.2f}x ({tp['wall_ms_per_frame']:.0f} vs {kp['wall_ms_per_frame']:.0f} ms) | "
-            f"{'yes' if rt <= 1.5 else 'no'} |"
+            f"{rt:.2f}x ({tc:.0f} vs {kc:.0f} ms CPU) | {'yes' if rt <= 1.5 else 'no'} |"
         )
     if scaling is not None:
         say(
             f"| --workers 2 over --workers 1, same run | >= 1.8x | {s21:.2f}x "
             f"({fps2:.2f} vs {fps1:.2f} frames/s) | {'yes' if s21 >= 1.8 else 'no'} |"
         )
+        r1, r2 = scaling["rows"][1], scaling["rows"][2]
         say(
-            f"\nWorkers: `pipeline.run` on the first {scaling['frames']} frames of the shared "
-            f"KITTI drive, shards of {scaling['shard_size']}, spawned pool (start-up included); "
-            f"outputs byte-identical across worker counts: "
-            f"{'yes' if scaling['identical'] else 'NO'}."
+            f"\nWorkers: `pipeline.run` (spawned pool, shards of {scaling['shard_size']}) on "
+            f"{scaling['frames']} and {2 * scaling['frames']} KITTI frames of the shared drive "
+            f"per worker count, load average {scaling['load_average']} before, "
+            f"{scaling['load_average_after']} after; frames/s = {scaling['frames']} / "
+            f"(T({2 * scaling['frames']}) - T({scaling['frames']})): "
+            f"1 worker {r1['seconds_2n']:.1f} - {r1['seconds_n']:.1f} s, "
+            f"2 workers {r2['seconds_2n']:.1f} - {r2['seconds_n']:.1f} s "
+            f"(with start-up: {r1['frames_per_s_with_startup']:.2f} and "
+            f"{r2['frames_per_s_with_startup']:.2f} frames/s); outputs byte-identical across "
+            f"worker counts: {'yes' if scaling['identical'] else 'NO'}."
         )
         say(
-            f"\nProjection: T = {EIGEN_ZHOU_FRAMES} frames x {kp['wall_ms_per_frame']:.0f} ms "
-            f"(one worker's measured wall per frame: load + depth + 4 variants + write) / "
-            f"{s21:.2f} (measured --workers 2 scaling) = {projected:.2f} h."
+            f"\nProjection: T = N x t_1 / S_2 = {EIGEN_ZHOU_FRAMES} frames x {kc:.0f} ms "
+            f"(t_1: one worker's CPU time per frame, load + depth + 4 variants + write, measured "
+            f"above) / {s21:.2f} (S_2: the measured --workers 2 scaling) = {projected:.2f} h; "
+            f"with the wall per frame under this run's load ({kw:.0f} ms) "
+            f"{EIGEN_ZHOU_FRAMES * kw / 1e3 / s21 / 3600:.2f} h."
         )
     Path(args.out).write_text(
         json.dumps(

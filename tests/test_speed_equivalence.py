@@ -105,3 +105,35 @@ def test_free_space_dp_is_bit_identical_to_a_new_array_per_column(shape):
             new = boundary_dp(cost, horizon, 1.5, smooth=smooth, jump=jump)
             old = _boundary_dp_before(cost, horizon, 1.5, 0.5, smooth, jump)
             assert np.array_equal(new, old)
+
+
+needs_glibc_defaults = pytest.mark.skipif(
+    __import__("platform").libc_ver()[0] != "glibc"
+    or any(
+        __import__("os").environ.get(k)
+        for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "GLIBC_TUNABLES")
+    ),
+    reason="glibc's malloc with its default settings only",
+)
+
+
+@needs_glibc_defaults
+def test_freed_frame_sized_arrays_are_reused_without_page_faults():
+    """After keep_freed_memory a 1024 x 512 RGB float32 temporary (6 MB), allocated, written
+    and freed over and over as rendering does, faults in no new pages: with glibc's defaults
+    each one faulted in ~1,500 pages (mmap, or heap trimmed back at every free)."""
+    import resource
+
+    from weathergen.effects.util import keep_freed_memory
+
+    assert keep_freed_memory()
+    keep = np.ones((512, 1024, 3), np.float32)  # something live below, as in a renderer
+    for _ in range(3):  # the heap grows to its working size once
+        np.ones((512, 1024, 3), np.float32) * keep
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(20):
+        a = np.ones((512, 1024, 3), np.float32)
+        b = a * keep  # two frame-sized temporaries alive at once, then both freed
+        del a, b
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+    assert faults < 20 * 1536 // 10, f"{faults} page faults for 40 frame-sized temporaries"

@@ -1,8 +1,11 @@
-"""Small helpers shared by the effects: dtype round trips, sRGB <-> linear light."""
+"""Small helpers shared by the effects: dtype round trips, sRGB <-> linear light, and the
+C allocator's setting for frame-sized arrays (:func:`keep_freed_memory`)."""
 
 from __future__ import annotations
 
+import ctypes
 import functools
+import os
 from collections.abc import Callable
 
 import cv2
@@ -83,3 +86,44 @@ def linear_to_srgb(image: np.ndarray) -> np.ndarray:
     y *= np.float32(1.055)
     y -= np.float32(0.055)
     return y
+
+
+# glibc mallopt parameters (malloc.h) and the values keep_freed_memory sets
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+MMAP_THRESHOLD_BYTES = 32 * 2**20  # glibc's largest: blocks below it come from the heap
+TRIM_THRESHOLD_BYTES = 512 * 2**20  # free memory the heap keeps at its top before giving back
+_MALLOC_ENV = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "GLIBC_TUNABLES")
+_malloc_state: list[bool] = []  # [whether the setting took], once tried
+
+
+def keep_freed_memory() -> bool:
+    """Let this process's C allocator reuse freed frame-sized blocks instead of returning them
+    to the system; True where the setting took (glibc), False elsewhere (a no-op).
+
+    Rendering a frame allocates and frees a few dozen arrays of 2-6 MB (a 1024 x 512 plane or
+    RGB float image). With glibc's defaults each is a fresh ``mmap``, or heap memory trimmed
+    back on every ``free``, and its 1,500 pages fault in, zero-filled, at first touch: measured
+    here ~1,000 page faults and 3-6 ms per array, which tripled the cost of a
+    subtract-multiply-add (``mix``: 5.6 -> 1.7 ms CPU). Blocks under 32 MB now come from the
+    heap (:data:`MMAP_THRESHOLD_BYTES`) and up to 512 MB of free heap stays mapped
+    (:data:`TRIM_THRESHOLD_BYTES`), so a long run's memory stays at its peak, where the
+    memory check (``pipeline.FRAME_BYTES_PER_PX``) already counts it. Only where and how
+    memory is got changes; no value computed does. Left alone where the environment sets
+    glibc's malloc itself (``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_``,
+    ``GLIBC_TUNABLES``). Done once per process (:class:`~weathergen.effects.compose.FrameRenderer`
+    calls it)."""
+    if _malloc_state:
+        return _malloc_state[0]
+    ok = False
+    if not any(os.environ.get(k) for k in _MALLOC_ENV):
+        try:
+            mallopt = ctypes.CDLL(None).mallopt
+        except (OSError, AttributeError):  # not glibc (macOS, Windows)
+            mallopt = None
+        if mallopt is not None:
+            mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+            ok = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)) and bool(
+                mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES)
+            )
+    _malloc_state.append(ok)
+    return ok
