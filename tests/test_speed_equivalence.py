@@ -137,3 +137,113 @@ def test_freed_frame_sized_arrays_are_reused_without_page_faults():
         del a, b
     faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
     assert faults < 20 * 1536 // 10, f"{faults} page faults for 40 frame-sized temporaries"
+
+
+def _sky_mask_before(
+    image,
+    measured=None,
+    max_gradient=0.025,
+    min_brightness=0.75,
+    min_blue_brightness=0.35,
+    min_area=0.002,
+    colour_tolerance=0.12,
+):
+    """weathergen.depth.sky.sky_mask before issue 30 (every component's colour computed)."""
+    import cv2
+
+    rgb = image.astype(np.float32) / 255.0 if image.dtype == np.uint8 else image.astype(np.float32)
+    h, w = rgb.shape[:2]
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    gray = cv2.GaussianBlur(gray, (0, 0), 1.0)
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    smooth = cv2.magnitude(gx, gy) < max_gradient
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    value = np.maximum(np.maximum(r, g), b)
+    blue = (b > r) & (b >= g) & (value >= min_blue_brightness)
+    candidate = smooth & ((value >= min_brightness) | blue)
+    if measured is not None:
+        has = np.asarray(measured) > 0
+        near_point = cv2.dilate(has.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+        top = np.where(has.any(axis=0), has.argmax(axis=0), h)
+        candidate &= ~near_point & (np.arange(h)[:, None] < top[None, :])
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(candidate.view(np.uint8), connectivity=8)
+    area = stats[:, cv2.CC_STAT_AREA]
+    open_top = np.zeros(n, bool)
+    open_top[np.unique(labels[0][candidate[0]])] = True
+    open_top[0] = False
+    open_top &= area >= min_area * h * w
+    if not open_top.any():
+        return np.zeros((h, w), bool)
+    inside = labels > 0
+    lab = labels[inside]
+    pixels = rgb[inside]
+    count = np.maximum(np.bincount(lab, minlength=n), 1)
+    colour = np.stack([np.bincount(lab, pixels[:, c], minlength=n) / count for c in range(3)], 1)
+    sky_colour = np.median(rgb[open_top[labels]][::7], axis=0)
+    close = np.abs(colour - sky_colour).max(axis=1) <= colour_tolerance
+    bottom = stats[:, cv2.CC_STAT_TOP] + stats[:, cv2.CC_STAT_HEIGHT]
+    detached_ok = (area >= 0.25 * min_area * h * w) & (bottom <= h // 2)
+    keep = close & (open_top | detached_ok)
+    keep[0] = False
+    return keep[labels]
+
+
+def _sky_test_images():
+    """Demo frames with a bright patch open to the top and a detached blue one, a few shared
+    KITTI frames where present (real skies, trees, wires), each with and without a measured
+    depth map."""
+    from weathergen.datasets.demo import DemoDataset
+
+    out = []
+    for size in ((256, 128), (97, 61)):
+        for i in range(3):
+            f = DemoDataset("test", size, n_frames=3).load(i)
+            img = f.image.copy()
+            img[: size[1] // 6, size[0] // 3 : size[0] // 2] = (240, 240, 245)
+            img[size[1] // 4 : size[1] // 3, 4:20] = (90, 120, 200)
+            out.append((img, np.where(np.isfinite(f.depth), f.depth, 0.0).astype(np.float32)))
+    from tests.conftest import shared_data
+    from weathergen.imageio import read_rgb
+
+    drive = shared_data() / "kitti_raw" / "2011_09_26" / "2011_09_26_drive_unknownA_sync"
+    for i in (0, 7, 14):
+        path = drive / "image_02" / "data" / f"{i:010d}.png"
+        if path.is_file():
+            out.append((read_rgb(path), None))
+    return out
+
+
+def test_sky_mask_is_bit_identical_to_every_components_colour():
+    """The colours of the components that can be sky only (open to the top, or detached in the
+    upper half): the same mask as computing every component's."""
+    from weathergen.depth.sky import sky_mask
+
+    for img, measured in _sky_test_images():
+        for m in (measured, None):
+            new, old = sky_mask(img, m), _sky_mask_before(img, m)
+            assert new.dtype == old.dtype and np.array_equal(new, old)
+
+
+@pytest.mark.parametrize("threshold", [-0.1, 0.0, 0.35, 0.75, 0.7499, 1.0, 1.01])
+def test_sky_thresholds_on_codes_match_the_float_values(threshold):
+    from weathergen.depth.sky import _least_code
+
+    codes = np.arange(256, dtype=np.uint8)
+    values = codes.astype(np.float32) / 255.0
+    assert np.array_equal(codes.astype(int) >= _least_code(threshold), values >= threshold)
+
+
+def test_sky_mask_with_other_thresholds_is_bit_identical():
+    from weathergen.depth.sky import sky_mask
+
+    img, measured = _sky_test_images()[0]
+    for bright, blue in ((0.5, 0.2), (1.0, 1.0), (0.0, 0.9), (1.01, 1.01)):
+        new = sky_mask(img, measured, min_brightness=bright, min_blue_brightness=blue)
+        old = _sky_mask_before(img, measured, min_brightness=bright, min_blue_brightness=blue)
+        assert np.array_equal(new, old)
+        fimg = img.astype(np.float32) / 255.0  # the float path is the old one
+        assert np.array_equal(
+            sky_mask(fimg, measured, min_brightness=bright),
+            _sky_mask_before(fimg, measured, min_brightness=bright),
+        )

@@ -45,10 +45,21 @@ def sky_mask(
     gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
     gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
     smooth = cv2.magnitude(gx, gy) < max_gradient
-    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
-    value = np.maximum(np.maximum(r, g), b)
-    blue = (b > r) & (b >= g) & (value >= min_blue_brightness)
-    candidate = smooth & ((value >= min_brightness) | blue)
+    if image.dtype == np.uint8:
+        # on the 8-bit codes: x / 255 is strictly increasing in x, so the comparisons of the
+        # [0, 1] values are those of the codes, the thresholds taken to the least code whose
+        # value reaches them (the same float32 values as rgb's)
+        r, g, b = cv2.split(image)
+        value = cv2.max(cv2.max(r, g), b)
+        bright = value >= _least_code(min_brightness)
+        bluish = value >= _least_code(min_blue_brightness)
+        blue = (b > r) & (b >= g) & bluish
+        candidate = smooth & (bright | blue)
+    else:
+        r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+        value = np.maximum(np.maximum(r, g), b)
+        blue = (b > r) & (b >= g) & (value >= min_blue_brightness)
+        candidate = smooth & ((value >= min_brightness) | blue)
     if measured is not None:
         has = np.asarray(measured) > 0
         if has.shape != (h, w):
@@ -64,19 +75,36 @@ def sky_mask(
     open_top &= area >= min_area * h * w
     if not open_top.any():
         return np.zeros((h, w), bool)
-    colour = _component_colours(rgb, labels, n)
-    sky_colour = np.median(rgb[open_top[labels]][::7], axis=0)
-    close = np.abs(colour - sky_colour).max(axis=1) <= colour_tolerance
     bottom = stats[:, cv2.CC_STAT_TOP] + stats[:, cv2.CC_STAT_HEIGHT]
     detached_ok = (area >= 0.25 * min_area * h * w) & (bottom <= h // 2)
-    keep = close & (open_top | detached_ok)
+    wanted = open_top | detached_ok
+    wanted[0] = False
+    # the colour of the components that can be sky only (the others are dropped whatever
+    # their colour): the same sums, pixel by pixel in raster order, for those
+    colour = _component_colours(rgb, labels, n, wanted)
+    # every 7th pixel of the open sky in raster order, gathered alone
+    sample = np.flatnonzero(open_top[labels])[::7]
+    sky_colour = np.median(rgb.reshape(-1, 3)[sample], axis=0)
+    close = np.abs(colour - sky_colour).max(axis=1) <= colour_tolerance
+    keep = close & wanted
     keep[0] = False
     return keep[labels]
 
 
-def _component_colours(rgb: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
-    """Mean RGB of each connected component (n x 3; row 0, the background, is not computed)."""
-    inside = labels > 0
+def _least_code(threshold: float) -> int:
+    """The least 8-bit code x whose value x / 255 (float32, as sky_mask's rgb) is at least
+    ``threshold``; 256 (no code) above 1."""
+    codes = np.arange(256, dtype=np.float32) / 255.0
+    reach = codes >= threshold
+    return int(np.argmax(reach)) if reach.any() else 256
+
+
+def _component_colours(
+    rgb: np.ndarray, labels: np.ndarray, n: int, wanted: np.ndarray | None = None
+) -> np.ndarray:
+    """Mean RGB of each connected component (n x 3; row 0, the background, is not computed),
+    or only of the ``wanted`` ones (bool, n; the others' rows are 0)."""
+    inside = labels > 0 if wanted is None else wanted[labels]
     lab = labels[inside]
     pixels = rgb[inside]
     count = np.maximum(np.bincount(lab, minlength=n), 1)
