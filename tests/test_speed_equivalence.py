@@ -247,3 +247,18 @@ def test_sky_mask_with_other_thresholds_is_bit_identical():
             sky_mask(fimg, measured, min_brightness=bright),
             _sky_mask_before(fimg, measured, min_brightness=bright),
         )
+
+
+def test_to_uint8_is_bit_identical_to_a_copy_then_maximum():
+    import cv2
+
+    from weathergen.effects.util import to_uint8
+
+    rng = np.random.default_rng(5)
+    for shape in ((1, 1, 3), (7, 13, 3), (512, 1024, 3)):
+        img = (rng.random(shape, dtype=np.float32) * 1.4 - 0.2).astype(np.float32)
+        odd = np.float32([-0.0, 0.5 / 255, 1.5 / 255, np.nan])  # ties and odd values
+        img.reshape(-1)[: min(4, img.size)] = odd[: min(4, img.size)]
+        old = cv2.convertScaleAbs(np.maximum(img, 0.0, out=img.copy()), alpha=255.0)
+        assert np.array_equal(to_uint8(img), old)
+        assert np.array_equal(to_uint8(img.astype(np.float64)), old)

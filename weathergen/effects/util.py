@@ -22,7 +22,8 @@ def to_float(image: np.ndarray) -> np.ndarray:
 def to_uint8(image: np.ndarray) -> np.ndarray:
     """float in [0, 1] -> uint8, rounded to nearest and saturated (one OpenCV pass)."""
     img = np.asarray(image, dtype=np.float32)
-    return cv2.convertScaleAbs(np.maximum(img, 0.0, out=img.copy()), alpha=255.0)
+    # np.maximum into a new array (one pass; a copy first and the maximum in place was two)
+    return cv2.convertScaleAbs(np.maximum(img, np.float32(0.0)), alpha=255.0)
 
 
 def keeps_dtype(fn: Callable[..., np.ndarray]) -> Callable[..., np.ndarray]:
