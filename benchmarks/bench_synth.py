@@ -15,6 +15,10 @@ writer without a codec fed the same rows.
 
     python benchmarks/bench_synth.py [--frames 6] [--repeat 3] [--out benchmarks/synth.json]
         [--md benchmarks/bench_synth.md] [--workers-frames 20] [--no-steps]
+        [--baseline /work/main --rounds 2]
+
+``--baseline TREE`` profiles that tree's weathergen and this one's in turns, each in a fresh
+process (``PYTHONPATH``), and adds a before / after table.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import json
 import os
 import platform
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -376,6 +381,69 @@ def workers_scaling(n: int, counts=(1, 2)) -> dict | None:
     return out
 
 
+def mean_profile(runs: list[dict]) -> dict:
+    """The stage-by-stage mean of several :func:`profile_stages` results of one source."""
+    out = dict(runs[0])
+    for key in ("wall", "cpu"):
+        stages = sorted({k for r in runs for k in r[key]["stages"]})
+        out[key] = {
+            "ms_per_frame": float(np.mean([r[key]["ms_per_frame"] for r in runs])),
+            "stages": {
+                k: float(np.mean([r[key]["stages"].get(k, 0.0) for r in runs])) for k in stages
+            },
+        }
+    out["rounds"] = len(runs)
+    return out
+
+
+def child_profiles(tree: str, frames: int) -> dict:
+    """:func:`profile_stages` of KITTI (and TuSimple) frames in a fresh process that imports
+    weathergen from ``tree`` (this script's own code for the timing)."""
+    env = dict(os.environ, PYTHONPATH=str(Path(tree).resolve()))
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--child-profile"]
+    res = subprocess.run(
+        cmd + ["--frames", str(frames)], env=env, capture_output=True, text=True, check=False
+    )
+    if res.returncode != 0:
+        raise RuntimeError(f"profile under {tree} failed:\n{res.stderr[-2000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def own_profiles(frames: int) -> dict:
+    ds = kitti_frames(frames)
+    if ds is None:
+        ds = DemoDataset("test", SIZE, n_frames=frames)
+    out = {"KITTI": profile_stages(ds, frames, "kitti", repeat=1)}
+    tus = tusimple_frames()
+    if tus is not None:
+        out["TuSimple"] = profile_stages(tus, frames, "tusimple", repeat=1)
+    return out
+
+
+def before_after_table(before: dict, after: dict) -> list[str]:
+    """Markdown: CPU ms per frame of each stage, before / after / ratio, per source."""
+    names = [k for k in after if k in before]
+    head = "| stage | " + " | ".join(f"{k} before | {k} after | {k} after / before" for k in names)
+    lines = [head + " |", "|---|" + "---:|---:|---:|" * len(names)]
+    for stage in [*ORDER, None]:
+        cells = []
+        for k in names:
+            if stage is None:
+                b, a = before[k]["cpu"]["ms_per_frame"], after[k]["cpu"]["ms_per_frame"]
+            else:
+                b = before[k]["cpu"]["stages"].get(stage, 0.0)
+                a = after[k]["cpu"]["stages"].get(stage, 0.0)
+            if not b and not a:
+                cells += ["-", "-", "-"]
+            else:
+                cells += [f"{b:.1f}", f"{a:.1f}", f"{a / b:.2f}" if b else "-"]
+        if all(c == "-" for c in cells):
+            continue
+        name = "**whole (CPU ms per frame)**" if stage is None else stage
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=6)
@@ -384,8 +452,17 @@ def main() -> None:
     ap.add_argument("--md", help="also write the Markdown here")
     ap.add_argument("--workers-frames", type=int, default=20, help="0: no worker scaling")
     ap.add_argument("--no-steps", action="store_true", help="leave out the per-effect steps")
+    ap.add_argument(
+        "--baseline",
+        help="a tree to profile side by side with this one (e.g. /work/main), in turns",
+    )
+    ap.add_argument("--rounds", type=int, default=2, help="turns of baseline / this tree")
+    ap.add_argument("--child-profile", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     cv2.setNumThreads(1)
+    if args.child_profile:
+        print(json.dumps(own_profiles(args.frames)))
+        return
     md: list[str] = []
 
     def say(line: str = "") -> None:
@@ -399,10 +476,18 @@ def main() -> None:
         ds = DemoDataset("test", SIZE, n_frames=args.frames)
     tus = tusimple_frames()
 
-    # 1. The per-stage profile of the real pipeline, KITTI (LiDAR) and TuSimple (prior).
-    profiles = {"KITTI": profile_stages(ds, args.frames, "kitti", repeat=1)}
-    if tus is not None:
-        profiles["TuSimple"] = profile_stages(tus, args.frames, "tusimple", repeat=1)
+    # 1. The per-stage profile of the real pipeline, KITTI (LiDAR) and TuSimple (prior); with
+    # --baseline, that tree's and this one's in fresh processes, in turns (A B A B ...).
+    baseline: dict | None = None
+    if args.baseline:
+        runs: dict[str, list[dict]] = {"before": [], "after": []}
+        for _ in range(args.rounds):
+            runs["before"].append(child_profiles(args.baseline, args.frames))
+            runs["after"].append(child_profiles(str(REPO), args.frames))
+        baseline = {k: mean_profile([r[k] for r in runs["before"]]) for k in runs["before"][0]}
+        profiles = {k: mean_profile([r[k] for r in runs["after"]]) for k in runs["after"][0]}
+    else:
+        profiles = own_profiles(args.frames)
 
     t = time.perf_counter()
     frames = [ds.load(i) for i in range(min(args.frames, len(ds)))]
@@ -534,6 +619,15 @@ def main() -> None:
         f"\nShard: {kp['shard_bytes_per_frame'] / 1e6:.2f} MB per frame with Zstd-1 "
         f"({kp['uncompressed_bytes_per_frame'] / 1e6:.2f} MB without a codec).\n"
     )
+    if baseline is not None:
+        say(
+            f"## Before / after, side by side in this run ({args.rounds} turns of "
+            f"`{args.baseline}` then this tree, each in a fresh process, means)\n"
+        )
+        say("CPU ms per clean frame.\n")
+        for line in before_after_table(baseline, profiles):
+            say(line)
+        say("")
     say(f"## Per effect and peers ({len(frames)} x {SIZE[0]}x{SIZE[1]} from {source})\n")
     say(f"load + depth {load_ms:.1f} ms/frame; shard {mb:.1f} MB.\n")
     say("| step | ms per image | x peer chain |\n|---|---:|---:|")
@@ -615,6 +709,7 @@ def main() -> None:
                 "load_ms": load_ms,
                 "load_average": [load_before, load_after],
                 "profiles": profiles,
+                "baseline": {"tree": args.baseline, "profiles": baseline},
                 "rows": {k: float(np.mean(v)) for k, v in rows.items()},
                 "workers": scaling,
                 "kitti_projection_h_workers_2": projected,
