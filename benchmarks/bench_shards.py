@@ -5,7 +5,10 @@ checksum every shard dataset carries (throughput with / without it: "write x", "
 means slower with it). Uses real frames (KITTI sample) when present, else demo scenes; one image
 per chunk, as the writer stores them.
 
-    python benchmarks/bench_shards.py [--images 24] [--repeat 3]
+    python benchmarks/bench_shards.py [--images 24] [--repeat 3] [--levels]
+
+``--levels`` adds the faster Zstd levels (negative levels, hdf5plugin) beside level 1 and LZ4,
+all with the checksum and in turns: the size / speed trade of a faster compressor (issue 30).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import time
 from pathlib import Path
 
 import h5py
+import hdf5plugin
 import numpy as np
 
 from weathergen.imageio import read_rgb, resize_rgb
@@ -75,6 +79,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--images", type=int, default=24)
     ap.add_argument("--repeat", type=int, default=3, help="best of this many runs")
+    ap.add_argument("--levels", action="store_true", help="also faster Zstd levels vs LZ4")
     args = ap.parse_args()
     data, source = images(args.images)
     raw_mb = data.nbytes / 1e6
@@ -100,6 +105,29 @@ def main() -> None:
                 f"{1e3 * w / len(data):.1f} | {raw_mb / wc:.0f} | {raw_mb / rc:.0f} | "
                 f"{w / wc:.2f} | {r / rc:.2f} |"
             )
+        if args.levels:
+            levels(data, path, args.repeat)
+
+
+def levels(data: np.ndarray, path: Path, repeat: int) -> None:
+    """Zstd levels 1 (the default), -1, -3, -7 and LZ4, all with the checksum, in turns."""
+    names = ["zstd 1 (default)", "zstd -1", "zstd -3", "zstd -7", "lz4", "none"]
+    variants = [
+        {**dict(hdf5plugin.Zstd(clevel=level)), **CHECKSUM} for level in (1, -1, -3, -7)
+    ] + [{**compression_options("lz4"), **CHECKSUM}, dict(CHECKSUM)]
+    rows = measure(data, path, variants, repeat)
+    base_ratio, base_w, _ = rows[0]
+    print(f"\n### Faster compressors, with the checksum ({len(data)} images, best of {repeat})\n")
+    print(
+        "| filter | ratio | size x default | ms per image write | write ms saved per image "
+        "| read MB/s |\n|---|---:|---:|---:|---:|---:|"
+    )
+    raw_mb = data.nbytes / 1e6
+    for name, (ratio, w, r) in zip(names, rows, strict=True):
+        print(
+            f"| {name} | {ratio:.3f} | {base_ratio / ratio:.2f} | {1e3 * w / len(data):.1f} | "
+            f"{1e3 * (base_w - w) / len(data):.1f} | {raw_mb / r:.0f} |"
+        )
 
 
 if __name__ == "__main__":

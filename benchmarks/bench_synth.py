@@ -601,6 +601,7 @@ def main() -> None:
         f"# weathergen synthesis benchmark ({platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores, 1 thread)\n"
     )
+    say(f"`python benchmarks/{Path(sys.argv[0]).name} {' '.join(sys.argv[1:])}`\n")
     say(
         f"Load average (1/5/15 min) {load_before} before, {load_after} after: a shared machine, "
         "compare the figures within this run.\n"

@@ -43,9 +43,9 @@ TINY = '{"stages": 1, "n_layers": [4, 2], "growth": [8, 16]}'
 BENCHES: dict[str, tuple[str, list[str], list[str], str]] = {
     "synth": (
         "bench_synth.py",
-        ["--frames", "4", "--repeat", "2"],
-        ["--frames", "1", "--repeat", "1"],
-        "synthesis ms/image per effect, end to end, peers",
+        ["--frames", "4", "--repeat", "2", "--workers-frames", "8"],
+        ["--frames", "1", "--repeat", "1", "--workers-frames", "0"],
+        "synthesis per-stage profile, ms/image per effect, end to end, peers, targets",
     ),
     "shards": (
         "bench_shards.py",
