@@ -1,0 +1,264 @@
+"""The speed-ups of issue 30 compute the same bits as the code they replaced.
+
+Each test keeps the replaced computation (as it was in weathergen before issue 30) and checks
+that the new one gives exactly the same array, bit for bit, on small random inputs of several
+shapes (odd widths and heights included, so no vector-width or strip boundary hides a
+difference). Equality, not closeness: synthesis promises the same bytes for the same seed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from weathergen.depth.rowfilter import ITERATIONS, smooth_rows
+
+SHAPES = [(1, 2), (3, 17), (8, 64), (13, 101), (40, 257)]
+
+
+def _smooth_rows_before(values, weight, guide, sigma_s, sigma_r):
+    """weathergen.depth.rowfilter.smooth_rows before issue 30 (stepping the H x W x 2 signal
+    column by column in place)."""
+    g = np.asarray(guide)
+    g = g.astype(np.float64) / 255.0 if g.dtype == np.uint8 else g.astype(np.float64)
+    if g.ndim == 2:
+        g = g[..., None]
+    steps = 1.0 + (sigma_s / sigma_r) * np.abs(np.diff(g, axis=1)).sum(axis=2)
+    w = np.asarray(weight, dtype=np.float64)
+    signal = np.stack([np.asarray(values, dtype=np.float64) * w, w], axis=-1)
+    n_cols = signal.shape[1]
+    for i in range(ITERATIONS):
+        sigma_i = (
+            sigma_s * np.sqrt(3.0) * 2.0 ** (ITERATIONS - i - 1) / np.sqrt(4.0**ITERATIONS - 1)
+        )
+        decay = np.exp(-np.sqrt(2.0) / sigma_i) ** steps
+        for x in range(1, n_cols):
+            signal[:, x] += decay[:, x - 1, None] * (signal[:, x - 1] - signal[:, x])
+        for x in range(n_cols - 2, -1, -1):
+            signal[:, x] += decay[:, x, None] * (signal[:, x + 1] - signal[:, x])
+    num, den = signal[..., 0], signal[..., 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = num / den
+    return np.where(den > 1e-6, out, values)
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+@pytest.mark.parametrize("guide_dtype", [np.uint8, np.float32])
+def test_row_filter_is_bit_identical_to_the_column_stepping_loop(shape, guide_dtype):
+    rng = np.random.default_rng(sum(shape))
+    h, w = shape
+    values = rng.random((h, w)) * 0.2
+    weight = (rng.random((h, w)) > 0.6) * rng.random((h, w))
+    guide = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    if guide_dtype is np.float32:
+        guide = guide.astype(np.float32) / 255.0
+    for sigma_s, sigma_r in ((7.5, 0.3), (60.0, 0.1)):
+        new = smooth_rows(values, weight, guide, sigma_s, sigma_r)
+        old = _smooth_rows_before(values, weight, guide, sigma_s, sigma_r)
+        assert new.dtype == old.dtype and new.shape == old.shape
+        assert np.array_equal(new, old, equal_nan=True)
+
+
+def _boundary_dp_before(cost, horizon_v, camera_height_m, band_m, smooth, jump):
+    """weathergen.depth.freespace.boundary_dp before issue 30 (a new step array per column)."""
+    from weathergen.depth.freespace import px_per_metre_up
+
+    h, w = cost.shape
+    v0 = max(0, int(np.floor(horizon_v)) + 1)
+    if v0 >= h:
+        return np.full(w, h - 1, np.int64)
+    rows = np.arange(v0, h)
+    n = len(rows)
+    c = np.vstack([np.zeros((1, w)), np.cumsum(cost[v0:], axis=0, dtype=np.float64)])
+    i = np.arange(n)
+    below = c[n] - c[i + 1]
+    band = np.maximum(1, np.rint(band_m * px_per_metre_up(rows, horizon_v, camera_height_m)))
+    lo = np.maximum(0, i - band.astype(int) + 1)
+    above = (i + 1 - lo)[:, None] - (c[i + 1] - c[lo])
+    unary = np.vstack([c[n][None, :], below + above])
+    states = np.arange(n + 1)
+    pair = np.minimum(smooth * np.abs(states[:, None] - states[None, :]), jump)
+    total = unary[:, 0].copy()
+    back = np.zeros((w, n + 1), np.int64)
+    for col in range(1, w):
+        step = total[None, :] + pair
+        back[col] = np.argmin(step, axis=1)
+        total = step[states, back[col]] + unary[:, col]
+    state = np.empty(w, np.int64)
+    state[-1] = int(np.argmin(total))
+    for col in range(w - 1, 0, -1):
+        state[col - 1] = back[col, state[col]]
+    return np.where(state == 0, v0, rows[np.maximum(state - 1, 0)]).astype(np.int64)
+
+
+@pytest.mark.parametrize("shape", [(5, 3), (30, 41), (64, 128), (97, 203)])
+def test_free_space_dp_is_bit_identical_to_a_new_array_per_column(shape):
+    from weathergen.depth.freespace import boundary_dp
+
+    rng = np.random.default_rng(shape[1])
+    h, w = shape
+    # blocks on the road and noise: ties and near-ties between states are common
+    cost = (rng.random((h, w)) < 0.1).astype(np.float32) * rng.random((h, w), np.float32)
+    cost[h // 2 :, w // 3 : w // 2] = 1.0
+    for horizon in (h * 0.3, h * 0.3 + 0.5, -3.0, h + 1.0):
+        for smooth, jump in ((0.05, 2.0), (0.5, 0.5)):
+            new = boundary_dp(cost, horizon, 1.5, smooth=smooth, jump=jump)
+            old = _boundary_dp_before(cost, horizon, 1.5, 0.5, smooth, jump)
+            assert np.array_equal(new, old)
+
+
+needs_glibc_defaults = pytest.mark.skipif(
+    __import__("platform").libc_ver()[0] != "glibc"
+    or any(
+        __import__("os").environ.get(k)
+        for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "GLIBC_TUNABLES")
+    ),
+    reason="glibc's malloc with its default settings only",
+)
+
+
+@needs_glibc_defaults
+def test_freed_frame_sized_arrays_are_reused_without_page_faults():
+    """After keep_freed_memory a 1024 x 512 RGB float32 temporary (6 MB), allocated, written
+    and freed over and over as rendering does, faults in no new pages: with glibc's defaults
+    each one faulted in ~1,500 pages (mmap, or heap trimmed back at every free)."""
+    import resource
+
+    from weathergen.effects.util import keep_freed_memory
+
+    assert keep_freed_memory()
+    keep = np.ones((512, 1024, 3), np.float32)  # something live below, as in a renderer
+    for _ in range(3):  # the heap grows to its working size once
+        np.ones((512, 1024, 3), np.float32) * keep
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(20):
+        a = np.ones((512, 1024, 3), np.float32)
+        b = a * keep  # two frame-sized temporaries alive at once, then both freed
+        del a, b
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+    assert faults < 20 * 1536 // 10, f"{faults} page faults for 40 frame-sized temporaries"
+
+
+def _sky_mask_before(
+    image,
+    measured=None,
+    max_gradient=0.025,
+    min_brightness=0.75,
+    min_blue_brightness=0.35,
+    min_area=0.002,
+    colour_tolerance=0.12,
+):
+    """weathergen.depth.sky.sky_mask before issue 30 (every component's colour computed)."""
+    import cv2
+
+    rgb = image.astype(np.float32) / 255.0 if image.dtype == np.uint8 else image.astype(np.float32)
+    h, w = rgb.shape[:2]
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    gray = cv2.GaussianBlur(gray, (0, 0), 1.0)
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    smooth = cv2.magnitude(gx, gy) < max_gradient
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    value = np.maximum(np.maximum(r, g), b)
+    blue = (b > r) & (b >= g) & (value >= min_blue_brightness)
+    candidate = smooth & ((value >= min_brightness) | blue)
+    if measured is not None:
+        has = np.asarray(measured) > 0
+        near_point = cv2.dilate(has.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+        top = np.where(has.any(axis=0), has.argmax(axis=0), h)
+        candidate &= ~near_point & (np.arange(h)[:, None] < top[None, :])
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(candidate.view(np.uint8), connectivity=8)
+    area = stats[:, cv2.CC_STAT_AREA]
+    open_top = np.zeros(n, bool)
+    open_top[np.unique(labels[0][candidate[0]])] = True
+    open_top[0] = False
+    open_top &= area >= min_area * h * w
+    if not open_top.any():
+        return np.zeros((h, w), bool)
+    inside = labels > 0
+    lab = labels[inside]
+    pixels = rgb[inside]
+    count = np.maximum(np.bincount(lab, minlength=n), 1)
+    colour = np.stack([np.bincount(lab, pixels[:, c], minlength=n) / count for c in range(3)], 1)
+    sky_colour = np.median(rgb[open_top[labels]][::7], axis=0)
+    close = np.abs(colour - sky_colour).max(axis=1) <= colour_tolerance
+    bottom = stats[:, cv2.CC_STAT_TOP] + stats[:, cv2.CC_STAT_HEIGHT]
+    detached_ok = (area >= 0.25 * min_area * h * w) & (bottom <= h // 2)
+    keep = close & (open_top | detached_ok)
+    keep[0] = False
+    return keep[labels]
+
+
+def _sky_test_images():
+    """Demo frames with a bright patch open to the top and a detached blue one, a few shared
+    KITTI frames where present (real skies, trees, wires), each with and without a measured
+    depth map."""
+    from weathergen.datasets.demo import DemoDataset
+
+    out = []
+    for size in ((256, 128), (97, 61)):
+        for i in range(3):
+            f = DemoDataset("test", size, n_frames=3).load(i)
+            img = f.image.copy()
+            img[: size[1] // 6, size[0] // 3 : size[0] // 2] = (240, 240, 245)
+            img[size[1] // 4 : size[1] // 3, 4:20] = (90, 120, 200)
+            out.append((img, np.where(np.isfinite(f.depth), f.depth, 0.0).astype(np.float32)))
+    from tests.conftest import shared_data
+    from weathergen.imageio import read_rgb
+
+    drive = shared_data() / "kitti_raw" / "2011_09_26" / "2011_09_26_drive_unknownA_sync"
+    for i in (0, 7, 14):
+        path = drive / "image_02" / "data" / f"{i:010d}.png"
+        if path.is_file():
+            out.append((read_rgb(path), None))
+    return out
+
+
+def test_sky_mask_is_bit_identical_to_every_components_colour():
+    """The colours of the components that can be sky only (open to the top, or detached in the
+    upper half): the same mask as computing every component's."""
+    from weathergen.depth.sky import sky_mask
+
+    for img, measured in _sky_test_images():
+        for m in (measured, None):
+            new, old = sky_mask(img, m), _sky_mask_before(img, m)
+            assert new.dtype == old.dtype and np.array_equal(new, old)
+
+
+@pytest.mark.parametrize("threshold", [-0.1, 0.0, 0.35, 0.75, 0.7499, 1.0, 1.01])
+def test_sky_thresholds_on_codes_match_the_float_values(threshold):
+    from weathergen.depth.sky import _least_code
+
+    codes = np.arange(256, dtype=np.uint8)
+    values = codes.astype(np.float32) / 255.0
+    assert np.array_equal(codes.astype(int) >= _least_code(threshold), values >= threshold)
+
+
+def test_sky_mask_with_other_thresholds_is_bit_identical():
+    from weathergen.depth.sky import sky_mask
+
+    img, measured = _sky_test_images()[0]
+    for bright, blue in ((0.5, 0.2), (1.0, 1.0), (0.0, 0.9), (1.01, 1.01)):
+        new = sky_mask(img, measured, min_brightness=bright, min_blue_brightness=blue)
+        old = _sky_mask_before(img, measured, min_brightness=bright, min_blue_brightness=blue)
+        assert np.array_equal(new, old)
+        fimg = img.astype(np.float32) / 255.0  # the float path is the old one
+        assert np.array_equal(
+            sky_mask(fimg, measured, min_brightness=bright),
+            _sky_mask_before(fimg, measured, min_brightness=bright),
+        )
+
+
+def test_to_uint8_is_bit_identical_to_a_copy_then_maximum():
+    import cv2
+
+    from weathergen.effects.util import to_uint8
+
+    rng = np.random.default_rng(5)
+    for shape in ((1, 1, 3), (7, 13, 3), (512, 1024, 3)):
+        img = (rng.random(shape, dtype=np.float32) * 1.4 - 0.2).astype(np.float32)
+        odd = np.float32([-0.0, 0.5 / 255, 1.5 / 255, np.nan])  # ties and odd values
+        img.reshape(-1)[: min(4, img.size)] = odd[: min(4, img.size)]
+        old = cv2.convertScaleAbs(np.maximum(img, 0.0, out=img.copy()), alpha=255.0)
+        assert np.array_equal(to_uint8(img), old)
+        assert np.array_equal(to_uint8(img.astype(np.float64)), old)
