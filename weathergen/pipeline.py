@@ -37,6 +37,7 @@ from weathergen.atomicio import sha256_file
 from weathergen.datasets import DatasetError, build, default_splits
 from weathergen.datasets.base import sequence_of
 from weathergen.effects.compose import FrameRenderer
+from weathergen.effects.util import keep_freed_memory
 from weathergen.imageio import read_rgb
 from weathergen.runlock import FolderLock, ParentWatch
 from weathergen.sampling import SamplingConfig, frame_seed, sample_variants, to_row
@@ -245,6 +246,7 @@ def render_frame(frame, cfg: SynthConfig, seed: int) -> tuple[list[np.ndarray], 
     if cfg.sequences is not None:
         raise ValueError("a run with sequences renders with render_sequence_frame")
     variants = sample_variants(cfg.sampling, seed)
+    keep_freed_memory()  # this synth process's frame-sized temporaries reuse memory
     renderer = FrameRenderer(frame.image, frame.depth, frame.camera, cfg.refine_haze)
     images, rows = [], []
     for vp in variants:
@@ -264,6 +266,7 @@ def render_sequence_frame(
 
     assert cfg.sequences is not None
     weather = sequence_weather(cfg.sampling, cfg.sequences, cfg.seed, ref, frame.camera)
+    keep_freed_memory()
     renderer = FrameRenderer(frame.image, frame.depth, frame.camera, cfg.refine_haze)
     images, rows, seq_rows = [], [], []
     for fw in weather.frame(ref.frame):

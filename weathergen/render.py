@@ -34,6 +34,7 @@ from weathergen.atomicio import atomic_write_text
 from weathergen.datasets.folder import IMAGE_SUFFIXES, FolderDataset
 from weathergen.effects.compose import FrameRenderer
 from weathergen.effects.haze import visibility_m
+from weathergen.effects.util import keep_freed_memory
 from weathergen.imageio import read_rgb, write_png
 from weathergen.runlock import FolderLock
 from weathergen.sampling import DropParams, HazeParams, RainParams, SamplingConfig, VariantParams
@@ -325,6 +326,7 @@ def render(
                         base=[vp],
                     )
                 (fw,) = weather.frame(i)
+                keep_freed_memory()  # once a process: frame-sized temporaries reuse memory
                 renderer = FrameRenderer(
                     frame.image, frame.depth, frame.camera, settings.refine_haze
                 )

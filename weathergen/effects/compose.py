@@ -23,7 +23,7 @@ from weathergen.effects.drops import (
 )
 from weathergen.effects.haze import GuidedFilter, estimate_airlight, haze, rain_extinction
 from weathergen.effects.rain import composite_streaks, rain_layer
-from weathergen.effects.util import expand3, keep_freed_memory, to_float, to_uint8
+from weathergen.effects.util import expand3, to_float, to_uint8
 from weathergen.sampling import VariantParams
 
 REFERENCE_BETA = 0.015  # 1/m, the middle of the default extinction range
@@ -59,7 +59,6 @@ class FrameRenderer:
     ):
         if clean.shape[:2] != (camera.height, camera.width):
             raise ValueError(f"image {clean.shape[:2]} does not match camera {camera.size[::-1]}")
-        keep_freed_memory()  # frame-sized temporaries reuse memory (no page faults)
         self.clean = clean
         self.camera = camera
         self.image = to_float(clean)

@@ -111,8 +111,10 @@ def keep_freed_memory() -> bool:
     memory check (``pipeline.FRAME_BYTES_PER_PX``) already counts it. Only where and how
     memory is got changes; no value computed does. Left alone where the environment sets
     glibc's malloc itself (``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_``,
-    ``GLIBC_TUNABLES``). Done once per process (:class:`~weathergen.effects.compose.FrameRenderer`
-    calls it)."""
+    ``GLIBC_TUNABLES``). Done once per process, and only by weathergen's own commands
+    (``synth``'s :func:`~weathergen.pipeline.render_frame`, ``render``): a library user's
+    process (a DataLoader with :mod:`weathergen.transforms`, a training run) keeps its own
+    allocator settings unless it calls this."""
     if _malloc_state:
         return _malloc_state[0]
     ok = False
