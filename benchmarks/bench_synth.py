@@ -105,7 +105,7 @@ def main() -> None:
     chain, alb_version = albumentations_chain()
 
     def bench_frame(i: int, f) -> None:
-        vps = sample_variants(cfg, frame_seed(0, "bench", i))
+        vps = sample_variants(cfg, frame_seed(0, "bench", i), f.camera)
         light, heavy = vps[0], vps[2]
         dist = f.camera.ray_distance(f.depth)
         img = to_float(f.image)

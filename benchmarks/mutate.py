@@ -43,6 +43,7 @@ COMPOSE = "weathergen/effects/compose.py"
 DROPS = "weathergen/effects/drops.py"
 T_COMPOSE = "tests/test_compose.py"
 T_DROPS = "tests/test_drops.py"
+T_OPTICS = "tests/test_optics.py"
 T_SIGINT = "tests/test_engine.py::test_sigint_at_any_point_of_a_step_resumes_exactly"
 T_RESUME = "tests/test_train.py::test_resume_equals_uninterrupted"
 T_ENGINE = "tests/test_engine.py"
@@ -587,6 +588,80 @@ MUTATIONS: list[Mutation] = [
         "    return stream_for(model, torch.device(device))[0]",
         "    return model",
         ("tests/test_cli_conventions.py::test_eval_task_runs_the_enhancer_as_enhance_eval_does",),
+    ),
+    Mutation(
+        "lens: drops ignore the sampled lens (the frame camera's f/6, 6 m)",
+        COMPOSE,
+        "        return self._seen(p, self._layers[p], p, optics)\n",
+        "        return self._layers[p]\n",
+        (f"{T_OPTICS}::test_the_drop_blur_is_the_thin_lens_circle_of_confusion_at_the_glass",),
+    ),
+    Mutation(
+        "lens: streaks ignore the sampled lens",
+        COMPOSE,
+        "                self.camera_for(optics),\n",
+        "                self.camera,\n",
+        (f"{T_OPTICS}::test_the_renderer_sees_through_the_sampled_lens",),
+    ),
+    Mutation(
+        "lens: hyperfocal distance without its + f",
+        "weathergen/camera.py",
+        "return float(f * f / (n * float(coc_m)) + f)",
+        "return float(f * f / (n * float(coc_m)))",
+        (f"{T_OPTICS}::test_focus_is_the_hyperfocal_distance_of_a_two_pixel_circle_of_confusion",),
+    ),
+    Mutation(
+        "lens: circle of confusion counted in rendered pixels (focus depends on the size)",
+        "weathergen/sampling.py",
+        "return cfg.coc_px * camera.sensor_width_mm() * 1e-3 / cfg.sensor_px",
+        "return cfg.coc_px * camera.focal_length_mm * 1e-3 / camera.fx",
+        (f"{T_OPTICS}::test_focus_is_the_hyperfocal_distance_of_a_two_pixel_circle_of_confusion",),
+    ),
+    Mutation(
+        "lens: f-number drawn from f/1.0",
+        "weathergen/sampling.py",
+        "n = _uniform(rng, *cfg.f_number, cfg.f_number_log)",
+        "n = _uniform(rng, 1.0, cfg.f_number[1], cfg.f_number_log)",
+        (
+            f"{T_OPTICS}::test_f_numbers_are_drawn_in_the_dash_camera_range_log_uniformly_per_variant",
+        ),
+    ),
+    Mutation(
+        "lens: f-number uniform, not log-uniform",
+        "weathergen/sampling.py",
+        "    if log:\n        return float(np.exp(",
+        "    if False:\n        return float(np.exp(",
+        (
+            f"{T_OPTICS}::test_f_numbers_are_drawn_in_the_dash_camera_range_log_uniformly_per_variant",
+        ),
+    ),
+    Mutation(
+        "lens: drop defocus sigma c / 2 instead of the disc's c / 4",
+        DROPS,
+        "return float(camera.circle_of_confusion_px(glass_distance_m)) / 4.0",
+        "return float(camera.circle_of_confusion_px(glass_distance_m)) / 2.0",
+        (f"{T_OPTICS}::test_the_drop_blur_is_the_thin_lens_circle_of_confusion_at_the_glass",),
+    ),
+    Mutation(
+        "lens: not recorded in the params row",
+        "weathergen/sampling.py",
+        'row["f_number"], row["focus_m"] = vp.optics.f_number, vp.optics.focus_m',
+        'row["f_number"], row["focus_m"] = 6.0, 6.0',
+        (f"{T_OPTICS}::test_rows_record_the_lens_and_replay_bit_for_bit",),
+    ),
+    Mutation(
+        "lens: older rows given a dash camera's lens",
+        "weathergen/sampling.py",
+        '        out["f_number"] = camera.f_number\n',
+        '        out["f_number"] = 2.0\n',
+        (f"{T_OPTICS}::test_older_shards_without_the_lens_read_and_replay_with_f6_at_6m",),
+    ),
+    Mutation(
+        "lens: one per variant in a sequence, not one per sequence",
+        "weathergen/sequences.py",
+        "base = [replace(vp, optics=lens) for vp in sample_variants(sampling, self.seed, camera)]",
+        "base = sample_variants(sampling, self.seed, camera)",
+        ("tests/test_sequences.py::test_one_camera_films_a_sequence",),
     ),
 ]
 

@@ -54,7 +54,7 @@ def main() -> None:
     for i in range(args.start, n):
         frame = drive.load(i)
         renderer = FrameRenderer(frame.image, frame.depth, frame.camera)
-        vp = sample_variants(cfg, frame_seed(args.seed, "test", i))[VARIANT]
+        vp = sample_variants(cfg, frame_seed(args.seed, "test", i), frame.camera)[VARIANT]
         img, _ = renderer.render(vp)  # as synth (pipeline.render_frame) without --sequences
         n_drops = vp.drops.n_drops if vp.drops else 0
         rows[0].append((img, vp, n_drops))

@@ -410,8 +410,8 @@ def test_eval_task_on_an_enhancer_or_foreign_checkpoint_is_one_error_line(traine
 
 def test_shards_carry_the_format_version_and_readers_refuse_another_major(shards, tmp_path):
     with h5py.File(shards / "train-00000.h5") as f:
-        assert f.attrs["format_version"] == FORMAT_VERSION == "1.3"
-    assert json.loads((shards / "manifest.json").read_text())["format_version"] == "1.3"
+        assert f.attrs["format_version"] == FORMAT_VERSION == "1.5"
+    assert json.loads((shards / "manifest.json").read_text())["format_version"] == "1.5"
     v99 = copy(shards, tmp_path / "v99")
     with h5py.File(v99 / "train-00000.h5", "a") as f:
         f.attrs["format_version"] = "99.0"

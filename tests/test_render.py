@@ -104,7 +104,7 @@ def test_each_frame_gets_the_sequence_state_of_its_time(clip, tmp_path):
                 sequence_seed(3, "render:frames"),
                 frame.camera,
                 10.0,
-                base=[variant_of(PRESETS["heavy-rain"], 3)],
+                base=[variant_of(PRESETS["heavy-rain"], 3, frame.camera)],
             )
         (fw,) = weather.frame(k)
         img, _ = FrameRenderer(frame.image, frame.depth, frame.camera, False).render(

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from weathergen.camera import kitti_like
 from weathergen.datasets.demo import DemoDataset
 from weathergen.effects.compose import FrameRenderer, render_variant
 from weathergen.sampling import (
@@ -12,9 +13,11 @@ from weathergen.sampling import (
     to_row,
 )
 
+CAMERA = kitti_like(1024, 512)
+
 
 def test_paper_protocol_is_two_rain_by_one_drop_layer_by_two_haze():
-    vps = sample_variants(SamplingConfig(), 42)
+    vps = sample_variants(SamplingConfig(), 42, CAMERA)
     assert [v.variant for v in vps] == [0, 1, 2, 3]
     assert {(v.rain.preset, v.haze_draw) for v in vps} == {
         ("light", 0),
@@ -34,7 +37,7 @@ def test_paper_protocol_is_two_rain_by_one_drop_layer_by_two_haze():
 
 @pytest.mark.parametrize("protocol", ["haze", "rain", "drops", "all"])
 def test_single_effect_protocols(protocol):
-    vps = sample_variants(SamplingConfig(protocol=protocol, n_variants=3), 7)
+    vps = sample_variants(SamplingConfig(protocol=protocol, n_variants=3), 7, CAMERA)
     assert len(vps) == 3
     for v in vps:
         assert (v.haze is not None) == (protocol in ("haze", "all"))
@@ -50,7 +53,7 @@ def test_seeds_depend_on_split_and_index_only():
 
 def test_row_round_trip_regenerates_identical_bytes():
     frame = DemoDataset("test", (256, 128), n_frames=1).load(0)
-    vps = sample_variants(SamplingConfig(), frame_seed(3, "test", 0))
+    vps = sample_variants(SamplingConfig(), frame_seed(3, "test", 0), frame.camera)
     renderer = FrameRenderer(frame.image, frame.depth, frame.camera)
     for vp in vps:
         img, stats = renderer.render(vp)

@@ -19,7 +19,7 @@ from weathergen.effects.drops import sample_geometry, visible_glass
 from weathergen.pipeline import SynthConfig, run
 from weathergen.sampling import SamplingConfig
 from weathergen.sequences import SequenceConfig, replay
-from weathergen.shards import FORMAT_VERSION, SEQUENCE_FORMAT_VERSION, open_shards, verify
+from weathergen.shards import FORMAT_VERSION, open_shards, verify
 
 SIZE = (96, 48)
 
@@ -178,6 +178,20 @@ def test_haze_and_rain_are_constant_along_a_sequence_and_streaks_are_new(seq_run
     assert s.sequence(5)["id"] == "demo/test/drive0000"
 
 
+def test_one_camera_films_a_sequence(seq_run):
+    """One lens (f-number, focus) per sequence: every frame and every variant of the drive is
+    seen through it, drawn from the sequence seed in the dash-camera range."""
+    s = open_shards(seq_run)
+    p = s.params()
+    assert len(set(zip(p["f_number"].tolist(), p["focus_m"].tolist(), strict=True))) == 1
+    assert 1.6 <= p["f_number"][0] <= 2.8
+    cam = demo_camera(*SIZE)
+    a = seqmod.SequenceWeather(SamplingConfig(), SequenceConfig(), 99, cam, 10.0)
+    b = seqmod.SequenceWeather(SamplingConfig(), SequenceConfig(), 98, cam, 10.0)
+    lens = {fw.params.optics for k in (0, 7) for fw in a.frame(k)}
+    assert len(lens) == 1 and lens != {fw.params.optics for fw in b.frame(0)}
+
+
 def test_haze_drift_is_an_ornstein_uhlenbeck_process_in_seconds():
     tau, sd, dt = 2.0, 0.3, 0.1
     betas = np.array([seqmod._ou_beta(0.01, 11, k, dt, tau, sd) for k in range(0, 400)])
@@ -213,25 +227,25 @@ def test_replay_of_frame_k_alone_is_bit_identical(seq_run):
         assert np.array_equal(img, sample["degraded"]), index
 
 
-def test_sequence_shards_are_format_1_4_and_verify(seq_run):
+def test_sequence_shards_are_format_1_5_and_verify(seq_run):
     assert verify(seq_run) == []
     for path in sorted(seq_run.glob("*.h5")):
         with h5py.File(path, "r") as f:
-            assert f.attrs["format_version"] == SEQUENCE_FORMAT_VERSION == "1.4"
+            assert f.attrs["format_version"] == FORMAT_VERSION == "1.5"
             assert f["sequence"].shape[0] == f["degraded"].shape[0]
             assert f["sequence_id"].shape[0] == f["clean"].shape[0]
             assert json.loads(f.attrs["config"])["sequences"]["glass_exposure"] == 0.02
 
 
-def test_shards_without_sequences_stay_format_1_3(tmp_path):
+def test_shards_without_sequences_are_format_1_5_without_the_sequence_tables(tmp_path):
     cfg = seq_cfg(sequences=None, dataset_options={"n_frames": 2})
     assert "sequences" not in json.loads(cfg.to_json())  # the configuration as before
     run(cfg, tmp_path, progress=False)
     s = open_shards(tmp_path)
     assert not s.has_sequences and s.sequence(0) is None and s.sequence_rows() is None
     with h5py.File(next(tmp_path.glob("*.h5")), "r") as f:
-        assert f.attrs["format_version"] == FORMAT_VERSION == "1.3"
-        assert "sequence" not in f
+        assert f.attrs["format_version"] == FORMAT_VERSION == "1.5"
+        assert "sequence" not in f and "sequence_id" not in f
 
 
 def test_workers_1_and_2_give_byte_identical_sequence_shards(seq_run, tmp_path):

@@ -102,6 +102,23 @@ class Camera:
         pitch_m = self.focal_length_mm * 1e-3 / np.sqrt(self.fx * self.fy)
         return c_m / pitch_m
 
+    def with_optics(self, f_number: float, focus_m: float) -> Camera:
+        """The same camera with the lens set to f-number ``f_number``, focused at ``focus_m`` m."""
+        return replace(self, f_number=float(f_number), focus_m=float(focus_m))
+
+    def sensor_width_mm(self) -> float:
+        """Width of the sensor (mm) the image covers: width x focal length / fx (the same at
+        every size the image is resized to)."""
+        return self.width * self.focal_length_mm / self.fx
+
+    def hyperfocal_m(self, coc_m: float, f_number: float | None = None) -> float:
+        """Hyperfocal distance H = f^2 / (N c) + f (metres) for an acceptable circle of
+        confusion ``coc_m`` (metres, on the sensor) at f-number ``f_number`` (default: the
+        camera's). Focused at H, everything from H / 2 to infinity is sharp to within c."""
+        f = self.focal_length_mm * 1e-3
+        n = self.f_number if f_number is None else float(f_number)
+        return float(f * f / (n * float(coc_m)) + f)
+
     def to_json(self) -> str:
         """JSON text of every field (stored as a shard attribute)."""
         return json.dumps(asdict(self), sort_keys=True)

@@ -16,7 +16,7 @@ from weathergen.clitypes import CLIGroup, Size, exit_interrupted
 from weathergen.datasets import DATASETS, default_splits
 from weathergen.layerstats import depth_sources, sky_fractions, sky_share, streak_visibility
 from weathergen.render import PRESETS
-from weathergen.sampling import PROTOCOLS, SamplingConfig
+from weathergen.sampling import OPTICS, PROTOCOLS, SamplingConfig
 from weathergen.shards import (
     COMPRESSIONS,
     MERGE_MODES,
@@ -338,6 +338,22 @@ def main() -> None:
     help="degraded variants per clean frame (non-paper protocols)",
 )
 @click.option(
+    "--optics",
+    type=click.Choice(OPTICS),
+    default="dashcam",
+    help="the lens that sees the weather: dashcam = f-number drawn per variant (per sequence "
+    "with --sequences) in --f-number, focused near the hyperfocal distance, so lens drops are "
+    "soft blobs; camera = the camera's own f/6 focused at 6 m (crisp drops, as before 1.5)",
+)
+@click.option(
+    "--f-number",
+    "f_number",
+    type=(POSITIVE, POSITIVE),
+    default=(1.6, 2.8),
+    metavar="LO HI",
+    help="dashcam optics: the f-number range (log-uniform)",
+)
+@click.option(
     "--compression",
     type=click.Choice(COMPRESSIONS),
     default="zstd",
@@ -403,6 +419,8 @@ def synth(
     shard_size,
     protocol,
     variants,
+    optics,
+    f_number,
     compression,
     on_error,
     depth_mode,
@@ -524,7 +542,9 @@ def synth(
         on_error=on_error,
         refine_haze=not no_refine,
         dataset_options=options,
-        sampling=SamplingConfig(protocol=protocol, n_variants=variants),
+        sampling=SamplingConfig(
+            protocol=protocol, n_variants=variants, optics=optics, f_number=tuple(f_number)
+        ),
         sequences=(
             sequence_config(haze_drift, haze_drift_sd, wiper_period, glass_exposure)
             if sequences
@@ -605,6 +625,18 @@ RENDER_DEPTH_MODEL_HELP = (
 @click.option(
     "--glass-distance", type=POSITIVE, metavar="M", help="glass in front of the lens, metres"
 )
+@click.option(
+    "--f-number",
+    type=click.FloatRange(0.5, 64.0),
+    metavar="N",
+    help="the lens's f-number (default 2.0, a dash camera's: the drops on the glass are blurred)",
+)
+@click.option(
+    "--focus",
+    type=NONNEGATIVE,
+    metavar="M",
+    help="distance the lens is focused at, metres (default 0: the hyperfocal distance)",
+)
 @click.option("--seed", type=SEED, default=0, help="the weather's seed")
 @click.option(
     "--size",
@@ -636,6 +668,8 @@ def render_cmd(
     airlight,
     drops,
     glass_distance,
+    f_number,
+    focus,
     seed,
     size,
     fps,
@@ -670,6 +704,8 @@ def render_cmd(
         "airlight": airlight,
         "drops": drops,
         "glass_distance_m": glass_distance,
+        "f_number": f_number,
+        "focus_m": focus,
     }
     weather = replace(PRESETS[preset], **{k: v for k, v in given.items() if v is not None})
     options = folder_camera_options({k: camera_given[k] for k in FOLDER_CAMERA})

@@ -244,7 +244,7 @@ def render_frame(frame, cfg: SynthConfig, seed: int) -> tuple[list[np.ndarray], 
     """All degraded variants of one frame and their parameter rows."""
     if cfg.sequences is not None:
         raise ValueError("a run with sequences renders with render_sequence_frame")
-    variants = sample_variants(cfg.sampling, seed)
+    variants = sample_variants(cfg.sampling, seed, frame.camera)
     renderer = FrameRenderer(frame.image, frame.depth, frame.camera, cfg.refine_haze)
     images, rows = [], []
     for vp in variants:

@@ -29,6 +29,8 @@ def describe(row: np.void) -> list[str]:
         )
     if row["n_drops"] > 0:
         lines.append(f"{int(row['n_drops'])} drops M={row['glass_distance_m'] * 100:.0f}cm")
+    if "f_number" in (row.dtype.names or ()) and np.isfinite(row["f_number"]):
+        lines.append(f"f/{row['f_number']:.1f} focus {row['focus_m']:.2f}m")
     return lines
 
 

@@ -31,12 +31,21 @@ import cv2
 import numpy as np
 
 from weathergen.atomicio import atomic_write_text
+from weathergen.camera import Camera
 from weathergen.datasets.folder import IMAGE_SUFFIXES, FolderDataset
 from weathergen.effects.compose import FrameRenderer
 from weathergen.effects.haze import visibility_m
 from weathergen.imageio import read_rgb, write_png
 from weathergen.runlock import FolderLock
-from weathergen.sampling import DropParams, HazeParams, RainParams, SamplingConfig, VariantParams
+from weathergen.sampling import (
+    DropParams,
+    HazeParams,
+    OpticsParams,
+    RainParams,
+    SamplingConfig,
+    VariantParams,
+    acceptable_coc_m,
+)
 from weathergen.sequences import SequenceConfig, SequenceWeather, sequence_seed
 
 VIDEO_SUFFIXES = (".mkv",)  # lossless video out: FFV1 in Matroska
@@ -56,7 +65,10 @@ class Weather:
     from vertical, seen with ``exposure_s``; haze of meteorological optical range ``mor_m``
     metres (0 = none) and atmospheric light ``airlight``; ``drops`` lens drops at the start
     (0 and no rain = none) on glass ``glass_distance_m`` from the lens, footprint radii
-    ``drop_radius_mm``."""
+    ``drop_radius_mm``; the lens that sees it all: f-number ``f_number``, focused at
+    ``focus_m`` metres (0 = the hyperfocal distance at that f-number for the acceptable circle
+    of confusion synth's dash cameras use, :func:`~weathergen.sampling.acceptable_coc_m`: 2
+    pixels of a 1920-pixel-wide sensor, as a fixed-focus dash camera is set)."""
 
     rain_rate_mm_h: float = 0.0
     rain_angle_deg: float = 0.0
@@ -68,6 +80,8 @@ class Weather:
     background_m: float = 6.0
     drop_radius_mm: tuple[float, float] = (1.5, 4.0)
     contact_angle_deg: tuple[float, float] = (30.0, 45.0)
+    f_number: float = 2.0
+    focus_m: float = 0.0
 
 
 PRESETS: dict[str, Weather] = {
@@ -80,8 +94,9 @@ PRESETS: dict[str, Weather] = {
 }
 
 
-def variant_of(weather: Weather, seed: int) -> VariantParams:
-    """The one variant a render draws: the weather's parameters, seeds from ``seed``."""
+def variant_of(weather: Weather, seed: int, camera: Camera) -> VariantParams:
+    """The one variant a render draws: the weather's parameters, seeds from ``seed``, the lens
+    on ``camera`` (the frames' camera at the output size, for the hyperfocal distance)."""
     ss = np.random.SeedSequence([int(seed), 0x0E2D])
     rain_seed, drops_seed = (int(s.generate_state(1, np.uint64)[0] >> 1) for s in ss.spawn(2))
     haze = None
@@ -105,7 +120,10 @@ def variant_of(weather: Weather, seed: int) -> VariantParams:
             contact_angle_deg=weather.contact_angle_deg,
             seed=drops_seed,
         )
-    return VariantParams(0, int(seed), 0, 0, haze, rain, drops)
+    coc_m = acceptable_coc_m(SamplingConfig(), camera)
+    focus = weather.focus_m or camera.hyperfocal_m(coc_m, weather.f_number)
+    optics = OpticsParams(float(weather.f_number), float(focus))
+    return VariantParams(0, int(seed), 0, 0, haze, rain, drops, optics)
 
 
 @dataclass(frozen=True)
@@ -296,7 +314,7 @@ def render(
             scan=False,
             **settings.camera,
         )
-        vp = variant_of(settings.weather, settings.seed)
+        vp: VariantParams | None = None
         ref_id = f"render:{source.path.name}"
         weather: SequenceWeather | None = None
         depth_dir = settings.camera.get("depth_dir")
@@ -316,6 +334,7 @@ def render(
                     depth_file = Path(depth_dir) / Path(rel).with_suffix(".png")
                 frame = maker.make_frame(image, name, depth_file)
                 if weather is None:
+                    vp = variant_of(settings.weather, settings.seed, frame.camera)
                     weather = SequenceWeather(
                         SamplingConfig(),
                         settings.sequence,
@@ -353,5 +372,7 @@ def render(
         "frames_per_s": rendered / seconds if seconds > 0 else 0.0,
         "fps": source.fps,
         "out": str(out),
-        "mor_m": visibility_m(vp.haze.beta) if vp.haze is not None else math.inf,
+        "mor_m": (
+            visibility_m(LN20 / settings.weather.mor_m) if settings.weather.mor_m > 0 else math.inf
+        ),
     }

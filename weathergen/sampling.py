@@ -5,6 +5,11 @@ parameters of every degraded variant of that frame, and :mod:`weathergen.effects
 renders a variant from its parameters alone. A parameter row stored in a shard
 (:data:`PARAMS_DTYPE`) converts back with :func:`from_row`, so any sample can be regenerated
 bit for bit from the clean frame, its depth and its row.
+
+The camera that sees the weather is sampled too (:class:`OpticsParams`): a dash camera's fast
+lens (f/1.6-f/2.8) focused near its hyperfocal distance, so that drops on the glass a few
+decimetres away are strongly defocused. It is drawn from its own stream under the frame seed,
+so the haze, rain and drop draws are those of a run without it.
 """
 
 from __future__ import annotations
@@ -16,9 +21,12 @@ from typing import Any
 
 import numpy as np
 
+from weathergen.camera import Camera
 from weathergen.effects.haze import visibility_m
 
 PROTOCOLS = ("paper", "all", "haze", "rain", "drops")
+OPTICS = ("dashcam", "camera")
+_OPTICS_STREAM = 0x0B71C5  # the optics' generator: SeedSequence([frame seed, this])
 
 
 @dataclass(frozen=True)
@@ -56,8 +64,20 @@ class DropParams:
 
 
 @dataclass(frozen=True)
+class OpticsParams:
+    """The lens of the camera that sees the weather: f-number ``f_number`` and the distance
+    ``focus_m`` (metres) it is focused at. The drops' defocus and the streaks' blur follow it
+    (:meth:`weathergen.camera.Camera.circle_of_confusion_px`); the intrinsics stay the frame's."""
+
+    f_number: float
+    focus_m: float
+
+
+@dataclass(frozen=True)
 class VariantParams:
-    """Everything needed to render one degraded variant of a frame."""
+    """Everything needed to render one degraded variant of a frame. ``optics``: the lens it is
+    seen through; None = the frame camera's own (f/6 focused at 6 m unless it says otherwise:
+    rows of shards written before the optics were sampled)."""
 
     variant: int
     seed: int
@@ -66,6 +86,7 @@ class VariantParams:
     haze: HazeParams | None
     rain: RainParams | None
     drops: DropParams | None
+    optics: OpticsParams | None = None
 
 
 @dataclass(frozen=True)
@@ -76,6 +97,15 @@ class SamplingConfig:
     all three effects at once. 'all': ``n_variants`` variants with all effects, each with its
     own draws (rain preset alternating light/heavy). 'haze', 'rain', 'drops': that effect only,
     ``n_variants`` variants.
+
+    ``optics`` 'dashcam': every variant's lens is drawn as a dash camera's: f-number in
+    ``f_number`` (log-uniform when ``f_number_log``, i.e. uniform in stops; else uniform),
+    focused at the hyperfocal distance H = f^2 / (N c) + f for an acceptable circle of
+    confusion c of ``coc_px`` pixel pitches of a ``sensor_px`` pixels wide dash-camera sensor
+    with the frame's field of view (c = coc_px x sensor width / sensor_px, the sensor width
+    being width x f / fx: the same at any rendered size), times a factor drawn log-uniformly in
+    ``focus_jitter`` (the spread of a fixed-focus lens as set at the factory; (1, 1) = exactly
+    H). 'camera': the frame camera's own optics (the old f/6 focused at 6 m).
     """
 
     protocol: str = "paper"
@@ -93,6 +123,12 @@ class SamplingConfig:
     drop_radius_mm: tuple[float, float] = (1.5, 4.0)
     contact_angle_deg: tuple[float, float] = (30.0, 45.0)
     tilt_deg: float = 0.0
+    optics: str = "dashcam"
+    f_number: tuple[float, float] = (1.6, 2.8)
+    f_number_log: bool = True
+    coc_px: float = 2.0
+    sensor_px: int = 1920
+    focus_jitter: tuple[float, float] = (0.8, 1.25)
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -104,6 +140,16 @@ class SamplingConfig:
             lo, hi = getattr(self, name)
             if lo > hi or lo < 0:
                 raise ValueError(f"{name}: need 0 <= low <= high, got {lo}, {hi}")
+        if self.optics not in OPTICS:
+            raise ValueError(f"optics must be one of {OPTICS}, got {self.optics!r}")
+        for name in ("f_number", "focus_jitter"):
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi:
+                raise ValueError(f"{name}: need 0 < low <= high, got {lo}, {hi}")
+        if not self.coc_px > 0 or not self.sensor_px > 0:
+            raise ValueError(
+                f"coc_px and sensor_px must be > 0, got {self.coc_px}, {self.sensor_px}"
+            )
 
     @property
     def variants_per_frame(self) -> int:
@@ -163,9 +209,40 @@ def _drops(rng: np.random.Generator, cfg: SamplingConfig, seed: int) -> DropPara
     )
 
 
-def sample_variants(cfg: SamplingConfig, seed: int) -> list[VariantParams]:
-    """Draw the parameters of every variant of one frame from its frame ``seed``."""
+def _uniform(rng: np.random.Generator, lo: float, hi: float, log: bool) -> float:
+    if log:
+        return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+    return float(rng.uniform(lo, hi))
+
+
+def acceptable_coc_m(cfg: SamplingConfig, camera: Camera) -> float:
+    """The acceptable circle of confusion (metres on the sensor) the focus is set for:
+    ``cfg.coc_px`` pitches of a ``cfg.sensor_px`` pixels wide sensor of ``camera``'s width."""
+    return cfg.coc_px * camera.sensor_width_mm() * 1e-3 / cfg.sensor_px
+
+
+def sample_optics(rng: np.random.Generator, cfg: SamplingConfig, camera: Camera) -> OpticsParams:
+    """One lens for ``camera`` under ``cfg`` (see :class:`SamplingConfig`): the f-number, then
+    the focus as a jittered hyperfocal distance at that f-number."""
+    if cfg.optics == "camera":
+        return OpticsParams(float(camera.f_number), float(camera.focus_m))
+    n = _uniform(rng, *cfg.f_number, cfg.f_number_log)
+    jitter = _uniform(rng, *cfg.focus_jitter, True)
+    return OpticsParams(n, camera.hyperfocal_m(acceptable_coc_m(cfg, camera), n) * jitter)
+
+
+def optics_rng(seed: int) -> np.random.Generator:
+    """The generator the lenses of the variants drawn from ``seed`` come from (a stream of its
+    own: the other draws do not depend on whether or how the optics are sampled)."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), _OPTICS_STREAM]))
+
+
+def sample_variants(cfg: SamplingConfig, seed: int, camera: Camera) -> list[VariantParams]:
+    """Draw the parameters of every variant of one frame from its frame ``seed``; ``camera``
+    (the frame's, at the rendered size) is what the lenses are drawn for: the hyperfocal
+    distance depends on its focal length and pixel pitch."""
     rng = np.random.default_rng(seed)
+    lens = optics_rng(seed)
     n = cfg.variants_per_frame
     seeds = _child_seeds(seed, 2 * n + 1)
     if cfg.protocol == "paper":
@@ -173,7 +250,16 @@ def sample_variants(cfg: SamplingConfig, seed: int) -> list[VariantParams]:
         rains = [_rain(rng, cfg, p, s) for p, s in zip(("light", "heavy"), seeds[:2], strict=True)]
         shared_drops = _drops(rng, cfg, seeds[2])
         return [
-            VariantParams(2 * r + h, seed, h, r, hazes[h], rains[r], shared_drops)
+            VariantParams(
+                2 * r + h,
+                seed,
+                h,
+                r,
+                hazes[h],
+                rains[r],
+                shared_drops,
+                sample_optics(lens, cfg, camera),
+            )
             for r in range(2)
             for h in range(2)
         ]
@@ -184,7 +270,9 @@ def sample_variants(cfg: SamplingConfig, seed: int) -> list[VariantParams]:
         preset = "light" if v % 2 == 0 else "heavy"
         rain = _rain(rng, cfg, preset, seeds[2 * v]) if use in ("all", "rain") else None
         drops = _drops(rng, cfg, seeds[2 * v + 1]) if use in ("all", "drops") else None
-        out.append(VariantParams(v, seed, v, v, haze, rain, drops))
+        out.append(
+            VariantParams(v, seed, v, v, haze, rain, drops, sample_optics(lens, cfg, camera))
+        )
     return out
 
 
@@ -216,8 +304,13 @@ PARAMS_DTYPE = np.dtype(
         ("contact_angle_min_deg", "<f8"),
         ("contact_angle_max_deg", "<f8"),
         ("drops_seed", "<u8"),
+        ("f_number", "<f8"),
+        ("focus_m", "<f8"),
     ]
 )
+# The fields rows gained with the sampled optics (shard format 1.5); older rows lack them and
+# replay with the frame camera's own lens (:func:`from_row`).
+OPTICS_FIELDS = ("f_number", "focus_m")
 
 
 def to_row(vp: VariantParams, clean_index: int, n_streaks: int = 0) -> np.ndarray:
@@ -245,11 +338,16 @@ def to_row(vp: VariantParams, clean_index: int, n_streaks: int = 0) -> np.ndarra
         row["background_m"], row["tilt_deg"], row["drops_seed"] = d.background_m, d.tilt_deg, d.seed
         row["drop_radius_min_mm"], row["drop_radius_max_mm"] = d.radius_mm
         row["contact_angle_min_deg"], row["contact_angle_max_deg"] = d.contact_angle_deg
+    if vp.optics is not None:
+        row["f_number"], row["focus_m"] = vp.optics.f_number, vp.optics.focus_m
+    else:
+        row["f_number"] = row["focus_m"] = nan
     return row
 
 
 def from_row(row: np.void | np.ndarray) -> VariantParams:
-    """Inverse of :func:`to_row`: the parameters to re-render a stored variant."""
+    """Inverse of :func:`to_row`: the parameters to re-render a stored variant. A row without
+    the optics fields (older shards) or with NaN there gives ``optics=None``: the camera's own."""
     haze = None
     if row["beta"] > 0:
         haze = HazeParams(
@@ -276,6 +374,10 @@ def from_row(row: np.void | np.ndarray) -> VariantParams:
             (float(row["contact_angle_min_deg"]), float(row["contact_angle_max_deg"])),
             int(row["drops_seed"]),
         )
+    optics = None
+    names = row.dtype.names or ()
+    if all(k in names for k in OPTICS_FIELDS) and np.isfinite(row["f_number"]):
+        optics = OpticsParams(float(row["f_number"]), float(row["focus_m"]))
     return VariantParams(
         int(row["variant"]),
         int(row["seed"]),
@@ -284,4 +386,24 @@ def from_row(row: np.void | np.ndarray) -> VariantParams:
         haze,
         rain,
         drops,
+        optics,
     )
+
+
+def upgrade_rows(rows: np.ndarray, camera: Camera) -> np.ndarray:
+    """Rows of an older parameter table as :data:`PARAMS_DTYPE` rows: the fields they have
+    copied, the optics that were not sampled then filled in with ``camera``'s own (the shard's
+    camera: f/6 focused at 6 m), which is the lens they were rendered with."""
+    rows = np.asarray(rows)
+    if rows.dtype == PARAMS_DTYPE:
+        return rows
+    out = np.zeros(rows.shape, PARAMS_DTYPE)
+    for name in rows.dtype.names or ():
+        if name in (PARAMS_DTYPE.names or ()):
+            out[name] = rows[name]
+    have = rows.dtype.names or ()
+    if "f_number" not in have:
+        out["f_number"] = camera.f_number
+    if "focus_m" not in have:
+        out["focus_m"] = camera.focus_m
+    return out

@@ -15,7 +15,10 @@ sample_variants`), one state per variant. It then evolves in physical time t = f
   from the sequence's first frame, with the generator of step k seeded by (the drop seed, the
   rain draw, k). The state of frame k is therefore a function of the sequence seed and k alone:
   a frame replayed on its own (:func:`replay`) is simulated from the start and renders bit for
-  bit as it did in its sequence, whichever shard or worker rendered it.
+  bit as it did in its sequence, whichever shard or worker rendered it;
+- **the camera:** one lens (f-number and focus, :func:`~weathergen.sampling.sample_optics`)
+  per sequence, drawn from the sequence seed and shared by all its variants and frames: one dash
+  camera films the drive, whatever the weather.
 
 Sampling stays separate from rendering: :class:`SequenceWeather` gives each frame's
 :class:`~weathergen.sampling.VariantParams` plus its drop geometry; the renderer
@@ -46,9 +49,16 @@ from weathergen.effects.drop_dynamics import (
 )
 from weathergen.effects.drops import DropGeometry, sample_geometry, visible_glass
 from weathergen.effects.haze import visibility_m
-from weathergen.sampling import DropParams, SamplingConfig, VariantParams, sample_variants
+from weathergen.sampling import (
+    DropParams,
+    SamplingConfig,
+    VariantParams,
+    optics_rng,
+    sample_optics,
+    sample_variants,
+)
 
-_HAZE, _RAIN, _DROPS, _IMPACT = 1, 2, 3, 4  # stream tags under a sequence seed
+_HAZE, _RAIN, _DROPS, _IMPACT, _OPTICS = 1, 2, 3, 4, 5  # stream tags under a sequence seed
 CHECKPOINT_EVERY = 32  # steps between the drop states a simulation keeps (fast replay)
 MAX_CHECKPOINTS = 256  # beyond that the spacing doubles: memory stays flat over a long video
 
@@ -217,7 +227,9 @@ def _ou_beta(beta0: float, seed: int, frame: int, dt: float, tau: float, sd: flo
 
 class SequenceWeather:
     """The weather of one sequence (``seq_seed``) under ``sampling`` and ``cfg``, for
-    ``camera``; :meth:`frame` gives every variant's :class:`FrameWeather` at a frame."""
+    ``camera``; :meth:`frame` gives every variant's :class:`FrameWeather` at a frame. Drawn
+    (``base`` None), every variant is seen through the sequence's one lens; ``base`` variants
+    given explicitly keep the optics they carry."""
 
     def __init__(
         self,
@@ -231,7 +243,10 @@ class SequenceWeather:
         self.sampling, self.cfg, self.seed, self.camera = sampling, cfg, int(seq_seed), camera
         self.fps = float(fps)
         self.explicit = base is not None
-        self.base = base if base is not None else sample_variants(sampling, self.seed)
+        if base is None:
+            lens = sample_optics(optics_rng(_seed(self.seed, _OPTICS)), sampling, camera)
+            base = [replace(vp, optics=lens) for vp in sample_variants(sampling, self.seed, camera)]
+        self.base = base
 
     def impact_rate_mm_h(self, vp: VariantParams) -> float:
         """The rain rate that puts drops on the glass: the variant's, or without rain in the

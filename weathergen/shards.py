@@ -31,8 +31,12 @@ format_version (``MAJOR.MINOR`` of this layout), skipped (JSON). Readers refuse 
 of another major format version (:func:`check_format`); a minor version only adds to the layout
 (1.1: ``depth_record``; a 1.0 shard reads with every frame's depth source ``"unknown"``; 1.2:
 the content digest; 1.3: the whole-file checksum; 1.4: ``sequence_id`` and ``sequence``, written
-only by a run with sequence-coherent weather, whose shards are the only ones that say 1.4: a
-shard without sequences keeps the 1.3 layout and says so, byte for byte as before).
+only by a run with sequence-coherent weather, whose shards were the only ones that said 1.4;
+1.5: ``params`` gains ``f_number`` and ``focus_m``, the lens each variant was seen through
+(:class:`~weathergen.sampling.OpticsParams`). Every shard written now says 1.5, with
+``sequence_id`` and ``sequence`` exactly when its run has sequences (its ``config`` says so).
+Older shards still read: their rows are given the two fields with the shard camera's own lens
+(f/6 focused at 6 m), the lens they were rendered with, and replay as before).
 Every dataset but ``source`` (variable-length strings, which HDF5 cannot filter) stores a
 Fletcher-32 checksum per chunk: the reader raises ShardError naming the shard and the image for a
 chunk that does not match, where the codec alone would decode damaged bytes to noise.
@@ -69,15 +73,15 @@ from weathergen.atomicio import atomic_write_text, sha256_file, space_errors, te
 from weathergen.datasets.boxes import BOX_DTYPE
 from weathergen.paths import leaves_folder
 from weathergen.runlock import FolderLock
-from weathergen.sampling import PARAMS_DTYPE
+from weathergen.sampling import OPTICS_FIELDS, PARAMS_DTYPE, upgrade_rows
 from weathergen.sequences import SEQUENCE_DTYPE, SEQUENCE_ID_BYTES
 
 MANIFEST = "manifest.json"
 PART_GLOB = "manifest-part-*-of-*.json"
 _PART_RE = re.compile(r"manifest-part-(\d+)-of-(\d+)\.json")
-FORMAT_VERSION = "1.3"  # MAJOR.MINOR of the shard and manifest layout (module docstring)
-SEQUENCE_FORMAT_VERSION = "1.4"  # a shard with ``sequence_id`` and ``sequence`` (1.3 plus those)
-SEQUENCES_SINCE = (1, 4)
+FORMAT_VERSION = "1.5"  # MAJOR.MINOR of the shard and manifest layout (module docstring)
+SEQUENCES_SINCE = (1, 4)  # 1.4: only sequence shards; from 1.5 those of a run with sequences
+OPTICS_SINCE = (1, 5)  # the format version from which ``params`` has the lens of each variant
 FORMAT_MAJOR = 1  # the major version this reader reads
 DEPTH_RECORD_SINCE = (1, 1)  # the format version from which every shard has ``depth_record``
 DIGEST_SINCE = (1, 2)  # the format version from which every shard carries its content digest
@@ -661,7 +665,7 @@ class ShardWriter:
     ):
         self.path = Path(path)
         self.tmp = temp_path(self.path)
-        self.format_version = SEQUENCE_FORMAT_VERSION if with_sequences else FORMAT_VERSION
+        self.format_version = FORMAT_VERSION
         # the userblock that will hold the whole-file checksum (none before format 1.3)
         userblock = USERBLOCK if _version_tuple(FORMAT_VERSION) >= CHECKSUM_SINCE else 0
         self.f = h5py.File(
@@ -1268,9 +1272,10 @@ def _schema_problems(path: Path, f: h5py.File) -> list[str]:
             problems.append(f"{path}: '{name}' has {f[name].shape[0]} rows, expected {n_c}")
     problems += _depth_record_problems(path, f)
     problems += _sequence_problems(path, f, n_c, n_d)
-    if f["params"].dtype.names is None or set(PARAMS_DTYPE.names or ()) - set(
-        f["params"].dtype.names
-    ):
+    wanted = set(PARAMS_DTYPE.names or ())
+    if _version_tuple(f.attrs.get("format_version")) < OPTICS_SINCE:
+        wanted -= set(OPTICS_FIELDS)  # older shards: the lens was the camera's own
+    if f["params"].dtype.names is None or wanted - set(f["params"].dtype.names):
         problems.append(f"{path}: 'params' lacks fields of the parameter table")
     if "boxes" in f:
         problems += _box_problems(path, f["boxes"], n_c)
@@ -1281,18 +1286,35 @@ def _schema_problems(path: Path, f: h5py.File) -> list[str]:
 
 
 def _sequence_problems(path: Path, f: h5py.File, n_clean: int, n_degraded: int) -> list[str]:
-    """Schema problems of a shard's sequence tables (both required in a format 1.4 shard)."""
-    if _version_tuple(f.attrs.get("format_version")) < SEQUENCES_SINCE and "sequence" not in f:
+    """Schema problems of a shard's sequence tables (both required in a format 1.4 shard, and
+    from format 1.5 in a shard whose configuration has sequences)."""
+    version = _version_tuple(f.attrs.get("format_version"))
+    if version == SEQUENCES_SINCE:
+        why = "format 1.4 carries sequences"
+    elif version > SEQUENCES_SINCE and _config_has_sequences(f):
+        why = "its configuration has sequences"
+    elif "sequence" in f or "sequence_id" in f:
+        why = "it carries sequences"
+    else:
         return []
     problems = []
     for name, n in (("sequence_id", n_clean), ("sequence", n_degraded)):
         if name not in f:
-            problems.append(f"{path}: missing dataset '{name}' (format 1.4 carries sequences)")
+            problems.append(f"{path}: missing dataset '{name}' ({why})")
         elif f[name].shape[0] != n:
             problems.append(f"{path}: '{name}' has {f[name].shape[0]} rows, expected {n}")
     if "sequence" in f and set(SEQUENCE_DTYPE.names or ()) - set(f["sequence"].dtype.names or ()):
         problems.append(f"{path}: 'sequence' lacks fields of the sequence table")
     return problems
+
+
+def _config_has_sequences(f: h5py.File) -> bool:
+    """Whether the ``config`` attribute of shard ``f`` is that of a run with sequences."""
+    try:
+        config = json.loads(_text_attr(f.attrs.get("config")) or "{}")
+    except ValueError:
+        return False
+    return isinstance(config, dict) and config.get("sequences") is not None
 
 
 def _depth_record_problems(path: Path, f: h5py.File) -> list[str]:
@@ -1628,17 +1650,33 @@ class ShardSet:
             out[key] = v.tolist() if isinstance(v, np.ndarray) else v
         return out
 
-    def camera(self, index: int):
-        """The output-size :class:`~weathergen.camera.Camera` of sample ``index``."""
-        from dataclasses import replace
-
+    def _shard_camera(self, k: int):
         from weathergen.camera import Camera
+
+        return Camera(**json.loads(self._file(k).attrs["camera"]))
+
+    def _params(self, k: int, sel=slice(None), index: int | None = None) -> np.ndarray:
+        """``params[sel]`` of shard ``k`` as :data:`~weathergen.sampling.PARAMS_DTYPE` rows
+        (a shard older than format 1.5: its lens filled in, :func:`~weathergen.sampling.
+        upgrade_rows`)."""
+        rows = self._read(k, "params", sel, index)
+        if rows.dtype != PARAMS_DTYPE:
+            rows = upgrade_rows(rows, self._shard_camera(k))
+        return rows
+
+    def camera(self, index: int):
+        """The output-size :class:`~weathergen.camera.Camera` of sample ``index``, with the
+        lens (f-number, focus) its variant was seen through."""
+        from dataclasses import replace
 
         k, row = self.locate(index)
         ci = int(self._read(k, "clean_index", row, index))
         fx, fy, cx, cy = (float(x) for x in self._read(k, "intrinsics", ci, index))
-        camera = Camera(**json.loads(self._file(k).attrs["camera"]))
-        return replace(camera, fx=fx, fy=fy, cx=cx, cy=cy)
+        camera = replace(self._shard_camera(k), fx=fx, fy=fy, cx=cx, cy=cy)
+        params = self._params(k, row, index)
+        if np.isfinite(params["f_number"]):
+            camera = camera.with_optics(float(params["f_number"]), float(params["focus_m"]))
+        return camera
 
     def clean_id(self, index: int) -> int:
         """Number (0 .. n_clean - 1, over this view's shards) of the clean frame behind degraded
@@ -1735,7 +1773,7 @@ class ShardSet:
             "degraded": self._read(k, "degraded", row, index),
             "clean": self._read(k, "clean", ci, index),
             "depth": self._read(k, "depth", ci, index),
-            "params": self._read(k, "params", row, index),
+            "params": self._params(k, row, index),
             "source": self._text(k, ci, index),
             "intrinsics": self._read(k, "intrinsics", ci, index),
             "clean_id": int(self._clean_offsets[k] + ci),
@@ -1751,7 +1789,7 @@ class ShardSet:
 
     @property
     def has_sequences(self) -> bool:
-        """Whether the shards carry sequences (format 1.4, ``synth --sequences``)."""
+        """Whether the shards carry sequences (``synth --sequences``; format 1.4 on)."""
         return "sequence" in self._file(0)
 
     def sequence(self, index: int) -> dict | None:
@@ -1781,7 +1819,7 @@ class ShardSet:
 
     def params(self) -> np.ndarray:
         """The parameter rows of every sample, concatenated."""
-        return np.concatenate([self._read(k, "params") for k in range(len(self.files))])
+        return np.concatenate([self._params(k) for k in range(len(self.files))])
 
     def __iter__(self) -> Iterator[dict]:
         for i in range(len(self)):

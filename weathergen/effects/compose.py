@@ -6,7 +6,10 @@ streaks in the air are composited over that, and the drops on the glass in front
 refract the result. The paper's protocol renders 2 rain draws x 1 drop layer x 2 haze draws.
 
 :class:`FrameRenderer` holds what the variants of one frame share (float image, ray distance,
-the guided filter's guide statistics, the traced drop layers) so each is computed once.
+the guided filter's guide statistics, the traced drop layers) so each is computed once. Each
+variant is seen through its own lens (``VariantParams.optics``: f-number and focus): the frame
+camera with those optics blurs its streaks and defocuses its drops; a drop layer is traced once
+and refocused per lens.
 """
 
 from __future__ import annotations
@@ -18,13 +21,14 @@ from weathergen.effects.drops import (
     DropGeometry,
     DropLayer,
     apply_drops,
+    refocus,
     sample_geometry,
     trace_drops,
 )
 from weathergen.effects.haze import GuidedFilter, estimate_airlight, haze, rain_extinction
 from weathergen.effects.rain import composite_streaks, rain_layer
 from weathergen.effects.util import expand3, to_float, to_uint8
-from weathergen.sampling import VariantParams
+from weathergen.sampling import OpticsParams, VariantParams
 
 REFERENCE_BETA = 0.015  # 1/m, the middle of the default extinction range
 
@@ -69,10 +73,26 @@ class FrameRenderer:
         self.sky_airlight = estimate_airlight(self.image, self.distance)
         self.sky3 = np.isposinf(self.distance)[..., None]
         self._layers: dict = {}
+        self._focused: dict = {}
         self._rain: dict = {}
 
-    def drop_layer(self, p) -> DropLayer:
-        """The traced drop layer for drop parameters ``p`` (cached)."""
+    def camera_for(self, optics: OpticsParams | None) -> Camera:
+        """The frame camera with the lens ``optics`` (None: the camera as given)."""
+        if optics is None:
+            return self.camera
+        return self.camera.with_optics(optics.f_number, optics.focus_m)
+
+    def _seen(self, key, layer: DropLayer, p, optics: OpticsParams | None) -> DropLayer:
+        """``layer`` (traced with the frame camera, cached under ``key``) through ``optics``."""
+        if optics is None:
+            return layer
+        k = (key, optics)
+        if k not in self._focused:
+            self._focused[k] = refocus(layer, self.camera_for(optics), p.glass_distance_m)
+        return self._focused[k]
+
+    def drop_layer(self, p, optics: OpticsParams | None = None) -> DropLayer:
+        """The traced drop layer for drop parameters ``p`` seen through ``optics`` (cached)."""
         if p not in self._layers:
             rng = np.random.default_rng(p.seed)
             geom = sample_geometry(
@@ -87,36 +107,39 @@ class FrameRenderer:
             self._layers[p] = trace_drops(
                 self.camera, geom, p.glass_distance_m, p.background_m, p.tilt_deg
             )
-        return self._layers[p]
+        return self._seen(p, self._layers[p], p, optics)
 
-    def traced(self, p, geometry: DropGeometry) -> DropLayer:
+    def traced(self, p, geometry: DropGeometry, optics: OpticsParams | None = None) -> DropLayer:
         """The traced layer of an explicit drop ``geometry`` (a sequence's drop state) on the
-        glass of drop parameters ``p`` (cached: variants sharing a state trace it once)."""
+        glass of drop parameters ``p``, seen through ``optics`` (cached: variants sharing a
+        state trace it once)."""
         key = (p, *(a.tobytes() for a in (geometry.x, geometry.y, geometry.radius_m)))
         key += (geometry.contact_angle_rad.tobytes(),)
         if key not in self._layers:
             self._layers[key] = trace_drops(
                 self.camera, geometry, p.glass_distance_m, p.background_m, p.tilt_deg
             )
-        return self._layers[key]
+        return self._seen(key, self._layers[key], p, optics)
 
-    def rain(self, p) -> tuple[np.ndarray, int]:
-        """Streak opacity (H x W x 3) and visible streak count for rain parameters ``p``.
+    def rain(self, p, optics: OpticsParams | None = None) -> tuple[np.ndarray, int]:
+        """Streak opacity (H x W x 3) and visible streak count for rain parameters ``p`` seen
+        through ``optics`` (its circle of confusion blurs the streaks).
 
-        The layer depends on the camera, the depth and the rain draw only, not on the haze, so
-        the paper protocol's two haze draws share it (cached).
+        The layer depends on the camera, its lens, the depth and the rain draw only, not on the
+        haze, so variants that share a rain draw and a lens share it (cached).
         """
-        if p not in self._rain:
+        key = (p, optics)
+        if key not in self._rain:
             alpha, s = rain_layer(
-                self.camera,
+                self.camera_for(optics),
                 self.distance,
                 p.rate_mm_h,
                 p.angle_deg,
                 np.random.default_rng(p.seed),
                 exposure_s=p.exposure_s,
             )
-            self._rain[p] = (expand3(alpha), s.get("n_visible_streaks", 0))
-        return self._rain[p]
+            self._rain[key] = (expand3(alpha), s.get("n_visible_streaks", 0))
+        return self._rain[key]
 
     def veiled(self, vp: VariantParams) -> tuple[np.ndarray, np.ndarray]:
         """The frame after haze and the rain's extinction (float32 RGB) and the airlight used.
@@ -145,25 +168,26 @@ class FrameRenderer:
         if vp.rain is None:
             return np.zeros((self.camera.height, self.camera.width), np.float32)
         img, airlight = self.veiled(vp)
-        streaked = composite_streaks(img, self.rain(vp.rain)[0], airlight)
+        streaked = composite_streaks(img, self.rain(vp.rain, vp.optics)[0], airlight)
         return np.abs(streaked - img).max(axis=2) * np.float32(255.0)
 
     def render(
         self, vp: VariantParams, drops: DropGeometry | None = None
     ) -> tuple[np.ndarray, dict]:
-        """Render one variant; returns uint8 RGB and statistics (``n_streaks``). ``drops``: the
+        """Render one variant through its lens (``vp.optics``); returns uint8 RGB and statistics
+        (``n_streaks``). ``drops``: the
         drop geometry to render on ``vp.drops``' glass instead of the one its seed draws (the
         state of a sequence, :mod:`weathergen.sequences`)."""
         img, airlight = self.veiled(vp)
         stats = {"n_streaks": 0}
         if vp.rain is not None:
-            alpha3, stats["n_streaks"] = self.rain(vp.rain)
+            alpha3, stats["n_streaks"] = self.rain(vp.rain, vp.optics)
             img = composite_streaks(img, alpha3, airlight)
         if vp.drops is not None and drops is not None:
             if len(drops):
-                img = apply_drops(img, self.traced(vp.drops, drops))
+                img = apply_drops(img, self.traced(vp.drops, drops, vp.optics))
         elif vp.drops is not None and vp.drops.n_drops > 0:
-            img = apply_drops(img, self.drop_layer(vp.drops))
+            img = apply_drops(img, self.drop_layer(vp.drops, vp.optics))
         return to_uint8(img), stats
 
 

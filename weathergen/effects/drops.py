@@ -10,15 +10,20 @@ total internal reflection past the critical angle), travels to a fronto-parallel
 plane at distance B and is re-projected with the intrinsics. The drop therefore shows an
 inverted, minified view of the scene. Fresnel transmittance at both interfaces attenuates it,
 rays lost to total internal reflection and the steep meniscus at the contact line make the dark
-rim, and the whole layer is defocused by the thin-lens circle of confusion at distance M.
+rim, and the whole layer is defocused by the thin-lens circle of confusion at distance M: a
+Gaussian whose per-axis standard deviation is that of the uniform blur disc, sigma = c / 4 for a
+disc of diameter c (:func:`defocus_sigma_px`). With a dash camera's lens (f/1.6-f/2.8 focused
+near the hyperfocal distance) c is several to tens of pixels and a drop is a soft blob; at f/6
+focused at 6 m it is a crisp bead.
 
 Tracing is done once per drop layer (:func:`trace_drops`) and applied to any number of images
-with one ``cv2.remap`` and one blur each (:func:`apply_drops`).
+with one ``cv2.remap`` and one blur each (:func:`apply_drops`); the same traced layer seen
+through another lens (f-number, focus) is :func:`refocus` (the trace does not depend on them).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -226,10 +231,27 @@ def trace_drops(
     shade_img[flat] = shade
     mask: np.ndarray = np.zeros(h * w, np.float32)
     mask[flat] = 1.0
-    sigma = float(camera.circle_of_confusion_px(glass_distance_m)) / 4.0
+    sigma = defocus_sigma_px(camera, glass_distance_m)
     mask = mask.reshape(h, w)
     keep3 = expand3(1.0 - _defocus(mask, sigma))
     return DropLayer(map_x, map_y, shade_img.reshape(h, w), mask, sigma, flat, keep3)
+
+
+def defocus_sigma_px(camera: Camera, glass_distance_m: float) -> float:
+    """The drop layer's blur (pixels): sigma = c / 4, c the thin-lens circle of confusion
+    (diameter, pixels) of ``camera``'s lens at the glass, ``glass_distance_m`` metres away. A
+    uniform disc of diameter c has per-axis standard deviation c / 4."""
+    return float(camera.circle_of_confusion_px(glass_distance_m)) / 4.0
+
+
+def refocus(layer: DropLayer, camera: Camera, glass_distance_m: float) -> DropLayer:
+    """``layer`` as ``camera``'s lens sees it: the same trace (it depends on the intrinsics
+    only), the defocus of that lens at the glass."""
+    sigma = defocus_sigma_px(camera, glass_distance_m)
+    if sigma == layer.blur_sigma_px:
+        return layer
+    keep3 = expand3(1.0 - _defocus(layer.mask, sigma))
+    return replace(layer, blur_sigma_px=sigma, keep3=keep3)
 
 
 def _defocus(x: np.ndarray, sigma: float) -> np.ndarray:
