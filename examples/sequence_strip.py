@@ -6,7 +6,8 @@ Top row: what ``weathergen synth`` draws without ``--sequences`` (every frame it
 variant 3 of the paper protocol: heavy rain, lens drops and haze), so fog, drops and rain
 direction jump every 0.1 s. Bottom row: ``--sequences`` (one weather state for the drive,
 evolving in time: the same haze and rain, new streaks, lens drops that stay and accumulate).
-Under each tile: MOR, rain angle and the number of lens drops.
+Under each tile: MOR, rain angle, the number of lens drops and the lens's f-number (drawn per
+frame and variant without ``--sequences``, once for the drive with it).
 """
 
 from __future__ import annotations
@@ -68,9 +69,9 @@ def main() -> None:
             mor = visibility_m(vp.haze.beta) if vp.haze else float("inf")
             angle = vp.rain.angle_deg if vp.rain else 0.0
             t = (args.start + k) / DRIVE_FPS
-            tiles.append(
-                label(img, f"{name} t={t:.1f}s MOR {mor:.0f} m, {angle:+.0f} deg, {n_drops} drops")
-            )
+            lens = f", f/{vp.optics.f_number:.1f}" if vp.optics else ""
+            text = f"{name} t={t:.1f}s MOR {mor:.0f} m, {angle:+.0f} deg, {n_drops} drops{lens}"
+            tiles.append(label(img, text))
         strip.append(np.concatenate(tiles, 1))
     sheet = np.concatenate(strip, 0)
     out = Path(args.out)
