@@ -52,7 +52,7 @@ def main() -> None:
             sequence_seed(seed, "demo/test/drive0000"),
             drive.camera,
             DRIVE_FPS,
-            base=[variant_of(PRESETS[args.preset], seed)],
+            base=[variant_of(PRESETS[args.preset], seed, drive.camera)],
         )
 
     out = Path(args.out)
