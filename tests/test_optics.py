@@ -224,3 +224,18 @@ def test_older_shards_without_the_lens_read_and_replay_with_f6_at_6m(tmp_path, v
         f.attrs["format_version"] = "1.5"
     seal_file(path)
     assert check_schema(path) == [f"{path}: 'params' lacks fields of the parameter table"]
+
+
+def test_a_render_sees_through_f2_at_the_hyperfocal_distance_unless_told():
+    from weathergen.render import PRESETS, RenderError, variant_of
+    from weathergen.sampling import acceptable_coc_m
+
+    f = CAMERA.focal_length_mm * 1e-3
+    c = 2.0 * (1024 * f / CAMERA.fx) / 1920
+    vp = variant_of(PRESETS["rain"], 0, CAMERA)
+    assert vp.optics == OpticsParams(2.0, pytest.approx(f * f / (2.0 * c) + f, rel=1e-12))
+    assert acceptable_coc_m(SamplingConfig(), CAMERA) == pytest.approx(c, rel=1e-12)
+    given = replace(PRESETS["rain"], f_number=2.8, focus_m=3.0)
+    assert variant_of(given, 0, CAMERA).optics == OpticsParams(2.8, 3.0)
+    with pytest.raises(RenderError, match="--focus 0.004 m"):
+        variant_of(replace(given, focus_m=0.004), 0, CAMERA)

@@ -120,6 +120,12 @@ def variant_of(weather: Weather, seed: int, camera: Camera) -> VariantParams:
             contact_angle_deg=weather.contact_angle_deg,
             seed=drops_seed,
         )
+    f_m = camera.focal_length_mm * 1e-3
+    if weather.focus_m and weather.focus_m <= f_m:
+        raise RenderError(
+            f"--focus {weather.focus_m} m: a lens of {camera.focal_length_mm} mm focuses only "
+            f"beyond its focal length ({f_m} m); 0 = the hyperfocal distance"
+        )
     coc_m = acceptable_coc_m(SamplingConfig(), camera)
     focus = weather.focus_m or camera.hyperfocal_m(coc_m, weather.f_number)
     optics = OpticsParams(float(weather.f_number), float(focus))
