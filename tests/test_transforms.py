@@ -8,6 +8,7 @@ new weather each epoch and the same weather for the same (seed, epoch, index) wh
 from __future__ import annotations
 
 import pickle
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -48,7 +49,7 @@ def test_transform_reproduces_every_shard_image_bit_for_bit(demo_shards):
         out = transform.apply(image, depth, camera, params)
         np.testing.assert_array_equal(out, s["degraded"], err_msg=f"sample {i}")
         seed = frames.shards.clean_frame(s["clean_id"])["frame_seed"]
-        assert transform.params_for(seed, params.variant) == params
+        assert transform.params_for(seed, params.variant, camera) == params
         seen.add(params.variant)
     assert seen == {0, 1, 2, 3}
 
@@ -66,8 +67,11 @@ def test_transform_is_deterministic_given_a_seed(frame):
     draws = [s1(frame.image, frame.depth, frame.camera)[1] for _ in range(3)]
     assert draws == [s2(frame.image, frame.depth, frame.camera)[1] for _ in range(3)]
     assert len({d.seed for d in draws}) == 3
-    params = t.get_params(np.random.default_rng(7))
+    params = t.get_params(np.random.default_rng(7), camera=frame.camera)
     assert params == pa
+    # the lens is drawn for the camera: focus at its hyperfocal distance
+    wide = replace(frame.camera, fx=frame.camera.fx / 2, fy=frame.camera.fy / 2)
+    assert t.get_params(np.random.default_rng(7), camera=wide).optics != params.optics
     np.testing.assert_array_equal(t.apply(frame.image, frame.depth, frame.camera, params), a)
     # every effect is there (paper protocol) and the log dict is the shards' row
     assert pa.haze and pa.rain and pa.drops

@@ -127,20 +127,31 @@ class WeatherTransform:
         """How many variants the protocol gives a frame (the paper's: 4)."""
         return self.sampling.variants_per_frame
 
-    def params_for(self, frame_seed: int, variant: int) -> VariantParams:
+    def params_for(
+        self, frame_seed: int, variant: int, camera: Camera | None = None
+    ) -> VariantParams:
         """Variant ``variant`` of the frame whose seed is ``frame_seed``: exactly the parameters
-        ``synth`` draws for it (a shard's ``frame_seed`` gives back its ``params`` rows)."""
-        return sample_variants(self.sampling, int(frame_seed))[variant]
+        ``synth`` draws for it seen by ``camera`` (a shard's ``frame_seed`` and camera give back
+        its ``params`` rows). The lens (f-number, focus at the hyperfocal distance) is drawn for
+        the camera; None: :func:`default_camera` at 1024 x 512."""
+        camera = camera if camera is not None else default_camera(1024, 512)
+        return sample_variants(self.sampling, int(frame_seed), camera)[variant]
 
-    def get_params(self, rng: np.random.Generator, variant: int | None = None) -> VariantParams:
+    def get_params(
+        self,
+        rng: np.random.Generator,
+        variant: int | None = None,
+        camera: Camera | None = None,
+    ) -> VariantParams:
         """Draw one variant's parameters from ``rng``: a frame seed, then (unless ``variant``
-        or the transform's ``variant`` fixes it) which of the protocol's variants."""
+        or the transform's ``variant`` fixes it) which of the protocol's variants; the lens
+        for ``camera`` (see :meth:`params_for`)."""
         seed = int(rng.integers(0, 2**SEED_BITS, dtype=np.uint64))
         if variant is None:
             variant = self.variant
         if variant is None:
             variant = int(rng.integers(0, self.variants))
-        return self.params_for(seed, variant)
+        return self.params_for(seed, variant, camera)
 
     def depth_for(self, image: np.ndarray, camera: Camera) -> np.ndarray:
         """The monocular ground prior's z-depth of ``image`` (metres, +inf = sky): what a frame
@@ -190,7 +201,9 @@ class WeatherTransform:
         own) and render them: (degraded uint8 RGB, the parameters)."""
         if rng is None:
             rng = np.random.default_rng(seed) if seed is not None else self.rng
-        params = self.get_params(rng)
+        if camera is None:
+            camera = default_camera(image.shape[1], image.shape[0])
+        params = self.get_params(rng, camera=camera)
         return self.apply(image, depth, camera, params), params
 
 
@@ -318,22 +331,29 @@ class OnlineWeather:
             raise IndexError(f"index {index} out of range for {len(self)} samples")
         return int(epoch), index
 
-    def params(self, epoch: int, index: int) -> VariantParams:
-        """The weather of sample ``(epoch, index)``, drawn from (seed, epoch, index) alone
-        (no image is read or rendered)."""
+    def params(self, epoch: int, index: int, camera: Camera | None = None) -> VariantParams:
+        """The weather of sample ``(epoch, index)``, drawn from (seed, epoch, index) alone; its
+        lens for ``camera``, the frame's (None: read from the frame source, which may read the
+        image; nothing is rendered)."""
         epoch, index = self._key((epoch, index))
+        if camera is None:
+            image, _, camera = self.frames.frame(index // self.draws)
+            if camera is None:
+                camera = default_camera(image.shape[1], image.shape[0])
         rng = np.random.default_rng([self.seed, epoch, index, WEATHER_STREAM])
         variant = None
         if self.transform.variant is None and self.draws % self.transform.variants == 0:
             variant = (index % self.draws) % self.transform.variants
-        return self.transform.get_params(rng, variant)
+        return self.transform.get_params(rng, variant, camera)
 
     def sample(self, epoch: int, index: int) -> dict[str, Any]:
         """Sample ``(epoch, index)``: ``degraded``, ``clean`` (uint8 RGB), ``params`` (the
         :class:`~weathergen.sampling.VariantParams`), ``frame`` (the clean frame's number)."""
-        params = self.params(epoch, index)
         frame = index // self.draws
         image, depth, camera = self.frames.frame(frame)
+        if camera is None:
+            camera = default_camera(image.shape[1], image.shape[0])
+        params = self.params(epoch, index, camera)
         degraded = self.transform.apply(image, depth, camera, params)
         return {"degraded": degraded, "clean": image, "params": params, "frame": frame}
 
@@ -395,10 +415,14 @@ def _albumentations_class():
             return ["image"]
 
         def get_params_dependent_on_data(self, params: dict, data: dict) -> dict:
+            camera = data.get("camera", self.camera)
+            if camera is None:
+                height, width = data["image"].shape[:2]
+                camera = default_camera(width, height)
             return {
-                "weather": self.transform.get_params(self.random_generator),
+                "weather": self.transform.get_params(self.random_generator, camera=camera),
                 "depth_m": data.get("depth"),
-                "camera": data.get("camera", self.camera),
+                "camera": camera,
             }
 
         def apply(self, img: np.ndarray, weather=None, depth_m=None, camera=None, **params):
