@@ -226,9 +226,10 @@ MUTATIONS: list[Mutation] = [
     Mutation(
         "epoch position not restored on resume",
         "enhance/engine/loop.py",
-        "        for k in pos:\n            pos[k] = ckpt[k]\n",
-        "        for k in pos:\n"
-        '            pos[k] = ckpt[k] if k not in ("epoch", "batch_in_epoch") else pos[k]\n',
+        '            pos[k] = ckpt.get(k, pos[k]) if k == "best_step" else ckpt[k]'
+        "  # older runs: none\n",
+        '            pos[k] = pos[k] if k in ("epoch", "batch_in_epoch") else '
+        'ckpt.get(k, pos[k]) if k == "best_step" else ckpt[k]\n',
         (T_SIGINT, T_RESUME),
     ),  # beyond the 22: the engine options that had no test
     Mutation(
