@@ -95,3 +95,19 @@ def demo_shards(tmp_path_factory) -> Path:
     """4 + 4 procedural demo frames at 128 x 64 (16 train / 16 test pairs).  Shared by the whole
     session: read it, never write into it."""
     return _demo(tmp_path_factory, "demo_shards_128", (128, 64))
+
+
+def tiny_synth_config(**kw):
+    """A SynthConfig of 2 demo frames at 64 x 32 in shards of 2 (``kw`` overrides)."""
+    from weathergen.pipeline import SynthConfig
+
+    base = dict(
+        dataset="demo", size=(64, 32), shard_size=2, limit=2, dataset_options={"n_frames": 2}
+    )
+    base.update(kw)
+    return SynthConfig(**base)
+
+
+def files_bytes(d: Path) -> dict[str, bytes]:
+    """Every shard of folder ``d`` by name: its bytes (to compare two runs byte for byte)."""
+    return {p.name: p.read_bytes() for p in sorted(d.glob("*.h5"))}

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
+from tests.conftest import files_bytes
 from weathergen.cli import main
 from weathergen.pipeline import SynthConfig, run
 from weathergen.shards import ShardError, merge, part_manifest_name, verify
@@ -34,10 +35,6 @@ def cfg(**kw) -> SynthConfig:
     base = dict(dataset="demo", size=SIZE, shard_size=2, dataset_options={"n_frames": 3})
     base.update(kw)
     return SynthConfig(**base)
-
-
-def files_bytes(d: Path) -> dict:
-    return {p.name: p.read_bytes() for p in sorted(d.glob("*.h5"))}
 
 
 @pytest.fixture(scope="module")

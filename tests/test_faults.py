@@ -14,24 +14,14 @@ import h5py
 import pytest
 from click.testing import CliRunner
 
-from weathergen.pipeline import SynthConfig, run
+from tests.conftest import files_bytes
+from tests.conftest import tiny_synth_config as cfg
+from weathergen.pipeline import run
 from weathergen.runlock import LOCK_NAME, FolderBusy, FolderLock, part_lock_name
 from weathergen.shards import ShardError, open_shards, verify
 
 REPO = Path(__file__).resolve().parents[1]
 SYNTH = ["synth", "--size", "64x32", "--shard-size", "2", "--limit", "2", "--demo-frames", "2"]
-
-
-def cfg(**kw) -> SynthConfig:
-    base = dict(
-        dataset="demo", size=(64, 32), shard_size=2, limit=2, dataset_options={"n_frames": 2}
-    )
-    base.update(kw)
-    return SynthConfig(**base)
-
-
-def files_bytes(d: Path) -> dict[str, bytes]:
-    return {p.name: p.read_bytes() for p in sorted(d.glob("*.h5"))}
 
 
 def temps(d: Path) -> list[str]:

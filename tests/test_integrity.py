@@ -18,20 +18,10 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
+from tests.conftest import files_bytes
+from tests.conftest import tiny_synth_config as cfg
 from weathergen.pipeline import SynthConfig, run
 from weathergen.shards import ShardError, open_shards, verify
-
-
-def cfg(**kw) -> SynthConfig:
-    base = dict(
-        dataset="demo", size=(64, 32), shard_size=2, limit=2, dataset_options={"n_frames": 2}
-    )
-    base.update(kw)
-    return SynthConfig(**base)
-
-
-def files_bytes(d: Path) -> dict[str, bytes]:
-    return {p.name: p.read_bytes() for p in sorted(d.glob("*.h5"))}
 
 
 @pytest.fixture(scope="module")

@@ -5,12 +5,12 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 
+from tests.conftest import files_bytes
 from weathergen.effects.compose import render_variant
 from weathergen.pipeline import SynthConfig, run
 from weathergen.sampling import SamplingConfig, from_row
@@ -23,10 +23,6 @@ def cfg(**kw) -> SynthConfig:
     base = dict(dataset="demo", size=SIZE, shard_size=2, limit=3, dataset_options={"n_frames": 3})
     base.update(kw)
     return SynthConfig(**base)
-
-
-def files_bytes(d: Path) -> dict:
-    return {p.name: p.read_bytes() for p in sorted(d.glob("*.h5"))}
 
 
 def test_synth_writes_the_schema_and_reader_round_trips(tmp_path):
