@@ -40,15 +40,15 @@ test-fast: $(STAMP)
 mutate: $(STAMP)
 	$(BIN)/python benchmarks/mutate.py $(MUTATE_ARGS)
 
-## Style and types (run by .ci/run after the tests): ruff on the whole tree, mypy on weathergen.
+## Style and types (run by .ci/run after the tests): ruff on the whole tree, mypy on runkit and weathergen.
 lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/ruff check .
-	$(BIN)/mypy weathergen
+	$(BIN)/mypy runkit weathergen
 
 .PHONY: typecheck
 typecheck: $(STAMP)
-	$(BIN)/mypy weathergen
+	$(BIN)/mypy runkit weathergen
 
 ## Fault injection (benchmarks/faults.py, ~5 min on 2 cores): kill -9, flipped bytes, a full disk,
 ## two runs in one folder, Ctrl-C, a damaged log, a path-escaping manifest (~1 min), then a byte-flip

@@ -31,8 +31,8 @@ def measure(name: str, size: tuple[int, int], rows: int) -> dict:
     import torch
     from torch.profiler import profile
 
-    from enhance.fuse import deploy
-    from enhance.stream import StreamedModel
+    from enhance.inference.fuse import deploy
+    from enhance.inference.stream import StreamedModel
 
     net = StreamedModel(deploy(common.bench_model(name).eval()), rows)
     w, h = size

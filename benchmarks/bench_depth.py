@@ -43,7 +43,7 @@ import numpy as np
 from common import cpu_name
 from tqdm import tqdm
 
-from weathergen.atomicio import atomic_write_text
+from runkit.atomicio import atomic_write_text
 from weathergen.camera import Camera
 from weathergen.datasets.kitti import CAMERA_HEIGHT_M, projection_camera
 from weathergen.depth.ground import flat_road_depth, horizon_from_image

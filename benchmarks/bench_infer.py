@@ -2,10 +2,11 @@
 
 One run measures, in this order and on the same machine: the bf16 and fp32 GEMM rates (a
 4096^3 ``torch.matmul``), then for every model inference at 1024 x 512 (batch 1; the eager
-eval-mode model, its ``enhance.fuse.deploy`` form: BatchNorm folded, activations fused, no
-channel concats, and that form row-streamed by ``enhance.stream`` in strips of
+eval-mode model, its ``enhance.inference.fuse.deploy`` form: BatchNorm folded, activations fused, no
+channel concats, and that form row-streamed by ``enhance.inference.stream`` in strips of
 ``--stream-rows`` rows, for the nets that stream, with its dense 1x1 convolutions as matrix
-products (``enhance.rowgemm``, the default) and as oneDNN modules; the model exported to ONNX
+products (``enhance.inference.rowgemm``, the default) and as oneDNN modules; the model exported to
+ONNX
 and run by onnxruntime, and that ONNX file converted to OpenVINO IR and run by OpenVINO's CPU
 plugin in float32 (the files ``enhance apply --backend onnxruntime / openvino`` runs: legacy
 exporter, dynamic axes, written once per model by a child of its own; each runtime's own
@@ -150,8 +151,8 @@ def child(ns) -> dict:
         dt = _timed(step, ns.steps, dev)  # the warm-up's optimizer state is part of the peak
         out.update(step_s=dt, samples_per_s=ns.batch / dt, gflops=3 * 2 * out["gmacs"] / dt)
     else:
-        from enhance.fuse import deploy
-        from enhance.infer import TorchRunner, enhance_image
+        from enhance.inference.frame import TorchRunner, enhance_image
+        from enhance.inference.fuse import deploy
 
         w, h = ns.size
         out["gmacs"] = count_cost(model, (w, h), paper_convention=False)["macs"] / 1e9
@@ -160,7 +161,7 @@ def child(ns) -> dict:
         amp_mode = "bf16" if ns.precision == "bf16" else "none"
         runner = TorchRunner(net, dev, amp_mode, fuse=False) if ns.tile else None  # net is fused
         if ns.form in ("stream", "stream_modules"):
-            from enhance.stream import NotStreamable, StreamedModel
+            from enhance.inference.stream import NotStreamable, StreamedModel
 
             try:  # stream_modules: every layer as its module (no 1x1 matrix forms)
                 net = StreamedModel(deploy(model), ns.stream_rows, gemm=ns.form == "stream")
@@ -210,7 +211,7 @@ def _export(ns) -> dict:
     exports a checkpoint for onnxruntime / openvino: legacy exporter, dynamic axes."""
     from pathlib import Path
 
-    from enhance.export import export_model
+    from enhance.inference.export import export_model
 
     model = common.bench_model(ns.model).eval()
     out = {"model": ns.model, "mode": "export"}
@@ -231,7 +232,7 @@ def _runtime(ns, out: dict, x) -> dict:
     import numpy as np
     import torch
 
-    from enhance.infer import OnnxRunner, OpenVinoRunner
+    from enhance.inference.frame import OnnxRunner, OpenVinoRunner
 
     path = ns.onnx if ns.form == "onnxruntime" else ns.ir
     if not path or not os.path.exists(path):

@@ -47,11 +47,11 @@ T_OPTICS = "tests/test_optics.py"
 T_SIGINT = "tests/test_engine.py::test_sigint_at_any_point_of_a_step_resumes_exactly"
 T_RESUME = "tests/test_train.py::test_resume_equals_uninterrupted"
 T_ENGINE = "tests/test_engine.py"
-STREAM = "enhance/stream.py"
+STREAM = "enhance/inference/stream.py"
 T_STREAM = "tests/test_stream.py"
 T_GBN = "tests/test_ddp.py::test_global_batchnorm_equals_batchnorm_over_the_whole_batch"
 T_DEPTH = "tests/test_depth.py"
-INFERPLAN = "enhance/inferplan.py"
+INFERPLAN = "enhance/inference/plan.py"
 MEMPLAN = "enhance/engine/memplan.py"
 T_MEMPLAN = "tests/test_memplan.py"
 T_INFERPLAN = "tests/test_inferplan.py"
@@ -104,21 +104,21 @@ MUTATIONS: list[Mutation] = [
     ),
     Mutation(
         "ONNX check compares PyTorch with itself",
-        "enhance/export.py",
+        "enhance/inference/export.py",
         'lambda x: sess.run(["enhanced"], {"degraded": x.numpy()})[0]',
         "lambda x: model(x).detach()",
         ("tests/test_export.py",),
     ),
     Mutation(
         "OpenVINO check never runs the IR",
-        "enhance/export.py",
+        "enhance/inference/export.py",
         "return np.array(request.infer({0: x.numpy()})[0], copy=True)",
         "return model(x).detach()",
         ("tests/test_export.py",),
     ),
     Mutation(
         "OpenVINO IR saved with float16 weights",
-        "enhance/export.py",
+        "enhance/inference/export.py",
         "ov.save_model(converted, str(tmp_xml), compress_to_fp16=False)",
         "ov.save_model(converted, str(tmp_xml), compress_to_fp16=True)",
         ("tests/test_export.py",),
@@ -211,7 +211,7 @@ MUTATIONS: list[Mutation] = [
     # mode, so a train-mode ONNX export is no change; a TorchScript trace is one)
     Mutation(
         "export in train mode (TorchScript trace)",
-        "enhance/export.py",
+        "enhance/inference/export.py",
         "torch.jit.trace(ImageOnly(model).eval(), x, check_trace=False)",
         "torch.jit.trace(ImageOnly(model).train(), x, check_trace=False)",
         ("tests/test_export.py",),
@@ -308,7 +308,7 @@ MUTATIONS: list[Mutation] = [
     ),
     Mutation(
         "SIGTERM handler never installed (synth's pool left writing into a dead pipe)",
-        "weathergen/interrupt.py",
+        "runkit/interrupt.py",
         "    previous = signal.signal(signal.SIGTERM, raise_)",
         "    previous = signal.getsignal(signal.SIGTERM)",
         ("tests/test_interrupt.py",),
@@ -387,7 +387,7 @@ MUTATIONS: list[Mutation] = [
     ),
     Mutation(
         "stale lock record not truncated on takeover",
-        "weathergen/runlock.py",
+        "runkit/runlock.py",
         "        f.truncate(0)\n        if exclusive:",
         "        if exclusive:",
         (
@@ -397,7 +397,7 @@ MUTATIONS: list[Mutation] = [
     ),
     Mutation(
         "ONNX check runs only the first size (dynamic axes unchecked)",
-        "enhance/export.py",
+        "enhance/inference/export.py",
         '    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])\n'
         "    g = torch.Generator().manual_seed(seed)\n"
         "    inputs = [torch.rand(1, 3, h, w, generator=g) for w, h in "
@@ -409,7 +409,7 @@ MUTATIONS: list[Mutation] = [
     ),
     Mutation(
         "OpenVINO check runs only the first size (dynamic shape unchecked)",
-        "enhance/export.py",
+        "enhance/inference/export.py",
         "    request = compiled.create_infer_request()\n"
         "    g = torch.Generator().manual_seed(seed)\n"
         "    inputs = [torch.rand(1, 3, h, w, generator=g) for w, h in "
@@ -513,7 +513,7 @@ MUTATIONS: list[Mutation] = [
         "            c = gi * gg",
         (f"{T_MODELS}::test_deraindrop_attention_maps_by_hand",),
     ),
-    # the inference memory plan (enhance/inferplan.py, the newest code): survivors of the
+    # the inference memory plan (enhance/inference/plan.py, the newest code): survivors of the
     # existing tests, each killed by a test added for it
     Mutation(
         "inference plan: window not clipped to the frame",

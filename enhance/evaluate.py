@@ -192,11 +192,12 @@ def inference_form(model: torch.nn.Module, device: torch.device | str) -> torch.
     """The form ``enhance eval`` and ``eval-task`` run an enhancer in: channels_last (NCHW
     depthwise convs are ~10x slower on the CPU), BatchNorm folded and activations fused (the
     eval-mode model to ~1e-6, 2-3x faster on the CPU), and row-streamed where the net allows
-    (``enhance.stream``, the automatic rule of ``enhance apply``: exact, memory bounded by the
+    (``enhance.inference.stream``, the automatic rule of ``enhance apply``: exact, memory bounded
+    by the
     frame width; ours71 at 1024 x 512: 390 MB instead of 1.3 GB, and 1.9x faster).  A copy:
     ``model`` itself is left as it is."""
-    from enhance.fuse import deploy
-    from enhance.stream import stream_for
+    from enhance.inference.fuse import deploy
+    from enhance.inference.stream import stream_for
 
     model = deploy(model).to(memory_format=torch.channels_last)
     return stream_for(model, torch.device(device))[0]

@@ -23,7 +23,7 @@ passive_wait_policy()  # before torch is imported, as the enhance CLI: idle Open
 
 from enhance.engine.config import AMP_MODES  # noqa: E402
 from enhance.evaluate import evaluate_checkpoint, format_markdown  # noqa: E402
-from enhance.export import export_checkpoint  # noqa: E402
+from enhance.inference.export import export_checkpoint  # noqa: E402
 from enhance.train import TrainConfig, train  # noqa: E402
 from weathergen.pipeline import SynthConfig, run  # noqa: E402
 

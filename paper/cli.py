@@ -1,7 +1,7 @@
 """``enhance reproduce table2|table3|table4|table5|figure1`` (also ``python -m paper ...``).
 
 Registered with the enhance CLI through the ``enhance.commands`` entry point (pyproject.toml).
-Exit status (``weathergen.clitypes``): 0 done; 1 the run failed (missing data, a missing Table 2
+Exit status (``runkit.clitypes``): 0 done; 1 the run failed (missing data, a missing Table 2
 result, no CUDA, ...: ``error: <message>`` on stderr, ``WEATHERGEN_TRACEBACK=1`` for the
 traceback); 2 usage (a bad option value, e.g. ``table3 --scale huge``).
 """
@@ -14,7 +14,7 @@ import click
 
 from enhance.threads import passive_wait_policy
 from paper.scales import SCALES, TASK_SCALES
-from weathergen.clitypes import CLIGroup
+from runkit.clitypes import CLIGroup
 
 passive_wait_policy()  # before torch is imported
 

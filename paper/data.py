@@ -16,7 +16,7 @@ from pathlib import Path
 
 from paper.runner import REPO, Context, ReproduceError
 from paper.scales import Scale
-from weathergen.atomicio import atomic_write_text
+from runkit.atomicio import atomic_write_text
 
 
 @dataclass

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from paper.scales import SCALES, TASK_SCALES, Scale, get_scale
 from paper.tables import Table, write_json, write_table
-from weathergen.atomicio import sha256_file
+from runkit.atomicio import sha256_file
 
 REPO = Path(__file__).resolve().parents[1]
 

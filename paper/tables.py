@@ -1,6 +1,6 @@
 """The one table writer: every table is a :class:`Table` (its JSON document, Markdown, CSV rows
 and figures), written by :func:`write_table` as ``NAME.json``, ``NAME.csv``, ``NAME.md`` and one
-PNG per figure, each file atomically (``weathergen.atomicio``): a run killed while writing leaves
+PNG per figure, each file atomically (``runkit.atomicio``): a run killed while writing leaves
 the previous complete file, never half of one."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from weathergen.atomicio import atomic_open, atomic_write_text
+from runkit.atomicio import atomic_open, atomic_write_text
 
 
 @dataclass

@@ -12,10 +12,10 @@ import torch
 from click.testing import CliRunner
 from torch.nn import functional as F
 
-from enhance.apply import ApplyOptions, apply, list_images
 from enhance.cli import main
 from enhance.engine.checkpoint import CKPT_FORMAT, atomic_torch_save
-from enhance.infer import enhance_image, tile_windows
+from enhance.inference.apply import ApplyOptions, apply, list_images
+from enhance.inference.frame import enhance_image, tile_windows
 from enhance.models import build, pin_kwargs
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -282,7 +282,7 @@ def test_onnxruntime_backend_matches_torch(tmp_path):
         assert a.shape == b.shape == (H, W, 3)
         assert np.abs(a.astype(int) - b).max() <= 1  # within one 8-bit level
     # an exported .onnx as --checkpoint (backend auto -> onnxruntime)
-    from enhance.export import export_model
+    from enhance.inference.export import export_model
 
     onnx = tmp_path / "m.onnx"
     export_model(_model(), onnx, "onnx", size=(32, 32), check=False, exporter="legacy")
@@ -351,8 +351,8 @@ def test_out_of_memory_names_the_frame_and_hints_tile(tmp_path):
 
 
 def test_torch_backend_streams_rows_by_default_on_the_cpu(tmp_path):
-    from enhance.infer import load_runner
-    from enhance.stream import DEFAULT_STREAM_ROWS
+    from enhance.inference.frame import load_runner
+    from enhance.inference.stream import DEFAULT_STREAM_ROWS
 
     ck = tmp_path / "m.pt"
     _checkpoint(ck)
@@ -372,7 +372,7 @@ def test_openvino_backend_matches_torch(tmp_path):
     openvino): the same PNGs as the torch backend to one 8-bit level; one inference thread
     with --threads 1."""
     pytest.importorskip("openvino", reason=OV_SKIP)
-    from enhance.infer import load_runner
+    from enhance.inference.frame import load_runner
 
     ck = tmp_path / "m.pt"
     _checkpoint(ck)
@@ -391,7 +391,7 @@ def test_openvino_backend_matches_torch(tmp_path):
         assert a.shape == b.shape == (H, W, 3)
         assert np.abs(a.astype(int) - b).max() <= 1  # within one 8-bit level
     assert np.abs(_rgb(tmp_path / "pt" / "f0.png").astype(int) - src_rgb).max() > 10
-    from enhance.export import export_model
+    from enhance.inference.export import export_model
 
     xml = tmp_path / "m.xml"
     export_model(_model(), xml, "openvino", size=(32, 32), exporter="legacy")
@@ -427,8 +427,8 @@ def test_a_big_frame_shows_its_progress_within_the_frame(tmp_path, monkeypatch, 
     """``enhance apply`` on an 8000x6000 image ran for minutes with no progress within the
     frame (issue 26): strips and tiles report as they finish, and a frame at or above
     FRAME_PROGRESS_MEGAPIXELS shows them on the bar; one that runs in one opaque pass says so."""
-    import enhance.apply
-    from enhance.infer import load_runner
+    import enhance.inference.apply
+    from enhance.inference.frame import load_runner
 
     ck = tmp_path / "m.pt"
     _checkpoint(ck)
@@ -445,7 +445,9 @@ def test_a_big_frame_shows_its_progress_within_the_frame(tmp_path, monkeypatch, 
 
     img = tmp_path / "big.png"
     cv2.imwrite(str(img), _image(3))
-    monkeypatch.setattr(enhance.apply, "FRAME_PROGRESS_MEGAPIXELS", 0.003)  # 70 x 45 = 0.00315
+    monkeypatch.setattr(
+        enhance.inference.apply, "FRAME_PROGRESS_MEGAPIXELS", 0.003
+    )  # 70 x 45 = 0.00315
     apply(runner, img, tmp_path / "out", ApplyOptions())
     # the frame counter says frames done (0 of 1 while the frame runs), the postfix its rows
     assert re.search(
@@ -463,6 +465,8 @@ def test_a_big_frame_shows_its_progress_within_the_frame(tmp_path, monkeypatch, 
         ]
         * 2
     )  # once per run and size
-    monkeypatch.setattr(enhance.apply, "FRAME_PROGRESS_MEGAPIXELS", 0.004)  # under it: quiet
+    monkeypatch.setattr(
+        enhance.inference.apply, "FRAME_PROGRESS_MEGAPIXELS", 0.004
+    )  # under it: quiet
     apply(plain, img, tmp_path / "small", ApplyOptions(), warn=notes.append)
     assert len(notes) == 2 and "frame " not in capsys.readouterr().err

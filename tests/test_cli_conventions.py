@@ -1,4 +1,4 @@
-"""The conventions both command lines share (weathergen.clitypes, enhance.cli): help and defaults
+"""The conventions both command lines share (runkit.clitypes, enhance.cli): help and defaults
 on every option, --device auto, one SIZE type, exit 1 / 2, --split, registry task choices,
 default output folders, and plugin commands from the ``enhance.commands`` entry points."""
 
@@ -16,9 +16,9 @@ import pytest
 from click.testing import CliRunner
 
 from enhance.cli import main as enhance_main
+from runkit.clitypes import SIZE, CLIGroup, RuntimeFailure, Size
 from tests.conftest import TINY_ARGS as TINY
 from weathergen.cli import main as weathergen_main
-from weathergen.clitypes import SIZE, CLIGroup, RuntimeFailure, Size
 
 GROUP = "enhance.commands"
 
@@ -212,7 +212,7 @@ def test_bugs_keep_their_traceback_and_usage_errors_exit_2(monkeypatch):
 
 def test_cli_imports_stay_light():
     code = (
-        "import sys, weathergen.cli, weathergen.clitypes\n"
+        "import sys, weathergen.cli, runkit.clitypes\n"
         "bad = [m for m in sys.modules if m == 'torch' or m.split('.')[0] == 'enhance']\n"
         "assert not bad, bad\n"
         "import enhance.cli\n"

@@ -21,9 +21,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from runkit.clitypes import SIZE
 from tests.conftest import shared_data
 from weathergen.cli import FRAME_SIZE, main
-from weathergen.clitypes import SIZE
 from weathergen.datasets.folder import FolderDataset
 from weathergen.pipeline import SynthConfig, keep_aspect_height, run
 from weathergen.shards import (

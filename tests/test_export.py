@@ -1,6 +1,6 @@
 """Export round trip: ONNX (onnxruntime) and TorchScript outputs match PyTorch; the check
 cannot pass on the wrong file; a failing file is not left under the requested name;
-``enhance.fuse.deploy`` (BatchNorm folding) is exact."""
+``enhance.inference.fuse.deploy`` (BatchNorm folding) is exact."""
 
 from __future__ import annotations
 
@@ -11,10 +11,10 @@ import pytest
 import torch
 from torch import nn
 
-import enhance.export as ex
+import enhance.inference.export as ex
 from enhance.engine.checkpoint import CKPT_FORMAT, atomic_torch_save
-from enhance.export import ATOL, check_onnx, compare, export_checkpoint, export_model
-from enhance.fuse import deploy
+from enhance.inference.export import ATOL, check_onnx, compare, export_checkpoint, export_model
+from enhance.inference.fuse import deploy
 from enhance.models import build, pin_kwargs
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -279,7 +279,8 @@ def _bn_stats_moved(model):
 
 
 def test_fold_batchnorm_exact(trained):
-    """enhance.fuse.deploy of a trained checkpoint: exact in float64, to rounding in float32."""
+    """enhance.inference.fuse.deploy of a trained checkpoint: exact in float64, to rounding in
+    float32."""
     model, _ = trained
     n_bn = sum(isinstance(m, nn.BatchNorm2d) for m in model.modules())
     x = torch.rand(1, 3, 32, 64, generator=torch.Generator().manual_seed(3))

@@ -14,10 +14,10 @@ import h5py
 import pytest
 from click.testing import CliRunner
 
+from runkit.runlock import LOCK_NAME, FolderBusy, FolderLock, part_lock_name
 from tests.conftest import files_bytes
 from tests.conftest import tiny_synth_config as cfg
 from weathergen.pipeline import run
-from weathergen.runlock import LOCK_NAME, FolderBusy, FolderLock, part_lock_name
 from weathergen.shards import ShardError, open_shards, verify
 
 REPO = Path(__file__).resolve().parents[1]
@@ -166,7 +166,7 @@ def test_a_lock_left_by_a_killed_run_is_taken_over(tmp_path):
         [
             sys.executable,
             "-c",
-            "import sys, time; from weathergen.runlock import FolderLock; "
+            "import sys, time; from runkit.runlock import FolderLock; "
             "lock = FolderLock(sys.argv[1]).acquire(); print('held', flush=True); time.sleep(60)",
             str(tmp_path),
         ],
@@ -313,7 +313,7 @@ def test_out_of_space_survives_pickling_to_the_client(tmp_path):
     import errno
     import pickle
 
-    from weathergen.atomicio import OutOfSpace, out_of_space
+    from runkit.atomicio import OutOfSpace, out_of_space
 
     e = out_of_space(tmp_path / "x.h5", OSError(errno.ENOSPC, "No space left on device"))
     assert isinstance(e, OutOfSpace) and "B free there" in str(e)
@@ -327,8 +327,8 @@ def test_a_log_row_that_does_not_fit_names_the_log(tmp_path):
     import errno
 
     from enhance.engine.logging import Logger
-    from weathergen.atomicio import OutOfSpace
-    from weathergen.clitypes import describe
+    from runkit.atomicio import OutOfSpace
+    from runkit.clitypes import describe
 
     class Full:
         def write(self, text):

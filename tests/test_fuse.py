@@ -1,4 +1,4 @@
-"""enhance.fuse: BatchNorm folding and fused convolutions equal the eval-mode model."""
+"""enhance.inference.fuse: BatchNorm folding and fused convolutions equal the eval-mode model."""
 
 from __future__ import annotations
 
@@ -6,7 +6,13 @@ import pytest
 import torch
 from torch import nn
 
-from enhance.fuse import ConcatConv2d, FusedConv2d, count_fused, deploy, folded_conv_params
+from enhance.inference.fuse import (
+    ConcatConv2d,
+    FusedConv2d,
+    count_fused,
+    deploy,
+    folded_conv_params,
+)
 from enhance.models import build
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -1,4 +1,4 @@
-"""``enhance.inferplan``: a frame is checked against the memory budget before it runs, tiled
+"""``enhance.inference.plan``: a frame is checked against the memory budget before it runs, tiled
 when it does not fit whole, refused (naming the need and the budget) when no tile fits."""
 
 from __future__ import annotations
@@ -9,12 +9,12 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-import enhance.inferplan as inferplan
-from enhance.apply import ApplyOptions, apply
+import enhance.inference.plan as inferplan
 from enhance.cli import main
 from enhance.engine.memplan import measure_peak
-from enhance.infer import TorchRunner, enhance_image
-from enhance.inferplan import FrameDoesNotFit, FramePeak, plan_frame, probe
+from enhance.inference.apply import ApplyOptions, apply
+from enhance.inference.frame import TorchRunner, enhance_image
+from enhance.inference.plan import FrameDoesNotFit, FramePeak, plan_frame, probe
 from tests.test_apply import _checkpoint, _image, _model, _rgb
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -367,11 +367,11 @@ def test_a_rerun_waits_for_the_workers_of_a_dead_run_instead_of_refusing(tmp_pat
     import sys
     import time
 
+    from runkit.runlock import FolderBusy, FolderLock
     from tests.conftest import REPO
-    from weathergen.runlock import FolderBusy, FolderLock
 
     script = (
-        "import os, signal, sys, time; from weathergen.runlock import FolderLock; "
+        "import os, signal, sys, time; from runkit.runlock import FolderLock; "
         "lock = FolderLock(sys.argv[1]).acquire()\n"
         "if os.fork() == 0:\n    time.sleep(0.6); os._exit(0)\n"  # a worker holding the lock
         "print('held', flush=True); os.kill(os.getpid(), signal.SIGKILL)"

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from weathergen.interrupt import Interrupted, signal_of, sigterm_interrupts
+from runkit.interrupt import Interrupted, signal_of, sigterm_interrupts
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -68,7 +68,7 @@ def test_every_command_of_a_cli_group_runs_its_clean_up_on_sigterm_and_exits_143
     import click
     from click.testing import CliRunner
 
-    from weathergen.clitypes import CLIGroup
+    from runkit.clitypes import CLIGroup
 
     cleaned: list[bool] = []
 

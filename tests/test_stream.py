@@ -1,4 +1,5 @@
-"""``enhance.stream``: row-streamed inference equals the whole-frame forward, with memory bounded
+"""``enhance.inference.stream``: row-streamed inference equals the whole-frame forward, with memory
+bounded
 by the width, and refuses what it cannot stream."""
 
 from __future__ import annotations
@@ -9,11 +10,11 @@ import pytest
 import torch
 from torch import nn
 
-from enhance import rowgemm
-from enhance.fuse import ConcatConv2d, deploy
-from enhance.infer import TorchRunner
+from enhance.inference import rowgemm
+from enhance.inference.frame import TorchRunner
+from enhance.inference.fuse import ConcatConv2d, deploy
+from enhance.inference.stream import AUTO_MIN_WIDTH, NotStreamable, StreamedModel, _Node, _Pool
 from enhance.models import build
-from enhance.stream import AUTO_MIN_WIDTH, NotStreamable, StreamedModel, _Node, _Pool
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

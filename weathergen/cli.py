@@ -11,8 +11,8 @@ from pathlib import Path
 import click
 import numpy as np
 
-from weathergen.atomicio import sha256_file
-from weathergen.clitypes import CLIGroup, Size, exit_interrupted
+from runkit.atomicio import sha256_file
+from runkit.clitypes import CLIGroup, Size, exit_interrupted
 from weathergen.datasets import DATASETS, default_splits
 from weathergen.layerstats import depth_sources, sky_fractions, sky_share, streak_visibility
 from weathergen.render import PRESETS

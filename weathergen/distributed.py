@@ -23,7 +23,7 @@ Faults:
   manifest never lists it and the run deletes it at the end.
 - A client that dies (killed, its machine lost) releases the folder lock; the scheduler drops
   its queued tasks, and a task still running checks the lock (the run's
-  :class:`~weathergen.runlock.LockGuard`: held, with the run's token in its record) before each
+  :class:`~runkit.runlock.LockGuard`: held, with the run's token in its record) before each
   frame and before it renames its shard into the folder: it stops, drops its temporary file and
   renames nothing. A rerun resumes.
 
@@ -119,7 +119,7 @@ def shard_task(work: Callable, task, cfg, out_dir: str, guard: Callable | None =
 
     A :class:`DatasetError` comes back as a value (it names a bad input file: retrying cannot
     help, and the exception class does not survive pickling). ``guard``: the run's
-    :class:`~weathergen.runlock.LockGuard`, passed on to ``work``: a task whose client died (or
+    :class:`~runkit.runlock.LockGuard`, passed on to ``work``: a task whose client died (or
     whose folder another run holds now) stops before the next frame and never renames its
     shard into the folder.
     """

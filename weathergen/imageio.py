@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from weathergen.atomicio import atomic_write_bytes
+from runkit.atomicio import atomic_write_bytes
 from weathergen.datasets.base import DatasetError
 
 MIN_SIDE = 8  # px (the CLIs' smallest size): a 1 x 1 or 4 x 3 input holds no scene to degrade

@@ -5,7 +5,7 @@ on the run seed, the split and the frame's index, and every shard is written by 
 a temporary name and renamed when complete, so the output is byte-identical whatever the number
 of workers, the order they finish in, or how often the run was interrupted and restarted. A rerun
 keeps a finished shard only while it is intact (the manifest's SHA-256, else its chunk checksums)
-and holds the output folder's lock (:mod:`weathergen.runlock`) for the whole run.
+and holds the output folder's lock (:mod:`runkit.runlock`) for the whole run.
 
 Three ways to execute the tasks, same bytes from each: in this process (``workers=1``), a local
 multiprocessing pool (``workers=N``), or a Dask cluster (``scheduler="tcp://HOST:PORT"`` or
@@ -32,14 +32,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from runkit.atomicio import sha256_file
+from runkit.runlock import FolderLock, ParentWatch
 from weathergen import __version__
-from weathergen.atomicio import sha256_file
 from weathergen.datasets import DatasetError, build, default_splits
 from weathergen.datasets.base import sequence_of
 from weathergen.effects.compose import FrameRenderer
 from weathergen.effects.util import keep_freed_memory
 from weathergen.imageio import read_rgb
-from weathergen.runlock import FolderLock, ParentWatch
 from weathergen.sampling import SamplingConfig, frame_seed, sample_variants, to_row
 from weathergen.sequences import SequenceConfig
 from weathergen.shards import (
@@ -387,8 +387,8 @@ def synth_shard(
     input sizes (W, H) of its frames (``input_sizes``, in the order first seen).
 
     ``guard(path)``: called before each frame and before the finished shard is renamed into
-    place; it raises (:class:`~weathergen.runlock.RunGone`) when the run this worker writes for
-    is over, and the shard's temporary file is dropped (:mod:`weathergen.runlock`)."""
+    place; it raises (:class:`~runkit.runlock.RunGone`) when the run this worker writes for
+    is over, and the shard's temporary file is dropped (:mod:`runkit.runlock`)."""
     ds = _dataset(cfg, task.source or task.split)
     attrs = {
         "split": task.split,
@@ -581,8 +581,8 @@ def _execute(todo, cfg, out, workers, scheduler, retries, bar, on_result, lock: 
     """Run ``todo`` with the chosen backend, calling ``on_result`` for each finished task.
 
     Workers write for this run only while it holds ``lock``: a Dask task checks the lock
-    (:class:`~weathergen.runlock.LockGuard`); a pool worker holds the lock files open and
-    watches a pipe to this process (:class:`~weathergen.runlock.ParentWatch`), so it exits the
+    (:class:`~runkit.runlock.LockGuard`); a pool worker holds the lock files open and
+    watches a pipe to this process (:class:`~runkit.runlock.ParentWatch`), so it exits the
     moment this process dies, however it dies, and renames nothing into ``out`` after that."""
     if not todo:
         return

@@ -30,14 +30,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from weathergen.atomicio import atomic_write_text
+from runkit.atomicio import atomic_write_text
+from runkit.runlock import FolderLock
 from weathergen.camera import Camera
 from weathergen.datasets.folder import IMAGE_SUFFIXES, FolderDataset
 from weathergen.effects.compose import FrameRenderer
 from weathergen.effects.haze import visibility_m
 from weathergen.effects.util import keep_freed_memory
 from weathergen.imageio import read_rgb, write_png
-from weathergen.runlock import FolderLock
 from weathergen.sampling import (
     DropParams,
     HazeParams,

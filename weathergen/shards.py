@@ -69,10 +69,10 @@ import h5py
 import hdf5plugin
 import numpy as np
 
-from weathergen.atomicio import atomic_write_text, sha256_file, space_errors, temp_path
+from runkit.atomicio import atomic_write_text, sha256_file, space_errors, temp_path
+from runkit.runlock import FolderLock
 from weathergen.datasets.boxes import BOX_DTYPE
 from weathergen.paths import leaves_folder
-from weathergen.runlock import FolderLock
 from weathergen.sampling import OPTICS_FIELDS, PARAMS_DTYPE, upgrade_rows
 from weathergen.sequences import SEQUENCE_DTYPE, SEQUENCE_ID_BYTES
 

@@ -2,7 +2,7 @@
 eval-task | lane-eval`` plus the commands other packages register under the entry-point group
 ``enhance.commands`` (:mod:`enhance.cli.plugins`).
 
-Conventions (shared with ``weathergen``, see :mod:`weathergen.clitypes`): exit status 1 with one
+Conventions (shared with ``weathergen``, see :mod:`runkit.clitypes`): exit status 1 with one
 ``error: <message>`` line for a runtime failure, 2 for a usage error; ``--device auto`` (CUDA when
 available) everywhere; sizes as ``WIDTHxHEIGHT``; every option shows its default.
 """

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import click
 
-from weathergen.clitypes import SIZE, RuntimeFailure
+from runkit.clitypes import SIZE, RuntimeFailure
 
 DEVICE_NAMES = ("auto", "cpu", "cuda", *(f"cuda:{i}" for i in range(8)))
 AMP_MODES = ("none", "auto", "bf16", "fp16")  # = enhance.engine.config.AMP_MODES

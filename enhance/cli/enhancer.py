@@ -24,8 +24,8 @@ from enhance.cli.common import (
     model_args,
 )
 from enhance.threads import set_threads
-from weathergen.clitypes import RuntimeFailure, exit_interrupted
-from weathergen.interrupt import Interrupted
+from runkit.clitypes import RuntimeFailure, exit_interrupted
+from runkit.interrupt import Interrupted
 
 POSITIVE = click.FloatRange(min=0.0, min_open=True)
 
@@ -484,7 +484,7 @@ def export(checkpoint, fmt, out, size, no_check, static, exporter):
     The export runs on the CPU.  The file is run on random inputs and compared with PyTorch
     float32 (contiguous and channels_last) and a float64 copy of the model; on a failed check
     it is kept as NAME.mismatch.EXT instead of the requested name and the exit status is 1."""
-    from enhance.export import export_checkpoint
+    from enhance.inference.export import export_checkpoint
 
     res = export_checkpoint(
         checkpoint, fmt, out, size, not no_check, dynamic=not static, exporter=exporter
@@ -589,14 +589,20 @@ def apply_cmd(
     resumes.  --tile N: N x N tiles with a --tile-overlap halo (cropped; approximate where the
     receptive field is wider than the halo).  --stream-rows: the torch backend runs each frame
     in strips of rows, every layer keeping only the rows the next still reads (exact, bounded
-    memory at any frame size; see enhance/stream.py).  --backend auto:
+    memory at any frame size; see enhance/inference/stream.py).  --backend auto:
     onnxruntime for a .onnx file, openvino for a .xml IR, else torch; --backend openvino runs a
     checkpoint, an .onnx or an IR with OpenVINO's CPU plugin (float32, --threads threads).
     --on-error skip: unreadable inputs are listed in OUT/skipped.json and the run goes on.  See
-    enhance/apply.py."""
+    enhance/inference/apply.py."""
 
-    from enhance.apply import SKIPPED_JSON, ApplyOptions, FrameError, apply, format_summary
-    from enhance.infer import load_runner
+    from enhance.inference.apply import (
+        SKIPPED_JSON,
+        ApplyOptions,
+        FrameError,
+        apply,
+        format_summary,
+    )
+    from enhance.inference.frame import load_runner
 
     threads = set_threads(threads)
     bits, quiet = int(kw.pop("bit_depth")), kw.pop("quiet")

@@ -17,7 +17,7 @@ import importlib.metadata
 
 import click
 
-from weathergen.clitypes import CLIGroup
+from runkit.clitypes import CLIGroup
 
 ENTRY_POINT_GROUP = "enhance.commands"
 _META_KEY = "enhance.plugin_commands"

@@ -37,7 +37,7 @@ from enhance.cli.common import (
     resolve_device,
 )
 from enhance.threads import set_threads
-from weathergen.clitypes import RUNTIME_ERRORS, CLIGroup, RuntimeFailure
+from runkit.clitypes import RUNTIME_ERRORS, CLIGroup, RuntimeFailure
 
 TASK_HELP = "task network (from the enhance.tasks registry)"
 TASK_KWARGS_HELP = "JSON object of keyword arguments of the task (e.g. '{\"hidden\": 32}')"

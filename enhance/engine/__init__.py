@@ -31,7 +31,7 @@ from enhance.engine.launch import free_port, launch
 from enhance.engine.loop import Hook, Objective, RunStart, RunState, Validation, fit, prepare_run
 from enhance.engine.memplan import MemoryPlan, StepDoesNotFit
 from enhance.engine.runtime import Runtime, autocast_dtype, resolve_device
-from weathergen.interrupt import Interrupted
+from runkit.interrupt import Interrupted
 
 __all__ = [
     "AMP_MODES",

@@ -24,13 +24,13 @@ import torch
 from torch import nn
 
 from enhance.models import build, load_weights, stored_kwargs
-from weathergen.atomicio import atomic_open
+from runkit.atomicio import atomic_open
 
 CKPT_FORMAT = "enhance-checkpoint-1"
 
 
 def atomic_torch_save(obj, path: str | os.PathLike) -> None:
-    """torch.save ``obj`` to ``path`` atomically (``weathergen.atomicio.atomic_open``)."""
+    """torch.save ``obj`` to ``path`` atomically (``runkit.atomicio.atomic_open``)."""
     with atomic_open(path) as f:
         torch.save(obj, f)
 

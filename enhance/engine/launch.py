@@ -16,7 +16,7 @@ import torch
 
 from enhance.engine.config import NonFiniteLoss
 from enhance.engine.ddp import env_world
-from weathergen.interrupt import Interrupted
+from runkit.interrupt import Interrupted
 
 
 def free_port(host: str = "127.0.0.1") -> int:

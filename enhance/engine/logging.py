@@ -9,7 +9,7 @@ import json
 import warnings
 from pathlib import Path
 
-from weathergen.atomicio import atomic_open, atomic_write_text, space_errors
+from runkit.atomicio import atomic_open, atomic_write_text, space_errors
 
 PLOT_EVERY_S = 30.0  # log.json and the curve at most this often (and at the stop)
 

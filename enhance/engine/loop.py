@@ -62,9 +62,9 @@ from enhance.engine.memplan import MemoryPlan, StepDoesNotFit, local_processes, 
 from enhance.engine.microbatch import accumulate, split_batch
 from enhance.engine.runtime import Runtime
 from enhance.models import pin_kwargs, stored_kwargs
-from weathergen.atomicio import atomic_write_text
-from weathergen.interrupt import Interrupted
-from weathergen.runlock import FolderLock
+from runkit.atomicio import atomic_write_text
+from runkit.interrupt import Interrupted
+from runkit.runlock import FolderLock
 
 OBJECTIVE_KEY = "objective"  # checkpoint entry: the Objective.kind that wrote it
 # checkpoint entry: the samples of one BatchNorm group of a micro-batched plan (the micro-batch
@@ -213,7 +213,7 @@ def prepare_run(cfg: TrainConfig, resume: bool = False, kind: str = "recovery") 
     the same ``kind`` of training, and takes its stored configuration with the fields of
     ``RESUME_OVERRIDES`` from ``cfg``.
 
-    The main rank locks the run folder first (``weathergen.runlock``; FolderBusy naming the
+    The main rank locks the run folder first (``runkit.runlock``; FolderBusy naming the
     holder when another run has it) and the returned :class:`RunStart` holds the lock until
     :func:`fit` ends: two trainings into one folder refuse instead of mixing checkpoints."""
     lock = FolderLock(cfg.out).acquire() if ddp.env_rank() == 0 else None

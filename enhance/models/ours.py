@@ -135,7 +135,8 @@ def harmonic_width(layer: int, growth: int, grmul: float = 1.6) -> int:
 
 
 def apply_to_parts(module: nn.Module, parts: list[Tensor]) -> Tensor:
-    """``module(torch.cat(parts, 1))``; a module marked ``takes_parts`` (``enhance.fuse``'s
+    """``module(torch.cat(parts, 1))``; a module marked ``takes_parts``
+    (``enhance.inference.fuse``'s
     concat-free inference layers) gets the list itself."""
     if getattr(module, "takes_parts", False):
         return module(parts)

@@ -42,7 +42,7 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from enhance.data import to_tensor
-from weathergen.atomicio import atomic_open
+from runkit.atomicio import atomic_open
 
 TASK_FORMAT = "enhance-task-1"
 

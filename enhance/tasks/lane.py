@@ -165,7 +165,7 @@ def lane_metrics(
 def write_tusimple_json(path: str | os.PathLike, rows: list[dict]) -> None:
     """One JSON object per line (``lanes``, ``h_samples``, ``raw_file``, ``run_time``; this
     project adds ``image_width``, px, the width the lanes' x are at), written atomically."""
-    from weathergen.atomicio import atomic_write_text
+    from runkit.atomicio import atomic_write_text
 
     atomic_write_text(Path(path), "".join(json.dumps(r) + "\n" for r in rows))
 

@@ -31,7 +31,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from weathergen.atomicio import sha256_file
+from runkit.atomicio import sha256_file
 from weathergen.datasets.base import DatasetError
 
 KINDS = ("relative", "metric")

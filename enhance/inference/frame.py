@@ -30,7 +30,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from enhance.stream import stream_for
+from enhance.inference.stream import stream_for
 
 MULTIPLE = 4
 DEFAULT_OVERLAP = 32
@@ -113,8 +113,8 @@ def run_tiled(
 
 
 def _streamed(runner: Runner):
-    """The :class:`enhance.stream.StreamedModel` a runner runs, or None."""
-    from enhance.stream import StreamedModel
+    """The :class:`enhance.inference.stream.StreamedModel` a runner runs, or None."""
+    from enhance.inference.stream import StreamedModel
 
     model = getattr(runner, "model", None)
     return model if isinstance(model, StreamedModel) else None
@@ -135,11 +135,12 @@ def within_frame(runner: Runner, height: int, width: int, tile: int = 0) -> str:
 class TorchRunner:
     """A PyTorch model as a :data:`Runner`: moves each batch to ``device`` (channels_last), runs it
     under ``torch.autocast`` for ``amp`` in none | bf16 | fp16, returns float32 on the CPU.
-    ``fuse``: run ``enhance.fuse.deploy(model)`` (BatchNorm folded, activations fused; equal to the
+    ``fuse``: run ``enhance.inference.fuse.deploy(model)`` (BatchNorm folded, activations fused;
+    equal to the
     eval-mode model to ~1e-6 in float32, 2-3x faster on the CPU).
-    ``stream_rows``: run the frame in strips of this many rows through ``enhance.stream``
+    ``stream_rows``: run the frame in strips of this many rows through ``enhance.inference.stream``
     (exact; memory bounded by the frame width, not its area); 0 = the whole frame at once;
-    None = automatic (``enhance.stream.stream_for``: 16 rows on the CPU for a network that
+    None = automatic (``enhance.inference.stream.stream_for``: 16 rows on the CPU for a network that
     streams, ours and PReNet, and frames at least 768 pixels wide, else whole frames).
     ``streamed`` says whether the runner streams, ``stream_note`` why not where asked."""
 
@@ -152,7 +153,7 @@ class TorchRunner:
         stream_rows: int | None = None,
     ):
         from enhance.engine.runtime import autocast_dtype
-        from enhance.fuse import deploy
+        from enhance.inference.fuse import deploy
 
         self.device = torch.device(device)
         model = model.to(self.device, memory_format=torch.channels_last).eval()
@@ -219,12 +220,13 @@ class OpenVinoRunner:
     """An OpenVINO model file (IR .xml as ``enhance export --format openvino`` writes it, or an
     ONNX file) as a :data:`Runner`: OpenVINO's CPU plugin, float32 inference precision, one
     stream, ``threads`` inference threads (None = OpenVINO's choice); see
-    ``enhance.export.openvino_compiled``.  The graph's first input and output.  device: 'cpu'
+    ``enhance.inference.export.openvino_compiled``.  The graph's first input and output.  device:
+    'cpu'
     or 'auto' (both the CPU plugin); CUDA is an error.  A missing ``openvino`` module is a
     ValueError telling how to install the extra."""
 
     def __init__(self, path: str | os.PathLike, device: str = "cpu", threads: int | None = None):
-        from enhance.export import openvino_compiled
+        from enhance.inference.export import openvino_compiled
 
         if device not in ("cpu", "auto"):
             raise ValueError(f"--device {device}: --backend openvino runs on the CPU here")
@@ -306,7 +308,7 @@ def load_runner(
         raise ValueError("--stream-rows applies to --backend torch only (use --tile)")
     make: Callable[..., Runner] = OpenVinoRunner if backend == "openvino" else OnnxRunner
     if backend == "openvino":
-        from enhance.export import import_openvino
+        from enhance.inference.export import import_openvino
 
         import_openvino("--backend openvino")  # before any export: one line when it is missing
     info = {"checkpoint": str(path), "backend": backend, "model": path.name}
@@ -343,7 +345,7 @@ def load_runner(
 
     import tempfile
 
-    from enhance.export import export_model
+    from enhance.inference.export import export_model
 
     with tempfile.TemporaryDirectory(prefix="enhance-apply-") as tmp:
         onnx_path = Path(tmp) / f"{path.stem}.onnx"

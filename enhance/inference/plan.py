@@ -3,11 +3,13 @@ which tile size does.
 
 A frame's peak is modelled as ``workspace + per_column x W + per_px x W x H`` bytes: the
 workspace (weights, kernels' scratch), what grows with the width alone (a row-streamed runner's
-line buffers, ``enhance.stream``) and what grows with the area (a whole-frame runner's feature
+line buffers, ``enhance.inference.stream``) and what grows with the area (a whole-frame runner's
+feature
 maps; the frame's own float copies for every runner).  :func:`probe` measures it once, as the
 rise of the peak (``enhance.engine.memplan.measure_peak``: the resident set's high-water mark on
 the CPU, ``torch.cuda.max_memory_allocated`` on CUDA) of three small frames through the same
-runner and :func:`enhance.infer.enhance_image` (two widths, two heights), and the frame's own
+runner and :func:`enhance.inference.frame.enhance_image` (two widths, two heights), and the frame's
+own
 copies around tiled windows by one frame through an identity runner.  :func:`plan_frame` checks
 a frame against the budget (``--memory-budget``, else what the process holds plus 90 % of the
 memory available, as training plans) and, when it does not fit whole (or in the ``--tile`` asked
@@ -23,11 +25,12 @@ import numpy as np
 import torch
 
 from enhance.engine.memplan import GIB, MARGIN, measure_peak, memory_budget
-from enhance.infer import DEFAULT_OVERLAP, MULTIPLE, Runner, enhance_image, round_up
-from enhance.stream import AUTO_MIN_WIDTH
+from enhance.inference.frame import DEFAULT_OVERLAP, MULTIPLE, Runner, enhance_image, round_up
+from enhance.inference.stream import AUTO_MIN_WIDTH
 
 # (width, height) of the probe frames.  Row-streamed: the narrowest width streamed
-# (enhance.stream.AUTO_MIN_WIDTH) and twice it, tall enough to fill every line buffer (ours33 at
+# (enhance.inference.stream.AUTO_MIN_WIDTH) and twice it, tall enough to fill every line buffer
+# (ours33 at
 # 768 px: 90.7 MB peak at 32 rows, 105.6 at 128, 107.2 at 512); whole frames: two areas
 STREAMED_PROBES = ((768, 128), (1536, 128))
 WHOLE_PROBES = ((256, 128), (512, 256))
@@ -87,7 +90,7 @@ class FramePlan:
 
 
 def _bgr(runner: Runner, image: np.ndarray, tile: int, overlap: int) -> None:
-    from enhance.apply import to_bgr
+    from enhance.inference.apply import to_bgr
 
     to_bgr(enhance_image(runner, image, tile, overlap))
 
@@ -136,7 +139,8 @@ def plan_frame(
 ) -> FramePlan:
     """The plan for a ``width`` x ``height`` frame: ``tile`` as asked where it fits, else the
     largest of :data:`TILE_SIDES` below it that does (for a row-streamed runner none below
-    :data:`~enhance.stream.AUTO_MIN_WIDTH`, which would run whole and hold more than the strips
+    :data:`~enhance.inference.stream.AUTO_MIN_WIDTH`, which would run whole and hold more than the
+    strips
     do); :class:`FrameDoesNotFit` if none does."""
     limit, source = budget
 

@@ -16,13 +16,15 @@ forward up to float rounding (the kernels block the work differently; ``tests/te
 bounds it at 1e-5 in float32).
 
 Copies.  In float32 on the CPU, every dense 1x1 convolution runs in its matrix form
-(``enhance.rowgemm``): summed part by part and row piece by row piece, it reads a channel concat
+(``enhance.inference.rowgemm``): summed part by part and row piece by row piece, it reads a channel
+concat
 or rows spanning two chunks without materialising them, and one that a 3x3 convolution reads
 writes its strip straight into a contiguous line buffer, so that halo read is a view too.
 Elsewhere (autocast, CUDA) each layer runs as its module, and reads across chunks are copies.
 
 Scope.  The network is traced with ``torch.fx`` (convolutions, BatchNorm, activations and
-``enhance.fuse``'s fused convolutions as leaves).  Every node must be a stride-1 convolution with
+``enhance.inference.fuse``'s fused convolutions as leaves).  Every node must be a stride-1
+convolution with
 "same" zero padding, or an op that is pointwise in space (BatchNorm in eval mode, activations,
 add / sub / mul, a channel concat, ``zeros_like``).  That holds for ours33 / ours71 and PReNet;
 RESCAN's squeeze-excitation (a global mean) and DeRaindrop's down-sampling are not streamable and
@@ -50,8 +52,8 @@ import torch.fx as fx
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from enhance import rowgemm
-from enhance.fuse import ConcatConv2d, FusedConv2d
+from enhance.inference import rowgemm
+from enhance.inference.fuse import ConcatConv2d, FusedConv2d
 
 # the narrowest frame worth streaming when the caller leaves it to us: a layer call costs
 # ~50-175 us whatever its size, and a strip's work grows with the width.  Measured, one thread,
@@ -317,7 +319,7 @@ class StreamedModel(nn.Module):
         # output frames and a strip's temporaries
         self.peak_bytes = 0
         # called after each strip with (rows of the output done, rows in all): progress within a
-        # frame (enhance.infer.enhance_image's ``progress``); None = nobody asks
+        # frame (enhance.inference.frame.enhance_image's ``progress``); None = nobody asks
         self.on_rows: Callable[[int, int], None] | None = None
         self.model = model.eval()
         try:
@@ -391,7 +393,7 @@ class StreamedModel(nn.Module):
 
     def _nodes(self, gemm: bool = False) -> tuple[list[_Node], _Node]:
         """Fresh run-time nodes (buffers empty) for one forward; ``gemm``: with the matrix
-        forms of the 1x1 convolutions (``enhance.rowgemm``)."""
+        forms of the 1x1 convolutions (``enhance.inference.rowgemm``)."""
         plan, out = self._plan
         made: dict[fx.Node, _Node] = {}
         for node, radius, fn, module in plan:

@@ -1,10 +1,12 @@
 """Dense 1x1 convolutions as matrix products over channels_last rows, written into a given output.
 
-The row-streamed forward (``enhance.stream``) keeps each layer's recent rows in a line buffer.  On
+The row-streamed forward (``enhance.inference.stream``) keeps each layer's recent rows in a line
+buffer.  On
 channels_last memory a 1x1 convolution is a matrix product: the (rows x width, C_in) pixels times
 the (C_in, C_out) weights.  Run as ``torch.addmm(..., out=)``, it writes its strip straight into
 the line buffer its consumer reads, and its input may come in pieces: by channel part (the concat
-of a harmonic layer's links, :class:`enhance.fuse.ConcatConv2d`) and by row range (the chunks of
+of a harmonic layer's links, :class:`enhance.inference.fuse.ConcatConv2d`) and by row range (the
+chunks of
 a line buffer).  Each piece adds its partial product into the rows it covers,
 ``W [a; b] = W_a a + W_b b``, so neither a channel concat nor a row concat is materialised.
 Before this, those copies (``aten::cat``) took 18-22% of the streamed ours nets' time.
@@ -20,7 +22,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from enhance.fuse import ConcatConv2d, FusedConv2d
+from enhance.inference.fuse import ConcatConv2d, FusedConv2d
 
 # in-place activations of FusedConv2d's names
 _ACT = {

@@ -13,13 +13,14 @@ Inputs (``INPUT``):
   at the source frame rate (30 fps when the container gives none) instead; OpenCV's writer
   keeps even frame sizes only (an odd last row / column is dropped, with a warning).
 
-Every output has its input's size (padding and tiling: ``enhance.infer``) and is a lossless PNG,
+Every output has its input's size (padding and tiling: ``enhance.inference.frame``) and is a
+lossless PNG,
 8-bit RGB (``bit_depth=16``: 16-bit).  Images are decoded with EXIF orientation applied; gray
 inputs are replicated to RGB, an alpha channel is dropped, 16-bit inputs are scaled by 1/65535,
 float TIFFs clipped to [0, 1].  The network output is clamped to [0, 1] and rounded.
 
 Memory: a frame over a megapixel (every frame with ``memory_budget``) is checked against the
-budget before it runs (``enhance.inferplan``); one that does not fit whole, or in the ``tile``
+budget before it runs (``enhance.inference.plan``); one that does not fit whole, or in the ``tile``
 asked for, runs in the largest tiles that do (one line says so), and one that fits in no tile
 stops with an error naming the need and the budget, so a huge frame never ends in an OOM kill.
 
@@ -46,9 +47,9 @@ from pathlib import Path
 
 import numpy as np
 
-from enhance.infer import DEFAULT_OVERLAP, Progress, Runner, enhance_image, within_frame
-from enhance.inferplan import FrameDoesNotFit, FramePlan, Planner
-from weathergen.atomicio import atomic_write_bytes, atomic_write_text
+from enhance.inference.frame import DEFAULT_OVERLAP, Progress, Runner, enhance_image, within_frame
+from enhance.inference.plan import FrameDoesNotFit, FramePlan, Planner
+from runkit.atomicio import atomic_write_bytes, atomic_write_text
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv")
@@ -84,7 +85,7 @@ class ApplyOptions:
     recursive: bool = False
     video_out: bool = False
     progress: bool = True
-    memory_budget: float | None = None  # GiB; None = what is available (enhance.inferplan)
+    memory_budget: float | None = None  # GiB; None = what is available (enhance.inference.plan)
 
 
 @dataclass

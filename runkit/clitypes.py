@@ -13,7 +13,7 @@ Conventions (both CLIs):
   Anything else (``TypeError``, ``AttributeError``...) is a bug and keeps its traceback.
 * Sizes are ``WIDTHxHEIGHT`` (:data:`SIZE`, :class:`Size`).
 * Every option has help text and shows its default (:data:`CONTEXT_SETTINGS`).
-* Ctrl-C and SIGTERM stop a command the same way (``weathergen.interrupt``): its clean-up runs
+* Ctrl-C and SIGTERM stop a command the same way (``runkit.interrupt``): its clean-up runs
   (temporary files removed, pools and locks closed) and it exits with 130 / 143.
 """
 
@@ -27,7 +27,7 @@ from typing import Any, NoReturn
 
 import click
 
-from weathergen.interrupt import signal_of, sigterm_interrupts
+from runkit.interrupt import signal_of, sigterm_interrupts
 
 EXIT_RUNTIME = 1
 EXIT_USAGE = 2  # click.UsageError.exit_code

@@ -65,7 +65,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from weathergen.atomicio import atomic_open
+from runkit.atomicio import atomic_open
 
 FORMATS = ("onnx", "openvino", "torchscript")
 SUFFIX = {"onnx": ".onnx", "openvino": ".xml", "torchscript": ".ts"}
