@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from runkit.atomicio import atomic_write_bytes
-from weathergen.datasets.base import DatasetError
+from weathergen.errors import DatasetError
 
 MIN_SIDE = 8  # px (the CLIs' smallest size): a 1 x 1 or 4 x 3 input holds no scene to degrade
 

@@ -12,17 +12,9 @@ from typing import Protocol
 import numpy as np
 
 from weathergen.camera import Camera
+from weathergen.errors import DatasetError
 
 log = logging.getLogger(__name__)
-
-
-class DatasetError(RuntimeError):
-    """A problem with one input file; the message names the file and the problem."""
-
-    def __init__(self, path: str, problem: str):
-        super().__init__(f"{path}: {problem}")
-        self.path = str(path)
-        self.problem = problem
 
 
 def keep_going(error: DatasetError, skipped: list[dict] | None, line: int) -> None:

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from runkit.atomicio import sha256_file
-from weathergen.datasets.base import DatasetError
+from weathergen.errors import DatasetError
 
 KINDS = ("relative", "metric")
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)

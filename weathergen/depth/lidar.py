@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from weathergen.datasets.base import DatasetError
+from weathergen.errors import DatasetError
 
 CAM_TO_CAM_KEYS = ("P_rect_02", "P_rect_03", "R_rect_00")
 VELO_TO_CAM_KEYS = ("R", "T")

@@ -26,9 +26,9 @@ from weathergen.effects.drops import (
     trace_drops,
 )
 from weathergen.effects.haze import GuidedFilter, estimate_airlight, haze, rain_extinction
+from weathergen.effects.params import OpticsParams, VariantParams
 from weathergen.effects.rain import composite_streaks, rain_layer
 from weathergen.effects.util import expand3, to_float, to_uint8
-from weathergen.sampling import OpticsParams, VariantParams
 
 REFERENCE_BETA = 0.015  # 1/m, the middle of the default extinction range
 
