@@ -11,7 +11,7 @@ One shard holds a run of consecutive frames of one split. Datasets (one image pe
     h_samples    int32   N_clean x R           rows of the lane points, -2 = padding   (TuSimple)
     boxes        struct  N_boxes               one row per labelled object, its clean frame's
                                                row in ``clean_index``, ascending (KITTI object;
-                                               datasets.boxes.BOX_DTYPE: 2D box in output px,
+                                               boxes.BOX_DTYPE: 2D box in output px,
                                                3D box in metres)
     intrinsics   float64 N_clean x 4           fx, fy, cx, cy at the output size
     frame_index  int64   N_clean               index of the frame in its split list
@@ -71,7 +71,7 @@ import numpy as np
 
 from runkit.atomicio import atomic_write_text, sha256_file, space_errors, temp_path
 from runkit.runlock import FolderLock
-from weathergen.datasets.boxes import BOX_DTYPE
+from weathergen.boxes import BOX_DTYPE
 from weathergen.paths import leaves_folder
 from weathergen.sampling import OPTICS_FIELDS, PARAMS_DTYPE, upgrade_rows
 from weathergen.sequences import SEQUENCE_DTYPE, SEQUENCE_ID_BYTES
@@ -1743,7 +1743,7 @@ class ShardSet:
 
     def boxes(self, index: int) -> np.ndarray:
         """The labelled objects of sample ``index``'s clean frame: BOX_DTYPE rows
-        (:mod:`weathergen.datasets.boxes`; ``type`` is ASCII bytes, ``bbox`` x1 y1 x2 y2 in
+        (:mod:`weathergen.boxes`; ``type`` is ASCII bytes, ``bbox`` x1 y1 x2 y2 in
         pixels of the shard's size, the 3D box in metres). ShardError when the shards store
         no boxes."""
         k, row = self.locate(index)

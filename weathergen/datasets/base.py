@@ -33,7 +33,7 @@ class Frame:
     (sky). depth_gt: float32 sparse ground-truth depth (KITTI LiDAR), 0 = no point, or None.
     lanes: int32 n_lanes x n_rows x-coordinates at output scale, -2 = no point (TuSimple), or None;
     h_samples: int32 rows of those points at output scale. boxes: object labels, one
-    :data:`~weathergen.datasets.boxes.BOX_DTYPE` row per object (2D box in output pixels,
+    :data:`~weathergen.boxes.BOX_DTYPE` row per object (2D box in output pixels,
     3D box in metres), or None where the dataset has no box labels. source: path of the clean
     image relative to the dataset root (or a demo id). split: the split this frame belongs to.
     source_size: (W, H) of the image as read, before resizing (None: rendered at the size).

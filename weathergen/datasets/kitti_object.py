@@ -17,7 +17,7 @@ its frames are in ``testing/`` when its stem is ``test``. The default splits are
 
 Labels (``training/label_2``): 15 fields per object, ``type truncated occluded alpha x1 y1 x2
 y2 h w l x y z rotation_y`` (a 16th, a detector's score, is ignored), into ``Frame.boxes``
-(:data:`~weathergen.datasets.boxes.BOX_DTYPE`) with the 2D box scaled to the output size and
+(:data:`~weathergen.boxes.BOX_DTYPE`) with the 2D box scaled to the output size and
 the 3D box (metres) unchanged; ``DontCare`` regions are kept. Without a ``label_2`` folder
 (``testing/``) ``Frame.boxes`` is None. Depth as in :mod:`weathergen.datasets.kitti`
 (``depth="lidar"``, ``"stereo"`` or ``"lidar+stereo"``, stereo against image_3);
@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from weathergen.boxes import BOX_DTYPE, TYPE_CHARS, scale_boxes
 from weathergen.datasets.base import DatasetError, Frame, resolve_split_path
-from weathergen.datasets.boxes import BOX_DTYPE, TYPE_CHARS, scale_boxes
 from weathergen.datasets.kitti import (
     DEPTH_MODES,
     combine_depth,

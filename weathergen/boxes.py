@@ -1,5 +1,8 @@
 """Object labels as frames and shards carry them: one structured row per object.
 
+The shard format's ``boxes`` table (:mod:`weathergen.shards`) and what the dataset adapters
+fill; a leaf module, so that the shard format need not import :mod:`weathergen.datasets`.
+
 Fields (KITTI object-benchmark conventions): ``type`` class name (ASCII, e.g. ``Car``,
 ``Pedestrian``, ``DontCare``); ``truncated`` 0..1 (fraction outside the image); ``occluded``
 0 visible .. 3 unknown; ``alpha`` observation angle (radians, -pi..pi); ``bbox`` 2D box
