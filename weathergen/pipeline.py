@@ -17,7 +17,6 @@ writes a part manifest instead of ``manifest.json``; ``weathergen merge`` joins 
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import multiprocessing as mp
@@ -43,7 +42,6 @@ from weathergen.imageio import read_rgb
 from weathergen.sampling import SamplingConfig, frame_seed, sample_variants, to_row
 from weathergen.sequences import SequenceConfig
 from weathergen.shards import (
-    DIGEST_ATTR,
     MANIFEST,
     REDO,
     ShardError,
@@ -51,9 +49,8 @@ from weathergen.shards import (
     ShardWriter,
     check_chunks,
     identity_problems,
-    open_shard,
     part_manifest_name,
-    shard_identity,
+    resume_facts,
     shard_info,
     write_manifest,
     write_part_manifest,
@@ -492,19 +489,8 @@ def _existing(
     stored = ident = None
     if not damage:
         try:
-            with contextlib.closing(open_shard(path)) as f:
-                stored = f.attrs.get("config")
-                ident = shard_identity(f)
-                if f.attrs.get(DIGEST_ATTR) is None:
-                    damage = [
-                        f"{path}: written in format {f.attrs.get('format_version')}, "
-                        "without a content digest"
-                    ]
-                elif not f.userblock_size:
-                    damage = [
-                        f"{path}: written in format {f.attrs.get('format_version')}, "
-                        "without a whole-file checksum"
-                    ]
+            stored, ident, lacks = resume_facts(path)
+            damage = [] if lacks is None else [lacks]
         except ShardError as e:
             damage = [str(e)]
     if not damage and digest is None:

@@ -1547,6 +1547,21 @@ def open_shard(
     return _open_checked(Path(path), entry, manifest_config)
 
 
+def resume_facts(path: Path) -> tuple[str | None, dict, str | None]:
+    """What a rerun needs of the finished shard at ``path`` to keep it: its ``config``
+    attribute, what it says it is (:func:`shard_identity`) and, for a shard of a format before
+    1.3 (no content digest or no whole-file checksum), what it lacks, naming the file (else
+    None). Opened checked (:func:`open_shard`): a ShardError when any check fails."""
+    with contextlib.closing(open_shard(path)) as f:
+        fmt = f.attrs.get("format_version")
+        lacks = None
+        if f.attrs.get(DIGEST_ATTR) is None:
+            lacks = f"{path}: written in format {fmt}, without a content digest"
+        elif not f.userblock_size:
+            lacks = f"{path}: written in format {fmt}, without a whole-file checksum"
+        return f.attrs.get("config"), shard_identity(f), lacks
+
+
 class ShardSet:
     """Read-only view of the degraded/clean pairs of a shard folder (optionally one split).
 
