@@ -368,7 +368,7 @@ MUTATIONS: list[Mutation] = [
     Mutation(
         "merge keeps a same-size destination shard without checking its SHA-256",
         "weathergen/shards.py",
-        '                and sha256_file(dst) == e["sha256"]\n',
+        '            and sha256_file(dst) == e["sha256"]\n',
         "",
         (
             "tests/test_distributed.py::"

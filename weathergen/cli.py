@@ -250,6 +250,113 @@ def main() -> None:
     verify: problems found), 2 = usage error (bad option or argument)."""
 
 
+def _check_target(dataset, root, size, num_shards, shard_index) -> None:
+    """UsageError for a part outside --num-shards, a demo --size without a height or another
+    dataset without --root."""
+    if num_shards < 1 or not 0 <= shard_index < num_shards:
+        raise click.UsageError(
+            f"--shard-index must be in 0..{num_shards - 1} and --num-shards at least 1 "
+            f"(got --num-shards {num_shards} --shard-index {shard_index})"
+        )
+
+    if dataset == "demo" and size[1] == 0:
+        raise click.UsageError(
+            f"--size {size[0]}x0 keeps the aspect of the input images, but demo frames are "
+            f"rendered at any size: give the height (e.g. --size {size[0]}x{size[0] // 2})"
+        )
+    if dataset != "demo" and root is None:
+        raise click.UsageError(
+            f"--dataset {dataset} needs --root: a dataset root folder is required"
+        )
+
+
+def _input_options(dataset, depth_mode, camera: dict, depth_model, depth_model_kind) -> dict:
+    """The dataset options of --depth, the folder camera (``camera``: FOLDER_CAMERA -> value)
+    and --depth-model / --depth-model-kind; UsageError where ``dataset`` takes none."""
+    options = {}
+    if depth_mode is not None:
+        if dataset not in ("kitti", "kitti-object"):
+            raise click.UsageError("--depth applies to --dataset kitti and kitti-object only")
+        options["depth"] = depth_mode
+    if dataset != "folder":
+        extra = [f"--{k.replace('_', '-')}" for k, v in camera.items() if v is not None]
+        if extra:
+            raise click.UsageError(f"{', '.join(extra)}: for --dataset folder only")
+    else:
+        options.update(folder_camera_options(camera))
+    if depth_model is not None:
+        if dataset not in DEPTH_MODEL_DATASETS:
+            raise click.UsageError(
+                f"--depth-model applies to --dataset {', '.join(DEPTH_MODEL_DATASETS)} "
+                f"(frames without a scan), not {dataset}"
+            )
+        if depth_mode not in (None, "lidar"):
+            raise click.UsageError(
+                f"--depth-model is for frames without a scan under --depth lidar; "
+                f"--depth {depth_mode} gives every frame the stereo pair's depth, so the "
+                "model would never run"
+            )
+        options.update(depth_model_options(depth_model, depth_model_kind))
+    elif click.get_current_context().get_parameter_source("depth_model_kind") not in (
+        click.core.ParameterSource.DEFAULT,
+        None,
+    ):
+        raise click.UsageError("--depth-model-kind needs --depth-model")
+    return options
+
+
+def _time_options(dataset, sequences, fps, demo_drive) -> dict:
+    """The dataset options of --fps and --demo-drive (a demo drive's length under
+    --sequences); UsageError for weather over time without --sequences and for options
+    ``dataset`` does not take."""
+    options = {}
+    ctx = click.get_current_context()
+    timed = [
+        f"--{name.replace('_', '-')}"
+        for name in ("haze_drift", "haze_drift_sd", "wiper_period", "glass_exposure")
+        if ctx.get_parameter_source(name) not in (click.core.ParameterSource.DEFAULT, None)
+    ]
+    if not sequences and timed:
+        raise click.UsageError(f"{', '.join(timed)}: weather over time needs --sequences")
+    if sequences and dataset == "kitti-object":
+        raise click.UsageError(
+            "--sequences: kitti-object frames are single images that belong to no sequence "
+            "(no drive, clip or sub-folder); use --dataset kitti for KITTI raw drives"
+        )
+    if fps is not None:
+        if dataset != "folder":
+            raise click.UsageError(
+                "--fps is for --dataset folder (kitti raw runs at 10 Hz, tusimple clips at 20, "
+                "demo drives at 10)"
+            )
+        if not sequences:
+            raise click.UsageError("--fps: the frame rate of sequences needs --sequences")
+        options["fps"] = fps
+    if demo_drive is not None and dataset != "demo":
+        raise click.UsageError("--demo-drive is for --dataset demo")
+    if dataset == "demo" and (demo_drive is not None or sequences):
+        options["drive_frames"] = demo_drive or DEMO_DRIVE_FRAMES
+    return options
+
+
+def _summary_line(summary: dict, out, num_shards: int, shard_index: int) -> str:
+    """What ``synth`` prints when done: shards, images, GB, skipped and resumed frames, time;
+    for one part of several, which part and its manifest first."""
+    gb = summary["bytes"] / 1e9
+    part = ""
+    if num_shards > 1:
+        part = (
+            f"part {shard_index} of {num_shards} ({summary['planned_shards']} shards planned "
+            f"in all, manifest {Path(summary['manifest']).name}): "
+        )
+    return (
+        f"{part}wrote {summary['shards']} shards to {out}: {summary['clean']} clean, "
+        f"{summary['degraded']} degraded images, {gb:.2f} GB; {summary['skipped']} skipped; "
+        f"{summary['resumed_frames']} frames resumed; {summary['seconds']:.1f} s "
+        f"({summary['frames_per_s']:.2f} frames/s)"
+    )
+
+
 @main.command()
 @click.option(
     "--dataset",
@@ -453,81 +560,14 @@ def synth(
 
     report_library_logs()
 
-    if num_shards < 1 or not 0 <= shard_index < num_shards:
-        raise click.UsageError(
-            f"--shard-index must be in 0..{num_shards - 1} and --num-shards at least 1 "
-            f"(got --num-shards {num_shards} --shard-index {shard_index})"
-        )
-
-    if dataset == "demo" and size[1] == 0:
-        raise click.UsageError(
-            f"--size {size[0]}x0 keeps the aspect of the input images, but demo frames are "
-            f"rendered at any size: give the height (e.g. --size {size[0]}x{size[0] // 2})"
-        )
-    if dataset != "demo" and root is None:
-        raise click.UsageError(
-            f"--dataset {dataset} needs --root: a dataset root folder is required"
-        )
-    options = {}
-    if depth_mode is not None:
-        if dataset not in ("kitti", "kitti-object"):
-            raise click.UsageError("--depth applies to --dataset kitti and kitti-object only")
-        options["depth"] = depth_mode
+    _check_target(dataset, root, size, num_shards, shard_index)
     camera = dict(
         zip(FOLDER_CAMERA, (fx, fy, cx, cy, calib, camera_height, horizon, depth_dir), strict=True)
     )
-    if dataset != "folder":
-        extra = [f"--{k.replace('_', '-')}" for k, v in camera.items() if v is not None]
-        if extra:
-            raise click.UsageError(f"{', '.join(extra)}: for --dataset folder only")
-    else:
-        options.update(folder_camera_options(camera))
-    if depth_model is not None:
-        if dataset not in DEPTH_MODEL_DATASETS:
-            raise click.UsageError(
-                f"--depth-model applies to --dataset {', '.join(DEPTH_MODEL_DATASETS)} "
-                f"(frames without a scan), not {dataset}"
-            )
-        if depth_mode not in (None, "lidar"):
-            raise click.UsageError(
-                f"--depth-model is for frames without a scan under --depth lidar; "
-                f"--depth {depth_mode} gives every frame the stereo pair's depth, so the "
-                "model would never run"
-            )
-        options.update(depth_model_options(depth_model, depth_model_kind))
-    elif click.get_current_context().get_parameter_source("depth_model_kind") not in (
-        click.core.ParameterSource.DEFAULT,
-        None,
-    ):
-        raise click.UsageError("--depth-model-kind needs --depth-model")
+    options = _input_options(dataset, depth_mode, camera, depth_model, depth_model_kind)
     if demo_frames is not None:
         options["n_frames"] = demo_frames
-    ctx = click.get_current_context()
-    timed = [
-        f"--{name.replace('_', '-')}"
-        for name in ("haze_drift", "haze_drift_sd", "wiper_period", "glass_exposure")
-        if ctx.get_parameter_source(name) not in (click.core.ParameterSource.DEFAULT, None)
-    ]
-    if not sequences and timed:
-        raise click.UsageError(f"{', '.join(timed)}: weather over time needs --sequences")
-    if sequences and dataset == "kitti-object":
-        raise click.UsageError(
-            "--sequences: kitti-object frames are single images that belong to no sequence "
-            "(no drive, clip or sub-folder); use --dataset kitti for KITTI raw drives"
-        )
-    if fps is not None:
-        if dataset != "folder":
-            raise click.UsageError(
-                "--fps is for --dataset folder (kitti raw runs at 10 Hz, tusimple clips at 20, "
-                "demo drives at 10)"
-            )
-        if not sequences:
-            raise click.UsageError("--fps: the frame rate of sequences needs --sequences")
-        options["fps"] = fps
-    if demo_drive is not None and dataset != "demo":
-        raise click.UsageError("--demo-drive is for --dataset demo")
-    if dataset == "demo" and (demo_drive is not None or sequences):
-        options["drive_frames"] = demo_drive or DEMO_DRIVE_FRAMES
+    options.update(_time_options(dataset, sequences, fps, demo_drive))
     if splits == ("all",) or not splits:
         splits = default_splits(dataset)
     cfg = SynthConfig(
@@ -566,19 +606,7 @@ def synth(
         exit_interrupted(
             e, f"the shards finished in {out} are kept; run the same command again to resume"
         )
-    gb = summary["bytes"] / 1e9
-    part = ""
-    if num_shards > 1:
-        part = (
-            f"part {shard_index} of {num_shards} ({summary['planned_shards']} shards planned "
-            f"in all, manifest {Path(summary['manifest']).name}): "
-        )
-    click.echo(
-        f"{part}wrote {summary['shards']} shards to {out}: {summary['clean']} clean, "
-        f"{summary['degraded']} degraded images, {gb:.2f} GB; {summary['skipped']} skipped; "
-        f"{summary['resumed_frames']} frames resumed; {summary['seconds']:.1f} s "
-        f"({summary['frames_per_s']:.2f} frames/s)"
-    )
+    click.echo(_summary_line(summary, out, num_shards, shard_index))
 
 
 RENDER_DEPTH_MODEL_HELP = (

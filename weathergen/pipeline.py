@@ -620,6 +620,93 @@ def _execute(todo, cfg, out, workers, scheduler, retries, bar, on_result, lock: 
         os.close(alive_r)
 
 
+Outcome = dict[str, tuple[ShardInfo | None, list[dict]]]  # shard file -> (info, skipped frames)
+
+
+def _sort_existing(
+    mine: list[ShardTask], out: Path, cfg: SynthConfig, digests: dict[str, str]
+) -> tuple[Outcome, list[ShardTask]]:
+    """The tasks of ``mine`` whose shard an earlier run left finished and intact
+    (:func:`_existing`, ``digests``: what its manifest recorded), by file name, and the others,
+    in order: those to synthesise."""
+    outcome: Outcome = {}
+    todo = []
+    for t in mine:
+        prev = _existing(out / t.name, cfg, digests.get(t.name), t)
+        if prev is None:
+            todo.append(t)
+        else:
+            outcome[t.name] = prev
+    return outcome, todo
+
+
+def _recorder(
+    cfg: SynthConfig,
+    kept_from: str,
+    outcome: Outcome,
+    seen: list[tuple[int, int]],
+    upsampled: list[str],
+    on_shard: Callable[[dict], None] | None,
+) -> Callable[[dict], None]:
+    """What is done with each synthesised shard's result, in this process: its info and
+    skipped frames go into ``outcome``, each input size not in ``seen`` is added there and,
+    where the resize stretches or upsamples it, logged (:func:`resize_note`), the shard goes
+    into ``upsampled`` when an input was smaller than ``cfg.size``; then ``on_shard``."""
+
+    def record(r: dict) -> None:
+        outcome[r["task"].name] = (r["info"], r["skipped"])
+        sizes = [tuple(s) for s in r.get("input_sizes", [])]
+        for source in sizes:
+            if source in seen:
+                continue
+            seen.append(source)
+            note = resize_note(source, cfg.size, r["task"].split, kept_from)
+            if note is not None:
+                log.warning("%s", note)
+        if any(_smaller(s, cfg.size) for s in sizes):
+            upsampled.append(r["task"].name)
+        if on_shard is not None:
+            on_shard(r)
+
+    return record
+
+
+def _write_run_manifest(
+    out: Path,
+    cfg: SynthConfig,
+    tasks: list[ShardTask],
+    mine: list[ShardTask],
+    outcome: Outcome,
+    shard_index: int,
+    num_shards: int,
+) -> tuple[Path, list[ShardInfo], list[dict]]:
+    """The run's manifest (a part manifest when ``num_shards`` > 1) listing the shards of
+    ``mine`` and every skipped frame, in plan order whatever order the shards finished in;
+    returns its path, the shards' infos and the skipped frames."""
+    infos = [info for t in mine if (info := outcome[t.name][0]) is not None]
+    skipped = skipped_lines(cfg) + [s for t in mine for s in outcome[t.name][1]]
+    meta = {
+        "dataset": cfg.dataset,
+        "version": __version__,
+        "config": json.loads(cfg.to_json()),
+        "skipped": skipped,
+    }
+    if num_shards > 1:
+        manifest = write_part_manifest(
+            out,
+            shard_index,
+            num_shards,
+            planned=[(t.name, t.split, t.start, t.stop) for t in tasks],
+            tasks=[t.name for t in mine],
+            shards=infos,
+            skipped_by_task={t.name: outcome[t.name][1] for t in mine if outcome[t.name][1]},
+            meta=meta,
+        )
+    else:
+        manifest = write_manifest(out, infos, meta)
+    return manifest, infos, skipped
+
+
 def run(
     cfg: SynthConfig,
     out_dir: str | os.PathLike,
@@ -671,14 +758,7 @@ def run(
         # writes into the folder meanwhile.
         _remove_temps(out, [t.name for t in mine] + [manifest_name])
         digests = _recorded_digests(out, [manifest_name, MANIFEST] if partial else [MANIFEST], cfg)
-        outcome: dict[str, tuple[ShardInfo | None, list[dict]]] = {}
-        todo = []
-        for t in mine:
-            prev = _existing(out / t.name, cfg, digests.get(t.name), t)
-            if prev is None:
-                todo.append(t)
-            else:
-                outcome[t.name] = prev
+        outcome, todo = _sort_existing(mine, out, cfg, digests)
         total = sum(t.stop - t.start for t in mine)
         resumed = sum(t.stop - t.start for t in mine if t.name in outcome)
         bar = tqdm(
@@ -691,48 +771,14 @@ def run(
 
         upsampled: list[str] = []  # shards with an input smaller than cfg.size
         seen: list[tuple[int, int]] = []  # distinct input sizes, each warned about once
-
-        def record(r: dict) -> None:
-            outcome[r["task"].name] = (r["info"], r["skipped"])
-            sizes = [tuple(s) for s in r.get("input_sizes", [])]
-            for source in sizes:
-                if source in seen:
-                    continue
-                seen.append(source)
-                note = resize_note(source, cfg.size, r["task"].split, kept_from)
-                if note is not None:
-                    log.warning("%s", note)
-            if any(_smaller(s, cfg.size) for s in sizes):
-                upsampled.append(r["task"].name)
-            if on_shard is not None:
-                on_shard(r)
-
+        record = _recorder(cfg, kept_from, outcome, seen, upsampled, on_shard)
         try:
             _execute(todo, cfg, out, workers, scheduler, retries, bar, record, lock)
         finally:
             bar.close()
-        # Everything in plan order, whatever order the shards finished in.
-        infos = [info for t in mine if (info := outcome[t.name][0]) is not None]
-        skipped = skipped_lines(cfg) + [s for t in mine for s in outcome[t.name][1]]
-        meta = {
-            "dataset": cfg.dataset,
-            "version": __version__,
-            "config": json.loads(cfg.to_json()),
-            "skipped": skipped,
-        }
-        if partial:
-            manifest = write_part_manifest(
-                out,
-                shard_index,
-                num_shards,
-                planned=[(t.name, t.split, t.start, t.stop) for t in tasks],
-                tasks=[t.name for t in mine],
-                shards=infos,
-                skipped_by_task={t.name: outcome[t.name][1] for t in mine if outcome[t.name][1]},
-                meta=meta,
-            )
-        else:
-            manifest = write_manifest(out, infos, meta)
+        manifest, infos, skipped = _write_run_manifest(
+            out, cfg, tasks, mine, outcome, shard_index, num_shards
+        )
         # Workers that died mid-shard (a killed Dask worker, an OOM kill) leave temporary files; the
         # manifest never lists them, and now that every shard of this run is final they can go.
         _remove_temps(out, [t.name for t in mine])

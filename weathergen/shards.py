@@ -1123,6 +1123,33 @@ def merge(
     if not parts:
         raise ShardError(f"no part manifests ({PART_GLOB}) in {', '.join(map(str, dirs))}")
 
+    _check_parts_agree(parts)
+    _check_parts_complete(parts, dirs)
+    first = parts[0][1]
+    planned = [p[0] for p in first["planned"]]
+    _check_plan_owned(parts, planned)
+    entries, skipped_by_task = _listed_shards(parts, out, checksums)
+    # checked, now written: locked, so no synth or other merge writes there meanwhile
+    with FolderLock(out):
+        _place_shards(planned, entries, out, mode)
+        shards = [ShardInfo(**entries[n][0]) for n in planned if n in entries]
+        meta = {
+            "dataset": first["dataset"],
+            "version": first["version"],
+            "config": first["config"],
+            "skipped": [s for s in first.get("skipped", []) if "line" in s]  # split lines
+            + [s for n in planned for s in skipped_by_task.get(n, [])],
+        }
+        return write_manifest(out, shards, meta)
+
+
+Parts = list[tuple[Path, dict]]  # (part manifest path, its document), as find_parts gives them
+Listed = dict[str, tuple[dict, Path]]  # shard file -> (its manifest entry, where it is now)
+
+
+def _check_parts_agree(parts: Parts) -> None:
+    """ShardError unless every part is one of the same number of parts as the first, of the
+    same configuration, dataset and version, and planned the same shards."""
     first_path, first = parts[0]
     count = first["part"]["count"]
     for path, doc in parts[1:]:
@@ -1146,6 +1173,12 @@ def merge(
                 f"{path} and {first_path} planned different shards (same configuration but "
                 "different input lists?)"
             )
+
+
+def _check_parts_complete(parts: Parts, dirs: list[Path]) -> None:
+    """ShardError unless each part index of ``0..count - 1`` is there exactly once (``dirs``:
+    the folders searched, for the message)."""
+    count = parts[0][1]["part"]["count"]
     by_index: dict[int, tuple[Path, dict]] = {}
     for path, doc in parts:
         k = doc["part"]["index"]
@@ -1159,7 +1192,10 @@ def merge(
             f"missing part(s) {missing} of {count}: no {names} in {', '.join(map(str, dirs))}"
         )
 
-    planned = [p[0] for p in first["planned"]]
+
+def _check_plan_owned(parts: Parts, planned: list[str]) -> None:
+    """ShardError unless every shard of ``planned`` is the task of exactly one part and no
+    part has a task outside the plan."""
     owner: dict[str, Path] = {}
     for path, doc in parts:
         for name in doc["tasks"]:
@@ -1174,7 +1210,15 @@ def merge(
         more = f" (and {len(absent) - 1} more)" if len(absent) > 1 else ""
         raise ShardError(f"planned shard {absent[0]}{more} is in no part")
 
-    entries: dict[str, tuple[dict, Path]] = {}
+
+def _listed_shards(
+    parts: Parts, out: Path, checksums: bool
+) -> tuple[Listed, dict[str, list[dict]]]:
+    """Every shard the parts list, found beside its part manifest (or already in ``out``,
+    moved there by an earlier, interrupted merge) with the listed size and, with
+    ``checksums``, SHA-256; and the skipped frames of each task. ShardError for a shard listed
+    twice, one not among its part's tasks and one missing or changed."""
+    entries: Listed = {}
     skipped_by_task: dict[str, list[dict]] = {}
     for path, doc in parts:
         tasks = set(doc["tasks"])
@@ -1195,30 +1239,24 @@ def merge(
                 raise ShardError(f"{src}: checksum differs from {path} (file changed or corrupt)")
             entries[name] = (e, src)
         skipped_by_task.update(doc.get("skipped_by_task", {}))
+    return entries, skipped_by_task
 
-    # checked, now written: locked, so no synth or other merge writes there meanwhile
-    with FolderLock(out):
-        for name in planned:
-            if name not in entries:
-                continue
-            e, src = entries[name]
-            dst = out / name
-            if dst.exists() and (
-                dst.resolve() == src.resolve()
-                or dst.stat().st_size == e["bytes"]
-                and sha256_file(dst) == e["sha256"]
-            ):
-                continue  # already in place (the same folder, or an earlier merge got this far)
-            _transfer(src, dst, mode)
-        shards = [ShardInfo(**entries[n][0]) for n in planned if n in entries]
-        meta = {
-            "dataset": first["dataset"],
-            "version": first["version"],
-            "config": first["config"],
-            "skipped": [s for s in first.get("skipped", []) if "line" in s]  # split lines
-            + [s for n in planned for s in skipped_by_task.get(n, [])],
-        }
-        return write_manifest(out, shards, meta)
+
+def _place_shards(planned: list[str], entries: Listed, out: Path, mode: str) -> None:
+    """Copy, hard-link or move (``mode``) each listed shard into ``out`` in plan order, but for
+    one already there: the same file, or one of the listed size and SHA-256."""
+    for name in planned:
+        if name not in entries:
+            continue
+        e, src = entries[name]
+        dst = out / name
+        if dst.exists() and (
+            dst.resolve() == src.resolve()
+            or dst.stat().st_size == e["bytes"]
+            and sha256_file(dst) == e["sha256"]
+        ):
+            continue  # already in place (the same folder, or an earlier merge got this far)
+        _transfer(src, dst, mode)
 
 
 def check_schema(path: Path) -> list[str]:
