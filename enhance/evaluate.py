@@ -1,11 +1,12 @@
 """``enhance eval``: PSNR / SSIM of a checkpoint on the test split at full frame size.
 
-For each shard folder (one dataset) every test pair is enhanced at its full size (padded by
-reflection to a multiple of 4 when needed, then cropped back), the output is clamped to [0, 1]
-and rounded to 8 bits, and PSNR / SSIM (``enhance.metrics``: Gaussian 11, sigma 1.5, RGB, data
-range 255) are averaged over the images.  The identity baseline ("bad weather input": the
-degraded image itself) is scored the same way.  Results go to ``eval.json`` and ``eval.md``;
-``--save-images N`` writes N side-by-side PNGs (degraded | enhanced | clean).
+For each shard folder (one dataset) every test pair is enhanced at its full size (padded as the
+models' ``ModelInfo`` says, by reflection to a multiple of 4, when needed, then cropped back),
+the output is clamped to [0, 1] and rounded to 8 bits, and PSNR / SSIM (``enhance.metrics``:
+Gaussian 11, sigma 1.5, RGB, data range 255) are averaged over the images.  The identity
+baseline ("bad weather input": the degraded image itself) is scored the same way.  Results go to
+``eval.json`` and ``eval.md``; ``--save-images N`` writes N side-by-side PNGs (degraded |
+enhanced | clean).
 """
 
 from __future__ import annotations
@@ -18,21 +19,14 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from enhance.data import PairDataset, eval_loader, to_uint8
 from enhance.metrics import MeanMeter, psnr, ssim
+from enhance.models import pad_for
+from enhance.padding import crop_back
 from weathergen.imageio import write_png
 
 IDENTITY = "bad weather input"
-
-
-def pad_to_multiple(x: torch.Tensor, multiple: int = 4) -> tuple[torch.Tensor, tuple[int, int]]:
-    h, w = x.shape[-2:]
-    ph, pw = (-h) % multiple, (-w) % multiple
-    if ph or pw:
-        x = F.pad(x, (0, pw, 0, ph), mode="reflect")
-    return x, (h, w)
 
 
 @torch.no_grad()
@@ -43,15 +37,17 @@ def enhance_images(
     amp_dtype: torch.dtype | None = None,
     channels_last: bool = False,
 ) -> torch.Tensor:
-    """Run ``model`` on N x 3 x H x W in [0, 1]; float32 output on the CPU, clamped to [0, 1]."""
-    xp, (h, w) = pad_to_multiple(x.to(device))
+    """Run ``model`` on N x 3 x H x W in [0, 1] padded for any registered model
+    (``enhance.models.pad_for``) and cropped back; float32 output on the CPU, clamped to
+    [0, 1]."""
+    xp, size = pad_for(None, x.to(device))
     if channels_last:
         xp = xp.contiguous(memory_format=torch.channels_last)
     with torch.autocast(
         device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None
     ):
         y = model(xp)
-    return y[..., :h, :w].float().clamp(0, 1).cpu()
+    return crop_back(y, size).float().clamp(0, 1).cpu()
 
 
 def _label(img: np.ndarray, text: str) -> np.ndarray:

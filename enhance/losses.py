@@ -39,6 +39,8 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
+from enhance.models.registry import is_model, model_info
+
 CHARBONNIER_EPS = 5e-3
 DERAINDROP_THETA = 0.8
 DERAINDROP_MASK_THRESHOLD = 30.0 / 255.0
@@ -123,20 +125,12 @@ LOSSES: dict[str, LossFn] = {
     "mse": loss_mse,
 }
 
-# each model's own training loss ("auto")
-MODEL_LOSS: dict[str, str] = {
-    "ours71": "charbonnier",
-    "ours33": "charbonnier",
-    "prenet": "neg_ssim",
-    "rescan": "rescan_mse",
-    "deraindrop": "deraindrop",
-}
-
 
 def resolve_loss(name: str, model: str) -> str:
-    """The loss name for ``--loss name`` ('auto' = the model's own, Charbonnier if unknown)."""
+    """The loss name for ``--loss name`` ('auto' = the model's own, its registered
+    ``ModelInfo.default_loss``; Charbonnier for a name not registered)."""
     if name == "auto":
-        return MODEL_LOSS.get(model, "charbonnier")
+        return model_info(model).default_loss if is_model(model) else "charbonnier"
     if name not in LOSSES:
         raise ValueError(f"unknown loss {name!r}; choose from auto, {', '.join(LOSSES)}")
     return name

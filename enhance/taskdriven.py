@@ -242,16 +242,6 @@ def load_enhancer(path: str | os.PathLike, device="cpu") -> tuple[nn.Module, str
 # --------------------------------------------------------------------------------------------
 
 
-def pad_to(x: Tensor, m: int) -> tuple[Tensor, tuple[int, int]]:
-    """Pad N x C x H x W at the bottom / right to multiples of ``m`` by edge replication;
-    (padded, original (H, W))."""
-    h, w = x.shape[-2:]
-    ph, pw = (-h) % m, (-w) % m
-    if ph or pw:
-        x = torch.nn.functional.pad(x, (0, pw, 0, ph), mode="replicate")
-    return x, (h, w)
-
-
 @torch.no_grad()
 def evaluate_task(
     task: Task,

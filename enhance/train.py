@@ -84,7 +84,7 @@ from enhance.engine.launch import launch as launch_processes
 from enhance.engine.loop import Objective, RunStart, Validation, fit, prepare_run
 from enhance.engine.runtime import Runtime
 from enhance.losses import get_loss, resolve_loss
-from enhance.models import build
+from enhance.models import build, model_info
 
 __all__ = [
     "NonFiniteLoss",
@@ -147,8 +147,9 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict:
     with start:  # the run folder's lock, released however this ends
         cfg = start.cfg
         crop = cfg.crop or None
-        if cfg.model == "deraindrop" and crop is not None and crop % 4:
-            raise ValueError("deraindrop needs --crop to be a multiple of 4")
+        multiple = model_info(cfg.model).input_multiple
+        if crop is not None and crop % multiple:
+            raise ValueError(f"{cfg.model} needs --crop to be a multiple of {multiple}")
         torch.manual_seed(cfg.seed)
         objective = RecoveryObjective(
             build(cfg.model, **cfg.model_kwargs), resolve_loss(cfg.loss, cfg.model)

@@ -146,7 +146,6 @@ PAPER_T5 = {
     },
 }
 T5_METRIC = {"lane": "accuracy", "depth": "rmse", "detection": "map"}
-PAD_MULTIPLE = 32  # enhancer inputs padded (edge replication) as enhance.taskdriven.evaluate_task
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -186,20 +185,19 @@ class _Images(torch.utils.data.Dataset):
 
 @torch.no_grad()
 def enhance_images(model, base, positions, amp: str, device) -> list[torch.Tensor]:
-    """The enhancer's outputs (clamped to [0, 1], float32) on the degraded items."""
+    """The enhancer's outputs (clamped to [0, 1], float32) on the degraded items, each by
+    ``enhance eval``'s call (:func:`enhance.evaluate.enhance_images`: padded as the models'
+    ``ModelInfo`` says, channels_last, cropped back)."""
     from enhance.engine import autocast_dtype
-    from enhance.taskdriven import pad_to
+    from enhance.evaluate import enhance_images as enhance_batch
 
     dev = torch.device(device)
     dtype = autocast_dtype(amp, dev)
     model = model.to(dev, memory_format=torch.channels_last).eval()
     out = []
     for p in positions:
-        x = base[p]["degraded"][None].to(dev).contiguous(memory_format=torch.channels_last)
-        xp, (h, w) = pad_to(x, PAD_MULTIPLE)
-        with torch.autocast(dev.type, dtype=dtype or torch.float32, enabled=dtype is not None):
-            y = model(xp)
-        out.append(y[..., :h, :w].float().clamp(0, 1)[0].contiguous().cpu())
+        y = enhance_batch(model, base[p]["degraded"][None], dev, dtype, channels_last=True)
+        out.append(y[0].contiguous())
     return out
 
 

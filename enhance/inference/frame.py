@@ -1,11 +1,12 @@
 """Inference helpers for real frames: padding, tiling, and torch / onnxruntime / OpenVINO runners.
 
 Conventions: an image is float32 H x W x 3 RGB in [0, 1] (``enhance_image``); a network input is
-float32 N x 3 x H x W in [0, 1] with H, W multiples of ``MULTIPLE`` = 4 (deraindrop downsamples
-twice by 2; the other models accept any size, 4 is used for all).  Sizes are in pixels.
+float32 N x 3 x H x W in [0, 1] with H, W multiples of ``MULTIPLE`` = 4 (``PAD_MODE``,
+``MULTIPLE``: ``enhance.models.frame_padding``, what every registered model's ``ModelInfo``
+declares; a runner of an exported file does not know its model).  Sizes are in pixels.
 
-Padding: bottom / right by reflection (edge replication where the frame is too small to
-reflect), cropped back after the network, so the output has the input's size.
+Padding (``enhance.padding``): bottom / right by reflection (edge replication where the frame is
+too small to reflect), cropped back after the network, so the output has the input's size.
 
 Tiling (``tile > 0``): the padded frame is cut into ``tile`` x ``tile`` cores (the last row /
 column of cores may be smaller); each core is run with a halo of ``overlap`` pixels on every side
@@ -28,34 +29,18 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from enhance.inference.stream import stream_for
+from enhance.models import frame_padding
+from enhance.padding import crop_back, pad_to_multiple, round_up
 
-MULTIPLE = 4
+MULTIPLE, PAD_MODE = frame_padding()
 DEFAULT_OVERLAP = 32
 
 # N x 3 x h x w float32 CPU tensor in [0, 1] -> same shape, float32 CPU, not clamped
 Runner = Callable[[torch.Tensor], torch.Tensor]
 # progress within one frame: (units done, units in all), units = tiles or output rows
 Progress = Callable[[int, int], None]
-
-
-def round_up(n: int, multiple: int) -> int:
-    """Smallest multiple of ``multiple`` that is >= ``n``."""
-    return -(-n // multiple) * multiple
-
-
-def pad_to_multiple(x: torch.Tensor, multiple: int = MULTIPLE) -> tuple[torch.Tensor, int, int]:
-    """Pad N x C x H x W at the bottom / right to multiples of ``multiple``; also return H, W.
-
-    Reflection, or edge replication when a side is too short to reflect (H or W <= the pad)."""
-    h, w = x.shape[-2:]
-    ph, pw = round_up(h, multiple) - h, round_up(w, multiple) - w
-    if ph or pw:
-        mode = "reflect" if ph < h and pw < w else "replicate"
-        x = F.pad(x, (0, pw, 0, ph), mode=mode)
-    return x, h, w
 
 
 def tile_windows(length: int, tile: int, overlap: int) -> list[tuple[int, int, int, int]]:
@@ -87,17 +72,17 @@ def run_tiled(
     streamed :class:`TorchRunner` (:func:`within_frame`), else nothing."""
     if tile < 0 or overlap < 0:
         raise ValueError(f"tile and overlap must be >= 0, got {tile}, {overlap}")
-    xp, h, w = pad_to_multiple(x, multiple)
+    xp, size = pad_to_multiple(x, multiple, PAD_MODE)
     hp, wp = xp.shape[-2:]
     rows = tile_windows(hp, round_up(tile, multiple), round_up(overlap, multiple))
     cols = tile_windows(wp, round_up(tile, multiple), round_up(overlap, multiple))
     if len(rows) == 1 and len(cols) == 1:
         stream = _streamed(runner)
         if stream is None or progress is None:
-            return runner(xp)[..., :h, :w]
+            return crop_back(runner(xp), size)
         stream.on_rows = progress
         try:
-            return runner(xp)[..., :h, :w]
+            return crop_back(runner(xp), size)
         finally:
             stream.on_rows = None
     out = torch.empty_like(xp)
@@ -109,7 +94,7 @@ def run_tiled(
             done += 1
             if progress is not None:
                 progress(done, total)
-    return out[..., :h, :w]
+    return crop_back(out, size)
 
 
 def _streamed(runner: Runner):

@@ -25,8 +25,9 @@ import numpy as np
 import torch
 
 from enhance.engine.memplan import GIB, MARGIN, measure_peak, memory_budget
-from enhance.inference.frame import DEFAULT_OVERLAP, MULTIPLE, Runner, enhance_image, round_up
+from enhance.inference.frame import DEFAULT_OVERLAP, MULTIPLE, Runner, enhance_image
 from enhance.inference.stream import AUTO_MIN_WIDTH
+from enhance.padding import round_up
 
 # (width, height) of the probe frames.  Row-streamed: the narrowest width streamed
 # (enhance.inference.stream.AUTO_MIN_WIDTH) and twice it, tall enough to fill every line buffer

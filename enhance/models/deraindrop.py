@@ -26,7 +26,10 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from .registry import register
+from .registry import ModelInfo, register
+
+# two stride-2 stages down and up: the input's H and W must be multiples of 4
+INFO = ModelInfo(input_multiple=4, default_loss="deraindrop")
 
 
 class DeRaindropOutput(NamedTuple):
@@ -55,7 +58,7 @@ def _up(cin: int, cout: int) -> nn.Sequential:
     )
 
 
-@register("deraindrop")
+@register("deraindrop", INFO)
 class DeRaindropGenerator(nn.Module):
     """Attentive-recurrent network + contextual autoencoder; ``forward(x)`` returns the image."""
 
@@ -110,9 +113,10 @@ class DeRaindropGenerator(nn.Module):
         return masks
 
     def forward_features(self, inp: Tensor) -> DeRaindropOutput:
-        if inp.shape[-2] % 4 or inp.shape[-1] % 4:
+        m = INFO.input_multiple
+        if inp.shape[-2] % m or inp.shape[-1] % m:
             raise ValueError(
-                f"DeRaindrop needs H and W multiples of 4, got {tuple(inp.shape[-2:])}"
+                f"DeRaindrop needs H and W multiples of {m}, got {tuple(inp.shape[-2:])}"
             )
         masks = self.attention(inp)
         x = self.conv1(torch.cat((inp, masks[-1]), 1))

@@ -113,7 +113,7 @@ import torch.utils.checkpoint
 from torch import Tensor, nn
 
 from .common import EnhanceOutput
-from .registry import register
+from .registry import ModelInfo, register
 
 
 def harmonic_links(layer: int) -> list[int]:
@@ -491,13 +491,16 @@ def stored_kwargs(kw: dict) -> dict:
     return {**LEGACY_FORM, **kw}
 
 
+INFO = ModelInfo(default_loss="charbonnier", streamable=True)
+
+
 def _with_form_keywords(factory):
     factory.pin_kwargs = pin_kwargs
     factory.stored_kwargs = stored_kwargs
     return factory
 
 
-@register("ours71")
+@register("ours71", INFO)
 @_with_form_keywords
 def ours71(**kw) -> OursNet:
     """71-layer version: 5 HBlocks (8, 16, 16, 16, 4 layers; k = 14, 16, 20, 20, 40)."""
@@ -506,7 +509,7 @@ def ours71(**kw) -> OursNet:
     return OursNet(**kw)
 
 
-@register("ours33")
+@register("ours33", INFO)
 @_with_form_keywords
 def ours33(**kw) -> OursNet:
     """33-layer version: 3 HBlocks (8, 16, 2 layers; k = 14, 16, 40)."""

@@ -18,14 +18,14 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from .common import EnhanceOutput
-from .registry import register
+from .registry import ModelInfo, register
 
 
 def _conv_relu(cin: int, cout: int) -> list[nn.Module]:
     return [nn.Conv2d(cin, cout, 3, 1, 1), nn.ReLU()]
 
 
-@register("prenet")
+@register("prenet", ModelInfo(default_loss="neg_ssim", streamable=True))
 class PReNet(nn.Module):
     """Progressive recurrent network; ``forward(x)`` returns the last iteration's estimate."""
 

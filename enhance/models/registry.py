@@ -1,32 +1,107 @@
 """A small timm-like model registry.
 
-``@register("name")`` records a model factory (a class or a function returning an ``nn.Module``);
-``build("name", **kw)`` calls it with the keyword arguments; ``list_models()`` lists the names.
-The registry dict below is the only module-level mutable state in ``enhance.models``.
+``@register("name", ModelInfo(...))`` records a model factory (a class or a function returning an
+``nn.Module``) with the facts about the model that training, evaluation and inference need (as
+timm's ``pretrained_cfg`` carries ``input_size``); ``build("name", **kw)`` calls the factory with
+the keyword arguments, ``model_info("name")`` returns the facts, ``list_models()`` the names.
+The registry dicts below are the only module-level mutable state in ``enhance.models``.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import TypeVar
 
-from torch import nn
+from torch import Tensor, nn
+
+from enhance.padding import PAD_MODES, pad_to_multiple
 
 F = TypeVar("F", bound=Callable[..., nn.Module])
 
 _REGISTRY: dict[str, Callable[..., nn.Module]] = {}
+_INFO: dict[str, ModelInfo] = {}
 
 
-def register(name: str) -> Callable[[F], F]:
-    """Decorator registering ``fn`` (class or factory function) under ``name``."""
+@dataclass(frozen=True)
+class ModelInfo:
+    """What a registered model needs and how it is trained by default; sizes in pixels.
+
+    ``input_multiple``: H and W of the network's input must be multiples of it (1: any size);
+    a training crop too.  ``pad_multiple`` / ``pad_mode``: evaluation and inference pad a frame
+    at the bottom / right to multiples of ``pad_multiple`` (a multiple of ``input_multiple``) by
+    ``pad_mode`` (``enhance.padding.PAD_MODES``) and crop the output back; a net that accepts
+    any size still has its border outputs depend on that padding, so it is part of what a
+    published figure was computed with.  ``default_loss``: the ``enhance.losses`` name that
+    ``--loss auto`` trains with.  ``streamable``: ``enhance.inference.stream`` can run it in row
+    strips.  ``default_lr``: the Adam learning rate of the model's recipe."""
+
+    input_multiple: int = 1
+    pad_multiple: int = 4
+    pad_mode: str = "reflect"
+    default_loss: str = "charbonnier"
+    streamable: bool = False
+    default_lr: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if self.input_multiple < 1 or self.pad_multiple % self.input_multiple:
+            raise ValueError(
+                f"pad_multiple {self.pad_multiple} must be a multiple of input_multiple "
+                f"{self.input_multiple} (>= 1)"
+            )
+        if self.pad_mode not in PAD_MODES:
+            raise ValueError(
+                f"pad_mode must be one of {', '.join(PAD_MODES)}, got {self.pad_mode!r}"
+            )
+
+
+def register(name: str, info: ModelInfo) -> Callable[[F], F]:
+    """Decorator registering ``fn`` (class or factory function) under ``name`` with ``info``."""
 
     def deco(fn: F) -> F:
         if name in _REGISTRY and _REGISTRY[name] is not fn:
             raise ValueError(f"model {name!r} is already registered")
         _REGISTRY[name] = fn
+        _INFO[name] = info
         return fn
 
     return deco
+
+
+def _unknown(name: str) -> KeyError:
+    return KeyError(f"unknown model {name!r}; known: {', '.join(list_models())}")
+
+
+def model_info(name: str) -> ModelInfo:
+    """The :class:`ModelInfo` the model ``name`` was registered with."""
+    try:
+        return _INFO[name]
+    except KeyError:
+        raise _unknown(name) from None
+
+
+def frame_padding() -> tuple[int, str]:
+    """(multiple, border mode) that pads a frame for every registered model: the least common
+    multiple of their ``pad_multiple`` and the ``pad_mode`` they share (ValueError when they
+    differ).  For callers that do not know their model (a runner of an exported ONNX file, a
+    module handed to ``enhance.evaluate.enhance_images``)."""
+    modes = {info.pad_mode for info in _INFO.values()}
+    if len(modes) != 1:
+        raise ValueError(f"the registered models pad by different modes: {sorted(modes)}")
+    return math.lcm(*(info.pad_multiple for info in _INFO.values())), modes.pop()
+
+
+def pad_for(name: str | None, x: Tensor) -> tuple[Tensor, tuple[int, int]]:
+    """(N x C x H x W ``x`` padded at the bottom / right as evaluation and inference pad the
+    input of the model ``name``, the original (H, W)); ``name`` None: padded for any registered
+    model (:func:`frame_padding`).  ``enhance.padding.crop_back`` crops the output back."""
+    if name is None:
+        multiple, mode = frame_padding()
+    else:
+        info = model_info(name)
+        multiple, mode = info.pad_multiple, info.pad_mode
+    return pad_to_multiple(x, multiple, mode)
 
 
 def build(name: str, **kwargs) -> nn.Module:
@@ -34,7 +109,7 @@ def build(name: str, **kwargs) -> nn.Module:
     try:
         factory = _REGISTRY[name]
     except KeyError:
-        raise KeyError(f"unknown model {name!r}; known: {', '.join(list_models())}") from None
+        raise _unknown(name) from None
     return factory(**kwargs)
 
 

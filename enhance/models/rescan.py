@@ -29,7 +29,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from .registry import register
+from .registry import ModelInfo, register
 
 
 class RescanOutput(NamedTuple):
@@ -87,7 +87,7 @@ class ConvGRU(nn.Module):
         return self.relu(self.se(h))
 
 
-@register("rescan")
+@register("rescan", ModelInfo(default_loss="rescan_mse"))
 class RESCAN(nn.Module):
     """RESCAN (GRU, SE, depth 7, 24 channels, 4 stages); ``forward(x)`` -> the derained image."""
 
