@@ -470,3 +470,53 @@ def test_a_big_frame_shows_its_progress_within_the_frame(tmp_path, monkeypatch, 
     )  # under it: quiet
     apply(plain, img, tmp_path / "small", ApplyOptions(), warn=notes.append)
     assert len(notes) == 2 and "frame " not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("bit_depth", [8, 16])
+def test_outputs_are_the_png_bytes_of_the_bgr_encoder_at_level_3(tmp_path, bit_depth):
+    """apply writes through weathergen.imageio.write_png (RGB): the files are byte for byte
+    what encoding the BGR array at zlib level 3 gives, 8-bit and 16-bit."""
+    from enhance.inference.apply import quantize
+    from enhance.inference.frame import load_runner
+
+    ck = tmp_path / "m.pt"
+    model = _checkpoint(ck)
+    cv2.imwrite(str(tmp_path / "a.png"), _image(5))
+    runner, _ = load_runner(ck, device="cpu")
+    apply(
+        runner,
+        tmp_path / "a.png",
+        tmp_path / "o",
+        ApplyOptions(progress=False, bit_depth=bit_depth),
+    )
+    rgb = cv2.cvtColor(_image(5), cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+    q = quantize(enhance_image(model, rgb), bit_depth)
+    assert q.dtype == (np.uint8 if bit_depth == 8 else np.uint16)
+    ok, buf = cv2.imencode(
+        ".png", cv2.cvtColor(q, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 3]
+    )
+    assert ok and (tmp_path / "o" / "a.png").read_bytes() == buf.tobytes()
+
+
+def test_a_failed_png_write_leaves_no_output_and_names_the_file(tmp_path, monkeypatch):
+    import runkit.atomicio
+    import weathergen.imageio
+    from enhance.inference.frame import load_runner
+
+    ck = tmp_path / "m.pt"
+    _checkpoint(ck)
+    cv2.imwrite(str(tmp_path / "a.png"), _image(6))
+    out = tmp_path / "o"
+    monkeypatch.setattr(weathergen.imageio.cv2, "imencode", lambda *a, **k: (False, None))
+    res, text = _run(tmp_path / "a.png", "--checkpoint", ck, "--out", out)
+    assert res.exit_code != 0 and f"{out / 'a.png'}: PNG encoding failed" in text, text
+    monkeypatch.undo()
+
+    def killed(*a):
+        raise KeyboardInterrupt  # a kill between the temporary file and the rename
+
+    runner, _ = load_runner(ck, device="cpu")
+    monkeypatch.setattr(runkit.atomicio.os, "replace", killed)
+    with pytest.raises(KeyboardInterrupt):
+        apply(runner, tmp_path / "a.png", out, ApplyOptions(progress=False))
+    assert not (out / "a.png").exists() and _no_temp_files(out)

@@ -52,8 +52,9 @@ def resize_rgb(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 def write_png(path: str | os.PathLike, image_rgb: np.ndarray, level: int | None = None) -> None:
-    """Write an RGB uint8 image as PNG atomically (temporary name, then rename); ``level``:
-    the zlib compression level 0-9 (None: OpenCV's default, 1: ~3x faster, files ~10 % larger)."""
+    """Write an RGB image (uint8, or uint16 for a 16-bit PNG) as PNG atomically (temporary name,
+    then rename); ``level``: the zlib compression level 0-9 (None: OpenCV's default, 1: ~3x
+    faster, files ~10 % larger).  OSError naming the file when encoding fails."""
     path = Path(path)
     params = [] if level is None else [cv2.IMWRITE_PNG_COMPRESSION, int(level)]
     ok, buf = cv2.imencode(".png", cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR), params)

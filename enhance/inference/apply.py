@@ -49,7 +49,8 @@ import numpy as np
 
 from enhance.inference.frame import DEFAULT_OVERLAP, Progress, Runner, enhance_image, within_frame
 from enhance.inference.plan import FrameDoesNotFit, FramePlan, Planner
-from runkit.atomicio import atomic_write_bytes, atomic_write_text
+from runkit.atomicio import atomic_write_text
+from weathergen.imageio import write_png
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv")
@@ -57,6 +58,7 @@ VIDEO_FOURCC = "FFV1"  # lossless, in Matroska
 VIDEO_SUFFIX = ".mkv"
 DEFAULT_FPS = 30.0
 SKIPPED_JSON = "skipped.json"
+PNG_LEVEL = 3  # zlib compression level of the output PNGs
 # frames of at least this many megapixels show their own progress (tiles or rows done, time
 # left) on the progress bar, where the frame counter alone would sit still for minutes: streamed
 # on one CPU thread ours33 takes 10.1 s at 1024 x 512 (benchmarks/bench_infer.md), so about
@@ -137,31 +139,23 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         raise FrameError(path, str(e)) from e
 
 
-def to_bgr(image: np.ndarray, bit_depth: int = 8) -> np.ndarray:
-    """float H x W x 3 RGB in [0, 1] -> BGR uint8 (or uint16 for ``bit_depth`` 16), rounded."""
-    import cv2
-
+def quantize(image: np.ndarray, bit_depth: int = 8) -> np.ndarray:
+    """float H x W x 3 RGB in [0, 1] -> RGB uint8 (or uint16 for ``bit_depth`` 16), rounded."""
     if bit_depth not in (8, 16):
         raise ValueError(f"bit depth must be 8 or 16, got {bit_depth}")
     top = 255.0 if bit_depth == 8 else 65535.0
-    q = np.rint(np.clip(image, 0, 1) * top).astype(np.uint8 if bit_depth == 8 else np.uint16)
-    return cv2.cvtColor(q, cv2.COLOR_RGB2BGR)
+    return np.rint(np.clip(image, 0, 1) * top).astype(np.uint8 if bit_depth == 8 else np.uint16)
 
 
 def _tmp_name(path: Path, suffix: str = "") -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}{suffix}")
 
 
-def write_png(path: str | os.PathLike, bgr: np.ndarray) -> None:
-    """Write a lossless PNG atomically (temporary file in the same folder, then rename)."""
-    import cv2
-
-    path = Path(path)
-    ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
-    if not ok:
-        raise OSError(f"{path}: PNG encoding failed")
+def write_frame(path: Path, rgb: np.ndarray) -> None:
+    """Write an output frame (RGB uint8 / uint16) as a lossless PNG atomically
+    (``weathergen.imageio.write_png``, zlib level :data:`PNG_LEVEL`), making its folder."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, buf.tobytes())
+    write_png(path, rgb, level=PNG_LEVEL)
 
 
 def write_json(path: Path, obj) -> None:
@@ -317,7 +311,7 @@ def apply(
                 else ("--tile 512" if streamed else "--tile 512 or --stream-rows 16")
             )
             raise MemoryError(f"{name}: out of memory at {w}x{h}; try {hint}") from e
-        return to_bgr(y, opts.bit_depth)
+        return quantize(y, opts.bit_depth)
 
     noted: set[tuple[int, int]] = set()
 
@@ -356,7 +350,7 @@ def apply(
                 except FrameError as e:
                     fail(e)
                 else:
-                    write_png(dst, enhance(image, src))
+                    write_frame(dst, enhance(image, src))
                     stats.written += 1
             bar.update(1)  # after the frame: the bar says frames done, not frames begun
         if is_video:
@@ -415,7 +409,7 @@ def _apply_video(cap, source: Path, out: Path, opts, stats: Stats, enhance, bar,
                         raise OSError(f"{dst}: cv2.VideoWriter cannot write {VIDEO_FOURCC}")
                 elif (y.shape[1], y.shape[0]) != size:
                     raise FrameError(source, f"frame {n} changes size to {y.shape[1]}x{y.shape[0]}")
-                writer.write(y)
+                writer.write(cv2.cvtColor(y, cv2.COLOR_RGB2BGR))
                 n += 1
                 bar.update(1)
             if writer is not None:
@@ -443,7 +437,7 @@ def _apply_video(cap, source: Path, out: Path, opts, stats: Stats, enhance, bar,
                 ok, frame = cap.read()
                 if not ok:
                     break
-                write_png(dst, enhance(to_float_rgb(frame), f"{source} frame {n}"))
+                write_frame(dst, enhance(to_float_rgb(frame), f"{source} frame {n}"))
                 stats.written += 1
             n += 1
             bar.update(1)

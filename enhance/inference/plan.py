@@ -91,9 +91,13 @@ class FramePlan:
 
 
 def _bgr(runner: Runner, image: np.ndarray, tile: int, overlap: int) -> None:
-    from enhance.inference.apply import to_bgr
+    """``image`` through ``runner`` to the 8-bit BGR array that ``weathergen.imageio.write_png``
+    encodes: what ``enhance apply`` allocates for a frame."""
+    import cv2
 
-    to_bgr(enhance_image(runner, image, tile, overlap))
+    from enhance.inference.apply import quantize
+
+    cv2.cvtColor(quantize(enhance_image(runner, image, tile, overlap)), cv2.COLOR_RGB2BGR)
 
 
 def probe(runner: Runner, device: torch.device) -> FramePeak:
