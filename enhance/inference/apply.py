@@ -216,6 +216,99 @@ def _video_frames(cap) -> Iterator[np.ndarray]:
         yield frame
 
 
+def _inputs(source: Path, out: Path, recursive: bool) -> tuple[list[tuple[Path, Path]], bool]:
+    """((input image, output PNG) pairs, whether ``source`` is a video) for ``apply``; a video
+    has no pairs (its frames are numbered as they decode).  FileNotFoundError / ValueError for
+    a missing source, an empty folder or a file that is neither image nor video."""
+    if not source.exists():
+        raise FileNotFoundError(f"{source}: no such file or folder")
+    if source.is_dir():
+        images = list_images(source, out, recursive)
+        if not images:
+            raise ValueError(
+                f"{source}: no images ({', '.join(IMAGE_EXTS)})"
+                + ("" if recursive else "; --recursive looks into sub-folders")
+            )
+        return images, False
+    if source.suffix.lower() in VIDEO_EXTS:
+        return [], True
+    if source.suffix.lower() in IMAGE_EXTS:
+        return [(source, out / source.with_suffix(".png").name)], False
+    raise ValueError(
+        f"{source}: not an image ({', '.join(IMAGE_EXTS)}) or video ({', '.join(VIDEO_EXTS)})"
+    )
+
+
+class _Enhancer:
+    """``enhancer(image, name)``: one frame (float32 H x W x 3 RGB) through ``runner`` as
+    ``apply`` runs it, quantized to ``opts.bit_depth`` RGB: in the memory plan's tile (its line
+    noted once per plan), with its progress on ``bar`` when it is large, and an out-of-memory
+    RuntimeError raised as MemoryError with a --tile hint.  ``note`` writes above the bar."""
+
+    def __init__(self, runner: Runner, opts: ApplyOptions, bar, note: Callable[[str], None]):
+        self.runner, self.opts, self.bar, self.note = runner, opts, bar, note
+        self.planner = Planner(runner, opts.memory_budget)
+        self.announced: set[FramePlan] = set()
+        self.noted: set[tuple[int, int]] = set()  # frame sizes told they show no progress
+
+    def __call__(self, image: np.ndarray, name: str | os.PathLike) -> np.ndarray:
+        tile = self.tile_for(image, name)
+        progress = self.progress(image, name, tile)
+        try:
+            y = enhance_image(self.runner, image, tile, self.opts.overlap, progress=progress)
+        except RuntimeError as e:  # torch's CUDA / CPU allocation failures
+            text = str(e).lower()
+            if "out of memory" not in text and "can't allocate memory" not in text:
+                raise
+            h, w = image.shape[:2]
+            streamed = getattr(self.runner, "streamed", False)
+            hint = (
+                "a smaller --tile"
+                if tile
+                else ("--tile 512" if streamed else "--tile 512 or --stream-rows 16")
+            )
+            raise MemoryError(f"{name}: out of memory at {w}x{h}; try {hint}") from e
+        return quantize(y, self.opts.bit_depth)
+
+    def tile_for(self, image: np.ndarray, name: str | os.PathLike) -> int:
+        """The tile the frame runs in: the one asked for, or the memory plan's."""
+        h, w = image.shape[:2]
+        try:
+            plan = self.planner.plan(w, h, self.opts.tile, self.opts.overlap)
+        except FrameDoesNotFit as e:
+            raise FrameDoesNotFit(f"{name}: {e}") from None
+        if plan is None or plan.tile == self.opts.tile:
+            return self.opts.tile
+        if plan not in self.announced:
+            self.announced.add(plan)
+            self.note(plan.line(str(name)))
+        return plan.tile
+
+    def progress(self, image: np.ndarray, name: str | os.PathLike, tile: int) -> Progress | None:
+        """For a frame of FRAME_PROGRESS_MEGAPIXELS or more: a callback showing its progress
+        on the bar, or (once per size) a note that it runs in one pass with no progress."""
+        h, w = image.shape[:2]
+        if not self.opts.progress or h * w < FRAME_PROGRESS_MEGAPIXELS * 1e6:
+            return None
+        unit = within_frame(self.runner, h, w, tile)
+        if not unit:
+            if (w, h) not in self.noted:
+                self.noted.add((w, h))
+                self.note(
+                    f"note: {name}: {w}x{h} ({h * w / 1e6:.1f} MP) runs as one pass with no "
+                    "progress within the frame; --tile 1024 reports each tile"
+                )
+            return None
+        start = time.perf_counter()
+
+        def show(done: int, total: int) -> None:
+            spent = time.perf_counter() - start
+            left = f", ~{spent * (total - done) / done:.0f} s left" if done else ""
+            self.bar.set_postfix_str(f"frame {100 * done // total}% ({unit} {done}/{total}{left})")
+
+        return show
+
+
 def apply(
     runner: Runner,
     source: str | os.PathLike,
@@ -234,24 +327,7 @@ def apply(
     if opts.video_out and opts.bit_depth != 8:
         raise ValueError("--video-out writes 8-bit video: drop --bit-depth 16")
     source, out = Path(source), Path(out)
-    if not source.exists():
-        raise FileNotFoundError(f"{source}: no such file or folder")
-    is_video = source.is_file() and source.suffix.lower() in VIDEO_EXTS
-    if source.is_dir():
-        images = list_images(source, out, opts.recursive)
-        if not images:
-            raise ValueError(
-                f"{source}: no images ({', '.join(IMAGE_EXTS)})"
-                + ("" if opts.recursive else "; --recursive looks into sub-folders")
-            )
-    elif is_video:
-        images = []
-    elif source.suffix.lower() in IMAGE_EXTS:
-        images = [(source, out / source.with_suffix(".png").name)]
-    else:
-        raise ValueError(
-            f"{source}: not an image ({', '.join(IMAGE_EXTS)}) or video ({', '.join(VIDEO_EXTS)})"
-        )
+    images, is_video = _inputs(source, out, opts.recursive)
     out.mkdir(parents=True, exist_ok=True)
     for src, dst in images:
         _check_not_input(src, dst)
@@ -279,66 +355,7 @@ def apply(
         note(f"warning: skipped {err.file}: {err.reason}")
         stats.skipped.append({"file": err.file, "reason": err.reason})
 
-    planner = Planner(runner, opts.memory_budget)
-    announced: set[FramePlan] = set()
-
-    def tile_for(image: np.ndarray, name: str | os.PathLike) -> int:
-        h, w = image.shape[:2]
-        try:
-            plan = planner.plan(w, h, opts.tile, opts.overlap)
-        except FrameDoesNotFit as e:
-            raise FrameDoesNotFit(f"{name}: {e}") from None
-        if plan is None or plan.tile == opts.tile:
-            return opts.tile
-        if plan not in announced:
-            announced.add(plan)
-            note(plan.line(str(name)))
-        return plan.tile
-
-    def enhance(image: np.ndarray, name: str | os.PathLike) -> np.ndarray:
-        tile = tile_for(image, name)
-        try:
-            y = enhance_image(runner, image, tile, opts.overlap, progress=inside(image, name, tile))
-        except RuntimeError as e:  # torch's CUDA / CPU allocation failures
-            text = str(e).lower()
-            if "out of memory" not in text and "can't allocate memory" not in text:
-                raise
-            h, w = image.shape[:2]
-            streamed = getattr(runner, "streamed", False)
-            hint = (
-                "a smaller --tile"
-                if tile
-                else ("--tile 512" if streamed else "--tile 512 or --stream-rows 16")
-            )
-            raise MemoryError(f"{name}: out of memory at {w}x{h}; try {hint}") from e
-        return quantize(y, opts.bit_depth)
-
-    noted: set[tuple[int, int]] = set()
-
-    def inside(image: np.ndarray, name: str | os.PathLike, tile: int) -> Progress | None:
-        """For a frame of FRAME_PROGRESS_MEGAPIXELS or more: a callback showing its progress
-        on the bar, or (once per size) a note that it runs in one pass with no progress."""
-        h, w = image.shape[:2]
-        if not opts.progress or h * w < FRAME_PROGRESS_MEGAPIXELS * 1e6:
-            return None
-        unit = within_frame(runner, h, w, tile)
-        if not unit:
-            if (w, h) not in noted:
-                noted.add((w, h))
-                note(
-                    f"note: {name}: {w}x{h} ({h * w / 1e6:.1f} MP) runs as one pass with no "
-                    "progress within the frame; --tile 1024 reports each tile"
-                )
-            return None
-        start = time.perf_counter()
-
-        def show(done: int, total: int) -> None:
-            spent = time.perf_counter() - start
-            left = f", ~{spent * (total - done) / done:.0f} s left" if done else ""
-            bar.set_postfix_str(f"frame {100 * done // total}% ({unit} {done}/{total}{left})")
-
-        return show
-
+    enhance = _Enhancer(runner, opts, bar, note)
     t0 = time.perf_counter()
     try:
         for src, dst in images:
