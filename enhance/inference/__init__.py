@@ -1,7 +1,7 @@
 """Inference on real frames, beside training (``enhance.engine``); nothing here trains.
 
 - :mod:`~enhance.inference.frame`: a whole frame or overlapping tiles through a runner (torch,
-  onnxruntime, OpenVINO), padded to the model's input multiple;
+  onnxruntime, OpenVINO), padded as the registered models' ``ModelInfo`` says;
 - :mod:`~enhance.inference.stream` and :mod:`~enhance.inference.rowgemm`: row-streamed inference
   (line buffers per layer; dense 1x1 convolutions as matrix products into them);
 - :mod:`~enhance.inference.fuse`: the inference form (BatchNorm folded, activations fused);
