@@ -590,6 +590,31 @@ MUTATIONS: list[Mutation] = [
         "    return model",
         ("tests/test_cli_conventions.py::test_eval_task_runs_the_enhancer_as_enhance_eval_does",),
     ),
+    # issue 29: the models' registered facts (ModelInfo) and the one padding function
+    Mutation(
+        "deraindrop registered without its input multiple (a 30 px crop accepted)",
+        "enhance/models/deraindrop.py",
+        'INFO = ModelInfo(input_multiple=4, default_loss="deraindrop")',
+        'INFO = ModelInfo(default_loss="deraindrop")',
+        (
+            "tests/test_faults.py::test_a_training_that_fails_before_its_first_step_frees_the_folder",
+            "tests/test_models_info.py",
+        ),
+    ),
+    Mutation(
+        "frames padded by edge replication, not reflection",
+        "enhance/padding.py",
+        'x = F.pad(x, (0, pw, 0, ph), mode="replicate" if too_short else mode)',
+        'x = F.pad(x, (0, pw, 0, ph), mode="replicate")',
+        ("tests/test_apply.py::test_checkpoint_output_equals_model",),
+    ),
+    Mutation(
+        "--loss auto ignores the model's registered loss",
+        "enhance/losses.py",
+        'return model_info(model).default_loss if is_model(model) else "charbonnier"',
+        'return "charbonnier"',
+        ("tests/test_models_info.py::test_the_trainer_and_losses_read_the_info",),
+    ),
     Mutation(
         "lens: drops ignore the sampled lens (the frame camera's f/6, 6 m)",
         COMPOSE,
