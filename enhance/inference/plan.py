@@ -25,8 +25,9 @@ import numpy as np
 import torch
 
 from enhance.engine.memplan import GIB, MARGIN, measure_peak, memory_budget
-from enhance.inference.frame import DEFAULT_OVERLAP, MULTIPLE, Runner, enhance_image, round_up
+from enhance.inference.frame import DEFAULT_OVERLAP, MULTIPLE, Runner, enhance_image
 from enhance.inference.stream import AUTO_MIN_WIDTH
+from enhance.padding import round_up
 
 # (width, height) of the probe frames.  Row-streamed: the narrowest width streamed
 # (enhance.inference.stream.AUTO_MIN_WIDTH) and twice it, tall enough to fill every line buffer
@@ -90,9 +91,13 @@ class FramePlan:
 
 
 def _bgr(runner: Runner, image: np.ndarray, tile: int, overlap: int) -> None:
-    from enhance.inference.apply import to_bgr
+    """``image`` through ``runner`` to the 8-bit BGR array that ``weathergen.imageio.write_png``
+    encodes: what ``enhance apply`` allocates for a frame."""
+    import cv2
 
-    to_bgr(enhance_image(runner, image, tile, overlap))
+    from enhance.inference.apply import quantize
+
+    cv2.cvtColor(quantize(enhance_image(runner, image, tile, overlap)), cv2.COLOR_RGB2BGR)
 
 
 def probe(runner: Runner, device: torch.device) -> FramePeak:
