@@ -361,6 +361,7 @@ def test_eval_task_runs_the_enhancer_as_enhance_eval_does(
     import torch
 
     import enhance.evaluate
+    from enhance.inference.stream import StreamedModel
     from enhance.taskdriven import load_enhancer
     from enhance.tasks import build_task, save_task
 
@@ -401,6 +402,7 @@ def test_eval_task_runs_the_enhancer_as_enhance_eval_does(
     assert all(m is forms[1] for m, _, _ in calls["eval-task"])  # the inference form, not a copy
     assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in forms[1].modules()) == 0  # folded
     assert type(forms[1]) is type(forms[0])  # the same form as eval's
+    assert isinstance(forms[0], StreamedModel)  # row-streamed on the CPU, as ours33 allows
     plain, _ = load_enhancer(ck)  # what eval-task ran before
     for _, x, got in calls["eval-task"]:
         same = [y for _, x_eval, y in calls["eval"] if torch.equal(x_eval, x)]
