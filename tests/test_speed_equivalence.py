@@ -262,3 +262,78 @@ def test_to_uint8_is_bit_identical_to_a_copy_then_maximum():
         old = cv2.convertScaleAbs(np.maximum(img, 0.0, out=img.copy()), alpha=255.0)
         assert np.array_equal(to_uint8(img), old)
         assert np.array_equal(to_uint8(img.astype(np.float64)), old)
+
+
+def _srgb_to_linear_before(image):
+    """weathergen.effects.util.srgb_to_linear before issue 30 (np.maximum into a new array)."""
+    import cv2
+
+    x = np.maximum(np.asarray(image, dtype=np.float32), np.float32(0.0))
+    x += np.float32(0.055)
+    x *= np.float32(1 / 1.055)
+    return cv2.pow(x, 2.4)
+
+
+def _linear_to_srgb_before(image):
+    """weathergen.effects.util.linear_to_srgb before issue 30."""
+    import cv2
+
+    y = np.maximum(np.asarray(image, dtype=np.float32), np.float32((0.055 / 1.055) ** 2.4))
+    y = cv2.pow(y, 1 / 2.4)
+    y *= np.float32(1.055)
+    y -= np.float32(0.055)
+    return y
+
+
+def _composite_streaks_before(image, alpha3, sky):
+    """weathergen.effects.rain.composite_streaks (with drop_radiance and util.mix) before
+    issue 30: a new array for every step."""
+    import cv2
+
+    linear = _srgb_to_linear_before(image)
+    sky_linear = _srgb_to_linear_before(np.asarray(sky, np.float32).reshape(1, 1, -1)).reshape(-1)
+    h, w = linear.shape[:2]
+    small = cv2.resize(linear, (max(1, w // 32), max(1, h // 32)), interpolation=cv2.INTER_AREA)
+    env = small * np.float32(0.47) + np.asarray(sky_linear, np.float32) * np.float32(0.47)
+    env = cv2.resize(env, (w, h), interpolation=cv2.INTER_LINEAR)
+    radiance = np.maximum(env, linear)
+    mixed = cv2.add(linear, cv2.multiply(cv2.subtract(radiance, linear), alpha3))
+    return _linear_to_srgb_before(mixed)
+
+
+def _rgb_test_images(rng):
+    """Float RGB images of several shapes, values a little outside [0, 1] included."""
+    for h, w in [(1, 1), (3, 17), (8, 64), (13, 101), (40, 257), (512, 1024)]:
+        img = rng.random((h, w, 3), dtype=np.float32) * np.float32(1.2) - np.float32(0.1)
+        img.reshape(-1)[:2] = (-0.0, 0.0)[: img.size]
+        yield img
+
+
+def test_srgb_conversions_are_bit_identical_to_np_maximum():
+    from weathergen.effects.util import linear_to_srgb, srgb_to_linear
+
+    rng = np.random.default_rng(30)
+    for img in _rgb_test_images(rng):
+        assert np.array_equal(srgb_to_linear(img), _srgb_to_linear_before(img))
+        assert np.array_equal(linear_to_srgb(img), _linear_to_srgb_before(img))
+        out = img.copy()
+        assert linear_to_srgb(out, out=out) is out
+        assert np.array_equal(out, _linear_to_srgb_before(img))
+    one_d = np.float32([0.5, 1.0, -0.25])
+    assert srgb_to_linear(one_d).shape == one_d.shape
+    assert np.array_equal(srgb_to_linear(one_d), _srgb_to_linear_before(one_d))
+
+
+def test_streak_composite_is_bit_identical_to_a_new_array_per_step():
+    from weathergen.effects.rain import composite_streaks
+
+    rng = np.random.default_rng(31)
+    for img in _rgb_test_images(rng):
+        alpha = rng.random(img.shape[:2], dtype=np.float32)
+        alpha[rng.random(alpha.shape) < 0.5] = 0.0  # streak-free pixels are common
+        alpha3 = np.repeat(alpha[..., None], 3, axis=2)
+        for sky in ((0.85, 0.85, 0.85), np.float32([0.6, 0.7, 0.95])):
+            before = img.copy()
+            new = composite_streaks(img, alpha3, sky)
+            assert np.array_equal(img, before)  # the input is left alone
+            assert np.array_equal(new, _composite_streaks_before(img, alpha3, sky))

@@ -237,7 +237,7 @@ def drop_radiance(
     small = cv2.resize(linear, (max(1, w // 32), max(1, h // 32)), interpolation=cv2.INTER_AREA)
     env = small * np.float32(0.47) + np.asarray(sky_linear, np.float32) * np.float32(0.47)
     env = cv2.resize(env, (w, h), interpolation=cv2.INTER_LINEAR)
-    return np.maximum(env, linear)
+    return cv2.max(env, linear, dst=env)
 
 
 def composite_streaks(
@@ -253,7 +253,9 @@ def composite_streaks(
     """
     linear = srgb_to_linear(image)
     sky_linear = srgb_to_linear(np.asarray(sky, np.float32).reshape(1, 1, -1)).reshape(-1)
-    return linear_to_srgb(mix(linear, drop_radiance(linear, sky_linear), alpha3))
+    radiance = drop_radiance(linear, sky_linear)
+    blend = mix(linear, radiance, alpha3, out=radiance)
+    return linear_to_srgb(blend, out=blend)
 
 
 @keeps_dtype

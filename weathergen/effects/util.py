@@ -52,16 +52,34 @@ def cv_scalar(
     return (float(v[0]), float(v[1]), float(v[2]), 0.0)
 
 
-def mix(image: np.ndarray, target: np.ndarray | tuple, alpha3: np.ndarray) -> np.ndarray:
-    """image + alpha3 * (target - image) on float32 RGB; ``target`` an image or a cv_scalar."""
+def mix(
+    image: np.ndarray,
+    target: np.ndarray | tuple,
+    alpha3: np.ndarray,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """image + alpha3 * (target - image) on float32 RGB; ``target`` an image or a cv_scalar.
+
+    ``out``: an array of the image's shape to compute into (it may be ``target``); by default a
+    new one."""
     # OpenCV's stubs type src1 as a Mat only; it also takes a Scalar tuple (cv_scalar).
-    return cv2.add(image, cv2.multiply(cv2.subtract(target, image), alpha3))  # type: ignore[arg-type]
+    d = cv2.subtract(target, image, dst=out)  # type: ignore[arg-type]
+    cv2.multiply(d, alpha3, dst=d)
+    return cv2.add(image, d, dst=d)
 
 
 def toward(image: np.ndarray, target: tuple, keep3: np.ndarray) -> np.ndarray:
     """(image - target) * keep3 + target: keep a fraction ``keep3`` of the image, rest -> target."""
     # OpenCV's stubs type src2 as a Mat only; it also takes a Scalar tuple (cv_scalar).
     return cv2.add(cv2.multiply(cv2.subtract(image, target), keep3), target)  # type: ignore[call-overload]
+
+
+def _at_least(image: np.ndarray, floor: float) -> np.ndarray:
+    """max(image, floor) as a new float32 array of the image's shape: one OpenCV pass, a
+    quarter of np.maximum's time (whose NaN checks are the difference; a NaN becomes
+    ``floor``). ``floor`` must be a float32 value."""
+    x = np.asarray(image, dtype=np.float32)
+    return cv2.max(x, cv_scalar(floor), dst=np.empty_like(x))
 
 
 def srgb_to_linear(image: np.ndarray) -> np.ndarray:
@@ -74,16 +92,19 @@ def srgb_to_linear(image: np.ndarray) -> np.ndarray:
     >>> srgb_to_linear(np.float32([0.5, 1.0])).round(3)  # mid-grey code: 21 % of the light
     array([0.214, 1.   ], dtype=float32)
     """
-    x = np.maximum(np.asarray(image, dtype=np.float32), np.float32(0.0))
+    x = _at_least(image, 0.0)
     x += np.float32(0.055)
     x *= np.float32(1 / 1.055)
-    return cv2.pow(x, 2.4)
+    return cv2.pow(x, 2.4)  # not in place: cv2.pow in place rounds differently
 
 
-def linear_to_srgb(image: np.ndarray) -> np.ndarray:
-    """Linear light float32 -> sRGB-encoded float32, the inverse of :func:`srgb_to_linear`."""
-    y = np.maximum(np.asarray(image, dtype=np.float32), np.float32((0.055 / 1.055) ** 2.4))
-    y = cv2.pow(y, 1 / 2.4)
+_LINEAR_FLOOR = np.float32((0.055 / 1.055) ** 2.4)  # srgb_to_linear(0): the least linear value
+
+
+def linear_to_srgb(image: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Linear light float32 -> sRGB-encoded float32, the inverse of :func:`srgb_to_linear`;
+    into ``out`` (float32, the image's shape; it may be the image), by default a new array."""
+    y = cv2.pow(_at_least(image, float(_LINEAR_FLOOR)), 1 / 2.4, dst=out)
     y *= np.float32(1.055)
     y -= np.float32(0.055)
     return y
