@@ -144,7 +144,8 @@ STAGES = (
     ("weathergen.effects.compose", "refined_distance", "guided filter (haze refinement)"),
     ("weathergen.effects.compose", "estimate_airlight", "airlight estimate"),
     ("weathergen.effects.compose", "haze", "haze + rain veil"),
-    ("weathergen.effects.compose", "rain_layer", "rain layer (streak splat + blur)"),
+    ("weathergen.effects.compose", "streak_samples", "rain layer (streak splat + blur)"),
+    ("weathergen.effects.compose", "splat_streaks", "rain layer (streak splat + blur)"),
     ("weathergen.effects.compose", "expand3", "rain layer (streak splat + blur)"),
     ("weathergen.effects.compose", "composite_streaks", "streak composite (linear light)"),
     ("weathergen.effects.compose", "sample_geometry", "lens drops: trace"),
@@ -152,6 +153,8 @@ STAGES = (
     ("weathergen.effects.compose", "apply_drops", "lens drops: apply (remap + defocus)"),
     ("weathergen.effects.compose", "to_uint8", "to uint8"),
 )
+# What an older tree's pipeline calls instead (a --baseline before issue 30: rain_layer whole)
+OLDER_STAGES = (("weathergen.effects.compose", "rain_layer", "rain layer (streak splat + blur)"),)
 ORDER = [
     "decode (PNG/JPEG read)",
     "resize to 1024 x 512",
@@ -212,13 +215,15 @@ class StageTimer:
     def installed(self):
         undo = []
         try:
-            for mod_name, attr, stage in STAGES:
+            for mod_name, attr, stage in STAGES + OLDER_STAGES:
                 mod_path, _, cls = mod_name.rpartition(".")
                 if cls and cls[0].isupper():
                     owner = getattr(importlib.import_module(mod_path), cls)
                 else:
                     owner = importlib.import_module(mod_name)
-                fn = owner.__dict__[attr]
+                fn = owner.__dict__.get(attr)
+                if fn is None:  # an OLDER_STAGES function this tree does not have
+                    continue
                 undo.append((owner, attr, fn))
                 setattr(owner, attr, self.wrap(fn, stage))
             yield self

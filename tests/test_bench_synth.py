@@ -56,10 +56,10 @@ def test_stage_timer_takes_an_inner_stage_out_of_the_outer_one(monkeypatch):
 def test_stage_timer_restores_the_functions_it_wrapped():
     from weathergen.effects import compose
 
-    before = compose.rain_layer
+    before = compose.splat_streaks
     with bench_synth.StageTimer().installed():
-        assert compose.rain_layer is not before
-    assert compose.rain_layer is before
+        assert compose.splat_streaks is not before
+    assert compose.splat_streaks is before
 
 
 def test_mean_profile_averages_every_stage():

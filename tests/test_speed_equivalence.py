@@ -337,3 +337,93 @@ def test_streak_composite_is_bit_identical_to_a_new_array_per_step():
             new = composite_streaks(img, alpha3, sky)
             assert np.array_equal(img, before)  # the input is left alone
             assert np.array_equal(new, _composite_streaks_before(img, alpha3, sky))
+
+
+def _rain_layer_before(
+    camera, distance_m, rate_mm_h, angle_deg, rng, exposure_s=None, max_samples_per_streak=160
+):
+    """weathergen.effects.rain.rain_layer before issue 30 (one function: the drops drawn and
+    their streaks sampled again for every lens)."""
+    from weathergen.effects.rain import _BLUR_EDGES, _blur, sample_drops, terminal_speed
+
+    h, w = camera.height, camera.width
+    exposure = camera.exposure_s if exposure_s is None else exposure_s
+    drops = sample_drops(camera, rate_mm_h, rng, 0.2, 40.0, 0.35)
+    stats = {"n_streaks": len(drops)}
+    if len(drops) == 0:
+        return np.zeros((h, w), np.float32), stats
+    tan = np.tan(np.radians(angle_deg))
+    speed = terminal_speed(drops.d_mm)
+    du = camera.fx * speed * tan * exposure / drops.z
+    dv = camera.fy * speed * exposure / drops.z
+    width = np.sqrt(camera.fx * camera.fy) * drops.d_mm * 1e-3 / drops.z
+    ui = np.rint(drops.u).astype(np.int64)
+    vi = np.rint(drops.v).astype(np.int64)
+    reach = 0.5 * (np.abs(du) + np.abs(dv)) + width + 1
+    on_frame = (ui + reach >= 0) & (ui - reach < w) & (vi + reach >= 0) & (vi - reach < h)
+    uc, vc = np.clip(ui, 0, w - 1), np.clip(vi, 0, h - 1)
+    ray = np.sqrt(1 + ((uc - camera.cx) / camera.fx) ** 2 + ((vc - camera.cy) / camera.fy) ** 2)
+    keep = on_frame & (distance_m[vc, uc] > drops.z * ray)
+    stats["n_visible_streaks"] = int(keep.sum())
+    du, dv, width, z = du[keep], dv[keep], width[keep], drops.z[keep]
+    u0, v0 = drops.u[keep], drops.v[keep]
+    length = np.hypot(du, dv)
+    n_s = np.clip(np.ceil(length).astype(np.int64) + 1, 1, max_samples_per_streak)
+    coc = camera.circle_of_confusion_px(z)
+    sigma = np.sqrt(width * width / 12.0 + coc * coc / 16.0)
+    blur_class = np.searchsorted(_BLUR_EDGES, sigma, side="right") - 1
+    mass = (np.pi / 4 * width * width / n_s).astype(np.float32)
+    idx = np.repeat(np.arange(z.size), n_s)
+    start = np.cumsum(n_s) - n_s
+    step = (1.0 / np.maximum(n_s - 1, 1)).astype(np.float32)
+    frac = (np.arange(idx.size) - start[idx]).astype(np.float32) * step[idx]
+    frac -= np.where(n_s > 1, np.float32(0.5), np.float32(0.0))[idx]
+    x = u0.astype(np.float32)[idx] + frac * du.astype(np.float32)[idx]
+    y = v0.astype(np.float32)[idx] + frac * dv.astype(np.float32)[idx]
+    xi = np.rint(x).astype(np.int64)
+    yi = np.rint(y).astype(np.int64)
+    inside = (xi >= 0) & (yi >= 0) & (xi < w) & (yi < h)
+    stats["visible_samples"] = int(inside.sum())
+    used = np.flatnonzero(np.bincount(blur_class, minlength=_BLUR_EDGES.size - 1))
+    compact = np.zeros(_BLUR_EDGES.size - 1, np.int64)
+    compact[used] = np.arange(used.size)
+    flat = (compact[blur_class] * (h * w))[idx][inside] + yi[inside] * w + xi[inside]
+    acc = np.bincount(flat, mass[idx][inside], minlength=used.size * h * w)
+    acc = acc.reshape(used.size, h, w).astype(np.float32)
+    coverage = np.zeros((h, w), np.float32)
+    for k, c in enumerate(used):
+        coverage += _blur(
+            acc[k], float(np.sqrt(max(_BLUR_EDGES[c], 0.35) * min(_BLUR_EDGES[c + 1], 11.2)))
+        )
+    return (1.0 - np.exp(-coverage)).astype(np.float32), stats
+
+
+def _rain_cases():
+    """Cameras of several sizes (odd ones included) and lenses, with open sky and a near wall."""
+    from weathergen.camera import Camera
+
+    for w, h in ((1024, 512), (257, 131), (97, 61)):
+        cam = Camera(fx=0.58 * w, fy=1.9 * h, cx=(w - 1) / 2, cy=(h - 1) / 2, width=w, height=h)
+        dist = np.full((h, w), 25.0, np.float32)
+        dist[: h // 3] = np.inf
+        dist[h // 2 :, : w // 4] = 1.5  # a wall close by hides most drops behind it
+        for lens in ((1.6, 1.2), (2.8, 2.3), (6.0, 6.0)):
+            yield cam, cam.with_optics(*lens), dist
+
+
+@pytest.mark.parametrize("rate", [0.0, 0.5, 8.0, 80.0])
+def test_rain_layer_is_bit_identical_to_one_function_per_lens(rate):
+    """The drops and streaks drawn once (streak_samples) and splatted through each lens
+    (splat_streaks): the layer rain_layer drew and splatted in one go for every lens."""
+    from weathergen.effects.rain import rain_layer, splat_streaks, streak_samples
+
+    for k, (frame_cam, lens_cam, dist) in enumerate(_rain_cases()):
+        angle, exposure = (-25.0, 10.0, 3.0)[k % 3], (0.002, 0.008, None)[k % 3]
+        old, old_stats = _rain_layer_before(
+            lens_cam, dist, rate, angle, np.random.default_rng(k), exposure
+        )
+        new, new_stats = rain_layer(lens_cam, dist, rate, angle, np.random.default_rng(k), exposure)
+        assert new.dtype == old.dtype and np.array_equal(new, old) and new_stats == old_stats
+        shared = streak_samples(frame_cam, dist, rate, angle, np.random.default_rng(k), exposure)
+        assert np.array_equal(splat_streaks(shared, lens_cam), old)
+        assert shared.stats == old_stats

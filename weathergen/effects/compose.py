@@ -26,7 +26,7 @@ from weathergen.effects.drops import (
     trace_drops,
 )
 from weathergen.effects.haze import GuidedFilter, estimate_airlight, haze, rain_extinction
-from weathergen.effects.rain import composite_streaks, rain_layer
+from weathergen.effects.rain import composite_streaks, splat_streaks, streak_samples
 from weathergen.effects.util import expand3, to_float, to_uint8
 from weathergen.sampling import OpticsParams, VariantParams
 
@@ -75,6 +75,7 @@ class FrameRenderer:
         self._layers: dict = {}
         self._focused: dict = {}
         self._rain: dict = {}
+        self._streaks: dict = {}
 
     def camera_for(self, optics: OpticsParams | None) -> Camera:
         """The frame camera with the lens ``optics`` (None: the camera as given)."""
@@ -126,19 +127,26 @@ class FrameRenderer:
         through ``optics`` (its circle of confusion blurs the streaks).
 
         The layer depends on the camera, its lens, the depth and the rain draw only, not on the
-        haze, so variants that share a rain draw and a lens share it (cached).
+        haze, so variants that share a rain draw and a lens share it (cached); the streaks
+        before their blur do not depend on the lens, so variants sharing a draw share those.
         """
         key = (p, optics)
         if key not in self._rain:
-            alpha, s = rain_layer(
+            if p not in self._streaks:  # the drops and their paths: the same through any lens
+                self._streaks[p] = streak_samples(
+                    self.camera,
+                    self.distance,
+                    p.rate_mm_h,
+                    p.angle_deg,
+                    np.random.default_rng(p.seed),
+                    exposure_s=p.exposure_s,
+                )
+            samples = self._streaks[p]
+            alpha = splat_streaks(
+                samples,
                 self.camera_for(optics),
-                self.distance,
-                p.rate_mm_h,
-                p.angle_deg,
-                np.random.default_rng(p.seed),
-                exposure_s=p.exposure_s,
             )
-            self._rain[key] = (expand3(alpha), s.get("n_visible_streaks", 0))
+            self._rain[key] = (expand3(alpha), samples.stats.get("n_visible_streaks", 0))
         return self._rain[key]
 
     def veiled(self, vp: VariantParams) -> tuple[np.ndarray, np.ndarray]:

@@ -136,7 +136,26 @@ def streak_image_angle_deg(camera: Camera, angle_deg: float) -> float:
     return float(np.degrees(np.arctan2(camera.fx * t, camera.fy)))
 
 
-def rain_layer(
+@dataclass
+class StreakSamples:
+    """The visible streaks of one rain draw, sampled along their paths; what the lens does not
+    change (the streaks' geometry depends on the intrinsics, the depth and the draw only).
+
+    Per visible streak: depth ``z`` (m) and image width ``width`` (px); per sample inside the
+    frame: its streak (``streak``), flat pixel index (``pixel``) and coverage (``mass``,
+    px^2, float32), in splatting order; ``shape`` (H, W); ``stats`` as :func:`rain_layer`'s.
+    """
+
+    z: np.ndarray
+    width: np.ndarray
+    streak: np.ndarray
+    pixel: np.ndarray
+    mass: np.ndarray
+    shape: tuple[int, int]
+    stats: dict
+
+
+def streak_samples(
     camera: Camera,
     distance_m: np.ndarray,
     rate_mm_h: float,
@@ -147,13 +166,9 @@ def rain_layer(
     z_min_m: float = 0.2,
     z_max_m: float = 40.0,
     max_samples_per_streak: int = 160,
-) -> tuple[np.ndarray, dict]:
-    """Render the opacity of the rain streak layer (H x W float32 in [0, 1)).
-
-    ``distance_m`` is the scene's ray distance (metres, +inf = sky) used for occlusion;
-    ``angle_deg`` the fall direction from vertical; ``exposure_s`` defaults to the camera's.
-    Returns the opacity and statistics (number of drops drawn, visible samples).
-    """
+) -> StreakSamples:
+    """Draw the drops of one rain draw and sample their visible streaks (see
+    :func:`rain_layer`, which splats them; arguments as there)."""
     h, w = camera.height, camera.width
     if distance_m.shape != (h, w):
         raise ValueError(f"distance map {distance_m.shape} does not match camera {h} x {w}")
@@ -161,7 +176,8 @@ def rain_layer(
     drops = sample_drops(camera, rate_mm_h, rng, z_min_m, z_max_m, min_width_px)
     stats = {"n_streaks": len(drops)}
     if len(drops) == 0:
-        return np.zeros((h, w), np.float32), stats
+        none, no_mass = np.zeros(0, np.int64), np.zeros(0, np.float32)
+        return StreakSamples(drops.z, drops.z, none, none, no_mass, (h, w), stats)
 
     tan = np.tan(np.radians(angle_deg))
     speed = terminal_speed(drops.d_mm)
@@ -182,9 +198,6 @@ def rain_layer(
 
     length = np.hypot(du, dv)
     n_s = np.clip(np.ceil(length).astype(np.int64) + 1, 1, max_samples_per_streak)
-    coc = camera.circle_of_confusion_px(z)
-    sigma = np.sqrt(width * width / 12.0 + coc * coc / 16.0)
-    blur_class = np.searchsorted(_BLUR_EDGES, sigma, side="right") - 1
     mass = (np.pi / 4 * width * width / n_s).astype(np.float32)
 
     idx = np.repeat(np.arange(z.size), n_s)
@@ -198,18 +211,70 @@ def rain_layer(
     yi = np.rint(y).astype(np.int64)
     inside = (xi >= 0) & (yi >= 0) & (xi < w) & (yi < h)
     stats["visible_samples"] = int(inside.sum())
+    streak = idx[inside]
+    pixel = yi[inside] * w + xi[inside]
+    return StreakSamples(z, width, streak, pixel, mass[streak], (h, w), stats)
+
+
+def splat_streaks(samples: StreakSamples, camera: Camera) -> np.ndarray:
+    """The opacity (H x W float32 in [0, 1)) of ``samples`` seen through ``camera``'s lens: each
+    streak blurred by its width and its circle of confusion, one blur per blur class."""
+    h, w = samples.shape
+    if samples.z.size == 0:
+        return np.zeros((h, w), np.float32)
+    coc = camera.circle_of_confusion_px(samples.z)
+    width = samples.width
+    sigma = np.sqrt(width * width / 12.0 + coc * coc / 16.0)
+    blur_class = np.searchsorted(_BLUR_EDGES, sigma, side="right") - 1
     used = np.flatnonzero(np.bincount(blur_class, minlength=_BLUR_EDGES.size - 1))
     compact = np.zeros(_BLUR_EDGES.size - 1, np.int64)
     compact[used] = np.arange(used.size)
-    flat = (compact[blur_class] * (h * w))[idx][inside] + yi[inside] * w + xi[inside]
-    acc = np.bincount(flat, mass[idx][inside], minlength=used.size * h * w)
+    flat = (compact[blur_class] * (h * w))[samples.streak] + samples.pixel
+    acc = np.bincount(flat, samples.mass, minlength=used.size * h * w)
     acc = acc.reshape(used.size, h, w).astype(np.float32)
     coverage = np.zeros((h, w), np.float32)
     for k, c in enumerate(used):
         coverage += _blur(
             acc[k], float(np.sqrt(max(_BLUR_EDGES[c], 0.35) * min(_BLUR_EDGES[c + 1], 11.2)))
         )
-    return (1.0 - np.exp(-coverage)).astype(np.float32), stats
+    np.negative(coverage, out=coverage)
+    np.exp(coverage, out=coverage)
+    return np.subtract(np.float32(1.0), coverage, out=coverage)
+
+
+def rain_layer(
+    camera: Camera,
+    distance_m: np.ndarray,
+    rate_mm_h: float,
+    angle_deg: float,
+    rng: np.random.Generator,
+    exposure_s: float | None = None,
+    min_width_px: float = 0.35,
+    z_min_m: float = 0.2,
+    z_max_m: float = 40.0,
+    max_samples_per_streak: int = 160,
+) -> tuple[np.ndarray, dict]:
+    """Render the opacity of the rain streak layer (H x W float32 in [0, 1)).
+
+    ``distance_m`` is the scene's ray distance (metres, +inf = sky) used for occlusion;
+    ``angle_deg`` the fall direction from vertical; ``exposure_s`` defaults to the camera's.
+    Returns the opacity and statistics (number of drops drawn, visible samples). The drops and
+    their streaks (:func:`streak_samples`) do not depend on the lens, their blur does
+    (:func:`splat_streaks`).
+    """
+    samples = streak_samples(
+        camera,
+        distance_m,
+        rate_mm_h,
+        angle_deg,
+        rng,
+        exposure_s,
+        min_width_px,
+        z_min_m,
+        z_max_m,
+        max_samples_per_streak,
+    )
+    return splat_streaks(samples, camera), samples.stats
 
 
 def _blur(x: np.ndarray, sigma: float) -> np.ndarray:
