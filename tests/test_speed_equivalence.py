@@ -427,3 +427,75 @@ def test_rain_layer_is_bit_identical_to_one_function_per_lens(rate):
         shared = streak_samples(frame_cam, dist, rate, angle, np.random.default_rng(k), exposure)
         assert np.array_equal(splat_streaks(shared, lens_cam), old)
         assert shared.stats == old_stats
+
+
+def _apply_drops_before(image, layer):
+    """weathergen.effects.drops.apply_drops before issue 30: the layer's content and its mask
+    defocused over the whole frame (keep3 = 1 - defocused mask, H x W x 3, as trace_drops and
+    refocus made it)."""
+    import cv2
+
+    from weathergen.effects.drops import _defocus
+    from weathergen.effects.util import expand3
+
+    keep3 = expand3(1.0 - _defocus(layer.mask, layer.blur_sigma_px))
+    if layer.covered.size == 0:
+        return image
+    h, w = layer.mask.shape
+    n = layer.covered.size
+    rows = -(-n // 1024)
+    mx = np.zeros(rows * 1024, np.float32)
+    my = np.zeros(rows * 1024, np.float32)
+    mx[:n] = layer.map_x.reshape(-1)[layer.covered]
+    my[:n] = layer.map_y.reshape(-1)[layer.covered]
+    seen = cv2.remap(
+        image,
+        mx.reshape(rows, 1024),
+        my.reshape(rows, 1024),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REFLECT,
+    ).reshape(-1, 3)[:n]
+    content = np.zeros((h * w, 3), np.float32)
+    content[layer.covered] = seen * layer.shade.reshape(-1, 1)[layer.covered]
+    c_b = _defocus(content.reshape(h, w, 3), layer.blur_sigma_px)
+    return cv2.add(cv2.multiply(image, keep3), c_b)
+
+
+def _drop_layers():
+    """Traced drop layers on frames of even and odd sides, from a single drop to a glass
+    crowded enough that the defocused drops cover the frame."""
+    from weathergen.camera import Camera
+    from weathergen.effects.drops import sample_geometry, trace_drops
+
+    for (w, h), n_drops in (
+        ((1024, 512), 60),
+        ((257, 131), 1),
+        ((97, 61), 25),
+        ((96, 64), 400),
+        ((64, 48), 0),
+    ):
+        cam = Camera(fx=0.58 * w, fy=1.9 * h, cx=(w - 1) / 2, cy=(h - 1) / 2, width=w, height=h)
+        geom = sample_geometry(cam, np.random.default_rng(w + n_drops), n_drops, 0.25)
+        yield trace_drops(cam, geom, 0.25, 6.0)
+
+
+@pytest.mark.parametrize("sigma", [0.1, 0.8, 1.63, 2.99, 3.0, 4.7, 9.0])
+def test_drops_applied_per_region_are_bit_identical_to_the_whole_frame(sigma):
+    """The defocus run over the layer's regions only (both blur paths, full and half
+    resolution, odd frame sides included): the image the whole-frame defocus gave."""
+    from dataclasses import replace
+
+    from weathergen.effects.drops import apply_drops, defocus_regions
+
+    for k, layer in enumerate(_drop_layers()):
+        lens = replace(
+            layer,
+            blur_sigma_px=sigma,
+            regions=defocus_regions(layer.mask, layer.covered, sigma),
+        )
+        h, w = layer.mask.shape
+        image = np.random.default_rng(k).random((h, w, 3), dtype=np.float32)
+        before = image.copy()
+        new = apply_drops(image, lens)
+        assert np.array_equal(image, before)  # the input is left alone
+        assert new.dtype == np.float32 and np.array_equal(new, _apply_drops_before(image, lens))

@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from weathergen.camera import Camera
+from weathergen.effects.sparse_blur import blur_reach_px, support_boxes
 from weathergen.effects.util import expand3, keeps_dtype
 
 N_WATER = 1.333
@@ -49,11 +50,25 @@ class DropGeometry:
 
 
 @dataclass
+class DefocusRegion:
+    """One box (y0, y1, x0, x1) of the frame that the defocused drop layer is confined to
+    (:func:`~weathergen.effects.sparse_blur.support_boxes`): which covered pixels lie in it
+    (``members``, positions in :attr:`DropLayer.covered`), their flat indices within the box
+    (``local``) and 1 - defocused mask over the box, (y1 - y0) x (x1 - x0) x 3 (``keep3``)."""
+
+    box: tuple[int, int, int, int]
+    members: np.ndarray
+    local: np.ndarray
+    keep3: np.ndarray
+
+
+@dataclass
 class DropLayer:
     """A traced drop layer: where each pixel looks (map_x, map_y), how much light the drop
     passes (``shade``, 0-1) and which pixels are covered (``mask``), all H x W float32, the
     defocus blur sigma in pixels, and what compositing reuses for every image: the flat indices
-    of covered pixels and 1 - defocused mask as an H x W x 3 image (``keep3``)."""
+    of covered pixels and the boxes the defocused layer is confined to (``regions``; the image
+    is untouched outside them)."""
 
     map_x: np.ndarray
     map_y: np.ndarray
@@ -61,7 +76,7 @@ class DropLayer:
     mask: np.ndarray
     blur_sigma_px: float
     covered: np.ndarray
-    keep3: np.ndarray
+    regions: tuple[DefocusRegion, ...]
 
 
 def _plane(glass_distance_m: float, tilt_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -233,8 +248,8 @@ def trace_drops(
     mask[flat] = 1.0
     sigma = defocus_sigma_px(camera, glass_distance_m)
     mask = mask.reshape(h, w)
-    keep3 = expand3(1.0 - _defocus(mask, sigma))
-    return DropLayer(map_x, map_y, shade_img.reshape(h, w), mask, sigma, flat, keep3)
+    regions = defocus_regions(mask, flat, sigma)
+    return DropLayer(map_x, map_y, shade_img.reshape(h, w), mask, sigma, flat, regions)
 
 
 def defocus_sigma_px(camera: Camera, glass_distance_m: float) -> float:
@@ -250,8 +265,36 @@ def refocus(layer: DropLayer, camera: Camera, glass_distance_m: float) -> DropLa
     sigma = defocus_sigma_px(camera, glass_distance_m)
     if sigma == layer.blur_sigma_px:
         return layer
-    keep3 = expand3(1.0 - _defocus(layer.mask, sigma))
-    return replace(layer, blur_sigma_px=sigma, keep3=keep3)
+    regions = defocus_regions(layer.mask, layer.covered, sigma)
+    return replace(layer, blur_sigma_px=sigma, regions=regions)
+
+
+def defocus_regions(
+    mask: np.ndarray, covered: np.ndarray, sigma: float
+) -> tuple[DefocusRegion, ...]:
+    """The boxes the drop layer ``mask`` (H x W, 1 at the flat indices ``covered``) defocused
+    by ``sigma`` px is confined to, each with 1 - the defocused mask over it: the values the
+    defocus of the whole mask has there. At half resolution (sigma >= 3) on a frame with an
+    odd side the downsampling's weights are not 2 x 2 ones: one box, the whole frame."""
+    h, w = mask.shape
+    if sigma >= 3.0 and (h % 2 or w % 2):
+        boxes = [(0, h, 0, w)] if covered.size else []
+    else:
+        boxes = support_boxes(covered, (h, w), blur_reach_px(sigma))
+    if not boxes:
+        return ()
+    box_of = np.zeros((h, w), np.int32)  # which box each pixel is in (they are disjoint)
+    for k, (y0, y1, x0, x1) in enumerate(boxes):
+        box_of[y0:y1, x0:x1] = k
+    order = np.argsort(box_of.reshape(-1)[covered], kind="stable")
+    ends = np.cumsum(np.bincount(box_of.reshape(-1)[covered], minlength=len(boxes)))
+    rows, cols = covered // w, covered % w
+    out = []
+    for (y0, y1, x0, x1), members in zip(boxes, np.split(order, ends[:-1]), strict=True):
+        local = (rows[members] - y0) * (x1 - x0) + cols[members] - x0
+        keep3 = expand3(1.0 - _defocus(mask[y0:y1, x0:x1], sigma))
+        out.append(DefocusRegion((y0, y1, x0, x1), members, local, keep3))
+    return tuple(out)
 
 
 def _defocus(x: np.ndarray, sigma: float) -> np.ndarray:
@@ -271,11 +314,11 @@ def apply_drops(image: np.ndarray, layer: DropLayer) -> np.ndarray:
     """Composite a traced drop layer over ``image`` (H x W x 3, uint8 or float [0, 1]).
 
     out = I (1 - blur(m)) + blur(m * shade * I(refracted)): the glass layer is out of focus,
-    the scene behind it is not. Only covered and blurred-over pixels are touched.
+    the scene behind it is not. Only covered and blurred-over pixels are touched: the blurs run
+    over the layer's regions (:func:`defocus_regions`) only.
     """
     if layer.covered.size == 0:
         return image
-    h, w = layer.mask.shape
     n = layer.covered.size
     rows = -(-n // 1024)
     mx = np.zeros(rows * 1024, np.float32)
@@ -289,10 +332,15 @@ def apply_drops(image: np.ndarray, layer: DropLayer) -> np.ndarray:
         cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_REFLECT,
     ).reshape(-1, 3)[:n]
-    content = np.zeros((h * w, 3), np.float32)
-    content[layer.covered] = seen * layer.shade.reshape(-1, 1)[layer.covered]
-    c_b = _defocus(content.reshape(h, w, 3), layer.blur_sigma_px)
-    return cv2.add(cv2.multiply(image, layer.keep3), c_b)
+    light = seen * layer.shade.reshape(-1, 1)[layer.covered]
+    out = image.copy()
+    for r in layer.regions:
+        y0, y1, x0, x1 = r.box
+        content = np.zeros(((y1 - y0) * (x1 - x0), 3), np.float32)
+        content[r.local] = light[r.members]
+        c_b = _defocus(content.reshape(y1 - y0, x1 - x0, 3), layer.blur_sigma_px)
+        out[y0:y1, x0:x1] = cv2.add(cv2.multiply(image[y0:y1, x0:x1], r.keep3), c_b)
+    return out
 
 
 def lens_drops(
