@@ -485,14 +485,10 @@ def test_drops_applied_per_region_are_bit_identical_to_the_whole_frame(sigma):
     resolution, odd frame sides included): the image the whole-frame defocus gave."""
     from dataclasses import replace
 
-    from weathergen.effects.drops import apply_drops, defocus_regions
+    from weathergen.effects.drops import apply_drops
 
     for k, layer in enumerate(_drop_layers()):
-        lens = replace(
-            layer,
-            blur_sigma_px=sigma,
-            regions=defocus_regions(layer.mask, layer.covered, sigma),
-        )
+        lens = replace(layer, blur_sigma_px=sigma)  # as refocus sees it through another lens
         h, w = layer.mask.shape
         image = np.random.default_rng(k).random((h, w, 3), dtype=np.float32)
         before = image.copy()

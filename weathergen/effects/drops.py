@@ -23,6 +23,7 @@ through another lens (f-number, focus) is :func:`refocus` (the trace does not de
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 
 import cv2
@@ -67,8 +68,9 @@ class DropLayer:
     """A traced drop layer: where each pixel looks (map_x, map_y), how much light the drop
     passes (``shade``, 0-1) and which pixels are covered (``mask``), all H x W float32, the
     defocus blur sigma in pixels, and what compositing reuses for every image: the flat indices
-    of covered pixels and the boxes the defocused layer is confined to (``regions``; the image
-    is untouched outside them)."""
+    of covered pixels and the boxes the defocused layer is confined to (``regions``, computed
+    on first use: a layer traced once and seen through other lenses never needs its own; the
+    image is untouched outside them)."""
 
     map_x: np.ndarray
     map_y: np.ndarray
@@ -76,7 +78,11 @@ class DropLayer:
     mask: np.ndarray
     blur_sigma_px: float
     covered: np.ndarray
-    regions: tuple[DefocusRegion, ...]
+
+    @functools.cached_property
+    def regions(self) -> tuple[DefocusRegion, ...]:
+        """:func:`defocus_regions` of this layer's mask at its blur."""
+        return defocus_regions(self.mask, self.covered, self.blur_sigma_px)
 
 
 def _plane(glass_distance_m: float, tilt_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -248,8 +254,7 @@ def trace_drops(
     mask[flat] = 1.0
     sigma = defocus_sigma_px(camera, glass_distance_m)
     mask = mask.reshape(h, w)
-    regions = defocus_regions(mask, flat, sigma)
-    return DropLayer(map_x, map_y, shade_img.reshape(h, w), mask, sigma, flat, regions)
+    return DropLayer(map_x, map_y, shade_img.reshape(h, w), mask, sigma, flat)
 
 
 def defocus_sigma_px(camera: Camera, glass_distance_m: float) -> float:
@@ -265,8 +270,7 @@ def refocus(layer: DropLayer, camera: Camera, glass_distance_m: float) -> DropLa
     sigma = defocus_sigma_px(camera, glass_distance_m)
     if sigma == layer.blur_sigma_px:
         return layer
-    regions = defocus_regions(layer.mask, layer.covered, sigma)
-    return replace(layer, blur_sigma_px=sigma, regions=regions)
+    return replace(layer, blur_sigma_px=sigma)
 
 
 def defocus_regions(
