@@ -473,6 +473,7 @@ def _drop_layers():
         ((97, 61), 25),
         ((96, 64), 400),
         ((64, 48), 0),
+        ((320, 240), 3),
     ):
         cam = Camera(fx=0.58 * w, fy=1.9 * h, cx=(w - 1) / 2, cy=(h - 1) / 2, width=w, height=h)
         geom = sample_geometry(cam, np.random.default_rng(w + n_drops), n_drops, 0.25)

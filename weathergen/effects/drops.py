@@ -34,6 +34,7 @@ from weathergen.effects.sparse_blur import blur_reach_px, support_boxes
 from weathergen.effects.util import expand3, keeps_dtype
 
 N_WATER = 1.333
+WHOLE_FRAME_SHARE = 0.5  # drop boxes covering more of the frame: one box, the whole frame
 
 
 @dataclass
@@ -285,16 +286,22 @@ def defocus_regions(
         boxes = [(0, h, 0, w)] if covered.size else []
     else:
         boxes = support_boxes(covered, (h, w), blur_reach_px(sigma))
+    if sum((y1 - y0) * (x1 - x0) for y0, y1, x0, x1 in boxes) > WHOLE_FRAME_SHARE * h * w:
+        boxes = [(0, h, 0, w)]  # as fast as the boxes, without their per-box overhead
     if not boxes:
         return ()
-    box_of = np.zeros((h, w), np.int32)  # which box each pixel is in (they are disjoint)
-    for k, (y0, y1, x0, x1) in enumerate(boxes):
-        box_of[y0:y1, x0:x1] = k
-    order = np.argsort(box_of.reshape(-1)[covered], kind="stable")
-    ends = np.cumsum(np.bincount(box_of.reshape(-1)[covered], minlength=len(boxes)))
+    if len(boxes) == 1:
+        groups = [np.arange(covered.size)]
+    else:
+        box_of = np.zeros((h, w), np.int32)  # which box each pixel is in (they are disjoint)
+        for k, (y0, y1, x0, x1) in enumerate(boxes):
+            box_of[y0:y1, x0:x1] = k
+        order = np.argsort(box_of.reshape(-1)[covered], kind="stable")
+        ends = np.cumsum(np.bincount(box_of.reshape(-1)[covered], minlength=len(boxes)))
+        groups = np.split(order, ends[:-1])
     rows, cols = covered // w, covered % w
     out = []
-    for (y0, y1, x0, x1), members in zip(boxes, np.split(order, ends[:-1]), strict=True):
+    for (y0, y1, x0, x1), members in zip(boxes, groups, strict=True):
         local = (rows[members] - y0) * (x1 - x0) + cols[members] - x0
         keep3 = expand3(1.0 - _defocus(mask[y0:y1, x0:x1], sigma))
         out.append(DefocusRegion((y0, y1, x0, x1), members, local, keep3))
@@ -337,13 +344,16 @@ def apply_drops(image: np.ndarray, layer: DropLayer) -> np.ndarray:
         borderMode=cv2.BORDER_REFLECT,
     ).reshape(-1, 3)[:n]
     light = seen * layer.shade.reshape(-1, 1)[layer.covered]
-    out = image.copy()
+    h, w = layer.mask.shape
+    whole = [r.box for r in layer.regions] == [(0, h, 0, w)]
+    out = np.empty_like(image) if whole else image.copy()  # the image outside the boxes
     for r in layer.regions:
         y0, y1, x0, x1 = r.box
         content = np.zeros(((y1 - y0) * (x1 - x0), 3), np.float32)
         content[r.local] = light[r.members]
         c_b = _defocus(content.reshape(y1 - y0, x1 - x0, 3), layer.blur_sigma_px)
-        out[y0:y1, x0:x1] = cv2.add(cv2.multiply(image[y0:y1, x0:x1], r.keep3), c_b)
+        box = out[y0:y1, x0:x1]  # a view: OpenCV writes into it
+        cv2.add(cv2.multiply(image[y0:y1, x0:x1], r.keep3, dst=box), c_b, dst=box)
     return out
 
 
