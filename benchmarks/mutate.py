@@ -44,6 +44,10 @@ DROPS = "weathergen/effects/drops.py"
 T_COMPOSE = "tests/test_compose.py"
 T_DROPS = "tests/test_drops.py"
 T_OPTICS = "tests/test_optics.py"
+T_EQUIV_DROPS = (
+    "tests/test_speed_equivalence.py::"
+    "test_drops_applied_per_region_are_bit_identical_to_the_whole_frame"
+)
 T_SIGINT = "tests/test_engine.py::test_sigint_at_any_point_of_a_step_resumes_exactly"
 T_RESUME = "tests/test_train.py::test_resume_equals_uninterrupted"
 T_ENGINE = "tests/test_engine.py"
@@ -171,6 +175,34 @@ MUTATIONS: list[Mutation] = [
         "threshs = [pixel_thresh / np.cos(angle) for angle in angles]",
         "threshs = [pixel_thresh for angle in angles]",
         ("tests/test_lane_metric.py",),
+    ),
+    Mutation(
+        "drop boxes not grown by the defocus's reach",
+        "weathergen/effects/sparse_blur.py",
+        "return int(np.ceil(4.0 * sigma)) + 2",
+        "return 2",
+        (T_EQUIV_DROPS,),
+    ),
+    Mutation(
+        "drop box on the frame's right edge not aligned (OpenCV's scalar tail)",
+        "weathergen/effects/sparse_blur.py",
+        "(y0, y1, x0 if x1 < w else x0 // EDGE_ALIGN_PX * EDGE_ALIGN_PX, x1)",
+        "(y0, y1, x0, x1)",
+        (T_EQUIV_DROPS,),
+    ),
+    Mutation(
+        "drop boxes' odd-frame half-resolution fallback dropped",
+        DROPS,
+        "    if sigma >= 3.0 and (h % 2 or w % 2):",
+        "    if False:",
+        (T_EQUIV_DROPS,),
+    ),
+    Mutation(
+        "streak samples of one rain draw reused for the other",
+        COMPOSE,
+        "            if p not in self._streaks:",
+        "            if not self._streaks:",
+        (T_COMPOSE, "tests/test_sampling.py", T_OPTICS),
     ),
     Mutation(
         "streak coverage x 0.1",
