@@ -285,7 +285,7 @@ def defocus_regions(
     if sigma >= 3.0 and (h % 2 or w % 2):
         boxes = [(0, h, 0, w)] if covered.size else []
     else:
-        boxes = support_boxes(covered, (h, w), blur_reach_px(sigma))
+        boxes = support_boxes(covered, (h, w), blur_reach_px(sigma), crowded=1.0)
     if sum((y1 - y0) * (x1 - x0) for y0, y1, x0, x1 in boxes) > WHOLE_FRAME_SHARE * h * w:
         boxes = [(0, h, 0, w)]  # as fast as the boxes, without their per-box overhead
     if not boxes:

@@ -34,11 +34,12 @@ def blur_reach_px(sigma: float) -> int:
 
 
 def support_boxes(
-    flat: np.ndarray, shape: tuple[int, int], reach_px: int
+    flat: np.ndarray, shape: tuple[int, int], reach_px: int, crowded: float = np.inf
 ) -> list[tuple[int, int, int, int]]:
     """Disjoint boxes (y0, y1, x0, x1) of an H x W frame (``shape``) holding every pixel of
     ``flat`` (flat indices), with their sides on the frame's edges or at least ``reach_px``
-    from each of those pixels inside them (none if ``flat`` is empty).
+    from each of those pixels inside them (none if ``flat`` is empty); the whole frame, one
+    box, when the blobs' boxes add up to more than ``crowded`` frames (before merging).
 
     The pixels' blobs are found on a grid of :data:`TILE_PX` cells; each blob's box is grown
     by the reach, its sides put on even pixels (a box on the right edge starting at a multiple
@@ -65,6 +66,8 @@ def support_boxes(
         y1 = min(h, -(-((y + bh) * t + reach_px) // 2) * 2)
         x1 = min(w, -(-((x + bw) * t + reach_px) // 2) * 2)
         boxes.append((y0, y1, x0, x1))
+    if sum((y1 - y0) * (x1 - x0) for y0, y1, x0, x1 in boxes) > crowded * h * w:
+        return [(0, h, 0, w)]
     while True:
         boxes = _disjoint(boxes)
         aligned = [
