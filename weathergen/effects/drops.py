@@ -17,8 +17,10 @@ near the hyperfocal distance) c is several to tens of pixels and a drop is a sof
 focused at 6 m it is a crisp bead.
 
 Tracing is done once per drop layer (:func:`trace_drops`) and applied to any number of images
-with one ``cv2.remap`` and one blur each (:func:`apply_drops`); the same traced layer seen
-through another lens (f-number, focus) is :func:`refocus` (the trace does not depend on them).
+with one ``cv2.remap`` each and the defocus blurred only over the boxes it reaches
+(:func:`defocus_regions`, :mod:`weathergen.effects.sparse_blur`; :func:`apply_drops`); the same
+traced layer seen through another lens (f-number, focus) is :func:`refocus` (the trace does not
+depend on them).
 """
 
 from __future__ import annotations
