@@ -262,3 +262,237 @@ def test_to_uint8_is_bit_identical_to_a_copy_then_maximum():
         old = cv2.convertScaleAbs(np.maximum(img, 0.0, out=img.copy()), alpha=255.0)
         assert np.array_equal(to_uint8(img), old)
         assert np.array_equal(to_uint8(img.astype(np.float64)), old)
+
+
+def _srgb_to_linear_before(image):
+    """weathergen.effects.util.srgb_to_linear before issue 30 (np.maximum into a new array)."""
+    import cv2
+
+    x = np.maximum(np.asarray(image, dtype=np.float32), np.float32(0.0))
+    x += np.float32(0.055)
+    x *= np.float32(1 / 1.055)
+    return cv2.pow(x, 2.4)
+
+
+def _linear_to_srgb_before(image):
+    """weathergen.effects.util.linear_to_srgb before issue 30."""
+    import cv2
+
+    y = np.maximum(np.asarray(image, dtype=np.float32), np.float32((0.055 / 1.055) ** 2.4))
+    y = cv2.pow(y, 1 / 2.4)
+    y *= np.float32(1.055)
+    y -= np.float32(0.055)
+    return y
+
+
+def _composite_streaks_before(image, alpha3, sky):
+    """weathergen.effects.rain.composite_streaks (with drop_radiance and util.mix) before
+    issue 30: a new array for every step."""
+    import cv2
+
+    linear = _srgb_to_linear_before(image)
+    sky_linear = _srgb_to_linear_before(np.asarray(sky, np.float32).reshape(1, 1, -1)).reshape(-1)
+    h, w = linear.shape[:2]
+    small = cv2.resize(linear, (max(1, w // 32), max(1, h // 32)), interpolation=cv2.INTER_AREA)
+    env = small * np.float32(0.47) + np.asarray(sky_linear, np.float32) * np.float32(0.47)
+    env = cv2.resize(env, (w, h), interpolation=cv2.INTER_LINEAR)
+    radiance = np.maximum(env, linear)
+    mixed = cv2.add(linear, cv2.multiply(cv2.subtract(radiance, linear), alpha3))
+    return _linear_to_srgb_before(mixed)
+
+
+def _rgb_test_images(rng):
+    """Float RGB images of several shapes, values a little outside [0, 1] included."""
+    for h, w in [(1, 1), (3, 17), (8, 64), (13, 101), (40, 257), (512, 1024)]:
+        img = rng.random((h, w, 3), dtype=np.float32) * np.float32(1.2) - np.float32(0.1)
+        img.reshape(-1)[:2] = (-0.0, 0.0)[: img.size]
+        yield img
+
+
+def test_srgb_conversions_are_bit_identical_to_np_maximum():
+    from weathergen.effects.util import linear_to_srgb, srgb_to_linear
+
+    rng = np.random.default_rng(30)
+    for img in _rgb_test_images(rng):
+        assert np.array_equal(srgb_to_linear(img), _srgb_to_linear_before(img))
+        assert np.array_equal(linear_to_srgb(img), _linear_to_srgb_before(img))
+        out = img.copy()
+        assert linear_to_srgb(out, out=out) is out
+        assert np.array_equal(out, _linear_to_srgb_before(img))
+    one_d = np.float32([0.5, 1.0, -0.25])
+    assert srgb_to_linear(one_d).shape == one_d.shape
+    assert np.array_equal(srgb_to_linear(one_d), _srgb_to_linear_before(one_d))
+
+
+def test_streak_composite_is_bit_identical_to_a_new_array_per_step():
+    from weathergen.effects.rain import composite_streaks
+
+    rng = np.random.default_rng(31)
+    for img in _rgb_test_images(rng):
+        alpha = rng.random(img.shape[:2], dtype=np.float32)
+        alpha[rng.random(alpha.shape) < 0.5] = 0.0  # streak-free pixels are common
+        alpha3 = np.repeat(alpha[..., None], 3, axis=2)
+        for sky in ((0.85, 0.85, 0.85), np.float32([0.6, 0.7, 0.95])):
+            before = img.copy()
+            new = composite_streaks(img, alpha3, sky)
+            assert np.array_equal(img, before)  # the input is left alone
+            assert np.array_equal(new, _composite_streaks_before(img, alpha3, sky))
+
+
+def _rain_layer_before(
+    camera, distance_m, rate_mm_h, angle_deg, rng, exposure_s=None, max_samples_per_streak=160
+):
+    """weathergen.effects.rain.rain_layer before issue 30 (one function: the drops drawn and
+    their streaks sampled again for every lens)."""
+    from weathergen.effects.rain import _BLUR_EDGES, _blur, sample_drops, terminal_speed
+
+    h, w = camera.height, camera.width
+    exposure = camera.exposure_s if exposure_s is None else exposure_s
+    drops = sample_drops(camera, rate_mm_h, rng, 0.2, 40.0, 0.35)
+    stats = {"n_streaks": len(drops)}
+    if len(drops) == 0:
+        return np.zeros((h, w), np.float32), stats
+    tan = np.tan(np.radians(angle_deg))
+    speed = terminal_speed(drops.d_mm)
+    du = camera.fx * speed * tan * exposure / drops.z
+    dv = camera.fy * speed * exposure / drops.z
+    width = np.sqrt(camera.fx * camera.fy) * drops.d_mm * 1e-3 / drops.z
+    ui = np.rint(drops.u).astype(np.int64)
+    vi = np.rint(drops.v).astype(np.int64)
+    reach = 0.5 * (np.abs(du) + np.abs(dv)) + width + 1
+    on_frame = (ui + reach >= 0) & (ui - reach < w) & (vi + reach >= 0) & (vi - reach < h)
+    uc, vc = np.clip(ui, 0, w - 1), np.clip(vi, 0, h - 1)
+    ray = np.sqrt(1 + ((uc - camera.cx) / camera.fx) ** 2 + ((vc - camera.cy) / camera.fy) ** 2)
+    keep = on_frame & (distance_m[vc, uc] > drops.z * ray)
+    stats["n_visible_streaks"] = int(keep.sum())
+    du, dv, width, z = du[keep], dv[keep], width[keep], drops.z[keep]
+    u0, v0 = drops.u[keep], drops.v[keep]
+    length = np.hypot(du, dv)
+    n_s = np.clip(np.ceil(length).astype(np.int64) + 1, 1, max_samples_per_streak)
+    coc = camera.circle_of_confusion_px(z)
+    sigma = np.sqrt(width * width / 12.0 + coc * coc / 16.0)
+    blur_class = np.searchsorted(_BLUR_EDGES, sigma, side="right") - 1
+    mass = (np.pi / 4 * width * width / n_s).astype(np.float32)
+    idx = np.repeat(np.arange(z.size), n_s)
+    start = np.cumsum(n_s) - n_s
+    step = (1.0 / np.maximum(n_s - 1, 1)).astype(np.float32)
+    frac = (np.arange(idx.size) - start[idx]).astype(np.float32) * step[idx]
+    frac -= np.where(n_s > 1, np.float32(0.5), np.float32(0.0))[idx]
+    x = u0.astype(np.float32)[idx] + frac * du.astype(np.float32)[idx]
+    y = v0.astype(np.float32)[idx] + frac * dv.astype(np.float32)[idx]
+    xi = np.rint(x).astype(np.int64)
+    yi = np.rint(y).astype(np.int64)
+    inside = (xi >= 0) & (yi >= 0) & (xi < w) & (yi < h)
+    stats["visible_samples"] = int(inside.sum())
+    used = np.flatnonzero(np.bincount(blur_class, minlength=_BLUR_EDGES.size - 1))
+    compact = np.zeros(_BLUR_EDGES.size - 1, np.int64)
+    compact[used] = np.arange(used.size)
+    flat = (compact[blur_class] * (h * w))[idx][inside] + yi[inside] * w + xi[inside]
+    acc = np.bincount(flat, mass[idx][inside], minlength=used.size * h * w)
+    acc = acc.reshape(used.size, h, w).astype(np.float32)
+    coverage = np.zeros((h, w), np.float32)
+    for k, c in enumerate(used):
+        coverage += _blur(
+            acc[k], float(np.sqrt(max(_BLUR_EDGES[c], 0.35) * min(_BLUR_EDGES[c + 1], 11.2)))
+        )
+    return (1.0 - np.exp(-coverage)).astype(np.float32), stats
+
+
+def _rain_cases():
+    """Cameras of several sizes (odd ones included) and lenses, with open sky and a near wall."""
+    from weathergen.camera import Camera
+
+    for w, h in ((1024, 512), (257, 131), (97, 61)):
+        cam = Camera(fx=0.58 * w, fy=1.9 * h, cx=(w - 1) / 2, cy=(h - 1) / 2, width=w, height=h)
+        dist = np.full((h, w), 25.0, np.float32)
+        dist[: h // 3] = np.inf
+        dist[h // 2 :, : w // 4] = 1.5  # a wall close by hides most drops behind it
+        for lens in ((1.6, 1.2), (2.8, 2.3), (6.0, 6.0)):
+            yield cam, cam.with_optics(*lens), dist
+
+
+@pytest.mark.parametrize("rate", [0.0, 0.5, 8.0, 80.0])
+def test_rain_layer_is_bit_identical_to_one_function_per_lens(rate):
+    """The drops and streaks drawn once (streak_samples) and splatted through each lens
+    (splat_streaks): the layer rain_layer drew and splatted in one go for every lens."""
+    from weathergen.effects.rain import rain_layer, splat_streaks, streak_samples
+
+    for k, (frame_cam, lens_cam, dist) in enumerate(_rain_cases()):
+        angle, exposure = (-25.0, 10.0, 3.0)[k % 3], (0.002, 0.008, None)[k % 3]
+        old, old_stats = _rain_layer_before(
+            lens_cam, dist, rate, angle, np.random.default_rng(k), exposure
+        )
+        new, new_stats = rain_layer(lens_cam, dist, rate, angle, np.random.default_rng(k), exposure)
+        assert new.dtype == old.dtype and np.array_equal(new, old) and new_stats == old_stats
+        shared = streak_samples(frame_cam, dist, rate, angle, np.random.default_rng(k), exposure)
+        assert np.array_equal(splat_streaks(shared, lens_cam), old)
+        assert shared.stats == old_stats
+
+
+def _apply_drops_before(image, layer):
+    """weathergen.effects.drops.apply_drops before issue 30: the layer's content and its mask
+    defocused over the whole frame (keep3 = 1 - defocused mask, H x W x 3, as trace_drops and
+    refocus made it)."""
+    import cv2
+
+    from weathergen.effects.drops import _defocus
+    from weathergen.effects.util import expand3
+
+    keep3 = expand3(1.0 - _defocus(layer.mask, layer.blur_sigma_px))
+    if layer.covered.size == 0:
+        return image
+    h, w = layer.mask.shape
+    n = layer.covered.size
+    rows = -(-n // 1024)
+    mx = np.zeros(rows * 1024, np.float32)
+    my = np.zeros(rows * 1024, np.float32)
+    mx[:n] = layer.map_x.reshape(-1)[layer.covered]
+    my[:n] = layer.map_y.reshape(-1)[layer.covered]
+    seen = cv2.remap(
+        image,
+        mx.reshape(rows, 1024),
+        my.reshape(rows, 1024),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REFLECT,
+    ).reshape(-1, 3)[:n]
+    content = np.zeros((h * w, 3), np.float32)
+    content[layer.covered] = seen * layer.shade.reshape(-1, 1)[layer.covered]
+    c_b = _defocus(content.reshape(h, w, 3), layer.blur_sigma_px)
+    return cv2.add(cv2.multiply(image, keep3), c_b)
+
+
+def _drop_layers():
+    """Traced drop layers on frames of even and odd sides, from a single drop to a glass
+    crowded enough that the defocused drops cover the frame."""
+    from weathergen.camera import Camera
+    from weathergen.effects.drops import sample_geometry, trace_drops
+
+    for (w, h), n_drops in (
+        ((1024, 512), 60),
+        ((257, 131), 1),
+        ((97, 61), 25),
+        ((96, 64), 400),
+        ((64, 48), 0),
+        ((320, 240), 3),
+    ):
+        cam = Camera(fx=0.58 * w, fy=1.9 * h, cx=(w - 1) / 2, cy=(h - 1) / 2, width=w, height=h)
+        geom = sample_geometry(cam, np.random.default_rng(w + n_drops), n_drops, 0.25)
+        yield trace_drops(cam, geom, 0.25, 6.0)
+
+
+@pytest.mark.parametrize("sigma", [0.1, 0.8, 1.63, 2.99, 3.0, 4.7, 9.0])
+def test_drops_applied_per_region_are_bit_identical_to_the_whole_frame(sigma):
+    """The defocus run over the layer's regions only (both blur paths, full and half
+    resolution, odd frame sides included): the image the whole-frame defocus gave."""
+    from dataclasses import replace
+
+    from weathergen.effects.drops import apply_drops
+
+    for k, layer in enumerate(_drop_layers()):
+        lens = replace(layer, blur_sigma_px=sigma)  # as refocus sees it through another lens
+        h, w = layer.mask.shape
+        image = np.random.default_rng(k).random((h, w, 3), dtype=np.float32)
+        before = image.copy()
+        new = apply_drops(image, lens)
+        assert np.array_equal(image, before)  # the input is left alone
+        assert new.dtype == np.float32 and np.array_equal(new, _apply_drops_before(image, lens))
