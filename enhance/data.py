@@ -6,8 +6,10 @@ the full frames.  Images become float32 CHW tensors in [0, 1].
 Reproducibility: the augmentation of a sample is a function of (seed, epoch, index) only, and the
 order of an epoch is a permutation drawn from (seed, epoch) only (:class:`EpochSampler`), so a run
 resumed from step k sees exactly the batches an uninterrupted run would, whatever the number of
-DataLoader workers.  The sampler yields ``(epoch, index)`` keys; :class:`PairDataset` accepts such
-keys (or a plain index, then epoch 0).  Every DataLoader worker opens its own HDF5 handles (the
+DataLoader workers.  The sampler yields ``(epoch, index)`` keys; :class:`ShardDataset`, the base of
+:class:`PairDataset` and of the task datasets (``enhance.tasks.TaskShardDataset``), accepts such
+keys (or a plain index, then epoch 0) and draws each sample's crop and flips with
+:class:`enhance.augment.CropFlip`.  Every DataLoader worker opens its own HDF5 handles (the
 reader opens them lazily per process).
 
 :class:`OnlinePairDataset` (``enhance train --online``) renders the degraded image of each sample
@@ -18,12 +20,13 @@ too, so the same holds for it.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from enhance.augment import CropFlip, Window, crop_size
 from weathergen.shards import ShardSet, open_shards
 
 
@@ -38,19 +41,71 @@ def to_uint8(t: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(a.transpose(1, 2, 0))
 
 
-def _crop_size(crop: int | tuple[int, int] | None) -> tuple[int, int] | None:
-    if crop is None or crop == 0:
-        return None
-    if isinstance(crop, int):
-        return crop, crop
-    h, w = crop
-    return int(h), int(w)
+class ShardDataset(Dataset):
+    """Samples of one split of a shard folder by ``(epoch, i)`` keys (a plain ``i``: epoch
+    ``self.epoch``, 0 unless the caller sets it), with a :class:`~enhance.augment.CropFlip`
+    draw per sample.
+
+    ``indices`` are the shard samples the dataset's positions stand for (default all), cut to
+    the first ``limit``; position ``i`` of epoch ``e`` is shard sample ``indices[i]`` and its
+    crop / flips come from (seed, e, ``indices[i]``) only.  ``crop``: None or 0 = the full
+    frame, an int or (h, w) = random crops of that size (:func:`~enhance.augment.crop_size`).
+    """
+
+    def __init__(
+        self,
+        directory: str | os.PathLike,
+        split: str | None,
+        crop: int | tuple[int, int] | None,
+        hflip: bool,
+        vflip: bool,
+        seed: int,
+    ):
+        self.shards: ShardSet = open_shards(directory, split)
+        self.directory, self.split, self.seed = directory, split, int(seed)
+        self.transform = CropFlip(crop_size(crop), hflip, vflip)
+        self.crop = self.transform.crop
+        self.epoch = 0
+        self.indices: Sequence[int] = range(len(self.shards))
+
+    def select(self, indices: Sequence[int], limit: int | None) -> None:
+        """Use the first ``limit`` (None = all) of ``indices``; ValueError if none is left."""
+        self.indices = indices if limit is None else indices[: int(limit)]
+        if not self.indices:
+            raise ValueError(f"{self.directory}: split {self.split!r} holds no samples")
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    @property
+    def dataset_name(self) -> str:
+        return str(self.shards.entries and self.shards.attrs(0).get("dataset", "?"))
+
+    def frame_size(self) -> tuple[int, int]:
+        """(W, H) of the frames."""
+        w, h = self.shards.attrs(0)["size"]
+        return int(w), int(h)
+
+    def locate(self, key: int | tuple[int, int]) -> tuple[int, int]:
+        """(epoch, shard sample index) of a key; IndexError outside the dataset."""
+        epoch, i = key if isinstance(key, tuple) else (self.epoch, key)
+        i = int(i)
+        if not 0 <= i < len(self.indices):
+            raise IndexError(i)
+        return int(epoch), int(self.indices[i])
+
+    def draw(self, epoch: int, index: int, shape: tuple[int, ...]) -> Window | None:
+        """The crop / flips of sample ``(epoch, index)`` for frames of ``shape``; None where the
+        dataset neither crops nor flips."""
+        if not self.transform.active:
+            return None
+        return self.transform.get_params(np.random.default_rng([self.seed, epoch, index]), shape)
 
 
-class PairDataset(Dataset):
+class PairDataset(ShardDataset):
     """(degraded, clean) float tensor pairs of one split of a shard folder.
 
-    crop: None = the full frame; an int or (h, w) = random crops of that size (training).
+    crop: None / 0 = the full frame; an int or (h, w) = random crops of that size (training).
     flip: random horizontal and vertical flips (each with p = 0.5; training).
     seed: base seed of the augmentation; sample ``(epoch, i)`` always gets the same crop/flips.
     limit: use only the first ``limit`` samples.
@@ -65,56 +120,20 @@ class PairDataset(Dataset):
         seed: int = 0,
         limit: int | None = None,
     ):
-        self.shards: ShardSet = open_shards(directory, split)
-        self.split = split
-        self.crop = _crop_size(crop)
+        super().__init__(directory, split, crop, flip, flip, seed)
         self.flip = flip
-        self.seed = int(seed)
-        self.n = len(self.shards) if limit is None else min(int(limit), len(self.shards))
-        if self.n == 0:
-            raise ValueError(f"{directory}: split {split!r} holds no samples")
-
-    def __len__(self) -> int:
-        return self.n
-
-    @property
-    def dataset_name(self) -> str:
-        return str(self.shards.entries and self.shards.attrs(0).get("dataset", "?"))
-
-    def frame_size(self) -> tuple[int, int]:
-        """(W, H) of the frames."""
-        w, h = self.shards.attrs(0)["size"]
-        return int(w), int(h)
+        self.select(self.indices, limit)
 
     def raw_pair(self, epoch: int, index: int) -> tuple[np.ndarray, np.ndarray]:
         """Sample ``(epoch, index)`` before its crop and flips: the stored pair."""
         return self.shards.pair(index)
 
-    def augment(self, epoch: int, index: int, deg: np.ndarray, clean: np.ndarray):
-        rng = np.random.default_rng([self.seed, epoch, index])
-        if self.crop is not None:
-            ch, cw = self.crop
-            h, w = deg.shape[:2]
-            if ch > h or cw > w:
-                raise ValueError(f"crop {ch}x{cw} larger than the {h}x{w} frames")
-            y = int(rng.integers(0, h - ch + 1))
-            x = int(rng.integers(0, w - cw + 1))
-            deg, clean = deg[y : y + ch, x : x + cw], clean[y : y + ch, x : x + cw]
-        if self.flip:
-            if rng.random() < 0.5:
-                deg, clean = deg[:, ::-1], clean[:, ::-1]
-            if rng.random() < 0.5:
-                deg, clean = deg[::-1], clean[::-1]
-        return deg, clean
-
     def __getitem__(self, key) -> tuple[torch.Tensor, torch.Tensor]:
-        epoch, index = key if isinstance(key, tuple) else (0, key)
-        index = int(index)
-        if not 0 <= index < self.n:
-            raise IndexError(index)
-        deg, clean = self.raw_pair(int(epoch), index)
-        if self.crop is not None or self.flip:
-            deg, clean = self.augment(int(epoch), index, deg, clean)
+        epoch, index = self.locate(key)
+        deg, clean = self.raw_pair(epoch, index)
+        p = self.draw(epoch, index, deg.shape)
+        if p is not None:
+            deg, clean = self.transform.apply(deg, p), self.transform.apply(clean, p)
         return to_tensor(deg), to_tensor(clean)
 
 
@@ -146,7 +165,7 @@ class OnlinePairDataset(PairDataset):
         self.weather = OnlineWeather(
             ShardFrames(self.shards), seed=seed, draws_per_frame=draws_per_frame
         )
-        self.n = len(self.weather)
+        self.indices = range(len(self.weather))
 
     def raw_pair(self, epoch: int, index: int) -> tuple[np.ndarray, np.ndarray]:
         return self.weather[(epoch, index)]

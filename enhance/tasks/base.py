@@ -36,12 +36,11 @@ import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import Tensor, nn
-from torch.utils.data import Dataset
 
-from enhance.data import to_tensor
+from enhance.augment import apply_to_labels
+from enhance.data import ShardDataset, to_tensor
 from runkit.atomicio import atomic_open
 
 TASK_FORMAT = "enhance-task-1"
@@ -216,11 +215,14 @@ def drop_fc(state_dict: dict, prefix: str = "") -> dict:
 class Task:
     """A perception task around ``self.network``.  Subclasses set ``name``, ``label_keys``,
     ``default_alpha`` and implement ``loss``, ``predict``, ``targets``, ``score`` (or
-    ``records`` + ``reduce``), ``sample_labels`` and ``flip_labels``; the network has a
-    ``feature_channels`` attribute (channels of f_ht_last)."""
+    ``records`` + ``reduce``) and ``sample_labels``, and declare in ``label_targets`` which
+    kind of augmentation target each label is (``mask``, ``lanes``, ``boxes``, ``width``:
+    :func:`enhance.augment.apply_to_labels`; labels not named there do not move); the network
+    has a ``feature_channels`` attribute (channels of f_ht_last)."""
 
     name = "task"
     label_keys: tuple[str, ...] = ()
+    label_targets: dict[str, str] = {}
     default_alpha = 0.01
     #: metric names, and whether higher is better
     metric_directions: dict[str, bool] = {}
@@ -295,9 +297,9 @@ class Task:
         """Label tensors of one shard sample (``weathergen.shards.ShardSet.sample``)."""
         raise NotImplementedError
 
-    def flip_labels(self, labels: dict, width: int) -> dict:  # pragma: no cover - abstract
-        """Labels of the horizontally flipped image."""
-        raise NotImplementedError
+    def check_crop(self, crop: tuple[int, int], frame: tuple[int, int]) -> None:
+        """Raise ValueError where the network cannot take (h, w) ``crop`` px windows of
+        (H, W) ``frame`` px frames (default: it takes any)."""
 
     # -- state -------------------------------------------------------------------------------
     def to(self, device) -> Task:
@@ -447,15 +449,18 @@ def load_task(
 # --------------------------------------------------------------------------------------------
 
 
-class TaskShardDataset(Dataset):
-    """Full frames of one split of a shard folder with the task's labels.
+class TaskShardDataset(ShardDataset):
+    """Frames of one split of a shard folder with the task's labels.
 
     Items are dicts: ``degraded``, ``clean`` (3 x H x W float in [0, 1]), the task's label keys,
-    ``index`` and ``source``.  ``flip`` mirrors every item horizontally with p = 0.5, drawn from
-    (seed, epoch, index) (``dataset.epoch`` is set by the caller); labels flip with the image.
-    ``clean_only`` iterates over the clean frames once each (pre-training the task network: a
-    shard holds 4 degraded variants per clean frame).  ``context`` is passed to
-    ``task.sample_labels`` (detection: ``boxes=BoxLabelIndex``).
+    ``index`` and ``source``.  ``crop`` (None / 0 = full frames, an int or (h, w) px) cuts a
+    random window and ``flip`` mirrors horizontally with p = 0.5, both drawn from
+    (seed, epoch, index) (``dataset.epoch`` for plain keys, set by the caller); the labels move
+    with the image as ``task.label_targets`` says (:func:`enhance.augment.apply_to_labels`), and
+    ``task.check_crop`` refuses a crop the task network cannot take.  ``clean_only`` iterates
+    over the clean frames once each (pre-training the task network: a shard holds 4 degraded
+    variants per clean frame).  ``context`` is passed to ``task.sample_labels`` (detection:
+    ``boxes=BoxLabelIndex``).
     """
 
     def __init__(
@@ -467,55 +472,41 @@ class TaskShardDataset(Dataset):
         flip: bool = False,
         seed: int = 0,
         clean_only: bool = False,
+        crop: int | tuple[int, int] | None = None,
         **context,
     ):
-        from weathergen.shards import open_shards
-
-        self.shards = open_shards(directory, split)
-        self.task, self.split, self.flip, self.seed = task, split, flip, int(seed)
-        self.context = context
-        self.epoch = 0
+        super().__init__(directory, split, crop, flip, False, seed)
+        self.task, self.flip, self.context = task, flip, context
+        if self.crop is not None:
+            w, h = self.frame_size()
+            task.check_crop(self.crop, (h, w))
+        indices: list[int] = list(self.indices)
         if clean_only:
             groups = self.shards.clean_groups()
-            self.indices = [groups[c][0] for c in sorted(groups)]
-        else:
-            self.indices = list(range(len(self.shards)))
+            indices = [groups[c][0] for c in sorted(groups)]
         has_labels = getattr(task, "has_labels", None)
-        if has_labels is not None and self.indices:
-            self.indices = [i for i in self.indices if has_labels(self.source(i), **context)]
-            if not self.indices:
+        if has_labels is not None and indices:
+            indices = [i for i in indices if has_labels(self.source(i), **context)]
+            if not indices:
                 raise ValueError(f"{directory}: no sample of split {split!r} has labels there")
-        if limit is not None:
-            self.indices = self.indices[: int(limit)]
-        if not self.indices:
-            raise ValueError(f"{directory}: split {split!r} holds no samples")
-
-    def __len__(self) -> int:
-        return len(self.indices)
+        self.select(indices, limit)
 
     def source(self, index: int) -> str:
         """The ``source`` of shard sample ``index`` (without reading its images)."""
         return self.shards.source(index)
 
-    def frame_size(self) -> tuple[int, int]:
-        w, h = self.shards.attrs(0)["size"]
-        return int(w), int(h)
-
     def __getitem__(self, key: int | tuple[int, int]) -> dict:
-        """Item ``i`` (or ``(epoch, i)``, the training loader's keys: the flip of an item is
-        drawn from (seed, epoch, index), else from (seed, ``self.epoch``, index))."""
-        epoch, i = key if isinstance(key, tuple) else (self.epoch, key)
-        index = self.indices[int(i)]
+        """Item ``i`` (or ``(epoch, i)``, the training loader's keys: the crop / flip of an item
+        is drawn from (seed, epoch, index), else from (seed, ``self.epoch``, index))."""
+        epoch, index = self.locate(key)
         s = self.shards.sample(index)
         labels = self.task.sample_labels(s, **self.context)
-        item = {"degraded": to_tensor(s["degraded"]), "clean": to_tensor(s["clean"]), **labels}
-        if self.flip:
-            rng = np.random.default_rng([self.seed, int(epoch), index])
-            if rng.random() < 0.5:
-                w = item["clean"].shape[-1]
-                item["degraded"] = item["degraded"].flip(-1)
-                item["clean"] = item["clean"].flip(-1)
-                item.update(self.task.flip_labels(labels, w))
+        deg, clean = s["degraded"], s["clean"]
+        p = self.draw(epoch, index, clean.shape)
+        if p is not None:
+            deg, clean = self.transform.apply(deg, p), self.transform.apply(clean, p)
+            labels = apply_to_labels(labels, self.task.label_targets, p)
+        item = {"degraded": to_tensor(deg), "clean": to_tensor(clean), **labels}
         item["index"] = index
         item["source"] = s["source"]
         return item

@@ -273,6 +273,7 @@ class DepthTask(Task):
 
     name = "depth"
     label_keys = ("depth_gt",)
+    label_targets = {"depth_gt": "mask"}
     default_alpha = 0.05
     main_metric = "rmse"
     metric_directions = {
@@ -352,9 +353,6 @@ class DepthTask(Task):
             gt = sample["depth"]
         gt = np.where(np.isfinite(gt), gt, 0.0).astype(np.float32)
         return {"depth_gt": torch.from_numpy(gt)[None]}
-
-    def flip_labels(self, labels: dict, width: int) -> dict:
-        return {"depth_gt": labels["depth_gt"].flip(-1)}
 
     def convert_state_dict(self, state_dict: dict) -> dict:
         """Accept this network's keys, or Monodepth2's files merged as

@@ -543,6 +543,7 @@ class DetectionTask(Task):
 
     name = "detection"
     label_keys = ("boxes",)
+    label_targets = {"boxes": "boxes"}
     default_alpha = 0.002
     main_metric = "map"
     metric_directions = {"map": True, "map50": True, "map75": True}
@@ -762,13 +763,6 @@ class DetectionTask(Task):
         if lab is None:
             raise KeyError(f"no box labels for {sample['source']}")
         return {"boxes": self.class_map.target(lab)}
-
-    def flip_labels(self, labels: dict, width: int) -> dict:
-        t = dict(labels["boxes"])
-        b = t["boxes"].clone()
-        b[:, [0, 2]] = width - t["boxes"][:, [2, 0]]
-        t["boxes"] = b
-        return {"boxes": t}
 
     def convert_state_dict(self, state_dict: dict) -> dict:
         return convert_torchvision_keys(state_dict)

@@ -300,6 +300,7 @@ class LaneTask(Task):
 
     name = "lane"
     label_keys = ("lanes", "h_samples")
+    label_targets = {"lanes": "lanes", "image_width": "width"}
     default_alpha = 0.01
     main_metric = "accuracy"
     metric_directions = {"accuracy": True, "fp": False, "fn": False}
@@ -392,9 +393,19 @@ class LaneTask(Task):
             "image_width": w,
         }
 
-    def flip_labels(self, labels: dict, width: int) -> dict:
-        lanes = labels["lanes"]
-        return {"lanes": torch.where(lanes >= 0, width - 1 - lanes, lanes)}
+    def check_crop(self, crop: tuple[int, int], frame: tuple[int, int]) -> None:
+        """Crops must keep the full frame height.  The head predicts a fixed set of rows
+        (``n_rows`` slots of the MLP, one per h_sample) at fixed heights of its input, and the
+        h_samples span the frame (TuSimple's y 160..710 of 720, the demo's 7..31 of 32): a
+        shorter window would drop rows and move the rest to heights the head never saw.  Any
+        width works: the row classes are cells of the input's own width."""
+        if crop[0] != frame[0]:
+            raise ValueError(
+                f"crop {crop[0]}x{crop[1]}: the lane head predicts a fixed set of rows (the "
+                f"h_samples, spanning the frame's height) at fixed heights, so a lane crop must "
+                f"keep the full {frame[0]} px height of these {frame[1]} x {frame[0]} frames: "
+                f"--crop {frame[0]} (windows sliding along the width) or --crop 0"
+            )
 
 
 def _batch_width(batch: dict | None, outputs: dict | None) -> int:
