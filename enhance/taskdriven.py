@@ -456,8 +456,9 @@ def train_task_driven(cfg, opts: TaskOptions | None, resume: bool = False) -> di
     ``enhance.engine.fit``: the run folder, logs, loss curve, rotated SHA-256 checkpoints, exact
     resume, NaN stop, interrupt, progress bar and DDP are the plain training's; the checkpoints
     additionally hold ``fie`` (the FIE state dict, fixed projections included) and
-    ``task_config``.  Full frames only (the lane and box labels live on the frame); flips are
-    horizontal with the labels flipped.
+    ``task_config``.  ``cfg.crop`` cuts random windows (lanes: full-height ones,
+    ``LaneTask.check_crop``) and flips are horizontal, the labels moved with the image
+    (``enhance.augment``); validation stays on full frames.
 
     ``best.pt``: the best finished epoch by the task's main metric on the first
     ``cfg.val_samples`` test frames (enhanced, then the task), else by the lowest mean total
@@ -474,11 +475,6 @@ def train_task_driven(cfg, opts: TaskOptions | None, resume: bool = False) -> di
             opts = TaskOptions.from_json(start.checkpoint[TASK_CONFIG_KEY])
         if opts is None:
             raise ValueError("task-driven training needs TaskOptions (--task, --task-checkpoint)")
-        if cfg.crop:
-            raise ValueError(
-                "task-driven training uses full frames (--crop 0): the task labels (lanes at the "
-                "h_samples rows, boxes, depth) are defined on the whole frame"
-            )
         task = load_task(opts.task_checkpoint, opts.task, **opts.task_kwargs)
         ctx = task_context(opts)
         torch.manual_seed(cfg.seed)
@@ -502,7 +498,7 @@ def train_task_driven(cfg, opts: TaskOptions | None, resume: bool = False) -> di
             f" + {objective.beta:g} L_FI" if objective.fie is not None else ", no FIE"
         )
         data = TaskShardDataset(
-            cfg.shards, task, cfg.train_split, flip=cfg.flip, seed=cfg.seed, **ctx
+            cfg.shards, task, cfg.train_split, flip=cfg.flip, seed=cfg.seed, crop=cfg.crop, **ctx
         )
         validate = None
         if cfg.val_samples > 0:

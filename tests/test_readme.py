@@ -71,7 +71,7 @@ enhance train        --max-steps N -> ceil(N / 20) (added as 2 when absent; the 
                      40 / 60 keep the resume example's first run / continuation as 2 / 3)
 enhance pretrain-task --steps N -> ceil(N / 100)
 enhance train        --crop N -> 32 (the frames are 64x32); added when absent (full frames),
-                     except with --task (task-driven training takes full frames)
+                     except with --task (the README's task-driven runs are full frames)
 enhance train        --batch-size N -> 2 (added when absent: the default is 8)
 enhance train        --val-samples N -> 2
 enhance train        --memory-budget N -> N + 16 (later commands run in the test's process,

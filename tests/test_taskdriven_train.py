@@ -140,15 +140,50 @@ def test_lane_no_fie_and_usage_errors(shards, tmp_path):
     ck = torch.load(run / "last.pt", map_location="cpu", weights_only=True)
     assert FIE_KEY not in ck and json.loads(ck[TASK_CONFIG_KEY])["use_fie"] is False
     load_enhancer(run / "last.pt")
-    # --task needs a task checkpoint; the task options need --task; crops are refused
+    # --task needs a task checkpoint; the task options need --task
     res = CliRunner().invoke(main, ["train", str(shards), "--task", "depth", "--out", "x"])
     assert res.exit_code == 2 and "--task-checkpoint" in res.output
     res = CliRunner().invoke(main, ["train", str(shards), "--no-fie", "--out", "x"])
     assert res.exit_code == 2 and "need --task" in res.output
+    # lane crops keep the full height (the head's fixed rows): 32 px windows of the 64 x 32
+    # frames train, shorter ones are refused before the first step
     res = CliRunner().invoke(
-        main, [*args[:-2], "--out", str(tmp_path / "c"), "--crop", "32", "--max-steps", "1"]
+        main, [*args, "--out", str(tmp_path / "c32"), "--crop", "32", "--max-steps", "1"]
     )
-    assert res.exit_code == 2 and "full frames" in res.output
+    assert res.exit_code == 0 and "1 steps" in res.output, res.output
+    res = CliRunner().invoke(
+        main, [*args, "--out", str(tmp_path / "c24"), "--crop", "24", "--max-steps", "1"]
+    )
+    assert res.exit_code == 1 and "full 32 px height" in res.output, res.output
+    assert not (tmp_path / "c24" / "last.pt").exists()
+
+
+def test_task_driven_training_on_crops_validates_on_full_frames(
+    shards, depth_ckpt, tmp_path, monkeypatch
+):
+    import enhance.taskdriven as td
+
+    trained, validated = [], []
+    real_loss, real_eval = TaskDrivenObjective.training_loss, td.evaluate_task
+
+    def loss_spy(self, batch, runtime):
+        trained.append(tuple(batch["clean"].shape[-2:]) + tuple(batch["depth_gt"].shape[-2:]))
+        return real_loss(self, batch, runtime)
+
+    def eval_spy(task, data, **kw):
+        validated.append(tuple(data[0]["clean"].shape[-2:]))
+        return real_eval(task, data, **kw)
+
+    monkeypatch.setattr(TaskDrivenObjective, "training_loss", loss_spy)
+    monkeypatch.setattr(td, "evaluate_task", eval_spy)
+    # 8 steps of 2 = the 16 train pairs: one epoch, then its validation
+    res = _train(shards, depth_ckpt, tmp_path / "run", 8, "--crop", "32", "--val-samples", "2")
+    assert res.exit_code == 0, res.output
+    assert "trained ours33: 8 steps" in res.output
+    assert set(trained) == {(32, 32, 32, 32)}  # images and depth maps cut together
+    assert validated == [(32, 64)]  # the full frames
+    conf = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert conf["crop"] == 32
 
 
 def test_task_commands_on_main_cli(tmp_path):

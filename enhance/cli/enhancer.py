@@ -56,11 +56,6 @@ def _task_options(kw: dict, resume: bool, out: str):
         return None
     if t["task_checkpoint"] is None and not resume:
         raise click.UsageError("--task needs --task-checkpoint (enhance pretrain-task writes one)")
-    if kw.get("crop"):
-        raise click.UsageError(
-            "task-driven training uses full frames (--crop 0): the task labels (lanes at the "
-            "h_samples rows, boxes, depth) are defined on the whole frame"
-        )
     return TaskOptions(
         task=t["task"],
         task_checkpoint=t["task_checkpoint"] or "",
