@@ -141,20 +141,21 @@ def psnr_validation(cfg: TrainConfig) -> Validation:
 def train(cfg: TrainConfig, resume: bool = False) -> dict:
     """Run (or resume) plain training; returns a summary dict.  Raises NonFiniteLoss on NaN /
     inf.  Under a distributed launcher this is one rank of a DDP run (module docstring)."""
+    from enhance.augment import crop_size
     from enhance.data import OnlinePairDataset, PairDataset
 
     start: RunStart = prepare_run(cfg, resume, RecoveryObjective.kind)
     with start:  # the run folder's lock, released however this ends
         cfg = start.cfg
-        crop = cfg.crop or None
-        if cfg.model == "deraindrop" and crop is not None and crop % 4:
+        crop = crop_size(cfg.crop)
+        if cfg.model == "deraindrop" and crop is not None and any(c % 4 for c in crop):
             raise ValueError("deraindrop needs --crop to be a multiple of 4")
         torch.manual_seed(cfg.seed)
         objective = RecoveryObjective(
             build(cfg.model, **cfg.model_kwargs), resolve_loss(cfg.loss, cfg.model)
         )
         pairs = OnlinePairDataset if cfg.online else PairDataset
-        data = pairs(cfg.shards, cfg.train_split, crop=crop, flip=cfg.flip, seed=cfg.seed)
+        data = pairs(cfg.shards, cfg.train_split, crop=cfg.crop, flip=cfg.flip, seed=cfg.seed)
         validate = psnr_validation(cfg) if cfg.val_samples > 0 else None
         return fit(start, objective, data, validate=validate)
 

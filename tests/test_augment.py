@@ -126,9 +126,13 @@ def test_lanes_shift_mark_points_outside_invalid_and_flip():
     assert got.tolist() == [[-2, 11, -2, -2], [-2, 2, 0, -2]]  # x -> w - 1 - x
 
 
-def test_crop_size_is_the_one_full_frame_rule():
+def test_crop_size_is_the_one_full_frame_rule(shards):
     assert crop_size(None) is None and crop_size(0) is None
     assert crop_size(32) == (32, 32) and crop_size((16, 40)) == (16, 40)
+    # what enhance train --crop 0 hands the datasets: full frames
+    assert PairDataset(shards, "train", crop=0)[0][0].shape[-2:] == (32, 64)
+    task = TaskShardDataset(shards, build_task("lane", hidden=32), "train", crop=0)
+    assert task[0]["clean"].shape[-2:] == (32, 64)
 
 
 def test_same_seed_epoch_index_same_draw_and_one_draw_for_both_datasets(shards):

@@ -319,7 +319,7 @@ def train(
         milestone_unit=unit,
         flip=not no_flip,
         auto_fit=not no_auto_fit,
-        crop=kw.pop("crop") or None,
+        crop=kw.pop("crop"),
         progress=not quiet,
         explicit=typed_fields(click.get_current_context()),
         **kw,
