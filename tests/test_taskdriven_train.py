@@ -13,7 +13,9 @@ from click.testing import CliRunner
 from enhance.cli import main
 from enhance.fie import FIE
 from enhance.taskdriven import FIE_KEY, TASK_CONFIG_KEY, TaskDrivenObjective, load_enhancer
-from enhance.tasks import build_task, load_task, save_task
+from enhance.tasks import TaskShardDataset, build_task, load_task, save_task
+from enhance.tasks.boxes import write_voc_xml
+from enhance.tasks.detection import DetectionTask
 from tests.conftest import TINY_ARGS as TINY
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -205,3 +207,37 @@ def test_task_commands_on_main_cli(tmp_path):
     assert res.stdout.split() == ["Accuracy", "0.750000", "FP", "0.000000", "FN", "0.250000"]
     for cmd in ("pretrain-task", "eval-task", "lane-eval"):
         assert cmd in main.commands
+
+
+def test_detection_trains_on_crops_with_its_boxes(shards, tmp_path, monkeypatch):
+    torch.manual_seed(0)
+    det = tmp_path / "det.pt"
+    save_task(build_task("detection", fpn_channels=32), det)
+    boxes = tmp_path / "boxes"
+    plain = TaskShardDataset(shards, build_task("depth"), "train")
+    for i in plain.indices:
+        src = plain.source(i)
+        (boxes / src).parent.mkdir(parents=True, exist_ok=True)
+        write_voc_xml(
+            (boxes / src).with_suffix(".xml"), src, (64, 32), [("car", (10, 8, 40, 30), False)]
+        )
+    seen = []
+    real = DetectionTask.loss
+
+    def spy(self, outputs, batch):
+        seen.extend(t["boxes"].reshape(-1, 4) for t in batch["boxes"])
+        return real(self, outputs, batch)
+
+    monkeypatch.setattr(DetectionTask, "loss", spy)
+    res = CliRunner().invoke(
+        main,
+        ["train", str(shards), "--model", "ours33", *TINY, "--out", str(tmp_path / "run")]
+        + ["--task", "detection", "--task-checkpoint", str(det), "--boxes", str(boxes)]
+        + ["--crop", "24", "--batch-size", "2", "--max-steps", "2", "--quiet"],
+    )
+    assert res.exit_code == 0 and "2 steps" in res.output, res.output
+    # the 30 x 22 px box never fits a 24 x 24 window: each one trained on is clipped into it
+    kept = torch.cat(seen)
+    assert len(seen) == 4 and len(kept) > 0
+    assert torch.all((kept >= 0) & (kept <= 24))
+    assert torch.all(kept[:, 2:] - kept[:, :2] >= 1)
