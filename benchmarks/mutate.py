@@ -57,6 +57,7 @@ T_MEMPLAN = "tests/test_memplan.py"
 T_INFERPLAN = "tests/test_inferplan.py"
 T_MODELS = "tests/test_models.py"
 T_LOSSES = ("tests/test_train.py::test_losses_against_formulas_on_tiny_tensors",)
+T_AUGMENT = "tests/test_augment.py::test_crop_and_flips_move_every_label_with_the_content_it_marks"
 
 MUTATIONS: list[Mutation] = [
     Mutation(
@@ -663,6 +664,20 @@ MUTATIONS: list[Mutation] = [
         "base = [replace(vp, optics=lens) for vp in sample_variants(sampling, self.seed, camera)]",
         "base = sample_variants(sampling, self.seed, camera)",
         ("tests/test_sequences.py::test_one_camera_films_a_sequence",),
+    ),
+    Mutation(
+        "crop: flipped boxes keep x1 <-> x2 unswapped",
+        "enhance/augment.py",
+        "flipped[:, [0, 2]] = p.width - boxes[:, [2, 0]]",
+        "flipped[:, [0, 2]] = p.width - boxes[:, [0, 2]]",
+        (T_AUGMENT,),
+    ),
+    Mutation(
+        "crop: lane points outside the window kept",
+        "enhance/augment.py",
+        "inside = (lanes >= 0) & keep[None] & (x >= 0) & (x < p.width)",
+        "inside = (lanes >= 0) & keep[None]",
+        (T_AUGMENT,),
     ),
 ]
 
