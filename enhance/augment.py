@@ -14,12 +14,13 @@ seed it from (seed, epoch, index), so a sample's draw is a function of those onl
   maps x -> w - 1 - x (a vertical flip y -> h - 1 - y, rows kept in place);
 * ``apply_to_boxes``: a dict of n x 4 xyxy pixel ``boxes`` and per-box entries (``labels``,
   ``iscrowd``): shifted, clipped to the window, those left under 1 px wide or high dropped (with
-  their entries), flipped as x1' = w - x2, x2' = w - x1 (y likewise);
-* ``apply_to_width``: the image width a label records, px.
+  their entries), flipped as x1' = w - x2, x2' = w - x1 (y likewise).
 
 :func:`apply_to_labels` moves a task's labels by the kinds the task declares
-(``Task.label_targets``).  A window equal to the whole frame leaves every label as stored (only
-the flips act), so full-frame items are what they were before crops existed.
+(``Task.label_targets``): ``mask``, ``lanes``, ``boxes``, and ``width``, an image width a label
+records (the lanes' ``image_width``, px), which becomes the window's.  A window equal to the
+whole frame leaves every label as stored (only the flips act), so full-frame items are what they
+were before crops existed.
 """
 
 from __future__ import annotations
@@ -148,16 +149,11 @@ class CropFlip:
         out["boxes"] = boxes
         return out
 
-    @staticmethod
-    def apply_to_width(width: int, p: Window) -> int:
-        """The image width a label records (lanes' ``image_width``), px."""
-        return p.width
-
 
 def apply_to_labels(labels: dict, kinds: Mapping[str, str], p: Window) -> dict:
     """``labels`` moved by ``p``: each key of ``kinds`` through its kind's method (``mask``,
-    ``lanes`` (with the rows in ``labels["h_samples"]``), ``boxes``, ``width``); other keys as
-    they are."""
+    ``lanes`` (with the rows in ``labels["h_samples"]``), ``boxes``), or set to the window's
+    width (``width``); other keys as they are."""
     out = dict(labels)
     for key, kind in kinds.items():
         if kind == "mask":
@@ -169,7 +165,7 @@ def apply_to_labels(labels: dict, kinds: Mapping[str, str], p: Window) -> dict:
         elif kind == "boxes":
             out[key] = CropFlip.apply_to_boxes(labels[key], p)
         elif kind == "width":
-            out[key] = CropFlip.apply_to_width(labels[key], p)
+            out[key] = p.width
         else:
             raise ValueError(f"label {key!r}: unknown target kind {kind!r}")
     return out
