@@ -63,10 +63,15 @@ class ShardDataset(Dataset):
     ):
         self.shards: ShardSet = open_shards(directory, split)
         self.directory, self.split, self.seed = directory, split, int(seed)
-        self.transform = CropFlip(crop_size(crop), hflip, vflip)
-        self.crop = self.transform.crop
+        size = crop_size(crop)
+        self.crop = None if size is None else self.window(size)
+        self.transform = CropFlip(self.crop, hflip, vflip)
         self.epoch = 0
         self.indices: Sequence[int] = range(len(self.shards))
+
+    def window(self, crop: tuple[int, int]) -> tuple[int, int]:
+        """The (h, w) px windows cut for a requested (h, w) ``crop`` (here: the crop itself)."""
+        return crop
 
     def select(self, indices: Sequence[int], limit: int | None) -> None:
         """Use the first ``limit`` (None = all) of ``indices``; ValueError if none is left."""

@@ -456,8 +456,8 @@ def train_task_driven(cfg, opts: TaskOptions | None, resume: bool = False) -> di
     ``enhance.engine.fit``: the run folder, logs, loss curve, rotated SHA-256 checkpoints, exact
     resume, NaN stop, interrupt, progress bar and DDP are the plain training's; the checkpoints
     additionally hold ``fie`` (the FIE state dict, fixed projections included) and
-    ``task_config``.  ``cfg.crop`` cuts random windows (lanes: full-height ones,
-    ``LaneTask.check_crop``) and flips are horizontal, the labels moved with the image
+    ``task_config``.  ``cfg.crop`` cuts random windows (lanes: N rows of the full width,
+    ``LaneTask.crop_window``) and flips are horizontal, the labels moved with the image
     (``enhance.augment``); validation stays on full frames.
 
     ``best.pt``: the best finished epoch by the task's main metric on the first

@@ -168,20 +168,22 @@ def test_task_items_are_the_full_items_cut_at_the_drawn_window(shards):
     assert 0 < flipped < 6
 
 
-def test_lane_crops_keep_the_full_height(shards):
+def test_lane_windows_keep_the_full_width(shards):
     lane = build_task("lane", hidden=32)
-    with pytest.raises(ValueError, match="full 32 px height"):
-        TaskShardDataset(shards, lane, "train", crop=24)
     full = TaskShardDataset(shards, lane, "train", limit=4)
-    ds = TaskShardDataset(shards, lane, "train", limit=4, crop=32, seed=2)
+    ds = TaskShardDataset(shards, lane, "train", limit=4, crop=20, flip=True, seed=2)
+    assert ds.crop == (20, 64)  # 20 rows of the full 64 px width
     for i in range(4):
         a, b = ds[(0, i)], full[(0, i)]
         p = ds.draw(0, b["index"], (32, 64, 3))
-        assert a["image_width"] == 32 and torch.equal(a["h_samples"], b["h_samples"])
-        x = b["lanes"] - p.x
-        want = torch.where((b["lanes"] >= 0) & (x >= 0) & (x < 32), x, -2)
+        assert a["clean"].shape[-2:] == (20, 64) and a["image_width"] == 64
+        # same R rows: those in the window shifted up by its top, the others padding
+        inside = (b["h_samples"] >= p.y) & (b["h_samples"] < p.y + 20)
+        assert torch.equal(a["h_samples"], torch.where(inside, b["h_samples"] - p.y, -2))
+        want = torch.where(inside[None], b["lanes"], -2)
+        want = torch.where((want >= 0) & p.hflip, 63 - want, want)
         assert torch.equal(a["lanes"], want)
-    # the head takes the cropped batch: one target per row, cells of the crop's width
+    # the head takes the cropped batch: one target per row, cells of the input's width
     from enhance.tasks import collate
 
     batch = collate([ds[(0, i)] for i in range(2)])

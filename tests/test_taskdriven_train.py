@@ -16,6 +16,7 @@ from enhance.taskdriven import FIE_KEY, TASK_CONFIG_KEY, TaskDrivenObjective, lo
 from enhance.tasks import TaskShardDataset, build_task, load_task, save_task
 from enhance.tasks.boxes import write_voc_xml
 from enhance.tasks.detection import DetectionTask
+from enhance.tasks.lane import LaneTask
 from tests.conftest import TINY_ARGS as TINY
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -147,17 +148,27 @@ def test_lane_no_fie_and_usage_errors(shards, tmp_path):
     assert res.exit_code == 2 and "--task-checkpoint" in res.output
     res = CliRunner().invoke(main, ["train", str(shards), "--no-fie", "--out", "x"])
     assert res.exit_code == 2 and "need --task" in res.output
-    # lane crops keep the full height (the head's fixed rows): 32 px windows of the 64 x 32
-    # frames train, shorter ones are refused before the first step
-    res = CliRunner().invoke(
-        main, [*args, "--out", str(tmp_path / "c32"), "--crop", "32", "--max-steps", "1"]
-    )
+    # lane windows keep the full width: --crop 24 trains on 24 x 64 windows of the 64 x 32
+    # frames; a crop taller than the frames is refused before the first step
+    seen = []
+    real = LaneTask.loss
+
+    def spy(self, outputs, batch):
+        seen.append((tuple(batch["clean"].shape[-2:]), batch["lanes"].shape[-1]))
+        return real(self, outputs, batch)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(LaneTask, "loss", spy)
+        res = CliRunner().invoke(
+            main, [*args, "--out", str(tmp_path / "c24"), "--crop", "24", "--max-steps", "1"]
+        )
     assert res.exit_code == 0 and "1 steps" in res.output, res.output
+    assert set(seen) == {((24, 64), 56)}  # every one of the head's 56 rows still there
     res = CliRunner().invoke(
-        main, [*args, "--out", str(tmp_path / "c24"), "--crop", "24", "--max-steps", "1"]
+        main, [*args, "--out", str(tmp_path / "c40"), "--crop", "40", "--max-steps", "1"]
     )
-    assert res.exit_code == 1 and "full 32 px height" in res.output, res.output
-    assert not (tmp_path / "c24" / "last.pt").exists()
+    assert res.exit_code == 1 and "larger than the 32x64 frames" in res.output, res.output
+    assert not (tmp_path / "c40" / "last.pt").exists()
 
 
 def test_task_driven_training_on_crops_validates_on_full_frames(

@@ -297,9 +297,10 @@ class Task:
         """Label tensors of one shard sample (``weathergen.shards.ShardSet.sample``)."""
         raise NotImplementedError
 
-    def check_crop(self, crop: tuple[int, int], frame: tuple[int, int]) -> None:
-        """Raise ValueError where the network cannot take (h, w) ``crop`` px windows of
-        (H, W) ``frame`` px frames (default: it takes any)."""
+    def crop_window(self, crop: tuple[int, int], frame: tuple[int, int]) -> tuple[int, int]:
+        """The (h, w) px windows of (H, W) ``frame`` px frames the network takes for a requested
+        (h, w) ``crop`` (default: the crop itself)."""
+        return crop
 
     # -- state -------------------------------------------------------------------------------
     def to(self, device) -> Task:
@@ -456,8 +457,9 @@ class TaskShardDataset(ShardDataset):
     ``index`` and ``source``.  ``crop`` (None / 0 = full frames, an int or (h, w) px) cuts a
     random window and ``flip`` mirrors horizontally with p = 0.5, both drawn from
     (seed, epoch, index) (``dataset.epoch`` for plain keys, set by the caller); the labels move
-    with the image as ``task.label_targets`` says (:func:`enhance.augment.apply_to_labels`), and
-    ``task.check_crop`` refuses a crop the task network cannot take.  ``clean_only`` iterates
+    with the image as ``task.label_targets`` says (:func:`enhance.augment.apply_to_labels`); the
+    windows are the ones the task network takes for ``crop`` (``task.crop_window``: lanes keep
+    the full width, so ``crop=N`` cuts N x W windows).  ``clean_only`` iterates
     over the clean frames once each (pre-training the task network: a shard holds 4 degraded
     variants per clean frame).  ``context`` is passed to ``task.sample_labels`` (detection:
     ``boxes=BoxLabelIndex``).
@@ -475,11 +477,8 @@ class TaskShardDataset(ShardDataset):
         crop: int | tuple[int, int] | None = None,
         **context,
     ):
-        super().__init__(directory, split, crop, flip, False, seed)
         self.task, self.flip, self.context = task, flip, context
-        if self.crop is not None:
-            w, h = self.frame_size()
-            task.check_crop(self.crop, (h, w))
+        super().__init__(directory, split, crop, flip, False, seed)
         indices: list[int] = list(self.indices)
         if clean_only:
             groups = self.shards.clean_groups()
@@ -490,6 +489,11 @@ class TaskShardDataset(ShardDataset):
             if not indices:
                 raise ValueError(f"{directory}: no sample of split {split!r} has labels there")
         self.select(indices, limit)
+
+    def window(self, crop: tuple[int, int]) -> tuple[int, int]:
+        """The windows the task takes for ``crop`` (``task.crop_window``; lanes: full width)."""
+        w, h = self.frame_size()
+        return self.task.crop_window(crop, (h, w))
 
     def source(self, index: int) -> str:
         """The ``source`` of shard sample ``index`` (without reading its images)."""

@@ -393,19 +393,17 @@ class LaneTask(Task):
             "image_width": w,
         }
 
-    def check_crop(self, crop: tuple[int, int], frame: tuple[int, int]) -> None:
-        """Crops must keep the full frame height.  The head predicts a fixed set of rows
-        (``n_rows`` slots of the MLP, one per h_sample) at fixed heights of its input, and the
-        h_samples span the frame (TuSimple's y 160..710 of 720, the demo's 7..31 of 32): a
-        shorter window would drop rows and move the rest to heights the head never saw.  Any
-        width works: the row classes are cells of the input's own width."""
-        if crop[0] != frame[0]:
-            raise ValueError(
-                f"crop {crop[0]}x{crop[1]}: the lane head predicts a fixed set of rows (the "
-                f"h_samples, spanning the frame's height) at fixed heights, so a lane crop must "
-                f"keep the full {frame[0]} px height of these {frame[1]} x {frame[0]} frames: "
-                f"--crop {frame[0]} (windows sliding along the width) or --crop 0"
-            )
+    def crop_window(self, crop: tuple[int, int], frame: tuple[int, int]) -> tuple[int, int]:
+        """Lane windows keep the full frame width: a requested (h, w) ``crop`` of (H, W) frames
+        cuts (h, W) windows.  The head's x classes are cells of its input's width and its slots
+        split the lanes at the input's centre, so a narrower window moves every lane to other
+        cells and slots; its fixed rows take a shorter window (rows outside it become padding,
+        -2, so every item keeps the R rows the head predicts).  Measured with
+        ``benchmarks/bench_lane_crops.py`` (a lane net trained on full 64 x 32 demo frames, its
+        loss on windows of the clean test frames): full frames 1.00; full-width windows 28 / 24 /
+        16 rows high 1.35 / 1.63 / 1.97; full-height windows 56 / 48 / 32 px wide 3.06 / 4.09 /
+        2.93."""
+        return crop[0], frame[1]
 
 
 def _batch_width(batch: dict | None, outputs: dict | None) -> int:
