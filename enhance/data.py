@@ -49,7 +49,8 @@ class ShardDataset(Dataset):
     ``indices`` are the shard samples the dataset's positions stand for (default all), cut to
     the first ``limit``; position ``i`` of epoch ``e`` is shard sample ``indices[i]`` and its
     crop / flips come from (seed, e, ``indices[i]``) only.  ``crop``: None or 0 = the full
-    frame, an int or (h, w) = random crops of that size (:func:`~enhance.augment.crop_size`).
+    frame, an int or (h, w) = random crops of that size (:func:`~enhance.augment.crop_size`),
+    or the windows :meth:`window` makes of it (the task datasets: what the task network takes).
     """
 
     def __init__(

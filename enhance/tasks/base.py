@@ -459,10 +459,9 @@ class TaskShardDataset(ShardDataset):
     (seed, epoch, index) (``dataset.epoch`` for plain keys, set by the caller); the labels move
     with the image as ``task.label_targets`` says (:func:`enhance.augment.apply_to_labels`); the
     windows are the ones the task network takes for ``crop`` (``task.crop_window``: lanes keep
-    the full width, so ``crop=N`` cuts N x W windows).  ``clean_only`` iterates
-    over the clean frames once each (pre-training the task network: a shard holds 4 degraded
-    variants per clean frame).  ``context`` is passed to ``task.sample_labels`` (detection:
-    ``boxes=BoxLabelIndex``).
+    the full width, so ``crop=N`` cuts N x W windows).  ``clean_only`` iterates over the clean
+    frames once each (pre-training the task network: a shard holds 4 degraded variants per clean
+    frame).  ``context`` is passed to ``task.sample_labels`` (detection: ``boxes=BoxLabelIndex``).
     """
 
     def __init__(
