@@ -402,7 +402,7 @@ class LaneTask(Task):
         ``benchmarks/bench_lane_crops.py`` (a lane net trained on full 64 x 32 demo frames, its
         loss on windows of the clean test frames): full frames 1.00; full-width windows 28 / 24 /
         16 rows high 1.35 / 1.63 / 1.97; full-height windows 56 / 48 / 32 px wide 3.06 / 4.09 /
-        2.93."""
+        2.93 (at 128 x 64: 0.94; 1.42 / 1.81 / 1.64; 3.64 / 4.59 / 4.08)."""
         return crop[0], frame[1]
 
 
