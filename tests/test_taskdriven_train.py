@@ -13,7 +13,10 @@ from click.testing import CliRunner
 from enhance.cli import main
 from enhance.fie import FIE
 from enhance.taskdriven import FIE_KEY, TASK_CONFIG_KEY, TaskDrivenObjective, load_enhancer
-from enhance.tasks import build_task, load_task, save_task
+from enhance.tasks import TaskShardDataset, build_task, load_task, save_task
+from enhance.tasks.boxes import write_voc_xml
+from enhance.tasks.detection import DetectionTask
+from enhance.tasks.lane import LaneTask
 from tests.conftest import TINY_ARGS as TINY
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -140,15 +143,60 @@ def test_lane_no_fie_and_usage_errors(shards, tmp_path):
     ck = torch.load(run / "last.pt", map_location="cpu", weights_only=True)
     assert FIE_KEY not in ck and json.loads(ck[TASK_CONFIG_KEY])["use_fie"] is False
     load_enhancer(run / "last.pt")
-    # --task needs a task checkpoint; the task options need --task; crops are refused
+    # --task needs a task checkpoint; the task options need --task
     res = CliRunner().invoke(main, ["train", str(shards), "--task", "depth", "--out", "x"])
     assert res.exit_code == 2 and "--task-checkpoint" in res.output
     res = CliRunner().invoke(main, ["train", str(shards), "--no-fie", "--out", "x"])
     assert res.exit_code == 2 and "need --task" in res.output
+    # lane windows keep the full width: --crop 24 trains on 24 x 64 windows of the 64 x 32
+    # frames; a crop taller than the frames is refused before the first step
+    seen = []
+    real = LaneTask.loss
+
+    def spy(self, outputs, batch):
+        seen.append((tuple(batch["clean"].shape[-2:]), batch["lanes"].shape[-1]))
+        return real(self, outputs, batch)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(LaneTask, "loss", spy)
+        res = CliRunner().invoke(
+            main, [*args, "--out", str(tmp_path / "c24"), "--crop", "24", "--max-steps", "1"]
+        )
+    assert res.exit_code == 0 and "1 steps" in res.output, res.output
+    assert set(seen) == {((24, 64), 56)}  # every one of the head's 56 rows still there
     res = CliRunner().invoke(
-        main, [*args[:-2], "--out", str(tmp_path / "c"), "--crop", "32", "--max-steps", "1"]
+        main, [*args, "--out", str(tmp_path / "c40"), "--crop", "40", "--max-steps", "1"]
     )
-    assert res.exit_code == 2 and "full frames" in res.output
+    assert res.exit_code == 1 and "larger than the 32x64 frames" in res.output, res.output
+    assert not (tmp_path / "c40" / "last.pt").exists()
+
+
+def test_task_driven_training_on_crops_validates_on_full_frames(
+    shards, depth_ckpt, tmp_path, monkeypatch
+):
+    import enhance.taskdriven as td
+
+    trained, validated = [], []
+    real_loss, real_eval = TaskDrivenObjective.training_loss, td.evaluate_task
+
+    def loss_spy(self, batch, runtime):
+        trained.append(tuple(batch["clean"].shape[-2:]) + tuple(batch["depth_gt"].shape[-2:]))
+        return real_loss(self, batch, runtime)
+
+    def eval_spy(task, data, **kw):
+        validated.append(tuple(data[0]["clean"].shape[-2:]))
+        return real_eval(task, data, **kw)
+
+    monkeypatch.setattr(TaskDrivenObjective, "training_loss", loss_spy)
+    monkeypatch.setattr(td, "evaluate_task", eval_spy)
+    # 8 steps of 2 = the 16 train pairs: one epoch, then its validation
+    res = _train(shards, depth_ckpt, tmp_path / "run", 8, "--crop", "32", "--val-samples", "2")
+    assert res.exit_code == 0, res.output
+    assert "trained ours33: 8 steps" in res.output
+    assert set(trained) == {(32, 32, 32, 32)}  # images and depth maps cut together
+    assert validated == [(32, 64)]  # the full frames
+    conf = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert conf["crop"] == 32
 
 
 def test_task_commands_on_main_cli(tmp_path):
@@ -170,3 +218,37 @@ def test_task_commands_on_main_cli(tmp_path):
     assert res.stdout.split() == ["Accuracy", "0.750000", "FP", "0.000000", "FN", "0.250000"]
     for cmd in ("pretrain-task", "eval-task", "lane-eval"):
         assert cmd in main.commands
+
+
+def test_detection_trains_on_crops_with_its_boxes(shards, tmp_path, monkeypatch):
+    torch.manual_seed(0)
+    det = tmp_path / "det.pt"
+    save_task(build_task("detection", fpn_channels=32), det)
+    boxes = tmp_path / "boxes"
+    plain = TaskShardDataset(shards, build_task("depth"), "train")
+    for i in plain.indices:
+        src = plain.source(i)
+        (boxes / src).parent.mkdir(parents=True, exist_ok=True)
+        write_voc_xml(
+            (boxes / src).with_suffix(".xml"), src, (64, 32), [("car", (10, 8, 40, 30), False)]
+        )
+    seen = []
+    real = DetectionTask.loss
+
+    def spy(self, outputs, batch):
+        seen.extend(t["boxes"].reshape(-1, 4) for t in batch["boxes"])
+        return real(self, outputs, batch)
+
+    monkeypatch.setattr(DetectionTask, "loss", spy)
+    res = CliRunner().invoke(
+        main,
+        ["train", str(shards), "--model", "ours33", *TINY, "--out", str(tmp_path / "run")]
+        + ["--task", "detection", "--task-checkpoint", str(det), "--boxes", str(boxes)]
+        + ["--crop", "24", "--batch-size", "2", "--max-steps", "2", "--quiet"],
+    )
+    assert res.exit_code == 0 and "2 steps" in res.output, res.output
+    # the 30 x 22 px box never fits a 24 x 24 window: each one trained on is clipped into it
+    kept = torch.cat(seen)
+    assert len(seen) == 4 and len(kept) > 0
+    assert torch.all((kept >= 0) & (kept <= 24))
+    assert torch.all(kept[:, 2:] - kept[:, :2] >= 1)

@@ -56,11 +56,6 @@ def _task_options(kw: dict, resume: bool, out: str):
         return None
     if t["task_checkpoint"] is None and not resume:
         raise click.UsageError("--task needs --task-checkpoint (enhance pretrain-task writes one)")
-    if kw.get("crop"):
-        raise click.UsageError(
-            "task-driven training uses full frames (--crop 0): the task labels (lanes at the "
-            "h_samples rows, boxes, depth) are defined on the whole frame"
-        )
     return TaskOptions(
         task=t["task"],
         task_checkpoint=t["task_checkpoint"] or "",
@@ -324,7 +319,7 @@ def train(
         milestone_unit=unit,
         flip=not no_flip,
         auto_fit=not no_auto_fit,
-        crop=kw.pop("crop") or None,
+        crop=kw.pop("crop"),
         progress=not quiet,
         explicit=typed_fields(click.get_current_context()),
         **kw,

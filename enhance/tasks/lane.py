@@ -300,6 +300,7 @@ class LaneTask(Task):
 
     name = "lane"
     label_keys = ("lanes", "h_samples")
+    label_targets = {"lanes": "lanes", "image_width": "width"}
     default_alpha = 0.01
     main_metric = "accuracy"
     metric_directions = {"accuracy": True, "fp": False, "fn": False}
@@ -392,9 +393,17 @@ class LaneTask(Task):
             "image_width": w,
         }
 
-    def flip_labels(self, labels: dict, width: int) -> dict:
-        lanes = labels["lanes"]
-        return {"lanes": torch.where(lanes >= 0, width - 1 - lanes, lanes)}
+    def crop_window(self, crop: tuple[int, int], frame: tuple[int, int]) -> tuple[int, int]:
+        """Lane windows keep the full frame width: a requested (h, w) ``crop`` of (H, W) frames
+        cuts (h, W) windows.  The head's x classes are cells of its input's width and its slots
+        split the lanes at the input's centre, so a narrower window moves every lane to other
+        cells and slots; its fixed rows take a shorter window (rows outside it become padding,
+        -2, so every item keeps the R rows the head predicts).  Measured with
+        ``benchmarks/bench_lane_crops.py`` (a lane net trained on full 64 x 32 demo frames, its
+        loss on windows of the clean test frames): full frames 1.00; full-width windows 28 / 24 /
+        16 rows high 1.35 / 1.63 / 1.97; full-height windows 56 / 48 / 32 px wide 3.06 / 4.09 /
+        2.93 (at 128 x 64: 0.94; 1.42 / 1.81 / 1.64; 3.64 / 4.59 / 4.08)."""
+        return crop[0], frame[1]
 
 
 def _batch_width(batch: dict | None, outputs: dict | None) -> int:
