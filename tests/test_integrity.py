@@ -469,7 +469,7 @@ def test_a_file_that_is_no_checkpoint_is_one_clear_error_line(good, tmp_path):
         line = one_error_line(CliRunner().invoke(enhance_main, [*args, "--quiet"]))
         assert line.startswith(f"error: {path}: {message}"), line
         assert "weights_only" not in line and "Error:" not in line, line
-    # the task networks' reader (enhance.tasks.base.read_checkpoint, under --task-checkpoint)
+    # the task networks (enhance.engine.checkpoint.read_checkpoint, under --task-checkpoint)
     # says the same, not torch's advice
     from enhance.tasks.base import load_task
 

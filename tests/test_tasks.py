@@ -401,6 +401,25 @@ def test_task_checkpoint_and_plain_state_dict(tmp_path):
         load_task(tmp_path / "plain.pt")  # a plain state dict needs the task name
 
 
+def test_a_corrupt_task_checkpoint_is_refused_naming_the_file(tmp_path):
+    """Task checkpoints carry a SHA-256 (enhance.engine.checkpoint's reader checks it, as for
+    training checkpoints): a changed weight is an error naming the file, not a silently
+    different task network."""
+    task = build_task("lane", hidden=32)
+    path = tmp_path / "t.pt"
+    save_task(task, path)
+    obj = torch.load(path, weights_only=True)
+    assert isinstance(obj["sha256"], str) and len(obj["sha256"]) == 64
+    key = next(k for k, v in obj["state_dict"].items() if v.is_floating_point())
+    obj["state_dict"][key] += 1.0
+    torch.save(obj, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match=r"bad\.pt: checksum mismatch"):
+        load_task(tmp_path / "bad.pt", "lane")
+    del obj["sha256"]  # a task checkpoint written before the digest: read as before
+    torch.save(obj, tmp_path / "old.pt")
+    assert load_task(tmp_path / "old.pt").name == "lane"
+
+
 def test_eval_task_cli_with_plain_state_dict_and_enhancer(shards, tmp_path):
     from enhance.models import build
 

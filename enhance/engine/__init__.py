@@ -4,7 +4,7 @@ Layers (each imports only those above it)::
 
     config      TrainConfig, the learning-rate schedule, NonFiniteLoss
     runtime     device, autocast dtype, memory format, loader workers
-    checkpoint  writing / verifying / reading checkpoints; the one enhancer-weights reader
+    checkpoint  writing / verifying / reading checkpoints (every file: runs, enhancers, tasks)
     logging     log.csv, log.json, loss.png
     ddp         process group, global BatchNorm, agreeing across ranks
     memplan     the memory plan of a step: probe, estimate, budget, micro-batches / checkpointing
@@ -23,6 +23,7 @@ from enhance.engine.checkpoint import (
     load_resume_checkpoint,
     model_from_checkpoint,
     previous_path,
+    read_checkpoint,
     read_enhancer,
     save_checkpoint,
 )
@@ -58,6 +59,7 @@ __all__ = [
     "model_from_checkpoint",
     "prepare_run",
     "previous_path",
+    "read_checkpoint",
     "read_enhancer",
     "resolve_device",
     "save_checkpoint",

@@ -1,5 +1,7 @@
 """Checkpoints: what they hold, how they are written (atomically, the previous one kept) and read
-(``weights_only=True``, SHA-256 verified), and the one reader of enhancer weights.
+(``weights_only=True``, SHA-256 verified): :func:`read_checkpoint` reads every checkpoint file of
+the project (training runs, enhancer weights, task networks), :func:`read_enhancer` is the one
+reader of enhancer weights.
 
 Checkpoint faults: ``last.pt`` is never overwritten in place.  A save writes a temporary file,
 fsyncs it, moves the current ``last.pt`` to ``last.prev.pt`` and the new file to ``last.pt``, then
@@ -139,13 +141,22 @@ def _verify(ckpt: dict, path: str | os.PathLike) -> dict:
     return ckpt
 
 
+def read_checkpoint(path: str | os.PathLike, map_location="cpu"):
+    """What ``path`` holds, read with ``weights_only=True``; a dict carrying a SHA-256
+    (``sha256``: training and task checkpoints) is verified against its contents.  Anything
+    unreadable or corrupt is a ValueError naming ``path``; a missing file FileNotFoundError."""
+    obj = _read(path, map_location)
+    return _verify(obj, path) if isinstance(obj, dict) else obj
+
+
 def load_checkpoint(path: str | os.PathLike, map_location="cpu", verify: bool = True) -> dict:
-    """Read a checkpoint with ``weights_only=True``; check its format and (``verify``) its
-    SHA-256 when it carries one.  Raises ValueError on anything that does not check out."""
-    ckpt = _read(path, map_location)
+    """Read a training checkpoint with ``weights_only=True``; check its format and
+    (``verify``) its SHA-256 when it carries one.  Raises ValueError on anything that does not
+    check out."""
+    ckpt = read_checkpoint(path, map_location) if verify else _read(path, map_location)
     if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
         raise ValueError(f"{path}: not an enhance checkpoint")
-    return _verify(ckpt, path) if verify else ckpt
+    return ckpt
 
 
 def load_resume_checkpoint(run_dir: str | os.PathLike) -> tuple[dict, Path]:
@@ -195,9 +206,8 @@ def read_enhancer(path: str | os.PathLike) -> tuple[str, dict, dict, dict]:
     Model keywords a checkpoint does not record get the values it was trained with
     (``enhance.models.stored_kwargs``).  Raises ValueError naming ``path`` otherwise.
     """
-    ckpt = _read(path)
+    ckpt = read_checkpoint(path)
     if isinstance(ckpt, dict) and ckpt.get("format") == CKPT_FORMAT:
-        _verify(ckpt, path)
         name, sd, kw = ckpt["model_name"], ckpt["model"], ckpt.get("model_kwargs", "{}")
     elif (
         isinstance(ckpt, dict)

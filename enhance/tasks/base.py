@@ -24,9 +24,11 @@ Batches are dicts: ``degraded`` / ``clean`` float N x 3 x H x W in [0, 1] plus t
 
 Task checkpoints (``save_task`` / ``load_task``) are dicts of tensors and strings only, readable
 with ``torch.load(weights_only=True)``: ``{"format": "enhance-task-1", "task": name,
-"task_kwargs": JSON, "state_dict": ...}``.  ``load_task`` also takes a plain state dict of the same
-architecture (and, through ``Task.convert_state_dict``, the foreign layouts each task knows:
-Monodepth2's encoder / decoder files, torchvision's older RetinaNet keys).
+"task_kwargs": JSON, "state_dict": ..., "sha256": ...}``, read (and their SHA-256 checked) by
+the project's one checkpoint reader, ``enhance.engine.checkpoint.read_checkpoint``.
+``load_task`` also takes a plain state dict of the same architecture (and, through
+``Task.convert_state_dict``, the foreign layouts each task knows: Monodepth2's encoder / decoder
+files, torchvision's older RetinaNet keys).
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from enhance.data import to_tensor
-from runkit.atomicio import atomic_open
+from enhance.engine.checkpoint import atomic_torch_save, checkpoint_digest, read_checkpoint
 
 TASK_FORMAT = "enhance-task-1"
 
@@ -373,8 +375,8 @@ def freeze(task: Task) -> Task:
 
 
 def save_task(task: Task, path: str | os.PathLike, extra: dict | None = None) -> None:
-    """Write a task checkpoint (tensors and strings only; atomic rename)."""
-    path = Path(path)
+    """Write a task checkpoint (tensors and strings only, with the SHA-256 of its contents that
+    :func:`load_task` verifies; atomic rename)."""
     obj = {
         "format": TASK_FORMAT,
         "task": task.name,
@@ -383,21 +385,8 @@ def save_task(task: Task, path: str | os.PathLike, extra: dict | None = None) ->
     }
     if extra:
         obj.update(extra)
-    with atomic_open(path) as f:
-        torch.save(obj, f)
-
-
-def read_checkpoint(path: str | os.PathLike) -> dict:
-    """``torch.load(path, map_location='cpu', weights_only=True)`` with a clear error
-    (:func:`enhance.engine.checkpoint.load_failure`)."""
-    from enhance.engine.checkpoint import load_failure
-
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise
-    except Exception as e:  # noqa: BLE001 - re-raised with the file name
-        raise load_failure(path, e) from e
+    obj["sha256"] = checkpoint_digest(obj)
+    atomic_torch_save(obj, Path(path))
 
 
 def load_task(
