@@ -1,4 +1,4 @@
-"""Task-driven training (paper section III-C) and the task evaluation / pre-training loops.
+"""Task-driven training (paper section III-C) and the task pre-training loop.
 
 ``TaskDrivenObjective(enhancer, task, alpha, beta, use_fie)``::
 
@@ -24,8 +24,9 @@ Checkpoint the enhancer and ``objective.fie`` (its state dict holds the fixed pr
 T.pt [--alpha A] [--beta B] [--no-fie] [--init CKPT]``) is the training harness of
 ``enhance.train`` (run folder, config.json, log.csv / log.json / loss.png, rotated SHA-256
 checkpoints read with ``weights_only=True``, exact resume, NaN stop, tqdm) around this
-objective; its checkpoints are ``enhance.train``'s (``enhance eval`` and :func:`load_enhancer`
-read them) plus ``fie`` (the FIE state dict) and ``task_config`` (the TaskOptions JSON).
+objective; its checkpoints are ``enhance.train``'s (``enhance eval`` and
+``enhance.engine.checkpoint.load_enhancer`` read them) plus ``fie`` (the FIE state dict) and
+``task_config`` (the TaskOptions JSON).
 """
 
 from __future__ import annotations
@@ -41,12 +42,13 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from enhance.engine.checkpoint import load_resume_checkpoint, model_from_checkpoint, read_enhancer
+from enhance.engine.checkpoint import load_resume_checkpoint, read_enhancer
 from enhance.engine.loop import Objective, Validation, checkpoint_kind, fit, prepare_run
 from enhance.engine.runtime import Runtime
 from enhance.fie import FeatureIdentityLoss
 from enhance.losses import get_loss
 from enhance.tasks.base import Task, batch_to, collate, freeze
+from enhance.tasks.evaluate import evaluate_task
 from enhance.train import psnr_validation
 
 DEFAULT_BETA = 0.01
@@ -225,20 +227,7 @@ def _tensors(value) -> list[Tensor]:
 
 
 # --------------------------------------------------------------------------------------------
-# enhancer checkpoints
-# --------------------------------------------------------------------------------------------
-
-
-def load_enhancer(path: str | os.PathLike, device="cpu") -> tuple[nn.Module, str]:
-    """(enhancer in eval mode, its registry name) from a weights-only checkpoint
-    (``enhance.engine.checkpoint.read_enhancer``: a training checkpoint or
-    ``{"model": name, "state_dict": ...}``)."""
-    model, ckpt = model_from_checkpoint(path, device)
-    return model, ckpt.get("model_name") or ckpt["model"]
-
-
-# --------------------------------------------------------------------------------------------
-# evaluation and pre-training of task networks
+# pre-training of task networks
 # --------------------------------------------------------------------------------------------
 
 
@@ -250,55 +239,6 @@ def pad_to(x: Tensor, m: int) -> tuple[Tensor, tuple[int, int]]:
     if ph or pw:
         x = torch.nn.functional.pad(x, (0, pw, 0, ph), mode="replicate")
     return x, (h, w)
-
-
-@torch.no_grad()
-def evaluate_task(
-    task: Task,
-    dataset,
-    enhancer: nn.Module | None = None,
-    input: str = "degraded",
-    batch_size: int = 1,
-    device: str | torch.device = "cpu",
-    limit: int | None = None,
-    keep_predictions: bool = False,
-) -> dict:
-    """Task metrics over ``dataset`` for ``input`` ('degraded' | 'clean'), optionally passed
-    through ``enhancer`` first, by the call ``enhance eval`` makes per frame
-    (:func:`enhance.evaluate.enhance_images`: padded by reflection to a multiple of 4,
-    channels_last, cropped back, clamped to [0, 1]; give it ``enhance.evaluate.inference_form``
-    of the net to run it as eval does, fused and streamed).  Streaming: per batch only the
-    task's compact records are kept (``Task.records``).  Adds ``n``, ``seconds`` and, with
-    ``keep_predictions``, the per-batch predictions and labels under ``_predictions`` /
-    ``_labels``."""
-    from enhance import evaluate
-
-    device = torch.device(device)
-    task.to(device).eval()
-    if enhancer is not None:
-        enhancer.to(device).eval()
-    n = len(dataset) if limit is None else min(len(dataset), int(limit))
-    records, preds, labels = [], [], []
-    t0 = time.perf_counter()
-    for start in range(0, n, batch_size):
-        batch = collate([dataset[i] for i in range(start, min(n, start + batch_size))])
-        if input not in batch:
-            raise ValueError(f"the dataset has no {input!r} images")
-        batch = batch_to(batch, device)
-        x = batch[input]
-        if enhancer is not None:  # the module attribute: one call for both commands
-            x = evaluate.enhance_images(enhancer, x, device, channels_last=True).to(device)
-        p = task.predict(task(x), batch)
-        lab = batch_to(task.labels_only(batch), "cpu")
-        records += task.batch_records(p, lab)
-        if keep_predictions:
-            preds.append(p)
-            labels.append(lab)
-    res = task.reduce(records)
-    res.update(n=n, seconds=round(time.perf_counter() - t0, 3))
-    if keep_predictions:
-        res["_predictions"], res["_labels"] = preds, labels
-    return res
 
 
 def pretrain_task(

@@ -146,7 +146,7 @@ PAPER_T5 = {
     },
 }
 T5_METRIC = {"lane": "accuracy", "depth": "rmse", "detection": "map"}
-PAD_MULTIPLE = 32  # enhancer inputs padded (edge replication) as enhance.taskdriven.evaluate_task
+PAD_MULTIPLE = 32  # enhancer inputs padded (edge replication) by enhance.tasks.evaluate
 
 
 # ------------------------------------------------------------------------------------ helpers
@@ -484,8 +484,8 @@ class Evaluator:
         self._images: dict[tuple[str, str], list[torch.Tensor]] = {}
 
     def _enhancer(self, spec: dict):
+        from enhance.engine.checkpoint import load_enhancer
         from enhance.models import build
-        from enhance.taskdriven import load_enhancer
 
         if spec["kind"] == "untrained":
             torch.manual_seed(0)
@@ -500,7 +500,7 @@ class Evaluator:
         return f"ckpt:{file_stamp(spec['ckpt'])}"
 
     def metrics(self, task: str, label: str, spec: dict) -> dict:
-        from enhance.taskdriven import evaluate_task
+        from enhance.tasks.evaluate import evaluate_task
 
         s = self.s
         key = self.key(spec)

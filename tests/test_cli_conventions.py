@@ -361,7 +361,7 @@ def test_eval_task_runs_the_enhancer_as_enhance_eval_does(
     import torch
 
     import enhance.evaluate
-    from enhance.taskdriven import load_enhancer
+    from enhance.engine.checkpoint import load_enhancer
     from enhance.tasks import build_task, save_task
 
     run, task_ck = tmp_path / "run", tmp_path / "lane.pt"

@@ -11,8 +11,9 @@ import torch
 from click.testing import CliRunner
 
 from enhance.cli import main
+from enhance.engine.checkpoint import load_enhancer
 from enhance.fie import FIE
-from enhance.taskdriven import FIE_KEY, TASK_CONFIG_KEY, TaskDrivenObjective, load_enhancer
+from enhance.taskdriven import FIE_KEY, TASK_CONFIG_KEY, TaskDrivenObjective
 from enhance.tasks import build_task, load_task, save_task
 from tests.conftest import TINY_ARGS as TINY
 

@@ -168,8 +168,9 @@ def pretrain_task_cmd(
     """Train a reference task network on the CLEAN images of SHARDS."""
     import torch
 
-    from enhance.taskdriven import evaluate_task, pretrain_task
+    from enhance.taskdriven import pretrain_task
     from enhance.tasks import base as tbase
+    from enhance.tasks.evaluate import evaluate_task
 
     kwargs = json_object(task_kwargs, "--task-kwargs")
     ctx = _context(task_name, boxes, boxes_image_size)
@@ -323,9 +324,10 @@ def eval_task_cmd(
     Writes JSON + Markdown to --out, by default beside the checkpoint it evaluates (never the
     working directory): DIR/eval-<task>-<split>.json, DIR = the first --enhancer's folder, else
     the --task-checkpoint's folder."""
+    from enhance.engine.checkpoint import load_enhancer
     from enhance.evaluate import inference_form
-    from enhance.taskdriven import evaluate_task, load_enhancer
     from enhance.tasks import base as tbase
+    from enhance.tasks.evaluate import evaluate_task
 
     kwargs = json_object(task_kwargs, "--task-kwargs")
     data = Path(data)

@@ -240,6 +240,15 @@ def model_from_checkpoint(
     return model.to(device).eval(), ckpt
 
 
+def load_enhancer(
+    path: str | os.PathLike, device: str | torch.device = "cpu"
+) -> tuple[nn.Module, str]:
+    """(enhancer in eval mode on ``device``, its registry name) of an enhancer file
+    (:func:`model_from_checkpoint`)."""
+    model, ckpt = model_from_checkpoint(path, device)
+    return model, ckpt.get("model_name") or ckpt["model"]
+
+
 def rng_state() -> dict:
     # world-size independent: the CPU generator and the current CUDA device's one (rank 0's)
     state = {"torch": torch.get_rng_state()}
