@@ -202,9 +202,10 @@ MUTATIONS: list[Mutation] = [
     ),
     Mutation(
         "network fed zeros",
-        "enhance/train.py",
-        "out = self.enhancer.forward_features(degraded)",
-        "out = self.enhancer.forward_features(torch.zeros_like(degraded))",
+        "enhance/objectives.py",
+        "out = self.enhancer.forward_features(degraded)\n        return self.loss_fn(",
+        "out = self.enhancer.forward_features(torch.zeros_like(degraded))\n"
+        "        return self.loss_fn(",
         ("tests/test_train.py",),
     ),
     # (the ONNX exporters evaluate BatchNorm with its running statistics whatever the module's
@@ -421,7 +422,7 @@ MUTATIONS: list[Mutation] = [
     ),
     Mutation(
         "task-driven beta default 0.1",
-        "enhance/taskdriven.py",
+        "enhance/engine/config.py",
         "DEFAULT_BETA = 0.01",
         "DEFAULT_BETA = 0.1",
         (

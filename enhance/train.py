@@ -70,25 +70,32 @@ only world-size independent state (the unwrapped model, the optimizer, the globa
 batch, rank 0's RNG), so ``--resume`` works with any number of processes, including 1.
 
 The loop itself (run folder, checkpoints, resume, DDP, interrupt) is ``enhance.engine``'s
-:func:`~enhance.engine.loop.fit`; this module is its plain objective, :class:`RecoveryObjective`.
-Task-driven training (``enhance.taskdriven``) is the other.
+:func:`~enhance.engine.loop.fit`, the objectives are ``enhance.objectives``'.  This module is the
+one entry of a training run, :func:`train`: plain (:class:`~enhance.objectives.RecoveryObjective`
+on the shards' pairs) or, when the configuration holds a task (``TrainConfig.task``),
+task-driven (``enhance.taskdriven``).  A resume trains what the run folder's checkpoint stored.
 """
 
 from __future__ import annotations
 
-import torch
-from torch import Tensor, nn
+from collections.abc import Callable
+from dataclasses import dataclass
 
-from enhance.engine.config import NonFiniteLoss, TrainConfig
+import torch
+from torch import nn
+
+from enhance.engine.config import NonFiniteLoss, TaskOptions, TrainConfig
 from enhance.engine.launch import launch as launch_processes
 from enhance.engine.loop import Objective, RunStart, Validation, fit, prepare_run
 from enhance.engine.runtime import Runtime
-from enhance.losses import get_loss, resolve_loss
+from enhance.losses import resolve_loss
 from enhance.models import build
+from enhance.objectives import RecoveryObjective
 
 __all__ = [
     "NonFiniteLoss",
-    "RecoveryObjective",
+    "RunParts",
+    "TaskOptions",
     "TrainConfig",
     "launch",
     "psnr_validation",
@@ -96,25 +103,15 @@ __all__ = [
 ]
 
 
-class RecoveryObjective(Objective):
-    """The model's own recovery loss (``enhance.losses``; Charbonnier for ours) on
-    (degraded, clean) pairs: ``loss(model.forward_features(degraded), degraded, clean)``.
-    The forward pass runs under the run's autocast, the loss in float32."""
+@dataclass
+class RunParts:
+    """What :func:`enhance.engine.fit` trains in a run: the objective, its data (and how the
+    data batches) and the epoch-end validation."""
 
-    kind = "recovery"
-    plannable = True
-
-    def __init__(self, enhancer: nn.Module, loss_name: str):
-        super().__init__()
-        self.enhancer = enhancer
-        self.loss_name = loss_name
-        self.loss_fn = get_loss(loss_name)
-
-    def training_loss(self, batch, runtime: Runtime) -> tuple[Tensor, dict[str, float]]:
-        degraded, clean = batch
-        with runtime.autocast():
-            out = self.enhancer.forward_features(degraded)
-        return self.loss_fn(out, degraded, clean)
+    objective: Objective
+    data: torch.utils.data.Dataset
+    collate_fn: Callable | None = None
+    validate: Validation | None = None
 
 
 def psnr_validation(cfg: TrainConfig) -> Validation:
@@ -138,25 +135,45 @@ def psnr_validation(cfg: TrainConfig) -> Validation:
     return Validation(run, "val_psnr", higher_better=True)
 
 
-def train(cfg: TrainConfig, resume: bool = False) -> dict:
-    """Run (or resume) plain training; returns a summary dict.  Raises NonFiniteLoss on NaN /
-    inf.  Under a distributed launcher this is one rank of a DDP run (module docstring)."""
+def recovery_run(cfg: TrainConfig) -> RunParts:
+    """Plain training: the model's recovery loss on the split's (degraded, clean) pairs, stored
+    or rendered on the fly (``cfg.online``)."""
     from enhance.data import OnlinePairDataset, PairDataset
 
-    start: RunStart = prepare_run(cfg, resume, RecoveryObjective.kind)
+    crop = cfg.crop or None
+    if cfg.model == "deraindrop" and crop is not None and crop % 4:
+        raise ValueError("deraindrop needs --crop to be a multiple of 4")
+    torch.manual_seed(cfg.seed)
+    objective = RecoveryObjective(
+        build(cfg.model, **cfg.model_kwargs), resolve_loss(cfg.loss, cfg.model)
+    )
+    pairs = OnlinePairDataset if cfg.online else PairDataset
+    data = pairs(cfg.shards, cfg.train_split, crop=crop, flip=cfg.flip, seed=cfg.seed)
+    validate = psnr_validation(cfg) if cfg.val_samples > 0 else None
+    return RunParts(objective, data, validate=validate)
+
+
+def train(cfg: TrainConfig, resume: bool = False) -> dict:
+    """Run (or resume) a training run; returns a summary dict.  Plain training, or task-driven
+    when the configuration holds a task (on ``resume``: the run's stored configuration, so the
+    run continues as it was started whatever ``cfg.task`` says).  Raises NonFiniteLoss on NaN /
+    inf.  Under a distributed launcher this is one rank of a DDP run (module docstring)."""
+    start: RunStart = prepare_run(cfg, resume)
     with start:  # the run folder's lock, released however this ends
         cfg = start.cfg
-        crop = cfg.crop or None
-        if cfg.model == "deraindrop" and crop is not None and crop % 4:
-            raise ValueError("deraindrop needs --crop to be a multiple of 4")
-        torch.manual_seed(cfg.seed)
-        objective = RecoveryObjective(
-            build(cfg.model, **cfg.model_kwargs), resolve_loss(cfg.loss, cfg.model)
+        if cfg.task is None:
+            parts = recovery_run(cfg)
+        else:
+            from enhance.taskdriven import task_driven_run
+
+            parts = task_driven_run(cfg, start.checkpoint)
+        return fit(
+            start,
+            parts.objective,
+            parts.data,
+            collate_fn=parts.collate_fn,
+            validate=parts.validate,
         )
-        pairs = OnlinePairDataset if cfg.online else PairDataset
-        data = pairs(cfg.shards, cfg.train_split, crop=crop, flip=cfg.flip, seed=cfg.seed)
-        validate = psnr_validation(cfg) if cfg.val_samples > 0 else None
-        return fit(start, objective, data, validate=validate)
 
 
 def launch(

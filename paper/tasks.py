@@ -20,7 +20,7 @@ did not change is reused, so ``table5`` after ``table3`` only adds what Table 5 
 3. the plain enhancers: Table 2's runs (``OUT/work-SCALE/runs/demo/<model>/last.pt``) when they
    exist for these shards, else short runs of ``enhance.train`` with Table 2's smoke recipe and
    per-model overrides (ours: lr 1e-4), the same steps for every model (``plain_steps``);
-4. task-driven runs of ours33 / ours71 per task (``enhance.taskdriven.train_task_driven``);
+4. task-driven runs of ours33 / ours71 per task (``enhance.train.train``, ``TrainConfig.task``);
 5. task metrics on a fixed subset of test pairs (one degraded variant per test frame, cycling
    through the variants; cpu and full: every pair), enhancer outputs clamped to [0, 1].
 
@@ -48,7 +48,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -210,7 +210,8 @@ def _boxes() -> str | None:
 def _context(task: str) -> dict:
     if task != "detection":
         return {}
-    from enhance.taskdriven import TaskOptions, task_context
+    from enhance.engine.config import TaskOptions
+    from enhance.taskdriven import task_context
 
     return task_context(TaskOptions("detection", "", boxes=_boxes()))
 
@@ -403,8 +404,7 @@ def _td_dir(s: TaskSetup, task: str, model: str, use_fie: bool) -> Path:
 
 def td_run(s: TaskSetup, task: str, model: str, use_fie: bool, runs_left: int) -> dict:
     """A task-driven run of ``model`` against the frozen ``task`` net (cached)."""
-    from enhance.taskdriven import TaskOptions, train_task_driven
-    from enhance.train import TrainConfig
+    from enhance.train import TaskOptions, TrainConfig, train
 
     d = _td_dir(s, task, model, use_fie)
     init = str(_plain(s, task, model)["ckpt"]) if s.recipe.td_init_from_plain else None
@@ -440,7 +440,7 @@ def td_run(s: TaskSetup, task: str, model: str, use_fie: bool, runs_left: int) -
             cfg.max_time = s.ctx.budget.share(
                 1, max(runs_left, 1), fraction=0.6, lo=30, hi=s.recipe.td_max_time
             )
-        summary = train_task_driven(cfg, opts)
+        summary = train(replace(cfg, task=opts))
         rows = json.loads((d / "log.json").read_text())["steps"]
         s.ctx.log(
             f"task-driven {model} on {task} ({'FIE' if use_fie else 'no FIE'}): "

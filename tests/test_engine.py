@@ -17,9 +17,8 @@ from torch.optim.optimizer import register_optimizer_step_post_hook
 
 from enhance.engine import Hook, load_checkpoint
 from enhance.models import build
-from enhance.taskdriven import TaskOptions, launch_task_driven, train_task_driven
 from enhance.tasks import build_task, save_task
-from enhance.train import TrainConfig, train
+from enhance.train import TaskOptions, TrainConfig, launch, train
 from tests.conftest import TINY, TINY_ARGS, tiny_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -130,7 +129,7 @@ def test_sigterm_to_the_ddp_launcher_stops_every_rank_at_a_saved_step(shards, tm
 def test_hooks_see_every_step_and_can_stop_the_run(shards, tmp_path):
     from enhance.data import PairDataset
     from enhance.engine import fit
-    from enhance.train import RecoveryObjective
+    from enhance.objectives import RecoveryObjective
 
     seen, epochs = [], []
 
@@ -173,11 +172,11 @@ def test_task_driven_ddp_matches_one_process(shards, depth_ckpt, tmp_path):
             max_steps=2,
             lr=1e-3,
             progress=False,
+            task=TaskOptions(task="depth", task_checkpoint=str(depth_ckpt)),
         )
 
-    opts = TaskOptions(task="depth", task_checkpoint=str(depth_ckpt))
-    one = train_task_driven(cfg(tmp_path / "one"), opts)
-    two = launch_task_driven(cfg(tmp_path / "two"), opts, nproc=2, threads=1)
+    one = train(cfg(tmp_path / "one"))
+    two = launch(cfg(tmp_path / "two"), nproc=2, threads=1)
     assert two["world_size"] == 2 and one["steps"] == two["steps"] == 2
     a = load_checkpoint(tmp_path / "one" / "last.pt")
     b = load_checkpoint(tmp_path / "two" / "last.pt")
@@ -239,7 +238,7 @@ def _noisy_objective():
     """The recovery objective with input noise drawn from torch's global RNG each step, so that
     a resume which does not restore the RNG trains on other noise (the plain objective draws
     nothing at random: its crops and flips are seeded per sample)."""
-    from enhance.train import RecoveryObjective
+    from enhance.objectives import RecoveryObjective
 
     class Noisy(RecoveryObjective):
         plannable = False  # the memory probe's loads and passes would shift the counted points
@@ -366,7 +365,7 @@ def test_grad_clip_bounds_the_gradient_norm_each_step(shards, tmp_path, no_plot)
     below the unclipped norm, which the same run without clipping shows)."""
     from enhance.data import PairDataset
     from enhance.engine import fit
-    from enhance.train import RecoveryObjective
+    from enhance.objectives import RecoveryObjective
 
     norms: dict[str, list[float]] = {}
 
@@ -410,7 +409,7 @@ def test_amp_bf16_runs_the_forward_in_bfloat16(shards, tmp_path, no_plot):
 
     from enhance.data import PairDataset
     from enhance.engine import fit
-    from enhance.train import RecoveryObjective
+    from enhance.objectives import RecoveryObjective
 
     for amp, dtype in (("bf16", torch.bfloat16), ("none", torch.float32)):
         seen = set()
@@ -436,7 +435,7 @@ def test_training_mode_is_restored_after_each_validation(shards, tmp_path, no_pl
     scores them with a second one (best.pt is never older than a better last.pt)."""
     from enhance.data import PairDataset
     from enhance.engine import Validation, fit
-    from enhance.train import RecoveryObjective
+    from enhance.objectives import RecoveryObjective
 
     modes: list[tuple[str, bool]] = []
     where = ["train"]

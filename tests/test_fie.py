@@ -12,7 +12,7 @@ from enhance.engine import Hook, TrainConfig, fit
 from enhance.fie import FIE, FeatureIdentityLoss
 from enhance.losses import charbonnier
 from enhance.models import build
-from enhance.taskdriven import TaskDrivenObjective, feature_channels
+from enhance.objectives import TaskDrivenObjective, feature_channels
 from enhance.tasks import TaskShardDataset, build_task, collate
 from enhance.tasks.evaluate import evaluate_task
 

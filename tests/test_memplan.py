@@ -14,7 +14,8 @@ from enhance.engine.memplan import LinearPeak, MemoryPlan, StepDoesNotFit, choos
 from enhance.engine.microbatch import accumulate, split_batch
 from enhance.losses import get_loss
 from enhance.models import build
-from enhance.train import RecoveryObjective, TrainConfig, train
+from enhance.objectives import RecoveryObjective
+from enhance.train import TrainConfig, train
 from tests.conftest import TINY, tiny_config
 
 pytestmark = pytest.mark.usefixtures("one_thread")

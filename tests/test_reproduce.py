@@ -536,8 +536,8 @@ def test_tables_3_5_task_driven_runs_use_the_per_model_lr(tmp_path, monkeypatch)
     s.plain[str(tmp_path / "demo")] = {"ours71": {"ckpt": plain}}
     seen = []
 
-    def fake_td(cfg, opts):
-        seen.append((cfg, opts))
+    def fake_td(cfg, resume=False):
+        seen.append((cfg, cfg.task))
         out = Path(cfg.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "last.pt").write_bytes(b"x")
@@ -545,7 +545,7 @@ def test_tables_3_5_task_driven_runs_use_the_per_model_lr(tmp_path, monkeypatch)
         keys = ("steps", "seconds", "stopped", "loss", "alpha", "beta", "first_loss")
         return {**dict.fromkeys(keys, 0), "final_loss": 0.0, "loss": "charbonnier"}
 
-    monkeypatch.setattr("enhance.taskdriven.train_task_driven", fake_td)
+    monkeypatch.setattr("enhance.train.train", fake_td)
     tasks.td_run(s, "lane", "ours71", True, 1)
     ((cfg, opts),) = seen
     assert cfg.lr == 1e-4 and sc.tasks.td_train["lr"] == 5e-4

@@ -13,7 +13,7 @@ from click.testing import CliRunner
 from enhance.cli import main
 from enhance.engine.checkpoint import load_enhancer
 from enhance.fie import FIE
-from enhance.taskdriven import FIE_KEY, TASK_CONFIG_KEY, TaskDrivenObjective
+from enhance.objectives import FIE_KEY, TaskDrivenObjective
 from enhance.tasks import build_task, load_task, save_task
 from tests.conftest import TINY_ARGS as TINY
 
@@ -74,7 +74,7 @@ def test_train_task_depth_checkpoint_eval_resume(shards, depth_ckpt, tmp_path, m
 
     # weights-only checkpoint, readable by load_enhancer and enhance eval
     ck = torch.load(run / "last.pt", map_location="cpu", weights_only=True)
-    assert ck["step"] == 2 and json.loads(ck[TASK_CONFIG_KEY])["task"] == "depth"
+    assert ck["step"] == 2 and json.loads(ck["config"])["task"]["task"] == "depth"
     enh, name = load_enhancer(run / "last.pt")
     assert name == "ours33"
     for k, v in enh.state_dict().items():
@@ -128,6 +128,58 @@ def test_train_task_depth_checkpoint_eval_resume(shards, depth_ckpt, tmp_path, m
     )
 
 
+def _resume_without_task(shards, run, steps):
+    """``enhance train --resume`` of ``run`` given none of the --task options."""
+    args = ["train", str(shards), "--model", "ours33", *TINY, "--out", str(run), "--quiet"]
+    return CliRunner().invoke(main, [*args, "--max-steps", str(steps), "--resume"])
+
+
+def test_resume_without_task_reads_the_checkpoint_once_and_trains_the_stored_task(
+    shards, depth_ckpt, tmp_path
+):
+    """The task lives in the run's stored configuration, so ``--resume`` alone continues a
+    task-driven run, and the CLI never opens the checkpoint itself: with a damaged last.pt the
+    fall-back to last.prev.pt is reported once (by the run), not once per reader."""
+    run = tmp_path / "run"
+    assert _train(shards, depth_ckpt, run, 2, "--save-every", "1").exit_code == 0
+    (run / "last.pt").write_bytes(b"truncated")
+    with pytest.warns(RuntimeWarning, match="previous checkpoint") as caught:
+        res = _resume_without_task(shards, run, 3)
+    assert res.exit_code == 0, res.output
+    assert "3 steps" in res.output and "L_HT(depth)" in res.output, res.output
+    falls_back = [w for w in caught if "previous checkpoint" in str(w.message)]
+    assert len(falls_back) == 1, [str(w.message) for w in caught]
+    conf = json.loads((run / "config.json").read_text())
+    assert conf["task"]["task"] == "depth" and conf["resumed_from"] == "last.prev.pt"
+    # a typed --task other than the stored one is refused, naming both
+    res = _train(shards, depth_ckpt, run, 4, "--resume", "--task", "lane")
+    assert res.exit_code == 1 and "--task 'lane' (stored: 'depth')" in res.output, res.output
+
+
+def test_a_checkpoint_with_the_old_task_config_key_resumes(shards, depth_ckpt, tmp_path):
+    """Checkpoints written before TrainConfig.task kept the task under ``task_config`` (and
+    none in their stored configuration): they resume as the task-driven runs they are."""
+    from enhance.engine.checkpoint import checkpoint_digest, save_checkpoint
+
+    run = tmp_path / "run"
+    assert _train(shards, depth_ckpt, run, 2).exit_code == 0
+    for name in ("last.pt", "last.prev.pt"):
+        if not (run / name).is_file():
+            continue
+        ck = torch.load(run / name, map_location="cpu", weights_only=True)
+        config = json.loads(ck["config"])
+        ck["task_config"] = json.dumps(config.pop("task"), sort_keys=True)
+        del ck["objective"]  # older still: only task_config said task-driven
+        ck["config"] = json.dumps(config, sort_keys=True)
+        ck["sha256"] = checkpoint_digest(ck)
+        save_checkpoint(ck, run / name, keep_previous=False)
+    res = _resume_without_task(shards, run, 3)
+    assert res.exit_code == 0, res.output
+    assert "3 steps" in res.output and "L_HT(depth)" in res.output, res.output
+    ck = torch.load(run / "last.pt", map_location="cpu", weights_only=True)
+    assert json.loads(ck["config"])["task"]["task"] == "depth" and FIE_KEY in ck
+
+
 def test_lane_no_fie_and_usage_errors(shards, tmp_path):
     torch.manual_seed(0)
     lane = tmp_path / "lane.pt"
@@ -139,7 +191,7 @@ def test_lane_no_fie_and_usage_errors(shards, tmp_path):
     assert res.exit_code == 0, res.output
     assert "no FIE" in res.output and "0.5 L_HT(lane)" in res.output
     ck = torch.load(run / "last.pt", map_location="cpu", weights_only=True)
-    assert FIE_KEY not in ck and json.loads(ck[TASK_CONFIG_KEY])["use_fie"] is False
+    assert FIE_KEY not in ck and json.loads(ck["config"])["task"]["use_fie"] is False
     load_enhancer(run / "last.pt")
     # --task needs a task checkpoint; the task options need --task; crops are refused
     res = CliRunner().invoke(main, ["train", str(shards), "--task", "depth", "--out", "x"])

@@ -224,7 +224,7 @@ def test_nan_loss_stops_with_message(demo_shards, tmp_path, monkeypatch):
     def nan_loss(out, deg, clean):
         return out.image.float().mean() * float("nan"), {}
 
-    monkeypatch.setattr(train_mod, "get_loss", lambda name: nan_loss)
+    monkeypatch.setattr("enhance.objectives.get_loss", lambda name: nan_loss)
     with pytest.raises(NonFiniteLoss, match=r"loss became nan at step 1 .*--lr"):
         train(_cfg(demo_shards, tmp_path / "nan", max_steps=3))
     assert not (tmp_path / "nan" / "last.pt").exists()

@@ -32,13 +32,13 @@ POSITIVE = click.FloatRange(min=0.0, min_open=True)
 TASK_OPTIONS = ("task", "task_checkpoint", "task_kwargs", "alpha", "beta", "no_fie", "boxes")
 
 
-def _task_options(kw: dict, resume: bool, out: str):
-    """Pop the --task options from ``kw``: a TaskOptions, or None for plain training (also when
-    resuming a task-driven run without --task: its stored options are used)."""
+def _task_options(kw: dict, resume: bool):
+    """Pop the --task options from ``kw``: a TaskOptions, or None without --task (plain
+    training, or a resume: that continues whatever the run stored, task-driven or not)."""
     t = {k: kw.pop(k) for k in TASK_OPTIONS}
     init = kw.pop("init_checkpoint")
     boxes_size = kw.pop("boxes_image_size")
-    from enhance.taskdriven import DEFAULT_BETA, TaskOptions, is_task_driven_run
+    from enhance.engine.config import DEFAULT_BETA, TaskOptions
 
     if t["task"] is not None and kw.get("online"):
         raise click.UsageError(
@@ -46,8 +46,6 @@ def _task_options(kw: dict, resume: bool, out: str):
             "the stored pairs with their labels"
         )
     if t["task"] is None:
-        if resume and is_task_driven_run(out):
-            return TaskOptions(task="", task_checkpoint="")  # replaced by the stored options
         if any(t[k] is not None for k in TASK_OPTIONS[1:-2]) or t["no_fie"] or init or boxes_size:
             raise click.UsageError(
                 "--task-checkpoint/--task-kwargs/--alpha/--beta/--no-fie/--init/"
@@ -302,9 +300,10 @@ def train(
     """Train a model on the train split of a shard folder (the paper's recipe by default).
 
     With --task: task-driven training against a frozen task network (enhance.taskdriven).
-    A run folder that already holds a run needs --resume (or another --out)."""
+    A run folder that already holds a run needs --resume (or another --out); --resume
+    continues the run as stored, task-driven or not, without its --task options."""
     out = out or f"runs/{model}"
-    task_opts = _task_options(kw, resume, out)
+    task_opts = _task_options(kw, resume)
     ms, unit = parse_milestones(milestones)
     if not resume:  # a resumed run keeps its stored splits
         check_split(shards, kw["train_split"], "--split")
@@ -326,19 +325,13 @@ def train(
         auto_fit=not no_auto_fit,
         crop=kw.pop("crop") or None,
         progress=not quiet,
+        task=task_opts,
         explicit=typed_fields(click.get_current_context()),
         **kw,
     )
     # library errors (FileExistsError without --resume, NonFiniteLoss, ShardError...): exit 1
     try:
-        if task_opts is not None:
-            from enhance.taskdriven import launch_task_driven
-
-            summary = launch_task_driven(
-                cfg, task_opts, resume=resume, nproc=nproc, threads=threads
-            )
-        else:
-            summary = launch(cfg, resume=resume, nproc=nproc, threads=threads)
+        summary = launch(cfg, resume=resume, nproc=nproc, threads=threads)
     except KeyboardInterrupt as e:  # Ctrl-C, SIGTERM
         exit_interrupted(e, interrupt_hint(Path(out), resume, isinstance(e, Interrupted)))
     if summary.get("rank", 0) != 0:

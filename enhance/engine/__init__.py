@@ -2,7 +2,7 @@
 
 Layers (each imports only those above it)::
 
-    config      TrainConfig, the learning-rate schedule, NonFiniteLoss
+    config      TrainConfig (and its TaskOptions), the learning-rate schedule, NonFiniteLoss
     runtime     device, autocast dtype, memory format, loader workers
     checkpoint  writing / verifying / reading checkpoints (every file: runs, enhancers, tasks)
     logging     log.csv, log.json, loss.png
@@ -12,8 +12,8 @@ Layers (each imports only those above it)::
     loop        fit(cfg, objective, data, validate=..., hooks=...), Objective, Hook, Validation
     launch      N local DDP processes
 
-``enhance.train`` (plain recovery training) and ``enhance.taskdriven`` (task-driven training) are
-two objectives run by :func:`fit`.
+``enhance.objectives`` holds the objectives :func:`fit` runs; ``enhance.train.train`` is the one
+entry of a run (plain, or task-driven when ``TrainConfig.task`` is set: ``enhance.taskdriven``).
 """
 
 from enhance.engine.checkpoint import (
@@ -28,7 +28,7 @@ from enhance.engine.checkpoint import (
     read_enhancer,
     save_checkpoint,
 )
-from enhance.engine.config import AMP_MODES, NonFiniteLoss, TrainConfig, lr_at
+from enhance.engine.config import AMP_MODES, NonFiniteLoss, TaskOptions, TrainConfig, lr_at
 from enhance.engine.launch import free_port, launch
 from enhance.engine.loop import Hook, Objective, RunStart, RunState, Validation, fit, prepare_run
 from enhance.engine.memplan import MemoryPlan, StepDoesNotFit
@@ -47,6 +47,7 @@ __all__ = [
     "RunState",
     "Runtime",
     "StepDoesNotFit",
+    "TaskOptions",
     "TrainConfig",
     "Validation",
     "atomic_torch_save",

@@ -1,4 +1,5 @@
-"""The configuration of a training run (``TrainConfig``) and its learning-rate schedule."""
+"""The configuration of a training run (``TrainConfig``, its task: ``TaskOptions``) and its
+learning-rate schedule."""
 
 from __future__ import annotations
 
@@ -33,6 +34,10 @@ OPTION_NAMES = {
 }
 
 
+DEFAULT_BETA = 0.01  # L_FI weight of task-driven training (the paper gives none)
+LEGACY_TASK_KEY = "task_config"  # where checkpoints before TrainConfig.task held the task
+
+
 class NonFiniteLoss(RuntimeError):
     """The training loss became NaN or infinite."""
 
@@ -44,6 +49,44 @@ class ResumeConflict(ValueError):
 def option_name(name: str) -> str:
     """The ``enhance train`` option that sets TrainConfig field ``name``."""
     return OPTION_NAMES.get(name, "--" + name.replace("_", "-"))
+
+
+@dataclass
+class TaskOptions:
+    """The task of a task-driven run (``enhance train --task``; ``TrainConfig.task``).
+
+    task / task_checkpoint: the frozen task network (``load_task``: a task checkpoint or a plain
+        state dict of the architecture, built with ``task_kwargs``).
+    alpha: weight of L_HT (None = the paper's per-task value); beta: weight of L_FI.
+    use_fie: False drops L_FI and the FIE (``--no-fie``).
+    boxes / boxes_image_size: detection labels (``enhance.tasks.boxes.BoxLabelIndex``).
+    init: an enhancer checkpoint to start from (task-driven fine-tuning), else random init.
+    """
+
+    task: str
+    task_checkpoint: str
+    alpha: float | None = None
+    beta: float = DEFAULT_BETA
+    use_fie: bool = True
+    task_kwargs: dict = field(default_factory=dict)
+    boxes: str | None = None
+    boxes_image_size: tuple[int, int] | None = None
+    init: str | None = None
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TaskOptions:
+        names = {f.name for f in dataclasses.fields(cls)}
+        d = {k: v for k, v in d.items() if k in names}
+        if d.get("boxes_image_size") is not None:
+            d["boxes_image_size"] = tuple(d["boxes_image_size"])
+        return cls(**d)
+
+    @classmethod
+    def from_json(cls, text: str) -> TaskOptions:
+        return cls.from_dict(json.loads(text))
 
 
 @dataclass
@@ -86,14 +129,24 @@ class TrainConfig:
     # new weather rendered on the fly from the shards' clean frames + depth (weathergen.transforms)
     # instead of their stored degraded images: every epoch other draws, none written
     online: bool = False
+    # task-driven training against this frozen task network (None: plain recovery training)
+    task: TaskOptions | None = None
     # fields the caller set on purpose (the CLI: the options typed); not stored.  A --resume
     # refuses those outside RESUME_OVERRIDES that differ from the stored run (resume_conflicts)
     explicit: tuple[str, ...] = ()
 
+    @property
+    def kind(self) -> str:
+        """The ``Objective.kind`` this configuration trains."""
+        return "recovery" if self.task is None else "task-driven"
+
     def to_json(self) -> str:
+        """The stored form; a plain run's has no ``task`` entry (as before the field)."""
         d = dataclasses.asdict(self)
         d["milestones"] = list(self.milestones)
         del d["explicit"]
+        if self.task is None:
+            del d["task"]
         return json.dumps(d, sort_keys=True)
 
     @classmethod
@@ -102,6 +155,8 @@ class TrainConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         d = {k: v for k, v in d.items() if k in names}
         d["milestones"] = tuple(d.get("milestones", ()))
+        if d.get("task") is not None:
+            d["task"] = TaskOptions.from_dict(d["task"])
         return cls(**d)
 
 
@@ -123,6 +178,8 @@ def resume_conflicts(stored: TrainConfig, given: TrainConfig) -> list[str]:
         mine, theirs = getattr(given, name), getattr(stored, name)
         if name == "milestones":  # one option, two fields: as typed
             mine, theirs = milestones_text(given), milestones_text(stored)
+        if name == "task":  # the stored task's options stand; the task itself may not change
+            mine, theirs = (t.task if t is not None else None for t in (mine, theirs))
         if not _same(name, theirs, mine):
             out.append(f"{option_name(name)} {mine!r} (stored: {theirs!r})")
     return out

@@ -49,9 +49,11 @@ from enhance.engine.checkpoint import (
     training_state,
 )
 from enhance.engine.config import (
+    LEGACY_TASK_KEY,
     RESUME_OVERRIDES,
     NonFiniteLoss,
     ResumeConflict,
+    TaskOptions,
     TrainConfig,
     lr_at,
     option_name,
@@ -203,14 +205,25 @@ class RunState:
 def checkpoint_kind(ckpt: dict) -> str:
     """The :attr:`Objective.kind` that wrote ``ckpt`` (checkpoints before the field was
     recorded: task-driven when they hold ``task_config``)."""
-    return str(ckpt.get(OBJECTIVE_KEY) or ("task-driven" if "task_config" in ckpt else "recovery"))
+    legacy = "task-driven" if LEGACY_TASK_KEY in ckpt else "recovery"
+    return str(ckpt.get(OBJECTIVE_KEY) or legacy)
 
 
-def prepare_run(cfg: TrainConfig, resume: bool = False, kind: str = "recovery") -> RunStart:
+def stored_config(ckpt: dict) -> TrainConfig:
+    """The configuration a checkpoint holds; one written before ``TrainConfig.task`` keeps its
+    task under ``task_config``."""
+    cfg = TrainConfig.from_json(ckpt["config"])
+    if cfg.task is None and LEGACY_TASK_KEY in ckpt:
+        cfg.task = TaskOptions.from_json(ckpt[LEGACY_TASK_KEY])
+    return cfg
+
+
+def prepare_run(cfg: TrainConfig, resume: bool = False, kind: str | None = None) -> RunStart:
     """The configuration a run starts from.  A fresh run pins the model keywords
     (``enhance.models.pin_kwargs``) and refuses a folder that already holds a run; a resume
-    loads the folder's good checkpoint (``load_resume_checkpoint``), checks it was written by
-    the same ``kind`` of training, and takes its stored configuration with the fields of
+    loads the folder's good checkpoint (``load_resume_checkpoint``), checks (given a ``kind``)
+    it was written by that kind of training, and takes its stored configuration
+    (:func:`stored_config`: the objective is the stored one) with the fields of
     ``RESUME_OVERRIDES`` from ``cfg``.
 
     The main rank locks the run folder first (``runkit.runlock``; FolderBusy naming the
@@ -227,7 +240,7 @@ def prepare_run(cfg: TrainConfig, resume: bool = False, kind: str = "recovery") 
     return start
 
 
-def _prepare_run(cfg: TrainConfig, resume: bool, kind: str) -> RunStart:
+def _prepare_run(cfg: TrainConfig, resume: bool, kind: str | None) -> RunStart:
     run_dir = Path(cfg.out)
     last = run_dir / "last.pt"
     if not resume:
@@ -240,10 +253,10 @@ def _prepare_run(cfg: TrainConfig, resume: bool, kind: str) -> RunStart:
         )
     ckpt, path = load_resume_checkpoint(run_dir)
     found = checkpoint_kind(ckpt)
-    if found != kind:
+    if kind is not None and found != kind:
         how = "with --task" if found == "task-driven" else "without --task"
         raise ValueError(f"{run_dir}: a {found} run, not {kind} (resume it {how})")
-    stored = TrainConfig.from_json(ckpt["config"])
+    stored = stored_config(ckpt)
     conflicts = resume_conflicts(stored, cfg)
     if conflicts:
         allowed = ", ".join(option_name(n) for n in RESUME_OVERRIDES)
