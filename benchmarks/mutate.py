@@ -227,9 +227,9 @@ MUTATIONS: list[Mutation] = [
     Mutation(
         "epoch position not restored on resume",
         "enhance/engine/loop.py",
-        '            pos[k] = ckpt.get(k, pos[k]) if k == "best_step" else ckpt[k]'
+        '                pos[k] = ckpt.get(k, pos[k]) if k == "best_step" else ckpt[k]'
         "  # older runs: none\n",
-        '            pos[k] = pos[k] if k in ("epoch", "batch_in_epoch") else '
+        '                pos[k] = pos[k] if k in ("epoch", "batch_in_epoch") else '
         'ckpt.get(k, pos[k]) if k == "best_step" else ckpt[k]\n',
         (T_SIGINT, T_RESUME),
     ),  # beyond the 22: the engine options that had no test
@@ -243,7 +243,7 @@ MUTATIONS: list[Mutation] = [
     Mutation(
         "max_time ignored",
         "enhance/engine/loop.py",
-        "timed_out = cfg.max_time is not None and now - t_start >= cfg.max_time",
+        "timed_out = cfg.max_time is not None and now - self.t_start >= cfg.max_time",
         "timed_out = False",
         (f"{T_ENGINE}::test_max_time_stops_after_the_step_that_reaches_it_and_resumes",),
     ),
@@ -333,9 +333,8 @@ MUTATIONS: list[Mutation] = [
     Mutation(
         "training not put back in training mode after validation",
         "enhance/engine/loop.py",
-        "                        row.update(validate.fn(net, rt))\n"
-        "                        objective.train()\n",
-        "                        row.update(validate.fn(net, rt))\n",
+        "        row = validate.fn(self.net, self.rt)\n        self.objective.train()\n",
+        "        row = validate.fn(self.net, self.rt)\n",
         (f"{T_ENGINE}::test_training_mode_is_restored_after_each_validation",),
     ),
     Mutation(

@@ -405,333 +405,394 @@ def fit(
 
 
 def _fit(start: RunStart, objective, data, collate_fn, validate, hooks, ctx, device) -> dict:
-    cfg, ckpt, resumed_from = start.cfg, start.checkpoint, start.resumed_from
-    run_dir = Path(cfg.out)
-    last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
-    main_rank = ctx.is_main
-    if ctx.distributed and cfg.batch_size % ctx.world:
-        raise ValueError(
-            f"--batch-size {cfg.batch_size} is the global batch and must be a multiple of the "
-            f"{ctx.world} processes"
-        )
-    if ctx.distributed and len(data) < cfg.batch_size:
-        raise ValueError(
-            f"the {cfg.train_split} split holds {len(data)} samples, fewer than one global "
-            f"batch of {cfg.batch_size}; lower --batch-size"
-        )
-    if main_rank:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        if resumed_from is not None:
-            remove_stale_temps(run_dir)
-            if resumed_from != last_path and last_path.exists():
-                # keep the bad file for inspection, out of the way of the next save's rotation
-                os.replace(last_path, run_dir / "last.pt.corrupt")
+    """The run: set up (:class:`_Training`), then epochs of steps until a stop, each finished
+    epoch scored and saved, then the finish (the summary)."""
+    t = _Training(start, objective, data, collate_fn, validate, hooks, ctx, device)
+    interrupt = _Interrupt()
+    objective.train()
+    try:
+        with interrupt.installed():
+            while t.pos["epoch"] < t.cfg.epochs and t.pos["step"] < t.total:
+                if t.epoch(interrupt) != "epochs":
+                    break
+            if t.stop_reason == "interrupted":
+                raise Interrupted(interrupt.signal or signal.SIGINT)
+    except KeyboardInterrupt:
+        t.interrupted(t.stop_reason == "interrupted")
+        raise
+    return t.finish()
 
-    rt = Runtime.resolve(cfg, device)
-    net = objective.enhancer  # the plain network: what checkpoints and validation use
-    if ckpt is not None:
-        net.load_state_dict(ckpt["model"])
-        objective.load_extra_state(ckpt)
-    objective.to(device=device, memory_format=rt.memory_format)
-    bn_ranks = ctx.world if cfg.sync_bn else 1  # ranks whose samples one BatchNorm sees
-    plan = _memory_plan(cfg, objective, data, collate_fn, rt, ctx, ckpt)
-    step_module: nn.Module = _Step(objective)
-    if ctx.distributed:
+
+class _Training:
+    """One rank's live run: what :func:`fit` set up (runtime, weights and position restored,
+    DDP, optimizer, memory plan, config.json, logger, progress bar) and its step, epoch end and
+    finish."""
+
+    def __init__(self, start: RunStart, objective, data, collate_fn, validate, hooks, ctx, device):
+        cfg, ckpt = start.cfg, start.checkpoint
+        self.cfg, self.ckpt, self.resumed_from = cfg, ckpt, start.resumed_from
+        self.objective, self.data, self.collate_fn = objective, data, collate_fn
+        self.validate, self.hooks, self.ctx, self.device = validate, hooks, ctx, device
+        self.run_dir = Path(cfg.out)
+        self.last_path, self.best_path = self.run_dir / "last.pt", self.run_dir / "best.pt"
+        self.main_rank = ctx.is_main
+        self._check_world()
+        self._prepare_folder()
+        self.rt = rt = Runtime.resolve(cfg, device)
+        self.net = objective.enhancer  # the plain network: what checkpoints and validation use
+        if ckpt is not None:
+            self.net.load_state_dict(ckpt["model"])
+            objective.load_extra_state(ckpt)
+        objective.to(device=device, memory_format=rt.memory_format)
+        self.bn_ranks = ctx.world if cfg.sync_bn else 1  # ranks whose samples one BatchNorm sees
+        self.plan = _memory_plan(cfg, objective, data, collate_fn, rt, ctx, ckpt)
+        self.step_module = self._step_module()
+        self.params = objective.trainable_parameters()
+        self.opt = opt = torch.optim.Adam(self.params, lr=cfg.lr)
+        self.scaler = torch.amp.GradScaler(device.type, enabled=rt.amp_dtype == torch.float16)
+        self.n_batches = batches_per_epoch(len(data), cfg.batch_size)
+        self.pos = pos = {
+            "step": 0,
+            "epoch": 0,
+            "batch_in_epoch": 0,
+            "epoch_loss_sum": 0.0,
+            "epoch_loss_n": 0,
+            "best_metric": float("nan"),
+            "best_epoch": -1,
+            "best_step": -1,  # the step best.pt holds (-1: none yet)
+            "elapsed_s": 0.0,
+        }
+        if ckpt is not None:
+            opt.load_state_dict(ckpt["optimizer"])
+            self.scaler.load_state_dict(ckpt["scaler"])
+            set_rng_state(ckpt["rng"])
+            for k in pos:
+                pos[k] = ckpt.get(k, pos[k]) if k == "best_step" else ckpt[k]  # older runs: none
+        self.described = objective.describe()
+        self.resolved = self._resolved_config()
+        if self.main_rank:
+            text = json.dumps(self.resolved, indent=1, sort_keys=True) + "\n"
+            atomic_write_text(self.run_dir / "config.json", text)
+            upto = pos["step"] if ckpt is not None else None
+            self.log: Logger = Logger(self.run_dir, upto_step=upto)
+        else:
+            self.log = NullLogger()
+        self.total = cfg.epochs * self.n_batches
+        if cfg.max_steps is not None:
+            self.total = min(self.total, cfg.max_steps)
+        self.higher_better = validate.higher_better if validate is not None else False
+        self.title = self.described.get("title", f"{cfg.model} on {Path(cfg.shards).name}")
+        self.run = RunState(cfg, objective, pos, ctx.rank, ctx.world)
+        self.bar = self._progress_bar()
+        self.t_start = self.last_plot = time.perf_counter()
+        self.elapsed0 = pos["elapsed_s"]
+        self.stop_reason = "epochs"  # why the run stopped ("epochs": it ran them all)
+
+    def _check_world(self) -> None:
+        cfg, ctx = self.cfg, self.ctx
+        if ctx.distributed and cfg.batch_size % ctx.world:
+            raise ValueError(
+                f"--batch-size {cfg.batch_size} is the global batch and must be a multiple of "
+                f"the {ctx.world} processes"
+            )
+        if ctx.distributed and len(self.data) < cfg.batch_size:
+            raise ValueError(
+                f"the {cfg.train_split} split holds {len(self.data)} samples, fewer than one "
+                f"global batch of {cfg.batch_size}; lower --batch-size"
+            )
+
+    def _prepare_folder(self) -> None:
+        """The run folder (main rank); on a resume without its stale temporary files, and a
+        last.pt that did not load moved aside."""
+        if not self.main_rank:
+            return
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if self.resumed_from is not None:
+            remove_stale_temps(self.run_dir)
+            if self.resumed_from != self.last_path and self.last_path.exists():
+                # keep the bad file for inspection, out of the way of the next save's rotation
+                os.replace(self.last_path, self.run_dir / "last.pt.corrupt")
+
+    def _step_module(self) -> nn.Module:
+        """What a step calls: the objective's loss, DDP-wrapped under a distributed launcher
+        (BatchNorm first made global with ``sync_bn``)."""
+        cfg, ctx, device = self.cfg, self.ctx, self.device
+        step_module: nn.Module = _Step(self.objective)
+        if not ctx.distributed:
+            return step_module
         import inspect
 
         from torch.nn.parallel import DistributedDataParallel as DDP
 
         if cfg.sync_bn:
-            objective.enhancer = net = ddp.convert_sync_batchnorm(net, ctx, device)
+            self.objective.enhancer = self.net = ddp.convert_sync_batchnorm(self.net, ctx, device)
         # with synced statistics the buffers agree on every rank: no per-forward broadcast
         sync_kw = (
             "forward_sync_buffers"
             if "forward_sync_buffers" in inspect.signature(DDP.__init__).parameters
             else "broadcast_buffers"
         )
-        step_module = DDP(
+        return DDP(
             step_module,
             device_ids=[device.index] if device.type == "cuda" else None,
             **{sync_kw: not cfg.sync_bn},
         )
-    params = objective.trainable_parameters()
-    opt = torch.optim.Adam(params, lr=cfg.lr)
-    scaler = torch.amp.GradScaler(device.type, enabled=rt.amp_dtype == torch.float16)
-    n_batches = batches_per_epoch(len(data), cfg.batch_size)
 
-    pos = {
-        "step": 0,
-        "epoch": 0,
-        "batch_in_epoch": 0,
-        "epoch_loss_sum": 0.0,
-        "epoch_loss_n": 0,
-        "best_metric": float("nan"),
-        "best_epoch": -1,
-        "best_step": -1,  # the step best.pt holds (-1: none yet)
-        "elapsed_s": 0.0,
-    }
-    if ckpt is not None:
-        opt.load_state_dict(ckpt["optimizer"])
-        scaler.load_state_dict(ckpt["scaler"])
-        set_rng_state(ckpt["rng"])
-        for k in pos:
-            pos[k] = ckpt.get(k, pos[k]) if k == "best_step" else ckpt[k]  # older runs: none
-    described = objective.describe()
-    resolved = json.loads(cfg.to_json())
-    resolved.update(described.get("config", {}))
-    resolved.update(
-        objective=objective.kind,
-        resolved_device=str(device),
-        resolved_loss=objective.loss_name,
-        resolved_channels_last=rt.channels_last,
-        resolved_workers=rt.workers,
-        train_samples=len(data),
-        batches_per_epoch=n_batches,
-        parameters=sum(p.numel() for p in net.parameters()),
-        torch=torch.__version__,
-        threads=torch.get_num_threads(),
-        world_size=ctx.world,
-        backend=ctx.backend,
-        per_rank_batch=cfg.batch_size // ctx.world,
-    )
-    if resumed_from is not None:
-        resolved["resumed_from"] = resumed_from.name
-    if plan is not None:
-        resolved["memory_plan"] = plan.to_json()
-    if main_rank:
-        text = json.dumps(resolved, indent=1, sort_keys=True) + "\n"
-        atomic_write_text(run_dir / "config.json", text)
-        log: Logger = Logger(run_dir, upto_step=pos["step"] if ckpt is not None else None)
-    else:
-        log = NullLogger()
-    total = cfg.epochs * n_batches
-    if cfg.max_steps is not None:
-        total = min(total, cfg.max_steps)
-    higher_better = validate.higher_better if validate is not None else False
-    title = described.get("title", f"{cfg.model} on {Path(cfg.shards).name}")
-    run = RunState(cfg, objective, pos, ctx.rank, ctx.world)
+    def _resolved_config(self) -> dict:
+        """config.json: the configuration, the objective's entries and what was resolved."""
+        cfg, ctx, objective = self.cfg, self.ctx, self.objective
+        resolved = json.loads(cfg.to_json())
+        resolved.update(self.described.get("config", {}))
+        resolved.update(
+            objective=objective.kind,
+            resolved_device=str(self.device),
+            resolved_loss=objective.loss_name,
+            resolved_channels_last=self.rt.channels_last,
+            resolved_workers=self.rt.workers,
+            train_samples=len(self.data),
+            batches_per_epoch=self.n_batches,
+            parameters=sum(p.numel() for p in self.net.parameters()),
+            torch=torch.__version__,
+            threads=torch.get_num_threads(),
+            world_size=ctx.world,
+            backend=ctx.backend,
+            per_rank_batch=cfg.batch_size // ctx.world,
+        )
+        if self.resumed_from is not None:
+            resolved["resumed_from"] = self.resumed_from.name
+        if self.plan is not None:
+            resolved["memory_plan"] = self.plan.to_json()
+        return resolved
 
-    def state() -> dict:
-        extra = {OBJECTIVE_KEY: objective.kind, "world_size": ctx.world}
+    def _progress_bar(self):
+        from tqdm import tqdm
+
+        ctx = self.ctx
+        return tqdm(
+            total=self.total,
+            initial=self.pos["step"],
+            unit="step",
+            desc=self.described.get("desc", f"train {self.cfg.model}")
+            + (f" x{ctx.world}" if ctx.distributed else ""),
+            disable=not (self.cfg.progress and self.main_rank),
+            dynamic_ncols=True,
+            file=sys.stderr,
+        )
+
+    # -- checkpoints -------------------------------------------------------------------------
+    def state(self) -> dict:
+        extra = {OBJECTIVE_KEY: self.objective.kind, "world_size": self.ctx.world}
+        plan = self.plan
         if plan is not None and plan.micro_batches > 1:
-            extra[MICRO_BATCH_KEY] = plan.micro_batch * bn_ranks
-        extra.update(objective.extra_state())
-        return training_state(net, opt, scaler, cfg, pos, extra)
+            extra[MICRO_BATCH_KEY] = plan.micro_batch * self.bn_ranks
+        extra.update(self.objective.extra_state())
+        return training_state(self.net, self.opt, self.scaler, self.cfg, self.pos, extra)
 
-    def save_last() -> None:
-        if main_rank:
-            save_checkpoint(state(), last_path)
+    def save_last(self) -> None:
+        if self.main_rank:
+            save_checkpoint(self.state(), self.last_path)
 
-    def better(metric: float) -> bool:
+    def _score(self, metric: float, epoch: int, fallback: bool = False) -> None:
+        """Record ``metric`` of the state now (of ``epoch``) as the best when it is (or
+        ``fallback``), then save last.pt (the resume point first) and, when best, best.pt."""
+        pos = self.pos
         best = pos["best_metric"]
-        if math.isnan(best):
-            return True
-        return metric > best if higher_better else metric < best
-
-    from tqdm import tqdm
-
-    bar = tqdm(
-        total=total,
-        initial=pos["step"],
-        unit="step",
-        desc=described.get("desc", f"train {cfg.model}")
-        + (f" x{ctx.world}" if ctx.distributed else ""),
-        disable=not (cfg.progress and main_rank),
-        dynamic_ncols=True,
-        file=sys.stderr,
-    )
-    t_start = time.perf_counter()
-    last_plot = t_start
-    elapsed0 = pos["elapsed_s"]
-    stop_reason = "epochs"
-    interrupt = _Interrupt()
-    objective.train()
-    try:
-        with interrupt.installed():
-            while pos["epoch"] < cfg.epochs and pos["step"] < total:
-                epoch = pos["epoch"]
-                lr = lr_at(cfg, epoch, pos["step"], total)
-                loader = train_loader(
-                    data,
-                    cfg.batch_size,
-                    epoch,
-                    cfg.seed,
-                    start_batch=pos["batch_in_epoch"],
-                    workers=rt.workers,
-                    pin_memory=device.type == "cuda",
-                    rank=ctx.rank,
-                    world=ctx.world,
-                    collate_fn=collate_fn,
-                )
-                t_last = time.perf_counter()
-                stopped = False
-                for batch in loader:
-                    lr = lr_at(cfg, epoch, pos["step"], total)
-                    for g in opt.param_groups:
-                        g["lr"] = lr
-                    batch = objective.batch_to(batch, rt)
-                    chunks = [batch]
-                    if plan is not None and plan.micro_batches > 1:
-                        chunks = objective.split_batch(batch, plan.micro_batch)
-                    opt.zero_grad(set_to_none=True)
-                    value, parts = accumulate(
-                        chunks,
-                        lambda b: step_module(b, rt),
-                        lambda loss: scaler.scale(loss).backward(),
-                        objective.batch_len,
-                        objective,
-                        getattr(step_module, "no_sync", None),
-                        lambda i, n: bar.set_postfix_str(f"micro-batch {i}/{n} of this step"),
-                    )
-                    if ctx.distributed:
-                        # the global batch's loss (and parts): the mean of the ranks' slices
-                        names = list(parts)
-                        means = ddp.mean_over_ranks(
-                            ctx, [value] + [parts[k] for k in names], device
-                        )
-                        value, parts = means[0], dict(zip(names, means[1:], strict=True))
-                    if not math.isfinite(value):
-                        where = (
-                            f"{last_path} (step {pos['step']})"
-                            if last_path.is_file()
-                            else "none was written"
-                        )
-                        raise NonFiniteLoss(
-                            f"training loss became {value} at step {pos['step'] + 1} "
-                            f"(epoch {epoch}, lr {lr:g}; parts {parts}); stopped without "
-                            f"saving this state. Last checkpoint: {where}. "
-                            + objective.nonfinite_hint
-                        )
-                    if cfg.grad_clip:
-                        scaler.unscale_(opt)
-                        nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-                    scaler.step(opt)
-                    scaler.update()
-                    now = time.perf_counter()
-                    sps = objective.batch_len(batch) * ctx.world / max(now - t_last, 1e-9)
-                    t_last = now
-                    pos["step"] += 1
-                    pos["batch_in_epoch"] += 1
-                    pos["epoch_loss_sum"] += value
-                    pos["epoch_loss_n"] += 1
-                    pos["elapsed_s"] = elapsed0 + now - t_start
-                    record = {
-                        "step": pos["step"],
-                        "epoch": epoch,
-                        "batch": pos["batch_in_epoch"],
-                        "loss": value,
-                        "lr": lr,
-                        "samples_per_s": round(sps, 3),
-                        "elapsed_s": round(pos["elapsed_s"], 3),
-                        **{f"part_{k}": v for k, v in parts.items()},
-                    }
-                    log.step(record)
-                    for h in hooks:
-                        h.after_step(run, record)
-                    bar.update(1)
-                    bar.set_postfix(
-                        loss=f"{value:.4f}", samples_s=f"{sps:.1f}", **objective.postfix(parts)
-                    )
-                    if cfg.save_every and pos["step"] % cfg.save_every == 0:
-                        save_last()
-                    timed_out = cfg.max_time is not None and now - t_start >= cfg.max_time
-                    halt, timed_out, hooked = ddp.any_rank(
-                        ctx, [interrupt.requested, timed_out, run.stop], device
-                    )
-                    if halt:
-                        stopped, stop_reason = True, "interrupted"
-                        break
-                    if pos["step"] >= total:
-                        stopped, stop_reason = True, "max_steps"
-                        break
-                    if timed_out or hooked:
-                        stopped, stop_reason = True, "max_time" if timed_out else "hook"
-                        break
-                if pos["batch_in_epoch"] >= n_batches or not stopped:
-                    # epoch finished
-                    mean = pos["epoch_loss_sum"] / max(pos["epoch_loss_n"], 1)
-                    row = {"epoch": epoch, "last_step": pos["step"], "mean_loss": mean, "lr": lr}
-                    metric = mean
-                    if validate is not None and main_rank:
-                        objective.eval()
-                        row.update(validate.fn(net, rt))
-                        objective.train()
-                        metric = float(row[validate.metric])
-                    row["elapsed_s"] = round(pos["elapsed_s"], 3)
-                    log.epoch(row)
-                    for h in hooks:
-                        h.after_epoch(run, row)
-                    pos.update(
-                        epoch=epoch + 1, batch_in_epoch=0, epoch_loss_sum=0.0, epoch_loss_n=0
-                    )
-                    improved = better(metric)
-                    if improved:
-                        pos["best_metric"], pos["best_epoch"] = float(metric), epoch
-                        pos["best_step"] = pos["step"]
-                    save_last()
-                    if improved and main_rank:
-                        atomic_torch_save(state(), best_path)
-                    if main_rank and time.perf_counter() - last_plot >= PLOT_EVERY_S:
-                        log.dump({"config": resolved})
-                        log.plot(run_dir / "loss.png", title)
-                        last_plot = time.perf_counter()
-                if stopped:
-                    break
-            if stop_reason == "interrupted":
-                raise Interrupted(interrupt.signal or signal.SIGINT)
-    except KeyboardInterrupt:
-        if stop_reason == "interrupted":  # a clean stop between steps: exact to resume
-            save_last()
-        log.dump({"config": resolved, "stopped": "interrupted"})
-        bar.close()
-        log.close()
-        raise
-    bar.close()
-    if pos["epoch_loss_n"] > 0 or pos["best_step"] < 0:
-        # steps since the last epoch end, never scored: score them once, as an epoch end would
-        # (validation, else their mean loss), so best.pt is never older than a better last.pt
-        metric = pos["epoch_loss_sum"] / max(pos["epoch_loss_n"], 1)
-        if validate is not None and main_rank:
-            objective.eval()
-            metric = float(validate.fn(net, rt)[validate.metric])
-            objective.train()
-        improved = better(metric) or not best_path.is_file()
+        improved = math.isnan(best) or (metric > best if self.higher_better else metric < best)
+        improved = improved or fallback
         if improved:
-            pos["best_metric"], pos["best_epoch"] = float(metric), pos["epoch"]
+            pos["best_metric"], pos["best_epoch"] = float(metric), epoch
             pos["best_step"] = pos["step"]
-        save_last()  # the resume point first, as at an epoch end
-        if improved and main_rank:
-            atomic_torch_save(state(), best_path)
-    else:
-        save_last()
-    log.dump({"config": resolved, "stopped": stop_reason})
-    log.plot(run_dir / "loss.png", title)
-    log.close()
-    if ctx.distributed:
-        import torch.distributed as dist
+        self.save_last()
+        if improved and self.main_rank:
+            atomic_torch_save(self.state(), self.best_path)
 
-        dist.barrier()  # rank 0's files are complete when any rank returns
-    recent = [r["loss"] for r in log.steps[-10:]]
-    summary = {
-        "run_dir": str(run_dir),
-        "model": cfg.model,
-        "steps": pos["step"],
-        "epochs_done": pos["epoch"],
-        "best_step": pos["best_step"],
-        "best_metric": pos["best_metric"],
-        "best_by": validate.metric if validate is not None else "mean training loss",
-        "stopped": stop_reason,
-        "final_loss": recent[-1] if recent else float("nan"),
-        "first_loss": log.steps[0]["loss"] if log.steps else float("nan"),
-        "recent_mean_loss": sum(recent) / len(recent) if recent else float("nan"),
-        "seconds": time.perf_counter() - t_start,
-        "loss": objective.loss_name,
-        "device": str(device),
-        "rank": ctx.rank,
-        "world_size": ctx.world,
-        "resumed_from": str(resumed_from) if resumed_from is not None else None,
-        **described.get("summary", {}),
-    }
-    for h in hooks:
-        h.after_run(run, summary)
-    return summary
+    def _validated(self, metric: float) -> tuple[float, dict]:
+        """(the validation's metric, its row) on the main rank; (``metric``, {}) without one."""
+        validate = self.validate
+        if validate is None or not self.main_rank:
+            return metric, {}
+        self.objective.eval()
+        row = validate.fn(self.net, self.rt)
+        self.objective.train()
+        return float(row[validate.metric]), row
+
+    # -- the loop ----------------------------------------------------------------------------
+    def epoch(self, interrupt: _Interrupt) -> str:
+        """Steps of the current epoch from its next batch; its end when it ran out of batches
+        or no stop came first.  The :attr:`stop_reason` ("epochs": none yet)."""
+        cfg, ctx, pos = self.cfg, self.ctx, self.pos
+        epoch = pos["epoch"]
+        lr = lr_at(cfg, epoch, pos["step"], self.total)
+        loader = train_loader(
+            self.data,
+            cfg.batch_size,
+            epoch,
+            cfg.seed,
+            start_batch=pos["batch_in_epoch"],
+            workers=self.rt.workers,
+            pin_memory=self.device.type == "cuda",
+            rank=ctx.rank,
+            world=ctx.world,
+            collate_fn=self.collate_fn,
+        )
+        self.t_last = time.perf_counter()
+        for batch in loader:
+            lr = lr_at(cfg, epoch, pos["step"], self.total)
+            now = self.step(batch, epoch, lr)
+            timed_out = cfg.max_time is not None and now - self.t_start >= cfg.max_time
+            halt, timed_out, hooked = ddp.any_rank(
+                ctx, [interrupt.requested, timed_out, self.run.stop], self.device
+            )
+            if halt:
+                self.stop_reason = "interrupted"
+            elif pos["step"] >= self.total:
+                self.stop_reason = "max_steps"
+            elif timed_out or hooked:
+                self.stop_reason = "max_time" if timed_out else "hook"
+            if self.stop_reason != "epochs":
+                break
+        if pos["batch_in_epoch"] >= self.n_batches or self.stop_reason == "epochs":
+            self.end_epoch(epoch, lr)
+        return self.stop_reason
+
+    def step(self, batch, epoch: int, lr: float) -> float:
+        """One optimizer step on ``batch`` (in the plan's micro-batches), logged; the time it
+        ended (``time.perf_counter``)."""
+        cfg, ctx, objective, opt, scaler = self.cfg, self.ctx, self.objective, self.opt, self.scaler
+        pos, params, plan, bar = self.pos, self.params, self.plan, self.bar
+        for g in opt.param_groups:
+            g["lr"] = lr
+        batch = objective.batch_to(batch, self.rt)
+        chunks = [batch]
+        if plan is not None and plan.micro_batches > 1:
+            chunks = objective.split_batch(batch, plan.micro_batch)
+        opt.zero_grad(set_to_none=True)
+        value, parts = accumulate(
+            chunks,
+            lambda b: self.step_module(b, self.rt),
+            lambda loss: scaler.scale(loss).backward(),
+            objective.batch_len,
+            objective,
+            getattr(self.step_module, "no_sync", None),
+            lambda i, n: bar.set_postfix_str(f"micro-batch {i}/{n} of this step"),
+        )
+        if ctx.distributed:
+            # the global batch's loss (and parts): the mean of the ranks' slices
+            names = list(parts)
+            means = ddp.mean_over_ranks(ctx, [value] + [parts[k] for k in names], self.device)
+            value, parts = means[0], dict(zip(names, means[1:], strict=True))
+        if not math.isfinite(value):
+            self._nonfinite(value, parts, epoch, lr)
+        if cfg.grad_clip:
+            scaler.unscale_(opt)
+            nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        scaler.step(opt)
+        scaler.update()
+        now = time.perf_counter()
+        sps = objective.batch_len(batch) * ctx.world / max(now - self.t_last, 1e-9)
+        self.t_last = now
+        pos["step"] += 1
+        pos["batch_in_epoch"] += 1
+        pos["epoch_loss_sum"] += value
+        pos["epoch_loss_n"] += 1
+        pos["elapsed_s"] = self.elapsed0 + now - self.t_start
+        record = {
+            "step": pos["step"],
+            "epoch": epoch,
+            "batch": pos["batch_in_epoch"],
+            "loss": value,
+            "lr": lr,
+            "samples_per_s": round(sps, 3),
+            "elapsed_s": round(pos["elapsed_s"], 3),
+            **{f"part_{k}": v for k, v in parts.items()},
+        }
+        self.log.step(record)
+        for h in self.hooks:
+            h.after_step(self.run, record)
+        bar.update(1)
+        bar.set_postfix(loss=f"{value:.4f}", samples_s=f"{sps:.1f}", **objective.postfix(parts))
+        if cfg.save_every and pos["step"] % cfg.save_every == 0:
+            self.save_last()
+        return now
+
+    def _nonfinite(self, value: float, parts: dict, epoch: int, lr: float) -> None:
+        pos, last_path = self.pos, self.last_path
+        where = f"{last_path} (step {pos['step']})" if last_path.is_file() else "none was written"
+        raise NonFiniteLoss(
+            f"training loss became {value} at step {pos['step'] + 1} "
+            f"(epoch {epoch}, lr {lr:g}; parts {parts}); stopped without "
+            f"saving this state. Last checkpoint: {where}. " + self.objective.nonfinite_hint
+        )
+
+    def end_epoch(self, epoch: int, lr: float) -> None:
+        """The finished epoch: its mean loss and validation logged, the hooks told, the
+        position moved to the next epoch, last.pt (and best.pt when best) saved, and now and
+        then the log and the loss curve written."""
+        pos = self.pos
+        mean = pos["epoch_loss_sum"] / max(pos["epoch_loss_n"], 1)
+        row = {"epoch": epoch, "last_step": pos["step"], "mean_loss": mean, "lr": lr}
+        metric, scores = self._validated(mean)
+        row.update(scores)
+        row["elapsed_s"] = round(pos["elapsed_s"], 3)
+        self.log.epoch(row)
+        for h in self.hooks:
+            h.after_epoch(self.run, row)
+        pos.update(epoch=epoch + 1, batch_in_epoch=0, epoch_loss_sum=0.0, epoch_loss_n=0)
+        self._score(metric, epoch)
+        if self.main_rank and time.perf_counter() - self.last_plot >= PLOT_EVERY_S:
+            self.log.dump({"config": self.resolved})
+            self.log.plot(self.run_dir / "loss.png", self.title)
+            self.last_plot = time.perf_counter()
+
+    # -- the end -----------------------------------------------------------------------------
+    def interrupted(self, between_steps: bool) -> None:
+        """Ctrl-C / SIGTERM: a clean stop between steps saves last.pt (exact to resume)."""
+        if between_steps:
+            self.save_last()
+        self.log.dump({"config": self.resolved, "stopped": "interrupted"})
+        self.bar.close()
+        self.log.close()
+
+    def finish(self) -> dict:
+        """The last save (steps since the last epoch end scored as an epoch end would, so
+        best.pt is never older than a better last.pt), the logs, and the summary."""
+        pos, cfg, ctx, validate = self.pos, self.cfg, self.ctx, self.validate
+        stop_reason = self.stop_reason
+        self.bar.close()
+        if pos["epoch_loss_n"] > 0 or pos["best_step"] < 0:
+            metric, _ = self._validated(pos["epoch_loss_sum"] / max(pos["epoch_loss_n"], 1))
+            self._score(metric, pos["epoch"], fallback=not self.best_path.is_file())
+        else:
+            self.save_last()
+        log = self.log
+        log.dump({"config": self.resolved, "stopped": stop_reason})
+        log.plot(self.run_dir / "loss.png", self.title)
+        log.close()
+        if ctx.distributed:
+            import torch.distributed as dist
+
+            dist.barrier()  # rank 0's files are complete when any rank returns
+        recent = [r["loss"] for r in log.steps[-10:]]
+        summary = {
+            "run_dir": str(self.run_dir),
+            "model": cfg.model,
+            "steps": pos["step"],
+            "epochs_done": pos["epoch"],
+            "best_step": pos["best_step"],
+            "best_metric": pos["best_metric"],
+            "best_by": validate.metric if validate is not None else "mean training loss",
+            "stopped": stop_reason,
+            "final_loss": recent[-1] if recent else float("nan"),
+            "first_loss": log.steps[0]["loss"] if log.steps else float("nan"),
+            "recent_mean_loss": sum(recent) / len(recent) if recent else float("nan"),
+            "seconds": time.perf_counter() - self.t_start,
+            "loss": self.objective.loss_name,
+            "device": str(self.device),
+            "rank": ctx.rank,
+            "world_size": ctx.world,
+            "resumed_from": str(self.resumed_from) if self.resumed_from is not None else None,
+            **self.described.get("summary", {}),
+        }
+        for h in self.hooks:
+            h.after_run(self.run, summary)
+        return summary
