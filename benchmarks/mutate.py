@@ -577,11 +577,11 @@ MUTATIONS: list[Mutation] = [
         ),
     ),
     Mutation(
-        "pretrain-task checks a batch larger than its dataset",
-        "enhance/taskdriven.py",
-        "    bs = min(batch_size, len(dataset))",
-        "    bs = batch_size",
-        (f"{T_MEMPLAN}::test_pretrain_task_checks_its_step_against_the_memory",),
+        "pretrain-task plans a batch larger than its split's frames",
+        MEMPLAN,
+        "    n = objective.batch_len(batch)\n",
+        "    n = max(objective.batch_len(batch), 8)\n",
+        (f"{T_MEMPLAN}::test_pretrain_task_plans_its_step_against_the_memory",),
     ),
     Mutation(
         "eval inference form not row-streamed",

@@ -174,19 +174,7 @@ class TaskDrivenObjective(Objective):
         return total
 
     def split_batch(self, batch: dict, size: int) -> list[dict]:
-        """The batch in micro-batches of at most ``size`` frames: each tensor and list of one
-        entry per frame is cut along the frames, anything else (constants of the batch) kept."""
-        n = self.batch_len(batch)
-        out = []
-        for i in range(0, n, size):
-            chunk = {}
-            for k, v in batch.items():
-                per_frame = (isinstance(v, Tensor) and v.dim() > 0 and v.shape[0] == n) or (
-                    isinstance(v, list) and len(v) == n
-                )
-                chunk[k] = v[i : i + size] if per_frame else v
-            out.append(chunk)
-        return out
+        return split_frames(batch, self.batch_len(batch), size)
 
     def extra_state(self) -> dict:
         return {FIE_KEY: self.fie.state_dict()} if self.fie is not None else {}
@@ -229,3 +217,77 @@ def float_tensors(value) -> list[Tensor]:
     if isinstance(value, list | tuple):
         return [t for v in value for t in float_tensors(v)]
     return []
+
+
+def split_frames(batch: dict, n: int, size: int) -> list[dict]:
+    """A dict batch of ``n`` frames in micro-batches of at most ``size`` frames: each tensor and
+    list of one entry per frame is cut along the frames, anything else (constants of the batch)
+    kept."""
+    out = []
+    for i in range(0, n, size):
+        chunk = {}
+        for k, v in batch.items():
+            per_frame = (isinstance(v, Tensor) and v.dim() > 0 and v.shape[0] == n) or (
+                isinstance(v, list) and len(v) == n
+            )
+            chunk[k] = v[i : i + size] if per_frame else v
+        out.append(chunk)
+    return out
+
+
+class TaskPretrainObjective(Objective):
+    """A task network's own loss on the CLEAN images of a batch (``enhance pretrain-task``):
+    ``task.loss(task(clean), batch)``, in float32.  The network that trains (and checkpoints
+    store under ``model``) is the task's, ``task.network``; there is no enhancer.
+
+    The memory plan probes the network on crops of the first clean frame with every output it
+    returns summed (the task's labels live on the whole frame); every task loss is a mean over
+    the batch's images, so micro-batches weighted by their share give the batch's loss."""
+
+    kind = "task-pretrain"
+    plannable = True
+    nonfinite_hint = "Try a lower --lr."
+
+    def __init__(self, task: Task):
+        super().__init__()
+        self.task = task
+        self.enhancer = task.network  # the network fit trains, checkpoints and moves
+        self.loss_name = f"{task.name} task loss"
+
+    def training_loss(self, batch: dict, runtime: Runtime) -> tuple[Tensor, dict[str, float]]:
+        with runtime.autocast():
+            out = self.task(batch["clean"])
+        return self.task.loss(out, batch).float(), {}
+
+    def batch_to(self, batch: dict, runtime: Runtime) -> dict:
+        batch = batch_to(batch, runtime.device)
+        batch["clean"] = runtime.to_device(batch["clean"])
+        return batch
+
+    def batch_len(self, batch: dict) -> int:
+        return int(batch["clean"].shape[0])
+
+    def sample_size(self, batch: dict) -> tuple[int, int]:
+        h, w = batch["clean"].shape[-2:]
+        return int(h), int(w)
+
+    def probe_batch(self, batch: dict, height: int, width: int) -> dict:
+        return {"clean": batch["clean"][:1, ..., :height, :width]}
+
+    def probe_loss(self, batch: dict, runtime: Runtime) -> Tensor:
+        with runtime.autocast():
+            return sum(t.float().mean() for t in float_tensors(self.task(batch["clean"])))
+
+    def split_batch(self, batch: dict, size: int) -> list[dict]:
+        return split_frames(batch, self.batch_len(batch), size)
+
+    def network_label(self, cfg) -> str:
+        return f"{self.task.name} task network"
+
+    def describe(self) -> dict:
+        name = self.task.name
+        return {
+            "title": f"{name} task network on the clean frames",
+            "desc": f"pretrain {name}",
+            "summary": {"task": name},
+        }

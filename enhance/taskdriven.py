@@ -16,9 +16,6 @@ their stored configuration holds the task (config.json: ``task``), so ``--resume
 from __future__ import annotations
 
 import json
-import math
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -29,8 +26,8 @@ from enhance.engine.config import TaskOptions, TrainConfig
 from enhance.engine.loop import Validation
 from enhance.engine.runtime import Runtime
 from enhance.losses import get_loss
-from enhance.objectives import TaskDrivenObjective, float_tensors
-from enhance.tasks.base import Task, batch_to, collate
+from enhance.objectives import TaskDrivenObjective
+from enhance.tasks.base import Task, collate
 from enhance.tasks.evaluate import evaluate_task
 from enhance.train import RunParts, psnr_validation
 
@@ -43,86 +40,6 @@ def pad_to(x: Tensor, m: int) -> tuple[Tensor, tuple[int, int]]:
     if ph or pw:
         x = torch.nn.functional.pad(x, (0, pw, 0, ph), mode="replicate")
     return x, (h, w)
-
-
-def pretrain_task(
-    task: Task,
-    dataset,
-    steps: int = 200,
-    batch_size: int = 4,
-    lr: float = 1e-3,
-    device: str | torch.device = "cpu",
-    seed: int = 0,
-    log_every: int = 10,
-    progress: Callable[[dict], None] | None = None,
-    report: Callable[[str], None] | None = None,
-) -> list[dict]:
-    """Train ``task.network`` on the CLEAN images of ``dataset`` (Adam, cosine decay to 0).
-
-    The dataset's ``epoch`` attribute advances each pass (new flips).  Before the first step
-    the step's memory is checked (:func:`enhance.engine.memplan.check_step_fits`: a probe on
-    small crops of the first frame, scaled to the batch): a step over the memory available
-    raises :class:`~enhance.engine.memplan.StepDoesNotFit` naming the need and a
-    ``--batch-size`` that fits; ``report`` gets the plan's line.  Returns the logged steps.
-    """
-    from enhance.engine.memplan import check_step_fits
-
-    gen = torch.Generator().manual_seed(seed)
-    task.to(device).train()
-    net = task.network
-    device = torch.device(device)
-    first = batch_to(collate([dataset[0]]), device)["clean"]
-    h, w = first.shape[-2:]
-
-    def probe(ph: int, pw: int) -> None:
-        out = task(first[..., :ph, :pw])
-        sum(t.float().mean() for t in float_tensors(out)).backward()  # the labels need whole frames
-        net.zero_grad(set_to_none=True)
-
-    bs = min(batch_size, len(dataset))
-    what = f"{bs} x {w}x{h} ({task.name} task network, fp32 on {device.type})"
-    plan = check_step_fits(net, probe, bs, (int(h), int(w)), device, what, flags=("--batch-size",))
-    if report is not None:
-        report(plan.line(what))
-    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=lr)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, steps) / max(steps, 1)))
-    )
-    n = len(dataset)
-    log, step, epoch = [], 0, 0
-    t0 = time.perf_counter()
-    while step < steps:
-        if hasattr(dataset, "epoch"):
-            dataset.epoch = epoch
-        order = torch.randperm(n, generator=gen).tolist()
-        bs = min(batch_size, n)
-        for s in range(0, n - bs + 1, bs):
-            if step >= steps:
-                break
-            batch = batch_to(collate([dataset[i] for i in order[s : s + bs]]), device)
-            out = task(batch["clean"])
-            loss = task.loss(out, batch)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"non-finite task loss at step {step}")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            if step % log_every == 0 or step == steps - 1:
-                row = {
-                    "step": step,
-                    "epoch": epoch,
-                    "loss": float(loss.detach()),
-                    "lr": sched.get_last_lr()[0],
-                    "elapsed_s": round(time.perf_counter() - t0, 2),
-                }
-                log.append(row)
-                if progress is not None:
-                    progress(row)
-            step += 1
-        epoch += 1
-    task.eval()
-    return log
 
 
 def task_context(opts: TaskOptions) -> dict:

@@ -78,7 +78,7 @@ task-driven (``enhance.taskdriven``).  A resume trains what the run folder's che
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -86,7 +86,7 @@ from torch import nn
 
 from enhance.engine.config import NonFiniteLoss, TaskOptions, TrainConfig
 from enhance.engine.launch import launch as launch_processes
-from enhance.engine.loop import Objective, RunStart, Validation, fit, prepare_run
+from enhance.engine.loop import Hook, Objective, RunStart, Validation, fit, prepare_run
 from enhance.engine.runtime import Runtime
 from enhance.losses import resolve_loss
 from enhance.models import build
@@ -106,12 +106,13 @@ __all__ = [
 @dataclass
 class RunParts:
     """What :func:`enhance.engine.fit` trains in a run: the objective, its data (and how the
-    data batches) and the epoch-end validation."""
+    data batches), the epoch-end validation and the hooks."""
 
     objective: Objective
     data: torch.utils.data.Dataset
     collate_fn: Callable | None = None
     validate: Validation | None = None
+    hooks: Sequence[Hook] = ()
 
 
 def psnr_validation(cfg: TrainConfig) -> Validation:
@@ -154,26 +155,37 @@ def recovery_run(cfg: TrainConfig) -> RunParts:
 
 
 def train(cfg: TrainConfig, resume: bool = False) -> dict:
-    """Run (or resume) a training run; returns a summary dict.  Plain training, or task-driven
-    when the configuration holds a task (on ``resume``: the run's stored configuration, so the
-    run continues as it was started whatever ``cfg.task`` says).  Raises NonFiniteLoss on NaN /
-    inf.  Under a distributed launcher this is one rank of a DDP run (module docstring)."""
+    """Run (or resume) a training run; returns a summary dict.  What trains is the
+    configuration's ``kind`` (on ``resume``: the run's stored configuration's, so the run
+    continues as it was started whatever ``cfg.task`` says): plain training, task-driven
+    training (``enhance.taskdriven``) or the pre-training of a task network
+    (``enhance.taskpretrain``).  Raises NonFiniteLoss on NaN / inf.  Under a distributed
+    launcher this is one rank of a DDP run (module docstring)."""
     start: RunStart = prepare_run(cfg, resume)
     with start:  # the run folder's lock, released however this ends
-        cfg = start.cfg
-        if cfg.task is None:
-            parts = recovery_run(cfg)
-        else:
-            from enhance.taskdriven import task_driven_run
-
-            parts = task_driven_run(cfg, start.checkpoint)
+        parts = run_parts(start.cfg, start.checkpoint)
         return fit(
             start,
             parts.objective,
             parts.data,
             collate_fn=parts.collate_fn,
             validate=parts.validate,
+            hooks=parts.hooks,
         )
+
+
+def run_parts(cfg: TrainConfig, checkpoint: dict | None = None) -> RunParts:
+    """The objective, data, validation and hooks of the run ``cfg`` (``checkpoint``: the one a
+    resume continues from)."""
+    if cfg.kind == "task-driven":
+        from enhance.taskdriven import task_driven_run
+
+        return task_driven_run(cfg, checkpoint)
+    if cfg.kind == "task-pretrain":
+        from enhance.taskpretrain import task_pretrain_run
+
+        return task_pretrain_run(cfg, checkpoint)
+    return recovery_run(cfg)
 
 
 def launch(

@@ -60,7 +60,7 @@ CPU_LR_DECAY = {"milestones": (70, 90), "milestone_unit": "percent"}
 class TaskRecipe:
     """Tables 3 and 5 at one scale."""
 
-    pretrain: dict  # pretrain_task keywords (per task: "steps", "lr")
+    pretrain: dict  # enhance.taskpretrain.pretrain_config keywords (per task: "steps", "lr")
     td_train: dict  # TrainConfig keywords of the task-driven runs
     td_init_from_plain: bool
     eval_n: int | None  # test pairs scored (None = all)

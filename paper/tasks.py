@@ -14,7 +14,7 @@ did not change is reused, so ``table5`` after ``table3`` only adds what Table 5 
 
 1. data: Table 2's demo shards (``OUT/work-SCALE/shards/demo``) when present, else the same
    demo plan synthesised here (``paper.data``);
-2. task networks pre-trained on the CLEAN train frames (``enhance.taskdriven.pretrain_task``),
+2. task networks pre-trained on the CLEAN train frames (``enhance.taskpretrain``),
    then frozen: lane and depth (ground truth: the demo's dense analytic depth); detection only
    with box labels (``DETECTION_BOXES``; the demo shards hold none, so it is skipped and said so);
 3. the plain enhancers: Table 2's runs (``OUT/work-SCALE/runs/demo/<model>/last.pt``) when they
@@ -283,8 +283,9 @@ def setup(ctx: Context) -> TaskSetup:
 
 def pretrain_tasks(s: TaskSetup) -> None:
     """Pre-train (or reuse) each task network on the clean train frames."""
-    from enhance.taskdriven import pretrain_task
-    from enhance.tasks import TaskShardDataset, build_task, save_task
+    from enhance.taskpretrain import pretrain_config, trained_task
+    from enhance.tasks import save_task
+    from enhance.train import train
 
     for t in s.tasks:
         d = s.work / "tasks" / t
@@ -295,21 +296,26 @@ def pretrain_tasks(s: TaskSetup) -> None:
 
         def run(t=t, d=d, steps=steps, kw=kw) -> dict:
             t0 = time.perf_counter()
-            torch.manual_seed(0)
-            task = build_task(t)
-            ds = TaskShardDataset(
-                s.shards[t], task, "train", flip=True, seed=0, clean_only=True, **_context(t)
+            cfg = pretrain_config(
+                str(s.shards[t]),
+                t,
+                str(d),
+                steps,
+                boxes=_boxes() if t == "detection" else None,
+                device=s.ctx.device,
+                progress=False,
+                **kw,
             )
-            hist = pretrain_task(task, ds, steps, device=s.ctx.device, log_every=20, **kw)
-            d.mkdir(parents=True, exist_ok=True)
-            save_task(task, d / "task.pt")
+            summary = train(cfg)
+            save_task(trained_task(d), d / "task.pt")
+            frames = json.loads((d / "config.json").read_text())["train_samples"]
             return {
                 "task": t,
                 "steps": steps,
                 **kw,
-                "clean_train_frames": len(ds),
-                "first_loss": hist[0]["loss"],
-                "last_loss": hist[-1]["loss"],
+                "clean_train_frames": frames,
+                "first_loss": summary["first_loss"],
+                "last_loss": summary["final_loss"],
                 "seconds": round(time.perf_counter() - t0, 1),
             }
 

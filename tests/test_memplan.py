@@ -233,36 +233,41 @@ def test_the_ours_nets_train_checkpointed_by_default():
     assert not build("ours33", **TINY, grad_checkpoint=False).grad_checkpoint
 
 
-def test_pretrain_task_checks_its_step_against_the_memory(shards, monkeypatch):
-    """pretrain-task probes its step before the first one: within the memory it reports the
-    plan's line and trains; over it (a budget of a few bytes more than the process holds)
-    it stops before any step with the need, the budget and a --batch-size (only: it has no
-    micro-batches), leaving the network's weights as they were."""
-    from enhance.taskdriven import pretrain_task
-    from enhance.tasks import TaskShardDataset, build_task
+def test_pretrain_task_plans_its_step_against_the_memory(shards, tmp_path, monkeypatch, capsys):
+    """pretrain-task's run (enhance.taskpretrain) plans its step before the first one as every
+    engine run does: within the memory it prints the plan's line naming the task network and
+    trains the whole batch; a --batch-size over the split's frames is planned on the frames
+    there are; over the memory (a budget where one frame fits, not two) it trains in
+    micro-batches of one frame; where not even one frame fits it stops before any step with the
+    need and the budget, leaving no checkpoint."""
+    from enhance.taskpretrain import pretrain_config
 
-    task = build_task("lane", hidden=32)
-    ds = TaskShardDataset(shards, task, "train", clean_only=True, limit=4)
-    lines = []
-    log = pretrain_task(task, ds, steps=1, batch_size=2, report=lines.append)
-    assert len(log) == 1 and len(lines) == 1
-    assert lines[0].startswith("memory plan: one step of 2 x 64x32 (lane task network")
-    assert lines[0].endswith("the whole batch at once")
-    # a --batch-size over the dataset's frames trains (and is checked) on the frames there are
-    pretrain_task(task, ds, steps=1, batch_size=8, report=lines.append)
-    assert lines[1].startswith("memory plan: one step of 4 x 64x32 (lane task network")
-    before = {k: v.clone() for k, v in task.network.state_dict().items()}
+    def run(name: str, batch_size: int) -> dict:
+        out = str(tmp_path / name)
+        kw = {"task_kwargs": {"hidden": 32}, "limit": 4, "progress": False}
+        return train(pretrain_config(str(shards), "lane", out, 1, batch_size, **kw))
+
+    assert run("fits", 2)["steps"] == 1
+    line = capsys.readouterr().out.strip()
+    assert line.startswith("memory plan: one step of 2 x 64x32 (lane task network, fp32 on cpu)")
+    assert line.endswith("the whole batch at once")
+    run("over", 8)  # the 4 frames there are
+    assert capsys.readouterr().out.startswith(
+        "memory plan: one step of 4 x 64x32 (lane task network"
+    )
     per_sample = 64 * 32 * 500_000  # bytes: a probe reading 500 kB a pixel, 1 GB a frame
     monkeypatch.setattr(memplan, "probe_peak", lambda *a: LinearPeak(0.0, 500_000.0))
     room = memplan.rss_bytes() + memplan.MARGIN * 1.5 * per_sample  # one frame fits, not two
     monkeypatch.setattr(memplan, "memory_budget", lambda device, gb, share=1: (room, "test"))
+    assert run("micro", 2)["steps"] == 1
+    plan = json.loads((tmp_path / "micro" / "config.json").read_text())["memory_plan"]
+    assert plan["micro_batch"] == 1, plan
+    room = memplan.rss_bytes() + memplan.MARGIN * 0.5 * per_sample  # not even one frame
+    monkeypatch.setattr(memplan, "memory_budget", lambda device, gb, share=1: (room, "test"))
     with pytest.raises(StepDoesNotFit) as err:
-        pretrain_task(task, ds, steps=1, batch_size=2)
-    msg = str(err.value)
-    assert "one step of 2 x 64x32 (lane task network" in msg and "(test)" in msg
-    assert msg.endswith("it fits with --batch-size 1")  # not --crop / --memory-budget
-    after = task.network.state_dict()
-    assert all(torch.equal(before[k], after[k]) for k in before)
+        run("none", 2)
+    assert "(test)" in str(err.value)
+    assert not (tmp_path / "none" / "last.pt").exists()
 
 
 def test_probing_puts_the_module_back_as_it_was():

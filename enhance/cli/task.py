@@ -3,11 +3,13 @@
 They are defined on the group ``task_commands``; ``enhance.cli`` attaches each of them to the
 main CLI (``enhance pretrain-task`` ...).
 
-* ``pretrain-task SHARDS --task T [--out RUN]``: trains the task network on the clean frames of
-  the train split (each clean frame once per epoch, random flips); detection needs ``--boxes``
-  (KITTI label_2 folder, VOC XML folder or COCO JSON).  Writes ``RUN/task.pt`` (task checkpoint,
-  ``torch.load(weights_only=True)``), ``RUN/log.json`` and, when the ``--eval-split`` exists,
-  ``RUN/metrics.json`` / ``.md`` (clean frames).  ``RUN`` defaults to ``runs/task-<T>``.
+* ``pretrain-task SHARDS --task T [--out RUN] [--resume] [--nproc N]``: trains the task network
+  on the clean frames of the train split (each clean frame once per epoch, random flips) as a
+  run of the training engine (``enhance.taskpretrain``: run folder, exact resume, DDP,
+  checkpoints); detection needs ``--boxes`` (KITTI label_2 folder, VOC XML folder or COCO JSON).
+  Writes ``RUN/task.pt`` (task checkpoint, ``torch.load(weights_only=True)``), ``RUN/log.json``
+  and, when the ``--eval-split`` exists, ``RUN/metrics.json`` / ``.md`` (clean frames).  ``RUN``
+  defaults to ``runs/task-<T>``.
 * ``eval-task SHARDS|FOLDER --task T --task-checkpoint T.pt [--input degraded|clean]...
   [--enhancer CKPT]...``: task metrics on one split, one row per input plus one per enhancer
   (on the degraded input), to JSON and Markdown; by default beside the first enhancer
@@ -37,6 +39,7 @@ from enhance.cli.common import (
     resolve_device,
 )
 from enhance.threads import set_threads
+from runkit.atomicio import atomic_write_text
 from runkit.clitypes import RUNTIME_ERRORS, CLIGroup, RuntimeFailure
 
 TASK_HELP = "task network (from the enhance.tasks registry)"
@@ -110,6 +113,21 @@ def _protocol_notes(task) -> list[str]:
     return ["COCOeval bbox: map = AP@[.5:.95], map50 = AP@.5, maxDets 100"]
 
 
+# pretrain-task's parameters that set a TrainConfig field (what --resume compares)
+PRETRAIN_FIELDS = {
+    "shards": "shards",
+    "task_name": "task",
+    "steps": "max_steps",
+    "batch_size": "batch_size",
+    "lr": "lr",
+    "split": "train_split",
+    "flip": "flip",
+    "seed": "seed",
+    "device": "device",
+    "quiet": "progress",
+}
+
+
 @task_commands.command("pretrain-task")
 @click.argument("shards", type=click.Path(exists=True, file_okay=False))
 @click.option("--task", "task_name", type=TASK, required=True, help=TASK_HELP)
@@ -145,6 +163,16 @@ def _protocol_notes(task) -> list[str]:
 @device_option()
 @THREADS
 @click.option("--quiet", is_flag=True, help="no per-step log lines")
+@click.option(
+    "--resume", is_flag=True, help="continue the run in --out from its last.pt (as enhance train)"
+)
+@click.option(
+    "--nproc",
+    type=click.IntRange(min=1),
+    default=1,
+    help="DDP processes on this machine (loopback; gloo on CPU, nccl on CUDA); --batch-size "
+    "stays the global batch (each process takes batch-size / nproc). Under torchrun, leave it.",
+)
 def pretrain_task_cmd(
     shards,
     task_name,
@@ -164,51 +192,79 @@ def pretrain_task_cmd(
     device,
     threads,
     quiet,
+    resume,
+    nproc,
 ):
-    """Train a reference task network on the CLEAN images of SHARDS."""
-    import torch
+    """Train a reference task network on the CLEAN images of SHARDS.
 
-    from enhance.taskdriven import pretrain_task
+    The run is enhance train's (enhance.taskpretrain): the run folder holds its config.json,
+    log.csv, loss.png and rotated last.pt / best.pt, --resume continues it exactly, --nproc
+    trains it under DDP; at its end task.pt (the task checkpoint --task-checkpoint takes),
+    log.json and the --eval-split metrics are written."""
+    from click.core import ParameterSource
+
+    from enhance.cli.enhancer import interrupt_hint
+    from enhance.taskpretrain import log_rows, pretrain_config, trained_task
     from enhance.tasks import base as tbase
     from enhance.tasks.evaluate import evaluate_task
+    from enhance.train import launch
+    from runkit.clitypes import exit_interrupted
+    from runkit.interrupt import Interrupted
 
     kwargs = json_object(task_kwargs, "--task-kwargs")
     ctx = _context(task_name, boxes, boxes_image_size)
     check_split(shards, split)
     device = resolve_device(device)
-    set_threads(threads)
-    torch.manual_seed(seed)
-    task = tbase.build_task(task_name, **kwargs)
-    ds = tbase.TaskShardDataset(
-        shards, task, split, limit=limit, flip=flip, seed=seed, clean_only=True, **ctx
-    )
+    if nproc == 1:
+        set_threads(threads)
     run = Path(out) if out else Path("runs") / f"task-{task_name}"
-    run.mkdir(parents=True, exist_ok=True)
-
-    def show(row):
-        if not quiet:
-            click.echo(
-                f"step {row['step']:5d}  loss {row['loss']:.4f}  lr {row['lr']:.2e}  "
-                f"{row['elapsed_s']:.1f}s",
-                err=True,
-            )
-
-    log = pretrain_task(
-        task, ds, steps, batch_size, lr, device, seed, progress=show, report=click.echo
+    click_ctx = click.get_current_context()
+    typed = tuple(
+        field
+        for param, field in PRETRAIN_FIELDS.items()
+        if click_ctx.get_parameter_source(param)
+        in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT)
     )
+    cfg = pretrain_config(
+        shards,
+        task_name,
+        str(run),
+        steps,
+        batch_size,
+        lr,
+        kwargs,
+        boxes,
+        boxes_image_size,
+        split,
+        limit,
+        flip,
+        seed,
+        device=device,
+        progress=not quiet,
+        explicit=typed,
+    )
+    try:
+        launch(cfg, resume=resume, nproc=nproc, threads=threads)
+    except KeyboardInterrupt as e:  # Ctrl-C, SIGTERM
+        exit_interrupted(e, interrupt_hint(run, resume, isinstance(e, Interrupted)))
+    task = trained_task(run)
     tbase.save_task(task, run / "task.pt")
+    stored = json.loads((run / "config.json").read_text())
+    engine_log = json.loads((run / "log.json").read_text())
     doc = {
         "task": task_name,
         "task_kwargs": task.kwargs,
         "shards": str(shards),
-        "split": split,
-        "n_clean_frames": len(ds),
-        "steps": steps,
-        "batch_size": batch_size,
-        "lr": lr,
-        "log": log,
+        "split": stored["train_split"],
+        "n_clean_frames": stored["train_samples"],
+        "steps": stored["max_steps"],
+        "batch_size": stored["batch_size"],
+        "lr": stored["lr"],
+        "log": log_rows(run),
+        "epochs": engine_log["epochs"],  # what a later --resume keeps of the log
     }
-    (run / "log.json").write_text(json.dumps(doc, indent=1) + "\n")
+    atomic_write_text(run / "log.json", json.dumps(doc, indent=1) + "\n")
+    task.to(device)
     try:
         test = tbase.TaskShardDataset(
             shards, task, eval_split, limit=eval_limit, clean_only=True, **ctx

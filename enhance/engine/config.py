@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -61,6 +62,9 @@ class TaskOptions:
     use_fie: False drops L_FI and the FIE (``--no-fie``).
     boxes / boxes_image_size: detection labels (``enhance.tasks.boxes.BoxLabelIndex``).
     init: an enhancer checkpoint to start from (task-driven fine-tuning), else random init.
+    pretrain: True trains the task network itself on the clean frames (``enhance
+        pretrain-task``, ``enhance.taskpretrain``; no enhancer, no task_checkpoint), on the
+        first ``limit`` of them (None: all).
     """
 
     task: str
@@ -72,6 +76,8 @@ class TaskOptions:
     boxes: str | None = None
     boxes_image_size: tuple[int, int] | None = None
     init: str | None = None
+    pretrain: bool = False
+    limit: int | None = None
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
@@ -104,6 +110,8 @@ class TrainConfig:
     # carried over to a run stopped by max_steps
     milestone_unit: str = "epoch"
     lr_gamma: float = 0.2
+    # "step": lr x lr_gamma at each milestone; "cosine": from lr down to 0 over the run's steps
+    lr_schedule: str = "step"
     lr: float = 1e-4
     batch_size: int = 8
     crop: int | None = None  # None / 0 = full frames (the paper trains at 1024 x 512)
@@ -138,7 +146,9 @@ class TrainConfig:
     @property
     def kind(self) -> str:
         """The ``Objective.kind`` this configuration trains."""
-        return "recovery" if self.task is None else "task-driven"
+        if self.task is None:
+            return "recovery"
+        return "task-pretrain" if self.task.pretrain else "task-driven"
 
     def to_json(self) -> str:
         """The stored form; a plain run's has no ``task`` entry (as before the field)."""
@@ -199,7 +209,14 @@ def lr_at(cfg: TrainConfig, epoch: int, step: int = 0, total_steps: int | None =
 
     ``milestone_unit`` "epoch": reached by ``epoch`` (0-based).  "percent": reached by ``step``
     (steps done, 0-based) of a run of ``total_steps``: milestone m at step ceil(m / 100 x
-    total_steps)."""
+    total_steps).  ``lr_schedule`` "cosine" instead: lr x (1 + cos(pi x step / total_steps)) / 2
+    (lr at the first step, 0 after the last)."""
+    if cfg.lr_schedule == "cosine":
+        if total_steps is None:
+            raise ValueError("lr_schedule 'cosine' needs the run's total_steps")
+        return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(step, total_steps) / max(total_steps, 1)))
+    if cfg.lr_schedule != "step":
+        raise ValueError(f"lr_schedule {cfg.lr_schedule!r}; known: step, cosine")
     if cfg.milestone_unit == "epoch":
         reached = sum(1 for m in cfg.milestones if epoch >= m)
     elif cfg.milestone_unit == "percent":

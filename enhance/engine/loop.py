@@ -133,6 +133,10 @@ class Objective(nn.Module):
         """Progress-bar fields besides the loss."""
         return {}
 
+    def network_label(self, cfg: TrainConfig) -> str:
+        """What trains, as the memory plan's line names it (by default the model)."""
+        return cfg.model
+
 
 class _Step(nn.Module):
     """``forward`` = the objective's training loss: what DDP wraps (DDP hooks ``forward``)."""
@@ -371,7 +375,8 @@ def _memory_plan(cfg, objective, data, collate_fn, rt, ctx, ckpt) -> MemoryPlan 
         h, w = objective.sample_size(batch)
         amp = str(rt.amp_dtype).replace("torch.", "") if rt.amp_dtype else "fp32"
         each = " per process" if ctx.distributed else ""
-        what = f"{plan.batch} x {w}x{h}{each} ({cfg.model}, {amp} on {rt.device.type})"
+        net = objective.network_label(cfg)
+        what = f"{plan.batch} x {w}x{h}{each} ({net}, {amp} on {rt.device.type})"
         print(plan.line(what), flush=True)  # stdout: stderr is for progress and errors
     return plan
 
