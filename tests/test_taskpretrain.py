@@ -37,6 +37,11 @@ def test_pretrain_task_resumes_to_the_weights_of_an_uninterrupted_run(shards, tm
         assert (straight / name).is_file(), name
     log = json.loads((straight / "log.json").read_text())
     assert log["n_clean_frames"] == 4 and log["steps"] == 5 and len(log["log"]) == 2
+    # a task-driven --resume of the pre-training run is refused before any step
+    args = ["train", str(shards), "--out", str(straight), "--resume", *LANE]
+    res = CliRunner().invoke(main, [*args, "--task-checkpoint", str(straight / "task.pt")])
+    assert res.exit_code == 1, res.output
+    assert "--task 'lane' (stored: 'lane (pretrain-task)')" in res.output, res.output
 
     cut = tmp_path / "cut"
     cfg = pretrain_config(

@@ -189,10 +189,17 @@ def resume_conflicts(stored: TrainConfig, given: TrainConfig) -> list[str]:
         if name == "milestones":  # one option, two fields: as typed
             mine, theirs = milestones_text(given), milestones_text(stored)
         if name == "task":  # the stored task's options stand; the task itself may not change
-            mine, theirs = (t.task if t is not None else None for t in (mine, theirs))
+            mine, theirs = task_label(mine), task_label(theirs)
         if not _same(name, theirs, mine):
             out.append(f"{option_name(name)} {mine!r} (stored: {theirs!r})")
     return out
+
+
+def task_label(opts: TaskOptions | None) -> str | None:
+    """What a --resume compares of a task: its name, and whether the run pre-trains it."""
+    if opts is None:
+        return None
+    return f"{opts.task} (pretrain-task)" if opts.pretrain else opts.task
 
 
 def milestones_text(cfg: TrainConfig) -> str:

@@ -1,13 +1,13 @@
 """The training loop: ``fit(cfg, objective, data, validate=..., hooks=...)``.
 
-One loop serves every kind of training (plain recovery, task-driven): what differs is the
-:class:`Objective` (what a batch's loss is, which parameters train, what else a checkpoint holds)
-and the data.  Written once here: the run folder (config.json, logs, loss curve, rotated
-SHA-256 checkpoints), exact resume, DDP, the memory plan before the first step (a
-``plannable`` objective's step in micro-batches and / or checkpointed when it would not fit the
-memory: ``enhance.engine.memplan``; every resume plans again), the learning-rate schedule,
-gradient clipping, the NaN stop, ``max_steps`` / ``max_time`` (agreed across ranks), the
-progress bar, validation and ``best.pt``, and the interrupt.
+One loop serves every kind of training (plain recovery, task-driven, the pre-training of a task
+network): what differs is the :class:`Objective` (what a batch's loss is, which parameters
+train, what else a checkpoint holds) and the data.  Written once here: the run folder
+(config.json, logs, loss curve, rotated SHA-256 checkpoints), exact resume, DDP, the memory plan
+before the first step (a ``plannable`` objective's step in micro-batches and / or checkpointed
+when it would not fit the memory: ``enhance.engine.memplan``; every resume plans again), the
+learning-rate schedule, gradient clipping, the NaN stop, ``max_steps`` / ``max_time`` (agreed
+across ranks), the progress bar, validation and ``best.pt``, and the interrupt.
 
 Interrupt (Ctrl-C / SIGINT, and SIGTERM, what a batch scheduler or ``kill`` sends): the step in
 flight finishes, ``last.pt`` is written with the state after that step (weights, optimizer,
