@@ -13,6 +13,7 @@ a finished run, what ``save_task`` writes as the run's ``task.pt``.
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 from pathlib import Path
@@ -130,8 +131,6 @@ def trained_task(run_dir: str | os.PathLike) -> Task:
 def log_rows(run_dir: str | os.PathLike) -> list[dict]:
     """The steps :class:`StepLines` reports, from the run's log: step (0-based), epoch, loss,
     lr, elapsed_s."""
-    import json
-
     steps = json.loads((Path(run_dir) / "log.json").read_text())["steps"]
     last = len(steps)
     return [
