@@ -1,6 +1,6 @@
 """Which crops can the lane head take?  A frozen lane net's loss on windows of its frames.
 
-The lane net (``LaneTask``, hidden 32) is trained with ``pretrain_task`` on the clean train frames
+The lane net (``LaneTask``, hidden 32) is trained with ``enhance.taskpretrain`` (the engine) on the clean train frames
 of demo shards at ``--size`` (flips on), frozen, then scored (its cross-entropy, ``task.loss``)
 on the clean test frames: whole, and on ``--draws`` random windows per frame of each size, cut
 with ``enhance.augment.CropFlip`` and the lanes moved with them (rows outside a window become
@@ -57,7 +57,12 @@ def window_losses(task, test, crop, draws: int) -> list[float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=16, help="demo frames per split")
-    ap.add_argument("--steps", type=int, default=600, help="pretrain_task steps of 4 frames")
+    ap.add_argument(
+        "--steps",
+        type=int,
+        default=600,
+        help="pre-training steps of 4 frames",
+    )
     ap.add_argument("--size", default="64x32", help="frame WIDTHxHEIGHT")
     ap.add_argument("--draws", type=int, default=4, help="random windows per test frame")
     ap.add_argument("--md", default=str(REPO / "benchmarks" / "bench_lane_crops.md"))
@@ -66,19 +71,24 @@ def main() -> None:
     torch.manual_seed(0)
     torch.set_num_threads(1)
 
-    from enhance.taskdriven import pretrain_task
-    from enhance.tasks import TaskShardDataset, build_task, freeze
+    from enhance.taskpretrain import log_rows, pretrain_config, trained_task
+    from enhance.tasks import TaskShardDataset, freeze
+    from enhance.train import train as run_training
     from weathergen.pipeline import SynthConfig, run
 
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
+        shards, out = Path(tmp) / "shards", Path(tmp) / "lane-run"
         cfg = SynthConfig(dataset="demo", size=(w, h), dataset_options={"n_frames": ns.frames})
-        run(cfg, tmp, progress=False)
-        task = build_task("lane", hidden=32)
-        train = TaskShardDataset(tmp, task, "train", clean_only=True, flip=True)
-        test = TaskShardDataset(tmp, task, "test", clean_only=True)
-        log = pretrain_task(task, train, steps=ns.steps, batch_size=4, lr=1e-3)
-        freeze(task)
+        run(cfg, shards, progress=False)
+        recipe = pretrain_config(
+            str(shards), "lane", str(out), ns.steps, task_kwargs={"hidden": 32}, progress=False
+        )
+        run_training(recipe)
+        task = freeze(trained_task(out))
+        log = log_rows(out)
+        train = TaskShardDataset(shards, task, "train", clean_only=True)
+        test = TaskShardDataset(shards, task, "test", clean_only=True)
         rows = []
         for crop in [None, *windows(w, h)]:
             losses = window_losses(task, test, crop, ns.draws)

@@ -235,9 +235,10 @@ MUTATIONS: list[Mutation] = [
     ),
     Mutation(
         "network fed zeros",
-        "enhance/train.py",
-        "out = self.enhancer.forward_features(degraded)",
-        "out = self.enhancer.forward_features(torch.zeros_like(degraded))",
+        "enhance/objectives.py",
+        "out = self.enhancer.forward_features(degraded)\n        return self.loss_fn(",
+        "out = self.enhancer.forward_features(torch.zeros_like(degraded))\n"
+        "        return self.loss_fn(",
         ("tests/test_train.py",),
     ),
     # (the ONNX exporters evaluate BatchNorm with its running statistics whatever the module's
@@ -259,9 +260,9 @@ MUTATIONS: list[Mutation] = [
     Mutation(
         "epoch position not restored on resume",
         "enhance/engine/loop.py",
-        '            pos[k] = ckpt.get(k, pos[k]) if k == "best_step" else ckpt[k]'
+        '                pos[k] = ckpt.get(k, pos[k]) if k == "best_step" else ckpt[k]'
         "  # older runs: none\n",
-        '            pos[k] = pos[k] if k in ("epoch", "batch_in_epoch") else '
+        '                pos[k] = pos[k] if k in ("epoch", "batch_in_epoch") else '
         'ckpt.get(k, pos[k]) if k == "best_step" else ckpt[k]\n',
         (T_SIGINT, T_RESUME),
     ),  # beyond the 22: the engine options that had no test
@@ -275,7 +276,7 @@ MUTATIONS: list[Mutation] = [
     Mutation(
         "max_time ignored",
         "enhance/engine/loop.py",
-        "timed_out = cfg.max_time is not None and now - t_start >= cfg.max_time",
+        "timed_out = cfg.max_time is not None and now - self.t_start >= cfg.max_time",
         "timed_out = False",
         (f"{T_ENGINE}::test_max_time_stops_after_the_step_that_reaches_it_and_resumes",),
     ),
@@ -365,9 +366,8 @@ MUTATIONS: list[Mutation] = [
     Mutation(
         "training not put back in training mode after validation",
         "enhance/engine/loop.py",
-        "                        row.update(validate.fn(net, rt))\n"
-        "                        objective.train()\n",
-        "                        row.update(validate.fn(net, rt))\n",
+        "        row = validate.fn(self.net, self.rt)\n        self.objective.train()\n",
+        "        row = validate.fn(self.net, self.rt)\n",
         (f"{T_ENGINE}::test_training_mode_is_restored_after_each_validation",),
     ),
     Mutation(
@@ -454,7 +454,7 @@ MUTATIONS: list[Mutation] = [
     ),
     Mutation(
         "task-driven beta default 0.1",
-        "enhance/taskdriven.py",
+        "enhance/engine/config.py",
         "DEFAULT_BETA = 0.01",
         "DEFAULT_BETA = 0.1",
         (
@@ -610,11 +610,11 @@ MUTATIONS: list[Mutation] = [
         ),
     ),
     Mutation(
-        "pretrain-task checks a batch larger than its dataset",
-        "enhance/taskdriven.py",
-        "    bs = min(batch_size, len(dataset))",
-        "    bs = batch_size",
-        (f"{T_MEMPLAN}::test_pretrain_task_checks_its_step_against_the_memory",),
+        "pretrain-task plans a batch larger than its split's frames",
+        MEMPLAN,
+        "    n = objective.batch_len(batch)\n",
+        "    n = max(objective.batch_len(batch), 8)\n",
+        (f"{T_MEMPLAN}::test_pretrain_task_plans_its_step_against_the_memory",),
     ),
     Mutation(
         "eval inference form not row-streamed",

@@ -14,13 +14,13 @@ did not change is reused, so ``table5`` after ``table3`` only adds what Table 5 
 
 1. data: Table 2's demo shards (``OUT/work-SCALE/shards/demo``) when present, else the same
    demo plan synthesised here (``paper.data``);
-2. task networks pre-trained on the CLEAN train frames (``enhance.taskdriven.pretrain_task``),
+2. task networks pre-trained on the CLEAN train frames (``enhance.taskpretrain``),
    then frozen: lane and depth (ground truth: the demo's dense analytic depth); detection only
    with box labels (``DETECTION_BOXES``; the demo shards hold none, so it is skipped and said so);
 3. the plain enhancers: Table 2's runs (``OUT/work-SCALE/runs/demo/<model>/last.pt``) when they
    exist for these shards, else short runs of ``enhance.train`` with Table 2's smoke recipe and
    per-model overrides (ours: lr 1e-4), the same steps for every model (``plain_steps``);
-4. task-driven runs of ours33 / ours71 per task (``enhance.taskdriven.train_task_driven``);
+4. task-driven runs of ours33 / ours71 per task (``enhance.train.train``, ``TrainConfig.task``);
 5. task metrics on a fixed subset of test pairs (one degraded variant per test frame, cycling
    through the variants; cpu and full: every pair), enhancer outputs clamped to [0, 1].
 
@@ -48,7 +48,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -208,7 +208,8 @@ def _boxes() -> str | None:
 def _context(task: str) -> dict:
     if task != "detection":
         return {}
-    from enhance.taskdriven import TaskOptions, task_context
+    from enhance.engine.config import TaskOptions
+    from enhance.taskdriven import task_context
 
     return task_context(TaskOptions("detection", "", boxes=_boxes()))
 
@@ -280,8 +281,9 @@ def setup(ctx: Context) -> TaskSetup:
 
 def pretrain_tasks(s: TaskSetup) -> None:
     """Pre-train (or reuse) each task network on the clean train frames."""
-    from enhance.taskdriven import pretrain_task
-    from enhance.tasks import TaskShardDataset, build_task, save_task
+    from enhance.taskpretrain import pretrain_config, trained_task
+    from enhance.tasks import save_task
+    from enhance.train import train
 
     for t in s.tasks:
         d = s.work / "tasks" / t
@@ -292,21 +294,26 @@ def pretrain_tasks(s: TaskSetup) -> None:
 
         def run(t=t, d=d, steps=steps, kw=kw) -> dict:
             t0 = time.perf_counter()
-            torch.manual_seed(0)
-            task = build_task(t)
-            ds = TaskShardDataset(
-                s.shards[t], task, "train", flip=True, seed=0, clean_only=True, **_context(t)
+            cfg = pretrain_config(
+                str(s.shards[t]),
+                t,
+                str(d),
+                steps,
+                boxes=_boxes() if t == "detection" else None,
+                device=s.ctx.device,
+                progress=False,
+                **kw,
             )
-            hist = pretrain_task(task, ds, steps, device=s.ctx.device, log_every=20, **kw)
-            d.mkdir(parents=True, exist_ok=True)
-            save_task(task, d / "task.pt")
+            summary = train(cfg)
+            save_task(trained_task(d), d / "task.pt")
+            frames = json.loads((d / "config.json").read_text())["train_samples"]
             return {
                 "task": t,
                 "steps": steps,
                 **kw,
-                "clean_train_frames": len(ds),
-                "first_loss": hist[0]["loss"],
-                "last_loss": hist[-1]["loss"],
+                "clean_train_frames": frames,
+                "first_loss": summary["first_loss"],
+                "last_loss": summary["final_loss"],
                 "seconds": round(time.perf_counter() - t0, 1),
             }
 
@@ -401,8 +408,7 @@ def _td_dir(s: TaskSetup, task: str, model: str, use_fie: bool) -> Path:
 
 def td_run(s: TaskSetup, task: str, model: str, use_fie: bool, runs_left: int) -> dict:
     """A task-driven run of ``model`` against the frozen ``task`` net (cached)."""
-    from enhance.taskdriven import TaskOptions, train_task_driven
-    from enhance.train import TrainConfig
+    from enhance.train import TaskOptions, TrainConfig, train
 
     d = _td_dir(s, task, model, use_fie)
     init = str(_plain(s, task, model)["ckpt"]) if s.recipe.td_init_from_plain else None
@@ -438,7 +444,7 @@ def td_run(s: TaskSetup, task: str, model: str, use_fie: bool, runs_left: int) -
             cfg.max_time = s.ctx.budget.share(
                 1, max(runs_left, 1), fraction=0.6, lo=30, hi=s.recipe.td_max_time
             )
-        summary = train_task_driven(cfg, opts)
+        summary = train(replace(cfg, task=opts))
         rows = json.loads((d / "log.json").read_text())["steps"]
         s.ctx.log(
             f"task-driven {model} on {task} ({'FIE' if use_fie else 'no FIE'}): "
@@ -482,8 +488,8 @@ class Evaluator:
         self._images: dict[tuple[str, str], list[torch.Tensor]] = {}
 
     def _enhancer(self, spec: dict):
+        from enhance.engine.checkpoint import load_enhancer
         from enhance.models import build
-        from enhance.taskdriven import load_enhancer
 
         if spec["kind"] == "untrained":
             torch.manual_seed(0)
@@ -498,7 +504,7 @@ class Evaluator:
         return f"ckpt:{file_stamp(spec['ckpt'])}"
 
     def metrics(self, task: str, label: str, spec: dict) -> dict:
-        from enhance.taskdriven import evaluate_task
+        from enhance.tasks.evaluate import evaluate_task
 
         s = self.s
         key = self.key(spec)

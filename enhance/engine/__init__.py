@@ -2,9 +2,9 @@
 
 Layers (each imports only those above it)::
 
-    config      TrainConfig, the learning-rate schedule, NonFiniteLoss
+    config      TrainConfig (and its TaskOptions), the learning-rate schedule, NonFiniteLoss
     runtime     device, autocast dtype, memory format, loader workers
-    checkpoint  writing / verifying / reading checkpoints; the one enhancer-weights reader
+    checkpoint  writing / verifying / reading checkpoints (every file: runs, enhancers, tasks)
     logging     log.csv, log.json, loss.png
     ddp         process group, global BatchNorm, agreeing across ranks
     memplan     the memory plan of a step: probe, estimate, budget, micro-batches / checkpointing
@@ -12,21 +12,23 @@ Layers (each imports only those above it)::
     loop        fit(cfg, objective, data, validate=..., hooks=...), Objective, Hook, Validation
     launch      N local DDP processes
 
-``enhance.train`` (plain recovery training) and ``enhance.taskdriven`` (task-driven training) are
-two objectives run by :func:`fit`.
+``enhance.objectives`` holds the objectives :func:`fit` runs; ``enhance.train.train`` is the one
+entry of a run (plain, or task-driven when ``TrainConfig.task`` is set: ``enhance.taskdriven``).
 """
 
 from enhance.engine.checkpoint import (
     CKPT_FORMAT,
     atomic_torch_save,
     load_checkpoint,
+    load_enhancer,
     load_resume_checkpoint,
     model_from_checkpoint,
     previous_path,
+    read_checkpoint,
     read_enhancer,
     save_checkpoint,
 )
-from enhance.engine.config import AMP_MODES, NonFiniteLoss, TrainConfig, lr_at
+from enhance.engine.config import AMP_MODES, NonFiniteLoss, TaskOptions, TrainConfig, lr_at
 from enhance.engine.launch import free_port, launch
 from enhance.engine.loop import Hook, Objective, RunStart, RunState, Validation, fit, prepare_run
 from enhance.engine.memplan import MemoryPlan, StepDoesNotFit
@@ -45,6 +47,7 @@ __all__ = [
     "RunState",
     "Runtime",
     "StepDoesNotFit",
+    "TaskOptions",
     "TrainConfig",
     "Validation",
     "atomic_torch_save",
@@ -53,11 +56,13 @@ __all__ = [
     "free_port",
     "launch",
     "load_checkpoint",
+    "load_enhancer",
     "load_resume_checkpoint",
     "lr_at",
     "model_from_checkpoint",
     "prepare_run",
     "previous_path",
+    "read_checkpoint",
     "read_enhancer",
     "resolve_device",
     "save_checkpoint",
