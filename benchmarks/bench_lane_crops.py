@@ -1,6 +1,7 @@
 """Which crops can the lane head take?  A frozen lane net's loss on windows of its frames.
 
-The lane net (``LaneTask``, hidden 32) is trained with ``enhance.taskpretrain`` (the engine) on the clean train frames
+The lane net (``LaneTask``, hidden 32) is trained with ``enhance.taskpretrain`` (the engine) on the
+clean train frames
 of demo shards at ``--size`` (flips on), frozen, then scored (its cross-entropy, ``task.loss``)
 on the clean test frames: whole, and on ``--draws`` random windows per frame of each size, cut
 with ``enhance.augment.CropFlip`` and the lanes moved with them (rows outside a window become

@@ -428,3 +428,15 @@ def test_shards_carry_the_format_version_and_readers_refuse_another_major(shards
         open_shards(v99)
     res = CliRunner().invoke(weathergen_main, ["inspect", str(v99)])
     assert "manifest.json: format version 99" in one_error_line(res)
+
+
+def test_crop_0_typed_on_resume_matches_an_older_runs_stored_none():
+    """Runs before the one crop rule stored full frames as None; ``--crop 0`` typed again on
+    their resume is the same setting, and another crop is still refused."""
+    from enhance.engine.config import TrainConfig, resume_conflicts
+
+    stored = TrainConfig(shards="s", out="o", crop=None)
+    given = TrainConfig(shards="s", out="o", crop=0, explicit=("crop",))
+    assert resume_conflicts(stored, given) == []
+    given = TrainConfig(shards="s", out="o", crop=32, explicit=("crop",))
+    assert resume_conflicts(stored, given) == ["--crop 32 (stored: None)"]

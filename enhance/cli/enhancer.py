@@ -158,7 +158,7 @@ def parse_milestones(text: str) -> tuple[tuple[int, ...], str]:
     "--crop",
     type=click.IntRange(min=0),
     default=0,
-    help="random square crop in px; 0 = full frames",
+    help="random N x N crop in px (--task lane: N rows of the full width); 0 = full frames",
 )
 @click.option("--no-flip", is_flag=True, help="no random horizontal flips")
 @click.option("--loss", type=LOSS, default="auto", help="training loss; auto = the model's own")

@@ -175,6 +175,8 @@ def _same(name: str, stored, given) -> bool:
         return Path(stored).resolve() == Path(given).resolve()
     if name == "model_kwargs":  # the stored ones hold the pinned defaults too
         return all(k in stored and stored[k] == v for k, v in given.items())
+    if name == "crop":  # 0 and None both mean full frames (older runs stored None)
+        return (stored or None) == (given or None)
     return stored == given
 
 
