@@ -53,7 +53,7 @@ def test_the_trainer_and_losses_read_the_info():
         info = model_info(name)
         assert resolve_loss("auto", name) == info.default_loss
         assert info.default_loss in LOSSES
-        assert info.default_lr == TrainConfig.lr  # the recipe's Adam lr (section IV-A)
+        assert TrainConfig(shards="s", model=name).lr == info.default_lr == 1e-4  # section IV-A
     assert resolve_loss("auto", "not-registered") == "charbonnier"
     assert resolve_loss("mse", "deraindrop") == "mse"
 
@@ -136,3 +136,27 @@ def test_table5_enhancer_outputs_are_padded_as_enhance_eval_pads():
     assert odd.shape == (3, 30, 33) and round_.shape == (3, 32, 64)
     assert (odd - ref).abs().max() < 1e-5
     assert (round_ - net(base[1]["degraded"][None])[0].clamp(0, 1)).abs().max() < 1e-5
+
+
+def test_a_run_without_lr_trains_at_the_models_registered_lr(monkeypatch, shards, tmp_path):
+    """TrainConfig's lr and ``enhance train``'s --lr default to ``ModelInfo.default_lr``: change
+    the registered fact and both follow it; a given lr still wins."""
+    import json
+
+    from click.testing import CliRunner
+
+    from enhance.cli import main
+    from enhance.engine.config import TrainConfig
+    from enhance.models import registry
+    from tests.conftest import TINY_ARGS
+
+    info = dataclasses.replace(model_info("ours33"), default_lr=3e-4)
+    monkeypatch.setitem(registry._INFO, "ours33", info)
+    assert TrainConfig(shards="s", model="ours33").lr == 3e-4
+    assert TrainConfig(shards="s", model="ours33", lr=5e-5).lr == 5e-5
+    run = tmp_path / "run"
+    args = ["train", str(shards), "--model", "ours33", *TINY_ARGS, "--crop", "16"]
+    args += ["--batch-size", "2", "--max-steps", "1", "--quiet", "--out", str(run)]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
+    assert json.loads((run / "config.json").read_text())["lr"] == 3e-4

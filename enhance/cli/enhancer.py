@@ -23,11 +23,13 @@ from enhance.cli.common import (
     json_object,
     model_args,
 )
+from enhance.engine.config import DEFAULT_BETA, OPTION_NAMES, TrainConfig, defaults
 from enhance.threads import set_threads
 from runkit.clitypes import RuntimeFailure, exit_interrupted
 from runkit.interrupt import Interrupted
 
 POSITIVE = click.FloatRange(min=0.0, min_open=True)
+TRAIN = defaults()  # TrainConfig's defaults: the defaults of enhance train's options
 
 TASK_OPTIONS = ("task", "task_checkpoint", "task_kwargs", "alpha", "beta", "no_fie", "boxes")
 
@@ -38,7 +40,7 @@ def _task_options(kw: dict, resume: bool):
     t = {k: kw.pop(k) for k in TASK_OPTIONS}
     init = kw.pop("init_checkpoint")
     boxes_size = kw.pop("boxes_image_size")
-    from enhance.engine.config import DEFAULT_BETA, TaskOptions
+    from enhance.engine.config import TaskOptions
 
     if t["task"] is not None and kw.get("online"):
         raise click.UsageError(
@@ -67,30 +69,23 @@ def _task_options(kw: dict, resume: bool):
     )
 
 
-# train's parameters that set a TrainConfig field of another name
-FIELD_OF_PARAM = {
-    "model_args_": "model_kwargs",
-    "no_flip": "flip",
-    "quiet": "progress",
-    "no_auto_fit": "auto_fit",
-}
-
-
 def typed_fields(ctx: click.Context) -> tuple[str, ...]:
     """The TrainConfig fields set by what was typed (not by a default): SHARDS and every option
-    given on the command line or through the environment."""
-    from enhance.train import TrainConfig
-
+    given on the command line or through the environment.  An option sets the field
+    ``engine.config.OPTION_NAMES`` names it for, else the field of its own name."""
+    field_of = {opt: name for name, opt in OPTION_NAMES.items()}
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     typed = []
-    for name in ctx.params:
-        source = ctx.get_parameter_source(name)
-        if source in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT):
-            field = FIELD_OF_PARAM.get(name, name)
-            if field in fields:
-                typed.append(field)
-            if field == "milestones":  # the option sets the unit too
-                typed.append("milestone_unit")
+    for param in ctx.command.params:
+        source = ctx.get_parameter_source(param.name)
+        if source not in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT):
+            continue
+        flag = param.human_readable_name if isinstance(param, click.Argument) else param.opts[0]
+        field = field_of.get(flag, param.name)
+        if field in fields:
+            typed.append(field)
+        if field == "milestones":  # the option sets the unit too
+            typed.append("milestone_unit")
     return tuple(typed)
 
 
@@ -120,7 +115,9 @@ def parse_milestones(text: str) -> tuple[tuple[int, ...], str]:
 
 @click.command()
 @click.argument("shards", type=click.Path(exists=True, file_okay=False))
-@click.option("--model", type=MODEL, default="ours71", help="enhancer (enhance.models registry)")
+@click.option(
+    "--model", type=MODEL, default=TRAIN["model"], help="enhancer (enhance.models registry)"
+)
 @click.option(
     "--model-arg",
     "model_args_",
@@ -131,87 +128,100 @@ def parse_milestones(text: str) -> tuple[tuple[int, ...], str]:
 @click.option(
     "--split",
     "train_split",
-    default="train",
+    default=TRAIN["train_split"],
     help="split of SHARDS to train on (folder shards: all; `weathergen inspect` lists them)",
 )
 @click.option(
     "--val-split",
-    default="test",
+    default=TRAIN["val_split"],
     help="split scored each epoch by --val-samples (folder shards: all)",
 )
-@click.option("--epochs", type=click.IntRange(min=1), default=100, help="epochs in all")
+@click.option("--epochs", type=click.IntRange(min=1), default=TRAIN["epochs"], help="epochs in all")
 @click.option(
     "--milestones",
-    default="30,50,80",
+    default=",".join(map(str, TRAIN["milestones"])),
     help="epochs at which the lr is multiplied, or percent of the run's steps (30%,50%,80%: "
     "of min(epochs x batches, --max-steps), for a run stopped by --max-steps)",
 )
-@click.option("--lr-gamma", type=POSITIVE, default=0.2, help="lr factor at each milestone")
-@click.option("--lr", type=POSITIVE, default=1e-4, help="Adam learning rate")
+@click.option(
+    "--lr-gamma", type=POSITIVE, default=TRAIN["lr_gamma"], help="lr factor at each milestone"
+)
+@click.option(
+    "--lr",
+    type=POSITIVE,
+    default=TRAIN["lr"],
+    show_default="the model's ModelInfo.default_lr",
+    help="Adam learning rate",
+)
 @click.option(
     "--batch-size",
     type=click.IntRange(min=1),
-    default=8,
+    default=TRAIN["batch_size"],
     help="pairs per step (the global batch with --nproc)",
 )
 @click.option(
     "--crop",
     type=click.IntRange(min=0),
-    default=0,
+    default=TRAIN["crop"],
     help="random N x N crop in px (--task lane: N rows of the full width); 0 = full frames",
 )
 @click.option("--no-flip", is_flag=True, help="no random horizontal flips")
-@click.option("--loss", type=LOSS, default="auto", help="training loss; auto = the model's own")
+@click.option(
+    "--loss", type=LOSS, default=TRAIN["loss"], help="training loss; auto = the model's own"
+)
 @click.option(
     "--max-steps",
     type=click.IntRange(min=1),
-    default=None,
+    default=TRAIN["max_steps"],
     help="stop after this many steps in all (default: run all epochs)",
 )
 @click.option(
     "--max-time",
     type=click.FloatRange(min=0, min_open=True),
-    default=None,
+    default=TRAIN["max_time"],
     help="stop after this many seconds of this invocation (default: no limit)",
 )
 @device_option()
 @amp_option()
 @click.option(
     "--channels-last/--no-channels-last",
-    default=None,
+    default=TRAIN["channels_last"],
     help="memory format (default: channels_last)",
 )
 @click.option(
     "--workers",
     type=click.IntRange(min=-1),
-    default=-1,
+    default=TRAIN["workers"],
     help="DataLoader workers; -1 = 0 on CPU, 4 on CUDA",
 )
 @click.option(
-    "--seed", type=click.IntRange(min=0), default=0, help="seed of the init, data order and crops"
+    "--seed",
+    type=click.IntRange(min=0),
+    default=TRAIN["seed"],
+    help="seed of the init, data order and crops",
 )
 @click.option(
     "--save-every",
     type=click.IntRange(min=0),
-    default=0,
+    default=TRAIN["save_every"],
     help="also save last.pt every N steps (0 = at epoch ends only)",
 )
 @click.option(
     "--val-samples",
     type=click.IntRange(min=0),
-    default=0,
+    default=TRAIN["val_samples"],
     help="pairs of --val-split scored per epoch (0 = none; best.pt then by loss)",
 )
 @click.option(
     "--grad-clip",
     type=click.FloatRange(min=0, min_open=True),
-    default=None,
+    default=TRAIN["grad_clip"],
     help="clip the gradient norm to this (default: no clipping)",
 )
 @click.option(
     "--memory-budget",
     type=POSITIVE,
-    default=None,
+    default=TRAIN["memory_budget"],
     help="GB (GiB) the process's peak memory may reach (default: what it holds + 90% of the "
     "memory available); a step over it trains in micro-batches / checkpointed",
 )
@@ -257,7 +267,7 @@ def parse_milestones(text: str) -> tuple[tuple[int, ...], str]:
     default=None,
     help="L_HT weight (default: the task's paper value: depth 0.05, lane 0.01, detection 0.002)",
 )
-@click.option("--beta", type=float, default=None, help="L_FI weight (default 0.01)")
+@click.option("--beta", type=float, default=None, help=f"L_FI weight (default {DEFAULT_BETA:g})")
 @click.option("--no-fie", is_flag=True, help="task-driven without the FIE / L_FI")
 @click.option(
     "--boxes",
@@ -305,7 +315,7 @@ def train(
         if kw["val_samples"]:
             check_split(shards, kw["val_split"], "--val-split")
 
-    from enhance.train import TrainConfig, launch
+    from enhance.train import launch
 
     if nproc == 1:
         set_threads(threads)

@@ -14,56 +14,55 @@ Layers (each imports only those above it)::
 
 ``enhance.objectives`` holds the objectives :func:`fit` runs; ``enhance.train.train`` is the one
 entry of a run (plain, or task-driven when ``TrainConfig.task`` is set: ``enhance.taskdriven``).
+
+The names below are loaded on first use (PEP 562), so that ``enhance.engine.config`` imports
+without torch: the command line reads TrainConfig's defaults for its options at import time.
 """
 
-from enhance.engine.checkpoint import (
-    CKPT_FORMAT,
-    atomic_torch_save,
-    load_checkpoint,
-    load_enhancer,
-    load_resume_checkpoint,
-    model_from_checkpoint,
-    previous_path,
-    read_checkpoint,
-    read_enhancer,
-    save_checkpoint,
-)
-from enhance.engine.config import AMP_MODES, NonFiniteLoss, TaskOptions, TrainConfig, lr_at
-from enhance.engine.launch import free_port, launch
-from enhance.engine.loop import Hook, Objective, RunStart, RunState, Validation, fit, prepare_run
-from enhance.engine.memplan import MemoryPlan, StepDoesNotFit
-from enhance.engine.runtime import Runtime, autocast_dtype, resolve_device
-from runkit.interrupt import Interrupted
+from __future__ import annotations
 
-__all__ = [
-    "AMP_MODES",
-    "CKPT_FORMAT",
-    "Hook",
-    "Interrupted",
-    "MemoryPlan",
-    "NonFiniteLoss",
-    "Objective",
-    "RunStart",
-    "RunState",
-    "Runtime",
-    "StepDoesNotFit",
-    "TaskOptions",
-    "TrainConfig",
-    "Validation",
-    "atomic_torch_save",
-    "autocast_dtype",
-    "fit",
-    "free_port",
-    "launch",
-    "load_checkpoint",
-    "load_enhancer",
-    "load_resume_checkpoint",
-    "lr_at",
-    "model_from_checkpoint",
-    "prepare_run",
-    "previous_path",
-    "read_checkpoint",
-    "read_enhancer",
-    "resolve_device",
-    "save_checkpoint",
-]
+import importlib
+from typing import Any
+
+# name -> the module of this package (or runkit.interrupt) that defines it
+_EXPORTS = {
+    **dict.fromkeys(
+        (
+            "CKPT_FORMAT",
+            "atomic_torch_save",
+            "load_checkpoint",
+            "load_enhancer",
+            "load_resume_checkpoint",
+            "model_from_checkpoint",
+            "previous_path",
+            "read_checkpoint",
+            "read_enhancer",
+            "save_checkpoint",
+        ),
+        "enhance.engine.checkpoint",
+    ),
+    **dict.fromkeys(
+        ("AMP_MODES", "NonFiniteLoss", "TaskOptions", "TrainConfig", "lr_at"),
+        "enhance.engine.config",
+    ),
+    **dict.fromkeys(("free_port", "launch"), "enhance.engine.launch"),
+    **dict.fromkeys(
+        ("Hook", "Objective", "RunStart", "RunState", "Validation", "fit", "prepare_run"),
+        "enhance.engine.loop",
+    ),
+    **dict.fromkeys(("MemoryPlan", "StepDoesNotFit"), "enhance.engine.memplan"),
+    **dict.fromkeys(("Runtime", "autocast_dtype", "resolve_device"), "enhance.engine.runtime"),
+    "Interrupted": "runkit.interrupt",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(_EXPORTS[name]), name)
+
+
+def __dir__() -> list[str]:
+    return __all__

@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field
 from pathlib import Path
 
 AMP_MODES = ("none", "auto", "bf16", "fp16")  # auto: bf16 where the hardware has it
@@ -112,9 +112,9 @@ class TrainConfig:
     lr_gamma: float = 0.2
     # "step": lr x lr_gamma at each milestone; "cosine": from lr down to 0 over the run's steps
     lr_schedule: str = "step"
-    lr: float = 1e-4
+    lr: float | None = None  # None = the model's registered default (ModelInfo.default_lr)
     batch_size: int = 8
-    crop: int | None = None  # None / 0 = full frames (the paper trains at 1024 x 512)
+    crop: int | None = 0  # 0 (older runs: None) = full frames (the paper trains at 1024 x 512)
     flip: bool = True
     loss: str = "auto"
     max_steps: int | None = None
@@ -143,6 +143,12 @@ class TrainConfig:
     # refuses those outside RESUME_OVERRIDES that differ from the stored run (resume_conflicts)
     explicit: tuple[str, ...] = ()
 
+    def __post_init__(self) -> None:
+        if self.lr is None:
+            from enhance.models import model_info
+
+            self.lr = model_info(self.model).default_lr
+
     @property
     def kind(self) -> str:
         """The ``Objective.kind`` this configuration trains."""
@@ -168,6 +174,12 @@ class TrainConfig:
         if d.get("task") is not None:
             d["task"] = TaskOptions.from_dict(d["task"])
         return cls(**d)
+
+
+def defaults() -> dict:
+    """TrainConfig's field defaults by name (the command line's option defaults; fields with a
+    default factory or none are left out)."""
+    return {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not MISSING}
 
 
 def _same(name: str, stored, given) -> bool:
