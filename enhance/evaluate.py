@@ -21,6 +21,9 @@ import torch
 from torch import nn
 
 from enhance.data import PairDataset, eval_loader, to_uint8
+from enhance.engine.config import TrainConfig
+from enhance.engine.loop import Validation
+from enhance.engine.runtime import Runtime
 from enhance.metrics import MeanMeter, psnr, ssim
 from enhance.models import pad_for
 from enhance.padding import crop_back
@@ -256,3 +259,22 @@ def evaluate_checkpoint(
     )
     doc["out"] = str(out_dir)
     return doc
+
+
+def psnr_validation(cfg: TrainConfig) -> Validation:
+    """PSNR / SSIM of the first ``cfg.val_samples`` pairs of ``cfg.val_split``; best = PSNR."""
+
+    def run(model: nn.Module, rt: Runtime) -> dict:
+        res = evaluate_model(
+            model,
+            cfg.shards,
+            split=cfg.val_split,
+            device=rt.device,
+            amp_dtype=rt.amp_dtype,
+            channels_last=rt.channels_last,
+            limit=cfg.val_samples,
+            progress=False,
+        )
+        return {"val_psnr": res["model"]["psnr"], "val_ssim": res["model"]["ssim"]}
+
+    return Validation(run, "val_psnr", higher_better=True)

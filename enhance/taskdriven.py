@@ -23,13 +23,13 @@ from torch import nn
 
 from enhance.engine.checkpoint import read_enhancer
 from enhance.engine.config import TaskOptions, TrainConfig
-from enhance.engine.loop import Validation
+from enhance.engine.loop import RunParts, Validation
 from enhance.engine.runtime import Runtime
+from enhance.evaluate import psnr_validation
 from enhance.losses import get_loss
 from enhance.objectives import TaskDrivenObjective
 from enhance.tasks.base import Task, collate
 from enhance.tasks.evaluate import evaluate_task
-from enhance.train import RunParts, psnr_validation
 
 
 def task_context(opts: TaskOptions) -> dict:

@@ -22,10 +22,9 @@ import torch
 
 from enhance.engine.checkpoint import load_resume_checkpoint
 from enhance.engine.config import TaskOptions, TrainConfig
-from enhance.engine.loop import Hook, RunState, stored_config
+from enhance.engine.loop import Hook, RunParts, RunState, stored_config
 from enhance.objectives import TaskPretrainObjective
 from enhance.tasks.base import Task, TaskShardDataset, build_task, collate
-from enhance.train import RunParts
 
 LOG_EVERY = 10  # steps between the progress lines (and the rows of log.json's "log")
 

@@ -78,16 +78,12 @@ task-driven (``enhance.taskdriven``).  A resume trains what the run folder's che
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-
 import torch
-from torch import nn
 
 from enhance.engine.config import NonFiniteLoss, TaskOptions, TrainConfig
 from enhance.engine.launch import launch as launch_processes
-from enhance.engine.loop import Hook, Objective, RunStart, Validation, fit, prepare_run
-from enhance.engine.runtime import Runtime
+from enhance.engine.loop import RunParts, RunStart, fit, prepare_run
+from enhance.evaluate import psnr_validation
 from enhance.losses import resolve_loss
 from enhance.models import build, model_info
 from enhance.objectives import RecoveryObjective
@@ -101,39 +97,6 @@ __all__ = [
     "psnr_validation",
     "train",
 ]
-
-
-@dataclass
-class RunParts:
-    """What :func:`enhance.engine.fit` trains in a run: the objective, its data (and how the
-    data batches), the epoch-end validation and the hooks."""
-
-    objective: Objective
-    data: torch.utils.data.Dataset
-    collate_fn: Callable | None = None
-    validate: Validation | None = None
-    hooks: Sequence[Hook] = ()
-
-
-def psnr_validation(cfg: TrainConfig) -> Validation:
-    """PSNR / SSIM of the first ``cfg.val_samples`` pairs of ``cfg.val_split``; best = PSNR."""
-
-    def run(model: nn.Module, rt: Runtime) -> dict:
-        from enhance.evaluate import evaluate_model
-
-        res = evaluate_model(
-            model,
-            cfg.shards,
-            split=cfg.val_split,
-            device=rt.device,
-            amp_dtype=rt.amp_dtype,
-            channels_last=rt.channels_last,
-            limit=cfg.val_samples,
-            progress=False,
-        )
-        return {"val_psnr": res["model"]["psnr"], "val_ssim": res["model"]["ssim"]}
-
-    return Validation(run, "val_psnr", higher_better=True)
 
 
 def recovery_run(cfg: TrainConfig) -> RunParts:

@@ -476,8 +476,7 @@ def test_a_big_frame_shows_its_progress_within_the_frame(tmp_path, monkeypatch, 
 def test_outputs_are_the_png_bytes_of_the_bgr_encoder_at_level_3(tmp_path, bit_depth):
     """apply writes through weathergen.imageio.write_png (RGB): the files are byte for byte
     what encoding the BGR array at zlib level 3 gives, 8-bit and 16-bit."""
-    from enhance.inference.apply import quantize
-    from enhance.inference.frame import load_runner
+    from enhance.inference.frame import load_runner, quantize
 
     ck = tmp_path / "m.pt"
     model = _checkpoint(ck)

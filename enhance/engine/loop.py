@@ -159,6 +159,18 @@ class Validation:
     higher_better: bool = True
 
 
+@dataclass
+class RunParts:
+    """What :func:`enhance.engine.fit` trains in a run: the objective, its data (and how the
+    data batches), the epoch-end validation and the hooks."""
+
+    objective: Objective
+    data: torch.utils.data.Dataset
+    collate_fn: Callable | None = None
+    validate: Validation | None = None
+    hooks: Sequence[Hook] = ()
+
+
 class Hook:
     """Called by :func:`fit` on rank 0 and every other rank; override what you need.  Set
     ``run.stop = True`` to end the run after the current step (saved, like max_steps)."""

@@ -47,7 +47,14 @@ from pathlib import Path
 
 import numpy as np
 
-from enhance.inference.frame import DEFAULT_OVERLAP, Progress, Runner, enhance_image, within_frame
+from enhance.inference.frame import (
+    DEFAULT_OVERLAP,
+    Progress,
+    Runner,
+    enhance_image,
+    quantize,
+    within_frame,
+)
 from enhance.inference.plan import FrameDoesNotFit, FramePlan, Planner
 from runkit.atomicio import atomic_write_text
 from weathergen.imageio import write_png
@@ -137,14 +144,6 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         return to_float_rgb(img)
     except ValueError as e:
         raise FrameError(path, str(e)) from e
-
-
-def quantize(image: np.ndarray, bit_depth: int = 8) -> np.ndarray:
-    """float H x W x 3 RGB in [0, 1] -> RGB uint8 (or uint16 for ``bit_depth`` 16), rounded."""
-    if bit_depth not in (8, 16):
-        raise ValueError(f"bit depth must be 8 or 16, got {bit_depth}")
-    top = 255.0 if bit_depth == 8 else 65535.0
-    return np.rint(np.clip(image, 0, 1) * top).astype(np.uint8 if bit_depth == 8 else np.uint16)
 
 
 def _tmp_name(path: Path, suffix: str = "") -> Path:

@@ -340,3 +340,11 @@ def load_runner(
         runner = make(onnx_path, device, threads)  # the session holds the graph in memory
     info["device"] = runner.providers[0]
     return runner, info
+
+
+def quantize(image: np.ndarray, bit_depth: int = 8) -> np.ndarray:
+    """float H x W x 3 RGB in [0, 1] -> RGB uint8 (or uint16 for ``bit_depth`` 16), rounded."""
+    if bit_depth not in (8, 16):
+        raise ValueError(f"bit depth must be 8 or 16, got {bit_depth}")
+    top = 255.0 if bit_depth == 8 else 65535.0
+    return np.rint(np.clip(image, 0, 1) * top).astype(np.uint8 if bit_depth == 8 else np.uint16)

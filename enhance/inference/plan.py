@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from enhance.engine.memplan import GIB, MARGIN, measure_peak, memory_budget
-from enhance.inference.frame import DEFAULT_OVERLAP, MULTIPLE, Runner, enhance_image
+from enhance.inference.frame import DEFAULT_OVERLAP, MULTIPLE, Runner, enhance_image, quantize
 from enhance.inference.stream import AUTO_MIN_WIDTH
 from enhance.padding import round_up
 
@@ -94,8 +94,6 @@ def _bgr(runner: Runner, image: np.ndarray, tile: int, overlap: int) -> None:
     """``image`` through ``runner`` to the 8-bit BGR array that ``weathergen.imageio.write_png``
     encodes: what ``enhance apply`` allocates for a frame."""
     import cv2
-
-    from enhance.inference.apply import quantize
 
     cv2.cvtColor(quantize(enhance_image(runner, image, tile, overlap)), cv2.COLOR_RGB2BGR)
 
