@@ -496,3 +496,72 @@ def test_drops_applied_per_region_are_bit_identical_to_the_whole_frame(sigma):
         new = apply_drops(image, lens)
         assert np.array_equal(image, before)  # the input is left alone
         assert new.dtype == np.float32 and np.array_equal(new, _apply_drops_before(image, lens))
+
+
+@pytest.mark.parametrize("sigma", [0.1, 1.63, 3.0, 9.0])
+def test_drops_applied_in_place_are_bit_identical_to_a_new_image(sigma):
+    """apply_drops(in_place=True) writes the boxes into the image it is given (no copy of the
+    frame): the image the whole-frame defocus gave, in the same array."""
+    from dataclasses import replace
+
+    from weathergen.effects.drops import apply_drops
+
+    for k, layer in enumerate(_drop_layers()):
+        lens = replace(layer, blur_sigma_px=sigma)
+        h, w = layer.mask.shape
+        image = np.random.default_rng(k).random((h, w, 3), dtype=np.float32)
+        expected = _apply_drops_before(image.copy(), lens)
+        new = apply_drops(image, lens, in_place=True)
+        assert np.array_equal(new, expected)
+        assert new is image or layer.covered.size == 0
+
+
+def _toward_before(image, target, keep3):
+    """weathergen.effects.util.toward before issue 30's round two (a new array per step)."""
+    import cv2
+
+    return cv2.add(cv2.multiply(cv2.subtract(image, target), keep3), target)
+
+
+def test_toward_and_to_uint8_in_place_are_bit_identical():
+    """toward computing into one array, and to_uint8 clamping in the image it is given: the
+    values of a new array per step."""
+    from weathergen.effects.util import cv_scalar, expand3, to_uint8, toward
+
+    rng = np.random.default_rng(32)
+    for img in _rgb_test_images(rng):
+        keep3 = expand3(rng.random(img.shape[:2], dtype=np.float32))
+        for target in (cv_scalar(0.85), cv_scalar(np.float32([0.6, 0.7, 0.95]))):
+            assert np.array_equal(toward(img, target, keep3), _toward_before(img, target, keep3))
+        img.reshape(-1)[-1:] = np.nan
+        expected = to_uint8(img)
+        assert np.array_equal(to_uint8(img, in_place=True), expected)
+        assert not (img < 0).any()  # clamped where it lies
+
+
+def test_renderer_overwrites_only_a_variants_own_buffer():
+    """A variant with drops only (no haze, no rain: its veiled image is the frame's own) is
+    rendered from a copy, and every variant renders the same bytes again: the in-place drop
+    and 8-bit steps never write into what the variants share."""
+    from weathergen.camera import Camera
+    from weathergen.effects.compose import FrameRenderer
+    from weathergen.effects.params import DropParams, HazeParams, RainParams, VariantParams
+
+    w, h = 256, 128
+    cam = Camera(fx=0.58 * w, fy=1.9 * h, cx=(w - 1) / 2, cy=(h - 1) / 2, width=w, height=h)
+    clean = np.random.default_rng(3).integers(0, 256, (h, w, 3), dtype=np.uint8)
+    depth = np.full((h, w), 20.0, np.float32)
+    depth[:30] = np.inf
+    drops = DropParams(40, 0.25, 6.0, 0.0, (1.5, 4.0), (30.0, 45.0), 7)
+    variants = [
+        VariantParams(0, 1, 0, 0, None, None, drops),
+        VariantParams(1, 1, 0, 0, HazeParams(0.02, (0.8, 0.8, 0.8)), None, drops),
+        VariantParams(2, 1, 0, 0, None, RainParams("light", 8.0, 5.0, 0.004, 9), drops),
+    ]
+    renderer = FrameRenderer(clean, depth, cam)
+    image = renderer.image.copy()
+    first = [renderer.render(vp)[0] for vp in variants]
+    assert np.array_equal(renderer.image, image)
+    again = [renderer.render(vp)[0] for vp in variants[::-1]][::-1]
+    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
+    assert not np.array_equal(first[0], clean)  # the drops are there

@@ -191,12 +191,17 @@ class FrameRenderer:
         if vp.rain is not None:
             alpha3, stats["n_streaks"] = self.rain(vp.rain, vp.optics)
             img = composite_streaks(img, alpha3, airlight)
+        own = img is not self.image  # this variant's own buffer: the steps below may overwrite it
+        layer = None
         if vp.drops is not None and drops is not None:
             if len(drops):
-                img = apply_drops(img, self.traced(vp.drops, drops, vp.optics))
+                layer = self.traced(vp.drops, drops, vp.optics)
         elif vp.drops is not None and vp.drops.n_drops > 0:
-            img = apply_drops(img, self.drop_layer(vp.drops, vp.optics))
-        return to_uint8(img), stats
+            layer = self.drop_layer(vp.drops, vp.optics)
+        if layer is not None:
+            img = apply_drops(img, layer, in_place=own)
+            own = own or img is not self.image
+        return to_uint8(img, in_place=own), stats
 
 
 def render_variant(

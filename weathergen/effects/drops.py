@@ -323,12 +323,14 @@ def _defocus(x: np.ndarray, sigma: float) -> np.ndarray:
 
 
 @keeps_dtype
-def apply_drops(image: np.ndarray, layer: DropLayer) -> np.ndarray:
+def apply_drops(image: np.ndarray, layer: DropLayer, in_place: bool = False) -> np.ndarray:
     """Composite a traced drop layer over ``image`` (H x W x 3, uint8 or float [0, 1]).
 
     out = I (1 - blur(m)) + blur(m * shade * I(refracted)): the glass layer is out of focus,
     the scene behind it is not. Only covered and blurred-over pixels are touched: the blurs run
-    over the layer's regions (:func:`defocus_regions`) only.
+    over the layer's regions (:func:`defocus_regions`) only. ``in_place``: write into a float32
+    ``image`` the caller no longer needs (no copy of the frame outside the boxes; the refracted
+    pixels are gathered before any box is written, and the boxes are disjoint).
     """
     if layer.covered.size == 0:
         return image
@@ -348,7 +350,10 @@ def apply_drops(image: np.ndarray, layer: DropLayer) -> np.ndarray:
     light = seen * layer.shade.reshape(-1, 1)[layer.covered]
     h, w = layer.mask.shape
     whole = [r.box for r in layer.regions] == [(0, h, 0, w)]
-    out = np.empty_like(image) if whole else image.copy()  # the image outside the boxes
+    if in_place and image.dtype == np.float32 and image.flags.c_contiguous:
+        out = image
+    else:  # the image outside the boxes
+        out = np.empty_like(image) if whole else image.copy()
     for r in layer.regions:
         y0, y1, x0, x1 = r.box
         content = np.zeros(((y1 - y0) * (x1 - x0), 3), np.float32)

@@ -19,11 +19,15 @@ def to_float(image: np.ndarray) -> np.ndarray:
     return np.asarray(image, dtype=np.float32)
 
 
-def to_uint8(image: np.ndarray) -> np.ndarray:
-    """float in [0, 1] -> uint8, rounded to nearest and saturated (one OpenCV pass)."""
+def to_uint8(image: np.ndarray, in_place: bool = False) -> np.ndarray:
+    """float in [0, 1] -> uint8, rounded to nearest and saturated (one OpenCV pass).
+
+    ``in_place``: the negative values of a float32 ``image`` the caller no longer needs are
+    clamped in it instead of in a new array."""
     img = np.asarray(image, dtype=np.float32)
     # np.maximum into a new array (one pass; a copy first and the maximum in place was two)
-    return cv2.convertScaleAbs(np.maximum(img, np.float32(0.0)), alpha=255.0)
+    floor = np.maximum(img, np.float32(0.0), out=img if in_place else None)
+    return cv2.convertScaleAbs(floor, alpha=255.0)
 
 
 def keeps_dtype(fn: Callable[..., np.ndarray]) -> Callable[..., np.ndarray]:
@@ -71,7 +75,9 @@ def mix(
 def toward(image: np.ndarray, target: tuple, keep3: np.ndarray) -> np.ndarray:
     """(image - target) * keep3 + target: keep a fraction ``keep3`` of the image, rest -> target."""
     # OpenCV's stubs type src2 as a Mat only; it also takes a Scalar tuple (cv_scalar).
-    return cv2.add(cv2.multiply(cv2.subtract(image, target), keep3), target)  # type: ignore[call-overload]
+    d = cv2.subtract(image, target)  # type: ignore[call-overload]
+    cv2.multiply(d, keep3, dst=d)
+    return cv2.add(d, target, dst=d)  # type: ignore[call-overload]
 
 
 def _at_least(image: np.ndarray, floor: float) -> np.ndarray:
