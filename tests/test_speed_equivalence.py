@@ -498,6 +498,46 @@ def test_drops_applied_per_region_are_bit_identical_to_the_whole_frame(sigma):
         assert new.dtype == np.float32 and np.array_equal(new, _apply_drops_before(image, lens))
 
 
+def _splat_streaks_before(samples, camera):
+    """weathergen.effects.rain.splat_streaks before issue 30's round two: one bincount over
+    every blur class into a (classes x H x W) float64 array, then one float32 copy of it."""
+    from weathergen.effects.rain import _BLUR_EDGES, _blur
+
+    h, w = samples.shape
+    if samples.z.size == 0:
+        return np.zeros((h, w), np.float32)
+    coc = camera.circle_of_confusion_px(samples.z)
+    sigma = np.sqrt(samples.width * samples.width / 12.0 + coc * coc / 16.0)
+    blur_class = np.searchsorted(_BLUR_EDGES, sigma, side="right") - 1
+    used = np.flatnonzero(np.bincount(blur_class, minlength=_BLUR_EDGES.size - 1))
+    compact = np.zeros(_BLUR_EDGES.size - 1, np.int64)
+    compact[used] = np.arange(used.size)
+    flat = (compact[blur_class] * (h * w))[samples.streak] + samples.pixel
+    acc = np.bincount(flat, samples.mass, minlength=used.size * h * w)
+    acc = acc.reshape(used.size, h, w).astype(np.float32)
+    coverage = np.zeros((h, w), np.float32)
+    for k, c in enumerate(used):
+        coverage += _blur(
+            acc[k], float(np.sqrt(max(_BLUR_EDGES[c], 0.35) * min(_BLUR_EDGES[c + 1], 11.2)))
+        )
+    np.negative(coverage, out=coverage)
+    np.exp(coverage, out=coverage)
+    return np.subtract(np.float32(1.0), coverage, out=coverage)
+
+
+@pytest.mark.parametrize("rate", [0.5, 8.0, 80.0])
+def test_streaks_splatted_class_by_class_are_bit_identical_to_one_bincount(rate):
+    """One float64 bincount per blur class, rounded into one reused float32 plane: the layer
+    one bincount over all classes gave (every class's blur path, odd frame sides)."""
+    from weathergen.effects.rain import splat_streaks, streak_samples
+
+    for k, (frame_cam, lens_cam, dist) in enumerate(_rain_cases()):
+        samples = streak_samples(frame_cam, dist, rate, 10.0, np.random.default_rng(k), 0.008)
+        new = splat_streaks(samples, lens_cam)
+        assert new.dtype == np.float32
+        assert np.array_equal(new, _splat_streaks_before(samples, lens_cam))
+
+
 @pytest.mark.parametrize("sigma", [0.1, 1.63, 3.0, 9.0])
 def test_drops_applied_in_place_are_bit_identical_to_a_new_image(sigma):
     """apply_drops(in_place=True) writes the boxes into the image it is given (no copy of the

@@ -227,15 +227,17 @@ def splat_streaks(samples: StreakSamples, camera: Camera) -> np.ndarray:
     sigma = np.sqrt(width * width / 12.0 + coc * coc / 16.0)
     blur_class = np.searchsorted(_BLUR_EDGES, sigma, side="right") - 1
     used = np.flatnonzero(np.bincount(blur_class, minlength=_BLUR_EDGES.size - 1))
-    compact = np.zeros(_BLUR_EDGES.size - 1, np.int64)
-    compact[used] = np.arange(used.size)
-    flat = (compact[blur_class] * (h * w))[samples.streak] + samples.pixel
-    acc = np.bincount(flat, samples.mass, minlength=used.size * h * w)
-    acc = acc.reshape(used.size, h, w).astype(np.float32)
+    sample_class = blur_class[samples.streak]
+    acc = np.empty((h, w), np.float32)
     coverage = np.zeros((h, w), np.float32)
-    for k, c in enumerate(used):
+    for c in used:
+        # one class's float64 sums (a class's samples in splatting order: per pixel the sums
+        # of one bincount over all classes), rounded to float32 into one reused plane
+        sel = sample_class == c
+        sums = np.bincount(samples.pixel[sel], samples.mass[sel], minlength=h * w)
+        np.copyto(acc.reshape(-1), sums, casting="same_kind")
         coverage += _blur(
-            acc[k], float(np.sqrt(max(_BLUR_EDGES[c], 0.35) * min(_BLUR_EDGES[c + 1], 11.2)))
+            acc, float(np.sqrt(max(_BLUR_EDGES[c], 0.35) * min(_BLUR_EDGES[c + 1], 11.2)))
         )
     np.negative(coverage, out=coverage)
     np.exp(coverage, out=coverage)
