@@ -293,20 +293,25 @@ def defocus_regions(
     if not boxes:
         return ()
     if len(boxes) == 1:
-        groups = [np.arange(covered.size)]
+        order, ends = np.arange(covered.size), np.array([covered.size])
     else:
-        box_of = np.zeros((h, w), np.int32)  # which box each pixel is in (they are disjoint)
+        # which box each pixel is in (they are disjoint); a 16-bit id sorts by radix, ~4x faster
+        box_of = np.zeros((h, w), np.int16 if len(boxes) < 2**15 else np.int32)
         for k, (y0, y1, x0, x1) in enumerate(boxes):
             box_of[y0:y1, x0:x1] = k
-        order = np.argsort(box_of.reshape(-1)[covered], kind="stable")
-        ends = np.cumsum(np.bincount(box_of.reshape(-1)[covered], minlength=len(boxes)))
-        groups = np.split(order, ends[:-1])
+        which = box_of.reshape(-1)[covered]
+        order = np.argsort(which, kind="stable")
+        ends = np.cumsum(np.bincount(which, minlength=len(boxes)))
     rows, cols = covered // w, covered % w
     out = []
-    for (y0, y1, x0, x1), members in zip(boxes, groups, strict=True):
+    starts = ends - np.diff(ends, prepend=0)
+    for (y0, y1, x0, x1), start, end in zip(boxes, starts, ends, strict=True):
+        members = order[start:end]
         local = (rows[members] - y0) * (x1 - x0) + cols[members] - x0
-        keep3 = expand3(1.0 - _defocus(mask[y0:y1, x0:x1], sigma))
-        out.append(DefocusRegion((y0, y1, x0, x1), members, local, keep3))
+        crop = mask[y0:y1, x0:x1]
+        blurred = _defocus(crop, sigma)
+        keep = 1.0 - crop if blurred is crop else np.subtract(1.0, blurred, out=blurred)
+        out.append(DefocusRegion((y0, y1, x0, x1), members, local, expand3(keep)))
     return tuple(out)
 
 
