@@ -605,3 +605,49 @@ def test_renderer_overwrites_only_a_variants_own_buffer():
     again = [renderer.render(vp)[0] for vp in variants[::-1]][::-1]
     assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
     assert not np.array_equal(first[0], clean)  # the drops are there
+
+
+def _transmission_before(distance_m, beta):
+    """weathergen.effects.haze.transmission before issue 30's round two (the product, then
+    exp into a new array)."""
+    d = np.asarray(distance_m)
+    dtype = np.float64 if d.dtype == np.float64 else np.float32
+    return np.exp(dtype(-beta) * d.astype(dtype, copy=False))
+
+
+def _estimate_airlight_sky_share_before(distance_m):
+    """The sky share estimate_airlight compared with 0.005 before issue 30's round two."""
+    return np.isposinf(np.asarray(distance_m)).mean()
+
+
+def test_transmission_and_airlight_sky_share_are_bit_identical():
+    """exp computed in the product's array, and the sky share counted: the old values (float32,
+    float64 and integer distances, the sky at +inf)."""
+    from weathergen.effects.haze import estimate_airlight, transmission
+
+    rng = np.random.default_rng(33)
+    for h, w in SHAPES:
+        d = rng.random((h, w)) * 300.0
+        d.reshape(-1)[:: max(1, d.size // 7)] = np.inf
+        for dist in (d, d.astype(np.float32), np.where(np.isinf(d), 10**6, d).astype(np.int32)):
+            for beta in (0.0, 0.0123, 0.2):
+                new, old = transmission(dist, beta), _transmission_before(dist, beta)
+                assert new.dtype == old.dtype and new.tobytes() == old.tobytes()
+        share = np.count_nonzero(np.isposinf(d)) / d.size
+        assert share == _estimate_airlight_sky_share_before(d)
+    image = rng.random((64, 100, 3), dtype=np.float32)
+    dist = np.full((64, 100), 20.0)
+    dist[0, :31] = np.inf  # 31 / 6400 of the frame: under 0.5 %, the dark channel
+    assert np.array_equal(estimate_airlight(image, dist), _airlight_from_dark_channel(image))
+    dist[0, 31] = np.inf  # 32 / 6400 = 0.5 % exactly: the sky's mean colour
+    sky = np.isposinf(dist)
+    assert np.array_equal(estimate_airlight(image, dist), image[sky].mean(axis=0))
+
+
+def _airlight_from_dark_channel(img):
+    import cv2
+
+    dark = cv2.erode(img.min(axis=2), np.ones((15, 15), np.uint8))
+    n = max(1, dark.size // 1000)
+    brightest = np.argpartition(dark.ravel(), dark.size - n)[-n:]
+    return img.reshape(-1, 3)[brightest].mean(axis=0).astype(np.float32)

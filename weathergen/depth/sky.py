@@ -38,7 +38,9 @@ def sky_mask(
     ``measured`` is an optional H x W map of measured depth (> 0 where a LiDAR return or a
     valid disparity lies, 0 elsewhere) at the image's size.
     """
-    rgb = image.astype(np.float32) / 255.0 if image.dtype == np.uint8 else image.astype(np.float32)
+    rgb = image.astype(np.float32)
+    if image.dtype == np.uint8:
+        np.divide(rgb, np.float32(255.0), out=rgb)  # x / 255 in the converted array
     h, w = rgb.shape[:2]
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     gray = cv2.GaussianBlur(gray, (0, 0), 1.0)

@@ -45,7 +45,8 @@ def transmission(distance_m: np.ndarray, beta: float) -> np.ndarray:
     """
     d = np.asarray(distance_m)
     dtype = np.float64 if d.dtype == np.float64 else np.float32
-    return np.exp(dtype(-beta) * d.astype(dtype, copy=False))
+    t = np.multiply(d.astype(dtype, copy=False), dtype(-beta))
+    return np.exp(t, out=t)
 
 
 class GuidedFilter:
@@ -151,7 +152,7 @@ def estimate_airlight(image: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
     """
     img = to_float(image)
     sky = np.isposinf(np.asarray(distance_m))
-    if sky.mean() >= 0.005:
+    if np.count_nonzero(sky) / sky.size >= 0.005:
         return img[sky].mean(axis=0).astype(np.float32)
     dark = cv2.erode(img.min(axis=2), np.ones((15, 15), np.uint8))
     n = max(1, dark.size // 1000)
