@@ -4,6 +4,8 @@ Each test keeps the replaced computation (as it was in weathergen before issue 3
 that the new one gives exactly the same array, bit for bit, on small random inputs of several
 shapes (odd widths and heights included, so no vector-width or strip boundary hides a
 difference). Equality, not closeness: synthesis promises the same bytes for the same seed.
+The one exception is a stated model change of round two: the linear-light power through
+OpenCV's log and exp instead of cv2.pow, held within cv2.pow's own error and 1 DN in 8 bits.
 """
 
 from __future__ import annotations
@@ -309,22 +311,46 @@ def _rgb_test_images(rng):
         yield img
 
 
-def test_srgb_conversions_are_bit_identical_to_np_maximum():
-    from weathergen.effects.util import linear_to_srgb, srgb_to_linear
+POWER_RTOL, POWER_ATOL = 2e-6, 1e-6  # exp(p ln x) through OpenCV against cv2.pow
+
+
+def _within_one_dn(new, old) -> bool:
+    """At most 1 DN apart once both are rounded to 8 bits, as synthesis stores them."""
+    from weathergen.effects.util import to_uint8
+
+    return int(np.abs(to_uint8(new).astype(np.int16) - to_uint8(old)).max(initial=0)) <= 1
+
+
+def test_srgb_conversions_are_within_cv2_pows_error():
+    """The linear-light power as exp(p ln x) through OpenCV's log and exp (round two's one
+    model change): within cv2.pow's own error (~1e-6 relative) of the cv2.pow form (values a
+    little outside [0, 1] included), at most 1 DN in 8 bits, and every 8-bit code's round trip
+    back to itself."""
+    from weathergen.effects.util import linear_to_srgb, srgb_to_linear, to_uint8
 
     rng = np.random.default_rng(30)
     for img in _rgb_test_images(rng):
-        assert np.array_equal(srgb_to_linear(img), _srgb_to_linear_before(img))
-        assert np.array_equal(linear_to_srgb(img), _linear_to_srgb_before(img))
+        for new, old in (
+            (srgb_to_linear(img), _srgb_to_linear_before(img)),
+            (linear_to_srgb(img), _linear_to_srgb_before(img)),
+        ):
+            np.testing.assert_allclose(new, old, rtol=POWER_RTOL, atol=POWER_ATOL)
+            assert _within_one_dn(new, old)
         out = img.copy()
         assert linear_to_srgb(out, out=out) is out
-        assert np.array_equal(out, _linear_to_srgb_before(img))
+        np.testing.assert_allclose(
+            out, _linear_to_srgb_before(img), rtol=POWER_RTOL, atol=POWER_ATOL
+        )
     one_d = np.float32([0.5, 1.0, -0.25])
     assert srgb_to_linear(one_d).shape == one_d.shape
-    assert np.array_equal(srgb_to_linear(one_d), _srgb_to_linear_before(one_d))
+    codes = np.arange(256, dtype=np.uint8)[None, :, None].repeat(3, axis=2)
+    back = to_uint8(linear_to_srgb(srgb_to_linear(codes.astype(np.float32) / 255.0)))
+    assert np.array_equal(back, codes)
 
 
-def test_streak_composite_is_bit_identical_to_a_new_array_per_step():
+def test_streak_composite_is_within_one_dn_of_a_new_array_per_step():
+    """The composite (its power through OpenCV's log and exp): within cv2.pow's error of the
+    old composite, at most 1 DN in 8 bits; the input left alone."""
     from weathergen.effects.rain import composite_streaks
 
     rng = np.random.default_rng(31)
@@ -336,7 +362,9 @@ def test_streak_composite_is_bit_identical_to_a_new_array_per_step():
             before = img.copy()
             new = composite_streaks(img, alpha3, sky)
             assert np.array_equal(img, before)  # the input is left alone
-            assert np.array_equal(new, _composite_streaks_before(img, alpha3, sky))
+            old = _composite_streaks_before(img, alpha3, sky)
+            np.testing.assert_allclose(new, old, rtol=POWER_RTOL, atol=POWER_ATOL)
+            assert _within_one_dn(new, old)
 
 
 def _rain_layer_before(

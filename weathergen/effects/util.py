@@ -80,12 +80,21 @@ def toward(image: np.ndarray, target: tuple, keep3: np.ndarray) -> np.ndarray:
     return cv2.add(d, target, dst=d)  # type: ignore[call-overload]
 
 
-def _at_least(image: np.ndarray, floor: float) -> np.ndarray:
-    """max(image, floor) as a new float32 array of the image's shape: one OpenCV pass, a
-    quarter of np.maximum's time (whose NaN checks are the difference; a NaN becomes
-    ``floor``). ``floor`` must be a float32 value."""
+def _at_least(image: np.ndarray, floor: float, out: np.ndarray | None = None) -> np.ndarray:
+    """max(image, floor) as a float32 array of the image's shape (``out``, which may be the
+    image, or a new one): one OpenCV pass, a quarter of np.maximum's time (whose NaN checks
+    are the difference; a NaN becomes ``floor``). ``floor`` must be a float32 value."""
     x = np.asarray(image, dtype=np.float32)
-    return cv2.max(x, cv_scalar(floor), dst=np.empty_like(x))
+    return cv2.max(x, cv_scalar(floor), dst=np.empty_like(x) if out is None else out)
+
+
+def _power(x: np.ndarray, p: float) -> np.ndarray:
+    """x ** p in place for positive float32 ``x``: exp(p ln x) through OpenCV's vectorised
+    log and exp, half of cv2.pow's time; the relative error (at most ~1e-6 on the sRGB
+    curve's range) is cv2.pow's own, so an 8-bit code moves by at most 1 and rarely."""
+    cv2.log(x, dst=x)
+    x *= np.float32(p)
+    return cv2.exp(x, dst=x)
 
 
 def srgb_to_linear(image: np.ndarray) -> np.ndarray:
@@ -101,7 +110,7 @@ def srgb_to_linear(image: np.ndarray) -> np.ndarray:
     x = _at_least(image, 0.0)
     x += np.float32(0.055)
     x *= np.float32(1 / 1.055)
-    return cv2.pow(x, 2.4)  # not in place: cv2.pow in place rounds differently
+    return _power(x, 2.4)
 
 
 _LINEAR_FLOOR = np.float32((0.055 / 1.055) ** 2.4)  # srgb_to_linear(0): the least linear value
@@ -110,7 +119,7 @@ _LINEAR_FLOOR = np.float32((0.055 / 1.055) ** 2.4)  # srgb_to_linear(0): the lea
 def linear_to_srgb(image: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Linear light float32 -> sRGB-encoded float32, the inverse of :func:`srgb_to_linear`;
     into ``out`` (float32, the image's shape; it may be the image), by default a new array."""
-    y = cv2.pow(_at_least(image, float(_LINEAR_FLOOR)), 1 / 2.4, dst=out)
+    y = _power(_at_least(image, float(_LINEAR_FLOOR), out=out), 1 / 2.4)
     y *= np.float32(1.055)
     y -= np.float32(0.055)
     return y
