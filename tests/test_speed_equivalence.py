@@ -4,8 +4,10 @@ Each test keeps the replaced computation (as it was in weathergen before issue 3
 that the new one gives exactly the same array, bit for bit, on small random inputs of several
 shapes (odd widths and heights included, so no vector-width or strip boundary hides a
 difference). Equality, not closeness: synthesis promises the same bytes for the same seed.
-The one exception is a stated model change of round two: the linear-light power through
-OpenCV's log and exp instead of cv2.pow, held within cv2.pow's own error and 1 DN in 8 bits.
+The exceptions are round two's stated model changes: the linear-light power through OpenCV's
+log and exp instead of cv2.pow, held within cv2.pow's own error and 1 DN in 8 bits, and
+float32 exp through OpenCV instead of np.exp, held within np.exp's error (the references of
+the functions that use it compute their exp that way, so the rest is still asserted equal).
 """
 
 from __future__ import annotations
@@ -371,8 +373,10 @@ def _rain_layer_before(
     camera, distance_m, rate_mm_h, angle_deg, rng, exposure_s=None, max_samples_per_streak=160
 ):
     """weathergen.effects.rain.rain_layer before issue 30 (one function: the drops drawn and
-    their streaks sampled again for every lens)."""
+    their streaks sampled again for every lens), its exp as round two computes it
+    (util.exp_in_place, a model change tested on its own)."""
     from weathergen.effects.rain import _BLUR_EDGES, _blur, sample_drops, terminal_speed
+    from weathergen.effects.util import exp_in_place
 
     h, w = camera.height, camera.width
     exposure = camera.exposure_s if exposure_s is None else exposure_s
@@ -423,7 +427,7 @@ def _rain_layer_before(
         coverage += _blur(
             acc[k], float(np.sqrt(max(_BLUR_EDGES[c], 0.35) * min(_BLUR_EDGES[c + 1], 11.2)))
         )
-    return (1.0 - np.exp(-coverage)).astype(np.float32), stats
+    return (1.0 - exp_in_place(-coverage)).astype(np.float32), stats
 
 
 def _rain_cases():
@@ -528,8 +532,10 @@ def test_drops_applied_per_region_are_bit_identical_to_the_whole_frame(sigma):
 
 def _splat_streaks_before(samples, camera):
     """weathergen.effects.rain.splat_streaks before issue 30's round two: one bincount over
-    every blur class into a (classes x H x W) float64 array, then one float32 copy of it."""
+    every blur class into a (classes x H x W) float64 array, then one float32 copy of it (its
+    exp as round two computes it, util.exp_in_place, a model change tested on its own)."""
     from weathergen.effects.rain import _BLUR_EDGES, _blur
+    from weathergen.effects.util import exp_in_place
 
     h, w = samples.shape
     if samples.z.size == 0:
@@ -549,7 +555,7 @@ def _splat_streaks_before(samples, camera):
             acc[k], float(np.sqrt(max(_BLUR_EDGES[c], 0.35) * min(_BLUR_EDGES[c + 1], 11.2)))
         )
     np.negative(coverage, out=coverage)
-    np.exp(coverage, out=coverage)
+    exp_in_place(coverage)
     return np.subtract(np.float32(1.0), coverage, out=coverage)
 
 
@@ -648,9 +654,33 @@ def _estimate_airlight_sky_share_before(distance_m):
     return np.isposinf(np.asarray(distance_m)).mean()
 
 
-def test_transmission_and_airlight_sky_share_are_bit_identical():
-    """exp computed in the product's array, and the sky share counted: the old values (float32,
-    float64 and integer distances, the sky at +inf)."""
+EXP_RTOL = 5e-7  # OpenCV's float32 exp against np.exp: each within ~2e-7 of the exact value
+
+
+def test_exp_in_place_is_within_np_exps_error():
+    """OpenCV's vectorised exp (round two's model change for the haze transmission, the streak
+    opacity and the guided filter's reference transmission): within 5e-7 relative of np.exp,
+    exp(-inf) = 0, any shape (a last axis over OpenCV's 128 channels included), in place."""
+    from weathergen.effects.util import exp_in_place
+
+    rng = np.random.default_rng(34)
+    for shape in ((1,), (7,), (13, 101), (512, 1024), (2, 3, 700)):
+        x = (rng.random(shape, dtype=np.float32) - np.float32(0.9)) * np.float32(100.0)
+        x.reshape(-1)[0] = -np.inf
+        expected = np.exp(x)
+        assert exp_in_place(x) is x
+        np.testing.assert_allclose(x, expected, rtol=EXP_RTOL, atol=1e-37)
+        assert x.reshape(-1)[0] == 0.0
+    with pytest.raises(ValueError, match="C-contiguous float32"):
+        exp_in_place(np.zeros((4, 6), np.float32)[:, ::2])
+    with pytest.raises(ValueError, match="C-contiguous float32"):
+        exp_in_place(np.zeros(3))
+
+
+def test_transmission_and_airlight_sky_share_match_the_old_forms():
+    """exp computed in the product's array (through OpenCV for float32 and integer distances:
+    within np.exp's error; float64 bit-identical), and the sky share counted: the old values
+    (the sky at +inf)."""
     from weathergen.effects.haze import estimate_airlight, transmission
 
     rng = np.random.default_rng(33)
@@ -660,7 +690,11 @@ def test_transmission_and_airlight_sky_share_are_bit_identical():
         for dist in (d, d.astype(np.float32), np.where(np.isinf(d), 10**6, d).astype(np.int32)):
             for beta in (0.0, 0.0123, 0.2):
                 new, old = transmission(dist, beta), _transmission_before(dist, beta)
-                assert new.dtype == old.dtype and new.tobytes() == old.tobytes()
+                assert new.dtype == old.dtype
+                if dist.dtype == np.float64:
+                    assert new.tobytes() == old.tobytes()
+                else:
+                    np.testing.assert_allclose(new, old, rtol=EXP_RTOL, atol=1e-37)
         share = np.count_nonzero(np.isposinf(d)) / d.size
         assert share == _estimate_airlight_sky_share_before(d)
     image = rng.random((64, 100, 3), dtype=np.float32)

@@ -28,7 +28,7 @@ from weathergen.effects.drops import (
 from weathergen.effects.haze import GuidedFilter, estimate_airlight, haze, rain_extinction
 from weathergen.effects.params import OpticsParams, VariantParams
 from weathergen.effects.rain import composite_streaks, splat_streaks, streak_samples
-from weathergen.effects.util import expand3, to_float, to_uint8
+from weathergen.effects.util import exp_in_place, expand3, to_float, to_uint8
 
 REFERENCE_BETA = 0.015  # 1/m, the middle of the default extinction range
 
@@ -43,7 +43,7 @@ def refined_distance(clean: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
     transmission raised to beta / beta_ref. Where the refined transmission vanishes (sky) l' is
     +inf.
     """
-    t_ref = np.exp(np.float32(-REFERENCE_BETA) * distance_m)
+    t_ref = exp_in_place(np.multiply(distance_m, np.float32(-REFERENCE_BETA), dtype=np.float32))
     t_ref = GuidedFilter(clean, radius=20, eps=1e-3)(t_ref)
     with np.errstate(divide="ignore"):
         out = -np.log(np.clip(t_ref, 0.0, 1.0)) / np.float32(REFERENCE_BETA)

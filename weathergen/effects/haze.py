@@ -14,7 +14,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from weathergen.effects.util import cv_scalar, expand3, to_float, to_uint8, toward
+from weathergen.effects.util import cv_scalar, exp_in_place, expand3, to_float, to_uint8, toward
 
 MOR_CONTRAST = 0.05  # the 5 % contrast threshold of the meteorological optical range
 
@@ -44,9 +44,10 @@ def transmission(distance_m: np.ndarray, beta: float) -> np.ndarray:
     array([1.    , 0.3679, 0.    ])
     """
     d = np.asarray(distance_m)
-    dtype = np.float64 if d.dtype == np.float64 else np.float32
-    t = np.multiply(d.astype(dtype, copy=False), dtype(-beta))
-    return np.exp(t, out=t)
+    if d.dtype == np.float64:
+        t = np.multiply(d, -beta)
+        return np.exp(t, out=t)
+    return exp_in_place(np.multiply(d.astype(np.float32, copy=False), np.float32(-beta)))
 
 
 class GuidedFilter:

@@ -29,7 +29,14 @@ import numpy as np
 
 from weathergen.camera import Camera
 from weathergen.effects.haze import estimate_airlight, haze, rain_extinction
-from weathergen.effects.util import expand3, keeps_dtype, linear_to_srgb, mix, srgb_to_linear
+from weathergen.effects.util import (
+    exp_in_place,
+    expand3,
+    keeps_dtype,
+    linear_to_srgb,
+    mix,
+    srgb_to_linear,
+)
 
 MP_N0 = 8000.0  # Marshall-Palmer intercept, per m^3 per mm
 D_MAX_MM = 6.0  # drops larger than ~6 mm break up
@@ -240,7 +247,7 @@ def splat_streaks(samples: StreakSamples, camera: Camera) -> np.ndarray:
             acc, float(np.sqrt(max(_BLUR_EDGES[c], 0.35) * min(_BLUR_EDGES[c + 1], 11.2)))
         )
     np.negative(coverage, out=coverage)
-    np.exp(coverage, out=coverage)
+    exp_in_place(coverage)
     return np.subtract(np.float32(1.0), coverage, out=coverage)
 
 
