@@ -212,6 +212,30 @@ MUTATIONS: list[Mutation] = [
         ("tests/test_rain.py", T_COMPOSE),
     ),
     Mutation(
+        "renderer writes a variant's drops into the frame's shared float image",
+        COMPOSE,
+        "        own = img is not self.image  # this variant's own buffer",
+        "        own = True  # this variant's own buffer",
+        ("tests/test_speed_equivalence.py::test_renderer_overwrites_only_a_variants_own_buffer",),
+    ),
+    Mutation(
+        "streaks of the finer blur classes splatted again with each coarser class",
+        "weathergen/effects/rain.py",
+        "        sel = sample_class == c",
+        "        sel = sample_class >= c",
+        (
+            "tests/test_speed_equivalence.py::"
+            "test_streaks_splatted_class_by_class_are_bit_identical_to_one_bincount",
+        ),
+    ),
+    Mutation(
+        "linear-light power off by 1e-4 of its exponent",
+        "weathergen/effects/util.py",
+        "    x *= np.float32(p)",
+        "    x *= np.float32(p * 1.0001)",
+        ("tests/test_speed_equivalence.py::test_srgb_conversions_are_within_cv2_pows_error",),
+    ),
+    Mutation(
         "GlobalBatchNorm backward without the mean terms",
         "enhance/engine/ddp.py",
         "c = -wi * sums[0] - a * mean.double()",
