@@ -713,3 +713,24 @@ def _airlight_from_dark_channel(img):
     n = max(1, dark.size // 1000)
     brightest = np.argpartition(dark.ravel(), dark.size - n)[-n:]
     return img.reshape(-1, 3)[brightest].mean(axis=0).astype(np.float32)
+
+
+def test_ray_length_factor_is_computed_once_per_camera():
+    """The factor kept per camera: the array the float64 formula gave, read-only, shared by
+    every call with an equal camera, another for another size."""
+    from weathergen.camera import Camera
+
+    cam = Camera(fx=721.5, fy=721.5, cx=609.6, cy=172.9, width=1242, height=375)
+    x, y = cam.rays()
+    before = np.sqrt(1.0 + x * x + y * y).astype(np.float32)
+    factor = cam.ray_length_factor()
+    assert factor.dtype == np.float32 and np.array_equal(factor, before)
+    assert not factor.flags.writeable
+    again = Camera(fx=721.5, fy=721.5, cx=609.6, cy=172.9, width=1242, height=375)
+    assert again.ray_length_factor() is factor
+    small = cam.resized(621, 188)
+    assert small.ray_length_factor().shape == (188, 621)
+    depth = np.full((375, 1242), 10.0, np.float32)
+    depth[0, 0] = 0.0
+    dist = cam.ray_distance(depth)
+    assert dist.flags.writeable and np.isinf(dist[0, 0]) and dist[1, 1] == 10.0 * factor[1, 1]

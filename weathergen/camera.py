@@ -6,10 +6,13 @@ exposure in seconds, focus distance in metres.
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
+
+RAY_CACHE_CAMERAS = 8  # cameras whose ray length factor (H x W float32) is kept
 
 
 @dataclass(frozen=True)
@@ -71,9 +74,11 @@ class Camera:
         return x[None, :], y[:, None]
 
     def ray_length_factor(self) -> np.ndarray:
-        """sqrt(1 + x^2 + y^2) per pixel (H x W, float32): ray distance per metre of z-depth."""
-        x, y = self.rays()
-        return np.sqrt(1.0 + x * x + y * y).astype(np.float32)
+        """sqrt(1 + x^2 + y^2) per pixel (H x W, float32): ray distance per metre of z-depth.
+
+        Read-only and shared: computed once per camera (the last :data:`RAY_CACHE_CAMERAS`
+        kept), as every frame of a dataset at one size has the same."""
+        return _ray_length_factor(self)
 
     def ray_distance(self, depth_z: np.ndarray) -> np.ndarray:
         """Distance along each viewing ray (metres) from a z-depth map (metres).
@@ -142,3 +147,12 @@ def kitti_like(width: int = 1242, height: int = 375) -> Camera:
     """A KITTI-like camera (P_rect_02 of 2011_09_26) at ``width x height``; used by demo data."""
     cam = Camera(fx=721.5377, fy=721.5377, cx=609.5593, cy=172.854, width=1242, height=375)
     return cam if (width, height) == (1242, 375) else cam.resized(width, height)
+
+
+@functools.lru_cache(maxsize=RAY_CACHE_CAMERAS)
+def _ray_length_factor(camera: Camera) -> np.ndarray:
+    """:meth:`Camera.ray_length_factor`, computed (read-only) once per camera."""
+    x, y = camera.rays()
+    factor = np.sqrt(1.0 + x * x + y * y).astype(np.float32)
+    factor.setflags(write=False)
+    return factor
