@@ -734,3 +734,35 @@ def test_ray_length_factor_is_computed_once_per_camera():
     depth[0, 0] = 0.0
     dist = cam.ray_distance(depth)
     assert dist.flags.writeable and np.isinf(dist[0, 0]) and dist[1, 1] == 10.0 * factor[1, 1]
+
+
+def _refined_distance_before(clean, distance_m):
+    """weathergen.effects.compose.refined_distance before issue 30's round two (np.exp and
+    np.log)."""
+    from weathergen.effects.compose import REFERENCE_BETA
+    from weathergen.effects.haze import GuidedFilter
+
+    t_ref = np.exp(np.float32(-REFERENCE_BETA) * distance_m)
+    t_ref = GuidedFilter(clean, radius=20, eps=1e-3)(t_ref)
+    with np.errstate(divide="ignore"):
+        out = -np.log(np.clip(t_ref, 0.0, 1.0)) / np.float32(REFERENCE_BETA)
+    out[t_ref < 1e-6] = np.inf
+    return out.astype(np.float32)
+
+
+def test_refined_distance_with_opencvs_exp_and_log_is_within_their_error():
+    """The refined distance through OpenCV's exp and log: the old one's +inf (the sky) where
+    it had it, and its finite distances within 1e-5 relative (the transmission's few ulp over
+    ln t; a metre at 100 km)."""
+    from weathergen.effects.compose import refined_distance
+
+    rng = np.random.default_rng(35)
+    for h, w in ((40, 257), (128, 256), (512, 1024)):
+        clean = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        dist = (rng.random((h, w), dtype=np.float32) * 200.0 + 1.0).astype(np.float32)
+        dist[: h // 4] = np.inf
+        new, old = refined_distance(clean, dist), _refined_distance_before(clean, dist)
+        assert new.dtype == np.float32
+        assert np.array_equal(np.isinf(new), np.isinf(old))
+        finite = np.isfinite(old)
+        np.testing.assert_allclose(new[finite], old[finite], rtol=1e-5, atol=1e-3)

@@ -14,6 +14,7 @@ and refocused per lens.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from weathergen.camera import Camera
@@ -45,8 +46,8 @@ def refined_distance(clean: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
     """
     t_ref = exp_in_place(np.multiply(distance_m, np.float32(-REFERENCE_BETA), dtype=np.float32))
     t_ref = GuidedFilter(clean, radius=20, eps=1e-3)(t_ref)
-    with np.errstate(divide="ignore"):
-        out = -np.log(np.clip(t_ref, 0.0, 1.0)) / np.float32(REFERENCE_BETA)
+    out = cv2.log(np.clip(t_ref, 0.0, 1.0))  # ln 0 = -inf (the sky); OpenCV's vectorised log
+    out /= np.float32(-REFERENCE_BETA)
     out[t_ref < 1e-6] = np.inf
     return out.astype(np.float32)
 
