@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-RAY_CACHE_CAMERAS = 8  # cameras whose ray length factor (H x W float32) is kept
+RAY_CACHE_CAMERAS = 2  # cameras whose ray length factor (H x W float32, one plane each) is kept
 
 
 @dataclass(frozen=True)
