@@ -716,8 +716,9 @@ def _airlight_from_dark_channel(img):
 
 
 def test_ray_length_factor_is_computed_once_per_camera():
-    """The factor kept per camera: the array the float64 formula gave, read-only, shared by
-    every call with an equal camera, another for another size."""
+    """The factor kept per intrinsics and size: the array the float64 formula gave,
+    read-only, shared by cameras that differ in their optics or height only, another for
+    another size."""
     from weathergen.camera import Camera
 
     cam = Camera(fx=721.5, fy=721.5, cx=609.6, cy=172.9, width=1242, height=375)
@@ -726,8 +727,8 @@ def test_ray_length_factor_is_computed_once_per_camera():
     factor = cam.ray_length_factor()
     assert factor.dtype == np.float32 and np.array_equal(factor, before)
     assert not factor.flags.writeable
-    again = Camera(fx=721.5, fy=721.5, cx=609.6, cy=172.9, width=1242, height=375)
-    assert again.ray_length_factor() is factor
+    again = Camera(fx=721.5, fy=721.5, cx=609.6, cy=172.9, width=1242, height=375, height_m=1.4)
+    assert again.with_optics(2.8, 3.0).ray_length_factor() is factor  # the same intrinsics
     small = cam.resized(621, 188)
     assert small.ray_length_factor().shape == (188, 621)
     depth = np.full((375, 1242), 10.0, np.float32)

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-RAY_CACHE_CAMERAS = 2  # cameras whose ray length factor (H x W float32, one plane each) is kept
+RAY_CACHE_CAMERAS = 2  # intrinsics whose ray length factor (H x W float32, a plane each) is kept
 
 
 @dataclass(frozen=True)
@@ -76,9 +76,10 @@ class Camera:
     def ray_length_factor(self) -> np.ndarray:
         """sqrt(1 + x^2 + y^2) per pixel (H x W, float32): ray distance per metre of z-depth.
 
-        Read-only and shared: computed once per camera (the last :data:`RAY_CACHE_CAMERAS`
-        kept), as every frame of a dataset at one size has the same."""
-        return _ray_length_factor(self)
+        Read-only and shared: computed once per intrinsics and size (the last
+        :data:`RAY_CACHE_CAMERAS` kept), which every frame of a dataset at one size shares
+        (the optics and the camera's height do not enter)."""
+        return _ray_length_factor(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
 
     def ray_distance(self, depth_z: np.ndarray) -> np.ndarray:
         """Distance along each viewing ray (metres) from a z-depth map (metres).
@@ -150,9 +151,11 @@ def kitti_like(width: int = 1242, height: int = 375) -> Camera:
 
 
 @functools.lru_cache(maxsize=RAY_CACHE_CAMERAS)
-def _ray_length_factor(camera: Camera) -> np.ndarray:
-    """:meth:`Camera.ray_length_factor`, computed (read-only) once per camera."""
-    x, y = camera.rays()
+def _ray_length_factor(
+    fx: float, fy: float, cx: float, cy: float, width: int, height: int
+) -> np.ndarray:
+    """:meth:`Camera.ray_length_factor`, computed (read-only) once per intrinsics and size."""
+    x, y = Camera(fx, fy, cx, cy, width, height).rays()
     factor = np.sqrt(1.0 + x * x + y * y).astype(np.float32)
     factor.setflags(write=False)
     return factor
