@@ -767,3 +767,32 @@ def test_refined_distance_with_opencvs_exp_and_log_is_within_their_error():
         assert np.array_equal(np.isinf(new), np.isinf(old))
         finite = np.isfinite(old)
         np.testing.assert_allclose(new[finite], old[finite], rtol=1e-5, atol=1e-3)
+
+
+def test_sky_pixels_gathered_with_compress_are_bit_identical():
+    """np.compress over the flattened rows: the rows img[sky] gathered (2-D mask, 3-D image),
+    so the airlight and the sky components' colours are the same bits; a distance map of
+    another shape is refused as the boolean index refused it."""
+    from weathergen.depth.sky import _component_colours
+    from weathergen.effects.haze import estimate_airlight
+
+    rng = np.random.default_rng(36)
+    for h, w in SHAPES + [(512, 1024)]:
+        img = rng.random((h, w, 3), dtype=np.float32)
+        dist = np.where(rng.random((h, w)) < 0.4, np.inf, 10.0)
+        dist[0, 0] = np.inf  # at least one sky pixel
+        sky = np.isposinf(dist)
+        old = img[sky].mean(axis=0).astype(np.float32)
+        if sky.mean() >= 0.005:
+            assert estimate_airlight(img, dist).tobytes() == old.tobytes()
+        labels = rng.integers(0, 5, (h, w)).astype(np.int32)
+        wanted = np.array([False, True, False, True, True])
+        inside = wanted[labels]
+        lab, pixels = labels[inside], img[inside]
+        count = np.maximum(np.bincount(lab, minlength=5), 1)
+        before = np.stack(
+            [np.bincount(lab, pixels[:, c], minlength=5) / count for c in range(3)], 1
+        )
+        assert _component_colours(img, labels, 5, wanted).tobytes() == before.tobytes()
+    with pytest.raises(ValueError, match="does not match"):
+        estimate_airlight(np.zeros((8, 8, 3), np.float32), np.full((8, 9), np.inf))

@@ -108,6 +108,7 @@ def _component_colours(
     or only of the ``wanted`` ones (bool, n; the others' rows are 0)."""
     inside = labels > 0 if wanted is None else wanted[labels]
     lab = labels[inside]
-    pixels = rgb[inside]
+    # rgb[inside]'s rows (raster order) without its slow 2-D mask over a 3-D array
+    pixels = np.compress(inside.reshape(-1), rgb.reshape(-1, rgb.shape[-1]), axis=0)
     count = np.maximum(np.bincount(lab, minlength=n), 1)
     return np.stack([np.bincount(lab, pixels[:, c], minlength=n) / count for c in range(3)], 1)
