@@ -689,7 +689,8 @@ def test_transmission_and_airlight_sky_share_match_the_old_forms():
         d.reshape(-1)[:: max(1, d.size // 7)] = np.inf
         for dist in (d, d.astype(np.float32), np.where(np.isinf(d), 10**6, d).astype(np.int32)):
             for beta in (0.0, 0.0123, 0.2):
-                new, old = transmission(dist, beta), _transmission_before(dist, beta)
+                with np.errstate(invalid="ignore"):  # beta 0 x inf: NaN in both forms
+                    new, old = transmission(dist, beta), _transmission_before(dist, beta)
                 assert new.dtype == old.dtype
                 if dist.dtype == np.float64:
                     assert new.tobytes() == old.tobytes()
