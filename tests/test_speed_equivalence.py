@@ -4,6 +4,10 @@ Each test keeps the replaced computation (as it was in weathergen before issue 3
 that the new one gives exactly the same array, bit for bit, on small random inputs of several
 shapes (odd widths and heights included, so no vector-width or strip boundary hides a
 difference). Equality, not closeness: synthesis promises the same bytes for the same seed.
+The exceptions are round two's stated model changes: the linear-light power through OpenCV's
+log and exp instead of cv2.pow, held within cv2.pow's own error and 1 DN in 8 bits, and
+float32 exp through OpenCV instead of np.exp, held within np.exp's error (the references of
+the functions that use it compute their exp that way, so the rest is still asserted equal).
 """
 
 from __future__ import annotations
@@ -309,22 +313,46 @@ def _rgb_test_images(rng):
         yield img
 
 
-def test_srgb_conversions_are_bit_identical_to_np_maximum():
-    from weathergen.effects.util import linear_to_srgb, srgb_to_linear
+POWER_RTOL, POWER_ATOL = 2e-6, 1e-6  # exp(p ln x) through OpenCV against cv2.pow
+
+
+def _within_one_dn(new, old) -> bool:
+    """At most 1 DN apart once both are rounded to 8 bits, as synthesis stores them."""
+    from weathergen.effects.util import to_uint8
+
+    return int(np.abs(to_uint8(new).astype(np.int16) - to_uint8(old)).max(initial=0)) <= 1
+
+
+def test_srgb_conversions_are_within_cv2_pows_error():
+    """The linear-light power as exp(p ln x) through OpenCV's log and exp (round two's one
+    model change): within cv2.pow's own error (~1e-6 relative) of the cv2.pow form (values a
+    little outside [0, 1] included), at most 1 DN in 8 bits, and every 8-bit code's round trip
+    back to itself."""
+    from weathergen.effects.util import linear_to_srgb, srgb_to_linear, to_uint8
 
     rng = np.random.default_rng(30)
     for img in _rgb_test_images(rng):
-        assert np.array_equal(srgb_to_linear(img), _srgb_to_linear_before(img))
-        assert np.array_equal(linear_to_srgb(img), _linear_to_srgb_before(img))
+        for new, old in (
+            (srgb_to_linear(img), _srgb_to_linear_before(img)),
+            (linear_to_srgb(img), _linear_to_srgb_before(img)),
+        ):
+            np.testing.assert_allclose(new, old, rtol=POWER_RTOL, atol=POWER_ATOL)
+            assert _within_one_dn(new, old)
         out = img.copy()
         assert linear_to_srgb(out, out=out) is out
-        assert np.array_equal(out, _linear_to_srgb_before(img))
+        np.testing.assert_allclose(
+            out, _linear_to_srgb_before(img), rtol=POWER_RTOL, atol=POWER_ATOL
+        )
     one_d = np.float32([0.5, 1.0, -0.25])
     assert srgb_to_linear(one_d).shape == one_d.shape
-    assert np.array_equal(srgb_to_linear(one_d), _srgb_to_linear_before(one_d))
+    codes = np.arange(256, dtype=np.uint8)[None, :, None].repeat(3, axis=2)
+    back = to_uint8(linear_to_srgb(srgb_to_linear(codes.astype(np.float32) / 255.0)))
+    assert np.array_equal(back, codes)
 
 
-def test_streak_composite_is_bit_identical_to_a_new_array_per_step():
+def test_streak_composite_is_within_one_dn_of_a_new_array_per_step():
+    """The composite (its power through OpenCV's log and exp): within cv2.pow's error of the
+    old composite, at most 1 DN in 8 bits; the input left alone."""
     from weathergen.effects.rain import composite_streaks
 
     rng = np.random.default_rng(31)
@@ -336,15 +364,19 @@ def test_streak_composite_is_bit_identical_to_a_new_array_per_step():
             before = img.copy()
             new = composite_streaks(img, alpha3, sky)
             assert np.array_equal(img, before)  # the input is left alone
-            assert np.array_equal(new, _composite_streaks_before(img, alpha3, sky))
+            old = _composite_streaks_before(img, alpha3, sky)
+            np.testing.assert_allclose(new, old, rtol=POWER_RTOL, atol=POWER_ATOL)
+            assert _within_one_dn(new, old)
 
 
 def _rain_layer_before(
     camera, distance_m, rate_mm_h, angle_deg, rng, exposure_s=None, max_samples_per_streak=160
 ):
     """weathergen.effects.rain.rain_layer before issue 30 (one function: the drops drawn and
-    their streaks sampled again for every lens)."""
+    their streaks sampled again for every lens), its exp as round two computes it
+    (util.exp_in_place, a model change tested on its own)."""
     from weathergen.effects.rain import _BLUR_EDGES, _blur, sample_drops, terminal_speed
+    from weathergen.effects.util import exp_in_place
 
     h, w = camera.height, camera.width
     exposure = camera.exposure_s if exposure_s is None else exposure_s
@@ -395,7 +427,7 @@ def _rain_layer_before(
         coverage += _blur(
             acc[k], float(np.sqrt(max(_BLUR_EDGES[c], 0.35) * min(_BLUR_EDGES[c + 1], 11.2)))
         )
-    return (1.0 - np.exp(-coverage)).astype(np.float32), stats
+    return (1.0 - exp_in_place(-coverage)).astype(np.float32), stats
 
 
 def _rain_cases():
@@ -496,3 +528,272 @@ def test_drops_applied_per_region_are_bit_identical_to_the_whole_frame(sigma):
         new = apply_drops(image, lens)
         assert np.array_equal(image, before)  # the input is left alone
         assert new.dtype == np.float32 and np.array_equal(new, _apply_drops_before(image, lens))
+
+
+def _splat_streaks_before(samples, camera):
+    """weathergen.effects.rain.splat_streaks before issue 30's round two: one bincount over
+    every blur class into a (classes x H x W) float64 array, then one float32 copy of it (its
+    exp as round two computes it, util.exp_in_place, a model change tested on its own)."""
+    from weathergen.effects.rain import _BLUR_EDGES, _blur
+    from weathergen.effects.util import exp_in_place
+
+    h, w = samples.shape
+    if samples.z.size == 0:
+        return np.zeros((h, w), np.float32)
+    coc = camera.circle_of_confusion_px(samples.z)
+    sigma = np.sqrt(samples.width * samples.width / 12.0 + coc * coc / 16.0)
+    blur_class = np.searchsorted(_BLUR_EDGES, sigma, side="right") - 1
+    used = np.flatnonzero(np.bincount(blur_class, minlength=_BLUR_EDGES.size - 1))
+    compact = np.zeros(_BLUR_EDGES.size - 1, np.int64)
+    compact[used] = np.arange(used.size)
+    flat = (compact[blur_class] * (h * w))[samples.streak] + samples.pixel
+    acc = np.bincount(flat, samples.mass, minlength=used.size * h * w)
+    acc = acc.reshape(used.size, h, w).astype(np.float32)
+    coverage = np.zeros((h, w), np.float32)
+    for k, c in enumerate(used):
+        coverage += _blur(
+            acc[k], float(np.sqrt(max(_BLUR_EDGES[c], 0.35) * min(_BLUR_EDGES[c + 1], 11.2)))
+        )
+    np.negative(coverage, out=coverage)
+    exp_in_place(coverage)
+    return np.subtract(np.float32(1.0), coverage, out=coverage)
+
+
+@pytest.mark.parametrize("rate", [0.5, 8.0, 80.0])
+def test_streaks_splatted_class_by_class_are_bit_identical_to_one_bincount(rate):
+    """One float64 bincount per blur class, rounded into one reused float32 plane: the layer
+    one bincount over all classes gave (every class's blur path, odd frame sides)."""
+    from weathergen.effects.rain import splat_streaks, streak_samples
+
+    for k, (frame_cam, lens_cam, dist) in enumerate(_rain_cases()):
+        samples = streak_samples(frame_cam, dist, rate, 10.0, np.random.default_rng(k), 0.008)
+        new = splat_streaks(samples, lens_cam)
+        assert new.dtype == np.float32
+        assert np.array_equal(new, _splat_streaks_before(samples, lens_cam))
+
+
+@pytest.mark.parametrize("sigma", [0.1, 1.63, 3.0, 9.0])
+def test_drops_applied_in_place_are_bit_identical_to_a_new_image(sigma):
+    """apply_drops(in_place=True) writes the boxes into the image it is given (no copy of the
+    frame): the image the whole-frame defocus gave, in the same array."""
+    from dataclasses import replace
+
+    from weathergen.effects.drops import apply_drops
+
+    for k, layer in enumerate(_drop_layers()):
+        lens = replace(layer, blur_sigma_px=sigma)
+        h, w = layer.mask.shape
+        image = np.random.default_rng(k).random((h, w, 3), dtype=np.float32)
+        expected = _apply_drops_before(image.copy(), lens)
+        new = apply_drops(image, lens, in_place=True)
+        assert np.array_equal(new, expected)
+        assert new is image or layer.covered.size == 0
+
+
+def _toward_before(image, target, keep3):
+    """weathergen.effects.util.toward before issue 30's round two (a new array per step)."""
+    import cv2
+
+    return cv2.add(cv2.multiply(cv2.subtract(image, target), keep3), target)
+
+
+def test_toward_and_to_uint8_in_place_are_bit_identical():
+    """toward computing into one array, and to_uint8 clamping in the image it is given: the
+    values of a new array per step."""
+    from weathergen.effects.util import cv_scalar, expand3, to_uint8, toward
+
+    rng = np.random.default_rng(32)
+    for img in _rgb_test_images(rng):
+        keep3 = expand3(rng.random(img.shape[:2], dtype=np.float32))
+        for target in (cv_scalar(0.85), cv_scalar(np.float32([0.6, 0.7, 0.95]))):
+            assert np.array_equal(toward(img, target, keep3), _toward_before(img, target, keep3))
+        img.reshape(-1)[-1:] = np.nan
+        expected = to_uint8(img)
+        assert np.array_equal(to_uint8(img, in_place=True), expected)
+        assert not (img < 0).any()  # clamped where it lies
+
+
+def test_renderer_overwrites_only_a_variants_own_buffer():
+    """A variant with drops only (no haze, no rain: its veiled image is the frame's own) is
+    rendered from a copy, and every variant renders the same bytes again: the in-place drop
+    and 8-bit steps never write into what the variants share."""
+    from weathergen.camera import Camera
+    from weathergen.effects.compose import FrameRenderer
+    from weathergen.effects.params import DropParams, HazeParams, RainParams, VariantParams
+
+    w, h = 256, 128
+    cam = Camera(fx=0.58 * w, fy=1.9 * h, cx=(w - 1) / 2, cy=(h - 1) / 2, width=w, height=h)
+    clean = np.random.default_rng(3).integers(0, 256, (h, w, 3), dtype=np.uint8)
+    depth = np.full((h, w), 20.0, np.float32)
+    depth[:30] = np.inf
+    drops = DropParams(40, 0.25, 6.0, 0.0, (1.5, 4.0), (30.0, 45.0), 7)
+    variants = [
+        VariantParams(0, 1, 0, 0, None, None, drops),
+        VariantParams(1, 1, 0, 0, HazeParams(0.02, (0.8, 0.8, 0.8)), None, drops),
+        VariantParams(2, 1, 0, 0, None, RainParams("light", 8.0, 5.0, 0.004, 9), drops),
+    ]
+    renderer = FrameRenderer(clean, depth, cam)
+    image = renderer.image.copy()
+    first = [renderer.render(vp)[0] for vp in variants]
+    assert np.array_equal(renderer.image, image)
+    again = [renderer.render(vp)[0] for vp in variants[::-1]][::-1]
+    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
+    assert not np.array_equal(first[0], clean)  # the drops are there
+
+
+def _transmission_before(distance_m, beta):
+    """weathergen.effects.haze.transmission before issue 30's round two (the product, then
+    exp into a new array)."""
+    d = np.asarray(distance_m)
+    dtype = np.float64 if d.dtype == np.float64 else np.float32
+    return np.exp(dtype(-beta) * d.astype(dtype, copy=False))
+
+
+def _estimate_airlight_sky_share_before(distance_m):
+    """The sky share estimate_airlight compared with 0.005 before issue 30's round two."""
+    return np.isposinf(np.asarray(distance_m)).mean()
+
+
+EXP_RTOL = 5e-7  # OpenCV's float32 exp against np.exp: each within ~2e-7 of the exact value
+
+
+def test_exp_in_place_is_within_np_exps_error():
+    """OpenCV's vectorised exp (round two's model change for the haze transmission, the streak
+    opacity and the guided filter's reference transmission): within 5e-7 relative of np.exp,
+    exp(-inf) = 0, any shape (a last axis over OpenCV's 128 channels included), in place."""
+    from weathergen.effects.util import exp_in_place
+
+    rng = np.random.default_rng(34)
+    for shape in ((1,), (7,), (13, 101), (512, 1024), (2, 3, 700)):
+        x = (rng.random(shape, dtype=np.float32) - np.float32(0.9)) * np.float32(100.0)
+        x.reshape(-1)[0] = -np.inf
+        expected = np.exp(x)
+        assert exp_in_place(x) is x
+        np.testing.assert_allclose(x, expected, rtol=EXP_RTOL, atol=1e-37)
+        assert x.reshape(-1)[0] == 0.0
+    with pytest.raises(ValueError, match="C-contiguous float32"):
+        exp_in_place(np.zeros((4, 6), np.float32)[:, ::2])
+    with pytest.raises(ValueError, match="C-contiguous float32"):
+        exp_in_place(np.zeros(3))
+
+
+def test_transmission_and_airlight_sky_share_match_the_old_forms():
+    """exp computed in the product's array (through OpenCV for float32 and integer distances:
+    within np.exp's error; float64 bit-identical), and the sky share counted: the old values
+    (the sky at +inf)."""
+    from weathergen.effects.haze import estimate_airlight, transmission
+
+    rng = np.random.default_rng(33)
+    for h, w in SHAPES:
+        d = rng.random((h, w)) * 300.0
+        d.reshape(-1)[:: max(1, d.size // 7)] = np.inf
+        for dist in (d, d.astype(np.float32), np.where(np.isinf(d), 10**6, d).astype(np.int32)):
+            for beta in (0.0, 0.0123, 0.2):
+                with np.errstate(invalid="ignore"):  # beta 0 x inf: NaN in both forms
+                    new, old = transmission(dist, beta), _transmission_before(dist, beta)
+                assert new.dtype == old.dtype
+                if dist.dtype == np.float64:
+                    assert new.tobytes() == old.tobytes()
+                else:
+                    np.testing.assert_allclose(new, old, rtol=EXP_RTOL, atol=1e-37)
+        share = np.count_nonzero(np.isposinf(d)) / d.size
+        assert share == _estimate_airlight_sky_share_before(d)
+    image = rng.random((64, 100, 3), dtype=np.float32)
+    dist = np.full((64, 100), 20.0)
+    dist[0, :31] = np.inf  # 31 / 6400 of the frame: under 0.5 %, the dark channel
+    assert np.array_equal(estimate_airlight(image, dist), _airlight_from_dark_channel(image))
+    dist[0, 31] = np.inf  # 32 / 6400 = 0.5 % exactly: the sky's mean colour
+    sky = np.isposinf(dist)
+    assert np.array_equal(estimate_airlight(image, dist), image[sky].mean(axis=0))
+
+
+def _airlight_from_dark_channel(img):
+    import cv2
+
+    dark = cv2.erode(img.min(axis=2), np.ones((15, 15), np.uint8))
+    n = max(1, dark.size // 1000)
+    brightest = np.argpartition(dark.ravel(), dark.size - n)[-n:]
+    return img.reshape(-1, 3)[brightest].mean(axis=0).astype(np.float32)
+
+
+def test_ray_length_factor_is_computed_once_per_camera():
+    """The factor kept per intrinsics and size: the array the float64 formula gave,
+    read-only, shared by cameras that differ in their optics or height only, another for
+    another size."""
+    from weathergen.camera import Camera
+
+    cam = Camera(fx=721.5, fy=721.5, cx=609.6, cy=172.9, width=1242, height=375)
+    x, y = cam.rays()
+    before = np.sqrt(1.0 + x * x + y * y).astype(np.float32)
+    factor = cam.ray_length_factor()
+    assert factor.dtype == np.float32 and np.array_equal(factor, before)
+    assert not factor.flags.writeable
+    again = Camera(fx=721.5, fy=721.5, cx=609.6, cy=172.9, width=1242, height=375, height_m=1.4)
+    assert again.with_optics(2.8, 3.0).ray_length_factor() is factor  # the same intrinsics
+    small = cam.resized(621, 188)
+    assert small.ray_length_factor().shape == (188, 621)
+    depth = np.full((375, 1242), 10.0, np.float32)
+    depth[0, 0] = 0.0
+    dist = cam.ray_distance(depth)
+    assert dist.flags.writeable and np.isinf(dist[0, 0]) and dist[1, 1] == 10.0 * factor[1, 1]
+
+
+def _refined_distance_before(clean, distance_m):
+    """weathergen.effects.compose.refined_distance before issue 30's round two (np.exp and
+    np.log)."""
+    from weathergen.effects.compose import REFERENCE_BETA
+    from weathergen.effects.haze import GuidedFilter
+
+    t_ref = np.exp(np.float32(-REFERENCE_BETA) * distance_m)
+    t_ref = GuidedFilter(clean, radius=20, eps=1e-3)(t_ref)
+    with np.errstate(divide="ignore"):
+        out = -np.log(np.clip(t_ref, 0.0, 1.0)) / np.float32(REFERENCE_BETA)
+    out[t_ref < 1e-6] = np.inf
+    return out.astype(np.float32)
+
+
+def test_refined_distance_with_opencvs_exp_and_log_is_within_their_error():
+    """The refined distance through OpenCV's exp and log: the old one's +inf (the sky) where
+    it had it, and its finite distances within 1e-5 relative (the transmission's few ulp over
+    ln t; a metre at 100 km)."""
+    from weathergen.effects.compose import refined_distance
+
+    rng = np.random.default_rng(35)
+    for h, w in ((40, 257), (128, 256), (512, 1024)):
+        clean = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        dist = (rng.random((h, w), dtype=np.float32) * 200.0 + 1.0).astype(np.float32)
+        dist[: h // 4] = np.inf
+        new, old = refined_distance(clean, dist), _refined_distance_before(clean, dist)
+        assert new.dtype == np.float32
+        assert np.array_equal(np.isinf(new), np.isinf(old))
+        finite = np.isfinite(old)
+        np.testing.assert_allclose(new[finite], old[finite], rtol=1e-5, atol=1e-3)
+
+
+def test_sky_pixels_gathered_with_compress_are_bit_identical():
+    """np.compress over the flattened rows: the rows img[sky] gathered (2-D mask, 3-D image),
+    so the airlight and the sky components' colours are the same bits; a distance map of
+    another shape is refused as the boolean index refused it."""
+    from weathergen.depth.sky import _component_colours
+    from weathergen.effects.haze import estimate_airlight
+
+    rng = np.random.default_rng(36)
+    for h, w in SHAPES + [(512, 1024)]:
+        img = rng.random((h, w, 3), dtype=np.float32)
+        dist = np.where(rng.random((h, w)) < 0.4, np.inf, 10.0)
+        dist[0, 0] = np.inf  # at least one sky pixel
+        sky = np.isposinf(dist)
+        old = img[sky].mean(axis=0).astype(np.float32)
+        if sky.mean() >= 0.005:
+            assert estimate_airlight(img, dist).tobytes() == old.tobytes()
+        labels = rng.integers(0, 5, (h, w)).astype(np.int32)
+        wanted = np.array([False, True, False, True, True])
+        inside = wanted[labels]
+        lab, pixels = labels[inside], img[inside]
+        count = np.maximum(np.bincount(lab, minlength=5), 1)
+        before = np.stack(
+            [np.bincount(lab, pixels[:, c], minlength=5) / count for c in range(3)], 1
+        )
+        assert _component_colours(img, labels, 5, wanted).tobytes() == before.tobytes()
+    with pytest.raises(ValueError, match="does not match"):
+        estimate_airlight(np.zeros((8, 8, 3), np.float32), np.full((8, 9), np.inf))

@@ -38,7 +38,9 @@ def sky_mask(
     ``measured`` is an optional H x W map of measured depth (> 0 where a LiDAR return or a
     valid disparity lies, 0 elsewhere) at the image's size.
     """
-    rgb = image.astype(np.float32) / 255.0 if image.dtype == np.uint8 else image.astype(np.float32)
+    rgb = image.astype(np.float32)
+    if image.dtype == np.uint8:
+        np.divide(rgb, np.float32(255.0), out=rgb)  # x / 255 in the converted array
     h, w = rgb.shape[:2]
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     gray = cv2.GaussianBlur(gray, (0, 0), 1.0)
@@ -106,6 +108,7 @@ def _component_colours(
     or only of the ``wanted`` ones (bool, n; the others' rows are 0)."""
     inside = labels > 0 if wanted is None else wanted[labels]
     lab = labels[inside]
-    pixels = rgb[inside]
+    # rgb[inside]'s rows (raster order) without its slow 2-D mask over a 3-D array
+    pixels = np.compress(inside.reshape(-1), rgb.reshape(-1, rgb.shape[-1]), axis=0)
     count = np.maximum(np.bincount(lab, minlength=n), 1)
     return np.stack([np.bincount(lab, pixels[:, c], minlength=n) / count for c in range(3)], 1)

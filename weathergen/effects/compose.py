@@ -14,6 +14,7 @@ and refocused per lens.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from weathergen.camera import Camera
@@ -28,7 +29,7 @@ from weathergen.effects.drops import (
 from weathergen.effects.haze import GuidedFilter, estimate_airlight, haze, rain_extinction
 from weathergen.effects.params import OpticsParams, VariantParams
 from weathergen.effects.rain import composite_streaks, splat_streaks, streak_samples
-from weathergen.effects.util import expand3, to_float, to_uint8
+from weathergen.effects.util import exp_in_place, expand3, to_float, to_uint8
 
 REFERENCE_BETA = 0.015  # 1/m, the middle of the default extinction range
 
@@ -43,10 +44,10 @@ def refined_distance(clean: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
     transmission raised to beta / beta_ref. Where the refined transmission vanishes (sky) l' is
     +inf.
     """
-    t_ref = np.exp(np.float32(-REFERENCE_BETA) * distance_m)
+    t_ref = exp_in_place(np.multiply(distance_m, np.float32(-REFERENCE_BETA), dtype=np.float32))
     t_ref = GuidedFilter(clean, radius=20, eps=1e-3)(t_ref)
-    with np.errstate(divide="ignore"):
-        out = -np.log(np.clip(t_ref, 0.0, 1.0)) / np.float32(REFERENCE_BETA)
+    out = cv2.log(np.clip(t_ref, 0.0, 1.0))  # ln 0 = -inf (the sky); OpenCV's vectorised log
+    out /= np.float32(-REFERENCE_BETA)
     out[t_ref < 1e-6] = np.inf
     return out.astype(np.float32)
 
@@ -191,12 +192,17 @@ class FrameRenderer:
         if vp.rain is not None:
             alpha3, stats["n_streaks"] = self.rain(vp.rain, vp.optics)
             img = composite_streaks(img, alpha3, airlight)
+        own = img is not self.image  # this variant's own buffer: the steps below may overwrite it
+        layer = None
         if vp.drops is not None and drops is not None:
             if len(drops):
-                img = apply_drops(img, self.traced(vp.drops, drops, vp.optics))
+                layer = self.traced(vp.drops, drops, vp.optics)
         elif vp.drops is not None and vp.drops.n_drops > 0:
-            img = apply_drops(img, self.drop_layer(vp.drops, vp.optics))
-        return to_uint8(img), stats
+            layer = self.drop_layer(vp.drops, vp.optics)
+        if layer is not None:
+            img = apply_drops(img, layer, in_place=own)
+            own = own or img is not self.image
+        return to_uint8(img, in_place=own), stats
 
 
 def render_variant(

@@ -293,20 +293,25 @@ def defocus_regions(
     if not boxes:
         return ()
     if len(boxes) == 1:
-        groups = [np.arange(covered.size)]
+        order, ends = np.arange(covered.size), np.array([covered.size])
     else:
-        box_of = np.zeros((h, w), np.int32)  # which box each pixel is in (they are disjoint)
+        # which box each pixel is in (they are disjoint); a 16-bit id sorts by radix, ~4x faster
+        box_of = np.zeros((h, w), np.int16 if len(boxes) < 2**15 else np.int32)
         for k, (y0, y1, x0, x1) in enumerate(boxes):
             box_of[y0:y1, x0:x1] = k
-        order = np.argsort(box_of.reshape(-1)[covered], kind="stable")
-        ends = np.cumsum(np.bincount(box_of.reshape(-1)[covered], minlength=len(boxes)))
-        groups = np.split(order, ends[:-1])
+        which = box_of.reshape(-1)[covered]
+        order = np.argsort(which, kind="stable")
+        ends = np.cumsum(np.bincount(which, minlength=len(boxes)))
     rows, cols = covered // w, covered % w
     out = []
-    for (y0, y1, x0, x1), members in zip(boxes, groups, strict=True):
+    starts = ends - np.diff(ends, prepend=0)
+    for (y0, y1, x0, x1), start, end in zip(boxes, starts, ends, strict=True):
+        members = order[start:end]
         local = (rows[members] - y0) * (x1 - x0) + cols[members] - x0
-        keep3 = expand3(1.0 - _defocus(mask[y0:y1, x0:x1], sigma))
-        out.append(DefocusRegion((y0, y1, x0, x1), members, local, keep3))
+        crop = mask[y0:y1, x0:x1]
+        blurred = _defocus(crop, sigma)
+        keep = 1.0 - crop if blurred is crop else np.subtract(1.0, blurred, out=blurred)
+        out.append(DefocusRegion((y0, y1, x0, x1), members, local, expand3(keep)))
     return tuple(out)
 
 
@@ -323,12 +328,14 @@ def _defocus(x: np.ndarray, sigma: float) -> np.ndarray:
 
 
 @keeps_dtype
-def apply_drops(image: np.ndarray, layer: DropLayer) -> np.ndarray:
+def apply_drops(image: np.ndarray, layer: DropLayer, in_place: bool = False) -> np.ndarray:
     """Composite a traced drop layer over ``image`` (H x W x 3, uint8 or float [0, 1]).
 
     out = I (1 - blur(m)) + blur(m * shade * I(refracted)): the glass layer is out of focus,
     the scene behind it is not. Only covered and blurred-over pixels are touched: the blurs run
-    over the layer's regions (:func:`defocus_regions`) only.
+    over the layer's regions (:func:`defocus_regions`) only. ``in_place``: write into a float32
+    ``image`` the caller no longer needs (no copy of the frame outside the boxes; the refracted
+    pixels are gathered before any box is written, and the boxes are disjoint).
     """
     if layer.covered.size == 0:
         return image
@@ -348,7 +355,10 @@ def apply_drops(image: np.ndarray, layer: DropLayer) -> np.ndarray:
     light = seen * layer.shade.reshape(-1, 1)[layer.covered]
     h, w = layer.mask.shape
     whole = [r.box for r in layer.regions] == [(0, h, 0, w)]
-    out = np.empty_like(image) if whole else image.copy()  # the image outside the boxes
+    if in_place and image.dtype == np.float32 and image.flags.c_contiguous:
+        out = image
+    else:  # the image outside the boxes
+        out = np.empty_like(image) if whole else image.copy()
     for r in layer.regions:
         y0, y1, x0, x1 = r.box
         content = np.zeros(((y1 - y0) * (x1 - x0), 3), np.float32)

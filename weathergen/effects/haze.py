@@ -14,7 +14,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from weathergen.effects.util import cv_scalar, expand3, to_float, to_uint8, toward
+from weathergen.effects.util import cv_scalar, exp_in_place, expand3, to_float, to_uint8, toward
 
 MOR_CONTRAST = 0.05  # the 5 % contrast threshold of the meteorological optical range
 
@@ -44,8 +44,10 @@ def transmission(distance_m: np.ndarray, beta: float) -> np.ndarray:
     array([1.    , 0.3679, 0.    ])
     """
     d = np.asarray(distance_m)
-    dtype = np.float64 if d.dtype == np.float64 else np.float32
-    return np.exp(dtype(-beta) * d.astype(dtype, copy=False))
+    if d.dtype == np.float64:
+        t = np.multiply(d, -beta)
+        return np.exp(t, out=t)
+    return exp_in_place(np.multiply(d.astype(np.float32, copy=False), np.float32(-beta)))
 
 
 class GuidedFilter:
@@ -151,8 +153,12 @@ def estimate_airlight(image: np.ndarray, distance_m: np.ndarray) -> np.ndarray:
     """
     img = to_float(image)
     sky = np.isposinf(np.asarray(distance_m))
-    if sky.mean() >= 0.005:
-        return img[sky].mean(axis=0).astype(np.float32)
+    if np.count_nonzero(sky) / sky.size >= 0.005:
+        if sky.shape != img.shape[:2]:
+            raise ValueError(f"distance map {sky.shape} does not match image {img.shape[:2]}")
+        # the sky's pixels in raster order, as img[sky] gathers them, in a tenth of its time
+        pixels = np.compress(sky.reshape(-1), img.reshape(-1, img.shape[-1]), axis=0)
+        return pixels.mean(axis=0).astype(np.float32)
     dark = cv2.erode(img.min(axis=2), np.ones((15, 15), np.uint8))
     n = max(1, dark.size // 1000)
     brightest = np.argpartition(dark.ravel(), dark.size - n)[-n:]

@@ -19,11 +19,15 @@ def to_float(image: np.ndarray) -> np.ndarray:
     return np.asarray(image, dtype=np.float32)
 
 
-def to_uint8(image: np.ndarray) -> np.ndarray:
-    """float in [0, 1] -> uint8, rounded to nearest and saturated (one OpenCV pass)."""
+def to_uint8(image: np.ndarray, in_place: bool = False) -> np.ndarray:
+    """float in [0, 1] -> uint8, rounded to nearest and saturated (one OpenCV pass).
+
+    ``in_place``: the negative values of a float32 ``image`` the caller no longer needs are
+    clamped in it instead of in a new array."""
     img = np.asarray(image, dtype=np.float32)
     # np.maximum into a new array (one pass; a copy first and the maximum in place was two)
-    return cv2.convertScaleAbs(np.maximum(img, np.float32(0.0)), alpha=255.0)
+    floor = np.maximum(img, np.float32(0.0), out=img if in_place else None)
+    return cv2.convertScaleAbs(floor, alpha=255.0)
 
 
 def keeps_dtype(fn: Callable[..., np.ndarray]) -> Callable[..., np.ndarray]:
@@ -71,15 +75,41 @@ def mix(
 def toward(image: np.ndarray, target: tuple, keep3: np.ndarray) -> np.ndarray:
     """(image - target) * keep3 + target: keep a fraction ``keep3`` of the image, rest -> target."""
     # OpenCV's stubs type src2 as a Mat only; it also takes a Scalar tuple (cv_scalar).
-    return cv2.add(cv2.multiply(cv2.subtract(image, target), keep3), target)  # type: ignore[call-overload]
+    d = cv2.subtract(image, target)  # type: ignore[call-overload]
+    cv2.multiply(d, keep3, dst=d)
+    return cv2.add(d, target, dst=d)
 
 
-def _at_least(image: np.ndarray, floor: float) -> np.ndarray:
-    """max(image, floor) as a new float32 array of the image's shape: one OpenCV pass, a
-    quarter of np.maximum's time (whose NaN checks are the difference; a NaN becomes
-    ``floor``). ``floor`` must be a float32 value."""
+def _at_least(image: np.ndarray, floor: float, out: np.ndarray | None = None) -> np.ndarray:
+    """max(image, floor) as a float32 array of the image's shape (``out``, which may be the
+    image, or a new one): one OpenCV pass, a quarter of np.maximum's time (whose NaN checks
+    are the difference; a NaN becomes ``floor``). ``floor`` must be a float32 value."""
     x = np.asarray(image, dtype=np.float32)
-    return cv2.max(x, cv_scalar(floor), dst=np.empty_like(x))
+    return cv2.max(x, cv_scalar(floor), dst=np.empty_like(x) if out is None else out)
+
+
+def exp_in_place(x: np.ndarray) -> np.ndarray:
+    """exp of a C-contiguous float32 array of any shape, in place, through OpenCV's vectorised
+    exp: on one thread a sixth of np.exp's time, within ~2e-7 relative of the exact value (np.exp:
+    ~2e-7); exp(-inf) = 0.
+
+    >>> exp_in_place(np.float32([0.0, -1.0, -np.inf])).round(4)
+    array([1.    , 0.3679, 0.    ], dtype=float32)
+    """
+    if x.dtype != np.float32 or not x.flags.c_contiguous:
+        raise ValueError(f"exp_in_place needs a C-contiguous float32 array, not {x.dtype}")
+    flat = x.reshape(-1)  # a view: OpenCV sees one column, whatever the shape
+    cv2.exp(flat, dst=flat)
+    return x
+
+
+def _power(x: np.ndarray, p: float) -> np.ndarray:
+    """x ** p in place for positive float32 ``x``: exp(p ln x) through OpenCV's vectorised
+    log and exp, half of cv2.pow's time; the relative error (at most ~1e-6 on the sRGB
+    curve's range) is cv2.pow's own, so an 8-bit code moves by at most 1 and rarely."""
+    cv2.log(x, dst=x)
+    x *= np.float32(p)
+    return cv2.exp(x, dst=x)
 
 
 def srgb_to_linear(image: np.ndarray) -> np.ndarray:
@@ -95,7 +125,7 @@ def srgb_to_linear(image: np.ndarray) -> np.ndarray:
     x = _at_least(image, 0.0)
     x += np.float32(0.055)
     x *= np.float32(1 / 1.055)
-    return cv2.pow(x, 2.4)  # not in place: cv2.pow in place rounds differently
+    return _power(x, 2.4)
 
 
 _LINEAR_FLOOR = np.float32((0.055 / 1.055) ** 2.4)  # srgb_to_linear(0): the least linear value
@@ -104,7 +134,7 @@ _LINEAR_FLOOR = np.float32((0.055 / 1.055) ** 2.4)  # srgb_to_linear(0): the lea
 def linear_to_srgb(image: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Linear light float32 -> sRGB-encoded float32, the inverse of :func:`srgb_to_linear`;
     into ``out`` (float32, the image's shape; it may be the image), by default a new array."""
-    y = cv2.pow(_at_least(image, float(_LINEAR_FLOOR)), 1 / 2.4, dst=out)
+    y = _power(_at_least(image, float(_LINEAR_FLOOR), out=out), 1 / 2.4)
     y *= np.float32(1.055)
     y -= np.float32(0.055)
     return y
