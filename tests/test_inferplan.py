@@ -195,17 +195,44 @@ def test_small_frames_without_a_budget_are_not_probed(tmp_path, monkeypatch):
     assert (tmp_path / "out" / "a.png").is_file()
 
 
-@pytest.mark.parametrize("stream_rows", [None, 0], ids=["streamed", "whole"])
-def test_the_probe_bounds_a_larger_frame_s_measured_peak(stream_rows):
-    """The estimate from the probe's small frames against the measured peak of a frame four
-    times the largest probe: above it (the plan errs safe), and within 4x of it."""
+def _probe_and_measure(stream_rows: int | None) -> dict:
+    """The probe's estimate and the measured peak of frames larger than the probe's (run in a
+    fresh process by the test below)."""
+    torch.set_num_threads(1)
     runner = TorchRunner(_model(), "cpu", stream_rows=stream_rows)
     peak = probe(runner, torch.device("cpu"))
-    assert peak.frame_per_px > 20  # float32 RGB in, padded, out: at least 12 B/px each
-    assert (peak.per_column > 0) == (stream_rows is None)
     # streamed: one frame its line buffers dominate, one its own copies dominate
     sizes = [(3072, 256), (768, 2048)] if stream_rows is None else [(1024, 512)]
+    rows = []
     for w, h in sizes:
         image = np.full((h, w, 3), 0.5, np.float32)
         measured = measure_peak(lambda im=image: enhance_image(runner, im), torch.device("cpu"))
-        assert measured <= peak.whole(w, h) <= 4 * measured, (w, h, measured, peak)
+        rows.append((w, h, measured, peak.whole(w, h)))
+    return {"frame_per_px": peak.frame_per_px, "per_column": peak.per_column, "rows": rows}
+
+
+@pytest.mark.parametrize("stream_rows", [None, 0], ids=["streamed", "whole"])
+def test_the_probe_bounds_a_larger_frame_s_measured_peak(stream_rows):
+    """The estimate from the probe's small frames against the measured peak of a frame four
+    times the largest probe: above it (the plan errs safe), and within 4x of it.  Measured in a
+    fresh process, with the C allocator as ``enhance apply`` has it: a test worker that ran
+    synthesis before holds freed memory resident (``weathergen.effects.util.keep_freed_memory``),
+    which hides the probe's rise and not the larger frame's."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = (
+        "import json; from tests.test_inferplan import _probe_and_measure; "
+        f"print(json.dumps(_probe_and_measure({stream_rows!r})))"
+    )
+    repo = Path(__file__).resolve().parents[1]
+    res = subprocess.run(
+        [sys.executable, "-c", code], cwd=repo, capture_output=True, text=True, check=True
+    )
+    doc = json.loads(res.stdout.strip().splitlines()[-1])
+    assert doc["frame_per_px"] > 20  # float32 RGB in, padded, out: at least 12 B/px each
+    assert (doc["per_column"] > 0) == (stream_rows is None)
+    for w, h, measured, estimate in doc["rows"]:
+        assert measured <= estimate <= 4 * measured, (w, h, measured, estimate)
