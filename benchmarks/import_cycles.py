@@ -73,6 +73,24 @@ def module_graph(package_dir: Path) -> Graph:
     return graph
 
 
+def package_imports(root: Path, packages: Iterable[str]) -> Graph:
+    """Top-level package -> the others of ``packages`` (folders under ``root``) its modules
+    import, resolved as :func:`module_graph` resolves them."""
+    names: dict[str, Path] = {}
+    for package in packages:
+        names.update(module_names(root / package))
+    known = set(names)
+    out: Graph = {module.split(".")[0]: set() for module in names}
+    for module, path in names.items():
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        top = module.split(".")[0]
+        out[top].update(
+            n.split(".")[0] for n in _imported(tree, module, path.name == "__init__.py", known)
+        )
+        out[top].discard(top)
+    return out
+
+
 def group_of(module: str, depth: int = 2) -> str:
     """The first ``depth`` parts of a dotted name: its subpackage or top-level module."""
     return ".".join(module.split(".")[:depth])

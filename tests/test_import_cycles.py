@@ -18,11 +18,9 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import import_cycles  # noqa: E402  (benchmarks/ is a folder of scripts, not a package)
 
 
-def test_weathergen_has_no_import_cycle_between_modules_or_subpackages():
+def test_weathergen_errors_is_a_leaf():
     graph = import_cycles.module_graph(ROOT / "weathergen")
     assert "weathergen.errors" in graph and graph["weathergen.errors"] == set()
-    assert import_cycles.cycles(import_cycles.grouped(graph)) == []
-    assert import_cycles.cycles(graph) == []
 
 
 def _package(tmp_path: Path, files: dict[str, str]) -> Path:
@@ -74,31 +72,22 @@ def test_the_script_exits_1_naming_the_cycle(tmp_path, monkeypatch, capsys):
     assert import_cycles.main(["--package", "pkg"]) == 1
 
 
-@pytest.mark.parametrize("package", ["runkit", "enhance", "paper"])
-def test_the_other_packages_have_no_import_cycle_either(package):
+LAYERS = ("runkit", "weathergen", "enhance", "paper")  # each may import only those before it
+
+
+@pytest.mark.parametrize("package", LAYERS)
+def test_no_package_has_an_import_cycle_between_modules_or_subpackages(package):
     graph = import_cycles.module_graph(ROOT / package)
     assert import_cycles.cycles(import_cycles.grouped(graph)) == []
     assert import_cycles.cycles(graph) == []
 
 
-def _imported_packages(package: str) -> set[str]:
-    """The top-level packages of this repository that ``package``'s modules import (any level)."""
-    import ast
-
-    found = set()
-    for path in (ROOT / package).rglob("*.py"):
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.Import):
-                found |= {a.name.split(".")[0] for a in node.names}
-            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                found.add(node.module.split(".")[0])
-    return found & set(LAYERS)
-
-
-LAYERS = ("runkit", "weathergen", "enhance", "paper")  # each may import only those before it
+@pytest.fixture(scope="module")
+def layer_imports() -> dict[str, set[str]]:
+    return import_cycles.package_imports(ROOT, LAYERS)
 
 
 @pytest.mark.parametrize("package", LAYERS)
-def test_imports_between_the_packages_point_one_way(package):
+def test_imports_between_the_packages_point_one_way(package, layer_imports):
     above = set(LAYERS[LAYERS.index(package) + 1 :])
-    assert not _imported_packages(package) & above
+    assert not layer_imports[package] & above
