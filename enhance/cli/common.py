@@ -82,6 +82,13 @@ THREADS = click.option(
     help="torch CPU threads (default: the idle cores now, see enhance/threads.py)",
 )
 QUIET = click.option("--quiet", is_flag=True, help="no progress output")
+NPROC = click.option(
+    "--nproc",
+    type=click.IntRange(min=1),
+    default=1,
+    help="DDP processes on this machine (loopback; gloo on CPU, nccl on CUDA); --batch-size "
+    "stays the global batch (each process takes batch-size / nproc). Under torchrun, leave it.",
+)
 
 
 def resolve_device(name: str) -> str:

@@ -13,6 +13,7 @@ from click.core import ParameterSource
 from enhance.cli.common import (
     LOSS,
     MODEL,
+    NPROC,
     QUIET,
     SIZE,
     TASK,
@@ -240,13 +241,7 @@ def parse_milestones(text: str) -> tuple[tuple[int, ...], str]:
 @THREADS
 @click.option("--resume", is_flag=True, help="continue the run in --out from its last.pt")
 @click.option("--quiet", is_flag=True, help="no progress bar")
-@click.option(
-    "--nproc",
-    type=click.IntRange(min=1),
-    default=1,
-    help="DDP processes on this machine (loopback; gloo on CPU, nccl on CUDA); --batch-size "
-    "stays the global batch (each process takes batch-size / nproc). Under torchrun, leave it.",
-)
+@NPROC
 @click.option(
     "--task",
     type=TASK,

@@ -30,6 +30,7 @@ from pathlib import Path
 import click
 
 from enhance.cli.common import (
+    NPROC,
     SIZE,
     TASK,
     THREADS,
@@ -166,13 +167,7 @@ PRETRAIN_FIELDS = {
 @click.option(
     "--resume", is_flag=True, help="continue the run in --out from its last.pt (as enhance train)"
 )
-@click.option(
-    "--nproc",
-    type=click.IntRange(min=1),
-    default=1,
-    help="DDP processes on this machine (loopback; gloo on CPU, nccl on CUDA); --batch-size "
-    "stays the global batch (each process takes batch-size / nproc). Under torchrun, leave it.",
-)
+@NPROC
 def pretrain_task_cmd(
     shards,
     task_name,
