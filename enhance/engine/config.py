@@ -52,6 +52,13 @@ def option_name(name: str) -> str:
     return OPTION_NAMES.get(name, "--" + name.replace("_", "-"))
 
 
+def _known_fields(cls: type, d: dict) -> dict:
+    """The entries of a stored ``d`` that are fields of dataclass ``cls`` (a newer or older
+    version's extra keys dropped)."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    return {k: v for k, v in d.items() if k in names}
+
+
 @dataclass
 class TaskOptions:
     """The task of a task-driven run (``enhance train --task``; ``TrainConfig.task``).
@@ -84,8 +91,7 @@ class TaskOptions:
 
     @classmethod
     def from_dict(cls, d: dict) -> TaskOptions:
-        names = {f.name for f in dataclasses.fields(cls)}
-        d = {k: v for k, v in d.items() if k in names}
+        d = _known_fields(cls, d)
         if d.get("boxes_image_size") is not None:
             d["boxes_image_size"] = tuple(d["boxes_image_size"])
         return cls(**d)
@@ -167,9 +173,7 @@ class TrainConfig:
 
     @classmethod
     def from_json(cls, text: str) -> TrainConfig:
-        d = json.loads(text)
-        names = {f.name for f in dataclasses.fields(cls)}
-        d = {k: v for k, v in d.items() if k in names}
+        d = _known_fields(cls, json.loads(text))
         d["milestones"] = tuple(d.get("milestones", ()))
         if d.get("task") is not None:
             d["task"] = TaskOptions.from_dict(d["task"])
