@@ -24,7 +24,7 @@ from enhance.cli.common import (
     json_object,
     model_args,
 )
-from enhance.engine.config import DEFAULT_BETA, OPTION_NAMES, TrainConfig, defaults
+from enhance.engine.config import DEFAULT_BETA, OPTION_NAMES, TaskOptions, TrainConfig, defaults
 from enhance.threads import set_threads
 from runkit.clitypes import RuntimeFailure, exit_interrupted
 from runkit.interrupt import Interrupted
@@ -41,8 +41,6 @@ def _task_options(kw: dict, resume: bool):
     t = {k: kw.pop(k) for k in TASK_OPTIONS}
     init = kw.pop("init_checkpoint")
     boxes_size = kw.pop("boxes_image_size")
-    from enhance.engine.config import TaskOptions
-
     if t["task"] is not None and kw.get("online"):
         raise click.UsageError(
             "--online renders weather for plain training; task-driven training (--task) reads "
