@@ -740,10 +740,20 @@ MUTATIONS: list[Mutation] = [
         (f"{T_OPTICS}::test_older_shards_without_the_lens_read_and_replay_with_f6_at_6m",),
     ),
     Mutation(
+        "lens: one per variant in synth, not one per frame",
+        "weathergen/sampling.py",
+        'shared = sample_optics(stream, cfg, camera) if cfg.lens == "frame" else None',
+        "shared = None",
+        (
+            f"{T_OPTICS}::test_one_lens_per_frame_is_the_first_per_variant_lens_and_changes_no_"
+            "other_draw",
+        ),
+    ),
+    Mutation(
         "lens: one per variant in a sequence, not one per sequence",
         "weathergen/sequences.py",
         "base = [replace(vp, optics=lens) for vp in sample_variants(sampling, self.seed, camera)]",
-        "base = sample_variants(sampling, self.seed, camera)",
+        'base = sample_variants(replace(sampling, lens="variant"), self.seed, camera)',
         ("tests/test_sequences.py::test_one_camera_films_a_sequence",),
     ),
     Mutation(

@@ -1,8 +1,10 @@
-"""The camera that sees the drops (issue 28): a dash camera's lens per variant, its focus at the
-hyperfocal distance, the drops' and streaks' blur following it, replay and older shards."""
+"""The camera that sees the drops (issue 28): a dash camera's lens per frame (or per variant),
+its focus at the hyperfocal distance, the drops' and streaks' blur following it, replay and
+older shards."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import h5py
@@ -22,7 +24,7 @@ from weathergen.sampling import (
     to_row,
 )
 from weathergen.sequences import SequenceConfig, replay
-from weathergen.shards import check_schema, open_shards, seal_file, verify
+from weathergen.shards import ShardError, check_schema, open_shards, seal_file, verify
 
 CAMERA = kitti_like(1024, 512)
 SEEDS = range(400)
@@ -42,14 +44,16 @@ def thin_lens_coc_m(f: float, n: float, focus: float, z: float) -> float:
     return (f / n) * abs(v - v_f) / v
 
 
-def test_f_numbers_are_drawn_in_the_dash_camera_range_log_uniformly_per_variant():
-    cfg = SamplingConfig()
+@pytest.mark.parametrize("lens", ["frame", "variant"])
+def test_f_numbers_are_drawn_in_the_dash_camera_range_log_uniformly(lens):
+    cfg = SamplingConfig(lens=lens)
     n = np.array([[vp.optics.f_number for vp in sample_variants(cfg, s, CAMERA)] for s in SEEDS])
     assert n.min() >= 1.6 and n.max() <= 2.8
     assert n.min() < 1.65 and n.max() > 2.75  # the whole range is used
     # log-uniform: the median is the geometric mean sqrt(1.6 * 2.8) = 2.117 (uniform: 2.2)
     assert abs(np.median(n) - np.sqrt(1.6 * 2.8)) < 0.05
-    assert (n[:, None, :] != n[:, :, None]).sum() == n.shape[0] * 12  # 4 lenses per frame
+    differ = (n[:, None, :] != n[:, :, None]).sum()
+    assert differ == (0 if lens == "frame" else n.shape[0] * 12)  # 1 or 4 lenses per frame
     flat = SamplingConfig(f_number_log=False)
     u = np.array([vp.optics.f_number for s in SEEDS for vp in sample_variants(flat, s, CAMERA)])
     assert abs(np.median(u) - 2.2) < 0.05 and u.min() >= 1.6 and u.max() <= 2.8
@@ -63,6 +67,44 @@ def test_the_optics_do_not_change_the_other_draws():
         old = sample_variants(SamplingConfig(optics="camera"), seed, CAMERA)
         assert [replace(v, optics=None) for v in new] == [replace(v, optics=None) for v in old]
         assert {v.optics for v in old} == {OpticsParams(6.0, 6.0)}  # the camera's own lens
+
+
+@pytest.mark.parametrize("protocol", ["paper", "all", "drops"])
+def test_one_lens_per_frame_is_the_first_per_variant_lens_and_changes_no_other_draw(protocol):
+    for seed in (0, 7, 123):
+        cfg = SamplingConfig(protocol=protocol, n_variants=3)
+        frame = sample_variants(cfg, seed, CAMERA)
+        variant = sample_variants(replace(cfg, lens="variant"), seed, CAMERA)
+        assert {v.optics for v in frame} == {variant[0].optics}  # one camera takes the frame
+        assert len({v.optics for v in variant}) == len(variant)
+        assert [replace(v, optics=None) for v in frame] == [
+            replace(v, optics=None) for v in variant
+        ]
+    with pytest.raises(ValueError, match="lens"):
+        SamplingConfig(lens="per-pixel")
+
+
+def test_the_variants_of_a_frame_share_its_lens_layers(frame):
+    """One lens per frame: the paper's 4 variants blur 2 rain layers (one per rain draw) and
+    defocus one drop layer, not 4 of each; the renders equal a per-variant renderer's."""
+    renderer = FrameRenderer(frame.image, frame.depth, frame.camera, refine_haze=False)
+    variants = sample_variants(SamplingConfig(), 5, frame.camera)
+    images = [renderer.render(vp)[0] for vp in variants]
+    assert len(renderer._rain) == 2 and len(renderer._focused) == 1
+    for vp, img in zip(variants, images, strict=True):
+        alone = FrameRenderer(frame.image, frame.depth, frame.camera, refine_haze=False)
+        assert np.array_equal(alone.render(vp)[0], img)
+
+
+def test_a_per_variant_lens_run_stores_its_config_as_runs_before_the_setting(tmp_path):
+    old = SynthConfig(dataset="demo", sampling=SamplingConfig(lens="variant"))
+    assert "lens" not in json.loads(old.to_json())["sampling"]  # what those runs stored
+    new = json.loads(SynthConfig(dataset="demo").to_json())["sampling"]
+    assert new["lens"] == "frame"
+    out = synth(tmp_path / "run", lens="variant")
+    assert synth(out, lens="variant") == out  # resumes: the same configuration
+    with pytest.raises(ShardError, match="different configuration"):
+        synth(out)  # a per-frame-lens run does not mix into it
 
 
 def test_focus_is_the_hyperfocal_distance_of_a_two_pixel_circle_of_confusion():
@@ -116,7 +158,10 @@ def test_the_drop_blur_is_the_thin_lens_circle_of_confusion_at_the_glass(frame):
 
 def test_the_renderer_sees_through_the_sampled_lens(frame):
     cam = frame.camera  # f/6 focused at 6 m
-    vp = sample_variants(SamplingConfig(), 3, cam)[3]  # heavy rain, drops, haze
+    # heavy rain, drops, haze through a fast sampled lens (at 256 x 128 an f/2.4 drop blur is
+    # a third of a pixel, too little to tell from f/6 by eye)
+    fast = (sample_variants(SamplingConfig(), s, cam)[3] for s in range(100))
+    vp = next(v for v in fast if v.optics.f_number < 2.0)
     renderer = FrameRenderer(frame.image, frame.depth, cam, refine_haze=False)
     img = renderer.render(vp)[0]
     lens = cam.with_optics(vp.optics.f_number, vp.optics.focus_m)
@@ -165,7 +210,8 @@ def test_shards_replay_every_variant_through_its_stored_lens(tmp_path):
     s = open_shards(synth(tmp_path / "new"))
     p = s.params()
     assert np.all((p["f_number"] >= 1.6) & (p["f_number"] <= 2.8))
-    assert len(set(p["f_number"].tolist())) == len(p)  # a lens per variant
+    lenses = p[["clean_index", "f_number", "focus_m"]].tolist()
+    assert len(set(lenses)) == len(set(p["clean_index"].tolist())) > 1  # a lens per frame
     for i in range(len(s)):
         sample, camera = s.sample(i), s.camera(i)
         assert (camera.f_number, camera.focus_m) == (p["f_number"][i], p["focus_m"][i])

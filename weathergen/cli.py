@@ -16,7 +16,7 @@ from runkit.clitypes import CLIGroup, Size, exit_interrupted
 from weathergen.datasets import DATASETS, default_splits
 from weathergen.layerstats import depth_sources, sky_fractions, sky_share, streak_visibility
 from weathergen.render import PRESETS
-from weathergen.sampling import OPTICS, PROTOCOLS, SamplingConfig
+from weathergen.sampling import LENS_PER, OPTICS, PROTOCOLS, SamplingConfig
 from weathergen.shards import (
     COMPRESSIONS,
     MERGE_MODES,
@@ -448,9 +448,18 @@ def _summary_line(summary: dict, out, num_shards: int, shard_index: int) -> str:
     "--optics",
     type=click.Choice(OPTICS),
     default="dashcam",
-    help="the lens that sees the weather: dashcam = f-number drawn per variant (per sequence "
-    "with --sequences) in --f-number, focused near the hyperfocal distance, so lens drops are "
-    "soft blobs; camera = the camera's own f/6 focused at 6 m (crisp drops, as before 1.5)",
+    help="the lens that sees the weather: dashcam = f-number drawn per frame (see --lens; per "
+    "sequence with --sequences) in --f-number, focused near the hyperfocal distance, so lens "
+    "drops are soft blobs; camera = the camera's own f/6 focused at 6 m (crisp drops, as "
+    "before 1.5)",
+)
+@click.option(
+    "--lens",
+    "lens_per",
+    type=click.Choice(LENS_PER),
+    default="frame",
+    help="dashcam optics: one lens per frame, shared by its variants (one camera takes the "
+    "frame), or one per variant (as runs before this option; regenerates their shards)",
 )
 @click.option(
     "--f-number",
@@ -527,6 +536,7 @@ def synth(
     protocol,
     variants,
     optics,
+    lens_per,
     f_number,
     compression,
     on_error,
@@ -583,7 +593,11 @@ def synth(
         refine_haze=not no_refine,
         dataset_options=options,
         sampling=SamplingConfig(
-            protocol=protocol, n_variants=variants, optics=optics, f_number=tuple(f_number)
+            protocol=protocol,
+            n_variants=variants,
+            optics=optics,
+            lens=lens_per,
+            f_number=tuple(f_number),
         ),
         sequences=(
             sequence_config(haze_drift, haze_drift_sd, wiper_period, glass_exposure)

@@ -159,6 +159,8 @@ class SynthConfig:
         d["splits"] = list(self.resolved_splits())
         if d["sequences"] is None:
             del d["sequences"]
+        if d["sampling"]["lens"] == "variant":  # as runs before the setting stored it
+            del d["sampling"]["lens"]
         return json.dumps(d, sort_keys=True)
 
 

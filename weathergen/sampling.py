@@ -10,7 +10,8 @@ bit for bit from the clean frame, its depth and its row.
 The camera that sees the weather is sampled too (:class:`OpticsParams`): a dash camera's fast
 lens (f/1.6-f/2.8) focused near its hyperfocal distance, so that drops on the glass a few
 decimetres away are strongly defocused. It is drawn from its own stream under the frame seed,
-so the haze, rain and drop draws are those of a run without it.
+so the haze, rain and drop draws are those of a run without it; by default one lens per frame,
+shared by its variants (``SamplingConfig.lens``).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from weathergen.effects.params import (
 
 PROTOCOLS = ("paper", "all", "haze", "rain", "drops")
 OPTICS = ("dashcam", "camera")
+LENS_PER = ("frame", "variant")  # SamplingConfig.lens: one lens per frame, or one per variant
 _OPTICS_STREAM = 0x0B71C5  # the optics' generator: SeedSequence([frame seed, this])
 
 
@@ -46,7 +48,7 @@ class SamplingConfig:
     own draws (rain preset alternating light/heavy). 'haze', 'rain', 'drops': that effect only,
     ``n_variants`` variants.
 
-    ``optics`` 'dashcam': every variant's lens is drawn as a dash camera's: f-number in
+    ``optics`` 'dashcam': the lens is drawn as a dash camera's: f-number in
     ``f_number`` (log-uniform when ``f_number_log``, i.e. uniform in stops; else uniform),
     focused at the hyperfocal distance H = f^2 / (N c) + f for an acceptable circle of
     confusion c of ``coc_px`` pixel pitches of a ``sensor_px`` pixels wide dash-camera sensor
@@ -54,6 +56,13 @@ class SamplingConfig:
     being width x f / fx: the same at any rendered size), times a factor drawn log-uniformly in
     ``focus_jitter`` (the spread of a fixed-focus lens as set at the factory; (1, 1) = exactly
     H). 'camera': the frame camera's own optics (the old f/6 focused at 6 m).
+
+    ``lens`` 'frame': one lens per frame, the first draw of the optics' stream, shared by all of
+    the frame's variants (one dash camera takes the frame, whatever the weather: the paper's
+    one drop layer per clean image looks the same in its 4 variants, as a sequence's one lens
+    does in all its frames). 'variant': a lens drawn per variant, as runs made before this
+    setting did (so their datasets regenerate bit for bit; their stored configuration has no
+    ``lens``, which is how 'variant' is stored).
     """
 
     protocol: str = "paper"
@@ -72,6 +81,7 @@ class SamplingConfig:
     contact_angle_deg: tuple[float, float] = (30.0, 45.0)
     tilt_deg: float = 0.0
     optics: str = "dashcam"
+    lens: str = "frame"
     f_number: tuple[float, float] = (1.6, 2.8)
     f_number_log: bool = True
     coc_px: float = 2.0
@@ -90,6 +100,8 @@ class SamplingConfig:
                 raise ValueError(f"{name}: need 0 <= low <= high, got {lo}, {hi}")
         if self.optics not in OPTICS:
             raise ValueError(f"optics must be one of {OPTICS}, got {self.optics!r}")
+        if self.lens not in LENS_PER:
+            raise ValueError(f"lens must be one of {LENS_PER}, got {self.lens!r}")
         for name in ("f_number", "focus_jitter"):
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
@@ -190,7 +202,12 @@ def sample_variants(cfg: SamplingConfig, seed: int, camera: Camera) -> list[Vari
     (the frame's, at the rendered size) is what the lenses are drawn for: the hyperfocal
     distance depends on its focal length and pixel pitch."""
     rng = np.random.default_rng(seed)
-    lens = optics_rng(seed)
+    stream = optics_rng(seed)
+    shared = sample_optics(stream, cfg, camera) if cfg.lens == "frame" else None
+
+    def lens() -> OpticsParams:
+        return shared if shared is not None else sample_optics(stream, cfg, camera)
+
     n = cfg.variants_per_frame
     seeds = _child_seeds(seed, 2 * n + 1)
     if cfg.protocol == "paper":
@@ -206,7 +223,7 @@ def sample_variants(cfg: SamplingConfig, seed: int, camera: Camera) -> list[Vari
                 hazes[h],
                 rains[r],
                 shared_drops,
-                sample_optics(lens, cfg, camera),
+                lens(),
             )
             for r in range(2)
             for h in range(2)
@@ -218,9 +235,7 @@ def sample_variants(cfg: SamplingConfig, seed: int, camera: Camera) -> list[Vari
         preset = "light" if v % 2 == 0 else "heavy"
         rain = _rain(rng, cfg, preset, seeds[2 * v]) if use in ("all", "rain") else None
         drops = _drops(rng, cfg, seeds[2 * v + 1]) if use in ("all", "drops") else None
-        out.append(
-            VariantParams(v, seed, v, v, haze, rain, drops, sample_optics(lens, cfg, camera))
-        )
+        out.append(VariantParams(v, seed, v, v, haze, rain, drops, lens()))
     return out
 
 
