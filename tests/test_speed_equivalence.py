@@ -797,3 +797,66 @@ def test_sky_pixels_gathered_with_compress_are_bit_identical():
         assert _component_colours(img, labels, 5, wanted).tobytes() == before.tobytes()
     with pytest.raises(ValueError, match="does not match"):
         estimate_airlight(np.zeros((8, 8, 3), np.float32), np.full((8, 9), np.inf))
+
+
+def _sample_drops_before(camera, rate_mm_h, rng, z_min_m=0.2, z_max_m=40.0, min_width_px=0.35):
+    """weathergen.effects.rain.sample_drops before round three (each drop's bin cubed anew)."""
+    from weathergen.effects.rain import D_MAX_MM, MP_N0, Drops, mp_lambda
+
+    lam = mp_lambda(rate_mm_h)
+    f = np.sqrt(camera.fx * camera.fy)
+    edges = np.arange(0.1, D_MAX_MM + 1e-9, 0.1)
+    d_lo, d_hi = edges[:-1], edges[1:]
+    d_mid = 0.5 * (d_lo + d_hi)
+    per_m3 = MP_N0 / lam * (np.exp(-lam * d_lo) - np.exp(-lam * d_hi))
+    z2 = np.minimum(z_max_m, f * d_mid * 1e-3 / min_width_px)
+    z1 = np.minimum(z_min_m, z2)
+    solid = (camera.width / camera.fx) * (camera.height / camera.fy) * 1.2 * 1.2
+    counts = rng.poisson(per_m3 * (z2**3 - z1**3) / 3.0 * solid)
+    n = int(counts.sum())
+    bin_of = np.repeat(np.arange(d_mid.size), counts)
+    d_mm = d_lo[bin_of] + rng.random(n) * 0.1
+    a, b = z1[bin_of] ** 3, z2[bin_of] ** 3
+    z = np.cbrt(a + rng.random(n) * (b - a))
+    u = (rng.random(n) * 1.2 - 0.1) * camera.width - 0.5
+    v = (rng.random(n) * 1.2 - 0.1) * camera.height - 0.5
+    return Drops(u=u, v=v, z=z, d_mm=d_mm)
+
+
+@pytest.mark.parametrize("rate", [2.0, 8.0, 80.0])
+def test_drops_drawn_with_per_bin_cubes_are_bit_identical(rate):
+    from weathergen.camera import Camera
+    from weathergen.effects.rain import sample_drops
+
+    for w, h in ((1024, 512), (97, 61)):
+        cam = Camera(fx=0.58 * w, fy=1.9 * h, cx=(w - 1) / 2, cy=(h - 1) / 2, width=w, height=h)
+        new = sample_drops(cam, rate, np.random.default_rng(int(rate * w)))
+        old = _sample_drops_before(cam, rate, np.random.default_rng(int(rate * w)))
+        assert len(new) == len(old) > (0 if w < 1024 else 100)
+        for name in ("u", "v", "z", "d_mm"):
+            assert getattr(new, name).tobytes() == getattr(old, name).tobytes(), name
+
+
+def test_row_dot_is_bit_identical_to_the_sum_and_norm_over_the_short_axis():
+    from weathergen.effects.drops import row_dot
+
+    rng = np.random.default_rng(37)
+    for n in (1, 7, 8, 9, 1000, 300_001):
+        a, b = rng.normal(size=(n, 3)), rng.normal(size=(n, 3)) * 1e3
+        assert row_dot(a, b).tobytes() == np.sum(a * b, axis=1).tobytes()
+        assert np.sqrt(row_dot(a, a)).tobytes() == np.linalg.norm(a, axis=1).tobytes()
+        normal = np.broadcast_to(np.array([0.1, -0.7, 0.7]), a.shape)
+        assert row_dot(a, normal).tobytes() == np.sum(a * normal, axis=1).tobytes()
+
+
+def test_drops_traced_with_row_dot_are_bit_identical_to_the_numpy_reductions(monkeypatch):
+    """trace_drops with row_dot swapped for the reductions it replaced (np.sum over the short
+    axis; np.linalg.norm is the square root of that sum) traces the same layers."""
+    import weathergen.effects.drops as drops
+
+    new = list(_drop_layers())
+    monkeypatch.setattr(drops, "row_dot", lambda a, b: np.sum(a * b, axis=1))
+    old = list(_drop_layers())
+    for a, b in zip(new, old, strict=True):
+        for name in ("map_x", "map_y", "shade", "mask", "covered"):
+            assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name

@@ -114,12 +114,13 @@ def sample_drops(
     z1 = np.minimum(z_min_m, z2)
     span_u, span_v = 1 + 2 * margin, 1 + 2 * margin
     solid = (camera.width / camera.fx) * (camera.height / camera.fy) * span_u * span_v
-    volume = (z2**3 - z1**3) / 3.0 * solid
+    z1_3, z2_3 = z1**3, z2**3  # per bin, gathered per drop below (the same powers)
+    volume = (z2_3 - z1_3) / 3.0 * solid
     counts = rng.poisson(per_m3 * volume)
     n = int(counts.sum())
     bin_of = np.repeat(np.arange(d_mid.size), counts)
     d_mm = d_lo[bin_of] + rng.random(n) * 0.1
-    a, b = z1[bin_of] ** 3, z2[bin_of] ** 3
+    a, b = z1_3[bin_of], z2_3[bin_of]
     z = np.cbrt(a + rng.random(n) * (b - a))
     u = (rng.random(n) * span_u - margin) * camera.width - 0.5
     v = (rng.random(n) * span_v - margin) * camera.height - 0.5
@@ -198,7 +199,7 @@ def streak_samples(
     on_frame = (ui + reach >= 0) & (ui - reach < w) & (vi + reach >= 0) & (vi - reach < h)
     uc, vc = np.clip(ui, 0, w - 1), np.clip(vi, 0, h - 1)
     ray = np.sqrt(1 + ((uc - camera.cx) / camera.fx) ** 2 + ((vc - camera.cy) / camera.fy) ** 2)
-    keep = on_frame & (distance_m[vc, uc] > drops.z * ray)
+    keep = on_frame & (distance_m.reshape(-1)[vc * w + uc] > drops.z * ray)
     stats["n_visible_streaks"] = int(keep.sum())
     du, dv, width, z = du[keep], dv[keep], width[keep], drops.z[keep]
     u0, v0 = drops.u[keep], drops.v[keep]
