@@ -397,7 +397,7 @@ MUTATIONS: list[Mutation] = [
     Mutation(
         "sky: a detached patch below mid-height kept",
         "weathergen/depth/sky.py",
-        "detached_ok = (area >= 0.25 * min_area * h * w) & (bottom <= h // 2)",
+        "detached_ok = (area >= 0.25 * min_area * h * w) & (lower == 0)",
         "detached_ok = area >= 0.25 * min_area * h * w",
         ("tests/test_depth.py::test_sky_mask_keeps_a_detached_patch_only_in_the_upper_half",),
     ),

@@ -67,30 +67,50 @@ def sky_mask(
         if has.shape != (h, w):
             raise ValueError(f"measured depth is {has.shape}, image is {h} x {w}")
         near_point = cv2.dilate(has.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
-        top = np.where(has.any(axis=0), has.argmax(axis=0), h)
-        candidate &= ~near_point & (np.arange(h)[:, None] < top[None, :])
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(candidate.view(np.uint8), connectivity=8)
-    area = stats[:, cv2.CC_STAT_AREA]
+        # the topmost point of each column (h where none): the least row among the points
+        points = np.flatnonzero(has)
+        top = np.full(w, h, np.int32)
+        np.minimum.at(top, points % w, (points // w).astype(np.int32))
+        candidate &= ~near_point & (np.arange(h, dtype=np.int32)[:, None] < top[None, :])
+    # the rows below the lowest candidate hold no component: label the rows above it alone
+    rows = np.flatnonzero(candidate.any(axis=1))
+    if not rows.size:
+        return np.zeros((h, w), bool)
+    candidate = candidate[: rows[-1] + 1]
+    # the mask depends on the components, not on their numbering (areas, colours and the
+    # raster-order sample are per pixel): Grana's block labelling (BBDT), OpenCV's fastest
+    # here; the areas, and whether a component reaches the lower half, counted over the
+    # upper and lower rows (OpenCV's statistics took four times the labelling)
+    n, labels = cv2.connectedComponentsWithAlgorithm(
+        candidate.view(np.uint8), 8, cv2.CV_32S, cv2.CCL_BBDT
+    )
+    lower = np.bincount(labels[h // 2 :].ravel(), minlength=n)
+    area = np.bincount(labels[: h // 2].ravel(), minlength=n) + lower
     open_top = np.zeros(n, bool)
     open_top[np.unique(labels[0][candidate[0]])] = True
     open_top[0] = False
     open_top &= area >= min_area * h * w
     if not open_top.any():
         return np.zeros((h, w), bool)
-    bottom = stats[:, cv2.CC_STAT_TOP] + stats[:, cv2.CC_STAT_HEIGHT]
-    detached_ok = (area >= 0.25 * min_area * h * w) & (bottom <= h // 2)
+    detached_ok = (area >= 0.25 * min_area * h * w) & (lower == 0)
     wanted = open_top | detached_ok
     wanted[0] = False
+    # the leading rows the components that can be sky span: every later pass reads those
+    span = int(np.flatnonzero(wanted.take(labels).any(axis=1))[-1]) + 1
+    lab = np.asarray(labels[:span], np.int32)
     # the colour of the components that can be sky only (the others are dropped whatever
     # their colour): the same sums, pixel by pixel in raster order, for those
-    colour = _component_colours(rgb, labels, n, wanted)
-    # every 7th pixel of the open sky in raster order, gathered alone
-    sample = np.flatnonzero(open_top[labels])[::7]
+    colour = _component_colours(rgb[:span], lab, n, wanted)
+    # every 7th pixel of the open sky in raster order, gathered alone (flat indices into the
+    # leading rows are those of the whole frame)
+    sample = np.flatnonzero(open_top.take(lab))[::7]
     sky_colour = np.median(rgb.reshape(-1, 3)[sample], axis=0)
     close = np.abs(colour - sky_colour).max(axis=1) <= colour_tolerance
     keep = close & wanted
     keep[0] = False
-    return keep[labels]
+    out = np.zeros((h, w), bool)
+    out[:span] = keep.take(lab)
+    return out
 
 
 def _least_code(threshold: float) -> int:
@@ -106,7 +126,8 @@ def _component_colours(
 ) -> np.ndarray:
     """Mean RGB of each connected component (n x 3; row 0, the background, is not computed),
     or only of the ``wanted`` ones (bool, n; the others' rows are 0)."""
-    inside = labels > 0 if wanted is None else wanted[labels]
+    # np.take: wanted[labels]'s values in half its time
+    inside = labels > 0 if wanted is None else wanted.take(labels)
     lab = labels[inside]
     # rgb[inside]'s rows (raster order) without its slow 2-D mask over a 3-D array
     pixels = np.compress(inside.reshape(-1), rgb.reshape(-1, rgb.shape[-1]), axis=0)

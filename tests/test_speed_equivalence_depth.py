@@ -1,0 +1,422 @@
+"""The depth speed-ups of issue 30 (sky mask, LiDAR densification) compute the same bits.
+
+Each test keeps the replaced functions as they were before (``_*_before``) and checks that the
+new ones give exactly the same array on the shared KITTI and TuSimple frames at the synthesis
+size (1024 x 512) and on synthetic edge cases: odd sizes, no LiDAR point, all sky, pixels to
+fill far from any source. Equality, not closeness: synthesis promises the same bytes.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+
+import cv2
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from tests.conftest import shared_data
+from weathergen.depth import lidar
+from weathergen.depth.lidar import DIAMOND_KERNEL_5, _coarse_dilate, fuse_depth
+from weathergen.depth.sky import sky_mask
+
+KITTI_DRIVE = "2011_09_26/2011_09_26_drive_unknownA_sync"
+SIZE = (1024, 512)
+ODD = [(1, 1), (2, 3), (61, 97), (130, 257)]
+
+
+# -- the replaced functions -----------------------------------------------------------------
+
+
+def _sky_mask_before(
+    image,
+    measured=None,
+    max_gradient=0.025,
+    min_brightness=0.75,
+    min_blue_brightness=0.35,
+    min_area=0.002,
+    colour_tolerance=0.12,
+):
+    """weathergen.depth.sky.sky_mask before (OpenCV's default labelling with statistics,
+    every pass over the whole frame)."""
+    rgb = image.astype(np.float32)
+    if image.dtype == np.uint8:
+        np.divide(rgb, np.float32(255.0), out=rgb)
+    h, w = rgb.shape[:2]
+    gray = cv2.GaussianBlur(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), (0, 0), 1.0)
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    smooth = cv2.magnitude(gx, gy) < max_gradient
+    if image.dtype == np.uint8:
+        codes = np.arange(256, dtype=np.float32) / 255.0
+
+        def least(t):
+            return int(np.argmax(codes >= t)) if (codes >= t).any() else 256
+
+        r, g, b = cv2.split(image)
+        value = cv2.max(cv2.max(r, g), b)
+        blue = (b > r) & (b >= g) & (value >= least(min_blue_brightness))
+        candidate = smooth & ((value >= least(min_brightness)) | blue)
+    else:
+        r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+        value = np.maximum(np.maximum(r, g), b)
+        blue = (b > r) & (b >= g) & (value >= min_blue_brightness)
+        candidate = smooth & ((value >= min_brightness) | blue)
+    if measured is not None:
+        has = np.asarray(measured) > 0
+        near_point = cv2.dilate(has.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+        top = np.where(has.any(axis=0), has.argmax(axis=0), h)
+        candidate &= ~near_point & (np.arange(h)[:, None] < top[None, :])
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(candidate.view(np.uint8), connectivity=8)
+    area = stats[:, cv2.CC_STAT_AREA]
+    open_top = np.zeros(n, bool)
+    open_top[np.unique(labels[0][candidate[0]])] = True
+    open_top[0] = False
+    open_top &= area >= min_area * h * w
+    if not open_top.any():
+        return np.zeros((h, w), bool)
+    bottom = stats[:, cv2.CC_STAT_TOP] + stats[:, cv2.CC_STAT_HEIGHT]
+    detached_ok = (area >= 0.25 * min_area * h * w) & (bottom <= h // 2)
+    wanted = open_top | detached_ok
+    wanted[0] = False
+    inside = wanted[labels]
+    lab = labels[inside]
+    pixels = np.compress(inside.reshape(-1), rgb.reshape(-1, 3), axis=0)
+    count = np.maximum(np.bincount(lab, minlength=n), 1)
+    colour = np.stack([np.bincount(lab, pixels[:, c], minlength=n) / count for c in range(3)], 1)
+    sample = np.flatnonzero(open_top[labels])[::7]
+    sky_colour = np.median(rgb.reshape(-1, 3)[sample], axis=0)
+    close = np.abs(colour - sky_colour).max(axis=1) <= colour_tolerance
+    keep = close & wanted
+    keep[0] = False
+    return keep[labels]
+
+
+def _fill_nearest_before(values, invalid, targets=None):
+    """weathergen.depth.lidar.fill_nearest before (the distance transform of the whole frame)."""
+    targets = invalid if targets is None else targets
+    if not targets.any() or invalid.all():
+        return values
+    _, labels = cv2.distanceTransformWithLabels(
+        invalid.astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+    )
+    sources = values[~invalid]
+    out = values.copy()
+    out[targets] = sources[labels[targets] - 1]
+    return out
+
+
+def _top_return_rows_before(sparse, smooth_px=None):
+    """weathergen.depth.lidar.top_return_rows before (argmax down the transposed columns)."""
+    valid = sparse > 0
+    h, w = valid.shape
+    has = valid.any(axis=0)
+    if not has.any():
+        return np.full(w, h, dtype=np.int64)
+    top = np.ascontiguousarray(valid.T).argmax(axis=1).astype(np.float64)
+    if not has.all():
+        cols = np.arange(w)
+        top = np.interp(cols, cols[has], top[has])
+    size = smooth_px if smooth_px is not None else max(3, (w // 64) | 1)
+    if size > 1:
+        top = ndimage.median_filter(top, size=size, mode="nearest")
+    return np.rint(top).astype(np.int64)
+
+
+def _fill_before(sparse, top, max_depth_m, extra_passes):
+    """weathergen.depth.lidar._fill before (boolean masks, np.copyto into the empty pixels)."""
+    h, _ = sparse.shape
+    above = np.arange(h)[:, None] < top[None, :]
+    invert = np.float32(max_depth_m + 1.0)
+    inv = invert - cv2.min(sparse, float(max_depth_m))
+    inv = cv2.threshold(inv, float(invert) - 0.05, 0.0, cv2.THRESH_TOZERO_INV)[1]
+    inv = cv2.dilate(inv, DIAMOND_KERNEL_5)
+    inv = cv2.morphologyEx(inv, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+    empty = inv < 0.1
+    np.copyto(inv, cv2.dilate(inv, np.ones((7, 7), np.uint8)), where=empty)
+    empty = inv < 0.1
+    np.copyto(inv, cv2.dilate(inv, np.ones((31, 31), np.uint8)), where=empty)
+    for _ in range(extra_passes):
+        empty = inv < 0.1
+        if not (empty & ~above).any():
+            break
+        np.copyto(inv, _coarse_dilate(inv), where=empty)
+    inv = cv2.medianBlur(inv, 5)
+    np.copyto(inv, cv2.GaussianBlur(inv, (5, 5), 0), where=inv > 0.1)
+    empty = inv < 0.1
+    holes = empty & ~above
+    if holes.any():
+        inv = _fill_nearest_before(inv, empty, holes)
+        empty = inv < 0.1
+    dense = invert - inv
+    np.copyto(dense, np.float32(np.inf), where=empty | above)
+    return dense
+
+
+def _extrapolate_up_before(dense, sky):
+    """weathergen.depth.lidar.extrapolate_up before (boolean-indexed assignments)."""
+    out = np.array(dense, dtype=np.float32)
+    finite = np.isfinite(out)
+    h, w = out.shape
+    todo = ~finite & ~sky
+    if not todo.any() or not finite.any():
+        out[sky] = np.inf
+        return out
+    has = finite.any(axis=0)
+    first = finite.argmax(axis=0)
+    profile = np.where(has, out[first, np.arange(w)], np.nan)
+    cols = np.arange(w)
+    profile = np.interp(cols, cols[has], profile[has])
+    profile = ndimage.median_filter(profile, size=max(3, (w // 64) | 1), mode="nearest")
+    above = np.arange(h)[:, None] < np.where(has, first, h)[None, :]
+    fill = todo & above
+    out[fill] = np.broadcast_to(profile.astype(np.float32)[None, :], (h, w))[fill]
+    rest = ~np.isfinite(out) & ~sky
+    if rest.any():
+        out = _fill_nearest_before(out, ~np.isfinite(out), rest)
+    out[sky] = np.inf
+    return out
+
+
+def _densify_before(sparse, stereo=None, max_depth_m=120.0, extra_passes=2, sky=None):
+    """weathergen.depth.lidar.densify before, from the replaced parts above."""
+    sparse = np.asarray(sparse, dtype=np.float32)
+    h, w = sparse.shape
+    dense = np.full((h, w), np.inf, dtype=np.float32)
+    rows_with_points = np.flatnonzero((sparse > 0).any(axis=1))
+    if rows_with_points.size:
+        r0 = int(rows_with_points[0])
+        top = _top_return_rows_before(sparse)
+        dense[r0:] = _fill_before(sparse[r0:], top - r0, max_depth_m, extra_passes)
+    if stereo is not None:
+        dense = fuse_depth(dense, stereo, max_depth_m=max_depth_m)
+    if sky is None:
+        return dense
+    points = (sparse > 0) & ~np.isfinite(dense)
+    dense[points] = np.minimum(sparse[points], max_depth_m)
+    return _extrapolate_up_before(dense, sky)
+
+
+# -- inputs -----------------------------------------------------------------------------------
+
+
+@cache
+def _kitti_frames() -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """(image, sparse LiDAR map) of shared KITTI frames at the synthesis size; () if absent."""
+    root = shared_data() / "kitti_raw"
+    if not (root / KITTI_DRIVE / "velodyne_points").is_dir():
+        return ()
+    import tempfile
+    from pathlib import Path
+
+    from weathergen.datasets.kitti import KittiDataset
+
+    split = Path(tempfile.mkdtemp()) / "depth_split.txt"
+    split.write_text("".join(f"{KITTI_DRIVE} {i} l\n" for i in (0, 5, 11, 19)))
+    ds = KittiDataset(str(root), split=str(split), size=SIZE)
+    return tuple((f.image, f.depth_gt) for f in (ds.load(i) for i in range(len(ds))))
+
+
+@cache
+def _tusimple_images() -> tuple[np.ndarray, ...]:
+    """The shared TuSimple frames at the synthesis size (no LiDAR); () if absent."""
+    root = shared_data() / "tusimple"
+    if not (root / "label_data_sample.json").is_file():
+        return ()
+    from weathergen.imageio import read_rgb, resize_rgb
+
+    paths = sorted((root / "clips").rglob("20.jpg"))[:3]
+    return tuple(resize_rgb(read_rgb(p), SIZE) for p in paths)
+
+
+def _synthetic_image(rng, h, w, sky_rows=None):
+    """A noisy uint8 frame with a smooth bright sky over its top ``sky_rows`` (default h / 3),
+    a smooth blue patch detached below it and a second one in the lower half."""
+    img = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    s = max(1, h // 3) if sky_rows is None else sky_rows
+    img[:s] = (235, 238, 245)
+    img[h // 3 + 2 : h // 3 + 2 + max(1, h // 8), : max(1, w // 4)] = (90, 120, 200)
+    img[h // 2 + 2 : h // 2 + 2 + max(1, h // 8), w // 2 :] = (92, 121, 199)
+    return img
+
+
+def _synthetic_sparse(rng, h, w, density=0.05, first_row=None):
+    """A sparse depth map (metres, 0 = none) with points below ``first_row`` (default h / 4)."""
+    r0 = h // 4 if first_row is None else first_row
+    sparse = np.zeros((h, w), np.float32)
+    pts = rng.random((h - r0, w)) < density
+    sparse[r0:][pts] = rng.uniform(2.0, 150.0, int(pts.sum())).astype(np.float32)
+    return sparse
+
+
+def _same(new, old):
+    return new.dtype == old.dtype and new.shape == old.shape and new.tobytes() == old.tobytes()
+
+
+def _same_outcome(new, old, *args, **kw) -> bool:
+    """``new(*args, **kw)`` and ``old(...)`` give the same array, or raise the same error (a
+    1 x 1 map with a point: OpenCV's float medianBlur refuses it, before and after)."""
+    try:
+        expected = old(*args, **kw)
+    except cv2.error as err:
+        with pytest.raises(cv2.error) as got:
+            new(*args, **kw)
+        return str(got.value) == str(err)
+    return _same(new(*args, **kw), expected)
+
+
+# -- the sky mask -----------------------------------------------------------------------------
+
+
+def test_sky_mask_on_real_frames_is_bit_identical():
+    frames = _kitti_frames()
+    tus = _tusimple_images()
+    if not frames and not tus:
+        pytest.skip("shared KITTI / TuSimple frames not found")
+    for image, sparse in frames:
+        for measured in (sparse, None):
+            assert _same(sky_mask(image, measured), _sky_mask_before(image, measured))
+    for image in tus:
+        assert _same(sky_mask(image), _sky_mask_before(image))
+
+
+@pytest.mark.parametrize("h, w", ODD + [(512, 1024)])
+def test_sky_mask_on_synthetic_frames_is_bit_identical(h, w):
+    rng = np.random.default_rng(h * 1000 + w)
+    img = _synthetic_image(rng, h, w)
+    cases = [
+        None,
+        np.zeros((h, w), np.float32),  # no LiDAR point
+        _synthetic_sparse(rng, h, w),
+        _synthetic_sparse(rng, h, w, density=0.5, first_row=0),  # points up to the top row
+    ]
+    for measured in cases:
+        assert _same(sky_mask(img, measured), _sky_mask_before(img, measured))
+        fimg = img.astype(np.float32) / 255.0  # the float path
+        assert _same(sky_mask(fimg, measured), _sky_mask_before(fimg, measured))
+    for bright, blue in ((0.5, 0.2), (0.0, 0.9), (1.01, 1.01)):
+        new = sky_mask(img, cases[2], min_brightness=bright, min_blue_brightness=blue)
+        old = _sky_mask_before(img, cases[2], min_brightness=bright, min_blue_brightness=blue)
+        assert _same(new, old)
+
+
+@pytest.mark.parametrize("h, w", [(61, 97), (512, 1024)])
+def test_sky_mask_of_an_all_sky_and_a_skyless_frame_is_bit_identical(h, w):
+    rng = np.random.default_rng(7)
+    all_sky = np.full((h, w, 3), (120, 160, 230), np.uint8)
+    no_sky = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    low_sky = _synthetic_image(rng, h, w, sky_rows=h)  # the sky reaches the bottom row
+    for img in (all_sky, no_sky, low_sky):
+        for measured in (None, np.zeros((h, w), np.float32), _synthetic_sparse(rng, h, w)):
+            assert _same(sky_mask(img, measured), _sky_mask_before(img, measured))
+    assert sky_mask(all_sky).all()
+
+
+def test_sky_mask_with_many_components_is_bit_identical():
+    """Random smooth blobs all over the frame: hundreds of components open to the top or
+    detached, in both halves, so the block labelling's order and the areas are exercised."""
+    rng = np.random.default_rng(11)
+    for h, w in ((97, 131), (256, 512)):
+        noise = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), 2.0)
+        img = np.where((noise > np.median(noise))[..., None], (230, 232, 240), (40, 60, 50))
+        img = img.astype(np.uint8)
+        for measured in (None, _synthetic_sparse(rng, h, w, density=0.01)):
+            assert _same(sky_mask(img, measured), _sky_mask_before(img, measured))
+
+
+# -- the densification ----------------------------------------------------------------------
+
+
+def test_densify_on_real_frames_is_bit_identical():
+    frames = _kitti_frames()
+    if not frames:
+        pytest.skip("shared KITTI frames not found")
+    for image, sparse in frames:
+        sky = _sky_mask_before(image, sparse)
+        for kw in ({"sky": sky}, {}, {"sky": np.zeros_like(sky)}):
+            assert _same(lidar.densify(sparse, **kw), _densify_before(sparse, **kw))
+        assert _same(lidar.top_return_rows(sparse), _top_return_rows_before(sparse))
+
+
+@pytest.mark.parametrize("h, w", ODD)
+def test_densify_on_synthetic_maps_is_bit_identical(h, w):
+    rng = np.random.default_rng(h + 7 * w)
+    sky = np.zeros((h, w), bool)
+    sky[: max(1, h // 5)] = True
+    maps = [
+        np.zeros((h, w), np.float32),  # no LiDAR point
+        _synthetic_sparse(rng, h, w),
+        _synthetic_sparse(rng, h, w, density=0.002),  # holes far from any point
+        _synthetic_sparse(rng, h, w, density=0.3, first_row=0),
+    ]
+    single = np.zeros((h, w), np.float32)
+    single[h - 1, w // 2] = 12.5  # one point: every other column interpolated
+    maps.append(single)
+    stereo = np.where(rng.random((h, w)) < 0.5, rng.uniform(1, 130, (h, w)), np.inf)
+    for sparse in maps:
+        for kw in ({}, {"sky": sky}, {"sky": np.ones((h, w), bool)}, {"sky": ~sky}):
+            assert _same_outcome(lidar.densify, _densify_before, sparse, **kw)
+        kw = {"stereo": stereo.astype(np.float32), "sky": sky}
+        assert _same_outcome(lidar.densify, _densify_before, sparse, **kw)
+        assert _same(lidar.top_return_rows(sparse), _top_return_rows_before(sparse))
+        assert _same(lidar.top_return_rows(sparse, smooth_px=1), _top_return_rows_before(sparse, 1))
+
+
+@pytest.mark.parametrize("extra_passes", [0, 1, 2])
+def test_ip_basic_fill_with_holes_left_is_bit_identical(extra_passes):
+    """Few points and few passes: holes stay below the top return, next to filled pixels, so
+    every mask (empty, smoothed, holes) meets pixels on both sides of its threshold."""
+    rng = np.random.default_rng(extra_passes)
+    for h, w in ((61, 97), (130, 257), (409, 1024)):
+        for density in (0.0005, 0.003, 0.05):
+            sparse = _synthetic_sparse(rng, h, w, density=density, first_row=0)
+            top = _top_return_rows_before(sparse)
+            new = lidar._fill(sparse, top, 120.0, extra_passes)
+            assert _same(new, _fill_before(sparse, top, 120.0, extra_passes))
+            kw = {"extra_passes": extra_passes, "sky": np.zeros((h, w), bool)}
+            assert _same(lidar.densify(sparse, **kw), _densify_before(sparse, **kw))
+
+
+def test_fill_nearest_in_a_window_or_the_whole_frame_is_bit_identical():
+    """Targets near their sources (the window), far from them (beyond half the margin: the
+    whole frame), at the borders, and a frame without any source."""
+    rng = np.random.default_rng(30)
+    for trial in range(400):
+        h, w = (int(v) for v in rng.integers(1, 120, 2))
+        values = rng.random((h, w)).astype(np.float32)
+        invalid = rng.random((h, w)) < rng.choice([0.3, 0.9, 0.995, 1.0])
+        if trial % 3 == 0:  # a small cluster of targets
+            targets = np.zeros((h, w), bool)
+            y, x = int(rng.integers(0, h)), int(rng.integers(0, w))
+            targets[y : y + 3, x : x + 5] = True
+            targets &= invalid
+        else:
+            targets = invalid & (rng.random((h, w)) < rng.choice([0.01, 0.3, 1.0]))
+        new = lidar.fill_nearest(values, invalid, targets)
+        assert _same(new, _fill_nearest_before(values, invalid, targets)), trial
+        assert _same(lidar.fill_nearest(values, invalid), _fill_nearest_before(values, invalid))
+    # one source 40 px from the targets: farther than the window reaches
+    values = rng.random((100, 100)).astype(np.float32)
+    invalid = np.ones((100, 100), bool)
+    invalid[5, 90] = invalid[95, 2] = False
+    targets = np.zeros((100, 100), bool)
+    targets[45:50, 45:50] = True
+    assert _same(
+        lidar.fill_nearest(values, invalid, targets),
+        _fill_nearest_before(values, invalid, targets),
+    )
+
+
+def test_extrapolate_up_is_bit_identical():
+    rng = np.random.default_rng(5)
+    for h, w in ODD + [(96, 160)]:
+        dense = np.where(rng.random((h, w)) < 0.6, rng.uniform(1, 100, (h, w)), np.inf)
+        dense[: h // 3] = np.inf
+        dense[:, : w // 5] = np.inf  # columns with no finite depth
+        dense = dense.astype(np.float32)
+        sky = np.zeros((h, w), bool)
+        sky[: max(1, h // 6), w // 2 :] = True
+        for s in (sky, np.zeros_like(sky), np.ones_like(sky)):
+            assert _same(lidar.extrapolate_up(dense, s), _extrapolate_up_before(dense, s))
+        far = np.full((h, w), np.inf, np.float32)
+        assert _same(lidar.extrapolate_up(far, sky), _extrapolate_up_before(far, sky))
