@@ -44,6 +44,8 @@ DIAMOND_KERNEL_5 = np.array(
     ],
     dtype=np.uint8,
 )
+# the frame around the pixels to fill that fill_nearest's distance transform reads, pixels
+NEAREST_MARGIN_PX = 16
 
 
 def _shape_of(key: str) -> tuple[int, ...] | None:
@@ -183,12 +185,15 @@ def top_return_rows(sparse: np.ndarray, smooth_px: int | None = None) -> np.ndar
     median-filtered over ``smooth_px`` columns (default about W / 64, odd) so that columns
     the top beam happens to miss are not cut down, nor single stray returns raised.
     """
-    valid = sparse > 0
-    h, w = valid.shape
-    has = valid.any(axis=0)
-    if not has.any():
+    h, w = sparse.shape
+    points = np.flatnonzero(sparse > 0)
+    if not points.size:
         return np.full(w, h, dtype=np.int64)
-    top = np.ascontiguousarray(valid.T).argmax(axis=1).astype(np.float64)
+    # the least row among each column's points (h where none, replaced below)
+    top = np.full(w, h, dtype=np.int64)
+    np.minimum.at(top, points % w, points // w)
+    has = top < h
+    top = top.astype(np.float64)
     if not has.all():
         cols = np.arange(w)
         top = np.interp(cols, cols[has], top[has])
@@ -206,18 +211,48 @@ def fill_nearest(
     ``invalid`` marks the pixels that may not serve as a source; distances are Euclidean
     (OpenCV's 5 x 5 distance-transform mask). Returns a filled copy of ``values``, or
     ``values`` itself when there is nothing to fill or no valid pixel at all.
+
+    The transform runs on the targets' bounding box grown by ``NEAREST_MARGIN_PX`` when every
+    target's nearest source lies within half that margin, on the whole frame otherwise: the
+    same source for every target (see :func:`_nearest_values`).
     """
     targets = invalid if targets is None else targets
     if not targets.any() or invalid.all():
         return values
-    _, labels = cv2.distanceTransformWithLabels(
+    out = values.copy()
+    rows, cols = np.flatnonzero(targets.any(axis=1)), np.flatnonzero(targets.any(axis=0))
+    m = NEAREST_MARGIN_PX
+    box = np.s_[
+        max(0, rows[0] - m) : rows[-1] + 1 + m,
+        max(0, cols[0] - m) : cols[-1] + 1 + m,
+    ]
+    near = _nearest_values(values[box], invalid[box], targets[box], m / 2)
+    if near is None:
+        out[targets] = _nearest_values(values, invalid, targets, None)
+    else:
+        out[box][targets[box]] = near
+    return out
+
+
+def _nearest_values(
+    values: np.ndarray, invalid: np.ndarray, targets: np.ndarray, reach_px: float | None
+) -> np.ndarray | None:
+    """The value of the nearest valid pixel at each of ``targets`` (raster order), or None
+    when ``reach_px`` is given and some target's nearest valid pixel is farther.
+
+    OpenCV's 5 x 5 chamfer transform takes each pixel's distance and source from its
+    neighbours in two raster passes (first strict minimum wins). A chamfer path of length d
+    stays within d pixels (no step moves more pixels than it costs), so every distance and
+    tie that decides a target at distance d is found within d + 3 pixels of it: a window
+    holding that much around every target gives the whole frame's sources.
+    """
+    dist, labels = cv2.distanceTransformWithLabels(
         invalid.astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
     )
+    if reach_px is not None and not dist[targets].max() <= reach_px:
+        return None
     # DIST_LABEL_PIXEL numbers the source pixels 1, 2, ... in raster order.
-    sources = values[~invalid]
-    out = values.copy()
-    out[targets] = sources[labels[targets] - 1]
-    return out
+    return values[~invalid][labels[targets] - 1]
 
 
 def _coarse_dilate(inv: np.ndarray, factor: int = 4, kernel: int = 31) -> np.ndarray:
@@ -229,26 +264,29 @@ def _coarse_dilate(inv: np.ndarray, factor: int = 4, kernel: int = 31) -> np.nda
 
 
 def _fill(sparse: np.ndarray, top: np.ndarray, max_depth_m: float, extra_passes: int) -> np.ndarray:
-    """IP-Basic fill of ``sparse`` (metres); +inf above row ``top[col]`` and where unfilled."""
+    """IP-Basic fill of ``sparse`` (metres); +inf above row ``top[col]`` and where unfilled.
+
+    Each fill into the empty pixels is a ``cv2.copyTo`` under the boolean mask seen as
+    8-bit (0 / 1): np.copyto(where=)'s values at a quarter of its time."""
     h, _ = sparse.shape
     above = np.arange(h)[:, None] < top[None, :]
+    below = (~above).view(np.uint8)  # 0 / 1
     invert = np.float32(max_depth_m + 1.0)
     inv = invert - cv2.min(sparse, float(max_depth_m))
     # Pixels without a point (inverted value ~ invert) become 0; points have z > 0.05 m.
     inv = cv2.threshold(inv, float(invert) - 0.05, 0.0, cv2.THRESH_TOZERO_INV)[1]
     inv = cv2.dilate(inv, DIAMOND_KERNEL_5)
     inv = cv2.morphologyEx(inv, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
-    empty = inv < 0.1
-    np.copyto(inv, cv2.dilate(inv, np.ones((7, 7), np.uint8)), where=empty)
-    empty = inv < 0.1
-    np.copyto(inv, cv2.dilate(inv, np.ones((31, 31), np.uint8)), where=empty)
+    for size in (7, 31):
+        empty8 = (inv < 0.1).view(np.uint8)
+        inv = cv2.copyTo(cv2.dilate(inv, np.ones((size, size), np.uint8)), empty8, inv)
     for _ in range(extra_passes):
-        empty = inv < 0.1
-        if not (empty & ~above).any():
+        empty8 = (inv < 0.1).view(np.uint8)
+        if not cv2.countNonZero(cv2.bitwise_and(empty8, below)):
             break
-        np.copyto(inv, _coarse_dilate(inv), where=empty)
+        inv = cv2.copyTo(_coarse_dilate(inv), empty8, inv)
     inv = cv2.medianBlur(inv, 5)
-    np.copyto(inv, cv2.GaussianBlur(inv, (5, 5), 0), where=inv > 0.1)
+    inv = cv2.copyTo(cv2.GaussianBlur(inv, (5, 5), 0), (inv > 0.1).view(np.uint8), inv)
     empty = inv < 0.1
     holes = empty & ~above
     if holes.any():
@@ -325,11 +363,11 @@ def extrapolate_up(dense: np.ndarray, sky: np.ndarray) -> np.ndarray:
     profile = ndimage.median_filter(profile, size=max(3, (w // 64) | 1), mode="nearest")
     above = np.arange(h)[:, None] < np.where(has, first, h)[None, :]
     fill = todo & above
-    out[fill] = np.broadcast_to(profile.astype(np.float32)[None, :], (h, w))[fill]
+    np.copyto(out, profile.astype(np.float32)[None, :], where=fill)
     rest = ~np.isfinite(out) & ~sky
     if rest.any():
         out = fill_nearest(out, ~np.isfinite(out), rest)
-    out[sky] = np.inf
+    np.copyto(out, np.float32(np.inf), where=sky)
     return out
 
 
