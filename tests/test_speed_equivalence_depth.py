@@ -1,4 +1,5 @@
-"""The depth speed-ups of issue 30 (sky mask, LiDAR densification) compute the same bits.
+"""The depth speed-ups of issue 30 (sky mask, LiDAR densification, the TuSimple prior's free
+space and row filter) compute the same bits.
 
 Each test keeps the replaced functions as they were before (``_*_before``) and checks that the
 new ones give exactly the same array on the shared KITTI and TuSimple frames at the synthesis
@@ -16,7 +17,7 @@ import pytest
 from scipy import ndimage
 
 from tests.conftest import shared_data
-from weathergen.depth import lidar
+from weathergen.depth import freespace, lidar, rowfilter, stixels
 from weathergen.depth.lidar import DIAMOND_KERNEL_5, _coarse_dilate, fuse_depth
 from weathergen.depth.sky import sky_mask
 
@@ -197,6 +198,72 @@ def _densify_before(sparse, stereo=None, max_depth_m=120.0, extra_passes=2, sky=
     return _extrapolate_up_before(dense, sky)
 
 
+def _non_road_cost_before(
+    image,
+    camera,
+    horizon_v,
+    camera_height_m,
+    tolerance=freespace.TOLERANCE,
+    paint_width_m=freespace.PAINT_WIDTH_M,
+    edge_width_m=freespace.EDGE_WIDTH_M,
+    corridor_m=freespace.CORRIDOR_M,
+):
+    """weathergen.depth.freespace.non_road_cost before (the chroma distance as a max over the
+    last axis of the H x W x 2 features)."""
+    f = freespace
+    h, w = image.shape[:2]
+    rows = np.arange(h, dtype=np.float64)
+    px_per_m_across = f.px_per_metre_up(rows, horizon_v, camera_height_m) * camera.fx / camera.fy
+    clean = f.remove_road_marks(image, camera, horizon_v, camera_height_m, paint_width_m)
+    features, edge = f.road_features(clean)
+    edge = f.filter_rows(edge, edge_width_m * px_per_m_across, "mean")
+    dv = rows[:, None] - horizon_v
+    u = np.arange(w, dtype=np.float64)[None, :]
+    corridor = np.abs(u - camera.cx) <= corridor_m * px_per_m_across[:, None]
+    sample = corridor & (dv > 2) & (dv > (1.0 - f.ROAD_SAMPLE_ROWS) * (h - 1 - horizon_v))
+    modes = f.road_modes(features, sample)
+    if not modes:
+        return np.ones((h, w), np.float32)
+    distance = np.full((h, w), np.inf, np.float32)
+    for centre, spread in modes:
+        np.minimum(distance, np.max(np.abs(features - centre) / spread, axis=-1), out=distance)
+    colour = np.clip((distance - tolerance) / tolerance, 0.0, 1.0)
+    return np.maximum(colour, edge).astype(np.float32)
+
+
+def _smooth_rows_before(values, weight, guide, sigma_s, sigma_r):
+    """weathergen.depth.rowfilter.smooth_rows before (the feedback W-1 x H x 1, broadcast over
+    the two channels, indexed at every step)."""
+    g = np.asarray(guide)
+    g = g.astype(np.float64) / 255.0 if g.dtype == np.uint8 else g.astype(np.float64)
+    if g.ndim == 2:
+        g = g[..., None]
+    steps = 1.0 + (sigma_s / sigma_r) * np.abs(np.diff(g, axis=1)).sum(axis=2)
+    w = np.asarray(weight, dtype=np.float64)
+    signal = np.stack([np.asarray(values, dtype=np.float64) * w, w], axis=-1)
+    signal = np.ascontiguousarray(signal.transpose(1, 0, 2))
+    n_cols = signal.shape[0]
+    diff = np.empty_like(signal[0])
+    n = rowfilter.ITERATIONS
+    for i in range(n):
+        sigma_i = sigma_s * np.sqrt(3.0) * 2.0 ** (n - i - 1) / np.sqrt(4.0**n - 1)
+        decay = np.exp(-np.sqrt(2.0) / sigma_i) ** steps
+        decay = np.ascontiguousarray(decay.T)[..., None]
+        for x in range(1, n_cols):
+            np.subtract(signal[x - 1], signal[x], out=diff)
+            diff *= decay[x - 1]
+            signal[x] += diff
+        for x in range(n_cols - 2, -1, -1):
+            np.subtract(signal[x + 1], signal[x], out=diff)
+            diff *= decay[x]
+            signal[x] += diff
+    signal = signal.transpose(1, 0, 2)
+    num, den = signal[..., 0], signal[..., 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = num / den
+    return np.where(den > 1e-6, out, values)
+
+
 # -- inputs -----------------------------------------------------------------------------------
 
 
@@ -218,15 +285,19 @@ def _kitti_frames() -> tuple[tuple[np.ndarray, np.ndarray], ...]:
 
 
 @cache
-def _tusimple_images() -> tuple[np.ndarray, ...]:
-    """The shared TuSimple frames at the synthesis size (no LiDAR); () if absent."""
+def _tusimple_frames() -> tuple:
+    """The shared TuSimple frames (monocular prior) at the synthesis size; () if absent."""
     root = shared_data() / "tusimple"
     if not (root / "label_data_sample.json").is_file():
         return ()
-    from weathergen.imageio import read_rgb, resize_rgb
+    from weathergen.datasets.tusimple import TusimpleDataset
 
-    paths = sorted((root / "clips").rglob("20.jpg"))[:3]
-    return tuple(resize_rgb(read_rgb(p), SIZE) for p in paths)
+    ds = TusimpleDataset(str(root), split="label_data_sample.json", size=SIZE)
+    return tuple(ds.load(i) for i in range(min(3, len(ds))))
+
+
+def _tusimple_images() -> tuple[np.ndarray, ...]:
+    return tuple(f.image for f in _tusimple_frames())
 
 
 def _synthetic_image(rng, h, w, sky_rows=None):
@@ -420,3 +491,57 @@ def test_extrapolate_up_is_bit_identical():
             assert _same(lidar.extrapolate_up(dense, s), _extrapolate_up_before(dense, s))
         far = np.full((h, w), np.inf, np.float32)
         assert _same(lidar.extrapolate_up(far, sky), _extrapolate_up_before(far, sky))
+
+
+# -- the monocular prior: free space and row filter ------------------------------------------
+
+
+def test_ground_prior_on_real_frames_is_bit_identical(monkeypatch):
+    """The TuSimple frames' free-space cost, boundary and the whole prior's depth, new against
+    the prior with the replaced functions put back where it looks them up."""
+    frames = _tusimple_frames()
+    if not frames:
+        pytest.skip("shared TuSimple frames not found")
+    for f in frames:
+        args = (f.image, f.camera, f.extra["horizon_v"], f.camera.height_m)
+        new_prior = stixels.image_prior(*args)
+        with monkeypatch.context() as m:
+            m.setattr(freespace, "non_road_cost", _non_road_cost_before)
+            m.setattr(stixels, "smooth_rows", _smooth_rows_before)
+            old_prior = stixels.image_prior(*args)
+        assert _same(new_prior.depth, old_prior.depth)
+        small = cv2.resize(f.image, (512, 288), interpolation=cv2.INTER_AREA)
+        cam = f.camera.resized(512, 288)
+        horizon = (f.extra["horizon_v"] + 0.5) / (512 / 288) - 0.5
+        for h_m in (f.camera.height_m, 3.0):
+            new = freespace.non_road_cost(small, cam, horizon, h_m)
+            assert _same(new, _non_road_cost_before(small, cam, horizon, h_m))
+
+
+@pytest.mark.parametrize("h, w", [(1, 1), (2, 3), (40, 57), (96, 160)])
+def test_non_road_cost_on_synthetic_frames_is_bit_identical(h, w, square_camera):
+    rng = np.random.default_rng(h * w)
+    cam = square_camera.resized(w, h)
+    img = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    img[h // 2 :] = (rng.normal(110, 6, (h - h // 2, w, 3))).clip(0, 255).astype(np.uint8)
+    for horizon in (h * 0.3, -2.0, h + 1.0):  # the last: no road sample, all 1
+        new = freespace.non_road_cost(img, cam, horizon, 1.5)
+        assert _same(new, _non_road_cost_before(img, cam, horizon, 1.5))
+
+
+@pytest.mark.parametrize("h, w", [(1, 1), (1, 2), (3, 17), (13, 101), (64, 257)])
+def test_smooth_rows_is_bit_identical(h, w):
+    rng = np.random.default_rng(h + w)
+    values = rng.random((h, w)).astype(np.float32)
+    weight = (rng.random((h, w)) < 0.4).astype(np.float32) * rng.random((h, w), np.float32)
+    guides = (
+        rng.integers(0, 255, (h, w, 3), dtype=np.uint8),
+        rng.random((h, w, 3)),
+        rng.random((h, w)),
+    )
+    for guide in guides:
+        for sigma_s, sigma_r in ((38.0, 0.3), (2.0, 0.05)):
+            new = rowfilter.smooth_rows(values, weight, guide, sigma_s, sigma_r)
+            old = _smooth_rows_before(values, weight, guide, sigma_s, sigma_r)
+            assert new.dtype == old.dtype and new.shape == old.shape
+            assert np.array_equal(new, old, equal_nan=True)

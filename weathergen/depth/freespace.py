@@ -184,9 +184,13 @@ def non_road_cost(
     modes = road_modes(features, sample)
     if not modes:
         return np.ones((h, w), np.float32)
+    # chroma a and b as planes: the largest of two channels' distances is np.maximum of the
+    # planes' (the same float32 values; a max over a last axis of 2 is slow)
+    planes = features.transpose(2, 0, 1).copy()
     distance = np.full((h, w), np.inf, np.float32)
     for centre, spread in modes:
-        np.minimum(distance, np.max(np.abs(features - centre) / spread, axis=-1), out=distance)
+        far = [np.abs(plane - c) / s for plane, c, s in zip(planes, centre, spread, strict=True)]
+        np.minimum(distance, np.maximum(far[0], far[1]), out=distance)
     colour = np.clip((distance - tolerance) / tolerance, 0.0, 1.0)
     return np.maximum(colour, edge).astype(np.float32)
 

@@ -36,30 +36,38 @@ def smooth_rows(
         g = g[..., None]
     steps = 1.0 + (sigma_s / sigma_r) * np.abs(np.diff(g, axis=1)).sum(axis=2)
     w = np.asarray(weight, dtype=np.float64)
-    # Column-major work arrays (W x H x 2 and W-1 x H x 1): the recursion steps along the
-    # columns, and each step then reads and writes one contiguous block instead of a column
-    # strided across the whole image. The same float64 operations in the same order as
-    # stepping the H x W x 2 signal directly, so the same bits (tests/test_freespace.py).
+    # Column-major work arrays (W x H x 2, and the feedback W-1 x H x 2, the same for both
+    # channels): the recursion steps along the columns, and each step then reads and writes
+    # one contiguous block of 2H values in one pass instead of a column strided across the
+    # whole image, with the blocks as a list of views (no indexing per step). The same
+    # float64 operations in the same order as stepping the H x W x 2 signal directly, so the
+    # same bits (tests/test_freespace.py, tests/test_speed_equivalence_depth.py).
     signal = np.stack([np.asarray(values, dtype=np.float64) * w, w], axis=-1)
     signal = np.ascontiguousarray(signal.transpose(1, 0, 2))
     n_cols = signal.shape[0]
+    cols = list(signal)
     diff = np.empty_like(signal[0])
     for i in range(ITERATIONS):
         sigma_i = (
             sigma_s * np.sqrt(3.0) * 2.0 ** (ITERATIONS - i - 1) / np.sqrt(4.0**ITERATIONS - 1)
         )
         decay = np.exp(-np.sqrt(2.0) / sigma_i) ** steps  # H x W-1: feedback to the next pixel
-        decay = np.ascontiguousarray(decay.T)[..., None]  # W-1 x H x 1
+        decay = np.repeat(decay.T[..., None], 2, axis=2)  # W-1 x H x 2
+        feedback = list(decay)
         for x in range(1, n_cols):
-            np.subtract(signal[x - 1], signal[x], out=diff)
-            diff *= decay[x - 1]
-            signal[x] += diff
+            _step(cols[x], cols[x - 1], feedback[x - 1], diff)
         for x in range(n_cols - 2, -1, -1):
-            np.subtract(signal[x + 1], signal[x], out=diff)
-            diff *= decay[x]
-            signal[x] += diff
+            _step(cols[x], cols[x + 1], feedback[x], diff)
     signal = signal.transpose(1, 0, 2)
     num, den = signal[..., 0], signal[..., 1]
     with np.errstate(divide="ignore", invalid="ignore"):
         out = num / den
     return np.where(den > 1e-6, out, values)
+
+
+def _step(current: np.ndarray, previous: np.ndarray, decay: np.ndarray, diff: np.ndarray) -> None:
+    """One step of the recursive filter, in place: current += decay * (previous - current)
+    (``diff`` is the scratch block)."""
+    np.subtract(previous, current, out=diff)
+    np.multiply(diff, decay, out=diff)
+    np.add(current, diff, out=current)
