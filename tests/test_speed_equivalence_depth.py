@@ -198,6 +198,41 @@ def _densify_before(sparse, stereo=None, max_depth_m=120.0, extra_passes=2, sky=
     return _extrapolate_up_before(dense, sky)
 
 
+def _filter_rows_before(image, sizes_px, op="open", vertical=False):
+    """weathergen.depth.freespace.filter_rows before (each size's band padded by the size
+    above and below, for lines along the rows too)."""
+    out = image.copy()
+    k = np.maximum(1, np.rint(sizes_px)).astype(int) | 1
+    morph = {"open": cv2.MORPH_OPEN, "close": cv2.MORPH_CLOSE}
+    for size in np.unique(k):
+        if size <= 1:
+            continue
+        rows = np.flatnonzero(k == size)
+        lo, hi = int(rows[0]), int(rows[-1]) + 1
+        pad = min(lo, int(size))
+        band = image[lo - pad : hi + pad]
+        shape = (1, int(size)) if vertical else (int(size), 1)
+        if op == "mean":
+            done = cv2.blur(band, shape, borderType=cv2.BORDER_REPLICATE)
+        else:
+            line = cv2.getStructuringElement(cv2.MORPH_RECT, shape)
+            done = cv2.morphologyEx(band, morph[op], line, borderType=cv2.BORDER_REPLICATE)
+        out[rows] = done[rows - lo + pad]
+    return out
+
+
+def _remove_road_marks_before(image, camera, horizon_v, camera_height_m, paint_width_m):
+    """weathergen.depth.freespace.remove_road_marks with :func:`_filter_rows_before`."""
+    f = freespace
+    rows = np.arange(image.shape[0], dtype=np.float64)
+    up = f.px_per_metre_up(rows, horizon_v, camera_height_m)
+    across = up * camera.fx / camera.fy
+    along = np.where(up > 0, f.MARK_DEPTH_M * up * up * camera_height_m / camera.fy + 1.0, 0.0)
+    clean = _filter_rows_before(image, paint_width_m * across, "open")
+    clean = _filter_rows_before(clean, along, "open", vertical=True)
+    return _filter_rows_before(clean, along, "close", vertical=True)
+
+
 def _non_road_cost_before(
     image,
     camera,
@@ -209,14 +244,14 @@ def _non_road_cost_before(
     corridor_m=freespace.CORRIDOR_M,
 ):
     """weathergen.depth.freespace.non_road_cost before (the chroma distance as a max over the
-    last axis of the H x W x 2 features)."""
+    last axis of the H x W x 2 features, :func:`_filter_rows_before`)."""
     f = freespace
     h, w = image.shape[:2]
     rows = np.arange(h, dtype=np.float64)
     px_per_m_across = f.px_per_metre_up(rows, horizon_v, camera_height_m) * camera.fx / camera.fy
-    clean = f.remove_road_marks(image, camera, horizon_v, camera_height_m, paint_width_m)
+    clean = _remove_road_marks_before(image, camera, horizon_v, camera_height_m, paint_width_m)
     features, edge = f.road_features(clean)
-    edge = f.filter_rows(edge, edge_width_m * px_per_m_across, "mean")
+    edge = _filter_rows_before(edge, edge_width_m * px_per_m_across, "mean")
     dv = rows[:, None] - horizon_v
     u = np.arange(w, dtype=np.float64)[None, :]
     corridor = np.abs(u - camera.cx) <= corridor_m * px_per_m_across[:, None]
@@ -545,3 +580,25 @@ def test_smooth_rows_is_bit_identical(h, w):
             old = _smooth_rows_before(values, weight, guide, sigma_s, sigma_r)
             assert new.dtype == old.dtype and new.shape == old.shape
             assert np.array_equal(new, old, equal_nan=True)
+
+
+@pytest.mark.parametrize("op", ["open", "close", "mean"])
+@pytest.mark.parametrize("vertical", [False, True])
+def test_filter_rows_is_bit_identical(op, vertical):
+    """Line lengths growing down the frame (as on a road), random ones, and a frame of one
+    row; uint8 RGB and float32 planes."""
+    rng = np.random.default_rng(3)
+    for h, w in ((1, 9), (7, 13), (61, 97), (288, 512)):
+        images = (
+            rng.integers(0, 255, (h, w, 3), dtype=np.uint8),
+            rng.random((h, w), dtype=np.float32),
+        )
+        profiles = (
+            np.linspace(0.0, 40.0, h),
+            rng.uniform(0.0, 25.0, h),
+            np.full(h, 7.2),
+        )
+        for img in images:
+            for sizes in profiles:
+                new = freespace.filter_rows(img, sizes, op, vertical)
+                assert _same(new, _filter_rows_before(img, sizes, op, vertical))

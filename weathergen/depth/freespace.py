@@ -75,7 +75,8 @@ def filter_rows(
             continue
         rows = np.flatnonzero(k == size)
         lo, hi = int(rows[0]), int(rows[-1]) + 1
-        pad = min(lo, int(size))
+        # a line along the rows reads its own row alone: no rows around the band
+        pad = min(lo, int(size)) if vertical else 0
         band = image[lo - pad : hi + pad]
         shape = (1, int(size)) if vertical else (int(size), 1)
         if op == "mean":
