@@ -30,11 +30,7 @@ def smooth_rows(
     from its row); ``guide`` is H x W x 3 uint8 RGB or float in [0, 1]. Three passes of a
     causal and an anti-causal recursive filter with the spatial sigma halved each time (the
     paper's schedule). Where a row holds no weight in reach, ``values`` is returned as given."""
-    g = np.asarray(guide)
-    g = g.astype(np.float64) / 255.0 if g.dtype == np.uint8 else g.astype(np.float64)
-    if g.ndim == 2:
-        g = g[..., None]
-    steps = 1.0 + (sigma_s / sigma_r) * np.abs(np.diff(g, axis=1)).sum(axis=2)
+    steps = 1.0 + (sigma_s / sigma_r) * _colour_steps(np.asarray(guide))
     w = np.asarray(weight, dtype=np.float64)
     # Column-major work arrays (W x H x 2, and the feedback W-1 x H x 2, the same for both
     # channels): the recursion steps along the columns, and each step then reads and writes
@@ -63,6 +59,24 @@ def smooth_rows(
     with np.errstate(divide="ignore", invalid="ignore"):
         out = num / den
     return np.where(den > 1e-6, out, values)
+
+
+def _colour_steps(guide: np.ndarray) -> np.ndarray:
+    """Sum over the channels of |guide[:, x + 1] - guide[:, x]| (H x W-1, float64, the guide
+    in [0, 1]), channel by channel: the same additions in the same order as a sum over the
+    last axis of the H x W-1 x C differences, without its slow short inner axis."""
+    g = guide if guide.ndim == 3 else guide[..., None]
+
+    def step(c: int) -> np.ndarray:
+        plane = g[..., c].astype(np.float64)
+        if guide.dtype == np.uint8:
+            plane /= 255.0
+        return np.abs(np.diff(plane, axis=1))
+
+    total = step(0)
+    for c in range(1, g.shape[2]):
+        total += step(c)
+    return total
 
 
 def _step(current: np.ndarray, previous: np.ndarray, decay: np.ndarray, diff: np.ndarray) -> None:
