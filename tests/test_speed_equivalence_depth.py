@@ -233,6 +233,19 @@ def _remove_road_marks_before(image, camera, horizon_v, camera_height_m, paint_w
     return _filter_rows_before(clean, along, "close", vertical=True)
 
 
+def _road_features_before(image):
+    """weathergen.depth.freespace.road_features before (the float32 LAB image, its chroma
+    copied out of the last axis)."""
+    smooth = cv2.GaussianBlur(image, (3, 3), 0.8)
+    lab = cv2.cvtColor(smooth, cv2.COLOR_RGB2LAB).astype(np.float32)
+    log_lum = np.log(lab[..., 0] + 8.0)
+    step = np.zeros_like(log_lum)
+    step[:-1] = np.abs(log_lum[:-1] - log_lum[1:])
+    dv = cv2.filter2D(step, -1, np.array([[0.25, 0.5, 0.25]], np.float32))
+    edge = np.clip(dv / freespace.EDGE_SCALE - 0.5, 0.0, 1.0)
+    return np.ascontiguousarray(lab[..., 1:]), edge
+
+
 def _non_road_cost_before(
     image,
     camera,
@@ -244,13 +257,14 @@ def _non_road_cost_before(
     corridor_m=freespace.CORRIDOR_M,
 ):
     """weathergen.depth.freespace.non_road_cost before (the chroma distance as a max over the
-    last axis of the H x W x 2 features, :func:`_filter_rows_before`)."""
+    last axis of the H x W x 2 features, :func:`_filter_rows_before`,
+    :func:`_road_features_before`)."""
     f = freespace
     h, w = image.shape[:2]
     rows = np.arange(h, dtype=np.float64)
     px_per_m_across = f.px_per_metre_up(rows, horizon_v, camera_height_m) * camera.fx / camera.fy
     clean = _remove_road_marks_before(image, camera, horizon_v, camera_height_m, paint_width_m)
-    features, edge = f.road_features(clean)
+    features, edge = _road_features_before(clean)
     edge = _filter_rows_before(edge, edge_width_m * px_per_m_across, "mean")
     dv = rows[:, None] - horizon_v
     u = np.arange(w, dtype=np.float64)[None, :]
@@ -602,3 +616,12 @@ def test_filter_rows_is_bit_identical(op, vertical):
             for sizes in profiles:
                 new = freespace.filter_rows(img, sizes, op, vertical)
                 assert _same(new, _filter_rows_before(img, sizes, op, vertical))
+
+
+@pytest.mark.parametrize("h, w", [(1, 1), (2, 3), (61, 97), (288, 512)])
+def test_road_features_are_bit_identical(h, w):
+    rng = np.random.default_rng(w)
+    img = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    new, old = freespace.road_features(img), _road_features_before(img)
+    assert all(_same(a, b) for a, b in zip(new, old, strict=True))
+    assert new[0].shape == (h, w, 2)

@@ -120,15 +120,17 @@ def road_features(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     returns and 10 % of the vehicles' lay more than 3 spreads from the road in lightness (sun
     and shade), 29 % and 31 % in texture: no evidence either way, only noise."""
     smooth = cv2.GaussianBlur(image, (3, 3), 0.8)
-    lab = cv2.cvtColor(smooth, cv2.COLOR_RGB2LAB).astype(np.float32)
-    log_lum = np.log(lab[..., 0] + 8.0)
+    # the 8-bit planes split and merged by OpenCV, then to float32 (the same values as the
+    # float32 LAB image's channels; NumPy's copy of a 2-wide last axis is slow)
+    lum, a, b = cv2.split(cv2.cvtColor(smooth, cv2.COLOR_RGB2LAB))
+    log_lum = np.log(lum.astype(np.float32) + 8.0)
     # the step between a row and the row below it belongs to the row above the step: the
     # lowest row of what stands on the road, not the road under it
     step = np.zeros_like(log_lum)
     step[:-1] = np.abs(log_lum[:-1] - log_lum[1:])
     dv = cv2.filter2D(step, -1, np.array([[0.25, 0.5, 0.25]], np.float32))
     edge = np.clip(dv / EDGE_SCALE - 0.5, 0.0, 1.0)
-    return np.ascontiguousarray(lab[..., 1:]), edge
+    return cv2.merge([a, b]).astype(np.float32), edge
 
 
 def road_modes(
@@ -187,7 +189,7 @@ def non_road_cost(
         return np.ones((h, w), np.float32)
     # chroma a and b as planes: the largest of two channels' distances is np.maximum of the
     # planes' (the same float32 values; a max over a last axis of 2 is slow)
-    planes = features.transpose(2, 0, 1).copy()
+    planes = cv2.split(features)
     distance = np.full((h, w), np.inf, np.float32)
     for centre, spread in modes:
         far = [np.abs(plane - c) / s for plane, c, s in zip(planes, centre, spread, strict=True)]
