@@ -63,29 +63,13 @@ def sky_mask(
         blue = (b > r) & (b >= g) & (value >= min_blue_brightness)
         candidate = smooth & ((value >= min_brightness) | blue)
     if measured is not None:
-        has = np.asarray(measured) > 0
-        if has.shape != (h, w):
-            raise ValueError(f"measured depth is {has.shape}, image is {h} x {w}")
-        near_point = cv2.dilate(has.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
-        # the topmost point of each column (h where none): the least row among the points
-        points = np.flatnonzero(has)
-        top = np.full(w, h, np.int32)
-        np.minimum.at(top, points % w, (points // w).astype(np.int32))
-        candidate &= ~near_point & (np.arange(h, dtype=np.int32)[:, None] < top[None, :])
+        candidate &= _unmeasured(np.asarray(measured) > 0, h, w)
     # the rows below the lowest candidate hold no component: label the rows above it alone
     rows = np.flatnonzero(candidate.any(axis=1))
     if not rows.size:
         return np.zeros((h, w), bool)
     candidate = candidate[: rows[-1] + 1]
-    # the mask depends on the components, not on their numbering (areas, colours and the
-    # raster-order sample are per pixel): Grana's block labelling (BBDT), OpenCV's fastest
-    # here; the areas, and whether a component reaches the lower half, counted over the
-    # upper and lower rows (OpenCV's statistics took four times the labelling)
-    n, labels = cv2.connectedComponentsWithAlgorithm(
-        candidate.view(np.uint8), 8, cv2.CV_32S, cv2.CCL_BBDT
-    )
-    lower = np.bincount(labels[h // 2 :].ravel(), minlength=n)
-    area = np.bincount(labels[: h // 2].ravel(), minlength=n) + lower
+    n, labels, area, lower = _components(candidate, h // 2)
     open_top = np.zeros(n, bool)
     open_top[np.unique(labels[0][candidate[0]])] = True
     open_top[0] = False
@@ -97,7 +81,7 @@ def sky_mask(
     wanted[0] = False
     # the leading rows the components that can be sky span: every later pass reads those
     span = int(np.flatnonzero(wanted.take(labels).any(axis=1))[-1]) + 1
-    lab = np.asarray(labels[:span], np.int32)
+    lab = labels[:span]
     # the colour of the components that can be sky only (the others are dropped whatever
     # their colour): the same sums, pixel by pixel in raster order, for those
     colour = _component_colours(rgb[:span], lab, n, wanted)
@@ -111,6 +95,35 @@ def sky_mask(
     out = np.zeros((h, w), bool)
     out[:span] = keep.take(lab)
     return out
+
+
+def _unmeasured(has: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Bool H x W: neither at or next to a measured point (``has``, bool H x W) nor below the
+    topmost point of its column (the least row among the column's points)."""
+    if has.shape != (h, w):
+        raise ValueError(f"measured depth is {has.shape}, image is {h} x {w}")
+    near_point = cv2.dilate(has.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+    points = np.flatnonzero(has)
+    top = np.full(w, h, np.int32)  # h where a column has no point
+    np.minimum.at(top, points % w, (points // w).astype(np.int32))
+    return ~near_point & (np.arange(h, dtype=np.int32)[:, None] < top[None, :])
+
+
+def _components(candidate: np.ndarray, half: int) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """The 8-connected components of ``candidate`` (bool): their number n (the background,
+    label 0, included), the int32 labels, each one's area and its pixels in rows ``half``
+    and below (int64, n each).
+
+    The sky mask depends on the components, not on their numbering (areas, colours and the
+    raster-order sample are per pixel): Grana's block labelling (BBDT), OpenCV's fastest
+    here, and the areas counted over the rows above and below ``half`` (OpenCV's statistics
+    took four times the labelling)."""
+    n, labels = cv2.connectedComponentsWithAlgorithm(
+        candidate.view(np.uint8), 8, cv2.CV_32S, cv2.CCL_BBDT
+    )
+    labels = np.asarray(labels, np.int32)
+    lower = np.bincount(labels[half:].ravel(), minlength=n)
+    return n, labels, np.bincount(labels[:half].ravel(), minlength=n) + lower, lower
 
 
 def _least_code(threshold: float) -> int:
