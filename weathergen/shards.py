@@ -117,6 +117,11 @@ COMPRESSIONS = ("zstd", "lz4", "gzip", "none")
 # A Fletcher-32 checksum per chunk, over the bytes as stored (after the codec): a damaged chunk
 # fails to read instead of decoding to garbage. Cost: benchmarks/bench_shards.py.
 CHECKSUM = {"fletcher32": True}
+# The writer's chunk cache (bytes): none. Every chunk is written once, whole (the small
+# datasets' rows are staged a chunk at a time, ShardWriter._stage) and flushed at once, so a
+# cache would only add a copy of each image (HDF5's default 8 MiB holds a frame's: ~3 ms a
+# 1024 x 512 KITTI frame, benchmarks/bench_shards.py --writer). The bytes are the same.
+WRITE_CHUNK_CACHE = 0
 
 # Where a frame's depth came from, one row per clean frame: the ``Frame.extra`` entries of the
 # adapters under the same names. depth_source: lidar, stereo, lidar+stereo, file, prior, model,
@@ -669,7 +674,12 @@ class ShardWriter:
         # the userblock that will hold the whole-file checksum (none before format 1.3)
         userblock = USERBLOCK if _version_tuple(FORMAT_VERSION) >= CHECKSUM_SINCE else 0
         self.f = h5py.File(
-            self.tmp, "w", libver="earliest", track_order=False, userblock_size=userblock
+            self.tmp,
+            "w",
+            libver="earliest",
+            track_order=False,
+            userblock_size=userblock,
+            rdcc_nbytes=WRITE_CHUNK_CACHE,
         )
         self._fd: int | None = self.f.id.get_vfd_handle()  # None once closed cleanly
         try:
@@ -686,6 +696,9 @@ class ShardWriter:
         # handle (a sampling profiler such as a Dask worker's holds frames, and their locals,
         # for a while).
         self._ds = {name: self.f[name] for name in self.f}
+        # The rows of the small datasets (all but BULK) wait here until a chunk's worth has
+        # come (:meth:`_stage`) and are written together; the rest at :meth:`close`.
+        self._rows: dict[str, list[np.ndarray]] = {n: [] for n in self._ds if n not in BULK}
         self.n_clean = 0
         self.n_degraded = 0
 
@@ -759,14 +772,33 @@ class ShardWriter:
             f.attrs[k] = v
         f.attrs["format_version"] = self.format_version
 
-    def _append(self, ds: h5py.Dataset, value) -> None:
+    def _append(self, ds: h5py.Dataset, rows: Sequence[np.ndarray] | np.ndarray) -> None:
+        """Write ``rows`` after the rows of ``ds`` and flush them to the file: an array in one
+        write, a list of arrays (images) one write each, which spares copying them into one."""
+        if not len(rows):
+            return
         n = ds.shape[0]
-        value = np.asarray(value)
-        count = value.shape[0]
         with space_errors(self.path):
-            ds.resize(n + count, axis=0)
-            ds[n : n + count] = value
+            ds.resize(n + len(rows), axis=0)
+            if isinstance(rows, np.ndarray):
+                ds[n:] = rows
+            else:
+                for k, row in enumerate(rows):
+                    ds[n + k] = row
             ds.id.flush()
+
+    def _stage(self, name: str, value: np.ndarray) -> None:
+        """Keep ``value`` (rows of the small dataset ``name``) until they fill a chunk, then
+        append the whole chunks in one write and keep the rest: one HDF5 write per chunk
+        instead of one per frame, and no chunk written twice (:meth:`close` writes the rest)."""
+        rows = self._rows[name]
+        rows.append(value)
+        chunk = self._ds[name].chunks[0]
+        if sum(len(r) for r in rows) >= chunk:
+            staged = np.concatenate(rows)
+            whole = len(staged) - len(staged) % chunk
+            self._append(self._ds[name], staged[:whole])
+            rows[:] = [staged[whole:]]
 
     def add_frame(
         self,
@@ -812,37 +844,37 @@ class ShardWriter:
             if len(sequence[1]) != len(degraded):
                 raise ValueError(f"{self.path}: one sequence row per degraded image expected")
         record = depth_record_row(depth_record or {}, f"{self.path}: {source}")
-        self._append(f["clean"], clean[None])
-        self._append(f["depth"], depth[None].astype(np.float32))
-        self._append(f["intrinsics"], np.asarray(intrinsics, np.float64)[None])
-        self._append(f["source"], np.array([source], dtype=object))
-        self._append(f["depth_record"], record)
-        self._append(f["frame_index"], [frame_index])
-        self._append(f["frame_seed"], np.array([frame_seed], np.uint64))
+        self._append(f["clean"], [clean])
+        self._append(f["depth"], [np.asarray(depth, np.float32)])
+        self._stage("intrinsics", np.asarray(intrinsics, np.float64)[None])
+        self._stage("source", np.array([source], dtype=object))
+        self._stage("depth_record", record)
+        self._stage("frame_index", np.array([frame_index], np.int64))
+        self._stage("frame_seed", np.array([frame_seed], np.uint64))
         if "depth_gt" in f:
             if depth_gt is None:
                 raise ValueError(f"{self.path}: this shard stores depth_gt; the frame has none")
-            self._append(f["depth_gt"], depth_gt[None].astype(np.float32))
+            self._append(f["depth_gt"], [np.asarray(depth_gt, np.float32)])
         if "lanes" in f:
             if lanes is None or h_samples is None:
                 raise ValueError(f"{self.path}: this shard stores lanes; the frame has none")
-            self._append(f["lanes"], lanes[None].astype(np.int32))
-            self._append(f["h_samples"], h_samples[None].astype(np.int32))
+            self._stage("lanes", lanes[None].astype(np.int32))
+            self._stage("h_samples", h_samples[None].astype(np.int32))
         if "boxes" in f:
             if boxes is None:
                 raise ValueError(f"{self.path}: this shard stores boxes; the frame has none")
             if len(boxes):
                 objects = np.asarray(boxes, BOX_DTYPE).copy()
                 objects["clean_index"] = ci
-                self._append(f["boxes"], objects)
+                self._stage("boxes", objects)
         rows = np.asarray(params, PARAMS_DTYPE).copy()
         rows["clean_index"] = ci
-        self._append(f["degraded"], np.stack(degraded))
-        self._append(f["clean_index"], np.full(len(degraded), ci, np.int64))
-        self._append(f["params"], rows)
+        self._append(f["degraded"], degraded)
+        self._stage("clean_index", np.full(len(degraded), ci, np.int64))
+        self._stage("params", rows)
         if sequence is not None:
-            self._append(f["sequence_id"], np.array([seq_id], f"S{SEQUENCE_ID_BYTES}"))
-            self._append(f["sequence"], np.asarray(sequence[1], SEQUENCE_DTYPE))
+            self._stage("sequence_id", np.array([seq_id], f"S{SEQUENCE_ID_BYTES}"))
+            self._stage("sequence", np.asarray(sequence[1], SEQUENCE_DTYPE))
         self.n_clean += 1
         self.n_degraded += len(degraded)
 
@@ -882,6 +914,8 @@ class ShardWriter:
         name. ``guard(path)``: called just before the rename; it raises to
         stop it (a pool worker whose run is gone must not put a shard into the folder)."""
         with space_errors(self.path):
+            for name, rows in self._rows.items():
+                self._append(self._ds[name], np.concatenate(rows) if rows else rows)
             self.f.attrs["skipped"] = json.dumps(skipped or [])
             seal(self.f, self.tmp)
             userblock = self.f.userblock_size
