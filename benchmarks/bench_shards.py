@@ -9,11 +9,17 @@ per chunk, as the writer stores them.
 
 ``--levels`` adds the faster Zstd levels (negative levels, hdf5plugin) beside level 1 and LZ4,
 all with the checksum and in turns: the size / speed trade of a faster compressor (issue 30).
+``--writer`` times the real ShardWriter instead, per frame as ``weathergen synth`` writes it
+(clean image, 4 degraded variants, depth, LiDAR depth_gt, rows): CPU ms of its appends, of its
+close (content digest, whole-file checksum, fsync) and of ``shard_info`` (the manifest's
+SHA-256), and MB per frame, per codec and with HDF5's default chunk cache beside the writer's
+none (:data:`~weathergen.shards.WRITE_CHUNK_CACHE`), in turns.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import tempfile
 import time
@@ -23,8 +29,9 @@ import h5py
 import hdf5plugin
 import numpy as np
 
+from weathergen import shards
 from weathergen.imageio import read_rgb, resize_rgb
-from weathergen.shards import CHECKSUM, COMPRESSIONS, compression_options
+from weathergen.shards import CHECKSUM, COMPRESSIONS, ShardWriter, compression_options, shard_info
 
 REPO = Path(__file__).resolve().parents[1]
 SIZE = (1024, 512)
@@ -80,7 +87,12 @@ def main() -> None:
     ap.add_argument("--images", type=int, default=24)
     ap.add_argument("--repeat", type=int, default=3, help="best of this many runs")
     ap.add_argument("--levels", action="store_true", help="also faster Zstd levels vs LZ4")
+    ap.add_argument("--writer", action="store_true", help="time the ShardWriter per frame")
+    ap.add_argument("--frames", type=int, default=8, help="--writer: distinct frames")
     args = ap.parse_args()
+    if args.writer:
+        writer(args.frames, args.repeat)
+        return
     data, source = images(args.images)
     raw_mb = data.nbytes / 1e6
     print(f"# Shard compression, {len(data)} RGB images {SIZE[0]}x{SIZE[1]} from {source}\n")
@@ -128,6 +140,96 @@ def levels(data: np.ndarray, path: Path, repeat: int) -> None:
             f"| {name} | {ratio:.3f} | {base_ratio / ratio:.2f} | {1e3 * w / len(data):.1f} | "
             f"{1e3 * (base_w - w) / len(data):.1f} | {raw_mb / r:.0f} |"
         )
+
+
+def writer_frames(n: int) -> tuple[list[tuple], str]:
+    """``n`` frames as ``weathergen synth`` hands them to the writer: (frame, index, seed, the
+    4 degraded variants, their parameter rows); the KITTI sample (LiDAR depth_gt) when present,
+    else demo scenes."""
+    from bench_synth import kitti_frames
+
+    from weathergen.datasets.demo import DemoDataset
+    from weathergen.pipeline import SynthConfig, render_frame
+    from weathergen.sampling import frame_seed
+
+    kitti = kitti_frames(n)
+    ds = kitti if kitti is not None else DemoDataset("test", SIZE, n_frames=n)
+    cfg = SynthConfig(dataset="demo")
+    out = []
+    for i in range(n):
+        frame = ds.load(i)
+        seed = frame_seed(0, "bench", i)
+        out.append((frame, i, seed, *render_frame(frame, cfg, seed)))
+    return out, "KITTI sample" if kitti is not None else "demo scenes"
+
+
+@contextlib.contextmanager
+def patched(cache: int | None, level: int | None):
+    """The writer with chunk cache ``cache`` bytes (None: its own) and, given ``level``, that
+    Zstd level for its ``zstd`` codec."""
+    saved = shards.WRITE_CHUNK_CACHE, shards.compression_options
+    if cache is not None:
+        shards.WRITE_CHUNK_CACHE = cache
+    if level is not None:
+        shards.compression_options = lambda name: dict(hdf5plugin.Zstd(clevel=level))
+    try:
+        yield
+    finally:
+        shards.WRITE_CHUNK_CACHE, shards.compression_options = saved
+
+
+def _write_shard(path: Path, frames: list[tuple], codec: str) -> tuple[float, float, float]:
+    """CPU seconds (this thread) of the writer's appends of ``frames``, of its close and of
+    :func:`~weathergen.shards.shard_info` on the result."""
+    frame = frames[0][0]
+    depth_gt = frame.depth_gt is not None
+    w = ShardWriter(path, SIZE, {"split": "bench"}, with_depth_gt=depth_gt, compression=codec)
+    t = time.thread_time()
+    for args in frames:
+        w.add(*args)
+    add = time.thread_time() - t
+    t = time.thread_time()
+    w.close()
+    close = time.thread_time() - t
+    t = time.thread_time()
+    shard_info(path)
+    return add, close, time.thread_time() - t
+
+
+def writer(n: int, repeat: int, per_shard: int = 32) -> None:
+    """Markdown: the ShardWriter's CPU ms per frame (add, close, shard_info) and MB per frame,
+    per variant, best of ``repeat`` rounds run in turns; shards of ``per_shard`` frames (the
+    ``n`` distinct ones over again)."""
+    frames, source = writer_frames(n)
+    frames = [frames[i % n] for i in range(per_shard)]
+    variants = [
+        ("zstd 1 (default)", "zstd", None, None),
+        ("zstd 1, HDF5's default chunk cache (8 MiB)", "zstd", 8 << 20, None),
+        ("zstd -3", "zstd", None, -3),
+        ("lz4", "lz4", None, None),
+        ("none", "none", None, None),
+    ]
+    best = [(np.inf,) * 3] * len(variants)
+    size = [0] * len(variants)
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(repeat):
+            for k, (_, codec, cache, level) in enumerate(variants):
+                path = Path(tmp) / f"bench-{r:05d}.h5"
+                with patched(cache, level):
+                    times = _write_shard(path, frames, codec)
+                best[k] = tuple(min(a, b) for a, b in zip(best[k], times, strict=True))
+                size[k] = path.stat().st_size
+                path.unlink()
+    print(f"# ShardWriter per frame, {source} {SIZE[0]}x{SIZE[1]}, {per_shard} frames a shard\n")
+    print(f"CPU ms per frame (this thread), best of {repeat}, the variants in turns.\n")
+    print(
+        "| writer | add | close | shard_info | add + close + shard_info | MB per frame |\n"
+        "|---|---:|---:|---:|---:|---:|"
+    )
+    for (name, *_), times, nbytes in zip(variants, best, size, strict=True):
+        a, c, i = (1e3 * t / per_shard for t in times)
+        mb = nbytes / per_shard / 1e6
+        print(f"| {name} | {a:.1f} | {c:.1f} | {i:.1f} | {a + c + i:.1f} | {mb:.2f} |")
 
 
 if __name__ == "__main__":
