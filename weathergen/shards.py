@@ -653,8 +653,9 @@ def compression_options(name: str) -> dict:
 class ShardWriter:
     """Write one shard under a temporary name; :meth:`close` renames it into place.
 
-    Rows are appended frame by frame so memory stays flat; an exception (or a kill) leaves only
-    the temporary file, which the next run deletes.
+    Images are appended frame by frame so memory stays flat (the small datasets' rows wait for a
+    whole chunk, 256 rows at most: :meth:`_stage`); an exception (or a kill) leaves only the
+    temporary file, which the next run deletes.
     """
 
     def __init__(
