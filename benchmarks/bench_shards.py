@@ -10,10 +10,11 @@ per chunk, as the writer stores them.
 ``--levels`` adds the faster Zstd levels (negative levels, hdf5plugin) beside level 1 and LZ4,
 all with the checksum and in turns: the size / speed trade of a faster compressor (issue 30).
 ``--writer`` times the real ShardWriter instead, per frame as ``weathergen synth`` writes it
-(clean image, 4 degraded variants, depth, LiDAR depth_gt, rows): CPU ms of its appends, of its
-close (content digest, whole-file checksum, fsync) and of ``shard_info`` (the manifest's
-SHA-256), and MB per frame, per codec and with HDF5's default chunk cache beside the writer's
-none (:data:`~weathergen.shards.WRITE_CHUNK_CACHE`), in turns.
+(clean image, 4 degraded variants, depth, LiDAR depth_gt, rows) in shards of the synth's
+default size: CPU ms of its appends, of its close (content digest, whole-file checksum, fsync)
+and of ``shard_info`` (the manifest's SHA-256), and MB per frame, per codec and with HDF5's
+default chunk cache beside the writer's none (:data:`~weathergen.shards.WRITE_CHUNK_CACHE`), in
+turns; and the float32 depth planes with and without the byte shuffle before the codec.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ def _write_read(data: np.ndarray, path: Path, opts: dict) -> tuple[float, float]
     t = time.perf_counter()
     with h5py.File(path, "w") as f:
         ds = f.create_dataset(
-            "x", shape=data.shape, dtype="u1", chunks=(1, *data.shape[1:]), **opts
+            "x", shape=data.shape, dtype=data.dtype, chunks=(1, *data.shape[1:]), **opts
         )
         for i in range(len(data)):
             ds[i] = data[i]
@@ -196,11 +197,15 @@ def _write_shard(path: Path, frames: list[tuple], codec: str) -> tuple[float, fl
     return add, close, time.thread_time() - t
 
 
-def writer(n: int, repeat: int, per_shard: int = 32) -> None:
+def writer(n: int, repeat: int) -> None:
     """Markdown: the ShardWriter's CPU ms per frame (add, close, shard_info) and MB per frame,
-    per variant, best of ``repeat`` rounds run in turns; shards of ``per_shard`` frames (the
-    ``n`` distinct ones over again)."""
+    per variant, best of ``repeat`` rounds run in turns, in shards of the synth's default size
+    (the ``n`` distinct frames over again); then :func:`depth_shuffle`."""
+    from weathergen.pipeline import SynthConfig
+
+    per_shard = SynthConfig(dataset="demo").shard_size
     frames, source = writer_frames(n)
+    depth_shuffle(frames, repeat)
     frames = [frames[i % n] for i in range(per_shard)]
     variants = [
         ("zstd 1 (default)", "zstd", None, None),
@@ -230,6 +235,30 @@ def writer(n: int, repeat: int, per_shard: int = 32) -> None:
         a, c, i = (1e3 * t / per_shard for t in times)
         mb = nbytes / per_shard / 1e6
         print(f"| {name} | {a:.1f} | {c:.1f} | {i:.1f} | {a + c + i:.1f} | {mb:.2f} |")
+
+
+def depth_shuffle(frames: list[tuple], repeat: int) -> None:
+    """Markdown: ratio and ms per plane of the float32 depth planes (dense ``depth``, sparse
+    LiDAR ``depth_gt``) written with Zstd-1 and LZ4, with and without HDF5's byte shuffle,
+    all with the checksum, in turns."""
+    planes = {"depth": [f[0].depth for f in frames], "depth_gt": [f[0].depth_gt for f in frames]}
+    print(f"## Depth planes: the byte shuffle before the codec (best of {repeat})\n")
+    print("| dataset | filter | ratio | ms per plane write |\n|---|---|---:|---:|")
+    names = ["zstd 1", "zstd 1 + shuffle", "lz4", "lz4 + shuffle"]
+    variants = [
+        {**compression_options(codec), **CHECKSUM, "shuffle": shuffle}
+        for codec in ("zstd", "lz4")
+        for shuffle in (False, True)
+    ]
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, rows in planes.items():
+            if rows[0] is None:
+                continue
+            data = np.stack(rows).astype(np.float32)
+            results = measure(data, Path(tmp) / "x.h5", variants, repeat)
+            for label, (ratio, w, _) in zip(names, results, strict=True):
+                print(f"| {name} | {label} | {ratio:.2f} | {1e3 * w / len(data):.2f} |")
+    print()
 
 
 if __name__ == "__main__":

@@ -119,8 +119,9 @@ COMPRESSIONS = ("zstd", "lz4", "gzip", "none")
 CHECKSUM = {"fletcher32": True}
 # The writer's chunk cache (bytes): none. Every chunk is written once, whole (the small
 # datasets' rows are staged a chunk at a time, ShardWriter._stage) and flushed at once, so a
-# cache would only add a copy of each image (HDF5's default 8 MiB holds a frame's: ~3 ms a
-# 1024 x 512 KITTI frame, benchmarks/bench_shards.py --writer). The bytes are the same.
+# cache would only add a copy of each image (HDF5's default 8 MiB holds a frame's: 1.5-2 ms
+# CPU more a 1024 x 512 KITTI frame, benchmarks/bench_shards.py --writer). The bytes are the
+# same (tests/test_shard_writer.py).
 WRITE_CHUNK_CACHE = 0
 
 # Where a frame's depth came from, one row per clean frame: the ``Frame.extra`` entries of the
