@@ -655,8 +655,8 @@ class ShardWriter:
     """Write one shard under a temporary name; :meth:`close` renames it into place.
 
     Images are appended frame by frame so memory stays flat (the small datasets' rows wait for a
-    whole chunk, 256 rows at most: :meth:`_stage`); an exception (or a kill) leaves only the
-    temporary file, which the next run deletes.
+    whole chunk, less than a chunk of each kept: :meth:`_stage`); an exception (or a kill) leaves
+    only the temporary file, which the next run deletes.
     """
 
     def __init__(
