@@ -147,3 +147,40 @@ def test_the_manifest_sha256_is_the_files_and_its_digest_the_shards(tmp_path):
         with h5py.File(path) as f:
             assert e["content_sha256"] == f.attrs["content_sha256"]
         assert check_shard(path, e) == []
+
+
+@pytest.mark.parametrize(
+    "field, bad, message",
+    [
+        ("degraded", "one small", r"degraded image 2 is \(7, 16, 3\), the shard's \(8, 16, 3\)"),
+        ("clean", "grey", r"clean image is \(8, 16\), the shard's \(8, 16, 3\)"),
+        ("depth", "wide", r"depth is \(8, 17\), the shard's \(8, 16\)"),
+        ("params", "short", "3 parameter rows for 4 degraded images"),
+    ],
+)
+def test_a_frame_of_the_wrong_shape_is_refused_before_anything_is_written(
+    tmp_path, field, bad, message
+):
+    first, frame = frames(2)
+    if field == "degraded":
+        frame["degraded"][2] = frame["degraded"][2][:7]
+    elif field == "clean":
+        frame["clean"] = frame["clean"][..., 0]
+    elif field == "depth":
+        frame["depth"] = np.pad(frame["depth"], ((0, 0), (0, 1)))
+    else:
+        frame["params"] = frame["params"][:3]
+    w = ShardWriter(
+        tmp_path / "s.h5",
+        SIZE,
+        {"split": "train"},
+        lanes_shape=LANES,
+        with_depth_gt=True,
+        with_boxes=True,
+    )
+    w.add_frame(**first)
+    with pytest.raises(ValueError, match=message) as err:
+        w.add_frame(**frame)
+    assert str(tmp_path / "s.h5") in str(err.value) or "s.h5" in str(err.value)
+    assert w.n_clean == 1 and w.f["clean"].shape[0] == 1 and w.f["degraded"].shape[0] == 4
+    w.abort()

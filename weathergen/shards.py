@@ -789,6 +789,22 @@ class ShardWriter:
                     ds[n + k] = row
             ds.id.flush()
 
+    def _check_shapes(self, clean, depth, degraded, params) -> None:
+        """ValueError naming the shard unless the frame's images and depth have the shard's
+        frame size and there is one parameter row per degraded image (checked before any
+        write: the images go in one by one, so a bad one found late would leave a part)."""
+        image = self._ds["clean"].shape[1:]
+        named = [("clean image", clean), ("depth", depth)]
+        named += [(f"degraded image {k}", d) for k, d in enumerate(degraded)]
+        for name, value in named:
+            want = image[:2] if name == "depth" else image
+            if np.shape(value) != want:
+                raise ValueError(f"{self.path}: {name} is {np.shape(value)}, the shard's {want}")
+        if len(params) != len(degraded):
+            raise ValueError(
+                f"{self.path}: {len(params)} parameter rows for {len(degraded)} degraded images"
+            )
+
     def _stage(self, name: str, value: np.ndarray) -> None:
         """Keep ``value`` (rows of the small dataset ``name``) until they fill a chunk, then
         append the whole chunks in one write and keep the rest: one HDF5 write per chunk
@@ -846,6 +862,7 @@ class ShardWriter:
             if len(sequence[1]) != len(degraded):
                 raise ValueError(f"{self.path}: one sequence row per degraded image expected")
         record = depth_record_row(depth_record or {}, f"{self.path}: {source}")
+        self._check_shapes(clean, depth, degraded, params)
         self._append(f["clean"], [clean])
         self._append(f["depth"], [np.asarray(depth, np.float32)])
         self._stage("intrinsics", np.asarray(intrinsics, np.float64)[None])
