@@ -34,7 +34,7 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m "not slow"
 
-## Mutation check (benchmarks/mutate.py): 92 deliberate bugs, each run against the tests that
+## Mutation check (benchmarks/mutate.py): 93 deliberate bugs, each run against the tests that
 ## should catch it in a scratch copy of the tree; prints a killed/survived table (~20 min, one
 ## process).  MUTATE_ARGS="--only drops,onnx" for a subset, "--list" to see them.
 mutate: $(STAMP)

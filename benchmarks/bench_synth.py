@@ -351,9 +351,10 @@ def workers_scaling(n: int, counts=(1, 2)) -> dict | None:
     """Throughput of ``pipeline.run`` (``--workers`` 1 and 2, a spawned pool) on KITTI frames
     of the shared drive, one worker count after the other in this run.
 
-    Each count runs ``n`` and ``2 n`` frames (shards of 4): frames/s = n / (T(2n) - T(n)), the
-    rate of a long run with the pool's start-up (spawn, imports, first shard) taken out; the
-    plain n / T(n) is given beside it. Also whether the outputs are byte-identical across the
+    After a warm-up run of ``2 n`` frames (page cache, imports), each count runs ``n`` and
+    ``2 n`` frames (shards of 4): frames/s = n / (T(2n) - T(n)), the rate of a long run with the
+    pool's start-up (spawn, imports, first shard) taken out; the plain n / T(n) is given beside
+    it. Also whether the outputs are byte-identical across the
     counts."""
     from weathergen.pipeline import run
 
@@ -364,6 +365,10 @@ def workers_scaling(n: int, counts=(1, 2)) -> dict | None:
     sums: dict[int, list] = {}
     splits = {m: str(kitti_split(m)) for m in (n, 2 * n)}  # one config per size: same bytes
     with tempfile.TemporaryDirectory() as tmp:
+        # a warm-up run first: the frames' files in the page cache and the imports done, or
+        # the first count's T(n) would carry them and its marginal rate come out too high
+        warm = SynthConfig(dataset="kitti", root=str(root), splits=(splits[2 * n],), shard_size=4)
+        run(warm, Path(tmp) / "warm-up", workers=1, progress=False)
         for w in counts:
             secs = {}
             for m in (n, 2 * n):
