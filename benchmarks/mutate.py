@@ -705,18 +705,14 @@ MUTATIONS: list[Mutation] = [
         "weathergen/sampling.py",
         "n = _uniform(rng, *cfg.f_number, cfg.f_number_log)",
         "n = _uniform(rng, 1.0, cfg.f_number[1], cfg.f_number_log)",
-        (
-            f"{T_OPTICS}::test_f_numbers_are_drawn_in_the_dash_camera_range_log_uniformly_per_variant",
-        ),
+        (f"{T_OPTICS}::test_f_numbers_are_drawn_in_the_dash_camera_range_log_uniformly",),
     ),
     Mutation(
         "lens: f-number uniform, not log-uniform",
         "weathergen/sampling.py",
         "    if log:\n        return float(np.exp(",
         "    if False:\n        return float(np.exp(",
-        (
-            f"{T_OPTICS}::test_f_numbers_are_drawn_in_the_dash_camera_range_log_uniformly_per_variant",
-        ),
+        (f"{T_OPTICS}::test_f_numbers_are_drawn_in_the_dash_camera_range_log_uniformly",),
     ),
     Mutation(
         "lens: drop defocus sigma c / 2 instead of the disc's c / 4",
