@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -76,6 +77,23 @@ def test_workers_and_reruns_give_identical_bytes(tmp_path):
     before = files_bytes(a)
     summary = run(cfg(), a, progress=False)  # everything finished: all resumed
     assert summary["resumed_frames"] == 6 and files_bytes(a) == before
+
+
+def test_a_rerun_reads_each_kept_shard_through_once_for_its_sha256(tmp_path, monkeypatch):
+    import weathergen.pipeline as pipeline
+    import weathergen.shards as shards
+
+    run(cfg(), tmp_path, progress=False)
+    manifest = (tmp_path / "manifest.json").read_text()
+    hashed = []
+    for module in (pipeline, shards):
+        real = module.sha256_file
+        monkeypatch.setattr(module, "sha256_file", lambda p, real=real: hashed.append(p) or real(p))
+    summary = run(cfg(), tmp_path, progress=False)
+    kept = sorted(p.name for p in tmp_path.glob("*.h5"))
+    assert summary["resumed_frames"] == 6 and len(kept) > 1
+    assert sorted(Path(p).name for p in hashed) == kept  # once each, not twice
+    assert (tmp_path / "manifest.json").read_text() == manifest  # the same sha256 recorded
 
 
 def test_verify_reports_corruption_and_missing_files(tmp_path):

@@ -516,7 +516,7 @@ def _existing(
         warnings.warn(f"{path}: {first}; synthesising it again", RuntimeWarning, stacklevel=2)
         path.unlink()
         return None
-    return shard_info(path)
+    return shard_info(path, sha256=digest)  # the file's, checked above (None: computed there)
 
 
 _COUNTER: Synchronized[int] | None = None  # the pool's frame counter, in each worker

@@ -984,8 +984,10 @@ class ShardInfo:
     content_sha256: str | None = None
 
 
-def shard_info(path: Path) -> tuple[ShardInfo, list[dict]]:
-    """Counts, checksums, identity and skipped frames of a finished shard file."""
+def shard_info(path: Path, sha256: str | None = None) -> tuple[ShardInfo, list[dict]]:
+    """Counts, checksums, identity and skipped frames of a finished shard file; ``sha256``:
+    the file's SHA-256 where the caller has just computed it (a rerun checking a kept shard
+    against its manifest), so the file is not read through again."""
     with h5py.File(path, "r") as f:
         ident = shard_identity(f)
         info = ShardInfo(
@@ -993,7 +995,7 @@ def shard_info(path: Path) -> tuple[ShardInfo, list[dict]]:
             split=str(ident["split"]),
             n_clean=ident["n_clean"],
             n_degraded=ident["n_degraded"],
-            sha256=sha256_file(path),
+            sha256=sha256 or sha256_file(path),
             bytes=path.stat().st_size,
             shard_index=ident["shard_index"],
             frame_range=ident["frame_range"],
