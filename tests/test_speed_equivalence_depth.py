@@ -4,7 +4,9 @@ space and row filter) compute the same bits.
 Each test keeps the replaced functions as they were before (``_*_before``) and checks that the
 new ones give exactly the same array on the shared KITTI and TuSimple frames at the synthesis
 size (1024 x 512) and on synthetic edge cases: odd sizes, no LiDAR point, all sky, pixels to
-fill far from any source. Equality, not closeness: synthesis promises the same bytes.
+fill far from any source. Equality, not closeness: synthesis promises the same bytes. The sky
+mask's reference is the one ``tests/test_speed_equivalence.py`` keeps (``sky_mask`` before issue
+30): the mask of round two was asserted equal to it, so one reference serves both rounds.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import pytest
 from scipy import ndimage
 
 from tests.conftest import shared_data
+from tests.test_speed_equivalence import _sky_mask_before
 from weathergen.depth import freespace, lidar, rowfilter, stixels
 from weathergen.depth.lidar import DIAMOND_KERNEL_5, _coarse_dilate, fuse_depth
 from weathergen.depth.sky import sky_mask
@@ -27,70 +30,6 @@ ODD = [(1, 1), (2, 3), (61, 97), (130, 257)]
 
 
 # -- the replaced functions -----------------------------------------------------------------
-
-
-def _sky_mask_before(
-    image,
-    measured=None,
-    max_gradient=0.025,
-    min_brightness=0.75,
-    min_blue_brightness=0.35,
-    min_area=0.002,
-    colour_tolerance=0.12,
-):
-    """weathergen.depth.sky.sky_mask before (OpenCV's default labelling with statistics,
-    every pass over the whole frame)."""
-    rgb = image.astype(np.float32)
-    if image.dtype == np.uint8:
-        np.divide(rgb, np.float32(255.0), out=rgb)
-    h, w = rgb.shape[:2]
-    gray = cv2.GaussianBlur(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), (0, 0), 1.0)
-    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-    smooth = cv2.magnitude(gx, gy) < max_gradient
-    if image.dtype == np.uint8:
-        codes = np.arange(256, dtype=np.float32) / 255.0
-
-        def least(t):
-            return int(np.argmax(codes >= t)) if (codes >= t).any() else 256
-
-        r, g, b = cv2.split(image)
-        value = cv2.max(cv2.max(r, g), b)
-        blue = (b > r) & (b >= g) & (value >= least(min_blue_brightness))
-        candidate = smooth & ((value >= least(min_brightness)) | blue)
-    else:
-        r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
-        value = np.maximum(np.maximum(r, g), b)
-        blue = (b > r) & (b >= g) & (value >= min_blue_brightness)
-        candidate = smooth & ((value >= min_brightness) | blue)
-    if measured is not None:
-        has = np.asarray(measured) > 0
-        near_point = cv2.dilate(has.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
-        top = np.where(has.any(axis=0), has.argmax(axis=0), h)
-        candidate &= ~near_point & (np.arange(h)[:, None] < top[None, :])
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(candidate.view(np.uint8), connectivity=8)
-    area = stats[:, cv2.CC_STAT_AREA]
-    open_top = np.zeros(n, bool)
-    open_top[np.unique(labels[0][candidate[0]])] = True
-    open_top[0] = False
-    open_top &= area >= min_area * h * w
-    if not open_top.any():
-        return np.zeros((h, w), bool)
-    bottom = stats[:, cv2.CC_STAT_TOP] + stats[:, cv2.CC_STAT_HEIGHT]
-    detached_ok = (area >= 0.25 * min_area * h * w) & (bottom <= h // 2)
-    wanted = open_top | detached_ok
-    wanted[0] = False
-    inside = wanted[labels]
-    lab = labels[inside]
-    pixels = np.compress(inside.reshape(-1), rgb.reshape(-1, 3), axis=0)
-    count = np.maximum(np.bincount(lab, minlength=n), 1)
-    colour = np.stack([np.bincount(lab, pixels[:, c], minlength=n) / count for c in range(3)], 1)
-    sample = np.flatnonzero(open_top[labels])[::7]
-    sky_colour = np.median(rgb.reshape(-1, 3)[sample], axis=0)
-    close = np.abs(colour - sky_colour).max(axis=1) <= colour_tolerance
-    keep = close & wanted
-    keep[0] = False
-    return keep[labels]
 
 
 def _fill_nearest_before(values, invalid, targets=None):
