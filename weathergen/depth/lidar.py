@@ -177,6 +177,17 @@ def project_to_depth(
     return depth
 
 
+def topmost_point_rows(has: np.ndarray) -> np.ndarray:
+    """The least row holding a point in each column of the bool H x W map ``has`` (int64,
+    length W; H where a column has none), from the points' flat indices instead of a pass
+    down every column."""
+    h, w = has.shape
+    points = np.flatnonzero(has)
+    top = np.full(w, h, dtype=np.int64)
+    np.minimum.at(top, points % w, points // w)
+    return top
+
+
 def top_return_rows(sparse: np.ndarray, smooth_px: int | None = None) -> np.ndarray:
     """Row index of the topmost point in each column (int64, length W), smoothed across columns.
 
@@ -186,13 +197,10 @@ def top_return_rows(sparse: np.ndarray, smooth_px: int | None = None) -> np.ndar
     the top beam happens to miss are not cut down, nor single stray returns raised.
     """
     h, w = sparse.shape
-    points = np.flatnonzero(sparse > 0)
-    if not points.size:
-        return np.full(w, h, dtype=np.int64)
-    # the least row among each column's points (h where none, replaced below)
-    top = np.full(w, h, dtype=np.int64)
-    np.minimum.at(top, points % w, points // w)
+    top = topmost_point_rows(sparse > 0)  # h where a column has none, replaced below
     has = top < h
+    if not has.any():
+        return top
     top = top.astype(np.float64)
     if not has.all():
         cols = np.arange(w)

@@ -23,6 +23,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from weathergen.depth.lidar import topmost_point_rows
+
 
 def sky_mask(
     image: np.ndarray,
@@ -103,9 +105,7 @@ def _unmeasured(has: np.ndarray, h: int, w: int) -> np.ndarray:
     if has.shape != (h, w):
         raise ValueError(f"measured depth is {has.shape}, image is {h} x {w}")
     near_point = cv2.dilate(has.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
-    points = np.flatnonzero(has)
-    top = np.full(w, h, np.int32)  # h where a column has no point
-    np.minimum.at(top, points % w, (points // w).astype(np.int32))
+    top = topmost_point_rows(has).astype(np.int32)  # h where a column has no point
     return ~near_point & (np.arange(h, dtype=np.int32)[:, None] < top[None, :])
 
 
