@@ -5,8 +5,9 @@ Each test keeps the replaced functions as they were before (``_*_before``) and c
 new ones give exactly the same array on the shared KITTI and TuSimple frames at the synthesis
 size (1024 x 512) and on synthetic edge cases: odd sizes, no LiDAR point, all sky, pixels to
 fill far from any source. Equality, not closeness: synthesis promises the same bytes. The sky
-mask's reference is the one ``tests/test_speed_equivalence.py`` keeps (``sky_mask`` before issue
-30): the mask of round two was asserted equal to it, so one reference serves both rounds.
+mask's and the row filter's references are the ones ``tests/test_speed_equivalence.py`` keeps
+(before issue 30): round two's forms were asserted equal to them, so one reference of each
+serves both rounds.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import pytest
 from scipy import ndimage
 
 from tests.conftest import shared_data
-from tests.test_speed_equivalence import _sky_mask_before
+from tests.test_speed_equivalence import _sky_mask_before, _smooth_rows_before
 from weathergen.depth import freespace, lidar, rowfilter, stixels
 from weathergen.depth.lidar import DIAMOND_KERNEL_5, _coarse_dilate, fuse_depth
 from weathergen.depth.sky import sky_mask
@@ -217,39 +218,6 @@ def _non_road_cost_before(
         np.minimum(distance, np.max(np.abs(features - centre) / spread, axis=-1), out=distance)
     colour = np.clip((distance - tolerance) / tolerance, 0.0, 1.0)
     return np.maximum(colour, edge).astype(np.float32)
-
-
-def _smooth_rows_before(values, weight, guide, sigma_s, sigma_r):
-    """weathergen.depth.rowfilter.smooth_rows before (the feedback W-1 x H x 1, broadcast over
-    the two channels, indexed at every step)."""
-    g = np.asarray(guide)
-    g = g.astype(np.float64) / 255.0 if g.dtype == np.uint8 else g.astype(np.float64)
-    if g.ndim == 2:
-        g = g[..., None]
-    steps = 1.0 + (sigma_s / sigma_r) * np.abs(np.diff(g, axis=1)).sum(axis=2)
-    w = np.asarray(weight, dtype=np.float64)
-    signal = np.stack([np.asarray(values, dtype=np.float64) * w, w], axis=-1)
-    signal = np.ascontiguousarray(signal.transpose(1, 0, 2))
-    n_cols = signal.shape[0]
-    diff = np.empty_like(signal[0])
-    n = rowfilter.ITERATIONS
-    for i in range(n):
-        sigma_i = sigma_s * np.sqrt(3.0) * 2.0 ** (n - i - 1) / np.sqrt(4.0**n - 1)
-        decay = np.exp(-np.sqrt(2.0) / sigma_i) ** steps
-        decay = np.ascontiguousarray(decay.T)[..., None]
-        for x in range(1, n_cols):
-            np.subtract(signal[x - 1], signal[x], out=diff)
-            diff *= decay[x - 1]
-            signal[x] += diff
-        for x in range(n_cols - 2, -1, -1):
-            np.subtract(signal[x + 1], signal[x], out=diff)
-            diff *= decay[x]
-            signal[x] += diff
-    signal = signal.transpose(1, 0, 2)
-    num, den = signal[..., 0], signal[..., 1]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out = num / den
-    return np.where(den > 1e-6, out, values)
 
 
 # -- inputs -----------------------------------------------------------------------------------
