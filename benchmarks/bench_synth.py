@@ -430,6 +430,22 @@ def own_profiles(frames: int) -> dict:
     return out
 
 
+def turn_pairs(runs: dict[str, list[dict]]) -> list[str]:
+    """Markdown: each turn's whole CPU ms per frame, baseline then this tree, their ratio, and
+    the median ratio per source (on a machine whose speed drifts, the pairs of one run are
+    what compares)."""
+    lines = []
+    for source in runs["after"][0]:
+        pairs = [
+            (b[source]["cpu"]["ms_per_frame"], a[source]["cpu"]["ms_per_frame"])
+            for b, a in zip(runs["before"], runs["after"], strict=True)
+        ]
+        cells = ", ".join(f"{b:.1f} -> {a:.1f} ({a / b:.2f})" for b, a in pairs)
+        median = float(np.median([a / b for b, a in pairs]))
+        lines.append(f"- {source}, whole CPU ms per frame by turn: {cells}; median {median:.2f}")
+    return lines
+
+
 def before_after_table(before: dict, after: dict) -> list[str]:
     """Markdown: CPU ms per frame of each stage, before / after / ratio, per source."""
     names = [k for k in after if k in before]
@@ -489,8 +505,8 @@ def main() -> None:
     # 1. The per-stage profile of the real pipeline, KITTI (LiDAR) and TuSimple (prior); with
     # --baseline, that tree's and this one's in fresh processes, in turns (A B A B ...).
     baseline: dict | None = None
+    runs: dict[str, list[dict]] = {"before": [], "after": []}
     if args.baseline:
-        runs: dict[str, list[dict]] = {"before": [], "after": []}
         for _ in range(args.rounds):
             runs["before"].append(child_profiles(args.baseline, args.frames))
             runs["after"].append(child_profiles(str(REPO), args.frames))
@@ -637,6 +653,9 @@ def main() -> None:
         )
         say("CPU ms per clean frame.\n")
         for line in before_after_table(baseline, profiles):
+            say(line)
+        say("")
+        for line in turn_pairs(runs):
             say(line)
         say("")
     say(f"## Per effect and peers ({len(frames)} x {SIZE[0]}x{SIZE[1]} from {source})\n")
