@@ -26,7 +26,7 @@ def _test_functions(path: Path) -> set[str]:
 
 @pytest.mark.parametrize("m", mutate.MUTATIONS, ids=lambda m: m.name)
 def test_each_mutant_applies_once_and_names_tests_that_exist(m):
-    assert (ROOT / m.file).read_text().count(m.old) == 1, f"{m.file}: {m.old!r}"
+    mutate.check_list([m], ROOT)  # the check make mutate starts with: the snippet once
     assert m.old != m.new and m.tests
     for node in m.tests:
         file, _, name = node.partition("::")
